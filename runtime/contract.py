@@ -1,0 +1,121 @@
+"""The one definition of what a nerdf model file is, read by export/ (writer) and runtime/ (reader).
+
+A nerdf ONNX graph:
+    inputs  ``rays_o`` [N, 3] float32, ``rays_d`` [N, 3] float32 (world space, N dynamic)
+    outputs ``rgb`` [N, 3] in [0, 1] (composited over the background), ``depth`` [N] (world units:
+            distance along the ray direction for bounded scenes, depth along -z of the LLFF frame
+            for NDC scenes), ``opacity`` [N] in [0, 1] (sum of the compositing weights).
+Everything scene-specific is folded into the graph as constants. The graph's ``metadata_props``
+hold the keys below, each value a JSON document (strings are JSON strings).
+
+The same ``scene`` dictionary (see ``SceneInfo``) is stored in training checkpoints, so a model
+file and the checkpoint it came from describe the scene identically.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+FORMAT_VERSION = 1
+INPUTS = ("rays_o", "rays_d")
+OUTPUTS = ("rgb", "depth", "opacity")
+HEADS = ("fourier", "rgb", "nerf")
+
+# metadata_props keys; every value is json.dumps(...) of the documented type.
+REQUIRED_METADATA = (
+    "nerdf_format_version",  # int
+    "head",                  # "fourier" (NeRDF) | "rgb" (NeLF baseline) | "nerf" (teacher MLP)
+    "scene",                 # SceneInfo as a dict
+    "model",                 # the model config as a dict (depth, width, K, samples, ...)
+    "flops_per_ray",         # int, multiply-adds x 2 of the MLP plus elementwise work
+    "parity_max_abs",        # float, export-time max |rgb_onnx - rgb_torch|
+)
+
+
+class ContractError(ValueError):
+    """A model file or scene description does not follow the contract; the message says where."""
+
+
+@dataclass
+class SceneInfo:
+    """How rays of a scene are parameterised; identical in checkpoints and model files.
+
+    Attributes:
+        kind: "ndc" (forward-facing, s is NDC depth) or "bounded" (s = (t - near) / (far - near)).
+        near, far: for "bounded" the ray-parameter range in world units; for "ndc" the scene's
+            depth bounds (informational, NDC always uses the plane z = -1).
+        background: [3] colour composited behind the ray (linear 0..1).
+        ndc: for "ndc", {"width", "height", "focal", "near"} of the training camera, else None.
+        pos_scale: world coordinates are divided by this before positional encoding
+            (bounded scenes), so encoded points lie roughly in [-1, 1].
+        default_camera: a camera in our JSON schema (runtime.poses), used when a pose file gives
+            no intrinsics.
+        pose_distribution: statistics of the TRAINING poses (runtime.pose_risk reads them).
+    """
+
+    kind: str
+    near: float
+    far: float
+    background: list[float]
+    ndc: dict | None = None
+    pos_scale: float = 1.0
+    default_camera: dict | None = None
+    pose_distribution: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("ndc", "bounded"):
+            raise ContractError(f"scene.kind must be 'ndc' or 'bounded', got {self.kind!r}")
+        if self.kind == "ndc":
+            if not self.ndc or not all(k in self.ndc for k in ("width", "height", "focal", "near")):
+                raise ContractError("scene.ndc needs width, height, focal and near for an NDC scene")
+        if not (float(self.far) > float(self.near)):
+            raise ContractError(f"scene.far ({self.far}) must exceed scene.near ({self.near})")
+        if len(self.background) != 3:
+            raise ContractError("scene.background must have 3 entries")
+        self.near, self.far = float(self.near), float(self.far)
+        self.background = [float(c) for c in self.background]
+        self.pos_scale = float(self.pos_scale)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "SceneInfo":
+        if not isinstance(data, dict):
+            raise ContractError("scene must be a JSON object")
+        known = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
+        missing = [k for k in ("kind", "near", "far", "background") if k not in data]
+        if missing:
+            raise ContractError(f"scene is missing {', '.join(missing)}")
+        return cls(**known)
+
+
+def encode_metadata(meta: dict[str, Any]) -> dict[str, str]:
+    """Metadata values as JSON strings, ready for onnx ``metadata_props``."""
+    missing = [k for k in REQUIRED_METADATA if k not in meta]
+    if missing:
+        raise ContractError(f"model metadata is missing {', '.join(missing)}")
+    return {k: json.dumps(v) for k, v in meta.items()}
+
+
+def decode_metadata(props: dict[str, str], source: str = "model") -> dict[str, Any]:
+    """Parse and check ``metadata_props`` of a model file; raises ContractError naming the key."""
+    missing = [k for k in REQUIRED_METADATA if k not in props]
+    if missing:
+        raise ContractError(f"{source}: not a nerdf model (metadata lacks {', '.join(missing)})")
+    meta: dict[str, Any] = {}
+    for key, text in props.items():
+        try:
+            meta[key] = json.loads(text)
+        except (TypeError, json.JSONDecodeError) as err:
+            raise ContractError(f"{source}: metadata key {key!r} is not valid JSON ({err})") from None
+    version = meta["nerdf_format_version"]
+    if version != FORMAT_VERSION:
+        raise ContractError(f"{source}: nerdf_format_version {version!r} is not supported "
+                            f"(this runtime reads {FORMAT_VERSION})")
+    if meta["head"] not in HEADS:
+        raise ContractError(f"{source}: metadata head {meta['head']!r} is not one of {HEADS}")
+    meta["scene"] = SceneInfo.from_dict(meta["scene"])
+    return meta

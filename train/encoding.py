@@ -1,0 +1,135 @@
+"""The NeRDF ray encoding (paper Sec. 3.3): origin PE + direction SH + PE of points along the ray.
+
+With the defaults (10 frequencies, SH degrees 0..7, 16 points) a ray becomes
+63 + 64 + 16 * 63 = 1135 numbers. This exact code runs in training and inside the exported graph.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+
+# Octaves evaluated with a real sin/cos; the ones between come from double-angle identities.
+# Restarting every 5 octaves keeps the float32 error of the top octave near 1e-6 (a chain of 9
+# doublings reaches 5e-5); tests/test_encoding.py measures it against float64.
+RESTART_EVERY = 5
+
+
+def positional_encoding(x: Tensor, n_freqs: int) -> Tensor:
+    """NeRF positional encoding with the raw input included.
+
+        gamma(x) = [x, sin(2^0 x), cos(2^0 x), ..., sin(2^(L-1) x), cos(2^(L-1) x)]
+
+    (frequencies 2^k without a factor pi, as NeRF's released code does.) Only every
+    RESTART_EVERY-th octave calls sin/cos; the others use sin 2a = 2 sin a cos a and
+    cos 2a = (cos a - sin a)(cos a + sin a): multiplies instead of transcendental calls, which is
+    what makes the exported encoding cheap. Training uses this same function.
+
+    Args:
+        x: [..., C]
+    Returns:
+        [..., C * (1 + 2 L)], ordered [x, sin_0, cos_0, sin_1, cos_1, ...] with each block [..., C].
+    """
+    parts = [x]
+    sin = cos = x
+    for k in range(n_freqs):
+        if k % RESTART_EVERY == 0:
+            scaled = x * float(2 ** k)  # exact in floating point: a power of two
+            sin, cos = torch.sin(scaled), torch.cos(scaled)
+        else:
+            sin, cos = 2.0 * sin * cos, (cos - sin) * (cos + sin)
+        parts += [sin, cos]
+    return torch.cat(parts, dim=-1)
+
+
+def pe_dim(channels: int, n_freqs: int) -> int:
+    return channels * (1 + 2 * n_freqs)
+
+
+def _sh_normalisation(l: int, m: int) -> float:
+    """K_lm = sqrt((2l + 1) / (4 pi) * (l - m)! / (l + m)!), times sqrt(2) for m != 0 (real SH)."""
+    k = math.sqrt((2 * l + 1) / (4 * math.pi) * math.factorial(l - m) / math.factorial(l + m))
+    return k * (math.sqrt(2.0) if m != 0 else 1.0)
+
+
+def spherical_harmonics(dirs: Tensor, n_degrees: int = 8) -> Tensor:
+    """Real, orthonormal spherical harmonics of unit directions, degrees l = 0 .. n_degrees - 1.
+
+    Built from polynomials only (no trig), so the same code exports to ONNX:
+        Y_l^m  = K_lm * Q_l^|m|(z) * Re((x + i y)^m)   for m > 0
+        Y_l^-m = K_lm * Q_l^|m|(z) * Im((x + i y)^m)
+        Y_l^0  = K_l0 * Q_l^0(z)
+    where P_l^m(z) = (1 - z^2)^(m/2) Q_l^m(z) is the associated Legendre function (no
+    Condon-Shortley phase), computed by the standard three-term recurrence in l.
+
+    Args:
+        dirs: [..., 3] unit vectors.
+    Returns:
+        [..., n_degrees^2], ordered l = 0.., and within l by m = -l .. l.
+    """
+    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    # Re/Im of (x + i y)^m for m = 0 .. L-1.
+    cos_m, sin_m = [torch.ones_like(x)], [torch.zeros_like(x)]
+    for _ in range(1, n_degrees):
+        c, s = cos_m[-1], sin_m[-1]
+        cos_m.append(x * c - y * s)
+        sin_m.append(x * s + y * c)
+    # Q[l][m] for 0 <= m <= l < L.
+    q: dict[tuple[int, int], Tensor] = {}
+    double_factorial = 1.0
+    for m in range(n_degrees):
+        if m > 0:
+            double_factorial *= 2 * m - 1
+        q[m, m] = torch.full_like(z, double_factorial)
+        if m + 1 < n_degrees:
+            q[m + 1, m] = (2 * m + 1) * z * q[m, m]
+        for l in range(m + 2, n_degrees):
+            q[l, m] = ((2 * l - 1) * z * q[l - 1, m] - (l + m - 1) * q[l - 2, m]) / (l - m)
+    out = []
+    for l in range(n_degrees):
+        for m in range(-l, l + 1):
+            a = abs(m)
+            angular = cos_m[a] if m >= 0 else sin_m[a]
+            out.append(_sh_normalisation(l, a) * q[l, a] * angular)
+    return torch.stack(out, dim=-1)
+
+
+def stratified_s(n_rays: int, n_points: int, jitter: bool, generator: torch.Generator | None = None,
+                 device=None, dtype=torch.float32) -> Tensor:
+    """Positions s in [0, 1] of the encoded path points: bin centres, or jittered within bins.
+
+    Returns:
+        [n_rays, n_points] if jitter, else [1, n_points] (broadcasts over rays).
+    """
+    edges = torch.arange(n_points, device=device, dtype=dtype) / n_points
+    if not jitter:
+        return (edges + 0.5 / n_points)[None]
+    u = torch.rand(n_rays, n_points, generator=generator, device=device, dtype=dtype)
+    return edges[None] + u / n_points
+
+
+def encode_rays(o_s: Tensor, d_s: Tensor, s_points: Tensor, n_freqs: int = 10,
+                n_sh_degrees: int = 8) -> Tensor:
+    """Encode model-space rays for the student MLP.
+
+    Args:
+        o_s, d_s: [R, 3] model-space ray (rayspace.RaySpace), point p(s) = o_s + s d_s.
+        s_points: [R, N] or [1, N] positions of the path points.
+    Returns:
+        [R, pe_dim(3, L) * (1 + N) + n_sh_degrees^2]: [PE(o_s), SH(d_s/|d_s|), PE(p(s_1..N))].
+    """
+    d_unit = d_s / torch.sqrt(torch.clamp((d_s * d_s).sum(-1, keepdim=True), min=1e-24))
+    points = o_s[:, None, :] + s_points[..., None] * d_s[:, None, :]        # [R, N, 3]
+    points = points.reshape(o_s.shape[0], -1)                               # [R, 3N]
+    return torch.cat([
+        positional_encoding(o_s, n_freqs),
+        spherical_harmonics(d_unit, n_sh_degrees),
+        positional_encoding(points, n_freqs),
+    ], dim=-1)
+
+
+def encoding_dim(n_freqs: int = 10, n_sh_degrees: int = 8, n_points: int = 16) -> int:
+    return pe_dim(3, n_freqs) * (1 + n_points) + n_sh_degrees ** 2

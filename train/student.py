@@ -1,0 +1,141 @@
+"""The NeRDF student (distribution head) and the NeLF baseline (rgb head).
+
+    world ray --RaySpace--> model-space ray --encode_rays--> [R, 1135] --MLP--> head
+    fourier head: 8K numbers = 2K Fourier coefficients for density and for each colour channel,
+                  decoded on S bin centres and volume-composited (one network evaluation per ray).
+    rgb head:     3 numbers through a sigmoid (R2L-style light field), identical encoding and MLP.
+
+The module's forward is exactly what nerdf-export puts into the ONNX graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor, nn
+
+from nerdf.runtime.contract import SceneInfo
+from nerdf.train import compositing as comp
+from nerdf.train.encoding import encode_rays, encoding_dim, stratified_s
+from nerdf.train.rayspace import RaySpace
+
+
+@dataclass
+class StudentConfig:
+    """Plain-typed student configuration, stored in checkpoints as a dict."""
+
+    head: str = "fourier"          # "fourier" (NeRDF) or "rgb" (NeLF baseline)
+    depth: int = 8                 # number of hidden layers D
+    width: int = 384               # hidden width W
+    n_fourier: int = 12            # K
+    n_points: int = 16             # N path points in the encoding
+    n_samples: int = 64            # S rendering samples
+    pe_freqs: int = 10             # positional-encoding octaves L
+    sh_degrees: int = 8            # SH degrees 0 .. sh_degrees-1 (64 coefficients)
+    density_activation: str = "softplus"
+
+    def __post_init__(self) -> None:
+        if self.head not in ("fourier", "rgb"):
+            raise ValueError(f"student head must be 'fourier' or 'rgb', got {self.head!r}")
+        for key in ("depth", "width", "n_fourier", "n_points", "n_samples", "sh_degrees"):
+            if int(getattr(self, key)) < 1:
+                raise ValueError(f"student {key} must be >= 1, got {getattr(self, key)}")
+        if self.pe_freqs < 0:
+            raise ValueError("student pe_freqs must be >= 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "StudentConfig":
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+
+    @property
+    def n_outputs(self) -> int:
+        return 8 * self.n_fourier if self.head == "fourier" else 3
+
+
+class ResidualMLP(nn.Module):
+    """h0 = relu(W_in x); h_{i+1} = h_i + relu(W_i h_i) for D-1 hidden layers; y = W_out h."""
+
+    def __init__(self, in_dim: int, width: int, depth: int, out_dim: int) -> None:
+        super().__init__()
+        self.inp = nn.Linear(in_dim, width)
+        self.hidden = nn.ModuleList(nn.Linear(width, width) for _ in range(depth - 1))
+        self.out = nn.Linear(width, out_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = torch.relu(self.inp(x))
+        for layer in self.hidden:
+            h = h + torch.relu(layer(h))
+        return self.out(h)
+
+
+class Student(nn.Module):
+    """NeRDF / NeLF student. forward(rays_o [R,3], rays_d [R,3]) -> dict of rgb, depth, opacity."""
+
+    def __init__(self, config: StudentConfig, scene: SceneInfo) -> None:
+        super().__init__()
+        self.config = config
+        self.scene = scene
+        self.rayspace = RaySpace(scene)
+        in_dim = encoding_dim(config.pe_freqs, config.sh_degrees, config.n_points)
+        self.mlp = ResidualMLP(in_dim, config.width, config.depth, config.n_outputs)
+        self.register_buffer("background", torch.tensor(scene.background, dtype=torch.float32),
+                             persistent=False)
+        s = comp.bin_centres(config.n_samples)
+        self.register_buffer("render_s", s, persistent=False)
+        self.register_buffer("render_basis", comp.fourier_basis(s, config.n_fourier),
+                             persistent=False)
+
+    def encode(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
+               generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Returns (features [R, F], o_s, d_s)."""
+        o_s, d_s = self.rayspace(rays_o, rays_d)
+        s_points = stratified_s(rays_o.shape[0], self.config.n_points, jitter, generator,
+                                device=rays_o.device, dtype=rays_o.dtype)
+        return encode_rays(o_s, d_s, s_points, self.config.pe_freqs, self.config.sh_degrees), o_s, d_s
+
+    def forward(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
+                generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        features, o_s, d_s = self.encode(rays_o, rays_d, jitter, generator)
+        raw = self.mlp(features)
+        if self.config.head == "rgb":
+            rgb = torch.sigmoid(raw.float())
+            ones = torch.ones_like(rgb[:, 0])
+            return {"rgb": rgb, "depth": torch.zeros_like(ones), "opacity": ones}
+        coeffs = raw.float().reshape(raw.shape[0], 4, 2 * self.config.n_fourier)
+        out = self.render_coefficients(coeffs, rays_o, rays_d, d_s)
+        out["coeffs"] = coeffs
+        return out
+
+    def render_coefficients(self, coeffs: Tensor, rays_o: Tensor, rays_d: Tensor, d_s: Tensor
+                            ) -> dict[str, Tensor]:
+        """Decode [R, 4, 2K] coefficients on the S bin centres and composite."""
+        values = comp.decode_series(coeffs, self.render_basis)                 # [R, 4, S]
+        sigma = comp.density_activation(values[:, 0], self.config.density_activation)
+        colour = torch.sigmoid(values[:, 1:]).transpose(1, 2)                  # [R, S, 3]
+        delta = torch.sqrt((d_s * d_s).sum(-1, keepdim=True)) / self.config.n_samples
+        weights = comp.compositing_weights(sigma, delta)
+        t = self.rayspace.t_of_s(rays_o, rays_d, self.render_s)
+        rgb, depth, opacity = comp.composite(weights, colour, t, self.background, t[:, -1:])
+        return {"rgb": rgb, "depth": depth, "opacity": opacity, "weights": weights}
+
+    def density_at(self, coeffs: Tensor, s: Tensor) -> Tensor:
+        """Student density decoded at arbitrary positions s [R, M] (the teacher's samples)."""
+        basis = comp.fourier_basis(s, self.config.n_fourier)                   # [R, M, 2K]
+        raw = (basis * coeffs[:, None, 0, :]).sum(-1)
+        return comp.density_activation(raw, self.config.density_activation)
+
+    def flops_per_ray(self) -> int:
+        """2 x multiply-adds of the MLP (the dominant cost) plus the Fourier decode."""
+        c = self.config
+        in_dim = encoding_dim(c.pe_freqs, c.sh_degrees, c.n_points)
+        macs = in_dim * c.width + (c.depth - 1) * c.width * c.width + c.width * c.n_outputs
+        if c.head == "fourier":
+            macs += 4 * 2 * c.n_fourier * c.n_samples
+        return 2 * macs
+
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
