@@ -106,7 +106,9 @@ class Student(nn.Module):
             ones = torch.ones_like(rgb[:, 0])
             return {"rgb": rgb, "depth": torch.zeros_like(ones), "opacity": ones}
         coeffs = raw.float().reshape(raw.shape[0], 4, 2 * self.config.n_fourier)
-        out = self.render_coefficients(coeffs, rays_o, rays_d, d_s)
+        # Decoding and compositing stay in float32 even when the MLP runs under bf16 autocast.
+        with torch.autocast(rays_o.device.type, enabled=False):
+            out = self.render_coefficients(coeffs, rays_o, rays_d, d_s)
         out["coeffs"] = coeffs
         return out
 

@@ -1,0 +1,275 @@
+"""Distil a NeRDF (or NeLF) student from a teacher: online view sampling + volume density constraint.
+
+One step:
+    1. OVS draws a new pose from the training-pose distribution and 2048 random rays of it
+       (``--no-ovs``: a random training camera instead).
+    2. The teacher renders the rays: colour, and its density at its sample positions s.
+    3. The student renders the same rays; loss = |rgb_s - rgb_t|^2
+       + vdc_weight * sum_j (sigma_s(s_j)/sum sigma_s - sigma_t(s_j)/sum sigma_t)^2,
+       where sigma_s is decoded from the student's Fourier series at the teacher's s_j: the VDC
+       constrains exactly the density that is rendered.
+    4. Adam, lr warm-up then exponential decay, gradient clipping.
+
+Checkpoints (atomic, periodic) hold weights, optimiser, step, elapsed time and every random
+generator's state, so ``resume=True`` continues a killed run exactly where its checkpoint was.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch.nn.parallel import DistributedDataParallel
+
+from nerdf.runtime.contract import SceneInfo
+from nerdf.train import compositing as comp
+from nerdf.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from nerdf.train.distributed import Dist, broadcast_flag
+from nerdf.train.evaluation import evaluate_views
+from nerdf.train.student import Student, StudentConfig
+from nerdf.train.view_sampling import make_sampler, sample_rays
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite loss, incompatible resume, ...); message says why."""
+
+
+@dataclass
+class DistillConfig:
+    steps: int | None = 20000
+    minutes: float | None = None       # wall-clock budget; the run stops at whichever comes first
+    batch_rays: int = 2048
+    lr: float = 5e-4                   # paper's learning rate
+    lr_final: float = 5e-5             # exponential decay to this over the budget
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    vdc_weight: float = 0.1
+    vdc_samples: int = 64              # teacher samples the VDC compares (strided subset)
+    ovs: bool = True
+    bf16: bool = True                  # bf16 autocast of the MLP (AMX on this CPU)
+    eval_every: int = 1000
+    eval_views: int = 2                # held-out views scored periodically (all at the end)
+    checkpoint_every: int = 500
+    teacher_cache: int = 0             # >0: pre-render this many OVS batches and cycle over them
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "DistillConfig":
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+
+
+@dataclass
+class HeldOut:
+    """What the student is scored on: test cameras with images (and depth when known)."""
+
+    cameras: list
+    images: np.ndarray
+    depths: np.ndarray | None = None
+
+
+def learning_rate(cfg: DistillConfig, step: int, progress: float) -> float:
+    """Linear warm-up over warmup_steps, then lr * (lr_final / lr) ** progress."""
+    warm = min(1.0, (step + 1) / max(1, cfg.warmup_steps))
+    return warm * cfg.lr * (cfg.lr_final / cfg.lr) ** min(1.0, progress)
+
+
+def vdc_loss(student_sigma: torch.Tensor, teacher_sigma: torch.Tensor) -> torch.Tensor:
+    """Volume density constraint: L2 between the along-ray normalised densities [R, M]."""
+    diff = comp.normalise_along_ray(student_sigma) - comp.normalise_along_ray(teacher_sigma)
+    return (diff * diff).sum(-1).mean()
+
+
+class BatchSource:
+    """Rays and teacher targets for each step: OVS poses (or training cameras), optionally cached."""
+
+    def __init__(self, teacher, train_cameras: list, rig: str, cfg: DistillConfig, rank: int) -> None:
+        self.teacher = teacher
+        self.cameras = train_cameras
+        self.cfg = cfg
+        self.sampler = make_sampler(train_cameras, rig) if cfg.ovs else None
+        self.generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
+        self.cache: list[dict] | None = None
+
+    def _fresh(self) -> dict:
+        if self.sampler is not None:
+            c2w = self.sampler.sample(self.generator)
+            template = self.sampler.template
+        else:
+            index = int(torch.randint(len(self.cameras), (1,), generator=self.generator))
+            template = self.cameras[index]
+            c2w = template.c2w
+        rays_o, rays_d = sample_rays(template, c2w, self.cfg.batch_rays, self.generator)
+        with torch.no_grad():
+            target = self.teacher.render(rays_o, rays_d)
+        stride = max(1, target.s.shape[1] // self.cfg.vdc_samples)
+        return {"rays_o": rays_o, "rays_d": rays_d, "rgb": target.rgb.float(),
+                "s": target.s[:, ::stride].float(), "sigma": target.sigma_s[:, ::stride].float()}
+
+    def next(self) -> dict:
+        if self.cfg.teacher_cache <= 0:
+            return self._fresh()
+        if self.cache is None:
+            self.cache = [self._fresh() for _ in range(self.cfg.teacher_cache)]
+        return self.cache[int(torch.randint(len(self.cache), (1,), generator=self.generator))]
+
+    def state(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def load_state(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+
+
+def _rig(scene: SceneInfo) -> str:
+    return "forward" if scene.kind == "ndc" else "orbit"
+
+
+def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
+            student_config: StudentConfig, cfg: DistillConfig, out_path: str | Path,
+            resume: bool = False, dist: Dist = Dist(), progress: Callable | None = None,
+            extra_metrics: dict | None = None) -> dict:
+    """Train a student and write ``out_path`` (checkpoint) and ``<out_path>.metrics.json``.
+
+    Args:
+        teacher: has ``render(rays_o, rays_d) -> TeacherRender`` (train/teachers.py).
+        train_cameras: training cameras only: OVS is fitted to these.
+        held_out: test cameras/images (and depths) for evaluation.
+        progress: ``progress(step, total, info: dict)`` called every few steps (a tqdm bar).
+    Returns:
+        the metrics dictionary written next to the checkpoint.
+    """
+    out_path = Path(out_path)
+    torch.manual_seed(cfg.seed)
+    student = Student(student_config, scene)
+    optimiser = torch.optim.Adam(student.parameters(), lr=cfg.lr)
+    source = BatchSource(teacher, train_cameras, _rig(scene), cfg, dist.rank)
+    jitter = torch.Generator().manual_seed(cfg.seed * 1000 + dist.rank + 7)
+    step, elapsed_before, history = 0, 0.0, []
+
+    if resume and out_path.exists():
+        ckpt = load_checkpoint(out_path, kind="student")
+        if StudentConfig.from_dict(ckpt["model"]) != student_config:
+            raise TrainingError(f"{out_path}: --resume with a different student configuration "
+                                f"(checkpoint has {ckpt['model']})")
+        student.load_state_dict(ckpt["state_dict"])
+        optimiser.load_state_dict(ckpt["optimizer"])
+        step, elapsed_before = int(ckpt["step"]), float(ckpt["train_state"]["elapsed"])
+        history = list(ckpt["metrics"].get("history", []))
+        source.load_state(ckpt["rng"]["source"])
+        jitter.set_state(ckpt["rng"]["jitter"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+
+    model = DistributedDataParallel(student) if dist.enabled else student
+
+    def checkpoint(metrics: dict) -> None:
+        if not dist.is_main:
+            return
+        save_checkpoint(out_path, {
+            "kind": "student",
+            "model": {"type": "student", **student_config.to_dict()},
+            "scene": scene.to_dict(),
+            "state_dict": student.state_dict(),
+            "optimizer": optimiser.state_dict(),
+            "step": step,
+            "train_state": {"elapsed": elapsed(), "config": cfg.to_dict()},
+            "rng": {"source": source.state(), "jitter": jitter.get_state(),
+                    "torch": torch.get_rng_state()},
+            "metrics": {**metrics, "history": history},
+        })
+
+    start = time.monotonic()
+    elapsed = lambda: elapsed_before + time.monotonic() - start
+    budget_s = cfg.minutes * 60.0 if cfg.minutes else None
+    total = cfg.steps if cfg.steps else None
+    last_loss, step_times = float("nan"), []
+
+    def done() -> bool:
+        over = (total is not None and step >= total) or (budget_s is not None and elapsed() >= budget_s)
+        return broadcast_flag(dist, over)
+
+    def score(n_views: int | None) -> dict:
+        student.eval()
+        views = len(held_out.cameras) if n_views is None else min(n_views, len(held_out.cameras))
+        depths = held_out.depths[:views] if held_out.depths is not None and student_config.head == "fourier" else None
+        result = evaluate_views(lambda o, d: student(o, d), held_out.cameras[:views],
+                                held_out.images[:views], depths)
+        student.train()
+        return result
+
+    student.train()
+    while not done():
+        t0 = time.monotonic()
+        batch = source.next()
+        progress_frac = max(step / total if total else 0.0, elapsed() / budget_s if budget_s else 0.0)
+        for group in optimiser.param_groups:
+            group["lr"] = learning_rate(cfg, step, progress_frac)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            out = model(batch["rays_o"], batch["rays_d"], jitter=True, generator=jitter)
+        rgb_loss = torch.mean((out["rgb"].float() - batch["rgb"]) ** 2)
+        loss = rgb_loss
+        if student_config.head == "fourier" and cfg.vdc_weight > 0:
+            sigma = student.density_at(out["coeffs"], batch["s"])
+            loss = loss + cfg.vdc_weight * vdc_loss(sigma, batch["sigma"])
+        if not torch.isfinite(loss):
+            raise TrainingError(f"loss became {loss.item()} at step {step}; stopping. The last good "
+                                f"checkpoint {out_path} (if any) is left as it was")
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip)
+        optimiser.step()
+        step += 1
+        last_loss = float(loss)
+        step_times.append(time.monotonic() - t0)
+        if progress and (step % 10 == 0 or step == 1):
+            rate = len(step_times[-50:]) / max(sum(step_times[-50:]), 1e-9)
+            progress(step, total, {"loss": f"{last_loss:.4f}",
+                                   "psnr": f"{-10 * math.log10(max(float(rgb_loss), 1e-10)):.2f}",
+                                   "it/s": f"{rate:.1f}"})
+        if cfg.eval_every and step % cfg.eval_every == 0 and dist.is_main:
+            ev = score(cfg.eval_views)
+            history.append({"step": step, "seconds": round(elapsed(), 1), "psnr": ev["psnr"]})
+        if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
+            checkpoint({"loss": last_loss})
+
+    train_seconds = elapsed()
+    final = score(None) if dist.is_main else {}
+    metrics = {
+        "kind": "student", "head": student_config.head, "steps": step,
+        "wall_seconds": round(train_seconds, 2),
+        "step_ms_median": round(1000 * float(np.median(step_times)), 2) if step_times else None,
+        "final_loss": last_loss, "held_out": {k: v for k, v in final.items() if k != "per_view"},
+        "per_view": final.get("per_view"),
+        "params": student.n_params(), "flops_per_ray": student.flops_per_ray(),
+        "config": {"student": student_config.to_dict(), "train": cfg.to_dict()},
+        "history": history, **(extra_metrics or {}),
+    }
+    checkpoint(metrics)
+    if dist.is_main:
+        metrics_path = out_path.with_name(out_path.name + ".metrics.json")
+        tmp = metrics_path.with_name(metrics_path.name + ".tmp")
+        tmp.write_text(json.dumps(metrics, indent=2))
+        tmp.replace(metrics_path)
+    return metrics
+
+
+def load_student(path: str | Path) -> tuple[Student, dict]:
+    """Rebuild a student from its checkpoint alone (config + scene + weights)."""
+    ckpt = load_checkpoint(path, kind="student")
+    try:
+        config = StudentConfig.from_dict(ckpt["model"])
+        scene = SceneInfo.from_dict(ckpt["scene"])
+        student = Student(config, scene)
+        student.load_state_dict(ckpt["state_dict"])
+    except (TypeError, ValueError, RuntimeError, KeyError) as err:
+        raise CheckpointError(f"{path}: checkpoint does not describe a valid student ({err})") from None
+    student.eval()
+    return student, ckpt

@@ -1,0 +1,74 @@
+"""Held-out evaluation: render cameras in chunks and score them (PSNR, SSIM via kornia, depth error)."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import kornia
+import numpy as np
+import torch
+
+from nerdf.runtime.cameras import Camera, camera_rays
+
+RenderFn = Callable[[torch.Tensor, torch.Tensor], dict]
+
+
+@torch.no_grad()
+def render_camera(render: RenderFn, cam: Camera, chunk: int = 8192) -> dict[str, np.ndarray]:
+    """Render all pixels of a camera with ``render(rays_o, rays_d) -> {"rgb", "depth", ...}``.
+
+    Returns:
+        {"rgb": [H, W, 3], "depth": [H, W], "opacity": [H, W]} float32 numpy arrays.
+    """
+    o, d = camera_rays(cam)
+    o, d = torch.from_numpy(o), torch.from_numpy(d)
+    parts: dict[str, list[torch.Tensor]] = {"rgb": [], "depth": [], "opacity": []}
+    for i in range(0, o.shape[0], chunk):
+        out = render(o[i:i + chunk], d[i:i + chunk])
+        for key in parts:
+            parts[key].append(getattr(out, key) if not isinstance(out, dict) else out[key])
+    shape = (cam.height, cam.width)
+    return {
+        "rgb": torch.cat(parts["rgb"]).reshape(*shape, 3).float().numpy(),
+        "depth": torch.cat(parts["depth"]).reshape(shape).float().numpy(),
+        "opacity": torch.cat(parts["opacity"]).reshape(shape).float().numpy(),
+    }
+
+
+def psnr(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """PSNR in dB of images in [0, 1] (optionally only inside a boolean [H, W] mask)."""
+    diff = (np.clip(pred, 0, 1) - target) ** 2
+    if mask is not None:
+        if not mask.any():
+            return float("nan")
+        diff = diff[mask]
+    mse = float(diff.mean())
+    return float(10.0 * np.log10(1.0 / max(mse, 1e-12)))
+
+
+def ssim(pred: np.ndarray, target: np.ndarray) -> float:
+    """Mean SSIM (kornia, 11x11 Gaussian window) of [H, W, 3] images in [0, 1]."""
+    to_nchw = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float().permute(2, 0, 1)[None]
+    value = kornia.metrics.ssim(to_nchw(np.clip(pred, 0, 1)), to_nchw(target), window_size=11)
+    return float(value.mean())
+
+
+def evaluate_views(render: RenderFn, cameras: list[Camera], images: np.ndarray,
+                   depths: np.ndarray | None = None, chunk: int = 8192) -> dict:
+    """Score renders of held-out cameras against their images (and depths when given).
+
+    Returns:
+        {"psnr", "ssim", "depth_abs_rel" (if depths), "per_view": [...], "n_views"}; PSNR is the
+        mean of per-view PSNRs, as NeRF papers report it.
+    """
+    per_view = []
+    for i, cam in enumerate(cameras):
+        out = render_camera(render, cam, chunk)
+        row = {"psnr": psnr(out["rgb"], images[i]), "ssim": ssim(out["rgb"], images[i])}
+        if depths is not None:
+            gt = depths[i]
+            valid = np.isfinite(gt) & (gt > 0)
+            row["depth_abs_rel"] = float(np.mean(np.abs(out["depth"][valid] - gt[valid]) / gt[valid]))
+        per_view.append(row)
+    summary = {k: float(np.mean([r[k] for r in per_view])) for k in per_view[0]}
+    return {**summary, "n_views": len(per_view), "per_view": per_view}
