@@ -1,0 +1,614 @@
+"""Export a NeRDF student (or the NeLF baseline, or a NeRF-MLP teacher) as one ONNX graph.
+
+    module.forward(rays_o [N,3], rays_d [N,3]) -> {"rgb", "depth", "opacity", ...}
+        --wrap--> (rgb [N,3], depth [N], opacity [N])  --torch.onnx.export-->  scene.onnx
+
+Encoding, MLP, Fourier decoding and compositing all run inside the graph; the scene constants are
+folded in. ``metadata_props`` follow ``nerdf.runtime.contract``. A file is only written once the
+graph, run by onnxruntime (CPU, ORT_ENABLE_ALL: what users run), reproduces PyTorch on random rays
+of the scene's frustum (and on held-out camera rays when given) to ``PARITY_TOL`` in rgb.
+``int8=True`` also writes a dynamically quantised copy (MLP weights int8, MatMul only) and reports
+what the quantisation costs.
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import math
+import os
+import tempfile
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from onnx import TensorProto, numpy_helper
+from torch import nn
+
+from nerdf.runtime import contract
+from nerdf.runtime.cameras import Camera, camera_rays, rays_for_pixels
+from nerdf.runtime.contract import SceneInfo
+
+PARITY_TOL = 1e-4        # fp32 max |rgb_onnx - rgb_torch| allowed (DESIGN section 3)
+PARITY_RAYS = 4096
+TRACE_RAYS = 64
+EVAL_CHUNK = 16384
+BENCH_SIZE = (128, 96)
+# Frustum margin and origin jitter for the random parity rays: a little outside what the default
+# camera sees, so rays near the image border (and slightly beyond) are covered too.
+FRUSTUM_MARGIN = 0.1
+ORIGIN_JITTER = 0.05
+# quantize_dynamic names the nodes it creates from these; kept so the report can tell them apart.
+_QUANT_PREFIX = "nerdf_mlp_"
+
+
+class ExportError(RuntimeError):
+    """The export could not produce a correct graph (nothing was written); the message says why."""
+
+
+class GraphOutputs(nn.Module):
+    """What goes into the graph: forward(rays_o, rays_d) -> (rgb, depth, opacity), nothing else.
+
+    The wrapped module's extra outputs (coefficients, weights) are dropped so the exporter prunes
+    everything that only they need.
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, rays_o: torch.Tensor, rays_d: torch.Tensor):
+        out = self.module(rays_o, rays_d)
+        return out["rgb"], out["depth"], out["opacity"]
+
+
+# --------------------------------------------------------------------------- metadata
+
+
+def _as_scene(scene: SceneInfo | dict) -> SceneInfo:
+    return scene if isinstance(scene, SceneInfo) else SceneInfo.from_dict(scene)
+
+
+def student_metadata(student: nn.Module) -> dict[str, Any]:
+    """Contract metadata of a train.student.Student (head, scene, model config, FLOPs)."""
+    cfg = student.config.to_dict()
+    return {
+        "head": cfg["head"],
+        "scene": student.scene.to_dict(),
+        "model": {"type": "student", **cfg},
+        "flops_per_ray": int(student.flops_per_ray()),
+    }
+
+
+def _n_params(module: nn.Module) -> int:
+    return int(sum(p.numel() for p in module.parameters()))
+
+
+def _exporter_name(kind: str) -> str:
+    return f"torch.onnx {kind} (torch {torch.__version__.split('+')[0]})"
+
+
+def _full_metadata(meta: dict[str, Any], module: nn.Module, exporter: str, opset: int,
+                   precision: str, parity: float) -> dict[str, Any]:
+    for key in ("head", "scene", "model", "flops_per_ray"):
+        if key not in meta:
+            raise ExportError(f"export metadata lacks {key!r}")
+    out = dict(meta)
+    out["nerdf_format_version"] = contract.FORMAT_VERSION
+    out["scene"] = _as_scene(meta["scene"]).to_dict()
+    out["flops_per_ray"] = int(meta["flops_per_ray"])
+    out["parity_max_abs"] = float(parity)
+    out["exporter"] = exporter
+    out["opset"] = int(opset)
+    out["precision"] = precision
+    out["params"] = _n_params(module)
+    if out["head"] not in contract.HEADS:
+        raise ExportError(f"export metadata head {out['head']!r} is not one of {contract.HEADS}")
+    return out
+
+
+def _set_metadata(model: onnx.ModelProto, meta: dict[str, Any]) -> None:
+    del model.metadata_props[:]
+    for key, value in contract.encode_metadata(meta).items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+
+
+# --------------------------------------------------------------------------- rays
+
+
+def scene_camera(scene: SceneInfo) -> Camera:
+    """The scene's default camera, or a plausible stand-in when the scene has none.
+
+    Stand-ins: NDC scenes look down -z from the origin with the NDC training intrinsics; bounded
+    scenes look at the origin from +z at the middle of [near, far].
+    """
+    cam = scene.default_camera
+    if cam:
+        c2w = cam.get("camera_to_world", np.eye(4).tolist())
+        if all(k in cam for k in ("fx", "fy", "cx", "cy", "width", "height")):
+            return Camera(c2w, cam["fx"], cam["fy"], cam["cx"], cam["cy"], cam["width"], cam["height"])
+        from nerdf.runtime.poses import parse_camera_dict  # fov_y and other schema forms
+        return parse_camera_dict({"camera_to_world": c2w, **cam})
+    if scene.kind == "ndc":
+        w, h, f = int(scene.ndc["width"]), int(scene.ndc["height"]), float(scene.ndc["focal"])
+        return Camera(np.eye(4), f, f, w / 2, h / 2, w, h)
+    c2w = np.eye(4)
+    c2w[2, 3] = 0.5 * (scene.near + scene.far)
+    return Camera.from_fov(c2w, 50.0, 128, 96)
+
+
+def parity_rays(scene: SceneInfo, n: int = PARITY_RAYS, seed: int = 0
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Random rays near the scene's cameras: [n, 3] origins and directions, float32.
+
+    Origins: the default camera's centre jittered by ORIGIN_JITTER x a scene scale (NDC: the near
+    plane distance; bounded: the camera's distance to the origin, else far). Directions: uniform
+    over the default camera's image plane widened by FRUSTUM_MARGIN on each side.
+    """
+    rng = np.random.default_rng(seed)
+    cam = scene_camera(scene)
+    centre = cam.c2w[:3, 3]
+    if scene.kind == "ndc":
+        scale = float(scene.ndc["near"])
+    else:
+        scale = float(np.linalg.norm(centre)) or scene.far
+    u = rng.uniform(-FRUSTUM_MARGIN, 1 + FRUSTUM_MARGIN, n) * cam.width
+    v = rng.uniform(-FRUSTUM_MARGIN, 1 + FRUSTUM_MARGIN, n) * cam.height
+    o, d = rays_for_pixels(cam, u, v)
+    o = o + rng.normal(0.0, ORIGIN_JITTER * scale, o.shape)
+    return o.astype(np.float32), d.astype(np.float32)
+
+
+def _views(held_out: Any) -> list[dict]:
+    """Normalise held-out input into views {name, rays_o, rays_d, shape, image}.
+
+    Accepts None, a (rays_o, rays_d) pair of [M, 3] arrays/tensors, a list of Camera, or an
+    object with ``.cameras`` (and optionally ``.images`` [V, H, W, 3]) such as distill.HeldOut.
+    """
+    if held_out is None:
+        return []
+    if isinstance(held_out, tuple) and len(held_out) == 2 and not isinstance(held_out[0], Camera):
+        o, d = (np.asarray(x.detach().cpu() if torch.is_tensor(x) else x, np.float32) for x in held_out)
+        if o.ndim != 2 or o.shape[1:] != (3,) or o.shape != d.shape:
+            raise ExportError(f"held-out rays must be two [M, 3] arrays, got {o.shape} and {d.shape}")
+        return [{"name": "held-out rays", "rays_o": o, "rays_d": d, "shape": (o.shape[0],),
+                 "image": None}]
+    cameras = getattr(held_out, "cameras", held_out)
+    images = getattr(held_out, "images", None)
+    views = []
+    for i, cam in enumerate(cameras):
+        if not isinstance(cam, Camera):
+            raise ExportError(f"held-out view {i} is not a Camera ({type(cam).__name__})")
+        o, d = camera_rays(cam)
+        image = None if images is None else np.asarray(images[i], np.float32)
+        views.append({"name": cam.name or f"view {i}", "rays_o": o, "rays_d": d,
+                      "shape": (cam.height, cam.width), "image": image})
+    return views
+
+
+# --------------------------------------------------------------------------- running
+
+
+def session_options(threads: int | None = None) -> ort.SessionOptions:
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3
+    if threads:
+        opts.intra_op_num_threads = int(threads)
+    return opts
+
+
+def cpu_session(model: str | Path | bytes, threads: int | None = None) -> ort.InferenceSession:
+    src = str(model) if isinstance(model, (str, Path)) else model
+    return ort.InferenceSession(src, session_options(threads), providers=["CPUExecutionProvider"])
+
+
+def run_session(sess: ort.InferenceSession, o: np.ndarray, d: np.ndarray, chunk: int = EVAL_CHUNK
+                ) -> dict[str, np.ndarray]:
+    """rgb [M,3], depth [M], opacity [M] from an ORT session, chunked."""
+    parts = collections.defaultdict(list)
+    for i in range(0, o.shape[0], chunk):
+        outs = sess.run(list(contract.OUTPUTS), {"rays_o": o[i:i + chunk], "rays_d": d[i:i + chunk]})
+        for name, value in zip(contract.OUTPUTS, outs):
+            parts[name].append(value)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+@torch.inference_mode()
+def run_torch(module: nn.Module, o: np.ndarray, d: np.ndarray, chunk: int = EVAL_CHUNK
+              ) -> dict[str, np.ndarray]:
+    """The same three outputs from PyTorch eager, float32, chunked."""
+    parts = collections.defaultdict(list)
+    for i in range(0, o.shape[0], chunk):
+        rgb, depth, opacity = module(torch.from_numpy(o[i:i + chunk]), torch.from_numpy(d[i:i + chunk]))
+        for name, value in zip(contract.OUTPUTS, (rgb, depth, opacity)):
+            parts[name].append(value.float().numpy())
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def _errors(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, float]:
+    """Max/mean |a - b| of rgb, max |a - b| of opacity, max relative error of depth."""
+    for name in contract.OUTPUTS:
+        if not np.all(np.isfinite(a[name])):
+            return {"rgb_max_abs": math.inf, "rgb_mean_abs": math.inf, "nonfinite": name}
+    rgb = np.abs(a["rgb"] - b["rgb"])
+    depth_rel = np.abs(a["depth"] - b["depth"]) / np.maximum(np.abs(b["depth"]), 1e-6)
+    return {
+        "rgb_max_abs": float(rgb.max(initial=0.0)),
+        "rgb_mean_abs": float(rgb.mean()) if rgb.size else 0.0,
+        "opacity_max_abs": float(np.abs(a["opacity"] - b["opacity"]).max(initial=0.0)),
+        "depth_max_rel": float(depth_rel.max(initial=0.0)),
+    }
+
+
+def psnr(pred: np.ndarray, target: np.ndarray) -> float:
+    """PSNR (dB) of images in [0, 1]; 10 log10(1 / MSE)."""
+    mse = float(np.mean((np.clip(pred, 0, 1) - np.clip(target, 0, 1)) ** 2))
+    return float(10.0 * np.log10(1.0 / max(mse, 1e-12)))
+
+
+# --------------------------------------------------------------------------- graph inspection
+
+
+def op_histogram(model: onnx.ModelProto) -> dict[str, int]:
+    """{op_type: count} of the main graph, most frequent first."""
+    counts = collections.Counter(node.op_type for node in model.graph.node)
+    return dict(counts.most_common())
+
+
+def graph_audit(model: onnx.ModelProto) -> dict[str, Any]:
+    """Facts that point at needless work: float64 anywhere, shape-op and trig counts."""
+    double = [init.name for init in model.graph.initializer if init.data_type == TensorProto.DOUBLE]
+    for node in model.graph.node:
+        for attr in node.attribute:
+            if node.op_type == "Cast" and attr.name == "to" and attr.i == TensorProto.DOUBLE:
+                double.append(node.name)
+            if attr.name == "value" and attr.t.data_type == TensorProto.DOUBLE:
+                double.append(node.name)
+    hist = op_histogram(model)
+    shape_ops = sum(hist.get(k, 0) for k in ("Shape", "Gather", "Unsqueeze", "Squeeze",
+                                             "ConstantOfShape", "Expand", "Slice", "Reshape"))
+    return {"nodes": len(model.graph.node), "float64": double, "shape_ops": shape_ops,
+            "sin_cos": hist.get("Sin", 0) + hist.get("Cos", 0),
+            "matmul_like": sum(hist.get(k, 0) for k in ("Gemm", "MatMul", "MatMulInteger",
+                                                        "DynamicQuantizeMatMul"))}
+
+
+def optimized_histogram(model_path: str | Path) -> dict[str, int]:
+    """Op histogram of the graph onnxruntime actually runs (CPU, ORT_ENABLE_ALL)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        opts = session_options()
+        opts.optimized_model_filepath = os.path.join(tmp, "optimized.onnx")
+        ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
+        return op_histogram(onnx.load(opts.optimized_model_filepath))
+
+
+# --------------------------------------------------------------------------- export
+
+
+def _torchscript_export(wrapped: nn.Module, o: torch.Tensor, d: torch.Tensor, opset: int) -> bytes:
+    buf = io.BytesIO()
+    axes = {name: {0: "N"} for name in (*contract.INPUTS, *contract.OUTPUTS)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the legacy-exporter deprecation notice and tracer hints
+        torch.onnx.export(wrapped, (o, d), buf, dynamo=False, opset_version=opset,
+                          input_names=list(contract.INPUTS), output_names=list(contract.OUTPUTS),
+                          dynamic_axes=axes, do_constant_folding=True)
+    return buf.getvalue()
+
+
+def _dynamo_export(wrapped: nn.Module, o: torch.Tensor, d: torch.Tensor, opset: int) -> bytes:
+    n = torch.export.Dim("N", min=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(wrapped, (o, d), dynamo=True, opset_version=opset,
+                                    input_names=list(contract.INPUTS),
+                                    output_names=list(contract.OUTPUTS),
+                                    dynamic_shapes=({0: n}, {0: n}), optimize=True)
+    return program.model_proto.SerializeToString()
+
+
+def trace_to_onnx(module: nn.Module, scene: SceneInfo, opset: int = 17
+                  ) -> tuple[onnx.ModelProto, str]:
+    """The module's three outputs as a checked ONNX model (no metadata yet) and the exporter used.
+
+    The TorchScript exporter is tried first (predictable graphs); the dynamo exporter is the
+    fall-back when tracing fails.
+    """
+    wrapped = GraphOutputs(module).eval()
+    o, d = (torch.from_numpy(x) for x in parity_rays(scene, TRACE_RAYS, seed=1))
+    errors = []
+    for kind, fn in (("TorchScript", _torchscript_export), ("dynamo", _dynamo_export)):
+        try:
+            with torch.no_grad():
+                model = onnx.load_from_string(fn(wrapped, o, d, opset))
+            onnx.checker.check_model(model, full_check=True)
+            return model, _exporter_name(kind)
+        except Exception as err:  # exporter internals raise many types; keep the first line
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            errors.append(f"{kind}: {first[:300]}")
+    raise ExportError("torch.onnx could not export the module (" + "; ".join(errors) + ")")
+
+
+def _tmp_path(target: Path) -> Path:
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp.onnx", dir=target.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def _save(model: onnx.ModelProto, path: Path) -> None:
+    with open(path, "wb") as fh:
+        fh.write(model.SerializeToString())
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def int8_path_for(out_path: str | Path) -> Path:
+    """scene.onnx -> scene.int8.onnx (beside it)."""
+    p = Path(out_path)
+    stem = p.name[:-5] if p.name.endswith(".onnx") else p.name
+    return p.with_name(f"{stem}.int8.onnx")
+
+
+def gemm_to_matmul(model: onnx.ModelProto) -> list[str]:
+    """Rewrite Gemm(A, W, b) with constant W into MatMul(A, W') + Add(b), in place.
+
+    onnxruntime's dynamic quantiser handles MatMul but not Gemm, and the TorchScript exporter
+    writes nn.Linear on 2-D inputs as Gemm. Returns the names of the new MatMul nodes (the MLP
+    layers), so only they are quantised and the Fourier decode stays in float.
+    """
+    inits = {init.name: init for init in model.graph.initializer}
+    new_nodes, matmuls = [], []
+    for node in model.graph.node:
+        attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+        ok = (node.op_type == "Gemm" and node.input[1] in inits and attrs.get("alpha", 1.0) == 1.0
+              and attrs.get("beta", 1.0) == 1.0 and not attrs.get("transA", 0))
+        if not ok:
+            new_nodes.append(node)
+            continue
+        weight = numpy_helper.to_array(inits[node.input[1]])
+        if attrs.get("transB", 0):
+            weight = weight.T
+        name = f"{_QUANT_PREFIX}{len(matmuls)}"
+        w_init = numpy_helper.from_array(np.ascontiguousarray(weight), f"{name}_weight")
+        model.graph.initializer.append(w_init)
+        has_bias = len(node.input) > 2 and node.input[2]
+        mm_out = f"{name}_out" if has_bias else node.output[0]
+        new_nodes.append(onnx.helper.make_node("MatMul", [node.input[0], w_init.name], [mm_out],
+                                               name=name))
+        if has_bias:
+            new_nodes.append(onnx.helper.make_node("Add", [mm_out, node.input[2]],
+                                                   [node.output[0]], name=f"{name}_bias"))
+        matmuls.append(name)
+    del model.graph.node[:]
+    model.graph.node.extend(new_nodes)
+    # Drop initializers nothing reads any more (the transposed Gemm weights).
+    used = {i for n in model.graph.node for i in n.input}
+    keep = [init for init in model.graph.initializer if init.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(keep)
+    return matmuls
+
+
+def quantize_int8(fp32_model: onnx.ModelProto, out_path: Path, per_channel: bool,
+                  skip_first: bool = False) -> None:
+    """Dynamic int8 quantisation of the MLP weights (MatMul only) written to ``out_path``."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    model = onnx.ModelProto()
+    model.CopyFrom(fp32_model)
+    del model.metadata_props[:]
+    names = gemm_to_matmul(model)
+    if skip_first:
+        names = names[1:]
+    quantize_dynamic(model, str(out_path), op_types_to_quantize=["MatMul"], per_channel=per_channel,
+                     weight_type=QuantType.QInt8, nodes_to_quantize=names)
+
+
+def _timed(fn, repeats: int) -> float:
+    fn()  # warm-up: allocations, arena growth, oneDNN/MLAS packing
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def benchmark(model_paths: dict[str, Path], module: nn.Module | None, scene: SceneInfo,
+              size: tuple[int, int] = BENCH_SIZE, repeats: int = 3, threads: int | None = None,
+              chunk: int = EVAL_CHUNK) -> dict[str, float]:
+    """Frames per second for one ``size`` frame of the default camera: each ORT model (CPU,
+    ORT_ENABLE_ALL) and PyTorch eager, interleaved in one run so they share the machine's load.
+    Best of ``repeats``."""
+    cam = scene_camera(scene).resized(*size)
+    o, d = camera_rays(cam)
+    runners = {name: (lambda s=cpu_session(p, threads): run_session(s, o, d, chunk))
+               for name, p in model_paths.items()}
+    if module is not None:
+        wrapped = GraphOutputs(module).eval()
+        runners["torch_eager"] = lambda: run_torch(wrapped, o, d, chunk)
+    best = {name: math.inf for name in runners}
+    for _ in range(repeats):
+        for name, fn in runners.items():
+            best[name] = min(best[name], _timed(fn, 1))
+    out = {f"fps_{name}": 1.0 / t for name, t in best.items()}
+    if module is not None:
+        for name in model_paths:
+            out[f"speedup_{name}_vs_torch"] = best["torch_eager"] / best[name]
+    out["frame"] = f"{size[0]}x{size[1]}"
+    out["torch_threads"] = torch.get_num_threads()
+    return out
+
+
+def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path, opset: int = 17,
+                  int8: bool = False, held_out_rays: Any = None, *, int8_path: str | Path | None = None,
+                  n_parity_rays: int = PARITY_RAYS, bench: bool = True, seed: int = 0,
+                  tolerance: float = PARITY_TOL) -> dict[str, Any]:
+    """Export any module with forward(rays_o, rays_d) -> dict(rgb, depth, opacity) to ONNX.
+
+    Args:
+        module: float32 torch module (eval mode is set here); e.g. a Student or a NeRF teacher.
+        meta: contract metadata: "head", "scene" (SceneInfo or dict), "model" (config dict),
+            "flops_per_ray"; extra JSON-able keys are stored too. The exporter adds
+            nerdf_format_version, parity_max_abs, exporter, opset, precision, params.
+        out_path: the fp32 model file (written atomically, only after parity passes).
+        int8: also write a dynamically quantised copy to ``int8_path`` (default scene.int8.onnx).
+        held_out_rays: None, a (rays_o [M,3], rays_d [M,3]) pair, a list of Camera, or an object
+            with .cameras and .images (HeldOut): checked for parity and used for the int8 report.
+    Returns:
+        report dict: path, size_mb, parity (errors on random / held-out rays), int8 (errors, PSNR
+        loss, path), ops (op histogram), ops_optimized, audit, flops_per_ray, params, fps.
+    Raises:
+        ExportError when the export fails or the fp32 rgb parity exceeds ``tolerance``; no file
+        is left behind in that case.
+    """
+    out_path = Path(out_path)
+    scene = _as_scene(meta["scene"])
+    module = module.float().eval()
+    if not out_path.parent.is_dir():
+        raise ExportError(f"{out_path}: output folder {out_path.parent} does not exist")
+    start = time.perf_counter()
+    model, exporter = trace_to_onnx(module, scene, opset)
+    wrapped = GraphOutputs(module).eval()
+
+    tmp_files: list[Path] = []
+    try:
+        tmp = _tmp_path(out_path)
+        tmp_files.append(tmp)
+        _set_metadata(model, _full_metadata(meta, module, exporter, opset, "fp32", math.nan))
+        _save(model, tmp)
+        sess = cpu_session(tmp)
+
+        o, d = parity_rays(scene, n_parity_rays, seed)
+        sets = [{"name": "random", "rays_o": o, "rays_d": d, "shape": (o.shape[0],), "image": None}]
+        sets += _views(held_out_rays)
+        parity: dict[str, Any] = {}
+        renders = []
+        for view in sets:
+            ref = run_torch(wrapped, view["rays_o"], view["rays_d"])
+            got = run_session(sess, view["rays_o"], view["rays_d"])
+            renders.append((view, ref, got))
+            err = _errors(got, ref)
+            key = "random" if view["name"] == "random" else "held_out"
+            prev = parity.get(key)
+            if prev is None or err["rgb_max_abs"] > prev["rgb_max_abs"]:
+                parity[key] = {**err, "rays": int(view["rays_o"].shape[0])}
+        worst = max(p["rgb_max_abs"] for p in parity.values())
+        if not worst <= tolerance:
+            raise ExportError(f"{out_path}: ONNX/PyTorch rgb parity {worst:.3g} exceeds "
+                              f"{tolerance:g} ({parity}); nothing written")
+
+        # The final file carries its own measured parity.
+        _set_metadata(model, _full_metadata(meta, module, exporter, opset, "fp32", worst))
+        _save(model, tmp)
+        report: dict[str, Any] = {
+            "path": str(out_path), "exporter": exporter, "opset": opset,
+            "head": meta["head"], "flops_per_ray": int(meta["flops_per_ray"]),
+            "params": _n_params(module), "parity": parity, "parity_max_abs": worst,
+            "parity_tolerance": tolerance, "ops": op_histogram(model), "audit": graph_audit(model),
+            "ops_optimized": optimized_histogram(tmp),
+        }
+
+        final_int8 = None
+        if int8:
+            final_int8 = Path(int8_path) if int8_path else int8_path_for(out_path)
+            report["int8"], tmp8 = _export_int8(model, meta, module, exporter, opset, final_int8,
+                                                renders)
+            tmp_files.append(tmp8)
+
+        if bench:
+            paths = {"ort_fp32": tmp}
+            if int8:
+                paths["ort_int8"] = tmp_files[-1]
+            report["fps"] = benchmark(paths, module, scene)
+
+        os.replace(tmp, out_path)
+        report["size_mb"] = out_path.stat().st_size / 1e6
+        if final_int8 is not None:
+            os.replace(tmp_files[-1], final_int8)
+            report["int8"]["size_mb"] = final_int8.stat().st_size / 1e6
+        report["seconds"] = time.perf_counter() - start
+        return report
+    finally:
+        for p in tmp_files:
+            p.unlink(missing_ok=True)
+
+
+def _export_int8(model: onnx.ModelProto, meta: dict, module: nn.Module, exporter: str, opset: int,
+                 final: Path, renders: list) -> tuple[dict, Path]:
+    """Quantise (per-tensor and per-channel; keep the more accurate one) and score against fp32.
+
+    PSNR loss, when the held-out views carry images: PSNR(int8, image) - PSNR(fp32, image),
+    averaged over views (negative = worse). Otherwise PSNR of int8 renders against fp32 renders.
+    """
+    if not final.parent.is_dir():
+        raise ExportError(f"{final}: output folder {final.parent} does not exist")
+    candidates = {}
+    for per_channel in (False, True):
+        tmp8 = _tmp_path(final)
+        try:
+            quantize_int8(model, tmp8, per_channel)
+            sess8 = cpu_session(tmp8)
+            # Score against the fp32 ONNX outputs over every parity set.
+            errs = [_errors(run_session(sess8, v["rays_o"], v["rays_d"]), got)
+                    for v, _, got in renders]
+            mean = float(np.mean([e["rgb_mean_abs"] for e in errs]))
+            candidates[per_channel] = (mean, errs, tmp8, sess8)
+        except Exception:
+            tmp8.unlink(missing_ok=True)
+            raise
+    best_pc = min(candidates, key=lambda k: candidates[k][0])
+    for pc, (_, _, path, _) in candidates.items():
+        if pc != best_pc:
+            path.unlink(missing_ok=True)
+    mean, errs, tmp8, sess8 = candidates[best_pc]
+    worst = max(e["rgb_max_abs"] for e in errs)
+    if not math.isfinite(worst):
+        tmp8.unlink(missing_ok=True)
+        raise ExportError(f"{final}: the int8 model gives non-finite outputs")
+
+    psnr_rows = []
+    for (view, _, fp32), e in zip(renders, errs):
+        if len(view["shape"]) != 2:
+            continue
+        int8_out = run_session(sess8, view["rays_o"], view["rays_d"])
+        img8 = int8_out["rgb"].reshape(*view["shape"], 3)
+        img32 = fp32["rgb"].reshape(*view["shape"], 3)
+        if view["image"] is not None:
+            psnr_rows.append(psnr(img8, view["image"]) - psnr(img32, view["image"]))
+        else:
+            psnr_rows.append(psnr(img8, img32))
+    has_images = any(len(v["shape"]) == 2 and v["image"] is not None for v, _, _ in renders)
+    report = {
+        "path": str(final), "per_channel": best_pc,
+        "rgb_max_abs": worst, "rgb_mean_abs": mean,
+        "per_tensor_mean_abs": candidates[False][0], "per_channel_mean_abs": candidates[True][0],
+        "psnr_loss_db": (-float(np.mean(psnr_rows)) if has_images else None) if psnr_rows else None,
+        "psnr_vs_fp32_db": (float(np.mean(psnr_rows)) if not has_images else None) if psnr_rows else None,
+    }
+    int8_model = onnx.load(str(tmp8))
+    _set_metadata(int8_model, {**_full_metadata(meta, module, exporter, opset, "int8", worst),
+                               "quantization": {"method": "onnxruntime quantize_dynamic",
+                                                "weights": "int8", "ops": ["MatMul"],
+                                                "per_channel": best_pc}})
+    _save(int8_model, tmp8)
+    report["ops"] = op_histogram(int8_model)
+    return report, tmp8
+
+
+def export_student(student: nn.Module, out_path: str | Path, opset: int = 17, int8: bool = False,
+                   held_out_rays: Any = None, **kwargs) -> dict[str, Any]:
+    """Export a train.student.Student (fourier or rgb head) with its contract metadata.
+
+    See export_module for the arguments and the report; ``extra_meta`` (a dict of JSON-able
+    values) adds keys to the metadata.
+    """
+    meta = {**student_metadata(student), **kwargs.pop("extra_meta", {})}
+    return export_module(student, meta, out_path, opset, int8, held_out_rays, **kwargs)

@@ -1,0 +1,38 @@
+"""What every nerdf command does with errors: one line naming the file and field, exit 2 for bad
+input (any ValueError, OSError about a user path), 1 for internal errors; a traceback only with
+--debug."""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from typing import Callable
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERNAL = 1
+
+
+def run_command(name: str, body: Callable[[], int | None], debug: bool = False) -> int:
+    """Run a command body, turning exceptions into one-line messages and exit codes."""
+    try:
+        return int(body() or 0)
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
+            PermissionError) as err:
+        if debug:
+            traceback.print_exc()
+        print(f"{name}: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as err:  # disk full, I/O errors: the environment, reported plainly
+        if debug:
+            traceback.print_exc()
+        print(f"{name}: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as err:  # a bug: say so, keep it to one line unless asked
+        if debug:
+            traceback.print_exc()
+        print(f"{name}: internal error: {type(err).__name__}: {err} (rerun with --debug)",
+              file=sys.stderr)
+        return EXIT_INTERNAL

@@ -1,0 +1,127 @@
+"""``nerdf-data``: make built-in scenes, summarise datasets, write camera paths.
+
+    nerdf-data make-scene OUT --rig forward|orbit [--views 30] [--size 128x96] [--seed 0]
+    nerdf-data info PATH [--json] [--factor N]
+    nerdf-data make-path OUT.json (--data PATH | --model scene.onnx) [--frames 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from nerdf.runtime.cli_common import run_command
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nerdf-data", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    m = sub.add_parser("make-scene", help="generate a built-in procedural scene")
+    m.add_argument("out", type=Path)
+    m.add_argument("--rig", choices=["forward", "orbit", "both"], default="both")
+    m.add_argument("--views", type=int, default=30)
+    m.add_argument("--size", default="128x96", help="WxH")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--samples", type=int, default=1024, help="quadrature samples per ray")
+    m.add_argument("--json", action="store_true")
+
+    i = sub.add_parser("info", help="summarise a dataset (LLFF, Blender, nerfstudio)")
+    i.add_argument("path", type=Path)
+    i.add_argument("--json", action="store_true")
+    i.add_argument("--factor", type=int, default=None)
+
+    p = sub.add_parser("make-path", help="write a nerfstudio camera_path.json")
+    p.add_argument("out", type=Path)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", type=Path, help="dataset whose training poses the path follows")
+    src.add_argument("--model", type=Path, help="exported model (its training-pose metadata)")
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--factor", type=int, default=None)
+    p.add_argument("--fps", type=float, default=24.0)
+
+    for sp in (m, i, p):
+        sp.add_argument("--debug", action="store_true")
+    return parser
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size must look like 128x96, got {text!r}") from None
+    return w, h
+
+
+def make_scene_cmd(args) -> int:
+    from nerdf.train.scenes import make_scene
+
+    w, h = _size(args.size)
+    rigs = ["forward", "orbit"] if args.rig == "both" else [args.rig]
+    results = []
+    for rig in rigs:
+        out = args.out / rig if args.rig == "both" else args.out
+        info = make_scene(out, rig=rig, n_views=args.views, width=w, height=h, seed=args.seed,
+                          n_samples=args.samples)
+        results.append({"rig": rig, "out_dir": str(out), "n_views": info["n_views"],
+                        "width": w, "height": h, "near": info["near"], "far": info["far"],
+                        "seconds": round(info["seconds"], 2)})
+    if args.json:
+        print(json.dumps(results, indent=2))
+    else:
+        for r in results:
+            print(f"{r['rig']:8s} {r['n_views']} views {r['width']}x{r['height']} "
+                  f"near {r['near']} far {r['far']} in {r['seconds']} s -> {r['out_dir']}")
+    return 0
+
+
+def info_cmd(args) -> int:
+    from nerdf.train.datasets import format_summary, summary
+
+    s = summary(args.path, factor=args.factor)
+    print(json.dumps(s, indent=2) if args.json else format_summary(s))
+    return 0
+
+
+def make_path_cmd(args) -> int:
+    import numpy as np
+
+    from nerdf.runtime.cameras import Camera
+    from nerdf.runtime.poses import orbit_path, spiral_path, write_camera_path
+
+    if args.data is not None:
+        from nerdf.train.datasets import load_dataset
+
+        dataset = load_dataset(args.data, factor=args.factor)
+        cams, _ = dataset.subset("train")
+        kind = dataset.scene.kind
+    else:
+        from nerdf.runtime.model import NerdfModel
+
+        model = NerdfModel.open(args.model)
+        dist = model.scene.pose_distribution
+        if not dist or "c2ws" not in dist:
+            raise ValueError(f"{args.model}: metadata scene.pose_distribution has no training "
+                             "poses (c2ws); use --data instead")
+        base = model.default_camera
+        cams = [Camera(np.asarray(c), base.fx, base.fy, base.cx, base.cy, base.width, base.height)
+                for c in dist["c2ws"]]
+        kind = model.scene.kind
+    if args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    path = spiral_path(cams, n_frames=args.frames) if kind == "ndc" else orbit_path(cams, n_frames=args.frames)
+    write_camera_path(args.out, path, fps=args.fps)
+    print(f"wrote {len(path)} cameras ({'spiral' if kind == 'ndc' else 'orbit'}) to {args.out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    body = {"make-scene": make_scene_cmd, "info": info_cmd, "make-path": make_path_cmd}[args.command]
+    return run_command("nerdf-data", lambda: body(args), debug=args.debug)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,198 @@
+"""``nerdf-train teacher DATA -o teacher.pt`` and ``nerdf-train student ... -o student.pt``.
+
+Both run under ``torchrun`` too (DistributedDataParallel; gloo on CPU, NCCL on GPUs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from nerdf.runtime.cli_common import run_command
+
+DEFAULT_CACHE = Path("runs") / "scenes"
+
+
+def _progress_bar(total: int | None, desc: str, enabled: bool):
+    """A tqdm bar fed with (step, total, info); a no-op when disabled or not rank 0."""
+    if not enabled:
+        return lambda step, total_, info: None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="step", dynamic_ncols=True, file=sys.stderr)
+
+    def update(step: int, total_, info: dict) -> None:
+        bar.n = step
+        bar.set_postfix(info, refresh=False)
+        bar.refresh()
+
+    return update, bar.close
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-o", "--output", required=True, help="checkpoint to write (atomically)")
+    p.add_argument("--steps", type=int, default=None, help="step budget")
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from --output if it exists")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--cache", type=Path, default=DEFAULT_CACHE,
+                   help="where built-in scenes are generated (default runs/scenes)")
+    p.add_argument("--scene-views", type=int, default=30)
+    p.add_argument("--scene-size", default="128x96", help="built-in scene WxH")
+    p.add_argument("--factor", type=int, default=None, help="image downscale factor (LLFF)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nerdf-train", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("teacher", help="train a teacher radiance field from posed images")
+    t.add_argument("data", help="dataset folder (LLFF / Blender / nerfstudio) or builtin:forward|orbit")
+    t.add_argument("--model", choices=["grid", "nerf"], default="grid",
+                   help="grid: factorised grid (fast on CPU); nerf: vanilla NeRF MLP")
+    t.add_argument("--batch", type=int, default=None, help="rays per step")
+    t.add_argument("--lr", type=float, default=None)
+    t.add_argument("--eval-every", type=int, default=None)
+    _add_common(t)
+
+    s = sub.add_parser("student", help="distil a NeRDF (or NeLF) student from a teacher")
+    src = s.add_mutually_exclusive_group(required=True)
+    src.add_argument("--teacher", help="teacher checkpoint (nerdf-train teacher)")
+    src.add_argument("--scene", help="builtin:forward or builtin:orbit (exact analytic teacher)")
+    s.add_argument("--data", help="dataset the teacher was trained on (held-out views, poses)")
+    s.add_argument("--head", choices=["fourier", "rgb"], default="fourier",
+                   help="fourier: NeRDF; rgb: NeLF baseline with identical encoding and MLP")
+    s.add_argument("--depth", type=int, default=8)
+    s.add_argument("--width", type=int, default=384)
+    s.add_argument("--K", dest="n_fourier", type=int, default=12, help="Fourier frequencies")
+    s.add_argument("--points", dest="n_points", type=int, default=16)
+    s.add_argument("--samples", dest="n_samples", type=int, default=64)
+    s.add_argument("--pe-freqs", type=int, default=10)
+    s.add_argument("--sh-degrees", type=int, default=8)
+    s.add_argument("--density", choices=["softplus", "relu"], default="softplus")
+    s.add_argument("--batch", type=int, default=2048)
+    s.add_argument("--lr", type=float, default=5e-4)
+    s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
+    s.add_argument("--no-vdc", action="store_true", help="no volume density constraint")
+    s.add_argument("--vdc-weight", type=float, default=0.1)
+    s.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    s.add_argument("--eval-every", type=int, default=1000)
+    s.add_argument("--checkpoint-every", type=int, default=500)
+    s.add_argument("--teacher-cache", type=int, default=0,
+                   help="pre-render this many OVS batches once (for slow teachers)")
+    _add_common(s)
+    return parser
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--scene-size must look like 128x96, got {text!r}") from None
+    return w, h
+
+
+def _load_data(spec: str, args):
+    """A dataset from a folder or a built-in spec, plus the builtin teacher when it is one."""
+    from nerdf.train import builtin
+    from nerdf.train.datasets import load_dataset
+
+    if builtin.is_builtin(spec):
+        w, h = _size(args.scene_size)
+        return builtin.load_builtin(spec, args.cache, args.scene_views, w, h, args.seed,
+                                    log=lambda m: print(m, file=sys.stderr))
+    return load_dataset(spec, factor=args.factor), None
+
+
+def _with_pose_distribution(dataset):
+    from nerdf.runtime.pose_stats import pose_distribution
+    import numpy as np
+
+    cams, _ = dataset.subset("train")
+    rig = "forward" if dataset.scene.kind == "ndc" else "orbit"
+    dataset.scene.pose_distribution = pose_distribution(np.stack([c.c2w for c in cams]), rig)
+    return dataset
+
+
+def run_student(args) -> int:
+    import torch
+
+    from nerdf.train.distill import DistillConfig, HeldOut, distill
+    from nerdf.train.distributed import init_distributed, shutdown
+    from nerdf.train.student import StudentConfig
+    from nerdf.train.teachers import load_teacher
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.scene:
+        dataset, teacher = _load_data(args.scene, args)
+    else:
+        if not args.data:
+            raise ValueError("--data is required with --teacher (held-out views and poses)")
+        dataset, _ = _load_data(args.data, args)
+        teacher = load_teacher(args.teacher)
+    dataset = _with_pose_distribution(dataset)
+    train_cams, _ = dataset.subset("train")
+    test_cams, test_images = dataset.subset("test")
+    depths = None
+    if dataset.depths is not None:
+        depths = dataset.depths[dataset.split["test"]]
+    student_cfg = StudentConfig(head=args.head, depth=args.depth, width=args.width,
+                                n_fourier=args.n_fourier, n_points=args.n_points,
+                                n_samples=args.n_samples, pe_freqs=args.pe_freqs,
+                                sh_degrees=args.sh_degrees, density_activation=args.density)
+    steps = args.steps if args.steps or args.minutes else 20000
+    cfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch, lr=args.lr,
+                        vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
+                        bf16=not args.fp32, eval_every=args.eval_every,
+                        checkpoint_every=args.checkpoint_every, teacher_cache=args.teacher_cache,
+                        seed=args.seed)
+    dist = init_distributed()
+    update, close = _progress_bar(steps, f"student ({args.head})", dist.is_main and not args.quiet)
+    try:
+        metrics = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
+                          dataset.scene, student_cfg, cfg, args.output, resume=args.resume,
+                          dist=dist, progress=update,
+                          extra_metrics={"source": args.scene or args.teacher,
+                                         "data": str(args.data or args.scene)})
+    finally:
+        close()
+        shutdown(dist)
+    if dist.is_main:
+        print(json.dumps({"output": str(args.output), **metrics["held_out"],
+                          "steps": metrics["steps"], "wall_seconds": metrics["wall_seconds"]}))
+    return 0
+
+
+def run_teacher(args) -> int:
+    import torch
+
+    from nerdf.train.teacher_training import train_teacher
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dataset, _ = _load_data(args.data, args)
+    dataset = _with_pose_distribution(dataset)
+    options = {k: v for k, v in {"batch_rays": args.batch, "lr": args.lr,
+                                 "eval_every": args.eval_every}.items() if v is not None}
+    metrics = train_teacher(dataset, model_type=args.model, out_path=args.output, steps=args.steps,
+                            minutes=args.minutes, seed=args.seed, resume=args.resume,
+                            progress=not args.quiet, **options)
+    print(json.dumps({"output": str(args.output),
+                      **{k: v for k, v in metrics.items() if isinstance(v, (int, float, str))}}))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    body = run_student if args.command == "student" else run_teacher
+    return run_command("nerdf-train", lambda: body(args), debug=args.debug)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,331 @@
+"""A factorised feature-grid radiance field (TensoRF "VM" style) that trains fast on a CPU.
+
+The field lives in model space (``rayspace.RaySpace``): for NDC scenes a box around NDC [-1, 1]^3,
+for bounded scenes the pos_scale-normalised box. A point x (normalised to [-1, 1]^3 by the box)
+has features from three plane/line pairs,
+
+    f_c(x) = P^xy_c(x, y) L^z_c(z)  (+)  P^xz_c(x, z) L^y_c(y)  (+)  P^yz_c(y, z) L^x_c(x)
+
+(bilinear planes, linear lines, ``F.grid_sample``). Density is softplus(sum of the density
+features + shift) * scale (per model-space unit length); colour is a small head on a linear
+projection of the appearance features: a 2-layer MLP with the encoded view direction, or
+spherical-harmonic coefficients. Forward-facing scenes spend most components on the xy (image)
+plane, as TensoRF does for LLFF.
+
+Speed on a CPU comes from doing less work per ray, not from faster kernels:
+- an occupancy grid (updated from the density during training) skips density lookups in empty
+  space;
+- colour is evaluated only where a sample's compositing weight exceeds ``app_threshold``;
+- the grid starts coarse and is upsampled a few times (coarse-to-fine), so early steps are cheap
+  and the geometry settles before fine detail is fitted.
+
+The view direction given to the colour head is the unit ray direction in the loaded world frame.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from nerdf.runtime.contract import SceneInfo
+from nerdf.train import compositing as comp
+from nerdf.train.encoding import positional_encoding, spherical_harmonics
+from nerdf.train.rayspace import RaySpace
+from nerdf.train.teachers import TeacherError, TeacherRender, interval_lengths, sample_s
+
+# (plane axes, line axis) of the three VM pairs; axis 0 = x, 1 = y, 2 = z.
+PAIRS = (((0, 1), 2), ((0, 2), 1), ((1, 2), 0))
+
+DEFAULTS: dict[str, Any] = {
+    "type": "grid",
+    "arch": "vm",
+    "box": None,               # half extents in model space; None: per scene kind (below)
+    "res": None,               # current grid resolution [rx, ry, rz]; None: res_init
+    "res_init": None,          # None: per scene kind
+    "res_final": None,
+    "n_density": [16, 4, 4],   # components per pair (xy, xz, yz)
+    "n_app": [48, 12, 12],
+    "app_dim": 27,
+    "head": "mlp",             # "mlp" | "sh"
+    "mlp_width": 64,
+    "view_pe": 2,              # octaves of the view-direction encoding ("mlp" head)
+    "feat_pe": 0,              # octaves of the appearance-feature encoding ("mlp" head)
+    "sh_degrees": 3,           # "sh" head: degrees 0..sh_degrees-1 (app_dim = 3 * sh_degrees^2)
+    "density_shift": -10.0,
+    "density_scale": 25.0,
+    "init_std": 0.1,
+    "n_samples": 128,          # samples per ray in s (training and rendering)
+    "occ_res": [128, 128, 128],
+    "occ_threshold": 1e-4,     # alpha over one sample step below which a cell counts as empty
+    "app_threshold": 1e-4,     # compositing weight below which colour is not evaluated
+}
+
+SCENE_DEFAULTS = {
+    # NDC rays of LLFF-like captures leave [-1, 1]^2 at the image borders of off-centre views
+    # (measured on horns: up to |x|, |y| ~ 1.6), so the box is wider than the NDC cube in x, y.
+    "ndc": {"box": [1.6, 1.6, 1.0], "res_init": [128, 128, 64], "res_final": [448, 448, 224]},
+    "bounded": {"box": [1.0, 1.0, 1.0], "res_init": [96, 96, 96], "res_final": [256, 256, 256]},
+}
+
+
+def grid_config(scene: SceneInfo, **overrides) -> dict[str, Any]:
+    """The full plain-dict config for a scene: DEFAULTS, then per-kind defaults, then overrides."""
+    cfg = copy.deepcopy(DEFAULTS)
+    for key, value in SCENE_DEFAULTS[scene.kind].items():
+        cfg[key] = list(value)
+    unknown = set(overrides) - set(cfg)
+    if unknown:
+        raise TeacherError(f"grid teacher config: unknown keys {sorted(unknown)}")
+    cfg.update(copy.deepcopy(overrides))
+    if cfg["res"] is None:
+        cfg["res"] = list(cfg["res_init"])
+    return cfg
+
+
+def _check_config(cfg: dict[str, Any]) -> None:
+    where = "grid teacher config"
+    if cfg.get("arch") != "vm":
+        raise TeacherError(f"{where}: arch must be 'vm', got {cfg.get('arch')!r}")
+    if cfg.get("head") not in ("mlp", "sh"):
+        raise TeacherError(f"{where}: head must be 'mlp' or 'sh', got {cfg.get('head')!r}")
+    for key in ("box", "res", "occ_res"):
+        value = cfg.get(key)
+        if not isinstance(value, (list, tuple)) or len(value) != 3:
+            raise TeacherError(f"{where}: {key} must be a list of 3 numbers, got {value!r}")
+    for key in ("n_density", "n_app"):
+        value = cfg.get(key)
+        if not isinstance(value, (list, tuple)) or len(value) != 3 or min(value) < 1:
+            raise TeacherError(f"{where}: {key} must be 3 positive component counts, got {value!r}")
+    if min(cfg["res"]) < 2 or min(cfg["occ_res"]) < 1 or int(cfg["n_samples"]) < 1:
+        raise TeacherError(f"{where}: res must be >= 2, occ_res >= 1 and n_samples >= 1")
+    if cfg["head"] == "sh" and cfg["app_dim"] != 3 * cfg["sh_degrees"] ** 2:
+        raise TeacherError(f"{where}: the sh head needs app_dim = 3 * sh_degrees^2 "
+                           f"({3 * cfg['sh_degrees'] ** 2}), got {cfg['app_dim']}")
+
+
+class _VMGrid(nn.Module):
+    """Three plane/line pairs with C_k components each; features [N, sum C_k] of points in [-1,1]^3."""
+
+    def __init__(self, res: list[int], comps: list[int], std: float, generator=None) -> None:
+        super().__init__()
+        self.planes = nn.ParameterList()
+        self.lines = nn.ParameterList()
+        for (a, b), c_axis in PAIRS:
+            c = int(comps[len(self.planes)])
+            self.planes.append(nn.Parameter(std * torch.randn(1, c, res[b], res[a], generator=generator)))
+            self.lines.append(nn.Parameter(std * torch.randn(1, c, res[c_axis], 1, generator=generator)))
+
+    def forward(self, x: Tensor, sum_all: bool = False) -> Tensor:
+        """x [N, 3] in [-1, 1] -> [N, sum C] features (or [N] their sum when sum_all)."""
+        n = x.shape[0]
+        out = []
+        for k, ((a, b), c_axis) in enumerate(PAIRS):
+            g_plane = torch.stack([x[:, a], x[:, b]], dim=-1).view(1, n, 1, 2)
+            g_line = torch.stack([torch.zeros_like(x[:, c_axis]), x[:, c_axis]], dim=-1).view(1, n, 1, 2)
+            p = F.grid_sample(self.planes[k], g_plane, mode="bilinear", align_corners=True)
+            l = F.grid_sample(self.lines[k], g_line, mode="bilinear", align_corners=True)
+            out.append((p * l).view(-1, n))                                   # [C_k, N]
+        if sum_all:
+            return sum(o.sum(0) for o in out)
+        return torch.cat(out, dim=0).transpose(0, 1)                          # [N, sum C]
+
+    @torch.no_grad()
+    def resized(self, res: list[int]) -> None:
+        """Resample planes and lines to a new resolution (trilinear-consistent, corners aligned)."""
+        for k, ((a, b), c_axis) in enumerate(PAIRS):
+            self.planes[k] = nn.Parameter(F.interpolate(self.planes[k].data, size=(res[b], res[a]),
+                                                        mode="bilinear", align_corners=True))
+            self.lines[k] = nn.Parameter(F.interpolate(self.lines[k].data, size=(res[c_axis], 1),
+                                                       mode="bilinear", align_corners=True))
+
+    def tv(self) -> Tensor:
+        """Mean squared difference of neighbouring plane texels (smoothness prior)."""
+        total = 0.0
+        for p in self.planes:
+            total = total + (p[..., 1:, :] - p[..., :-1, :]).pow(2).mean() \
+                + (p[..., :, 1:] - p[..., :, :-1]).pow(2).mean()
+        return total / len(self.planes)
+
+
+class GridTeacher(nn.Module):
+    """Grid radiance field in model space. ``render`` follows the Teacher protocol.
+
+    Args:
+        config: plain dict (see DEFAULTS / ``grid_config``); missing keys take per-scene defaults.
+        scene: SceneInfo of the loaded frame.
+        seed: initialisation seed.
+    """
+
+    def __init__(self, config: dict[str, Any], scene: SceneInfo, seed: int = 0) -> None:
+        super().__init__()
+        cfg = grid_config(scene, **{k: v for k, v in config.items() if k in DEFAULTS})
+        _check_config(cfg)
+        self.config = cfg
+        self.scene = scene
+        self.rayspace = RaySpace(scene)
+        gen = torch.Generator().manual_seed(int(seed))
+        res = [int(r) for r in cfg["res"]]
+        self.density = _VMGrid(res, cfg["n_density"], cfg["init_std"], gen)
+        self.app = _VMGrid(res, cfg["n_app"], cfg["init_std"], gen)
+        n_app = sum(cfg["n_app"])
+        self.basis = nn.Linear(n_app, cfg["app_dim"], bias=False)
+        if cfg["head"] == "mlp":
+            in_dim = cfg["app_dim"] * (1 + 2 * cfg["feat_pe"]) + 3 * (1 + 2 * cfg["view_pe"])
+            w = int(cfg["mlp_width"])
+            self.head = nn.Sequential(nn.Linear(in_dim, w), nn.ReLU(inplace=True),
+                                      nn.Linear(w, w), nn.ReLU(inplace=True), nn.Linear(w, 3))
+            nn.init.constant_(self.head[-1].bias, 0.0)
+        else:
+            self.head = nn.Identity()
+        self.register_buffer("box", torch.tensor(cfg["box"], dtype=torch.float32))
+        self.register_buffer("occupancy", torch.ones(*reversed([int(r) for r in cfg["occ_res"]]),
+                                                     dtype=torch.bool))
+        self.register_buffer("background", torch.tensor(scene.background, dtype=torch.float32),
+                             persistent=False)
+
+    # ------------------------------------------------------------------------------------------
+    # The field
+
+    def set_render_samples(self, n_samples: int) -> None:
+        self.config["n_samples"] = int(n_samples)
+
+    def normalise(self, x_model: Tensor) -> Tensor:
+        """Model-space points [N, 3] -> grid coordinates in [-1, 1] (inside the box)."""
+        return x_model / self.box
+
+    def _sigma(self, xn: Tensor) -> Tensor:
+        raw = self.density(xn, sum_all=True)
+        return F.softplus(raw + self.config["density_shift"]) * self.config["density_scale"]
+
+    def _colour(self, xn: Tensor, dirs: Tensor) -> Tensor:
+        feat = self.basis(self.app(xn))
+        cfg = self.config
+        if cfg["head"] == "sh":
+            sh = spherical_harmonics(dirs, cfg["sh_degrees"])                  # [N, L^2]
+            coeffs = feat.view(feat.shape[0], 3, -1)
+            return torch.sigmoid((coeffs * sh[:, None, :]).sum(-1))
+        parts = [positional_encoding(feat, cfg["feat_pe"]) if cfg["feat_pe"] else feat,
+                 positional_encoding(dirs, cfg["view_pe"])]
+        return torch.sigmoid(self.head(torch.cat(parts, dim=-1)))
+
+    def occupied(self, xn: Tensor) -> Tensor:
+        """Occupancy of grid points xn [N, 3] in [-1, 1] (nearest cell). Returns bool [N]."""
+        occ = self.occupancy
+        size = torch.tensor([occ.shape[2], occ.shape[1], occ.shape[0]], device=xn.device)
+        idx = ((xn + 1.0) * 0.5 * size).long()
+        idx = torch.minimum(torch.clamp(idx, min=0), size - 1)
+        flat = (idx[:, 2] * occ.shape[1] + idx[:, 1]) * occ.shape[2] + idx[:, 0]
+        return occ.reshape(-1)[flat]
+
+    def query(self, x_model: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+        """Density (per model-space unit length) and colour at model-space points.
+
+        Args:
+            x_model: [N, 3]; d: [N, 3] ray directions in the loaded world frame (normalised here).
+        Returns:
+            sigma [N] (0 outside the box), rgb [N, 3].
+        """
+        xn = self.normalise(x_model)
+        inside = (xn.abs() <= 1.0).all(-1)
+        dirs = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        sigma = torch.where(inside, self._sigma(xn.clamp(-1, 1)), torch.zeros_like(xn[:, 0]))
+        return sigma, self._colour(xn.clamp(-1, 1), dirs)
+
+    # ------------------------------------------------------------------------------------------
+    # Rendering
+
+    def forward(self, rays_o: Tensor, rays_d: Tensor, stratified: bool = False,
+                generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """Render world rays [R, 3] with M = config["n_samples"] samples in s.
+
+        Returns dict: rgb [R, 3], depth [R], opacity [R], s [R, M], sigma_s [R, M] (density per
+        unit s), weights [R, M], n_density / n_colour (how many samples were evaluated).
+        """
+        r, m = rays_o.shape[0], int(self.config["n_samples"])
+        o_s, d_s = self.rayspace(rays_o, rays_d)
+        s = sample_s(r, m, stratified, generator, device=rays_o.device, dtype=rays_o.dtype)
+        ds = interval_lengths(s)
+        d_norm = d_s.norm(dim=-1, keepdim=True)
+        xn = self.normalise(o_s[:, None, :] + s[..., None] * d_s[:, None, :]).reshape(-1, 3)
+        with torch.no_grad():
+            keep = (xn.abs() <= 1.0).all(-1)
+            keep &= self.occupied(xn)
+            idx = keep.nonzero().squeeze(1)
+        sigma = torch.zeros(r * m, device=xn.device, dtype=xn.dtype)
+        if idx.numel():
+            sigma = sigma.index_put((idx,), self._sigma(xn[idx]))
+        sigma_s = sigma.view(r, m) * d_norm                                    # per unit s
+        weights = comp.compositing_weights(sigma_s, ds)
+        with torch.no_grad():
+            cidx = (weights.reshape(-1) > self.config["app_threshold"]).nonzero().squeeze(1)
+        rgb = torch.zeros(r * m, 3, device=xn.device, dtype=xn.dtype)
+        if cidx.numel():
+            dirs = rays_d / rays_d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            ray_of = torch.div(cidx, m, rounding_mode="floor")
+            rgb = rgb.index_put((cidx,), self._colour(xn[cidx], dirs[ray_of]))
+        t = self.rayspace.t_of_s(rays_o, rays_d, s)
+        colour, depth, opacity = comp.composite(weights, rgb.view(r, m, 3), t, self.background,
+                                                t[:, -1:])
+        return {"rgb": colour, "depth": depth, "opacity": opacity, "s": s, "sigma_s": sigma_s,
+                "weights": weights, "n_density": idx.numel(), "n_colour": cidx.numel()}
+
+    @torch.no_grad()
+    def render(self, rays_o: Tensor, rays_d: Tensor, chunk: int = 8192) -> TeacherRender:
+        """Teacher protocol: bin-centre samples, no gradients, chunked. World rays [R, 3]."""
+        rays_o = torch.as_tensor(rays_o, dtype=torch.float32)
+        rays_d = torch.as_tensor(rays_d, dtype=torch.float32)
+        outs = [self.forward(rays_o[i:i + chunk], rays_d[i:i + chunk])
+                for i in range(0, rays_o.shape[0], chunk)]
+        return TeacherRender(*(torch.cat([o[k] for o in outs]) for k in
+                               ("rgb", "depth", "opacity", "s", "sigma_s")))
+
+    # ------------------------------------------------------------------------------------------
+    # Training-time structure changes
+
+    def grid_parameters(self) -> list[nn.Parameter]:
+        return list(self.density.parameters()) + list(self.app.parameters())
+
+    def network_parameters(self) -> list[nn.Parameter]:
+        return list(self.basis.parameters()) + list(self.head.parameters())
+
+    def tv_loss(self) -> tuple[Tensor, Tensor]:
+        return self.density.tv(), self.app.tv()
+
+    @torch.no_grad()
+    def upsample(self, res: list[int]) -> None:
+        """Resample the grids to res [rx, ry, rz] (the optimiser must be rebuilt afterwards)."""
+        res = [int(v) for v in res]
+        self.density.resized(res)
+        self.app.resized(res)
+        self.config["res"] = res
+
+    @torch.no_grad()
+    def update_occupancy(self, step_length: float | None = None, chunk: int = 65536) -> float:
+        """Recompute the occupancy grid from the density at cell centres, dilated by one cell.
+
+        A cell is occupied when alpha = 1 - exp(-sigma * step) exceeds occ_threshold, with step the
+        typical sample spacing in model space (default: box z-extent / n_samples). Cells keep
+        their previous emptiness only through the density itself, so a cell can re-open if the
+        density there grows again. Returns the occupied fraction.
+        """
+        occ = self.occupancy
+        gz, gy, gx = occ.shape
+        if step_length is None:
+            step_length = 2.0 * float(self.box[2]) / int(self.config["n_samples"])
+        axes = [(torch.arange(n, dtype=torch.float32) + 0.5) / n * 2.0 - 1.0 for n in (gz, gy, gx)]
+        zz, yy, xx = torch.meshgrid(*axes, indexing="ij")
+        pts = torch.stack([xx, yy, zz], dim=-1).reshape(-1, 3)
+        sigma = torch.cat([self._sigma(pts[i:i + chunk]) for i in range(0, pts.shape[0], chunk)])
+        alpha = 1.0 - torch.exp(-sigma * step_length)
+        mask = (alpha > self.config["occ_threshold"]).float().view(1, 1, gz, gy, gx)
+        mask = F.max_pool3d(mask, kernel_size=3, stride=1, padding=1)[0, 0] > 0
+        self.occupancy.copy_(mask)
+        return float(mask.float().mean())
+
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())

@@ -1,0 +1,657 @@
+"""Built-in procedural scenes: an analytic radiance field, two camera rigs and dataset writers.
+
+The scene is one closed-form field (``AnalyticField``) in a world frame with +z up (Blender-style),
+everything inside radius ~1.5 of the origin:
+
+    floor     textured slab under the objects (z in [-1.4, -1.0]); only for kind="forward", where it
+              is the back wall the forward-facing cameras look down onto
+    sphere    opaque, sharp boundary (depth edges), diffuse shading plus a specular highlight
+    box       opaque, rotated, high-frequency checker texture (period ~0.12 units)
+    rod       opaque thin capsule, radius 0.04 (~2% of the scene's size), lying across the scene
+    ellipsoid semi-transparent, low density (sigma = 2 per unit), coloured
+
+Opaque densities are D * sigmoid(-k * sdf) with D = 150 and k = 150 per unit: the boundary is about
+0.03 units thick (about one pixel of a 128-wide view), steep but smooth enough that dense quadrature
+with 1024 samples converges. Each part's density is exactly 0 outside a bounding sphere (slab) where
+its sigmoid has fallen below ~1e-4: that keeps ``query`` cheap (empty space costs a few ops per
+point) and changes rendered colours by far less than 1/255. Colour is the density-weighted mix of
+the parts' colours (0.5 grey where no part has density). All parts have view-dependent colour
+(a sheen term from dot(-d, light)); the sphere also has a mirror-reflection highlight.
+
+Rigs (``forward_rig``, ``orbit_rig``) produce ``nerdf.runtime.cameras.Camera`` lists (OpenGL axes,
+c2w); ``RIG_BOUNDS`` gives their ray-parameter range [near, far] (t = camera z-depth, since ray
+directions are not normalised). ``make_scene`` renders ground truth with ``render_field`` and writes
+
+forward (LLFF layout)::
+
+    poses_bounds.npy      [N, 17] float64: 3x5 [down, right, back | translation | (H, W, focal)]
+                          row-major, then near, far (0.1 / 99.9 percentiles of the view's gt depth)
+    images/000.png ...    RGB 8-bit, at the written size (hwf in poses_bounds is that size too)
+    depth/000.npy ...     [H, W] float32 gt depth (camera z-depth, world units of this frame)
+    masks/000.npz ...     bool [H, W] arrays "thin", "texture", "transparent", "edge"
+    scene.json
+
+orbit (Blender layout)::
+
+    transforms_{train,val,test}.json   camera_angle_x, frames[].file_path ("./train/r_0", no
+                                        extension), frames[].transform_matrix (4x4 c2w, row-major)
+    train/r_0.png ...     RGBA 8-bit, straight (not premultiplied) colour, alpha = opacity, so
+                          rgb * a + background * (1 - a) reproduces the composited gt
+    depth/train/r_0.npy   [H, W] float32 gt depth, as above (far where nothing is hit)
+    masks/train/r_0.npz   as above
+    scene.json            (val/ holds copies of the test views)
+
+Masks (issue E measures PSNR inside them), per pixel, from the per-part compositing weights:
+    thin         the rod's weight >= 0.25
+    texture      the box's weight >= 0.5
+    transparent  the ellipsoid's weight >= 0.1
+    edge         depth discontinuity: some 4-neighbour's gt depth differs by > 4% of this pixel's
+                 depth, dilated by one pixel (3x3)
+
+scene.json: {"generator": "nerdf builtin", "rig", "seed", "n_views", "width", "height", "near",
+"far", "background", "kind", "n_samples", "fov_x_deg", "up", "views": [{"image", "depth", "masks",
+"split"}]}. Poses and depths are in the generation frame, the same frame ``builtin_teacher`` answers
+in (an LLFF loader that recentres/rescales must map the teacher's points the same way).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from nerdf.runtime.cameras import Camera, camera_rays
+
+PART_NAMES = ("floor", "sphere", "box", "rod", "ellipsoid")
+MASK_NAMES = ("thin", "texture", "transparent", "edge")
+RIGS = ("forward", "orbit")
+# Ray-parameter range of each rig (t = camera z-depth): the forward rig sees the floor at depth
+# ~4.2 and the rod's top at ~2.7; the orbit rig (radius 4) sees a field bounded by radius 1.5.
+RIG_BOUNDS = {"forward": (2.0, 5.0), "orbit": (2.5, 5.5)}
+DEFAULT_BACKGROUND = (1.0, 1.0, 1.0)
+FOV_X_DEG = 60.0
+ORBIT_RADIUS = 4.0
+
+OPAQUE_DENSITY = 150.0
+OPAQUE_SHARPNESS = 150.0      # per world unit
+CLOUD_DENSITY = 2.0
+CLOUD_SHARPNESS = 20.0        # dimensionless, on the ellipsoid's normalised radius
+# Beyond this many sigmoid "units" the density is < D * 5e-7 and is set to exactly zero.
+CUTOFF = 12.0
+CLOUD_CUTOFF = 10.0
+ROD_BOUND_SPHERES = 6
+MASK_THRESHOLDS = {"thin": 0.25, "texture": 0.5, "transparent": 0.1}
+EDGE_RELATIVE_JUMP = 0.04
+
+
+class SceneError(ValueError):
+    """A built-in scene request is invalid; the message names the argument at fault."""
+
+
+# --------------------------------------------------------------------------------------------
+# The analytic field
+
+
+def _normalize(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+class AnalyticField(torch.nn.Module):
+    """The built-in scene as a closed-form radiance field (no parameters).
+
+    Args:
+        kind: "forward" (with the floor, for the forward-facing rig) or "orbit" (no floor; the
+            field is bounded by radius 1.5 so the background shows behind it).
+        seed: jitters part positions (+-0.03), colours (+-0.05) and the box's rotation (+-5 deg);
+            seed 0 is jittered too. Deterministic.
+        background: colour composited behind the field by ``render``.
+
+    Attributes ``near``, ``far`` (the rig's bounds), ``background``, ``part_names``.
+    """
+
+    def __init__(self, kind: str = "forward", seed: int = 0,
+                 background: Sequence[float] = DEFAULT_BACKGROUND) -> None:
+        super().__init__()
+        if kind not in RIGS:
+            raise SceneError(f"AnalyticField: kind must be one of {RIGS}, got {kind!r}")
+        self.kind = kind
+        self.seed = int(seed)
+        self.near, self.far = RIG_BOUNDS[kind]
+        self.background = tuple(float(c) for c in background)
+        if len(self.background) != 3:
+            raise SceneError("AnalyticField: background must have 3 entries")
+        self.part_names = PART_NAMES
+        rng = np.random.default_rng(self.seed)
+
+        def pos(p):
+            return np.asarray(p, np.float64) + rng.uniform(-0.03, 0.03, 3)
+
+        def col(c):
+            return np.clip(np.asarray(c, np.float64) + rng.uniform(-0.05, 0.05, 3), 0.02, 0.98)
+
+        self.light = _normalize(np.array([0.4, -0.3, 0.85]))
+        self.floor_top, self.floor_bottom = -1.0, -1.15
+        self.floor_colours = (col([0.90, 0.85, 0.72]), col([0.30, 0.27, 0.25]))
+        self.floor_period = 0.5
+        self.sphere_centre, self.sphere_radius = pos([-0.55, 0.35, -0.3]), 0.5
+        self.sphere_colour = col([0.85, 0.25, 0.20])
+        self.box_centre = pos([0.55, -0.25, -0.55])
+        self.box_half = np.array([0.35, 0.30, 0.35])
+        angle = np.deg2rad(30.0 + rng.uniform(-5.0, 5.0))
+        ca, sa = np.cos(angle), np.sin(angle)
+        self.box_rot = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])  # local -> world
+        self.box_colours = (col([0.95, 0.93, 0.88]), col([0.10, 0.15, 0.45]))
+        self.box_period = 0.12
+        self.rod_a, self.rod_b, self.rod_radius = pos([-1.05, -0.5, 0.5]), pos([0.95, 0.85, 0.35]), 0.04
+        self.rod_colour = col([0.95, 0.80, 0.15])
+        self.ell_centre = pos([-0.35, -0.65, 0.0])
+        self.ell_axes = np.array([0.55, 0.35, 0.40])
+        self.ell_colour = col([0.20, 0.75, 0.85])
+
+        # Bounding spheres (part index, centre, radius): outside them a part's density is below
+        # ~1e-3 and is set to exactly 0, so empty space costs a few ops per point.
+        margin = CUTOFF / OPAQUE_SHARPNESS
+        seg = (self.rod_b - self.rod_a) / ROD_BOUND_SPHERES
+        seg_reach = 0.5 * float(np.linalg.norm(seg)) + self.rod_radius + margin
+        self._bounds = [(1, self.sphere_centre, self.sphere_radius + margin),
+                        (2, self.box_centre, float(np.linalg.norm(self.box_half)) + margin),
+                        *[(3, self.rod_a + (i + 0.5) * seg, seg_reach)
+                          for i in range(ROD_BOUND_SPHERES)],
+                        (4, self.ell_centre,
+                         float(self.ell_axes.max()) * (1.0 + CLOUD_CUTOFF / CLOUD_SHARPNESS))]
+
+    # ---- small helpers -----------------------------------------------------------------------
+
+    @staticmethod
+    def _c(value, ref: Tensor) -> Tensor:
+        return torch.as_tensor(value, dtype=ref.dtype, device=ref.device)
+
+    @staticmethod
+    def _over(base: Tensor, add: Tensor) -> Tensor:
+        """base + add * (1 - base): stays in [0, 1] when both are."""
+        return base + add * (1.0 - base)
+
+    @staticmethod
+    def _opaque(sdf: Tensor) -> Tensor:
+        return OPAQUE_DENSITY * torch.sigmoid(-OPAQUE_SHARPNESS * sdf)
+
+    # ---- parts: x [M,3] points inside the part's bound, dn [M,3] unit directions,
+    # ---- g [M] = (1 - dot(dn, light)) / 2 in [0, 1] (the view-dependent "sheen" base);
+    # ---- each returns sigma [M], rgb [M,3]
+
+    def _floor(self, x: Tensor, dn: Tensor, g: Tensor):
+        sdf = torch.maximum(x[:, 2] - self.floor_top, self.floor_bottom - x[:, 2])
+        w = 2.0 * math.pi / self.floor_period
+        m = 0.5 + 0.5 * torch.tanh(4.0 * torch.sin(w * x[:, 0]) * torch.sin(w * x[:, 1]))
+        c0, c1 = (self._c(c, x) for c in self.floor_colours)
+        rgb = c1 + m[:, None] * (c0 - c1)
+        return self._opaque(sdf), self._over(rgb, 0.15 * g.pow(4)[:, None])
+
+    def _sphere(self, x: Tensor, dn: Tensor, g: Tensor):
+        p = x - self._c(self.sphere_centre, x)
+        dist = p.norm(dim=-1)
+        n = p / dist.clamp_min(1e-12)[:, None]
+        light = self._c(self.light, x)
+        shade = 0.35 + 0.65 * (n @ light).clamp_min(0.0)
+        # mirror reflection of the viewing ray about the normal: a highlight that moves with d
+        refl = dn - 2.0 * (dn * n).sum(-1, keepdim=True) * n
+        spec = 0.7 * (refl @ light).clamp_min(0.0).pow(24)
+        base = self._c(self.sphere_colour, x) * shade[:, None]
+        rgb = self._over(self._over(base, spec[:, None]), 0.1 * g.pow(4)[:, None])
+        return self._opaque(dist - self.sphere_radius), rgb
+
+    def _box(self, x: Tensor, dn: Tensor, g: Tensor):
+        p = (x - self._c(self.box_centre, x)) @ self._c(self.box_rot, x)  # world -> local
+        q = p.abs() - self._c(self.box_half, x)
+        sdf = q.clamp_min(0.0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0.0)
+        w = 2.0 * math.pi / self.box_period
+        # Two stripe families that cross on every face: a checker on each of the six faces.
+        s1 = torch.sin(w * (p[:, 0] + p[:, 2]))
+        s2 = torch.sin(w * (p[:, 1] - p[:, 2]))
+        m = 0.5 + 0.5 * torch.tanh(3.0 * s1 * s2)
+        c0, c1 = (self._c(c, x) for c in self.box_colours)
+        rgb = c1 + m[:, None] * (c0 - c1)
+        return self._opaque(sdf), self._over(rgb, 0.25 * g.pow(4)[:, None])
+
+    def _rod(self, x: Tensor, dn: Tensor, g: Tensor):
+        a, b = self.rod_a, self.rod_b
+        pa = x - self._c(a, x)
+        ba = self._c(b - a, x)
+        h = ((pa @ ba) / float(np.dot(b - a, b - a))).clamp(0.0, 1.0)
+        sdf = (pa - h[:, None] * ba).norm(dim=-1) - self.rod_radius
+        rgb = self._over(self._c(self.rod_colour, x), 0.3 * g.pow(4)[:, None])
+        return self._opaque(sdf), rgb
+
+    def _ellipsoid(self, x: Tensor, dn: Tensor, g: Tensor):
+        r = ((x - self._c(self.ell_centre, x)) / self._c(self.ell_axes, x)).norm(dim=-1)
+        sigma = CLOUD_DENSITY * torch.sigmoid(-CLOUD_SHARPNESS * (r - 1.0))
+        sigma = torch.where(r < 1.0 + CLOUD_CUTOFF / CLOUD_SHARPNESS, sigma, torch.zeros_like(sigma))
+        rgb = self._over(self._c(self.ell_colour, x), 0.35 * g.square()[:, None])
+        return sigma, rgb
+
+    def _part_masks(self, x: Tensor) -> Tensor:
+        """[N, P] bool: which parts' bounds contain each point."""
+        centres = self._c(np.stack([c for _, c, _ in self._bounds]), x)
+        radii2 = self._c(np.array([r * r for _, _, r in self._bounds]), x)
+        # |x - c|^2 for all bounds at once through one small matmul
+        dist2 = (x * x).sum(-1, keepdim=True) - 2.0 * (x @ centres.T) + (centres * centres).sum(-1)
+        inside = dist2 < radii2
+        owner = [k for k, _, _ in self._bounds]
+        cols = []
+        for k in range(len(PART_NAMES)):
+            if k == 0:
+                if self.kind == "forward":
+                    margin = CUTOFF / OPAQUE_SHARPNESS
+                    z = x[:, 2]
+                    cols.append((z < self.floor_top + margin) & (z > self.floor_bottom - margin))
+                else:
+                    cols.append(torch.zeros_like(x[:, 0], dtype=torch.bool))
+                continue
+            picks = [j for j, o in enumerate(owner) if o == k]
+            cols.append(inside[:, picks].any(-1))
+        return torch.stack(cols, -1)
+
+    # ---- public API --------------------------------------------------------------------------
+
+    def query_parts(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-part densities and the mixed colour.
+
+        Args:
+            x: [N, 3] world points; d: [N, 3] ray directions (any length, not zero).
+        Returns:
+            sigma_parts [N, P] (P = len(PART_NAMES), >= 0; the floor column is 0 for "orbit"),
+            rgb [N, 3] in [0, 1] (the density-weighted mix of the parts' colours; 0.5 where no
+            part has density). Dtype and device follow x.
+        """
+        if x.dim() != 2 or x.shape[-1] != 3 or d.shape != x.shape:
+            raise SceneError(f"AnalyticField.query: x and d must both be [N, 3], "
+                             f"got {tuple(x.shape)} and {tuple(d.shape)}")
+        d = d.to(x.dtype)
+        n, n_parts = x.shape[0], len(PART_NAMES)
+        sigma_parts = x.new_zeros(n, n_parts)
+        rgb = x.new_full((n, 3), 0.5)
+        masks = self._part_masks(x)
+        active = masks.any(-1).nonzero().squeeze(1)
+        if active.numel() == 0:
+            return sigma_parts, rgb
+        xa, masks = x[active], masks[active]
+        da = d[active]
+        dn = da / da.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        g = 0.5 - 0.5 * (dn @ self._c(self.light, x))
+        sig_a = xa.new_zeros(xa.shape[0], n_parts)
+        acc = xa.new_zeros(xa.shape[0], 3)
+        parts = (self._floor, self._sphere, self._box, self._rod, self._ellipsoid)
+        for k, part in enumerate(parts):
+            sub = masks[:, k].nonzero().squeeze(1)
+            if sub.numel() == 0:
+                continue
+            sigma, colour = part(xa[sub], dn[sub], g[sub])
+            sig_a[sub, k] = sigma
+            acc.index_add_(0, sub, sigma[:, None] * colour)
+        total = sig_a.sum(-1, keepdim=True)
+        mixed = torch.where(total > 0, acc / total.clamp_min(1e-30), torch.full_like(acc, 0.5))
+        sigma_parts[active] = sig_a
+        rgb[active] = mixed.clamp(0.0, 1.0)
+        return sigma_parts, rgb
+
+    def query(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+        """Density and colour at points seen along directions.
+
+        Args:
+            x: [N, 3] world points; d: [N, 3] ray directions (normalised or not).
+        Returns:
+            sigma [N] (>= 0, per world unit), rgb [N, 3] in [0, 1]; dtype follows x.
+        """
+        sigma_parts, rgb = self.query_parts(x, d)
+        return sigma_parts.sum(-1), rgb
+
+    def forward(self, x: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+        return self.query(x, d)
+
+    def masks(self, x: Tensor) -> dict[str, Tensor]:
+        """Which points lie inside the thin, textured and transparent parts (sdf < 0).
+
+        Args: x [N, 3]. Returns {"thin", "texture", "transparent", "opaque"}: bool [N] each
+        ("opaque" = inside any opaque part). Pixel masks come from ``region_masks``.
+        """
+        d = torch.ones_like(x)
+        sigma_parts, _ = self.query_parts(x, d)
+        # sigmoid(-k * sdf) > 1/2 exactly where sdf < 0
+        inside = sigma_parts > x.new_tensor([OPAQUE_DENSITY, OPAQUE_DENSITY, OPAQUE_DENSITY,
+                                             OPAQUE_DENSITY, CLOUD_DENSITY]) * 0.5
+        return {"thin": inside[:, 3], "texture": inside[:, 2], "transparent": inside[:, 4],
+                "opaque": inside[:, :4].any(-1)}
+
+    def render(self, rays_o: Tensor, rays_d: Tensor, n_samples: int = 1024,
+               parts: bool = False) -> dict[str, Tensor]:
+        """``render_field`` with this field's near, far and background."""
+        return render_field(self, rays_o, rays_d, self.near, self.far, n_samples,
+                            self.background, parts=parts)
+
+
+def builtin_teacher(rig: str = "forward", seed: int = 0,
+                    background: Sequence[float] = DEFAULT_BACKGROUND) -> AnalyticField:
+    """The exact field of the built-in scene for a rig ("forward" or "orbit"), for distillation."""
+    if rig not in RIGS:
+        raise SceneError(f"builtin_teacher: rig must be one of {RIGS}, got {rig!r}")
+    return AnalyticField(rig, seed, background)
+
+
+# --------------------------------------------------------------------------------------------
+# Dense quadrature
+
+
+def render_field(field, rays_o, rays_d, near: float, far: float, n_samples: int = 1024,
+                 background: Sequence[float] = DEFAULT_BACKGROUND, chunk: int = 256,
+                 parts: bool = False) -> dict[str, Tensor]:
+    """Volume-render a field by dense midpoint quadrature on t in [near, far].
+
+    Samples sit at bin centres t_j = near + (j + 0.5) (far - near) / S; a sample's segment length
+    is delta = (far - near) / S * |d| (rays_d is not normalised, so t is camera z-depth for pinhole
+    rays). Transmittance is exp(-exclusive cumsum(sigma * delta)).
+
+    Args:
+        field: has ``query(x [M,3], d [M,3]) -> (sigma [M], rgb [M,3])``; with parts=True it must
+            have ``query_parts`` (-> sigma_parts [M,P], rgb [M,3]).
+        rays_o, rays_d: [R, 3] tensors or arrays (arrays become float32 tensors).
+        chunk: rays per field call (bounds memory to ~chunk * S points).
+    Returns:
+        {"rgb" [R,3] over the background, "depth" [R] = sum(w t) + (1 - opacity) far,
+         "opacity" [R] = sum(w)}; with parts=True also "parts" [R,P], each part's share of the
+        weights (sum over P equals opacity). Dtype follows rays_o.
+    """
+    if not far > near:
+        raise SceneError(f"render_field: far ({far}) must exceed near ({near})")
+    if int(n_samples) < 1:
+        raise SceneError(f"render_field: n_samples must be >= 1, got {n_samples}")
+    rays_o = torch.as_tensor(rays_o) if torch.is_tensor(rays_o) else torch.as_tensor(
+        np.asarray(rays_o, np.float32))
+    rays_d = torch.as_tensor(rays_d, dtype=rays_o.dtype, device=rays_o.device)
+    if rays_o.dim() != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
+        raise SceneError(f"render_field: rays_o and rays_d must both be [R, 3], "
+                         f"got {tuple(rays_o.shape)} and {tuple(rays_d.shape)}")
+    s = int(n_samples)
+    step = (far - near) / s
+    t = near + (torch.arange(s, dtype=rays_o.dtype, device=rays_o.device) + 0.5) * step
+    bg = torch.as_tensor(background, dtype=rays_o.dtype, device=rays_o.device)
+    out = {"rgb": [], "depth": [], "opacity": []}
+    if parts:
+        out["parts"] = []
+    with torch.no_grad():
+        for start in range(0, rays_o.shape[0], chunk):
+            o, d = rays_o[start:start + chunk], rays_d[start:start + chunk]
+            r = o.shape[0]
+            x = (o[:, None, :] + t[None, :, None] * d[:, None, :]).reshape(-1, 3)
+            dirs = d[:, None, :].expand(r, s, 3).reshape(-1, 3)
+            if parts:
+                sigma_parts, rgb = field.query_parts(x, dirs)
+                sigma = sigma_parts.sum(-1)
+            else:
+                sigma, rgb = field.query(x, dirs)
+            tau = sigma.reshape(r, s) * (step * d.norm(dim=-1, keepdim=True))
+            inclusive = torch.cumsum(tau, dim=-1)
+            # shifted inclusive cumsum, not cumsum - tau (cancellation after an opaque sample)
+            exclusive = torch.cat([torch.zeros_like(tau[:, :1]), inclusive[:, :-1]], dim=-1)
+            w = torch.exp(-exclusive) * (1.0 - torch.exp(-tau))
+            opacity = w.sum(-1)
+            out["rgb"].append((w[:, :, None] * rgb.reshape(r, s, 3)).sum(1)
+                              + (1.0 - opacity)[:, None] * bg)
+            out["depth"].append((w * t).sum(-1) + (1.0 - opacity) * far)
+            out["opacity"].append(opacity)
+            if parts:
+                share = sigma_parts / sigma.clamp_min(1e-30)[:, None]
+                out["parts"].append(torch.einsum("rs,rsp->rp", w,
+                                                 share.reshape(r, s, -1)))
+    return {k: torch.cat(v) for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Rigs
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """OpenGL c2w [4,4] of a camera at eye looking at target (camera +y towards up)."""
+    back = _normalize(eye - target)
+    right = _normalize(np.cross(up, back))
+    cam_up = np.cross(back, right)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, cam_up, back, eye
+    return c2w
+
+
+def _camera(c2w: np.ndarray, width: int, height: int, name: str) -> Camera:
+    focal = 0.5 * width / math.tan(0.5 * math.radians(FOV_X_DEG))
+    return Camera(c2w, focal, focal, width / 2.0, height / 2.0, width, height, name)
+
+
+def _check_rig_args(where: str, n_views: int, width: int, height: int) -> None:
+    for key, value in (("n_views", n_views), ("width", width), ("height", height)):
+        if int(value) != value or int(value) < 1:
+            raise SceneError(f"{where}: {key} must be a positive integer, got {value!r}")
+
+
+def forward_rig(n_views: int, width: int, height: int, seed: int = 0) -> list[Camera]:
+    """LLFF-like forward-facing cameras: a two-turn elliptical spiral (0.45 x 0.3 units) in the
+    plane z ~ 3.2, all looking at (0, 0, -0.5) down -z (rotations under ~8 deg), world +y up,
+    60 deg horizontal fov. Bounds: RIG_BOUNDS["forward"]. Returns n_views Cameras named 000...
+    """
+    _check_rig_args("forward_rig", n_views, width, height)
+    rng = np.random.default_rng([int(seed), 1])
+    cams = []
+    for i in range(n_views):
+        frac = (i + 0.5) / n_views
+        theta = 4.0 * math.pi * frac
+        radius = 0.35 + 0.65 * frac
+        eye = np.array([0.45 * radius * math.cos(theta), 0.30 * radius * math.sin(theta),
+                        3.2 + 0.05 * math.sin(2.0 * theta)]) + rng.uniform(-0.02, 0.02, 3)
+        target = np.array([0.0, 0.0, -0.5]) + rng.uniform(-0.05, 0.05, 3)
+        cams.append(_camera(_look_at(eye, target, np.array([0.0, 1.0, 0.0])), width, height,
+                            f"{i:03d}"))
+    return cams
+
+
+def orbit_rig(n_views: int, width: int, height: int, seed: int = 0) -> list[Camera]:
+    """Blender-style 360 cameras on the upper hemisphere (world +z up) at radius 4 looking at the
+    origin: golden-angle azimuths, elevations spread over [15, 60] deg, 60 deg horizontal fov.
+    Bounds: RIG_BOUNDS["orbit"]. Returns n_views Cameras named r_0...
+    """
+    _check_rig_args("orbit_rig", n_views, width, height)
+    rng = np.random.default_rng([int(seed), 2])
+    golden = math.pi * (3.0 - math.sqrt(5.0))
+    offset = rng.uniform(0.0, 2.0 * math.pi)
+    cams = []
+    for i in range(n_views):
+        azimuth = offset + golden * i + rng.uniform(-0.05, 0.05)
+        elevation = math.radians(15.0 + 45.0 * ((i * 0.618034 + 0.25) % 1.0)
+                                 + rng.uniform(-2.0, 2.0))
+        eye = ORBIT_RADIUS * np.array([math.cos(elevation) * math.cos(azimuth),
+                                       math.cos(elevation) * math.sin(azimuth),
+                                       math.sin(elevation)])
+        cams.append(_camera(_look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0])), width,
+                            height, f"r_{i}"))
+    return cams
+
+
+def rig_bounds(rig: str) -> tuple[float, float]:
+    """(near, far) ray-parameter range of a rig."""
+    if rig not in RIGS:
+        raise SceneError(f"rig_bounds: rig must be one of {RIGS}, got {rig!r}")
+    return RIG_BOUNDS[rig]
+
+
+# --------------------------------------------------------------------------------------------
+# Masks, LLFF pose encoding, image writing
+
+
+def region_masks(parts: np.ndarray, depth: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-pixel evaluation regions of one view.
+
+    Args:
+        parts: [H, W, P] per-part compositing weights (render_field(..., parts=True)["parts"]).
+        depth: [H, W] gt depth.
+    Returns:
+        {"thin", "texture", "transparent", "edge"}: bool [H, W] each (see the module docstring).
+    """
+    parts = np.asarray(parts)
+    depth = np.asarray(depth, np.float64)
+    out = {
+        "thin": parts[..., PART_NAMES.index("rod")] >= MASK_THRESHOLDS["thin"],
+        "texture": parts[..., PART_NAMES.index("box")] >= MASK_THRESHOLDS["texture"],
+        "transparent": parts[..., PART_NAMES.index("ellipsoid")] >= MASK_THRESHOLDS["transparent"],
+    }
+    jump = np.zeros_like(depth)
+    dy = np.abs(np.diff(depth, axis=0))
+    dx = np.abs(np.diff(depth, axis=1))
+    jump[1:] = np.maximum(jump[1:], dy)
+    jump[:-1] = np.maximum(jump[:-1], dy)
+    jump[:, 1:] = np.maximum(jump[:, 1:], dx)
+    jump[:, :-1] = np.maximum(jump[:, :-1], dx)
+    edge = jump > EDGE_RELATIVE_JUMP * np.maximum(depth, 1e-9)
+    padded = np.pad(edge, 1)
+    h, w = edge.shape
+    out["edge"] = np.any([padded[i:i + h, j:j + w] for i in range(3) for j in range(3)], axis=0)
+    return out
+
+
+def llff_row(cam: Camera, near: float, far: float) -> np.ndarray:
+    """One poses_bounds.npy row [17]: 3x5 [down, right, back | t | (H, W, focal)] row-major,
+    then near, far. Stored columns are -c2w[:,1], c2w[:,0], c2w[:,2] of the OpenGL c2w."""
+    r = cam.c2w[:3, :3]
+    mat = np.stack([-r[:, 1], r[:, 0], r[:, 2], cam.c2w[:3, 3],
+                    [cam.height, cam.width, cam.fx]], axis=1)
+    return np.concatenate([mat.reshape(-1), [near, far]])
+
+
+def llff_row_to_c2w(row: np.ndarray) -> np.ndarray:
+    """Inverse of llff_row's pose part: [17] -> OpenGL c2w [4, 4]."""
+    mat = np.asarray(row, np.float64)[:15].reshape(3, 5)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = mat[:, 1], -mat[:, 0], mat[:, 2], mat[:, 3]
+    return c2w
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    return np.round(np.clip(img, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def write_png(path: Path, img: np.ndarray) -> None:
+    """Write an [H, W, C] float image in [0, 1] (C = 3 or 4) as an 8-bit PNG with OpenImageIO."""
+    import OpenImageIO as oiio
+
+    data = np.ascontiguousarray(_to_uint8(img))
+    h, w, c = data.shape
+    spec = oiio.ImageSpec(w, h, c, "uint8")
+    # Our alpha images hold straight colour; without this OIIO treats the buffer as premultiplied
+    # and divides it by alpha on the way to the PNG.
+    spec.attribute("oiio:UnassociatedAlpha", 1)
+    out = oiio.ImageOutput.create(str(path))
+    if out is None:
+        raise SceneError(f"{path}: OpenImageIO cannot create a PNG writer ({oiio.geterror()})")
+    try:
+        if not out.open(str(path), spec) or not out.write_image(data):
+            raise SceneError(f"{path}: writing the image failed ({out.geterror()})")
+    finally:
+        out.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Dataset writer
+
+
+def _render_view(field: AnalyticField, cam: Camera, near: float, far: float, n_samples: int,
+                 background) -> dict[str, np.ndarray]:
+    o, d = camera_rays(cam)
+    res = render_field(field, torch.from_numpy(o), torch.from_numpy(d), near, far, n_samples,
+                       background, parts=True)
+    shape = (cam.height, cam.width)
+    return {"rgb": res["rgb"].numpy().reshape(*shape, 3),
+            "depth": res["depth"].numpy().reshape(shape).astype(np.float32),
+            "opacity": res["opacity"].numpy().reshape(shape),
+            "parts": res["parts"].numpy().reshape(*shape, -1)}
+
+
+def _write_aux(out_dir: Path, stem: str, view: dict) -> tuple[str, str]:
+    depth_rel, mask_rel = f"depth/{stem}.npy", f"masks/{stem}.npz"
+    for rel in (depth_rel, mask_rel):
+        (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+    np.save(out_dir / depth_rel, view["depth"])
+    np.savez_compressed(out_dir / mask_rel, **region_masks(view["parts"], view["depth"]))
+    return depth_rel, mask_rel
+
+
+def make_scene(out_dir, rig: str = "forward", n_views: int = 30, width: int = 128,
+               height: int = 96, seed: int = 0, n_samples: int = 1024,
+               background: Sequence[float] = DEFAULT_BACKGROUND) -> dict:
+    """Render the built-in scene with a rig and write it as an LLFF (forward) or Blender (orbit)
+    dataset into out_dir (layout in the module docstring). Deterministic per seed.
+
+    Returns the scene.json dictionary plus "out_dir" and "seconds" (generation time).
+    """
+    if rig not in RIGS:
+        raise SceneError(f"make_scene: rig must be one of {RIGS}, got {rig!r}")
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    field = AnalyticField(rig, seed, background)
+    near, far = RIG_BOUNDS[rig]
+    cams = (forward_rig if rig == "forward" else orbit_rig)(n_views, width, height, seed)
+    views = []
+    if rig == "forward":
+        (out_dir / "images").mkdir(exist_ok=True)
+        rows = []
+        for cam in cams:
+            view = _render_view(field, cam, near, far, n_samples, field.background)
+            image_rel = f"images/{cam.name}.png"
+            write_png(out_dir / image_rel, view["rgb"])
+            depth_rel, mask_rel = _write_aux(out_dir, cam.name, view)
+            lo, hi = np.percentile(view["depth"], [0.1, 99.9])
+            rows.append(llff_row(cam, float(lo), float(hi)))
+            views.append({"image": image_rel, "depth": depth_rel, "masks": mask_rel,
+                          "split": "all"})
+        np.save(out_dir / "poses_bounds.npy", np.stack(rows))
+    else:
+        n_train = max(1, math.ceil(2 * n_views / 3)) if n_views > 1 else 1
+        splits = {"train": list(range(n_train)), "test": list(range(n_train, n_views))}
+        frames = {"train": [], "test": [], "val": []}
+        for split, ids in splits.items():
+            (out_dir / split).mkdir(exist_ok=True)
+            for j, i in enumerate(ids):
+                cam = cams[i]
+                view = _render_view(field, cam, near, far, n_samples, field.background)
+                alpha = view["opacity"][..., None]
+                bg = np.asarray(field.background)
+                # straight colour: (composited - bg * (1 - a)) / a, so loaders can re-composite
+                straight = np.where(alpha > 1e-6, (view["rgb"] - bg * (1.0 - alpha))
+                                    / np.maximum(alpha, 1e-6), 0.0)
+                stem = f"{split}/r_{j}"
+                write_png(out_dir / f"{stem}.png", np.concatenate([straight, alpha], -1))
+                depth_rel, mask_rel = _write_aux(out_dir, stem, view)
+                frames[split].append({"file_path": f"./{stem}",
+                                      "transform_matrix": cam.c2w.tolist()})
+                views.append({"image": f"{stem}.png", "depth": depth_rel, "masks": mask_rel,
+                              "split": split})
+        # val: copies of the test views (Blender datasets ship all three files)
+        (out_dir / "val").mkdir(exist_ok=True)
+        for j, frame in enumerate(frames["test"]):
+            shutil.copyfile(out_dir / f"test/r_{j}.png", out_dir / f"val/r_{j}.png")
+            frames["val"].append({"file_path": f"./val/r_{j}",
+                                  "transform_matrix": frame["transform_matrix"]})
+        angle_x = 2.0 * math.atan(0.5 * width / cams[0].fx)
+        for split in ("train", "val", "test"):
+            with open(out_dir / f"transforms_{split}.json", "w") as f:
+                json.dump({"camera_angle_x": angle_x, "frames": frames[split]}, f, indent=2)
+    info = {"generator": "nerdf builtin", "rig": rig, "seed": int(seed), "n_views": int(n_views),
+            "width": int(width), "height": int(height), "near": near, "far": far,
+            "background": list(field.background), "kind": "ndc" if rig == "forward" else "bounded",
+            "n_samples": int(n_samples), "fov_x_deg": FOV_X_DEG,
+            "up": [0.0, 1.0, 0.0] if rig == "forward" else [0.0, 0.0, 1.0], "views": views}
+    with open(out_dir / "scene.json", "w") as f:
+        json.dump(info, f, indent=2)
+    return {**info, "out_dir": str(out_dir), "seconds": time.perf_counter() - start}

@@ -1,0 +1,400 @@
+"""Train a teacher radiance field (grid or NeRF) from a posed-image Dataset.
+
+Protocol (what the metrics file reports):
+- rays are drawn uniformly at random from the pixels of the TRAIN views only (a torch.Generator
+  seeded with ``seed`` draws both the rays and the stratified sample jitter);
+- loss: MSE on colour (NeRF: coarse + fine), plus total-variation priors on the grid planes;
+- Adam; learning rates decay exponentially to ``lr_final_ratio`` of their start over the run;
+- the run length is ``steps`` and/or ``minutes`` (training time, excluding evaluation and
+  checkpoint writes); the grid's structure changes (upsampling, occupancy) happen at fixed
+  fractions of that length, so a time-limited run follows the same schedule as a step-limited one;
+- periodic evaluation: PSNR on the first ``eval_views`` TEST views at every ``eval_stride``-th
+  pixel in each direction (a pixel lattice, so the ground truth is exact pixels, not resampled);
+- final evaluation: PSNR on every TEST view at every ``final_eval_stride``-th pixel (1 = full
+  resolution), reported as the mean of per-view PSNRs and as the PSNR of the pooled MSE;
+- checkpoints are written atomically (``checkpoint.save_checkpoint``) every ``checkpoint_every_s``
+  seconds and at the end; ``resume=True`` continues from one (weights, optimiser, generator and
+  torch RNG states, step, elapsed training time, schedule position);
+- a non-finite loss stops the run with ``TeacherTrainingError``, leaving the last good checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from nerdf.runtime.cameras import Camera, rays_for_pixels
+from nerdf.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+
+
+class TeacherTrainingError(ValueError):
+    """Training cannot go on (bad arguments, a non-finite loss, a checkpoint that does not fit)."""
+
+
+GRID_TRAIN_DEFAULTS: dict[str, Any] = {
+    "batch_rays": 4096,
+    "lr": 0.02,               # grids
+    "lr_network": 1e-3,       # basis + colour head
+    "lr_final_ratio": 0.1,
+    "tv_density": 1.0,
+    "tv_app": 1.0,
+    "tv_every": 1,            # TV prior every k steps, weighted by k
+    "upsample_at": [0.05, 0.1, 0.17, 0.25],   # fractions of the run
+    "occupancy_at": [0.08, 0.2, 0.35, 0.5, 0.7],
+    "samples_schedule": None,  # optional list of [fraction, n_samples]
+}
+NERF_TRAIN_DEFAULTS: dict[str, Any] = {
+    "batch_rays": 1024,
+    "lr": 5e-4,
+    "lr_network": 5e-4,
+    "lr_final_ratio": 0.1,
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# Rays and evaluation
+
+
+def camera_pixel_rays(cam: Camera, stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rays through every stride-th pixel centre of a camera (row-major).
+
+    Returns:
+        rays_o [n, 3], rays_d [n, 3] float32 and the (rows, cols) index arrays of those pixels.
+    """
+    rows = np.arange(0, cam.height, stride)
+    cols = np.arange(0, cam.width, stride)
+    u, v = np.meshgrid(cols + 0.5, rows + 0.5, indexing="xy")
+    o, d = rays_for_pixels(cam, u.ravel(), v.ravel())
+    return o.astype(np.float32), d.astype(np.float32), (rows, cols)
+
+
+def training_rays(dataset) -> tuple[Tensor, Tensor, Tensor]:
+    """All pixels of the train views: rays_o, rays_d, rgb, each [n, 3] float32."""
+    if "train" not in dataset.split or not dataset.split["train"]:
+        raise TeacherTrainingError(f"{dataset.root}: the dataset has no train views")
+    os_, ds_, cs_ = [], [], []
+    for i in dataset.split["train"]:
+        o, d, _ = camera_pixel_rays(dataset.cameras[i])
+        os_.append(o)
+        ds_.append(d)
+        cs_.append(np.asarray(dataset.images[i], np.float32).reshape(-1, 3))
+    return (torch.from_numpy(np.concatenate(os_)), torch.from_numpy(np.concatenate(ds_)),
+            torch.from_numpy(np.concatenate(cs_)))
+
+
+def psnr(mse: float) -> float:
+    return float(-10.0 * math.log10(max(mse, 1e-12)))
+
+
+@torch.no_grad()
+def render_view(model, cam: Camera, stride: int = 1, chunk: int = 8192) -> np.ndarray:
+    """Render a camera's stride-th pixels with model.render; returns [h, w, 3] float32."""
+    o, d, (rows, cols) = camera_pixel_rays(cam, stride)
+    out = model.render(torch.from_numpy(o), torch.from_numpy(d))
+    return out.rgb.clamp(0, 1).numpy().reshape(len(rows), len(cols), 3)
+
+
+def evaluate(model, dataset, views: list[int], stride: int = 1) -> dict[str, Any]:
+    """PSNR of the model on dataset views at every stride-th pixel.
+
+    Returns {"psnr": mean per-view PSNR, "psnr_pooled": PSNR of the pooled MSE, "per_view": [...],
+    "views": views, "stride": stride, "seconds": render time}.
+    """
+    was_training = model.training
+    model.eval()
+    t0 = time.perf_counter()
+    per_view, sq, count = [], 0.0, 0
+    for i in views:
+        pred = render_view(model, dataset.cameras[i], stride)
+        gt = np.asarray(dataset.images[i], np.float32)[::stride, ::stride]
+        err = float(np.square(pred - gt).mean())
+        per_view.append(psnr(err))
+        sq += err * gt[..., 0].size
+        count += gt[..., 0].size
+    model.train(was_training)
+    return {"psnr": float(np.mean(per_view)), "psnr_pooled": psnr(sq / count),
+            "per_view": per_view, "views": list(views), "stride": stride,
+            "seconds": time.perf_counter() - t0}
+
+
+# ----------------------------------------------------------------------------------------------
+# Models and optimisers
+
+
+def build_model(model_type: str, config: dict[str, Any], scene, seed: int):
+    if model_type == "grid":
+        from nerdf.train.grid_teacher import GridTeacher
+        return GridTeacher(config, scene, seed=seed)
+    if model_type == "nerf":
+        from nerdf.train.nerf_teacher import NerfTeacher
+        return NerfTeacher(config, scene, seed=seed)
+    raise TeacherTrainingError(f"model_type must be 'grid' or 'nerf', got {model_type!r}")
+
+
+def build_optimizer(model, model_type: str, opts: dict[str, Any]) -> torch.optim.Optimizer:
+    if model_type == "grid":
+        groups = [{"params": model.grid_parameters(), "lr": opts["lr"], "base_lr": opts["lr"]},
+                  {"params": model.network_parameters(), "lr": opts["lr_network"],
+                   "base_lr": opts["lr_network"]}]
+        return torch.optim.Adam(groups, betas=(0.9, 0.99))
+    groups = [{"params": list(model.parameters()), "lr": opts["lr"], "base_lr": opts["lr"]}]
+    return torch.optim.Adam(groups, betas=(0.9, 0.999))
+
+
+def set_lr(optimizer: torch.optim.Optimizer, progress: float, final_ratio: float) -> None:
+    for group in optimizer.param_groups:
+        group["lr"] = group["base_lr"] * final_ratio ** min(max(progress, 0.0), 1.0)
+
+
+def _grid_res_at(stage: int, cfg: dict[str, Any], n_stages: int) -> list[int]:
+    """Resolution after `stage` upsamplings: voxel count log-linear from res_init to res_final."""
+    lo = np.asarray(cfg["res_init"], np.float64)
+    hi = np.asarray(cfg["res_final"], np.float64)
+    f = stage / max(n_stages, 1)
+    return [int(round(v)) for v in np.exp(np.log(lo) * (1 - f) + np.log(hi) * f)]
+
+
+def _distributed() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def _all_reduce_grads(model, world: int) -> None:
+    """Average gradients over ranks (manual, so the grid may change shape between steps)."""
+    if world == 1:
+        return
+    for p in model.parameters():
+        if p.grad is not None:
+            torch.distributed.all_reduce(p.grad)
+            p.grad /= world
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop
+
+
+def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "teacher.pt",
+                  steps: int | None = None, minutes: float | None = None,
+                  batch_rays: int | None = None, lr: float | None = None, seed: int = 0,
+                  resume: bool = False, eval_every: int | None = None,
+                  log: Callable[[str], Any] = print, config: dict[str, Any] | None = None,
+                  train_options: dict[str, Any] | None = None, eval_views: int = 2,
+                  eval_stride: int = 4, final_eval_stride: int = 1,
+                  checkpoint_every_s: float = 120.0) -> dict[str, Any]:
+    """Train a teacher and write ``out_path`` (checkpoint) and ``<out_path>.metrics.json``.
+
+    Args:
+        dataset: a ``nerdf.train.datasets.Dataset`` (cameras, images, split, scene).
+        model_type: "grid" or "nerf".
+        out_path: checkpoint path (written atomically).
+        steps / minutes: run length in optimiser steps and/or training minutes (at least one);
+            with both the run stops at whichever comes first.
+        batch_rays, lr: override the per-model defaults (GRID_TRAIN_DEFAULTS / NERF_TRAIN_DEFAULTS).
+        seed: seeds model initialisation, ray sampling and jitter.
+        resume: continue from out_path if it exists (its config and run length win).
+        eval_every: steps between periodic evaluations (default: about 20 per run, >= 1).
+        log: a print-like callable.
+        config: model config overrides (GridTeacher / NerfTeacher config keys).
+        train_options: overrides of the per-model training defaults.
+        eval_views, eval_stride: periodic evaluation on the first eval_views test views.
+        final_eval_stride: pixel stride of the final evaluation on all test views (1 = all pixels).
+        checkpoint_every_s: wall seconds between periodic checkpoints.
+    Returns:
+        the metrics dict (also written as JSON).
+    """
+    if steps is None and minutes is None:
+        raise TeacherTrainingError("train_teacher: give steps and/or minutes")
+    if steps is not None and int(steps) < 1:
+        raise TeacherTrainingError(f"train_teacher: steps must be >= 1, got {steps}")
+    if minutes is not None and not float(minutes) > 0:
+        raise TeacherTrainingError(f"train_teacher: minutes must be > 0, got {minutes}")
+    out_path = Path(out_path)
+    rank, world = _distributed()
+    defaults = GRID_TRAIN_DEFAULTS if model_type == "grid" else NERF_TRAIN_DEFAULTS
+    if model_type not in ("grid", "nerf"):
+        raise TeacherTrainingError(f"model_type must be 'grid' or 'nerf', got {model_type!r}")
+    opts = {**defaults, **(train_options or {})}
+    unknown = set(opts) - set(defaults)
+    if unknown:
+        raise TeacherTrainingError(f"train_teacher: unknown train_options {sorted(unknown)}")
+    if batch_rays is not None:
+        opts["batch_rays"] = int(batch_rays)
+    if lr is not None:
+        opts["lr"] = float(lr)
+
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed * 1000 + rank)
+    state: dict[str, Any] = {"step": 0, "elapsed": 0.0, "upsampled": 0, "occupancy": 0,
+                             "samples_stage": 0, "curve": [], "steps": steps, "minutes": minutes}
+    ckpt = None
+    if resume and out_path.is_file():
+        ckpt = load_checkpoint(out_path, kind="teacher")
+        if ckpt["model"].get("type") != model_type:
+            raise CheckpointError(f"{out_path}: a {ckpt['model'].get('type')!r} teacher, "
+                                  f"cannot resume it as {model_type!r}")
+        state.update(ckpt.get("train", {}).get("state", {}))
+        opts.update(ckpt.get("train", {}).get("options", {}))
+        steps, minutes = state["steps"], state["minutes"]
+        model = build_model(model_type, ckpt["model"], dataset.scene, seed)
+        model.load_state_dict(ckpt["state_dict"])
+        log(f"resumed {out_path} at step {state['step']} ({state['elapsed']:.0f} s trained)")
+    else:
+        model = build_model(model_type, config or {}, dataset.scene, seed)
+    optimizer = build_optimizer(model, model_type, opts)
+    if ckpt is not None:
+        if ckpt.get("optimizer"):
+            optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt.get("rng"):
+            torch.set_rng_state(ckpt["rng"]["torch"])
+            gen.set_state(ckpt["rng"]["generator"])
+
+    rays_o, rays_d, colours = training_rays(dataset)
+    n_rays = rays_o.shape[0]
+    test_views = list(dataset.split.get("test", []))
+    periodic_views = test_views[:eval_views]
+    if eval_every is None:
+        eval_every = max(1, (steps or 2000) // 20)
+    log(f"teacher {model_type}: {n_rays} train rays from {len(dataset.split['train'])} views, "
+        f"{model.n_params()} parameters, batch {opts['batch_rays']}, threads "
+        f"{torch.get_num_threads()}, run {steps} steps / {minutes} min")
+
+    def progress() -> float:
+        p = 0.0
+        if steps is not None:
+            p = max(p, state["step"] / steps)
+        if minutes is not None:
+            p = max(p, state["elapsed"] / (60.0 * minutes))
+        return p
+
+    def save(final_metrics: dict | None = None) -> None:
+        if rank != 0:
+            return
+        payload = {"kind": "teacher", "model": {**model.config, "type": model_type},
+                   "scene": dataset.scene.to_dict(), "state_dict": model.state_dict(),
+                   "optimizer": optimizer.state_dict(), "step": state["step"],
+                   "metrics": final_metrics or {"curve": state["curve"]},
+                   "train": {"state": state, "options": opts, "seed": seed},
+                   "rng": {"torch": torch.get_rng_state(), "generator": gen.get_state()}}
+        save_checkpoint(out_path, payload)
+
+    def periodic_eval() -> None:
+        if not periodic_views or rank != 0:
+            return
+        ev = evaluate(model, dataset, periodic_views, eval_stride)
+        state["curve"].append([round(state["elapsed"], 2), state["step"], round(ev["psnr"], 3)])
+        log(f"step {state['step']:6d}  {state['elapsed']:7.1f} s  test psnr {ev['psnr']:.2f} dB "
+            f"(views {periodic_views}, stride {eval_stride}, {ev['seconds']:.1f} s)")
+
+    wall0 = time.perf_counter()
+    last_save = time.perf_counter()
+    loss_ema = None
+    while progress() < 1.0:
+        if model_type == "grid":
+            optimizer = _grid_schedule(model, optimizer, opts, state, progress(), log)
+        set_lr(optimizer, progress(), opts["lr_final_ratio"])
+        t0 = time.perf_counter()
+        idx = torch.randint(0, n_rays, (opts["batch_rays"],), generator=gen)
+        target = colours[idx]
+        if model_type == "grid":
+            out = model(rays_o[idx], rays_d[idx], stratified=True, generator=gen)
+        else:
+            out = model.training_forward(rays_o[idx], rays_d[idx], generator=gen)
+        mse = torch.mean((out["rgb"] - target) ** 2)
+        loss = mse
+        if "rgb_coarse" in out:
+            loss = loss + torch.mean((out["rgb_coarse"] - target) ** 2)
+        if model_type == "grid" and (opts["tv_density"] or opts["tv_app"]) \
+                and state["step"] % opts["tv_every"] == 0:
+            tv_d, tv_a = model.tv_loss()
+            loss = loss + opts["tv_every"] * (opts["tv_density"] * tv_d + opts["tv_app"] * tv_a)
+        if not torch.isfinite(loss):
+            raise TeacherTrainingError(
+                f"{out_path}: non-finite loss ({float(loss)}) at step {state['step']}; the last "
+                f"good checkpoint (if any) is kept at {out_path}")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        _all_reduce_grads(model, world)
+        optimizer.step()
+        state["step"] += 1
+        state["elapsed"] += time.perf_counter() - t0
+        value = float(mse)
+        loss_ema = value if loss_ema is None else 0.95 * loss_ema + 0.05 * value
+        if state["step"] % eval_every == 0:
+            log(f"step {state['step']:6d}  train psnr(ema) {psnr(loss_ema):.2f}  "
+                f"{state['elapsed'] / state['step']:.3f} s/step  "
+                f"samples/ray density {out.get('n_density', 0) / opts['batch_rays']:.1f} "
+                f"colour {out.get('n_colour', 0) / opts['batch_rays']:.1f}")
+            periodic_eval()
+        if time.perf_counter() - last_save > checkpoint_every_s:
+            save()
+            last_save = time.perf_counter()
+
+    if not state["curve"] or state["curve"][-1][1] != state["step"]:
+        periodic_eval()
+    save()
+    final = evaluate(model, dataset, test_views, final_eval_stride) if test_views else {}
+    metrics = {
+        "model_type": model_type,
+        "psnr_test": final.get("psnr"),
+        "psnr_test_pooled": final.get("psnr_pooled"),
+        "psnr_test_per_view": final.get("per_view"),
+        "test_views": test_views,
+        "eval_protocol": (f"final: mean of per-view PSNR over all {len(test_views)} test views at "
+                          f"pixel stride {final_eval_stride} (pred clamped to [0,1]); curve: "
+                          f"views {periodic_views} at stride {eval_stride}; seconds = training "
+                          f"time excluding evaluation and checkpoint writes"),
+        "steps": state["step"],
+        "train_seconds": state["elapsed"],
+        "wall_seconds_this_run": time.perf_counter() - wall0,
+        "final_eval_seconds": final.get("seconds"),
+        "threads": torch.get_num_threads(),
+        "seed": seed,
+        "config": model.config,
+        "train_options": opts,
+        "n_params": model.n_params(),
+        "curve": state["curve"],
+    }
+    if rank == 0:
+        save(metrics)
+        metrics_path = Path(str(out_path) + ".metrics.json")
+        tmp = metrics_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(metrics, indent=1))
+        os.replace(tmp, metrics_path)
+        log(f"final test psnr {metrics['psnr_test']:.2f} dB after {state['step']} steps, "
+            f"{state['elapsed']:.0f} s training; wrote {out_path}")
+    return metrics
+
+
+def _grid_schedule(model, optimizer, opts: dict[str, Any], state: dict[str, Any],
+                   progress: float, log) -> torch.optim.Optimizer:
+    """Apply the grid's structure changes that are due; returns the (possibly new) optimiser."""
+    ups = opts["upsample_at"]
+    rebuilt = False
+    while state["upsampled"] < len(ups) and progress >= ups[state["upsampled"]]:
+        state["upsampled"] += 1
+        res = _grid_res_at(state["upsampled"], model.config, len(ups))
+        model.upsample(res)
+        rebuilt = True
+        log(f"step {state['step']}: grid upsampled to {res}")
+    occ = opts["occupancy_at"]
+    while state["occupancy"] < len(occ) and progress >= occ[state["occupancy"]]:
+        state["occupancy"] += 1
+        frac = model.update_occupancy()
+        log(f"step {state['step']}: occupancy updated, {100 * frac:.1f}% of cells occupied")
+    sched = opts.get("samples_schedule") or []
+    while state["samples_stage"] < len(sched) and progress >= sched[state["samples_stage"]][0]:
+        model.set_render_samples(int(sched[state["samples_stage"]][1]))
+        state["samples_stage"] += 1
+        log(f"step {state['step']}: {model.config['n_samples']} samples per ray")
+    if rebuilt:
+        return build_optimizer(model, "grid", opts)
+    return optimizer
