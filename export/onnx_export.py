@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import io
+import logging
 import math
 import os
 import tempfile
@@ -64,7 +65,10 @@ class GraphOutputs(nn.Module):
 
     def forward(self, rays_o: torch.Tensor, rays_d: torch.Tensor):
         out = self.module(rays_o, rays_d)
-        return out["rgb"], out["depth"], out["opacity"]
+        if isinstance(out, dict):
+            return out["rgb"], out["depth"], out["opacity"]
+        rgb, depth, opacity = out[:3]  # modules that already return the contract's tuple
+        return rgb, depth, opacity
 
 
 # --------------------------------------------------------------------------- metadata
@@ -83,6 +87,15 @@ def student_metadata(student: nn.Module) -> dict[str, Any]:
         "model": {"type": "student", **cfg},
         "flops_per_ray": int(student.flops_per_ray()),
     }
+
+
+def module_metadata(module: nn.Module, head: str) -> dict[str, Any]:
+    """Contract metadata of any module with ``config`` (dict or dataclass), ``scene`` and
+    ``flops_per_ray()``, e.g. the NeRF teacher (head "nerf")."""
+    cfg = module.config
+    cfg = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
+    return {"head": head, "scene": _as_scene(module.scene).to_dict(), "model": cfg,
+            "flops_per_ray": int(module.flops_per_ray())}
 
 
 def _n_params(module: nn.Module) -> int:
@@ -336,6 +349,48 @@ def trace_to_onnx(module: nn.Module, scene: SceneInfo, opset: int = 17
     raise ExportError("torch.onnx could not export the module (" + "; ".join(errors) + ")")
 
 
+def rewrite_softplus(model: onnx.ModelProto) -> int:
+    """Replace each Softplus node by relu(x) + log(1 + exp(-|x|)), in place; returns the count.
+
+    onnxruntime's CPU Softplus kernel is scalar: profiled at ~17 ms per 8192 rays for the
+    [R, 64] density samples of the D=8 student, against ~3 ms for these six vectorised
+    element-wise ops. The identity is exact; in float32 it differs from softplus by < 1.2e-7
+    absolute (log(1 + e) rounds for e < 6e-8), and the parity check covers it.
+    """
+    nodes, count = [], 0
+    for node in model.graph.node:
+        if node.op_type != "Softplus":
+            nodes.append(node)
+            continue
+        x, y = node.input[0], node.output[0]
+        p = f"nerdf_softplus_{count}"
+        one = numpy_helper.from_array(np.array(1.0, np.float32), f"{p}_one")
+        model.graph.initializer.append(one)
+        make = onnx.helper.make_node
+        nodes += [make("Abs", [x], [f"{p}_abs"], name=f"{p}_abs"),
+                  make("Neg", [f"{p}_abs"], [f"{p}_neg"], name=f"{p}_neg"),
+                  make("Exp", [f"{p}_neg"], [f"{p}_exp"], name=f"{p}_exp"),
+                  make("Add", [f"{p}_exp", one.name], [f"{p}_1p"], name=f"{p}_1p"),
+                  make("Log", [f"{p}_1p"], [f"{p}_log"], name=f"{p}_log"),
+                  make("Relu", [x], [f"{p}_relu"], name=f"{p}_relu"),
+                  make("Add", [f"{p}_relu", f"{p}_log"], [y], name=f"{p}_sum")]
+        count += 1
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+    return count
+
+
+GRAPH_PASSES = {"softplus_as_exp_log": rewrite_softplus}
+
+
+def optimize_graph(model: onnx.ModelProto) -> list[str]:
+    """Apply GRAPH_PASSES in place (exact rewrites; parity is checked afterwards).
+    Returns the names of the passes that changed something."""
+    applied = [name for name, fn in GRAPH_PASSES.items() if fn(model)]
+    onnx.checker.check_model(model)
+    return applied
+
+
 def _tmp_path(target: Path) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp.onnx", dir=target.parent)
     os.close(fd)
@@ -407,8 +462,15 @@ def quantize_int8(fp32_model: onnx.ModelProto, out_path: Path, per_channel: bool
     names = gemm_to_matmul(model)
     if skip_first:
         names = names[1:]
-    quantize_dynamic(model, str(out_path), op_types_to_quantize=["MatMul"], per_channel=per_channel,
-                     weight_type=QuantType.QInt8, nodes_to_quantize=names)
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # the quantiser logs a "consider pre-processing" hint each call
+    try:
+        quantize_dynamic(model, str(out_path), op_types_to_quantize=["MatMul"],
+                         per_channel=per_channel, weight_type=QuantType.QInt8,
+                         nodes_to_quantize=names)
+    finally:
+        root.setLevel(level)
 
 
 def _timed(fn, repeats: int) -> float:
@@ -450,7 +512,7 @@ def benchmark(model_paths: dict[str, Path], module: nn.Module | None, scene: Sce
 def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path, opset: int = 17,
                   int8: bool = False, held_out_rays: Any = None, *, int8_path: str | Path | None = None,
                   n_parity_rays: int = PARITY_RAYS, bench: bool = True, seed: int = 0,
-                  tolerance: float = PARITY_TOL) -> dict[str, Any]:
+                  tolerance: float = PARITY_TOL, optimize: bool = True) -> dict[str, Any]:
     """Export any module with forward(rays_o, rays_d) -> dict(rgb, depth, opacity) to ONNX.
 
     Args:
@@ -462,6 +524,8 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
         int8: also write a dynamically quantised copy to ``int8_path`` (default scene.int8.onnx).
         held_out_rays: None, a (rays_o [M,3], rays_d [M,3]) pair, a list of Camera, or an object
             with .cameras and .images (HeldOut): checked for parity and used for the int8 report.
+        optimize: apply the exact graph rewrites of GRAPH_PASSES (recorded as "graph_passes").
+        bench: measure frames per second at BENCH_SIZE (ORT fp32 / int8 vs PyTorch eager).
     Returns:
         report dict: path, size_mb, parity (errors on random / held-out rays), int8 (errors, PSNR
         loss, path), ops (op histogram), ops_optimized, audit, flops_per_ray, params, fps.
@@ -476,6 +540,9 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
         raise ExportError(f"{out_path}: output folder {out_path.parent} does not exist")
     start = time.perf_counter()
     model, exporter = trace_to_onnx(module, scene, opset)
+    passes = optimize_graph(model) if optimize else []
+    if passes:
+        meta = {**meta, "graph_passes": passes}
     wrapped = GraphOutputs(module).eval()
 
     tmp_files: list[Path] = []
@@ -510,7 +577,7 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
         _save(model, tmp)
         report: dict[str, Any] = {
             "path": str(out_path), "exporter": exporter, "opset": opset,
-            "head": meta["head"], "flops_per_ray": int(meta["flops_per_ray"]),
+            "head": meta["head"], "flops_per_ray": int(meta["flops_per_ray"]), "graph_passes": passes,
             "params": _n_params(module), "parity": parity, "parity_max_abs": worst,
             "parity_tolerance": tolerance, "ops": op_histogram(model), "audit": graph_audit(model),
             "ops_optimized": optimized_histogram(tmp),
@@ -545,53 +612,53 @@ def _export_int8(model: onnx.ModelProto, meta: dict, module: nn.Module, exporter
                  final: Path, renders: list) -> tuple[dict, Path]:
     """Quantise (per-tensor and per-channel; keep the more accurate one) and score against fp32.
 
-    PSNR loss, when the held-out views carry images: PSNR(int8, image) - PSNR(fp32, image),
-    averaged over views (negative = worse). Otherwise PSNR of int8 renders against fp32 renders.
+    PSNR loss, when the held-out views carry images: mean over views of
+    PSNR(fp32, image) - PSNR(int8, image) (positive = int8 is worse). Without images: the mean
+    PSNR of int8 renders against fp32 renders (random rays count as one "view").
     """
     if not final.parent.is_dir():
         raise ExportError(f"{final}: output folder {final.parent} does not exist")
     candidates = {}
-    for per_channel in (False, True):
-        tmp8 = _tmp_path(final)
-        try:
+    try:
+        for per_channel in (False, True):
+            tmp8 = _tmp_path(final)
+            candidates[per_channel] = {"path": tmp8}
             quantize_int8(model, tmp8, per_channel)
             sess8 = cpu_session(tmp8)
-            # Score against the fp32 ONNX outputs over every parity set.
-            errs = [_errors(run_session(sess8, v["rays_o"], v["rays_d"]), got)
-                    for v, _, got in renders]
-            mean = float(np.mean([e["rgb_mean_abs"] for e in errs]))
-            candidates[per_channel] = (mean, errs, tmp8, sess8)
-        except Exception:
-            tmp8.unlink(missing_ok=True)
-            raise
-    best_pc = min(candidates, key=lambda k: candidates[k][0])
-    for pc, (_, _, path, _) in candidates.items():
+            outs = [run_session(sess8, v["rays_o"], v["rays_d"]) for v, _, _ in renders]
+            errs = [_errors(o8, got) for o8, (_, _, got) in zip(outs, renders)]
+            candidates[per_channel].update(
+                outs=outs, errs=errs, mean=float(np.mean([e["rgb_mean_abs"] for e in errs])))
+        best_pc = min(candidates, key=lambda k: candidates[k]["mean"])
+    except BaseException:
+        for c in candidates.values():
+            c["path"].unlink(missing_ok=True)
+        raise
+    for pc, c in candidates.items():
         if pc != best_pc:
-            path.unlink(missing_ok=True)
-    mean, errs, tmp8, sess8 = candidates[best_pc]
-    worst = max(e["rgb_max_abs"] for e in errs)
+            c["path"].unlink(missing_ok=True)
+    best = candidates[best_pc]
+    tmp8 = best["path"]
+    worst = max(e["rgb_max_abs"] for e in best["errs"])
     if not math.isfinite(worst):
         tmp8.unlink(missing_ok=True)
         raise ExportError(f"{final}: the int8 model gives non-finite outputs")
 
-    psnr_rows = []
-    for (view, _, fp32), e in zip(renders, errs):
-        if len(view["shape"]) != 2:
-            continue
-        int8_out = run_session(sess8, view["rays_o"], view["rays_d"])
-        img8 = int8_out["rgb"].reshape(*view["shape"], 3)
-        img32 = fp32["rgb"].reshape(*view["shape"], 3)
+    loss, vs_fp32 = [], []
+    for (view, _, fp32), out8 in zip(renders, best["outs"]):
         if view["image"] is not None:
-            psnr_rows.append(psnr(img8, view["image"]) - psnr(img32, view["image"]))
+            img = view["image"]
+            shape = img.shape
+            loss.append(psnr(fp32["rgb"].reshape(shape), img) - psnr(out8["rgb"].reshape(shape), img))
         else:
-            psnr_rows.append(psnr(img8, img32))
-    has_images = any(len(v["shape"]) == 2 and v["image"] is not None for v, _, _ in renders)
+            vs_fp32.append(psnr(out8["rgb"], fp32["rgb"]))
     report = {
         "path": str(final), "per_channel": best_pc,
-        "rgb_max_abs": worst, "rgb_mean_abs": mean,
-        "per_tensor_mean_abs": candidates[False][0], "per_channel_mean_abs": candidates[True][0],
-        "psnr_loss_db": (-float(np.mean(psnr_rows)) if has_images else None) if psnr_rows else None,
-        "psnr_vs_fp32_db": (float(np.mean(psnr_rows)) if not has_images else None) if psnr_rows else None,
+        "rgb_max_abs": worst, "rgb_mean_abs": best["mean"],
+        "per_tensor_mean_abs": candidates[False]["mean"],
+        "per_channel_mean_abs": candidates[True]["mean"],
+        "psnr_loss_db": float(np.mean(loss)) if loss else None,
+        "psnr_vs_fp32_db": float(np.mean(vs_fp32)) if vs_fp32 else None,
     }
     int8_model = onnx.load(str(tmp8))
     _set_metadata(int8_model, {**_full_metadata(meta, module, exporter, opset, "int8", worst),
@@ -612,3 +679,10 @@ def export_student(student: nn.Module, out_path: str | Path, opset: int = 17, in
     """
     meta = {**student_metadata(student), **kwargs.pop("extra_meta", {})}
     return export_module(student, meta, out_path, opset, int8, held_out_rays, **kwargs)
+
+
+def export_teacher(teacher: nn.Module, out_path: str | Path, opset: int = 17, int8: bool = False,
+                   held_out_rays: Any = None, **kwargs) -> dict[str, Any]:
+    """Export a NeRF-MLP teacher (train.nerf_teacher.NerfTeacher) with head "nerf"."""
+    meta = {**module_metadata(teacher, "nerf"), **kwargs.pop("extra_meta", {})}
+    return export_module(teacher, meta, out_path, opset, int8, held_out_rays, **kwargs)

@@ -52,7 +52,7 @@ class SceneInfo:
             (bounded scenes), so encoded points lie roughly in [-1, 1].
         default_camera: a camera in our JSON schema (runtime.poses), used when a pose file gives
             no intrinsics.
-        pose_distribution: statistics of the TRAINING poses (runtime.pose_risk reads them).
+        pose_distribution: statistics of the TRAINING poses (runtime.pose_stats.pose_risk reads them).
     """
 
     kind: str

@@ -17,7 +17,7 @@ forward rig (forward-facing captures)
 orbit rig (cameras around a centre c, looking at it)
     radius    | |p - c| - r_mean | / max(5% of r_mean, max over training of the same).
     elevation | e - e_mean | / max(2 deg, max over training), e the angle of p - c above the plane
-              perpendicular to "up" (the cameras' mean y axis).
+              perpendicular to "up" (estimate_up: the direction the cameras' x axes avoid).
     azimuth   0 when the training azimuths cover the circle (largest gap <= 45 deg); otherwise the
               angle from the middle of the covered arc over its half width.
     look      angle(v, c - p) / max(5 deg, max over training): how far the view turns off the centre.
@@ -27,7 +27,6 @@ orbit rig (cameras around a centre c, looking at it)
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -40,6 +39,7 @@ RADIUS_EDGE_FLOOR = 0.05        # of the mean radius
 ELEVATION_EDGE_FLOOR_DEG = 2.0
 LOOK_EDGE_FLOOR_DEG = 5.0
 FULL_CIRCLE_GAP_DEG = 45.0
+MAX_STORED_POSES = 1000         # c2ws kept in the distribution (evenly subsampled beyond this)
 
 
 class PoseDistributionError(ValueError):
@@ -89,12 +89,29 @@ def look_at_centre(c2ws: np.ndarray) -> np.ndarray:
     return np.linalg.solve(lhs, rhs)
 
 
-def mean_up(c2ws: np.ndarray) -> np.ndarray:
-    """[3] unit mean of the cameras' y (up) axes."""
+def estimate_up(c2ws: np.ndarray) -> np.ndarray:
+    """[3] unit world "up" of [N, 4, 4] (or [N, 3, 4]) cameras held without roll.
+
+    Upright cameras have their x (right) axes perpendicular to up, so up is the direction least
+    seen among the x axes: the eigenvector of sum x_i x_i^T with the smallest eigenvalue, signed
+    to agree with the mean y axis. (The mean y axis alone tilts towards the centre when the cameras
+    cover part of a circle.) When the x axes barely vary (a forward-facing rig) that direction is
+    undetermined and the mean y axis, made perpendicular to the mean x axis, is used instead.
+    Raises ValueError when the y axes cancel out.
+    """
     c2ws = _as_c2ws(c2ws)
-    up = c2ws[:, :3, 1].mean(0)
-    if np.linalg.norm(up) < 1e-9:
+    x, y = c2ws[:, :3, 0], c2ws[:, :3, 1]
+    y_mean = y.mean(0)
+    if np.linalg.norm(y_mean) < 1e-9:
         raise ValueError("the cameras' up axes cancel out: no common up direction")
+    evals, evecs = np.linalg.eigh(x.T @ x / len(x))
+    if evals[1] - evals[0] > 0.01:
+        up = evecs[:, 0]
+    else:
+        x_mean = _unit(x.mean(0))
+        up = y_mean - (y_mean @ x_mean) * x_mean
+    if up @ y_mean < 0:
+        up = -up
     return up / np.linalg.norm(up)
 
 
@@ -118,12 +135,16 @@ def _wrap_deg(a: np.ndarray | float) -> np.ndarray | float:
 # --------------------------------------------------------------------------- distribution
 
 
-def pose_distribution(c2ws: np.ndarray, rig: str) -> dict:
+def pose_distribution(c2ws: np.ndarray, rig: str, max_poses: int = MAX_STORED_POSES) -> dict:
     """Statistics of training poses, as plain JSON-able data.
 
     Args:
         c2ws: [N, 4, 4] (or [N, 3, 4]) OpenGL camera-to-world matrices of the TRAINING views.
-        rig: "forward" (forward-facing capture) or "orbit" (cameras around a centre).
+        rig: "forward" (forward-facing capture) or "orbit" (cameras around a centre). An "orbit"
+            whose optical axes share no centre (nearly parallel) falls back to "forward"
+            statistics, with the reason in "rig_fallback".
+        max_poses: at most this many of the poses are kept in "c2ws" (evenly subsampled), so a
+            model file can regenerate paths (nerdf-data make-path --model) without the dataset.
     Returns:
         dict with (all rigs) version, rig, count, position_mean [3], position_axes [3][3] (rows,
         by decreasing std), position_std [3], position_scale [3] (floored std), position_edge,
@@ -131,7 +152,8 @@ def pose_distribution(c2ws: np.ndarray, rig: str) -> dict:
         up [3]; and for "orbit" also center [3], radius_mean, radius_std, radius_edge,
         elevation_mean_deg, elevation_std_deg, elevation_edge_deg, azimuth_ref [3],
         azimuth_full, azimuth_center_deg, azimuth_halfwidth_deg, look_angle_max_deg,
-        look_angle_edge_deg. The *_edge values are the scales pose_risk divides by.
+        look_angle_edge_deg. The *_edge values are the scales pose_risk divides by. "c2ws" holds
+        the kept poses as [M][4][4] row-major lists.
     """
     if rig not in RIGS:
         raise PoseDistributionError(f"rig must be one of {RIGS}, got {rig!r}")
@@ -152,8 +174,10 @@ def pose_distribution(c2ws: np.ndarray, rig: str) -> dict:
     v_mean = view.mean(0)
     v_mean = v_mean / np.linalg.norm(v_mean) if np.linalg.norm(v_mean) > 1e-9 else view[0]
     view_angles = _angle_deg(view, v_mean[None])
-    up_raw = c2ws[:, :3, 1].mean(0)
-    up = up_raw / np.linalg.norm(up_raw) if np.linalg.norm(up_raw) > 1e-9 else c2ws[0, :3, 1]
+    try:
+        up = estimate_up(c2ws)
+    except ValueError:
+        up = c2ws[0, :3, 1]
 
     dist: dict[str, Any] = {
         "version": DIST_VERSION,
@@ -174,8 +198,18 @@ def pose_distribution(c2ws: np.ndarray, rig: str) -> dict:
         try:
             centre = look_at_centre(c2ws)
         except ValueError as err:
-            raise PoseDistributionError(f"rig 'orbit': {err}") from None
-        dist.update(_orbit_stats(pos, view, centre, up))
+            # Risk is still meaningful with the forward terms; failing here would lose a model
+            # at the end of training over a statistic.
+            dist["rig"] = "forward"
+            dist["rig_fallback"] = f"orbit requested but {err}"
+        else:
+            dist.update(_orbit_stats(pos, view, centre, up))
+    keep = np.unique(np.linspace(0, len(c2ws) - 1, min(len(c2ws), max(1, int(max_poses))))
+                     .round().astype(int))
+    full = np.zeros((len(c2ws), 4, 4))
+    full[:, :3, :] = c2ws[:, :3, :]
+    full[:, 3, 3] = 1.0
+    dist["c2ws"] = full[keep].tolist()
     return dist
 
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from .cameras import Camera, CameraError
-from .pose_stats import look_at_centre, mean_up
+from .pose_stats import estimate_up, look_at_centre
 
 # Limits on what a pose file may ask for; beyond them a request is a mistake or an attack on the
 # renderer's memory, not a real camera.
@@ -77,6 +77,8 @@ def _json_kind(value: Any) -> str:
         return "a list"
     if isinstance(value, dict):
         return "an object"
+    if isinstance(value, (int, float)):
+        return "a number"
     return type(value).__name__
 
 
@@ -160,6 +162,9 @@ def _matrix(value: Any, loc: str, field: str) -> np.ndarray:
 def _check_pose(m: np.ndarray, loc: str, field: str) -> np.ndarray:
     """Reject camera-to-world matrices whose rotation is not a rotation, or absurd positions."""
     rot = m[:3, :3]
+    if np.max(np.abs(rot)) > 1.5:  # no rotation has such entries (and R^T R could overflow)
+        raise _fail(loc, f"{field} rotation is not orthonormal with det +1 "
+                         f"(entry of magnitude {np.max(np.abs(rot)):.3g})")
     err = float(np.max(np.abs(rot.T @ rot - np.eye(3))))
     det = float(np.linalg.det(rot))
     if err > ORTHO_TOL or det <= 0:
@@ -498,7 +503,10 @@ def _to_world(cams: list[Camera], world_from_file: Any, loc_file: str) -> list[C
     for i, cam in enumerate(cams):
         c2w = np.eye(4)
         c2w[:3, :3] = rot @ cam.c2w[:3, :3]
-        c2w[:3, 3] = scale * rot @ cam.c2w[:3, 3] + trans
+        with np.errstate(over="ignore", invalid="ignore"):  # caught by the check below
+            c2w[:3, 3] = scale * rot @ cam.c2w[:3, 3] + trans
+        if not np.all(np.isfinite(c2w)):
+            raise _fail(f"{loc_file}: frame {i}", "world_from_file @ pose overflows")
         _check_pose(c2w, f"{loc_file}: frame {i}", "world_from_file @ pose")
         out.append(Camera(c2w, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, cam.name))
     return out
@@ -556,7 +564,7 @@ def detect_format(doc: Any) -> str:
         return "nerfstudio transforms" if pixel else "blender transforms"
     if "cameras" in doc:
         return "nerdf camera list"
-    if doc and set(doc) <= OUR_CAMERA_KEYS:
+    if "camera_to_world" in doc or (doc and set(doc) <= OUR_CAMERA_KEYS):
         return "nerdf camera json"
     keys = ", ".join(sorted(map(str, doc))[:8]) or "none"
     raise PoseError(f"unknown pose format (top-level keys: {keys}); expected one of "
@@ -766,8 +774,8 @@ def focus_depth_from_bounds(near: float, far: float, weight: float = 0.75) -> fl
 def orbit_path(cameras: Sequence[Camera], n_frames: int = 60) -> list[Camera]:
     """A circle around the point the cameras look at, at their mean radius and elevation.
 
-    The centre is the least-squares point nearest all optical axes; "up" is the cameras' mean y
-    axis; the circle starts at cameras[0]'s azimuth and turns counter-clockwise about up.
+    The centre is the least-squares point nearest all optical axes; "up" is
+    pose_stats.estimate_up; the circle starts at cameras[0]'s azimuth and turns counter-clockwise about up.
     Intrinsics are those of ``cameras[0]``.
 
     Returns:
@@ -779,7 +787,10 @@ def orbit_path(cameras: Sequence[Camera], n_frames: int = 60) -> list[Camera]:
         centre = look_at_centre(c2ws)
     except ValueError as err:
         raise PoseError(f"orbit_path: {err}") from None
-    up = mean_up(c2ws)
+    try:
+        up = estimate_up(c2ws)
+    except ValueError as err:
+        raise PoseError(f"orbit_path: {err}") from None
     rel = c2ws[:, :3, 3] - centre
     radius = np.linalg.norm(rel, axis=1)
     if not np.all(radius > 1e-9):

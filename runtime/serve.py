@@ -10,8 +10,8 @@ Endpoints
                                   "server" section (limits, providers, formats)
     POST /render?format=png|exr   body: one camera in our JSON schema (docs/camera_json.md);
                                   missing fields come from the model's default camera.
-                                  200 with image/png (8-bit sRGB-encoded rgb, as nerdf-render
-                                  writes) or image/x-exr (float rgb + depth + opacity), and the
+                                  200 with image/png (8-bit, the bytes nerdf-render writes) or
+                                  image/x-exr (float R, G, B, A = opacity, Z = depth), and the
                                   headers X-Nerdf-Render-Ms and (when the model carries its
                                   training-pose statistics) X-Nerdf-Pose-Risk.
 Every error is a JSON body {"error": "..."} that names the field or limit at fault.
@@ -20,9 +20,11 @@ Why the standard library (http.server.ThreadingHTTPServer) and not an ASGI stack
 carries numpy, onnxruntime and OpenImageIO only, and one more dependency tree (uvicorn, starlette,
 pydantic, ...) would be most of the image's Python code for no gain here. A render takes
 milliseconds to seconds inside onnxruntime, which releases the GIL, so a thread per connection
-is not the bottleneck: the render slots are. On the 2-core development machine the HTTP layer
-adds well under a millisecond per request next to the render itself (tests/test_serve.py prints
-requests/s and p50/p99 latency).
+is not the bottleneck: the render slots are. Measured on the 2-core development machine: a
+GET /healthz round trip takes ~0.7 ms (800-1000 requests/s with 1-8 clients), while a POST
+/render of even a 48x32 frame of a tiny model spends ~5 ms rendering and ~13 ms encoding the PNG
+(OpenImageIO writes through a temporary file); tests/test_serve.py prints requests/s and p50/p99
+latency of 200 renders.
 
 How load is bounded
 - At most --max-concurrency renders run at once (a semaphore). A request that finds every slot
@@ -48,6 +50,7 @@ import dataclasses
 import json
 import math
 import os
+import select
 import signal
 import socket
 import sys
@@ -215,13 +218,13 @@ class RenderService:
         self._slots = threading.BoundedSemaphore(limits.max_concurrency)
         self._lock = threading.Lock()
         self.stats = {"requests": 0, "renders": 0, "busy": 0, "disconnects": 0, "errors": 0}
-        scene = getattr(model, "scene", None)
-        if scene is None:
-            scene = (getattr(model, "metadata", {}) or {}).get("scene")
+        scene = model.scene
+        # The scene's own dict (as nerdf-render passes it), so both fill in missing fields alike.
         default = _scene_field(scene, "default_camera")
         self.default_camera = default if isinstance(default, dict) else model.default_camera
-        self.pose_distribution = self._checked_distribution(_scene_field(scene, "pose_distribution"))
-        info = public_json(dict(getattr(model, "metadata", {}) or {}))
+        dist = _scene_field(scene, "pose_distribution")
+        self.pose_distribution = self._checked_distribution(dist)
+        info = public_json(dict(model.metadata))
         info["server"] = {
             "model_file": Path(model_name).name,
             "providers": list(getattr(model, "providers", []) or []),
@@ -238,8 +241,9 @@ class RenderService:
             return None
         from .pose_stats import pose_risk
 
+        cam = self.model.default_camera
         try:
-            pose_risk(dist, np.asarray(self.model.default_camera.c2w))
+            pose_risk(dist, np.eye(4) if cam is None else np.asarray(cam.c2w))
         except (ValueError, KeyError, TypeError) as err:
             print(f"{PROG}: warning: scene.pose_distribution is unusable ({err}); "
                   f"X-Nerdf-Pose-Risk is disabled", file=sys.stderr)
@@ -265,8 +269,11 @@ class RenderService:
         check_resolution(cam.width, cam.height, self.limits)
         headers = {}
         if self.pose_distribution is not None:
-            risk = float(self._pose_risk(self.pose_distribution, cam.c2w))
-            headers["X-Nerdf-Pose-Risk"] = f"{risk:.4f}"
+            try:
+                risk = float(self._pose_risk(self.pose_distribution, cam.c2w))
+                headers["X-Nerdf-Pose-Risk"] = f"{risk:.4f}"
+            except ValueError:  # a pose the statistics cannot score: render it, say nothing
+                pass
 
         if not self._slots.acquire(timeout=self.limits.queue_timeout):
             self.count("busy")
@@ -301,10 +308,14 @@ class Handler(BaseHTTPRequestHandler):
     error_content_type = "application/json"
     server: "NerdfHTTPServer"
 
+    def version_string(self) -> str:
+        return self.server_version  # no Python version in the Server header
+
     def setup(self) -> None:
         self.timeout = self.server.service.limits.socket_timeout
         self._t0 = time.perf_counter()
         super().setup()
+        self.server.track_idle(self.connection, True)
 
     def handle(self) -> None:
         try:
@@ -340,9 +351,22 @@ class Handler(BaseHTTPRequestHandler):
         self._respond(err.status, json_bytes({"error": err.message}), "application/json",
                       err.headers)
 
+    def parse_request(self) -> bool:
+        self.server.track_idle(self.connection, False)  # a request line arrived: it is work now
+        if not super().parse_request():
+            return False
+        if self.request_version == "HTTP/0.9":  # a bare "GET /path" line: answer with a status
+            self.send_error(505, "HTTP/0.9 requests are not supported; send HTTP/1.0 or 1.1")
+            return False
+        return True
+
     def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
         """http.server's own errors (bad request line, 501, 414, ...) as JSON bodies, too."""
         self.close_connection = True
+        # http.server leaves the version at HTTP/0.9 when the request line did not parse, and
+        # would then send the body without a status line; clients deserve a real response.
+        if getattr(self, "request_version", "HTTP/0.9") == "HTTP/0.9":
+            self.request_version = "HTTP/1.0"
         try:
             phrase = HTTPStatus(code).phrase
         except ValueError:
@@ -411,7 +435,8 @@ class Handler(BaseHTTPRequestHandler):
             if length < 0:
                 raise ValueError
         except ValueError:
-            raise HTTPError(400, f"Content-Length {length_text[:30]!r} is not a byte count") from None
+            raise HTTPError(400, f"Content-Length {length_text[:30]!r} is not a byte "
+                                 f"count") from None
         limit = self.server.service.limits.max_body
         if length > limit:
             if length <= max(DRAIN_LIMIT, 4 * limit):
@@ -455,12 +480,16 @@ class NerdfHTTPServer(ThreadingHTTPServer):
     daemon_threads = False
     block_on_close = True
     allow_reuse_address = True
+    # listen() backlog: socketserver's default of 5 makes bursts of clients wait for SYN retries
+    # (a second or more) instead of reaching the connection cap and its fast 503.
+    request_queue_size = 128
 
     def __init__(self, address: tuple[str, int], service: RenderService, quiet: bool = False):
         self.service = service
         self.quiet = quiet
         self._active = 0
         self._active_lock = threading.Lock()
+        self._idle: set[socket.socket] = set()  # connected, request line not read yet
         if ":" in address[0]:
             self.address_family = socket.AF_INET6
         super().__init__(address, Handler)
@@ -480,12 +509,33 @@ class NerdfHTTPServer(ThreadingHTTPServer):
                 self._active -= 1
             raise
 
+    def track_idle(self, sock: socket.socket, idle: bool) -> None:
+        with self._active_lock:
+            (self._idle.add if idle else self._idle.discard)(sock)
+
+    def close_idle(self) -> None:
+        """Hang up on connections that have sent nothing yet (for a prompt shutdown).
+
+        A connection whose request is already waiting in its socket buffer is left alone: its
+        handler thread has not read it yet, and will serve it.
+        """
+        with self._active_lock:
+            idle = list(self._idle)
+        for sock in idle:
+            try:
+                readable, _, _ = select.select([sock], [], [], 0)
+                if not readable:
+                    sock.shutdown(socket.SHUT_RDWR)
+            except (OSError, ValueError):  # closed meanwhile
+                pass
+
     def process_request_thread(self, request: Any, client_address: Any) -> None:
         try:
             super().process_request_thread(request, client_address)
         finally:
             with self._active_lock:
                 self._active -= 1
+                self._idle.discard(request)
 
     def _refuse(self, request: socket.socket) -> None:
         """Too many connections: a canned 503 without reading the request, then close."""
@@ -617,6 +667,7 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         server.serve_forever(poll_interval=0.2)
     finally:
+        server.close_idle()    # connections that sent nothing yet would hold the join below
         server.server_close()  # closes the listening socket, then joins the handler threads
     print(f"{PROG}: stopped", file=sys.stderr, flush=True)
     return 0
@@ -624,7 +675,10 @@ def _serve(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of nerdf-serve; returns the exit status (2 for bad arguments or model)."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:  # argparse: --help (0) or a usage error (2)
+        return 2 if stop.code else 0
     return run_command(PROG, lambda: _serve(args), debug=args.debug)
 
 

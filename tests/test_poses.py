@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -489,7 +490,7 @@ def test_bad_json_raises_pose_error_naming_file_frame_field(tmp_path, name, buil
 def test_malformed_text(tmp_path, text, fragment):
     path = tmp_path / "bad.json"
     path.write_text(text)
-    with pytest.raises(PoseError, match=r"bad\.json: .*" + fragment.replace("(", r"\(")):
+    with pytest.raises(PoseError, match=r"bad\.json: .*" + re.escape(fragment)):
         load_poses(path)
 
 
@@ -525,7 +526,7 @@ def test_binary_missing_and_bad_npy(tmp_path):
     cases.append((bad_bounds, "frame 2: bounds have non-finite"))
     for arr, fragment in cases:
         np.save(tmp_path / "poses_bounds.npy", arr)
-        with pytest.raises(PoseError, match=r"poses_bounds\.npy: .*" + fragment.replace("(", r"\(")):
+        with pytest.raises(PoseError, match=r"poses_bounds\.npy: .*" + re.escape(fragment)):
             load_poses(tmp_path / "poses_bounds.npy")
     (tmp_path / "trunc.npy").write_bytes((tmp_path / "poses_bounds.npy").read_bytes()[:60])
     with pytest.raises(PoseError, match="trunc.npy: not a readable .npy"):
@@ -552,7 +553,8 @@ KEYS = ["camera_to_world", "fx", "fy", "cx", "cy", "fov_y", "width", "height", "
 matrix_like = st.one_of(
     st.lists(st.lists(st.floats(-2, 2), min_size=3, max_size=5), min_size=2, max_size=5),
     st.lists(st.floats(allow_nan=True), min_size=11, max_size=17),
-    st.just(np.eye(4).tolist()), st.just(np.eye(4).reshape(-1).tolist()),
+    # builds (not just): documents are mutated in place, so each draw needs a fresh object
+    st.builds(lambda: np.eye(4).tolist()), st.builds(lambda: np.eye(4).reshape(-1).tolist()),
 )
 
 
@@ -654,14 +656,14 @@ def test_random_npy_gives_cameras_or_pose_error(tmp_path, rows, cols, data):
 # --------------------------------------------------------------------------- path generators
 
 
-def forward_rig(n=25, seed=0) -> list[Camera]:
-    """A forward-facing grid: cameras on the plane z = 0 looking down -z with small jitter."""
+def forward_rig(n=25, seed=0, jitter=0.15) -> list[Camera]:
+    """A forward-facing grid: cameras on the plane z = 0 looking down -z, orientations jittered."""
     rng = np.random.default_rng(seed)
     cams = []
     for x in np.linspace(-1, 1, 5):
         for y in np.linspace(-0.6, 0.6, 5):
             c2w = np.eye(4)
-            c2w[:3, :3] = rotation(rng.normal(size=3), rng.uniform(0, 0.05))
+            c2w[:3, :3] = rotation(rng.normal(size=3), rng.uniform(0, jitter))
             c2w[:3, 3] = [x, y, rng.normal(scale=0.05)]
             cams.append(Camera(c2w, 400.0, 400.0, 252.0, 189.0, 504, 378))
     return cams[:n]
@@ -716,7 +718,7 @@ def test_orbit_path_shape_and_distribution():
         np.testing.assert_allclose(-c.c2w[:3, 2], -c.c2w[:3, 3] / 4.0, atol=1e-9)  # faces the centre
     np.testing.assert_allclose(look_at_centre(c2ws(path)), 0.0, atol=1e-9)
     with pytest.raises(PoseError, match="parallel"):
-        orbit_path(forward_rig(), 10)
+        orbit_path(forward_rig(jitter=0.0), 10)
 
 
 def test_look_at_orientation():
@@ -740,13 +742,17 @@ def test_training_poses_score_at_most_one(rig, make):
     assert max(risks) == pytest.approx(1.0) and min(risks) >= 0.0
     assert pose_distribution(c2ws(cams), rig) == dist  # deterministic
     assert pose_distribution(c2ws(cams)[::-1], rig)["position_mean"] == pytest.approx(dist["position_mean"])
+    # The poses themselves are kept (subsampled past max_poses) for path generation.
+    np.testing.assert_array_equal(np.array(dist["c2ws"]), c2ws(cams))
+    few = pose_distribution(c2ws(cams), rig, max_poses=5)["c2ws"]
+    assert len(few) == 5 and few[0] == cams[0].c2w.tolist() and few[-1] == cams[-1].c2w.tolist()
 
 
 def test_forward_risk_zero_at_mean_and_monotone_along_axes():
     cams = forward_rig()
     dist = pose_distribution(c2ws(cams), "forward")
     mean = np.eye(4)
-    mean[:3, :3] = look_at(np.zeros(3), -np.array(dist["view_axis_mean"]), np.array([0, 1.0, 0]))[:3, :3]
+    mean[:3, :3] = look_at(np.zeros(3), np.array(dist["view_axis_mean"]), np.array([0, 1.0, 0]))[:3, :3]
     mean[:3, 3] = dist["position_mean"]
     assert pose_risk(dist, mean) == pytest.approx(0.0, abs=1e-9)
     for axis in np.eye(3):
@@ -803,8 +809,10 @@ def test_pose_stats_errors():
         pose_distribution(np.zeros((3, 3, 3)), "forward")
     with pytest.raises(PoseDistributionError, match="non-finite"):
         pose_distribution(np.full((2, 4, 4), np.nan), "forward")
-    with pytest.raises(PoseDistributionError, match="orbit"):
-        pose_distribution(c2ws(forward_rig())[:1], "orbit")
+    # An orbit with no common centre falls back to forward statistics (and says so).
+    flat = pose_distribution(c2ws(forward_rig(jitter=0.0)), "orbit")
+    assert flat["rig"] == "forward" and "parallel" in flat["rig_fallback"]
+    assert pose_risk(flat, forward_rig(jitter=0.0)[3].c2w) <= 1.0
     dist = pose_distribution(c2ws(forward_rig()), "forward")
     with pytest.raises(PoseDistributionError, match="position_scale is missing"):
         pose_risk({k: v for k, v in dist.items() if k != "position_scale"}, np.eye(4))

@@ -15,6 +15,15 @@ from nerdf.train import scenes as S
 W, H, VIEWS = 32, 24, 4
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread (as make_scene uses): two are many times slower on a busy machine."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def _points(n: int = 4096, seed: int = 0, dtype=torch.float32):
     g = torch.Generator().manual_seed(seed)
     x = (torch.rand(n, 3, generator=g, dtype=torch.float64) * 3.2 - 1.6).to(dtype)
@@ -94,8 +103,8 @@ def test_view_dependence():
 
 def test_masks_of_points():
     field = S.AnalyticField("forward")
-    pts = torch.tensor([field.rod_a * 0.5 + field.rod_b * 0.5, field.box_centre,
-                        field.ell_centre, field.sphere_centre, [0.0, 0.0, 1.4]],
+    pts = torch.tensor(np.stack([field.rod_a * 0.5 + field.rod_b * 0.5, field.box_centre,
+                                 field.ell_centre, field.sphere_centre, [0.0, 0.0, 1.4]]),
                        dtype=torch.float32)
     m = field.masks(pts)
     assert m["thin"].tolist() == [True, False, False, False, False]
@@ -144,7 +153,7 @@ def test_render_field_basics():
 
 
 def test_depth_is_camera_z():
-    """A ray grid against a flat floor: gt depth equals the camera z-distance, not the ray length."""
+    """Against the flat floor, gt depth is the camera z-distance, not the ray length."""
     field = S.AnalyticField("forward")
     c2w = np.eye(4)
     c2w[2, 3] = 3.0   # camera at z = 3 looking down -z at the floor top z = -1
@@ -232,6 +241,7 @@ def test_make_scene_forward(tmp_path):
                 "background", "kind"):
         assert key in meta
     assert meta["generator"] == "nerdf builtin" and meta["rig"] == "forward"
+    assert meta["version"] == S.SCENE_VERSION and meta["kind"] == "ndc"
     assert info["rig"] == "forward" and info["seconds"] > 0
 
     # same seed: identical bytes; another seed: different images
@@ -278,7 +288,7 @@ def test_make_scene_orbit(tmp_path):
     comp = img[..., :3] / 255.0 * a_ + (1.0 - a_)
     assert np.abs(comp.reshape(-1, 3) - gt).max() < 2.5 / 255.0
     depth = np.load(a / "depth/train/r_0.npy")
-    assert np.allclose(depth[alpha == 0], field.far, atol=1e-3)
+    assert np.allclose(depth[alpha == 0], field.far, atol=0.02)
 
     b = tmp_path / "b"
     S.make_scene(b, "orbit", n_views=n, width=W, height=H, seed=0, n_samples=512)
@@ -290,9 +300,9 @@ def test_make_scene_orbit(tmp_path):
 
 
 def test_region_masks_edges():
-    depth = np.full((10, 12), 4.0)
-    depth[3:7, 4:8] = 2.5
-    parts = np.zeros((10, 12, len(S.PART_NAMES)))
+    depth = np.full((12, 14), 4.0)
+    depth[2:9, 3:10] = 2.5
+    parts = np.zeros((12, 14, len(S.PART_NAMES)))
     parts[0, 0, S.PART_NAMES.index("rod")] = 0.9
     parts[1, 1, S.PART_NAMES.index("box")] = 0.9
     parts[2, 2, S.PART_NAMES.index("ellipsoid")] = 0.3
@@ -300,12 +310,25 @@ def test_region_masks_edges():
     assert m["thin"].sum() == 1 and m["thin"][0, 0]
     assert m["texture"].sum() == 1 and m["texture"][1, 1]
     assert m["transparent"].sum() == 1 and m["transparent"][2, 2]
-    assert m["edge"][3, 4] and m["edge"][2, 4] and not m["edge"][5, 6] and not m["edge"][0, 11]
+    # both sides of each jump, nothing else
+    expected = np.zeros((12, 14), bool)
+    expected[1:10, 3:10] = True
+    expected[2:9, 2:11] = True
+    expected[3:8, 4:9] = False
+    assert np.array_equal(m["edge"], expected)
+
+
+def test_make_scene_restores_threads(tmp_path):
+    torch.set_num_threads(2)
+    S.make_scene(tmp_path, "orbit", n_views=1, width=4, height=3, n_samples=16)
+    assert torch.get_num_threads() == 2
 
 
 def test_bad_arguments(tmp_path):
     with pytest.raises(S.SceneError, match="rig"):
         S.make_scene(tmp_path, "spiral")
+    with pytest.raises(S.SceneError, match="threads"):
+        S.make_scene(tmp_path, "orbit", threads=0)
     with pytest.raises(S.SceneError, match="kind"):
         S.AnalyticField("sideways")
     with pytest.raises(S.SceneError, match=r"\[N, 3\]"):

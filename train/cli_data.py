@@ -89,14 +89,14 @@ def make_path_cmd(args) -> int:
     import numpy as np
 
     from nerdf.runtime.cameras import Camera
-    from nerdf.runtime.poses import orbit_path, spiral_path, write_camera_path
+    from nerdf.runtime.poses import focus_depth_from_bounds, orbit_path, spiral_path, write_camera_path
 
     if args.data is not None:
         from nerdf.train.datasets import load_dataset
 
         dataset = load_dataset(args.data, factor=args.factor)
         cams, _ = dataset.subset("train")
-        kind = dataset.scene.kind
+        kind, scene = dataset.scene.kind, dataset.scene
     else:
         from nerdf.runtime.model import NerdfModel
 
@@ -108,10 +108,14 @@ def make_path_cmd(args) -> int:
         base = model.default_camera
         cams = [Camera(np.asarray(c), base.fx, base.fy, base.cx, base.cy, base.width, base.height)
                 for c in dist["c2ws"]]
-        kind = model.scene.kind
+        kind, scene = model.scene.kind, model.scene
     if args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
-    path = spiral_path(cams, n_frames=args.frames) if kind == "ndc" else orbit_path(cams, n_frames=args.frames)
+    if kind == "ndc":  # LLFF-style spiral focused where the scene's depth bounds put it
+        focus = focus_depth_from_bounds(scene.near, scene.far)
+        path = spiral_path(cams, n_frames=args.frames, focus_depth=focus)
+    else:
+        path = orbit_path(cams, n_frames=args.frames)
     write_camera_path(args.out, path, fps=args.fps)
     print(f"wrote {len(path)} cameras ({'spiral' if kind == 'ndc' else 'orbit'}) to {args.out}")
     return 0

@@ -155,11 +155,12 @@ def run_student(args) -> int:
     dist = init_distributed()
     update, close = _progress_bar(steps, f"student ({args.head})", dist.is_main and not args.quiet)
     try:
-        metrics = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
+        metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
                           dataset.scene, student_cfg, cfg, args.output, resume=args.resume,
                           dist=dist, progress=update,
                           extra_metrics={"source": args.scene or args.teacher,
-                                         "data": str(args.data or args.scene)})
+                                         "data": str(args.data or args.scene)},
+                          log=lambda m: print(m, file=sys.stderr))
     finally:
         close()
         shutdown(dist)
@@ -182,7 +183,8 @@ def run_teacher(args) -> int:
                                  "eval_every": args.eval_every}.items() if v is not None}
     metrics = train_teacher(dataset, model_type=args.model, out_path=args.output, steps=args.steps,
                             minutes=args.minutes, seed=args.seed, resume=args.resume,
-                            progress=not args.quiet, **options)
+                            log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)),
+                            **options)
     print(json.dumps({"output": str(args.output),
                       **{k: v for k, v in metrics.items() if isinstance(v, (int, float, str))}}))
     return 0

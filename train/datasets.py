@@ -11,7 +11,8 @@ The loaded frame, per format (``world_from_file`` records it: x_loaded = world_f
 - LLFF: NeRF's recentring. The bounds are scaled so that ``0.75 * min(near bound)`` becomes 1 (so
   the NDC near plane z = -1 sits in front of all content), then the average pose (mean centre,
   normalised mean viewing axis, mean up axis, orthonormalised) is moved to the identity.
-  Forward-facing captures (all view axes within 30 degrees of the mean) get kind "ndc"; others
+  Forward-facing captures (all view axes within 30 degrees of the mean) get kind "ndc", with
+  near/far = min/max of the scaled depth bounds (informational) and pos_scale 1; others
   "bounded", with near/far = 0.9 * min and 1.1 * max of the scaled depth bounds (or scene.json's
   near/far, given in file units, times the scale) and pos_scale = far.
 - Blender: the file's frame unchanged (identity, scale 1); near/far 2 and 6 unless ``scene.json``

@@ -135,7 +135,8 @@ def _rig(scene: SceneInfo) -> str:
 def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             student_config: StudentConfig, cfg: DistillConfig, out_path: str | Path,
             resume: bool = False, dist: Dist = Dist(), progress: Callable | None = None,
-            extra_metrics: dict | None = None) -> dict:
+            extra_metrics: dict | None = None, log: Callable[[str], None] = lambda m: None
+            ) -> tuple[dict, Student]:
     """Train a student and write ``out_path`` (checkpoint) and ``<out_path>.metrics.json``.
 
     Args:
@@ -144,9 +145,11 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         held_out: test cameras/images (and depths) for evaluation.
         progress: ``progress(step, total, info: dict)`` called every few steps (a tqdm bar).
     Returns:
-        the metrics dictionary written next to the checkpoint.
+        (the metrics dictionary written next to the checkpoint, the trained student of this rank).
     """
     out_path = Path(out_path)
+    if cfg.steps is None and not cfg.minutes:
+        raise ValueError("distillation needs a budget: steps or minutes")
     torch.manual_seed(cfg.seed)
     student = Student(student_config, scene)
     optimiser = torch.optim.Adam(student.parameters(), lr=cfg.lr)
@@ -166,6 +169,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         source.load_state(ckpt["rng"]["source"])
         jitter.set_state(ckpt["rng"]["jitter"])
         torch.set_rng_state(ckpt["rng"]["torch"])
+        log(f"resuming {out_path} from step {step} ({elapsed_before:.0f} s already trained)")
 
     model = DistributedDataParallel(student) if dist.enabled else student
 
@@ -188,7 +192,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     start = time.monotonic()
     elapsed = lambda: elapsed_before + time.monotonic() - start
     budget_s = cfg.minutes * 60.0 if cfg.minutes else None
-    total = cfg.steps if cfg.steps else None
+    total = cfg.steps
     last_loss, step_times = float("nan"), []
 
     def done() -> bool:
@@ -227,7 +231,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip)
         optimiser.step()
         step += 1
-        last_loss = float(loss)
+        last_loss = float(loss.detach())
         step_times.append(time.monotonic() - t0)
         if progress and (step % 10 == 0 or step == 1):
             rate = len(step_times[-50:]) / max(sum(step_times[-50:]), 1e-9)
@@ -258,7 +262,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         tmp = metrics_path.with_name(metrics_path.name + ".tmp")
         tmp.write_text(json.dumps(metrics, indent=2))
         tmp.replace(metrics_path)
-    return metrics
+    return metrics, student
 
 
 def load_student(path: str | Path) -> tuple[Student, dict]:

@@ -49,6 +49,7 @@ GRID_TRAIN_DEFAULTS: dict[str, Any] = {
     "tv_every": 1,            # TV prior every k steps, weighted by k
     "upsample_at": [0.05, 0.1, 0.17, 0.25],   # fractions of the run
     "occupancy_at": [0.08, 0.2, 0.35, 0.5, 0.7],
+    "occupancy_min_steps": 400,  # an update due earlier waits: a young field is all "empty"
     "samples_schedule": None,  # optional list of [fraction, n_samples]
 }
 NERF_TRAIN_DEFAULTS: dict[str, Any] = {
@@ -189,7 +190,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
                   log: Callable[[str], Any] = print, config: dict[str, Any] | None = None,
                   train_options: dict[str, Any] | None = None, eval_views: int = 2,
                   eval_stride: int = 4, final_eval_stride: int = 1,
-                  checkpoint_every_s: float = 120.0) -> dict[str, Any]:
+                  checkpoint_every_s: float = 120.0, clock: str = "wall") -> dict[str, Any]:
     """Train a teacher and write ``out_path`` (checkpoint) and ``<out_path>.metrics.json``.
 
     Args:
@@ -208,6 +209,9 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         eval_views, eval_stride: periodic evaluation on the first eval_views test views.
         final_eval_stride: pixel stride of the final evaluation on all test views (1 = all pixels).
         checkpoint_every_s: wall seconds between periodic checkpoints.
+        clock: what ``minutes`` counts: "wall" (training wall time) or "cpu" (this process's CPU
+            time in training steps; steadier than wall time on a shared machine). Both are
+            recorded either way.
     Returns:
         the metrics dict (also written as JSON).
     """
@@ -217,6 +221,8 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         raise TeacherTrainingError(f"train_teacher: steps must be >= 1, got {steps}")
     if minutes is not None and not float(minutes) > 0:
         raise TeacherTrainingError(f"train_teacher: minutes must be > 0, got {minutes}")
+    if clock not in ("wall", "cpu"):
+        raise TeacherTrainingError(f"train_teacher: clock must be 'wall' or 'cpu', got {clock!r}")
     out_path = Path(out_path)
     rank, world = _distributed()
     defaults = GRID_TRAIN_DEFAULTS if model_type == "grid" else NERF_TRAIN_DEFAULTS
@@ -233,8 +239,9 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed * 1000 + rank)
-    state: dict[str, Any] = {"step": 0, "elapsed": 0.0, "upsampled": 0, "occupancy": 0,
-                             "samples_stage": 0, "curve": [], "steps": steps, "minutes": minutes}
+    state: dict[str, Any] = {"step": 0, "elapsed": 0.0, "cpu": 0.0, "upsampled": 0,
+                             "occupancy": 0, "samples_stage": 0, "curve": [], "curve_cpu": [],
+                             "steps": steps, "minutes": minutes, "clock": clock}
     ckpt = None
     if resume and out_path.is_file():
         ckpt = load_checkpoint(out_path, kind="teacher")
@@ -243,7 +250,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
                                   f"cannot resume it as {model_type!r}")
         state.update(ckpt.get("train", {}).get("state", {}))
         opts.update(ckpt.get("train", {}).get("options", {}))
-        steps, minutes = state["steps"], state["minutes"]
+        steps, minutes, clock = state["steps"], state["minutes"], state.get("clock", "wall")
         model = build_model(model_type, ckpt["model"], dataset.scene, seed)
         model.load_state_dict(ckpt["state_dict"])
         log(f"resumed {out_path} at step {state['step']} ({state['elapsed']:.0f} s trained)")
@@ -272,7 +279,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         if steps is not None:
             p = max(p, state["step"] / steps)
         if minutes is not None:
-            p = max(p, state["elapsed"] / (60.0 * minutes))
+            p = max(p, state["elapsed" if clock == "wall" else "cpu"] / (60.0 * minutes))
         return p
 
     def save(final_metrics: dict | None = None) -> None:
@@ -291,6 +298,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
             return
         ev = evaluate(model, dataset, periodic_views, eval_stride)
         state["curve"].append([round(state["elapsed"], 2), state["step"], round(ev["psnr"], 3)])
+        state["curve_cpu"].append([round(state["cpu"], 2), state["step"], round(ev["psnr"], 3)])
         log(f"step {state['step']:6d}  {state['elapsed']:7.1f} s  test psnr {ev['psnr']:.2f} dB "
             f"(views {periodic_views}, stride {eval_stride}, {ev['seconds']:.1f} s)")
 
@@ -301,7 +309,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         if model_type == "grid":
             optimizer = _grid_schedule(model, optimizer, opts, state, progress(), log)
         set_lr(optimizer, progress(), opts["lr_final_ratio"])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         idx = torch.randint(0, n_rays, (opts["batch_rays"],), generator=gen)
         target = colours[idx]
         if model_type == "grid":
@@ -318,7 +326,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
             loss = loss + opts["tv_every"] * (opts["tv_density"] * tv_d + opts["tv_app"] * tv_a)
         if not torch.isfinite(loss):
             raise TeacherTrainingError(
-                f"{out_path}: non-finite loss ({float(loss)}) at step {state['step']}; the last "
+                f"{out_path}: non-finite loss ({float(loss.detach())}) at step {state['step']}; the last "
                 f"good checkpoint (if any) is kept at {out_path}")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -326,11 +334,13 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         optimizer.step()
         state["step"] += 1
         state["elapsed"] += time.perf_counter() - t0
-        value = float(mse)
+        state["cpu"] += time.process_time() - c0
+        value = float(mse.detach())
         loss_ema = value if loss_ema is None else 0.95 * loss_ema + 0.05 * value
         if state["step"] % eval_every == 0:
             log(f"step {state['step']:6d}  train psnr(ema) {psnr(loss_ema):.2f}  "
-                f"{state['elapsed'] / state['step']:.3f} s/step  "
+                f"{state['elapsed'] / state['step']:.3f} s/step "
+                f"(cpu {state['cpu'] / state['step']:.3f})  "
                 f"samples/ray density {out.get('n_density', 0) / opts['batch_rays']:.1f} "
                 f"colour {out.get('n_colour', 0) / opts['batch_rays']:.1f}")
             periodic_eval()
@@ -348,12 +358,14 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         "psnr_test_pooled": final.get("psnr_pooled"),
         "psnr_test_per_view": final.get("per_view"),
         "test_views": test_views,
+        "clock": clock,
         "eval_protocol": (f"final: mean of per-view PSNR over all {len(test_views)} test views at "
                           f"pixel stride {final_eval_stride} (pred clamped to [0,1]); curve: "
                           f"views {periodic_views} at stride {eval_stride}; seconds = training "
                           f"time excluding evaluation and checkpoint writes"),
         "steps": state["step"],
         "train_seconds": state["elapsed"],
+        "train_cpu_seconds": state["cpu"],
         "wall_seconds_this_run": time.perf_counter() - wall0,
         "final_eval_seconds": final.get("seconds"),
         "threads": torch.get_num_threads(),
@@ -362,6 +374,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         "train_options": opts,
         "n_params": model.n_params(),
         "curve": state["curve"],
+        "curve_cpu": state["curve_cpu"],
     }
     if rank == 0:
         save(metrics)
@@ -386,7 +399,8 @@ def _grid_schedule(model, optimizer, opts: dict[str, Any], state: dict[str, Any]
         rebuilt = True
         log(f"step {state['step']}: grid upsampled to {res}")
     occ = opts["occupancy_at"]
-    while state["occupancy"] < len(occ) and progress >= occ[state["occupancy"]]:
+    while (state["occupancy"] < len(occ) and progress >= occ[state["occupancy"]]
+           and state["step"] >= opts["occupancy_min_steps"]):
         state["occupancy"] += 1
         frac = model.update_occupancy()
         log(f"step {state['step']}: occupancy updated, {100 * frac:.1f}% of cells occupied")

@@ -1,0 +1,172 @@
+"""nerdf-export: a trained checkpoint -> one ONNX graph (plus an optional int8 copy).
+
+    nerdf-export checkpoint.pt [-o scene.onnx] [--int8] [--opset 17] [--data DATA]
+                 [--max-views 4] [--no-bench] [--json] [--debug]
+
+Students (fourier or rgb head) and NeRF teachers (head "nerf") export. With --data, the held-out
+(test) views of that dataset are checked for parity too, and --int8 reports the PSNR the
+quantised model loses on them against the dataset images. Exit status: 0 written, 2 bad input
+(missing / corrupt / wrong-version checkpoint, bad dataset, unwritable output), 1 internal error
+(including a graph that fails the parity check). No output file is left behind on failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from nerdf.runtime.cli_common import run_command
+
+PROG = "nerdf-export"
+DEFAULT_MAX_VIEWS = 4
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="Export a nerdf checkpoint (student or NeRF "
+                                "teacher) as one ONNX graph with the nerdf metadata.")
+    p.add_argument("checkpoint", help="checkpoint .pt written by nerdf-train")
+    p.add_argument("-o", "--output", help="model file to write (default: the checkpoint's name "
+                   "with .onnx)")
+    p.add_argument("--int8", action="store_true", help="also write a dynamically quantised int8 "
+                   "copy (NAME.int8.onnx beside the output) and report its error")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    p.add_argument("--data", help="dataset folder (or builtin:forward|orbit) whose test views are "
+                   "checked for parity and score the int8 copy")
+    p.add_argument("--max-views", type=int, default=DEFAULT_MAX_VIEWS,
+                   help=f"held-out views used from --data (default {DEFAULT_MAX_VIEWS})")
+    p.add_argument("--no-bench", action="store_true", help="skip the 128x96 speed measurement")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON document")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def _default_output(checkpoint: Path) -> Path:
+    return checkpoint.with_suffix(".onnx")
+
+
+def load_exportable(path: str | Path):
+    """(module, kind) from a checkpoint: ("student", Student) or ("teacher", NerfTeacher).
+
+    Raises CheckpointError naming the file and field.
+    """
+    from nerdf.train.checkpoint import CheckpointError, load_checkpoint
+
+    data = load_checkpoint(path)
+    if data["kind"] == "student":
+        from nerdf.train.distill import load_student
+        try:
+            return load_student(path)[0], "student"
+        except CheckpointError as err:
+            # torch's load_state_dict messages span lines; the CLI promises one line.
+            text = " ".join(str(err).split())
+            raise CheckpointError(text if len(text) <= 400 else text[:397] + "...") from None
+    if data["kind"] == "teacher":
+        model_type = data["model"].get("type") if isinstance(data["model"], dict) else None
+        if model_type != "nerf":
+            raise CheckpointError(f"{path}: only NeRF teachers export to ONNX (model.type "
+                                  f"{model_type!r})")
+        from nerdf.train.teachers import load_teacher
+        return load_teacher(path), "teacher"
+    raise CheckpointError(f"{path}: kind {data['kind']!r} is neither 'student' nor 'teacher'")
+
+
+def _same_scene(a, b) -> bool:
+    close = lambda x, y: abs(float(x) - float(y)) <= 1e-4 * max(1.0, abs(float(x)))
+    if a.kind != b.kind or not (close(a.near, b.near) and close(a.far, b.far)):
+        return False
+    if a.kind == "ndc":
+        return all(close(a.ndc[k], b.ndc[k]) for k in ("focal", "near")) and \
+            close(a.ndc["focal"] / a.ndc["width"], b.ndc["focal"] / b.ndc["width"])
+    return close(a.pos_scale, b.pos_scale)
+
+
+def load_held_out(spec: str, scene, max_views: int):
+    """Test cameras and images of a dataset (its scene must be the checkpoint's)."""
+    from nerdf.train.distill import HeldOut
+
+    if max_views < 1:
+        raise ValueError(f"--max-views must be >= 1, got {max_views}")
+    if spec.startswith("builtin:"):
+        from nerdf.train import builtin
+        dataset = builtin.load_builtin(spec, Path.home() / ".cache" / "nerdf",
+                                       log=lambda m: print(m, file=sys.stderr))[0]
+    else:
+        from nerdf.train.datasets import load_dataset
+        dataset = load_dataset(spec, max_views=max_views)
+    if "test" not in dataset.split or not dataset.split["test"]:
+        raise ValueError(f"{spec}: dataset has no test views for --data")
+    if not _same_scene(dataset.scene, scene):
+        raise ValueError(f"{spec}: dataset scene ({dataset.scene.kind}, near {dataset.scene.near:g}, "
+                         f"far {dataset.scene.far:g}) is not the checkpoint's ({scene.kind}, near "
+                         f"{scene.near:g}, far {scene.far:g})")
+    cams, images = dataset.subset("test")
+    return HeldOut(cams[:max_views], images[:max_views])
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """A few human-readable lines."""
+    lines = [f"{PROG}: wrote {report['path']} ({report['size_mb']:.2f} MB, {report['head']} head, "
+             f"{report['params'] / 1e6:.2f} M params, {report['flops_per_ray'] / 1e6:.2f} "
+             f"MFLOP/ray, opset {report['opset']}, {report['exporter']})"]
+    par = report["parity"]
+    held = (f", held-out {par['held_out']['rgb_max_abs']:.2g} ({par['held_out']['rays']} rays, "
+            f"worst view)" if "held_out" in par else "")
+    lines.append(f"  parity ORT CPU vs PyTorch, rgb max abs: random {par['random']['rgb_max_abs']:.2g} "
+                 f"({par['random']['rays']} rays){held}; tolerance {report['parity_tolerance']:g}")
+    audit = report["audit"]
+    lines.append(f"  graph: {audit['nodes']} nodes, {audit['sin_cos']} Sin/Cos, "
+                 f"{audit['shape_ops']} shape ops, float64: {'none' if not audit['float64'] else audit['float64']}")
+    if "int8" in report:
+        q = report["int8"]
+        psnr = (f", PSNR loss {q['psnr_loss_db']:.3f} dB vs images" if q.get("psnr_loss_db") is not None
+                else f", PSNR vs fp32 {q['psnr_vs_fp32_db']:.1f} dB" if q.get("psnr_vs_fp32_db") is not None
+                else "")
+        lines.append(f"  int8: {q['path']} ({q['size_mb']:.2f} MB, "
+                     f"{'per-channel' if q['per_channel'] else 'per-tensor'}) rgb max abs "
+                     f"{q['rgb_max_abs']:.2g}, mean {q['rgb_mean_abs']:.2g}{psnr}")
+    if "fps" in report:
+        f = report["fps"]
+        parts = [f"ORT fp32 {f['fps_ort_fp32']:.2f} fps (x{f['speedup_ort_fp32_vs_torch']:.2f})"]
+        if "fps_ort_int8" in f:
+            parts.append(f"ORT int8 {f['fps_ort_int8']:.2f} fps (x{f['speedup_ort_int8_vs_torch']:.2f})")
+        parts.append(f"PyTorch eager {f['fps_torch_eager']:.2f} fps")
+        lines.append(f"  speed {f['frame']} on CPU: " + ", ".join(parts))
+    return "\n".join(lines)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from nerdf.export.onnx_export import export_student, export_teacher
+
+    checkpoint = Path(args.checkpoint)
+    out = Path(args.output) if args.output else _default_output(checkpoint)
+    if out.suffix != ".onnx":
+        raise ValueError(f"{out}: output name must end in .onnx")
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"{out}: output folder {out.parent} does not exist")
+    if not 13 <= args.opset <= 21:
+        raise ValueError(f"--opset must be in 13..21, got {args.opset}")
+    if out.resolve() == checkpoint.resolve():
+        raise ValueError(f"{out}: output would overwrite the checkpoint")
+    module, kind = load_exportable(checkpoint)
+    held_out = load_held_out(args.data, module.scene, args.max_views) if args.data else None
+    export = export_student if kind == "student" else export_teacher
+    report = export(module, out, opset=args.opset, int8=args.int8, held_out_rays=held_out,
+                    bench=not args.no_bench)
+    print(json.dumps(report, indent=1) if args.json else format_report(report))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of nerdf-export; returns the exit status."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:  # argparse: --help (0) or a usage error (2)
+        return int(stop.code or 0)
+    return run_command(PROG, lambda: _export(args), debug=args.debug)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

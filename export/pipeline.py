@@ -1,0 +1,170 @@
+"""``nerdf-pipeline``: the whole job on the built-in forward-facing scene, in one command.
+
+    generate scene -> train a teacher from its images -> distil NeRDF from that teacher
+    -> export ONNX (parity-checked) -> render held-out views and a camera path through onnxruntime
+    -> summary.json
+
+Each stage is the same code the individual commands run; this module only chains them and times
+them. Budgets default to a run of about 10-15 minutes on a 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nerdf.runtime.cli_common import run_command
+
+
+def _log(msg: str) -> None:
+    print(f"[nerdf-pipeline] {msg}", file=sys.stderr, flush=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nerdf-pipeline", description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=Path("runs/demo"))
+    p.add_argument("--views", type=int, default=30)
+    p.add_argument("--size", default="128x96")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--teacher-minutes", type=float, default=4.0)
+    p.add_argument("--student-minutes", type=float, default=6.0)
+    p.add_argument("--depth", type=int, default=4, help="student depth (paper default 8)")
+    p.add_argument("--width", type=int, default=256, help="student width (paper default 384)")
+    p.add_argument("--K", dest="n_fourier", type=int, default=12)
+    p.add_argument("--path-frames", type=int, default=30)
+    p.add_argument("--provider", default="cpu")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--debug", action="store_true")
+    return p
+
+
+def run(args) -> int:
+    import torch
+
+    from nerdf.export.onnx_export import export_student
+    from nerdf.runtime.images import write_png
+    from nerdf.runtime.model import NerdfModel
+    from nerdf.runtime.poses import focus_depth_from_bounds, spiral_path, write_camera_path
+    from nerdf.train import builtin
+    from nerdf.train.cli_train import _with_pose_distribution
+    from nerdf.train.datasets import load_dataset
+    from nerdf.train.distill import DistillConfig, HeldOut, distill, load_student
+    from nerdf.train.evaluation import psnr
+    from nerdf.train.student import StudentConfig
+    from nerdf.train.teacher_training import train_teacher
+    from nerdf.train.teachers import load_teacher
+
+    start = time.monotonic()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    stages: dict[str, float] = {}
+
+    def stage(name: str, t0: float) -> None:
+        stages[name] = round(time.monotonic() - t0, 1)
+        _log(f"{name} done in {stages[name]} s (total {time.monotonic() - start:.0f} s)")
+
+    t0 = time.monotonic()
+    _log(f"1/5 generating the built-in forward scene ({args.views} views, {w}x{h})")
+    folder = builtin.ensure_builtin_scene("forward", out / "scenes", args.views, w, h, args.seed,
+                                          log=_log)
+    dataset = _with_pose_distribution(load_dataset(folder))
+    test_cams, test_images = dataset.subset("test")
+    train_cams, _ = dataset.subset("train")
+    stage("scene", t0)
+
+    t0 = time.monotonic()
+    _log(f"2/5 training the grid teacher from the images ({args.teacher_minutes} min)")
+    teacher_path = out / "teacher.pt"
+    teacher_metrics = train_teacher(dataset, model_type="grid", out_path=teacher_path,
+                                    minutes=args.teacher_minutes, seed=args.seed, log=_log)
+    teacher = load_teacher(teacher_path)
+    stage("teacher", t0)
+
+    t0 = time.monotonic()
+    _log(f"3/5 distilling NeRDF D={args.depth} W={args.width} K={args.n_fourier} "
+         f"({args.student_minutes} min)")
+    student_path = out / "student.pt"
+    depths = dataset.depths[dataset.split["test"]] if dataset.depths is not None else None
+    cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
+                        checkpoint_every=200, seed=args.seed)
+    student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier)
+    last = [0.0]
+
+    def progress(step, total, info):
+        if time.monotonic() - last[0] > 20:
+            last[0] = time.monotonic()
+            _log(f"   student step {step}: " + ", ".join(f"{k} {v}" for k, v in info.items()))
+
+    student_metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
+                                 dataset.scene, student_cfg, cfg, student_path, progress=progress,
+                                 log=_log)
+    stage("student", t0)
+
+    t0 = time.monotonic()
+    _log("4/5 exporting to ONNX (parity against torch)")
+    student, _ = load_student(student_path)
+    onnx_path = out / "scene.onnx"
+    report = export_student(student, onnx_path, held_out_rays=HeldOut(test_cams, test_images))
+    stage("export", t0)
+
+    t0 = time.monotonic()
+    _log("5/5 rendering held-out views and a camera path through onnxruntime")
+    model = NerdfModel.open(onnx_path, provider=args.provider, threads=args.threads)
+    frames_dir = out / "frames"
+    onnx_psnr, frame_times = [], []
+    for i, (cam, image) in enumerate(zip(test_cams, test_images)):
+        t1 = time.perf_counter()
+        res = model.render_camera(cam)
+        frame_times.append(time.perf_counter() - t1)
+        onnx_psnr.append(psnr(res["rgb"], image))
+        write_png(frames_dir / "test" / f"view_{i:03d}.png", res["rgb"])
+    path = spiral_path(train_cams, n_frames=args.path_frames,
+                       focus_depth=focus_depth_from_bounds(dataset.scene.near, dataset.scene.far))
+    write_camera_path(out / "camera_path.json", path)
+    for i, cam in enumerate(path):
+        t1 = time.perf_counter()
+        res = model.render_camera(cam)
+        frame_times.append(time.perf_counter() - t1)
+        write_png(frames_dir / "path" / f"frame_{i:05d}.png", res["rgb"])
+    stage("render", t0)
+
+    summary = {
+        "teacher_psnr": teacher_metrics.get("held_out", {}).get("psnr", teacher_metrics.get("psnr")),
+        "student_psnr_torch": student_metrics["held_out"]["psnr"],
+        "student_psnr_onnx": float(np.mean(onnx_psnr)),
+        "student_ssim_torch": student_metrics["held_out"].get("ssim"),
+        "student_depth_abs_rel": student_metrics["held_out"].get("depth_abs_rel"),
+        "parity_max_abs": report["parity"]["max_abs"] if isinstance(report.get("parity"), dict)
+        else report.get("parity_max_abs"),
+        "fps_onnx": float(len(frame_times) / sum(frame_times)),
+        "frame_size": [w, h],
+        "provider": model.providers[0] if model.providers else args.provider,
+        "minutes": round((time.monotonic() - start) / 60.0, 2),
+        "stages_seconds": stages,
+        "student": student_cfg.to_dict(),
+        "student_steps": student_metrics["steps"],
+        "outputs": {"teacher": "teacher.pt", "student": "student.pt", "onnx": "scene.onnx",
+                    "frames": "frames/", "camera_path": "camera_path.json"},
+    }
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    tmp.replace(out / "summary.json")
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_command("nerdf-pipeline", lambda: run(args), debug=args.debug)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

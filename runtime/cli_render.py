@@ -1,0 +1,208 @@
+"""nerdf-render: render the frames of a pose file with a nerdf model (torch-free).
+
+    nerdf-render POSE -m scene.onnx -o frames/ [--provider cpu|cuda|tensorrt|openvino|auto]
+                 [--format png|exr] [--depth] [--threads N] [--chunk N] [--width W] [--height H]
+                 [--json] [--quiet] [--debug]
+    nerdf-render --info -m scene.onnx
+
+POSE is any format runtime.poses reads (our camera JSON, Blender / nerfstudio transforms,
+nerfstudio camera_path, LLFF poses_bounds.npy); intrinsics and size it leaves out come from the
+model's default camera, and --width/--height rescale every camera.
+
+Outputs in OUTDIR: frame_00000.png ... (8-bit rgb), or frame_00000.exr ... (float R, G, B,
+A = opacity, Z = depth); with --depth also depth_00000.png ... (colour-mapped inverse depth,
+near = bright, one range for the whole path so a video does not flicker). Every pose is parsed
+before anything is rendered, so a bad pose file writes nothing; each image is written atomically.
+
+Exit status: 0 done, 2 bad input (pose file, model file, provider, arguments), 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from .cli_common import EXIT_BAD_INPUT, run_command
+
+PROG = "nerdf-render"
+FORMATS = ("png", "exr")
+RISK_WARN = 1.0          # pose_risk above this: outside the spread of the training poses
+RISK_LIST = 5            # frames named in the warning
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .model import DEFAULT_CHUNK, PROVIDER_CHOICES
+
+    p = argparse.ArgumentParser(prog=PROG, description="Render the cameras of a pose file with a "
+                                "nerdf model (ONNX), or print the model's metadata with --info.")
+    p.add_argument("pose", nargs="?", help="pose file (camera JSON, transforms.json, "
+                   "camera_path.json, poses_bounds.npy)")
+    p.add_argument("-m", "--model", required=True, help="model file written by nerdf-export")
+    p.add_argument("-o", "--output", help="output folder (created if missing)")
+    p.add_argument("--provider", default="cpu", choices=PROVIDER_CHOICES,
+                   help="onnxruntime execution provider (default cpu; a GPU provider that is not "
+                        "active is an error, never a silent CPU fallback)")
+    p.add_argument("--format", default="png", choices=FORMATS, help="image format (default png)")
+    p.add_argument("--depth", action="store_true",
+                   help="also write colour-mapped depth PNGs (depth_00000.png ...)")
+    p.add_argument("--threads", type=_positive_int, help="onnxruntime intra-op threads")
+    p.add_argument("--chunk", type=_positive_int, default=DEFAULT_CHUNK,
+                   help=f"rays per onnxruntime call (default {DEFAULT_CHUNK}; memory grows with it)")
+    p.add_argument("--width", type=_positive_int, help="render width (intrinsics scale with it)")
+    p.add_argument("--height", type=_positive_int, help="render height (intrinsics scale with it)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.add_argument("--info", action="store_true", help="print the model's metadata as JSON and exit")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def _progress(enabled: bool, total: int) -> tuple[Callable[[int, float], None], Callable[[], None]]:
+    """A one-line stderr progress display: (update(done, fps), close())."""
+    interactive = enabled and sys.stderr.isatty()
+    state = {"shown": False}
+
+    def update(done: int, fps: float) -> None:
+        if not enabled:
+            return
+        width = 24
+        filled = int(width * done / max(total, 1))
+        line = f"{PROG}: [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames  {fps:.2f} fps"
+        if interactive:
+            print("\r" + line, end="", file=sys.stderr, flush=True)
+            state["shown"] = True
+        elif done == total or done == 1:
+            print(line, file=sys.stderr, flush=True)
+
+    def close() -> None:
+        if state["shown"]:
+            print(file=sys.stderr, flush=True)
+
+    return update, close
+
+
+def pose_risks(model, cameras) -> list[float] | None:
+    """pose_risk of every camera, or None when the model carries no (usable) pose statistics."""
+    dist = model.scene.pose_distribution
+    if not dist:
+        return None
+    from .pose_stats import pose_risk
+
+    try:
+        return [float(pose_risk(dist, cam.c2w)) for cam in cameras]
+    except ValueError as err:
+        print(f"{PROG}: warning: {model.path.name}: scene.pose_distribution is unusable ({err}); "
+              f"pose risk not checked", file=sys.stderr)
+        return None
+
+
+def _warn_risk(risks: list[float] | None, cameras, pose: str) -> None:
+    if not risks:
+        return
+    far = [i for i, r in enumerate(risks) if r > RISK_WARN]
+    if not far:
+        return
+    worst = max(far, key=lambda i: risks[i])
+    named = ", ".join(str(i) for i in far[:RISK_LIST]) + (", ..." if len(far) > RISK_LIST else "")
+    print(f"{PROG}: warning: {pose}: {len(far)} of {len(cameras)} frames lie outside the training "
+          f"poses (pose risk > {RISK_WARN:g}; max {risks[worst]:.2f} at frame {worst}; frames "
+          f"{named}); expect artefacts there", file=sys.stderr)
+
+
+def _render(args: argparse.Namespace) -> int:
+    from .images import depth_range, depth_to_png, write_exr, write_png
+    from .model import NerdfModel
+    from .poses import load_poses
+
+    model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads)
+    if args.info:
+        info = {"file": Path(args.model).name, "providers": model.providers,
+                **model.metadata_json()}
+        print(json.dumps(info, indent=2))
+        return 0
+    if not args.pose:
+        raise ValueError("a POSE file is required (or --info)")
+    if not args.output:
+        raise ValueError("-o/--output OUTDIR is required")
+    out_dir = Path(args.output)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NotADirectoryError(f"{out_dir}: output exists and is not a folder")
+
+    # Parse and check every pose before rendering or creating anything.
+    cameras = load_poses(args.pose, default_camera=model.scene.default_camera,
+                         width=args.width, height=args.height)
+    risks = pose_risks(model, cameras)
+    _warn_risk(risks, cameras, args.pose)
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    update, close = _progress(not args.quiet, len(cameras))
+    outputs, depth_outputs = [], []
+    render_s, start = 0.0, time.perf_counter()
+    depth_span = None
+    try:
+        for k, cam in enumerate(cameras):
+            t0 = time.perf_counter()
+            out = model.render_camera(cam, chunk=args.chunk)
+            render_s += time.perf_counter() - t0
+            name = f"frame_{k:05d}.{args.format}"
+            if args.format == "png":
+                write_png(out_dir / name, out["rgb"])
+            else:
+                write_exr(out_dir / name, out["rgb"], depth=out["depth"], opacity=out["opacity"])
+            outputs.append(str(out_dir / name))
+            if args.depth:
+                if depth_span is None:  # one range for the whole path: no flicker
+                    depth_span = depth_range(out["depth"], out["opacity"])
+                dname = out_dir / f"depth_{k:05d}.png"
+                depth_to_png(dname, out["depth"], out["opacity"], *depth_span)
+                depth_outputs.append(str(dname))
+            update(k + 1, (k + 1) / render_s if render_s > 0 else 0.0)
+    finally:
+        close()
+    wall = time.perf_counter() - start
+    summary: dict[str, Any] = {
+        "frames": len(cameras),
+        "mean_fps": len(cameras) / render_s if render_s > 0 else None,
+        "wall_fps": len(cameras) / wall if wall > 0 else None,
+        "provider": model.provider,
+        "providers": model.providers,
+        "width": cameras[0].width, "height": cameras[0].height,
+        "format": args.format,
+        "outputs": outputs,
+        "depth_outputs": depth_outputs,
+        "max_pose_risk": max(risks) if risks else None,
+        "seconds": wall,
+    }
+    if args.json:
+        print(json.dumps(summary))
+    elif not args.quiet:
+        print(f"{PROG}: wrote {len(outputs)} frames to {out_dir} "
+              f"({summary['mean_fps']:.2f} fps rendering, {model.provider})", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of nerdf-render; returns the exit status."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:  # argparse: --help (0) or a usage error (2)
+        return EXIT_BAD_INPUT if stop.code else 0
+    return run_command(PROG, lambda: _render(args), debug=args.debug)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,257 @@
+"""A nerdf model file opened for rendering: numpy + onnxruntime only (no torch).
+
+    model = NerdfModel.open("scene.onnx", provider="cpu", threads=2)
+    out = model.render_camera(model.default_camera)      # rgb [H,W,3], depth [H,W], opacity [H,W]
+
+The graph (see ``contract``) does all NeRDF maths; this module checks that a file is a nerdf model
+of a version it reads, picks the execution provider (and refuses onnxruntime's silent fallback to
+CPU when a GPU was asked for), generates pinhole rays chunk by chunk and runs them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from . import contract
+from .cameras import Camera, rays_for_pixels
+from .contract import SceneInfo
+
+# Rays per onnxruntime call. Peak memory grows linearly with it (onnxruntime keeps ~25 KB of
+# intermediates per ray for the paper's D=8, W=384 student: the [chunk, 1135] encoding, its
+# pieces and the [chunk, W] activations) while CPU throughput is flat, or better, below ~16k rays.
+# Measured peak RSS of a 504x378 render (D=8, W=384): ~0.16 GB at 4096 rays per call, ~0.44 GB at
+# 16384, ~1.9 GB at 65536. GPU providers want larger chunks: pass chunk= / --chunk.
+DEFAULT_CHUNK = 8192
+
+# Our provider names -> onnxruntime's, and the list handed to the session for each. CPU is always
+# last so that single nodes a GPU provider cannot run still run (that is not a silent fallback:
+# the requested provider must still be the session's first one, checked in open()).
+PROVIDERS = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+    "openvino": "OpenVINOExecutionProvider",
+}
+_SESSION_PROVIDERS = {
+    "cpu": ["CPUExecutionProvider"],
+    "cuda": ["CUDAExecutionProvider", "CPUExecutionProvider"],
+    "tensorrt": ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"],
+    "openvino": ["OpenVINOExecutionProvider", "CPUExecutionProvider"],
+}
+# "auto" takes the first available of these. TensorRT is left out on purpose: it compiles an
+# engine when the session starts (minutes for a new model), which nobody should get unasked.
+AUTO_ORDER = ("cuda", "openvino", "cpu")
+PROVIDER_CHOICES = (*PROVIDERS, "auto")
+
+
+class ModelError(ValueError):
+    """A file is not a usable nerdf model (not ONNX, not ours, wrong version); names file and key."""
+
+
+class ProviderError(ValueError):
+    """The requested execution provider is unknown, not installed, or did not become active."""
+
+
+def available_providers() -> list[str]:
+    """Our names of the providers this onnxruntime build offers (e.g. ["cpu"])."""
+    have = set(ort.get_available_providers())
+    return [name for name, ort_name in PROVIDERS.items() if ort_name in have]
+
+
+def resolve_provider(provider: str) -> str:
+    """Our provider name for a request ("auto" -> the best available); raises ProviderError."""
+    name = str(provider).lower()
+    if name not in PROVIDER_CHOICES:
+        raise ProviderError(f"unknown provider {provider!r} (choose from {', '.join(PROVIDER_CHOICES)})")
+    have = available_providers()
+    if name == "auto":
+        return next(p for p in AUTO_ORDER if p in have or p == "cpu")
+    if name not in have:
+        hint = " (install onnxruntime-gpu for cuda/tensorrt)" if name in ("cuda", "tensorrt") else ""
+        raise ProviderError(f"provider {name!r} ({PROVIDERS[name]}) is not available in this "
+                            f"onnxruntime build; available: {', '.join(have) or 'none'}{hint}")
+    return name
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return (text.splitlines() or [type(err).__name__])[0][:300]
+
+
+def _camera_from_dict(obj: dict, where: str) -> Camera:
+    """A Camera from our JSON schema (full pinhole form directly; other forms via runtime.poses)."""
+    keys = ("camera_to_world", "fx", "fy", "cx", "cy", "width", "height")
+    try:
+        if all(k in obj for k in keys):
+            return Camera(obj["camera_to_world"], obj["fx"], obj["fy"], obj["cx"], obj["cy"],
+                          obj["width"], obj["height"], str(obj.get("name", "")))
+        from .poses import parse_camera_dict
+        return parse_camera_dict(obj, None, where)
+    except (ValueError, TypeError) as err:
+        raise ModelError(f"{where}: {err}") from None
+
+
+class NerdfModel:
+    """An opened nerdf ONNX model. Use ``NerdfModel.open``; thread-safe for concurrent renders."""
+
+    def __init__(self, session: ort.InferenceSession, metadata: dict[str, Any], path: Path,
+                 provider: str) -> None:
+        self.session = session
+        self._metadata = metadata
+        self.path = path
+        self.provider = provider
+        self._default_camera: Camera | None = None
+        dc = self.scene.default_camera
+        if dc:
+            self._default_camera = _camera_from_dict(dc, f"{path}: metadata scene.default_camera")
+
+    # ----------------------------------------------------------------------------- opening
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, provider: str = "cpu", threads: int | None = None
+             ) -> "NerdfModel":
+        """Open and check a model file.
+
+        Args:
+            path: a .onnx file written by nerdf-export.
+            provider: "cpu", "cuda", "tensorrt", "openvino" or "auto" (best available of
+                AUTO_ORDER). A named provider must be the session's first provider afterwards,
+                otherwise ProviderError: onnxruntime would silently run on CPU instead.
+            threads: intra-op threads (None: onnxruntime's default, one per physical core).
+        Raises:
+            ModelError naming the file (and the metadata key) for anything but a nerdf model of a
+            supported version; ProviderError for provider problems.
+        """
+        path = Path(path)
+        name = resolve_provider(provider)
+        if threads is not None and (isinstance(threads, bool) or int(threads) != threads
+                                    or int(threads) < 1):
+            raise ValueError(f"threads must be a positive integer, got {threads!r}")
+        if not path.is_file():
+            raise ModelError(f"{path}: model file not found")
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.log_severity_level = 3  # provider-fallback chatter is handled (loudly) below
+        if threads is not None:
+            opts.intra_op_num_threads = int(threads)
+        opts.inter_op_num_threads = 1
+        try:
+            session = ort.InferenceSession(str(path), opts, providers=_SESSION_PROVIDERS[name])
+        except Exception as err:  # onnxruntime raises its own exception types per failure
+            raise ModelError(f"{path}: not a loadable ONNX model ({_first_line(err)})") from None
+        active = session.get_providers()
+        if not active or active[0] != PROVIDERS[name]:
+            raise ProviderError(f"{path}: provider {name!r} ({PROVIDERS[name]}) did not become "
+                                f"active (onnxruntime runs on {', '.join(active) or 'nothing'}); "
+                                f"refusing to fall back silently")
+        props = session.get_modelmeta().custom_metadata_map
+        try:
+            metadata = contract.decode_metadata(dict(props), source=str(path))
+        except ValueError as err:
+            raise ModelError(str(err)) from None
+        inputs = [i.name for i in session.get_inputs()]
+        outputs = [o.name for o in session.get_outputs()]
+        if inputs != list(contract.INPUTS) or any(o not in outputs for o in contract.OUTPUTS):
+            raise ModelError(f"{path}: graph inputs {inputs} / outputs {outputs} do not match the "
+                             f"nerdf contract ({list(contract.INPUTS)} -> {list(contract.OUTPUTS)})")
+        return cls(session, metadata, path, name)
+
+    # ----------------------------------------------------------------------------- properties
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """Decoded metadata_props (``scene`` as a SceneInfo)."""
+        return self._metadata
+
+    def metadata_json(self) -> dict[str, Any]:
+        """The metadata as plain JSON-able data (``scene`` as a dict)."""
+        out = dict(self._metadata)
+        out["scene"] = self.scene.to_dict()
+        return out
+
+    @property
+    def scene(self) -> SceneInfo:
+        return self._metadata["scene"]
+
+    @property
+    def head(self) -> str:
+        return self._metadata["head"]
+
+    @property
+    def default_camera(self) -> Camera | None:
+        """The camera stored in the scene metadata (None when the model has none)."""
+        return self._default_camera
+
+    @property
+    def providers(self) -> list[str]:
+        """onnxruntime's active providers, first one first (e.g. ["CPUExecutionProvider"])."""
+        return list(self.session.get_providers())
+
+    def __repr__(self) -> str:
+        return f"NerdfModel({self.path.name!r}, head={self.head!r}, provider={self.provider!r})"
+
+    # ----------------------------------------------------------------------------- rendering
+
+    def _run(self, o: np.ndarray, d: np.ndarray) -> list[np.ndarray]:
+        return self.session.run(list(contract.OUTPUTS), {"rays_o": o, "rays_d": d})
+
+    def render_rays(self, rays_o: np.ndarray, rays_d: np.ndarray, chunk: int = DEFAULT_CHUNK
+                    ) -> dict[str, np.ndarray]:
+        """Render world rays.
+
+        Args:
+            rays_o, rays_d: [N, 3] (any float dtype; run as float32). Directions need not be unit.
+            chunk: rays per onnxruntime call.
+        Returns:
+            {"rgb": [N, 3], "depth": [N], "opacity": [N]} float32.
+        """
+        chunk = _check_chunk(chunk)
+        o = np.ascontiguousarray(rays_o, dtype=np.float32)
+        d = np.ascontiguousarray(rays_d, dtype=np.float32)
+        if o.ndim != 2 or o.shape[1] != 3 or o.shape != d.shape:
+            raise ValueError(f"rays_o and rays_d must both be [N, 3], got {o.shape} and {d.shape}")
+        n = o.shape[0]
+        out = {"rgb": np.empty((n, 3), np.float32), "depth": np.empty(n, np.float32),
+               "opacity": np.empty(n, np.float32)}
+        for i in range(0, n, chunk):
+            rgb, depth, opacity = self._run(o[i:i + chunk], d[i:i + chunk])
+            out["rgb"][i:i + chunk] = rgb
+            out["depth"][i:i + chunk] = depth
+            out["opacity"][i:i + chunk] = opacity
+        return out
+
+    def render_camera(self, cam: Camera, chunk: int = DEFAULT_CHUNK) -> dict[str, np.ndarray]:
+        """Render a pinhole camera; rays are generated per chunk, so memory stays bounded by
+        ``chunk`` (plus the output images) however large the frame.
+
+        Returns:
+            {"rgb": [H, W, 3], "depth": [H, W], "opacity": [H, W]} float32, row-major pixels.
+        """
+        chunk = _check_chunk(chunk)
+        h, w = cam.height, cam.width
+        n = h * w
+        rgb = np.empty((n, 3), np.float32)
+        depth = np.empty(n, np.float32)
+        opacity = np.empty(n, np.float32)
+        for i in range(0, n, chunk):
+            idx = np.arange(i, min(i + chunk, n))
+            u = (idx % w) + 0.5
+            v = (idx // w) + 0.5
+            o, d = rays_for_pixels(cam, u, v)
+            c_rgb, c_depth, c_opacity = self._run(o.astype(np.float32), d.astype(np.float32))
+            rgb[i:i + len(idx)] = c_rgb
+            depth[i:i + len(idx)] = c_depth
+            opacity[i:i + len(idx)] = c_opacity
+        return {"rgb": rgb.reshape(h, w, 3), "depth": depth.reshape(h, w),
+                "opacity": opacity.reshape(h, w)}
+
+
+def _check_chunk(chunk: Any) -> int:
+    if isinstance(chunk, bool) or int(chunk) != chunk or int(chunk) < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    return int(chunk)

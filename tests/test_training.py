@@ -1,0 +1,174 @@
+"""Distillation end to end on the tiny built-in scene: it learns, it resumes after SIGKILL, it
+refuses bad checkpoints, it stops cleanly on a non-finite loss, and two DDP ranks stay in sync."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nerdf.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill, load_student
+from nerdf.train.student import StudentConfig
+
+from conftest import TINY
+
+SMALL = StudentConfig(depth=2, width=64, n_fourier=6, n_points=8, n_samples=32)
+
+
+def held_out(dataset):
+    cams, images = dataset.subset("test")
+    depths = dataset.depths[dataset.split["test"]] if dataset.depths is not None else None
+    return HeldOut(cams, images, depths)
+
+
+def run(tiny_forward, out, steps, **kw):
+    dataset, teacher = tiny_forward
+    cfg = DistillConfig(steps=steps, batch_rays=512, eval_every=0, checkpoint_every=50,
+                        warmup_steps=20, **kw)
+    cams, _ = dataset.subset("train")
+    return distill(teacher, cams, held_out(dataset), dataset.scene, SMALL, cfg, out)[0]
+
+
+def test_distillation_measurably_improves_psnr(tiny_forward, tmp_path):
+    before = run(tiny_forward, tmp_path / "s0.pt", 0)["held_out"]["psnr"]
+    after = run(tiny_forward, tmp_path / "s.pt", 300)["held_out"]["psnr"]
+    assert after > before + 3.0, (before, after)
+    metrics = json.loads((tmp_path / "s.pt.metrics.json").read_text())
+    assert metrics["steps"] == 300 and metrics["held_out"]["psnr"] == pytest.approx(after)
+    assert "depth_abs_rel" in metrics["held_out"]
+
+
+def test_checkpoint_describes_itself(tiny_forward, tmp_path):
+    run(tiny_forward, tmp_path / "s.pt", 5)
+    student, ckpt = load_student(tmp_path / "s.pt")
+    assert ckpt["kind"] == "student" and ckpt["model"]["width"] == 64
+    assert ckpt["scene"]["kind"] == "ndc" and ckpt["step"] == 5
+    o, d = torch.zeros(4, 3), torch.tensor([[0.0, 0.0, -1.0]]).repeat(4, 1)
+    assert torch.isfinite(student(o, d)["rgb"]).all()
+
+
+def test_same_seed_same_weights(tiny_forward, tmp_path):
+    run(tiny_forward, tmp_path / "a.pt", 20)
+    run(tiny_forward, tmp_path / "b.pt", 20)
+    a = load_checkpoint(tmp_path / "a.pt")["state_dict"]
+    b = load_checkpoint(tmp_path / "b.pt")["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_truncated_checkpoint_is_refused(tiny_forward, tmp_path):
+    run(tiny_forward, tmp_path / "s.pt", 2)
+    data = (tmp_path / "s.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="cut.pt"):
+        load_student(tmp_path / "cut.pt")
+
+
+def test_wrong_version_checkpoint_is_refused(tmp_path):
+    torch.save({"nerdf_checkpoint": 99, "kind": "student"}, tmp_path / "v99.pt")
+    with pytest.raises(CheckpointError, match="version 99"):
+        load_checkpoint(tmp_path / "v99.pt")
+    torch.save({"some": "dict"}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="not a nerdf checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+
+
+class Evil:
+    def __reduce__(self):
+        return (os.system, (f"touch {Evil.marker}",))
+
+
+def test_pickle_that_runs_code_is_refused_and_never_runs(tmp_path):
+    Evil.marker = tmp_path / "pwned"
+    torch.save({"nerdf_checkpoint": 1, "payload": Evil()}, tmp_path / "evil.pt")
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "evil.pt")
+    assert not Evil.marker.exists()
+
+
+def test_atomic_save_leaves_no_temp_files(tmp_path):
+    save_checkpoint(tmp_path / "c.pt", {"kind": "student", "model": {}, "scene": {}, "state_dict": {}})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.pt"]
+
+
+def test_non_finite_loss_stops_with_clear_error_and_keeps_checkpoint(tiny_forward, tmp_path):
+    dataset, teacher = tiny_forward
+    out = tmp_path / "s.pt"
+    run(tiny_forward, out, 50)
+    good = out.read_bytes()
+
+    class PoisonedTeacher:
+        def render(self, o, d):
+            r = teacher.render(o, d)
+            r.rgb = torch.full_like(r.rgb, float("nan"))
+            return r
+
+    cams, _ = dataset.subset("train")
+    cfg = DistillConfig(steps=100, batch_rays=256, eval_every=0, checkpoint_every=50)
+    with pytest.raises(TrainingError, match="nan"):
+        distill(PoisonedTeacher(), cams, held_out(dataset), dataset.scene, SMALL, cfg, out,
+                resume=True)
+    assert out.read_bytes() == good
+
+
+def _train_cmd(cache, out, steps):
+    return [sys.executable, "-m", "nerdf.train.cli_train", "student", "--scene", "builtin:forward",
+            "--cache", str(cache), "--scene-views", str(TINY["n_views"]),
+            "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out),
+            "--steps", str(steps), "--depth", "2", "--width", "64", "--K", "6", "--points", "8",
+            "--samples", "32", "--batch", "512", "--eval-every", "0", "--checkpoint-every", "25",
+            "--threads", "1", "--quiet"]
+
+
+def test_sigkill_then_resume_continues_from_checkpoint(scene_cache, tmp_path):
+    out = tmp_path / "s.pt"
+    steps = 150
+    proc = subprocess.Popen(_train_cmd(scene_cache, out, steps), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if out.exists() and load_checkpoint(out)["step"] >= 50:
+            break
+        if proc.poll() is not None:
+            pytest.fail(f"training exited early: {proc.stderr.read()}")
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = load_checkpoint(out)["step"]
+    assert 50 <= killed_at < steps
+
+    resumed = subprocess.run(_train_cmd(scene_cache, out, steps) + ["--resume"],
+                             capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"from step {killed_at}" in resumed.stderr
+    assert load_checkpoint(out)["step"] == steps
+
+    reference = tmp_path / "ref.pt"
+    subprocess.run(_train_cmd(scene_cache, reference, steps), check=True, capture_output=True,
+                   timeout=600)
+    a = json.loads((tmp_path / "s.pt.metrics.json").read_text())["held_out"]["psnr"]
+    b = json.loads((tmp_path / "ref.pt.metrics.json").read_text())["held_out"]["psnr"]
+    assert abs(a - b) < 0.2, (a, b)
+
+
+@pytest.mark.slow
+def test_two_ddp_ranks_hold_identical_weights(scene_cache, tmp_path):
+    worker = Path(__file__).parent / "helpers" / "ddp_worker.py"
+    result = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+         "--master_port", str(29500 + os.getpid() % 1000), str(worker), str(scene_cache),
+         str(tmp_path)],
+        capture_output=True, text=True, timeout=600,
+        env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert result.returncode == 0, result.stderr[-3000:]
+    reports = [json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert reports[0]["checksum"] == reports[1]["checksum"]
+    assert reports[0]["first_pose"] != reports[1]["first_pose"]  # own OVS stream per rank
+    assert reports[0]["max_abs_diff"] == 0.0
+    assert (tmp_path / "ddp.pt").exists() and not (tmp_path / "ddp.pt.rank1").exists()
