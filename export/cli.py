@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -137,6 +138,15 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _emit(text: str) -> None:
+    """Print to stdout; a reader that went away (``| head``) is not an error."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        # Point stdout at /dev/null so the interpreter's final flush does not fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def _export(args: argparse.Namespace) -> int:
     from nerdf.export.onnx_export import export_student, export_teacher
 
@@ -155,7 +165,7 @@ def _export(args: argparse.Namespace) -> int:
     export = export_student if kind == "student" else export_teacher
     report = export(module, out, opset=args.opset, int8=args.int8, held_out_rays=held_out,
                     bench=not args.no_bench)
-    print(json.dumps(report, indent=1) if args.json else format_report(report))
+    _emit(json.dumps(report, indent=1) if args.json else format_report(report))
     return 0
 
 

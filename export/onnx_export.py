@@ -22,7 +22,7 @@ import tempfile
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import onnx
@@ -156,24 +156,70 @@ def scene_camera(scene: SceneInfo) -> Camera:
     return Camera.from_fov(c2w, 50.0, 128, 96)
 
 
+def training_like_cameras(scene: SceneInfo, n: int = 8, seed: int = 0) -> list[Camera]:
+    """Cameras spread like the training poses (scene.pose_distribution), default intrinsics.
+
+    Orbit rigs: random azimuths (and elevations within the training spread) at the mean radius,
+    looking at the centre. Forward rigs: the default camera's rotation at positions drawn from
+    the training positions' principal axes and spread. Without usable statistics: the default
+    camera alone.
+    """
+    from nerdf.runtime.poses import look_at
+
+    base = scene_camera(scene)
+    dist = scene.pose_distribution or {}
+    rng = np.random.default_rng(seed)
+    cams = [base]
+    try:
+        if dist.get("rig") == "orbit":
+            centre, up = np.asarray(dist["center"], float), np.asarray(dist["up"], float)
+            ref = np.asarray(dist["azimuth_ref"], float)
+            side = np.cross(up, ref)
+            radius = float(dist["radius_mean"])
+            for _ in range(n - 1):
+                az = rng.uniform(0, 2 * np.pi)
+                el = np.deg2rad(float(dist["elevation_mean_deg"])
+                                + rng.uniform(-1, 1) * float(dist["elevation_edge_deg"]))
+                eye = centre + radius * (np.cos(el) * (np.cos(az) * ref + np.sin(az) * side)
+                                         + np.sin(el) * up)
+                c2w = look_at(eye, centre, up)
+                cams.append(Camera(c2w, base.fx, base.fy, base.cx, base.cy, base.width, base.height))
+        elif dist.get("rig") == "forward":
+            mu = np.asarray(dist["position_mean"], float)
+            axes = np.asarray(dist["position_axes"], float)
+            std = np.asarray(dist["position_std"], float)
+            for _ in range(n - 1):
+                c2w = base.c2w.copy()
+                c2w[:3, 3] = mu + axes.T @ (std * rng.normal(size=3))
+                cams.append(Camera(c2w, base.fx, base.fy, base.cx, base.cy, base.width, base.height))
+    except (KeyError, TypeError, ValueError):  # statistics of another version: default only
+        cams = [base]
+    return cams
+
+
 def parity_rays(scene: SceneInfo, n: int = PARITY_RAYS, seed: int = 0
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Random rays near the scene's cameras: [n, 3] origins and directions, float32.
+    """Random rays near the training cameras: [n, 3] origins and directions, float32.
 
-    Origins: the default camera's centre jittered by ORIGIN_JITTER x a scene scale (NDC: the near
-    plane distance; bounded: the camera's distance to the origin, else far). Directions: uniform
-    over the default camera's image plane widened by FRUSTUM_MARGIN on each side.
+    Each ray takes one of training_like_cameras(scene) and a pixel uniform over its image widened
+    by FRUSTUM_MARGIN on each side; its origin is jittered by ORIGIN_JITTER x a scene scale (NDC:
+    the near plane distance; bounded: the camera's distance to the origin, else far).
     """
     rng = np.random.default_rng(seed)
-    cam = scene_camera(scene)
-    centre = cam.c2w[:3, 3]
+    cams = training_like_cameras(scene, seed=seed)
+    base = cams[0]
     if scene.kind == "ndc":
         scale = float(scene.ndc["near"])
     else:
-        scale = float(np.linalg.norm(centre)) or scene.far
-    u = rng.uniform(-FRUSTUM_MARGIN, 1 + FRUSTUM_MARGIN, n) * cam.width
-    v = rng.uniform(-FRUSTUM_MARGIN, 1 + FRUSTUM_MARGIN, n) * cam.height
-    o, d = rays_for_pixels(cam, u, v)
+        scale = float(np.linalg.norm(base.c2w[:3, 3])) or scene.far
+    which = rng.integers(0, len(cams), n)
+    u = rng.uniform(-FRUSTUM_MARGIN, 1 + FRUSTUM_MARGIN, n) * base.width
+    v = rng.uniform(-FRUSTUM_MARGIN, 1 + FRUSTUM_MARGIN, n) * base.height
+    o = np.empty((n, 3))
+    d = np.empty((n, 3))
+    for k, cam in enumerate(cams):
+        sel = which == k
+        o[sel], d[sel] = rays_for_pixels(cam, u[sel], v[sel])
     o = o + rng.normal(0.0, ORIGIN_JITTER * scale, o.shape)
     return o.astype(np.float32), d.astype(np.float32)
 
@@ -323,7 +369,7 @@ def _dynamo_export(wrapped: nn.Module, o: torch.Tensor, d: torch.Tensor, opset: 
         program = torch.onnx.export(wrapped, (o, d), dynamo=True, opset_version=opset,
                                     input_names=list(contract.INPUTS),
                                     output_names=list(contract.OUTPUTS),
-                                    dynamic_shapes=({0: n}, {0: n}), optimize=True)
+                                    dynamic_shapes=({0: n}, {0: n}), optimize=True, verbose=False)
     return program.model_proto.SerializeToString()
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -123,6 +124,15 @@ def _warn_risk(risks: list[float] | None, cameras, pose: str) -> None:
           f"{named}); expect artefacts there", file=sys.stderr)
 
 
+def _emit(text: str) -> None:
+    """Print to stdout; a reader that went away (``| head``) is not an error."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        # Point stdout at /dev/null so the interpreter's final flush does not fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def _render(args: argparse.Namespace) -> int:
     from .images import depth_range, depth_to_png, write_exr, write_png
     from .model import NerdfModel
@@ -132,7 +142,7 @@ def _render(args: argparse.Namespace) -> int:
     if args.info:
         info = {"file": Path(args.model).name, "providers": model.providers,
                 **model.metadata_json()}
-        print(json.dumps(info, indent=2))
+        _emit(json.dumps(info, indent=2))
         return 0
     if not args.pose:
         raise ValueError("a POSE file is required (or --info)")
@@ -188,7 +198,7 @@ def _render(args: argparse.Namespace) -> int:
         "seconds": wall,
     }
     if args.json:
-        print(json.dumps(summary))
+        _emit(json.dumps(summary))
     elif not args.quiet:
         print(f"{PROG}: wrote {len(outputs)} frames to {out_dir} "
               f"({summary['mean_fps']:.2f} fps rendering, {model.provider})", file=sys.stderr)

@@ -64,10 +64,13 @@ def to_uint8(rgb: np.ndarray) -> np.ndarray:
 
 
 def _atomic(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
-    """Run ``write(tmp)`` on a hidden temp file beside ``path`` (same extension), then rename."""
+    """Run ``write(tmp)`` on a hidden temp file beside ``path`` (same extension), then rename.
+    Missing parent folders are created."""
     path = Path(path)
-    if not path.parent.is_dir():
-        raise ImageError(f"{path}: folder {path.parent} does not exist")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ImageError(f"{path}: cannot create folder {path.parent} ({err.strerror or err})") from None
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:

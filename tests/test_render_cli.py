@@ -182,8 +182,11 @@ def test_png_rounding_and_atomic_write(tmp_path):
     assert images.encode_png(rgb) == path.read_bytes()
     with pytest.raises(images.ImageError, match=r"\[H, W, 3\]"):
         images.write_png(tmp_path / "b.png", np.zeros((4, 4)))
-    with pytest.raises(images.ImageError, match="does not exist"):
-        images.write_png(tmp_path / "no" / "c.png", rgb)
+    images.write_png(tmp_path / "new" / "dir" / "c.png", rgb)  # parent folders are created
+    assert (tmp_path / "new" / "dir" / "c.png").is_file()
+    (tmp_path / "file").write_text("")
+    with pytest.raises(images.ImageError, match="cannot create folder"):
+        images.write_png(tmp_path / "file" / "d.png", rgb)
 
 
 def test_exr_float_and_half(tmp_path):

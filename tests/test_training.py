@@ -38,10 +38,10 @@ def run(tiny_forward, out, steps, **kw):
 
 def test_distillation_measurably_improves_psnr(tiny_forward, tmp_path):
     before = run(tiny_forward, tmp_path / "s0.pt", 0)["held_out"]["psnr"]
-    after = run(tiny_forward, tmp_path / "s.pt", 300)["held_out"]["psnr"]
+    after = run(tiny_forward, tmp_path / "s.pt", 600)["held_out"]["psnr"]
     assert after > before + 3.0, (before, after)
     metrics = json.loads((tmp_path / "s.pt.metrics.json").read_text())
-    assert metrics["steps"] == 300 and metrics["held_out"]["psnr"] == pytest.approx(after)
+    assert metrics["steps"] == 600 and metrics["held_out"]["psnr"] == pytest.approx(after)
     assert "depth_abs_rel" in metrics["held_out"]
 
 

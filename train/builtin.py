@@ -34,14 +34,16 @@ def builtin_dir(cache: Path, rig: str, n_views: int, width: int, height: int, se
 
 def ensure_builtin_scene(rig: str, cache: Path, n_views: int = 30, width: int = 128,
                          height: int = 96, seed: int = 0, log=print) -> Path:
-    """Generate the scene into the cache unless an identical one is already there."""
+    """Generate the scene into the cache unless one of the same generator version and
+    parameters is already there (a stale cache from an older field is regenerated)."""
     folder = builtin_dir(cache, rig, n_views, width, height, seed)
     marker = folder / "scene.json"
     if marker.is_file():
         try:
             info = json.loads(marker.read_text())
-            if (info.get("rig"), info.get("n_views"), info.get("width"), info.get("height"),
-                    info.get("seed")) == (rig, n_views, width, height, seed):
+            if (info.get("version"), info.get("rig"), info.get("n_views"), info.get("width"),
+                    info.get("height"), info.get("seed")) == (scenes.SCENE_VERSION, rig, n_views,
+                                                              width, height, seed):
                 return folder
         except json.JSONDecodeError:
             pass

@@ -6,7 +6,7 @@ has features from three plane/line pairs,
 
     f_c(x) = P^xy_c(x, y) L^z_c(z)  (+)  P^xz_c(x, z) L^y_c(y)  (+)  P^yz_c(y, z) L^x_c(x)
 
-(bilinear planes, linear lines, ``F.grid_sample``). Density is softplus(sum of the density
+(bilinear planes, linear lines; channels-last tables looked up with ``F.embedding_bag``). Density is softplus(sum of the density
 features + shift) * scale (per model-space unit length); colour is a small head on a linear
 projection of the appearance features: a 2-layer MLP with the encoded view direction, or
 spherical-harmonic coefficients. Forward-facing scenes spend most components on the xy (image)
@@ -15,7 +15,8 @@ plane, as TensoRF does for LLFF.
 Speed on a CPU comes from doing less work per ray, not from faster kernels:
 - an occupancy grid (updated from the density during training) skips density lookups in empty
   space;
-- colour is evaluated only where a sample's compositing weight exceeds ``app_threshold``;
+- colour is evaluated only at the ``colour_samples`` highest-weight samples of each ray (or, with
+  colour_samples = 0, wherever a weight exceeds ``app_threshold``);
 - the grid starts coarse and is upsampled a few times (coarse-to-fine), so early steps are cheap
   and the geometry settles before fine detail is fitted.
 
@@ -36,7 +37,8 @@ from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.encoding import positional_encoding, spherical_harmonics
 from nerdf.train.rayspace import RaySpace
-from nerdf.train.teachers import TeacherError, TeacherRender, interval_lengths, sample_s
+from nerdf.train.teachers import (TeacherError, TeacherRender, interval_edges, interval_lengths,
+                                   sample_s)
 
 # (plane axes, line axis) of the three VM pairs; axis 0 = x, 1 = y, 2 = z.
 PAIRS = (((0, 1), 2), ((0, 2), 1), ((1, 2), 0))
@@ -63,6 +65,7 @@ DEFAULTS: dict[str, Any] = {
     "occ_res": [128, 128, 128],
     "occ_threshold": 1e-4,     # alpha over one sample step below which a cell counts as empty
     "app_threshold": 1e-4,     # compositing weight below which colour is not evaluated
+    "colour_samples": 12,      # > 0: colour only at the top-k weights of each ray (see forward)
 }
 
 SCENE_DEFAULTS = {
@@ -108,48 +111,112 @@ def _check_config(cfg: dict[str, Any]) -> None:
                            f"({3 * cfg['sh_degrees'] ** 2}), got {cfg['app_dim']}")
 
 
+class _Interpolate(torch.autograd.Function):
+    """out[n] = sum_k w[n, k] table[ind[n, k]] for a channels-last table [rows, C].
+
+    Forward is one ``F.embedding_bag``; backward scatters with ``index_add_`` per corner. Both
+    touch C contiguous floats per corner, which on a CPU is several times faster than
+    ``F.grid_sample`` on a channels-first grid (measured: 4x for C = 48 with horns' rays). No
+    gradient flows to the weights (sample positions are not optimised).
+    """
+
+    @staticmethod
+    def forward(ctx, table: Tensor, ind: Tensor, w: Tensor) -> Tensor:
+        ctx.save_for_backward(ind, w)
+        ctx.rows = table.shape[0]
+        return F.embedding_bag(ind, table, per_sample_weights=w, mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        ind, w = ctx.saved_tensors
+        out = torch.zeros(ctx.rows, grad.shape[1], dtype=grad.dtype, device=grad.device)
+        for k in range(ind.shape[1]):
+            out.index_add_(0, ind[:, k], grad * w[:, k:k + 1])
+        return out, None, None
+
+
+def _linear_corners(x: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Grid coordinate x in [-1, 1] over n nodes (corners aligned) -> (i0 [N], i0 + 1, frac [N])."""
+    u = (x + 1.0) * (0.5 * (n - 1))
+    i0 = torch.clamp(u.floor(), 0, n - 2)
+    return i0.long(), i0.long() + 1, u - i0
+
+
+def _bilinear(table: Tensor, width: int, height: int, x: Tensor, y: Tensor) -> Tensor:
+    """Bilinear lookup in a [height * width, C] row-major table at x (along width), y in [-1, 1]."""
+    x0, x1, fx = _linear_corners(x, width)
+    y0, y1, fy = _linear_corners(y, height)
+    ind = torch.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1], 1)
+    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    return _Interpolate.apply(table, ind, w)
+
+
+def _linear(table: Tensor, n: int, z: Tensor) -> Tensor:
+    z0, z1, fz = _linear_corners(z, n)
+    return _Interpolate.apply(table, torch.stack([z0, z1], 1), torch.stack([1 - fz, fz], 1))
+
+
 class _VMGrid(nn.Module):
-    """Three plane/line pairs with C_k components each; features [N, sum C_k] of points in [-1,1]^3."""
+    """Three plane/line pairs with C_k components each; features [N, sum C_k] of points in [-1,1]^3.
+
+    Planes are channels-last parameters [H, W, C] (H along the plane's second axis), lines [n, C].
+    """
 
     def __init__(self, res: list[int], comps: list[int], std: float, generator=None) -> None:
         super().__init__()
         self.planes = nn.ParameterList()
         self.lines = nn.ParameterList()
-        for (a, b), c_axis in PAIRS:
-            c = int(comps[len(self.planes)])
-            self.planes.append(nn.Parameter(std * torch.randn(1, c, res[b], res[a], generator=generator)))
-            self.lines.append(nn.Parameter(std * torch.randn(1, c, res[c_axis], 1, generator=generator)))
+        for k, ((a, b), c_axis) in enumerate(PAIRS):
+            c = int(comps[k])
+            self.planes.append(nn.Parameter(std * torch.randn(res[b], res[a], c, generator=generator)))
+            self.lines.append(nn.Parameter(std * torch.randn(res[c_axis], c, generator=generator)))
 
     def forward(self, x: Tensor, sum_all: bool = False) -> Tensor:
         """x [N, 3] in [-1, 1] -> [N, sum C] features (or [N] their sum when sum_all)."""
-        n = x.shape[0]
         out = []
         for k, ((a, b), c_axis) in enumerate(PAIRS):
-            g_plane = torch.stack([x[:, a], x[:, b]], dim=-1).view(1, n, 1, 2)
-            g_line = torch.stack([torch.zeros_like(x[:, c_axis]), x[:, c_axis]], dim=-1).view(1, n, 1, 2)
-            p = F.grid_sample(self.planes[k], g_plane, mode="bilinear", align_corners=True)
-            l = F.grid_sample(self.lines[k], g_line, mode="bilinear", align_corners=True)
-            out.append((p * l).view(-1, n))                                   # [C_k, N]
+            plane, line = self.planes[k], self.lines[k]
+            h, w, c = plane.shape
+            p = _bilinear(plane.view(h * w, c), w, h, x[:, a], x[:, b])
+            out.append(p * _linear(line, line.shape[0], x[:, c_axis]))        # [N, C_k]
         if sum_all:
-            return sum(o.sum(0) for o in out)
-        return torch.cat(out, dim=0).transpose(0, 1)                          # [N, sum C]
+            return sum(o.sum(-1) for o in out)
+        return torch.cat(out, dim=-1)
 
     @torch.no_grad()
     def resized(self, res: list[int]) -> None:
-        """Resample planes and lines to a new resolution (trilinear-consistent, corners aligned)."""
+        """Resample planes and lines to a new resolution (bilinear/linear, corners aligned)."""
         for k, ((a, b), c_axis) in enumerate(PAIRS):
-            self.planes[k] = nn.Parameter(F.interpolate(self.planes[k].data, size=(res[b], res[a]),
-                                                        mode="bilinear", align_corners=True))
-            self.lines[k] = nn.Parameter(F.interpolate(self.lines[k].data, size=(res[c_axis], 1),
-                                                       mode="bilinear", align_corners=True))
+            p = self.planes[k].data.permute(2, 0, 1)[None]
+            p = F.interpolate(p, size=(res[b], res[a]), mode="bilinear", align_corners=True)
+            self.planes[k] = nn.Parameter(p[0].permute(1, 2, 0).contiguous())
+            l = self.lines[k].data.t()[None, :, :, None]
+            l = F.interpolate(l, size=(res[c_axis], 1), mode="bilinear", align_corners=True)
+            self.lines[k] = nn.Parameter(l[0, :, :, 0].t().contiguous())
 
     def tv(self) -> Tensor:
         """Mean squared difference of neighbouring plane texels (smoothness prior)."""
         total = 0.0
         for p in self.planes:
-            total = total + (p[..., 1:, :] - p[..., :-1, :]).pow(2).mean() \
-                + (p[..., :, 1:] - p[..., :, :-1]).pow(2).mean()
+            total = total + (p[1:] - p[:-1]).pow(2).mean() + (p[:, 1:] - p[:, :-1]).pow(2).mean()
         return total / len(self.planes)
+
+
+def distortion_loss(weights: Tensor, s: Tensor) -> Tensor:
+    """Mean over rays of the weight-distortion prior (mip-NeRF 360) on the intervals of s:
+
+        sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 ds_i,   m = interval midpoints,
+
+    in O(M) per ray with prefix sums. Small when each ray's weight is one compact peak, which is
+    what lets top-k colour and occupancy skipping do less work. Args: weights, s [R, M].
+    """
+    edges = interval_edges(s)
+    mid = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    ds = edges[:, 1:] - edges[:, :-1]
+    w_before = comp.exclusive_cumsum(weights)
+    wm_before = comp.exclusive_cumsum(weights * mid)
+    cross = 2.0 * (weights * (mid * w_before - wm_before)).sum(-1)
+    return (cross + (weights.pow(2) * ds).sum(-1) / 3.0).mean()
 
 
 class GridTeacher(nn.Module):
@@ -261,18 +328,49 @@ class GridTeacher(nn.Module):
             sigma = sigma.index_put((idx,), self._sigma(xn[idx]))
         sigma_s = sigma.view(r, m) * d_norm                                    # per unit s
         weights = comp.compositing_weights(sigma_s, ds)
+        t = self.rayspace.t_of_s(rays_o, rays_d, s)
+        dirs = rays_d / rays_d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        k = int(self.config["colour_samples"])
+        if 0 < k < m:
+            colour, n_colour = self._colour_top_k(weights, xn, dirs, k)
+        else:
+            colour, n_colour = self._colour_threshold(weights, xn, dirs)
+        opacity = weights.sum(-1)
+        depth = (weights * t).sum(-1) + (1.0 - opacity) * t[:, -1]
+        return {"rgb": colour, "depth": depth, "opacity": opacity, "s": s, "sigma_s": sigma_s,
+                "weights": weights, "n_density": idx.numel(), "n_colour": n_colour}
+
+    def _colour_threshold(self, weights: Tensor, xn: Tensor, dirs: Tensor) -> tuple[Tensor, int]:
+        """Exact compositing, colour evaluated where the weight exceeds app_threshold."""
+        r, m = weights.shape
         with torch.no_grad():
             cidx = (weights.reshape(-1) > self.config["app_threshold"]).nonzero().squeeze(1)
         rgb = torch.zeros(r * m, 3, device=xn.device, dtype=xn.dtype)
         if cidx.numel():
-            dirs = rays_d / rays_d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             ray_of = torch.div(cidx, m, rounding_mode="floor")
-            rgb = rgb.index_put((cidx,), self._colour(xn[cidx], dirs[ray_of]))
-        t = self.rayspace.t_of_s(rays_o, rays_d, s)
-        colour, depth, opacity = comp.composite(weights, rgb.view(r, m, 3), t, self.background,
-                                                t[:, -1:])
-        return {"rgb": colour, "depth": depth, "opacity": opacity, "s": s, "sigma_s": sigma_s,
-                "weights": weights, "n_density": idx.numel(), "n_colour": cidx.numel()}
+            rgb = rgb.index_put((cidx,), self._colour(xn[cidx].clamp(-1.0, 1.0), dirs[ray_of]))
+        zeros = torch.zeros_like(weights)
+        colour, _, _ = comp.composite(weights, rgb.view(r, m, 3), zeros, self.background, zeros[:, :1])
+        return colour, int(cidx.numel())
+
+    def _colour_top_k(self, weights: Tensor, xn: Tensor, dirs: Tensor, k: int
+                      ) -> tuple[Tensor, int]:
+        """Colour at the k highest-weight samples of each ray; the remaining weight takes their
+        (detached) weighted mean colour. Exact when a ray's weight sits in <= k samples, which is
+        what a trained field looks like; bounds the colour work per ray while the field is still
+        fog (every sample weighted) early in training."""
+        r, m = weights.shape
+        with torch.no_grad():
+            top = torch.topk(weights, k, dim=-1, sorted=False).indices                 # [R, k]
+            flat = (top + torch.arange(r, device=top.device)[:, None] * m).reshape(-1)
+        w_top = torch.gather(weights, 1, top)                                          # [R, k]
+        c_top = self._colour(xn[flat].clamp(-1.0, 1.0), dirs.repeat_interleave(k, 0)).view(r, k, 3)
+        w_sum = w_top.sum(-1, keepdim=True)
+        mean = ((w_top[..., None] * c_top).sum(1) / w_sum.clamp_min(1e-10)).detach()
+        rest = weights.sum(-1, keepdim=True) - w_sum
+        colour = (w_top[..., None] * c_top).sum(1) + rest * mean \
+            + (1.0 - weights.sum(-1, keepdim=True)) * self.background
+        return colour, r * k
 
     @torch.no_grad()
     def render(self, rays_o: Tensor, rays_d: Tensor, chunk: int = 8192) -> TeacherRender:

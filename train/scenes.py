@@ -3,7 +3,7 @@
 The scene is one closed-form field (``AnalyticField``) in a world frame with +z up (Blender-style),
 everything inside radius ~1.5 of the origin:
 
-    floor     checkered slab under the objects (z in [-1.1, -1.0], unbounded in x, y); only for
+    floor     softly patterned slab under the objects (z in [-1.1, -1.0], unbounded in x, y); only for
               kind="forward", where it is the back wall the forward-facing cameras look down onto
     sphere    opaque, sharp boundary (depth edges), diffuse shading plus a specular highlight
     box       opaque, rotated, high-frequency checker texture (period ~0.12 units)
@@ -54,9 +54,9 @@ Masks (issue E measures PSNR inside them), per pixel, from the per-part composit
                  background count, since missed rays have depth far)
 The masks overlap (the rod's outline is both "thin" and "edge").
 
-scene.json: {"generator": "nerdf builtin", "version", "rig", "seed", "n_views", "width", "height", "near",
-"far", "background", "kind", "n_samples", "fov_x_deg", "up", "views": [{"image", "depth", "masks",
-"split"}]}; "kind" is the SceneInfo kind ("ndc" for forward, "bounded" for orbit), "up" the
+scene.json: {"generator": "nerdf builtin", "version", "rig", "seed", "n_views", "width", "height",
+"near", "far", "background", "kind", "n_samples", "fov_x_deg", "up", "views": [{"image", "depth",
+"masks", "split"}]}; "kind" is the SceneInfo kind ("ndc" for forward, "bounded" for orbit), "up" the
 up vector the rig's cameras were aimed with (forward: +y, the floor being the back wall; orbit:
 +z). Poses and depths are in the generation frame, the same frame ``builtin_teacher`` answers in
 (an LLFF loader that recentres/rescales must map the teacher's points the same way).
@@ -82,7 +82,7 @@ MASK_NAMES = ("thin", "texture", "transparent", "edge")
 RIGS = ("forward", "orbit")
 # Bumped whenever the field, rigs or file layout change what make_scene writes (scene.json
 # "version"), so a cache of generated scenes can tell a stale one.
-SCENE_VERSION = 2
+SCENE_VERSION = 3
 # Ray-parameter range of each rig (t = camera z-depth): the forward rig sees the floor at depth
 # ~4.2 and the rod's top at ~2.7; the orbit rig (radius 4) sees a field bounded by radius 1.5.
 RIG_BOUNDS = {"forward": (2.0, 5.0), "orbit": (2.5, 5.5)}
@@ -152,8 +152,8 @@ class AnalyticField(torch.nn.Module):
 
         self.light = _normalize(np.array([0.4, -0.3, 0.85]))
         self.floor_top, self.floor_bottom = -1.0, -1.1
-        self.floor_colours = (col([0.90, 0.85, 0.72]), col([0.30, 0.27, 0.25]))
-        self.floor_period = 0.5
+        self.floor_colours = (col([0.85, 0.80, 0.70]), col([0.55, 0.50, 0.45]))
+        self.floor_period = 1.0
         self.sphere_centre, self.sphere_radius = pos([-0.55, 0.35, -0.3]), 0.5
         self.sphere_colour = col([0.85, 0.25, 0.20])
         self.box_centre = pos([0.55, -0.25, -0.55])
@@ -224,7 +224,9 @@ class AnalyticField(torch.nn.Module):
 
     def _floor_rgb(self, x: Tensor, dn: Tensor, g: Tensor) -> Tensor:
         w = 2.0 * math.pi / self.floor_period
-        m = 0.5 + 0.5 * torch.tanh(4.0 * torch.sin(w * x[:, 0]) * torch.sin(w * x[:, 1]))
+        # A soft, mid-contrast pattern: the floor fills most forward views, and a hard full-frame
+        # checker would dominate every PSNR; the box carries the high-frequency texture.
+        m = 0.5 + 0.5 * torch.sin(w * x[:, 0]) * torch.sin(w * x[:, 1])
         c0, c1 = (self._c(c, x) for c in self.floor_colours)
         return self._over(c1 + m[:, None] * (c0 - c1), 0.15 * g.pow(4)[:, None])
 
@@ -795,7 +797,8 @@ def _make_scene(out_dir: Path, rig: str, n_views: int, width: int, height: int, 
         for split in ("train", "val", "test"):
             with open(out_dir / f"transforms_{split}.json", "w") as f:
                 json.dump({"camera_angle_x": angle_x, "frames": frames[split]}, f, indent=2)
-    info = {"generator": "nerdf builtin", "version": SCENE_VERSION, "rig": rig, "seed": int(seed), "n_views": int(n_views),
+    info = {"generator": "nerdf builtin", "version": SCENE_VERSION, "rig": rig, "seed": int(seed),
+            "n_views": int(n_views),
             "width": int(width), "height": int(height), "near": near, "far": far,
             "background": list(field.background), "kind": "ndc" if rig == "forward" else "bounded",
             "n_samples": int(n_samples), "fov_x_deg": FOV_X_DEG,

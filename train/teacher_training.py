@@ -47,6 +47,7 @@ GRID_TRAIN_DEFAULTS: dict[str, Any] = {
     "tv_density": 1.0,
     "tv_app": 1.0,
     "tv_every": 1,            # TV prior every k steps, weighted by k
+    "distortion": 0.0,        # weight of the weight-distortion prior (grid_teacher.distortion_loss)
     "upsample_at": [0.05, 0.1, 0.17, 0.25],   # fractions of the run
     "occupancy_at": [0.08, 0.2, 0.35, 0.5, 0.7],
     "occupancy_min_steps": 400,  # an update due earlier waits: a young field is all "empty"
@@ -324,6 +325,9 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
                 and state["step"] % opts["tv_every"] == 0:
             tv_d, tv_a = model.tv_loss()
             loss = loss + opts["tv_every"] * (opts["tv_density"] * tv_d + opts["tv_app"] * tv_a)
+        if model_type == "grid" and opts["distortion"]:
+            from nerdf.train.grid_teacher import distortion_loss
+            loss = loss + opts["distortion"] * distortion_loss(out["weights"], out["s"])
         if not torch.isfinite(loss):
             raise TeacherTrainingError(
                 f"{out_path}: non-finite loss ({float(loss.detach())}) at step {state['step']}; the last "
