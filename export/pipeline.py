@@ -142,8 +142,7 @@ def run(args) -> int:
         "student_psnr_onnx": float(np.mean(onnx_psnr)),
         "student_ssim_torch": student_metrics["held_out"].get("ssim"),
         "student_depth_abs_rel": student_metrics["held_out"].get("depth_abs_rel"),
-        "parity_max_abs": report["parity"]["max_abs"] if isinstance(report.get("parity"), dict)
-        else report.get("parity_max_abs"),
+        "parity_max_abs": report["parity_max_abs"],
         "fps_onnx": float(len(frame_times) / sum(frame_times)),
         "frame_size": [w, h],
         "provider": model.providers[0] if model.providers else args.provider,

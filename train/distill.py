@@ -236,7 +236,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         if progress and (step % 10 == 0 or step == 1):
             rate = len(step_times[-50:]) / max(sum(step_times[-50:]), 1e-9)
             progress(step, total, {"loss": f"{last_loss:.4f}",
-                                   "psnr": f"{-10 * math.log10(max(float(rgb_loss), 1e-10)):.2f}",
+                                   "psnr": f"{-10 * math.log10(max(float(rgb_loss.detach()), 1e-10)):.2f}",
                                    "it/s": f"{rate:.1f}"})
         if cfg.eval_every and step % cfg.eval_every == 0 and dist.is_main:
             ev = score(cfg.eval_views)

@@ -1,0 +1,34 @@
+"""The main job end to end on a tiny built-in scene, as the README's first command runs it."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+KEYS = ("teacher_psnr", "student_psnr_torch", "student_psnr_onnx", "parity_max_abs", "fps_onnx",
+        "frame_size", "provider", "minutes")
+
+
+@pytest.mark.slow
+def test_pipeline_writes_summary_and_frames(tmp_path):
+    out = tmp_path / "demo"
+    result = subprocess.run(
+        [sys.executable, "-m", "nerdf.export.pipeline", "--out", str(out), "--views", "10",
+         "--size", "48x36", "--teacher-minutes", "0.2", "--student-minutes", "0.2",
+         "--depth", "2", "--width", "64", "--path-frames", "3", "--threads", "1"],
+        capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    for key in KEYS:
+        assert key in summary, key
+    assert summary["parity_max_abs"] <= 1e-4
+    assert summary["frame_size"] == [48, 36]
+    assert summary["provider"] == "CPUExecutionProvider"
+    assert all(math.isfinite(summary[k]) for k in ("teacher_psnr", "student_psnr_onnx", "fps_onnx"))
+    # torch and onnxruntime renders of the same student agree closely
+    assert abs(summary["student_psnr_torch"] - summary["student_psnr_onnx"]) < 0.05
+    assert len(list((out / "frames" / "path").glob("frame_*.png"))) == 3
+    assert (out / "scene.onnx").is_file() and (out / "camera_path.json").is_file()
+    assert "1/5" in result.stderr and "5/5" in result.stderr  # progress is shown
