@@ -274,6 +274,7 @@ def load_student(path: str | Path) -> tuple[Student, dict]:
         student = Student(config, scene)
         student.load_state_dict(ckpt["state_dict"])
     except (TypeError, ValueError, RuntimeError, KeyError) as err:
-        raise CheckpointError(f"{path}: checkpoint does not describe a valid student ({err})") from None
+        first = " ".join(str(err).split())[:300]  # one line: torch's messages span several
+        raise CheckpointError(f"{path}: checkpoint does not describe a valid student ({first})") from None
     student.eval()
     return student, ckpt
