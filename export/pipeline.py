@@ -137,7 +137,7 @@ def run(args) -> int:
     stage("render", t0)
 
     summary = {
-        "teacher_psnr": teacher_metrics.get("held_out", {}).get("psnr", teacher_metrics.get("psnr")),
+        "teacher_psnr": teacher_metrics["psnr_test"],
         "student_psnr_torch": student_metrics["held_out"]["psnr"],
         "student_psnr_onnx": float(np.mean(onnx_psnr)),
         "student_ssim_torch": student_metrics["held_out"].get("ssim"),

@@ -1,6 +1,11 @@
 """Shared fixtures: tiny built-in scenes generated once per test session."""
 
+import os
 from pathlib import Path
+
+# One intra-op thread per test process: the suite's figures are not timings, and on a loaded
+# 2-core machine two threads per process can run an order of magnitude slower.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 

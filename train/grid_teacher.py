@@ -58,7 +58,7 @@ DEFAULTS: dict[str, Any] = {
     "view_pe": 2,              # octaves of the view-direction encoding ("mlp" head)
     "feat_pe": 0,              # octaves of the appearance-feature encoding ("mlp" head)
     "sh_degrees": 3,           # "sh" head: degrees 0..sh_degrees-1 (app_dim = 3 * sh_degrees^2)
-    "density_shift": -5.0,      # initial density ~0.17 per unit: every sample gets a colour gradient
+    "density_shift": -5.0,     # initial density ~0.17 per unit (softplus tail below: slow start)
     "density_scale": 25.0,
     "init_std": 0.1,
     "n_samples": 128,          # samples per ray in s (training and rendering)

@@ -46,7 +46,7 @@ GRID_TRAIN_DEFAULTS: dict[str, Any] = {
     "lr_final_ratio": 0.1,
     "tv_density": 1.0,
     "tv_app": 1.0,
-    "tv_every": 1,            # TV prior every k steps, weighted by k
+    "tv_every": 4,            # TV prior every k steps, weighted by k (it touches every texel)
     "distortion": 0.0,        # weight of the weight-distortion prior (grid_teacher.distortion_loss)
     "upsample_at": [0.05, 0.1, 0.17, 0.25],   # fractions of the run
     "occupancy_at": [0.08, 0.2, 0.35, 0.5, 0.7],
@@ -146,9 +146,17 @@ def build_optimizer(model, model_type: str, opts: dict[str, Any]) -> torch.optim
         groups = [{"params": model.grid_parameters(), "lr": opts["lr"], "base_lr": opts["lr"]},
                   {"params": model.network_parameters(), "lr": opts["lr_network"],
                    "base_lr": opts["lr_network"]}]
-        return torch.optim.Adam(groups, betas=(0.9, 0.99))
+        return _adam(groups, betas=(0.9, 0.99))
     groups = [{"params": list(model.parameters()), "lr": opts["lr"], "base_lr": opts["lr"]}]
-    return torch.optim.Adam(groups, betas=(0.9, 0.999))
+    return _adam(groups, betas=(0.9, 0.999))
+
+
+def _adam(groups, betas) -> torch.optim.Optimizer:
+    # The fused CPU kernel is one pass over each parameter (the grids hold millions of numbers).
+    try:
+        return torch.optim.Adam(groups, betas=betas, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(groups, betas=betas)
 
 
 def set_lr(optimizer: torch.optim.Optimizer, progress: float, final_ratio: float) -> None:
@@ -403,9 +411,9 @@ def _grid_schedule(model, optimizer, opts: dict[str, Any], state: dict[str, Any]
         rebuilt = True
         log(f"step {state['step']}: grid upsampled to {res}")
     occ = opts["occupancy_at"]
-    while (state["occupancy"] < len(occ) and progress >= occ[state["occupancy"]]
-           and state["step"] >= opts["occupancy_min_steps"]):
-        state["occupancy"] += 1
+    due = sum(1 for f in occ if progress >= f)
+    if due > state["occupancy"] and state["step"] >= opts["occupancy_min_steps"]:
+        state["occupancy"] = due          # several updates due at once: one is enough
         frac = model.update_occupancy()
         log(f"step {state['step']}: occupancy updated, {100 * frac:.1f}% of cells occupied")
     sched = opts.get("samples_schedule") or []

@@ -1,0 +1,161 @@
+"""nerdf-bench: the --quick run on the tiny built-in scene writes every key, a table and a PNG;
+plus the pure pieces (stage classification, right-sizing, equal-FPS comparison)."""
+
+import json
+import math
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from nerdf.export import bench, profiling
+from conftest import TINY
+
+TABLE_HEADER = "| method | size | depth | width | K | params | MB | FLOPs/ray | PSNR | SSIM | FPS |"
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", "not a PNG signature"
+    assert data[12:16] == b"IHDR"
+    return struct.unpack(">II", data[16:24])
+
+
+@pytest.mark.slow
+def test_quick_bench_writes_json_table_and_plot(scene_cache, tmp_path):
+    out = tmp_path / "bench"
+    cmd = [sys.executable, "-m", "nerdf.export.bench", "--scene", "builtin:forward", "--quick",
+           "--cache", str(scene_cache), "--scene-views", str(TINY["n_views"]),
+           "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out), "--threads", "1"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "[nerdf-bench" in result.stderr  # progress lines
+    assert "generating" not in result.stderr  # the fixture's cached scene was used
+
+    data = json.loads((out / "bench.json").read_text())
+    points = data["points"]
+    for p in points:
+        for key in bench.POINT_KEYS:
+            assert key in p, (p["method"], key)
+    methods = [p["method"] for p in points]
+    assert methods.count("NeRDF") == 2 and methods.count("NeLF") == 2
+    teacher = {p["size"]: p for p in points if p["method"] == "NeRF teacher"}
+    assert set(teacher) == {"64", "64+128"}
+    assert teacher["64+128"]["flops_per_ray"] > teacher["64"]["flops_per_ray"]
+    grid = [p for p in points if p["method"] == "grid teacher"]
+    assert len(grid) == 1 and grid[0]["status"]  # measured, or says why not
+    for p in points:
+        if p["method"] in ("NeRDF", "NeLF", "NeRF teacher"):
+            assert p["status"] == "ok", p["status"]
+            for key in ("psnr", "ssim", "fps", "mb", "params", "flops_per_ray"):
+                assert isinstance(p[key], (int, float)) and math.isfinite(p[key]), (p["size"], key)
+
+    assert set(data["ratios"]) == set(bench.RATIO_KEYS)
+    for key in bench.RATIO_KEYS:
+        value, note = data["ratios"][key], data["ratio_notes"][key]
+        assert note, key
+        assert value is None or (isinstance(value, (int, float)) and math.isfinite(value)), key
+        assert key in result.stdout  # printed at the end
+    shares = data["stages"]["stages"]
+    assert set(shares) >= {"encoding", "mlp", "rendering"}
+    assert abs(sum(v["share"] for v in shares.values()) - 1.0) < 1e-6
+    assert data["stages"]["ceiling"]["ceiling_gflops"] > 0
+    assert data["stages"]["torch_eager_seconds"] > 0
+    assert data["precision"]["int8"]["fps"] > 0
+    assert data["precision"]["openvino"]  # measured or "not installed"
+    right = data["right_sized"]
+    assert right["method"] == "NeRDF"
+
+    md = (out / "bench.md").read_text()
+    assert TABLE_HEADER in md
+    assert "right-sized" in md and "## Ratios" in md
+
+    png = (out / "psnr_vs_fps.png").read_bytes()
+    w, h = _png_size(png)
+    assert w >= 400 and h >= 300 and len(png) > 10_000
+
+
+def test_bad_arguments_exit_2(tmp_path, capsys):
+    assert bench.main(["-o", str(tmp_path / "x")]) == 2  # neither DATA nor --scene
+    assert "exactly one" in capsys.readouterr().err
+    assert bench.main(["--scene", "builtin:forward", "-o", str(tmp_path / "x"),
+                       "--size", "big"]) == 2
+    assert "--size" in capsys.readouterr().err
+
+
+def _toy_graph() -> onnx.ModelProto:
+    """rays -> Sin -> Concat -> MatMul+Add+Relu -> MatMul+Add (residual) -> MatMul -> Reshape
+    -> Sigmoid -> ReduceSum: the shape of a student's graph."""
+    rng = np.random.default_rng(0)
+    init = lambda name, *shape: numpy_helper.from_array(rng.standard_normal(shape).astype(np.float32), name)
+    inits = [init("w0", 6, 8), init("b0", 8), init("w1", 8, 8), init("w2", 8, 4),
+             numpy_helper.from_array(np.array([-1, 2, 2], np.int64), "shape")]
+    n = helper.make_node
+    nodes = [n("Sin", ["x"], ["s"], name="enc_sin"),
+             n("Concat", ["x", "s"], ["feat"], axis=1, name="enc_cat"),
+             n("MatMul", ["feat", "w0"], ["h0"], name="l0"),
+             n("Add", ["h0", "b0"], ["h0b"], name="l0_bias"),
+             n("Relu", ["h0b"], ["a0"], name="l0_relu"),
+             n("MatMul", ["a0", "w1"], ["h1"], name="l1"),
+             n("Relu", ["h1"], ["a1"], name="l1_relu"),
+             n("Add", ["a0", "a1"], ["r1"], name="residual"),
+             n("MatMul", ["r1", "w2"], ["y"], name="out"),
+             n("Reshape", ["y", "shape"], ["c"], name="coeffs"),
+             n("Sigmoid", ["c"], ["sig"], name="decode"),
+             n("ReduceSum", ["sig"], ["rgb"], keepdims=0, name="composite")]
+    graph = helper.make_graph(nodes, "toy", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 3])],
+                              [helper.make_tensor_value_info("rgb", TensorProto.FLOAT, None)], inits)
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_classify_nodes_splits_encoding_mlp_rendering():
+    model = _toy_graph()
+    stages = profiling.classify_nodes(model)
+    assert stages["enc_sin"] == stages["enc_cat"] == "encoding"
+    for name in ("l0", "l0_bias", "l0_relu", "l1", "l1_relu", "residual", "out"):
+        assert stages[name] == "mlp", name
+    for name in ("coeffs", "decode", "composite"):
+        assert stages[name] == "rendering", name
+    assert profiling.mlp_flops_per_row(model, stages) == 2 * (6 * 8 + 8 * 8 + 8 * 4)
+
+
+def test_classify_nodes_needs_a_matmul():
+    graph = helper.make_graph([helper.make_node("Sin", ["x"], ["y"], name="s")], "nomlp",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+    with pytest.raises(ValueError, match="MLP"):
+        profiling.classify_nodes(helper.make_model(graph))
+
+
+def _pt(method, d, w, k, psnr, fps, flops):
+    return bench._point(method, bench.size_label(d, w, k), d, w, k, psnr=psnr, fps=fps,
+                        flops_per_ray=flops)
+
+
+def test_right_sized_is_cheapest_within_half_a_db():
+    pts = [_pt("NeRDF", 8, 384, 12, 30.0, 1.0, 3000), _pt("NeRDF", 4, 256, 8, 29.6, 3.0, 900),
+           _pt("NeRDF", 4, 128, 8, 29.0, 8.0, 300), _pt("NeLF", 4, 128, None, 31.0, 9.0, 250)]
+    assert bench.right_sized(pts)["size"] == "D4-W256-K8"
+    assert bench.right_sized([p for p in pts if p["method"] == "NeLF"]) is None
+
+
+def test_nerdf_minus_nelf_interpolates_in_log_fps_else_equal_size():
+    nelf = [_pt("NeLF", 4, 128, None, 26.0, 1.0, 1), _pt("NeLF", 4, 256, None, 28.0, 100.0, 1)]
+    point = _pt("NeRDF", 4, 256, 8, 30.0, 10.0, 1)  # log10 FPS halfway: NeLF 27 dB there
+    diff, how = bench.nerdf_minus_nelf(point, nelf)
+    assert diff == pytest.approx(3.0) and "interpolated" in how
+    fast = _pt("NeRDF", 4, 256, 8, 30.0, 1000.0, 1)  # beyond the NeLF curve: equal size
+    diff, how = bench.nerdf_minus_nelf(fast, nelf)
+    assert diff == pytest.approx(2.0) and "equal size" in how
+    lone = _pt("NeRDF", 2, 32, 4, 30.0, 1000.0, 1)
+    assert bench.nerdf_minus_nelf(lone, nelf)[0] is None
+
+
+def test_ratios_are_null_with_reasons_when_nothing_was_measured():
+    ratios, notes = bench.compute_ratios([], {"status": "not exported"},
+                                         {"int8": {"status": "no int8"}}, None)
+    assert set(ratios) == set(bench.RATIO_KEYS) and all(v is None for v in ratios.values())
+    assert all(notes[k] for k in bench.RATIO_KEYS)
