@@ -92,7 +92,7 @@ def load_held_out(spec: str, scene, max_views: int):
         raise ValueError(f"--max-views must be >= 1, got {max_views}")
     if spec.startswith("builtin:"):
         from nerdf.train import builtin
-        dataset = builtin.load_builtin(spec, Path.home() / ".cache" / "nerdf",
+        dataset = builtin.load_builtin(spec, builtin.DEFAULT_CACHE,
                                        log=lambda m: print(m, file=sys.stderr))[0]
     else:
         from nerdf.train.datasets import load_dataset

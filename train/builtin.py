@@ -8,6 +8,7 @@ loader's (recentred, rescaled) frame.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -15,6 +16,8 @@ from nerdf.train import scenes
 from nerdf.train.datasets import Dataset, load_dataset
 
 BUILTIN_PREFIX = "builtin:"
+# Where generated scenes are kept between runs (override with NERDF_CACHE or --cache).
+DEFAULT_CACHE = Path(os.environ.get("NERDF_CACHE", Path.home() / ".cache" / "nerdf" / "scenes"))
 
 
 def is_builtin(spec: str) -> bool:

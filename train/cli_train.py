@@ -12,7 +12,6 @@ from pathlib import Path
 
 from nerdf.runtime.cli_common import run_command
 
-DEFAULT_CACHE = Path("runs") / "scenes"
 
 
 def _progress_bar(total: int | None, desc: str, enabled: bool):
@@ -40,8 +39,9 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
-    p.add_argument("--cache", type=Path, default=DEFAULT_CACHE,
-                   help="where built-in scenes are generated (default runs/scenes)")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="where built-in scenes are generated (default $NERDF_CACHE or "
+                        "~/.cache/nerdf/scenes)")
     p.add_argument("--scene-views", type=int, default=30)
     p.add_argument("--scene-size", default="128x96", help="built-in scene WxH")
     p.add_argument("--factor", type=int, default=None, help="image downscale factor (LLFF)")
@@ -104,7 +104,7 @@ def _load_data(spec: str, args):
 
     if builtin.is_builtin(spec):
         w, h = _size(args.scene_size)
-        return builtin.load_builtin(spec, args.cache, args.scene_views, w, h, args.seed,
+        return builtin.load_builtin(spec, args.cache or builtin.DEFAULT_CACHE, args.scene_views, w, h, args.seed,
                                     log=lambda m: print(m, file=sys.stderr))
     return load_dataset(spec, factor=args.factor), None
 
