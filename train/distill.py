@@ -5,7 +5,7 @@ One step:
        (``--no-ovs``: a random training camera instead).
     2. The teacher renders the rays: colour, and its density at its sample positions s.
     3. The student renders the same rays; loss = |rgb_s - rgb_t|^2
-       + vdc_weight * sum_j (sigma_s(s_j)/sum sigma_s - sigma_t(s_j)/sum sigma_t)^2,
+       + vdc_weight * mean_j (sigma_s(s_j)/sum sigma_s - sigma_t(s_j)/sum sigma_t)^2,
        where sigma_s is decoded from the student's Fourier series at the teacher's s_j: the VDC
        constrains exactly the density that is rendered.
     4. Adam, lr warm-up then exponential decay, gradient clipping.
@@ -83,9 +83,16 @@ def learning_rate(cfg: DistillConfig, step: int, progress: float) -> float:
 
 
 def vdc_loss(student_sigma: torch.Tensor, teacher_sigma: torch.Tensor) -> torch.Tensor:
-    """Volume density constraint: L2 between the along-ray normalised densities [R, M]."""
+    """Volume density constraint: mean squared error between the along-ray normalised densities.
+
+    Args: [R, M] densities at the same M positions. Each ray's densities are divided by their
+    sum, so the loss compares shapes of the distributions, not their scale. The mean over rays
+    and samples (not the per-ray sum) keeps the term on the scale of the colour MSE: with the sum,
+    a surface's near-one-hot teacher distribution made the 0.1-weighted term ~30x the colour loss
+    and slowed learning (measured: 22.5 vs 26.2 dB after 500 steps, D=4 W=128).
+    """
     diff = comp.normalise_along_ray(student_sigma) - comp.normalise_along_ray(teacher_sigma)
-    return (diff * diff).sum(-1).mean()
+    return (diff * diff).mean()
 
 
 class BatchSource:
