@@ -108,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
     budget.add_argument("--steps", type=int, default=None, help="distillation steps per model")
     budget.add_argument("--minutes", type=float, default=None, help="distillation minutes per model")
     p.add_argument("--batch", type=int, default=None, help="distillation rays per step")
+    p.add_argument("--teacher-cache", type=int, default=0,
+                   help="distillation: pre-render this many teacher batches per model and cycle "
+                   "over them (faster with a slow teacher, fewer distinct rays; default 0 = off)")
     p.add_argument("--depths", default=None, help="student depths (default 4,8)")
     p.add_argument("--widths", default=None, help="student widths (default 128,256,384)")
     p.add_argument("--Ks", dest="ks", default=None, help="NeRDF Fourier K values (default 8,12)")
@@ -164,6 +167,7 @@ def settings_from_args(args) -> dict[str, Any]:
         "scene_views": args.scene_views or (10 if q else 30),
         "scene_size": parse_size(args.scene_size or ("32x24" if q else "128x96"), "--scene-size"),
         "gemm_rows": 4096 if q else 65536,
+        "teacher_cache": args.teacher_cache,
     }
     if s["steps"] is None and s["minutes"] is None:
         s["steps"] = 25 if q else 2000
@@ -174,6 +178,8 @@ def settings_from_args(args) -> dict[str, Any]:
     s["teacher_steps"], s["teacher_minutes"] = args.teacher_steps, args.teacher_minutes
     if s["teacher_steps"] is None and s["teacher_minutes"] is None:
         s["teacher_steps"], s["teacher_minutes"] = s["steps"], s["minutes"]
+    if s["teacher_cache"] < 0:
+        raise BenchError(f"--teacher-cache must be >= 0, got {s['teacher_cache']}")
     for key in ("fps_frames", "repeats", "batch", "scene_views"):
         if s[key] < 1:
             raise BenchError(f"--{key.replace('_', '-')} must be >= 1, got {s[key]}")
@@ -286,7 +292,7 @@ def _distill_one(cfg, ctx: dict, settings: dict, path: Path):
     warmup = 100 if steps is None else max(1, min(100, steps // 10))
     dcfg = DistillConfig(steps=steps, minutes=settings["minutes"], batch_rays=settings["batch"],
                          warmup_steps=warmup, eval_every=0, checkpoint_every=0,
-                         seed=settings["seed"])
+                         teacher_cache=settings["teacher_cache"], seed=settings["seed"])
     last = [time.monotonic()]
 
     def progress(step, total, info):

@@ -129,9 +129,9 @@ def test_analytic_teacher_outputs_are_self_consistent():
     assert torch.allclose(w.sum(-1), out.opacity, atol=1e-5)
     # NDC: sigma_s = sigma_world |d| dt/ds grows like 1/(1-s)^2 at fixed world density.
     t = RaySpace(NDC_SCENE).t_of_s(o, d, out.s)
-    depth = (w * t).sum(-1) + (1 - w.sum(-1)) * t[:, -1]
+    depth = (w * t).sum(-1) + (1 - w.sum(-1)) * NDC_SCENE.far  # background at the far bound
     assert torch.allclose(depth, out.depth, rtol=1e-4)
-    opaque = out.opacity > 0.9999   # else the background term (1 - opacity) t_last dominates
+    opaque = out.opacity > 0.9999   # else the background term (1 - opacity) * far matters
     assert opaque.any()
     # The dense blob (centre at world depth 3) is hit on its front; depth is the ray parameter t.
     assert torch.all((out.depth[opaque] > 2.3) & (out.depth[opaque] < 2.8))  # its front

@@ -336,7 +336,7 @@ class GridTeacher(nn.Module):
         else:
             colour, n_colour = self._colour_threshold(weights, xn, dirs)
         opacity = weights.sum(-1)
-        depth = (weights * t).sum(-1) + (1.0 - opacity) * t[:, -1]
+        depth = (weights * t).sum(-1) + (1.0 - opacity) * self.rayspace.t_background(rays_o)[:, 0]
         return {"rgb": colour, "depth": depth, "opacity": opacity, "s": s, "sigma_s": sigma_s,
                 "weights": weights, "n_density": idx.numel(), "n_colour": n_colour}
 

@@ -188,7 +188,8 @@ class NerfTeacher(nn.Module):
             c_rgb, _, _ = comp.composite(w_c, rgb_c, s_c, self.background, s_c[:, -1:])
             out["rgb_coarse"] = c_rgb
         t = self.rayspace.t_of_s(rays_o, rays_d, s)
-        colour, depth, opacity = comp.composite(weights, rgb, t, self.background, t[:, -1:])
+        colour, depth, opacity = comp.composite(weights, rgb, t, self.background,
+                                                 self.rayspace.t_background(rays_o))
         out.update({"rgb": colour, "depth": depth, "opacity": opacity, "s": s, "sigma_s": sigma_s})
         return out
 

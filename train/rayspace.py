@@ -57,6 +57,14 @@ class RaySpace(nn.Module):
                          -2.0 * self.ndc_near / oz], dim=1)
         return o_s, d_s
 
+    def t_background(self, rays_o: Tensor) -> Tensor:
+        """[R, 1] depth given to light from behind the volume: the scene's far bound.
+
+        (Not t at s -> 1: in NDC that is ~128 x the near plane, and a few percent of residual
+        transparency would then swamp the expected depth.)
+        """
+        return torch.full_like(rays_o[:, :1], self.far)
+
     def t_of_s(self, rays_o: Tensor, rays_d: Tensor, s: Tensor) -> Tensor:
         """World ray parameter t for model-space s.
 

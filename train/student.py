@@ -121,7 +121,8 @@ class Student(nn.Module):
         delta = torch.sqrt((d_s * d_s).sum(-1, keepdim=True)) / self.config.n_samples
         weights = comp.compositing_weights(sigma, delta)
         t = self.rayspace.t_of_s(rays_o, rays_d, self.render_s)
-        rgb, depth, opacity = comp.composite(weights, colour, t, self.background, t[:, -1:])
+        rgb, depth, opacity = comp.composite(weights, colour, t, self.background,
+                                             self.rayspace.t_background(rays_o))
         return {"rgb": rgb, "depth": depth, "opacity": opacity, "weights": weights}
 
     def density_at(self, coeffs: Tensor, s: Tensor) -> Tensor:

@@ -182,7 +182,8 @@ class AnalyticTeacher:
         # Optical depth per sample: sigma_file * |d_file| * dt; per unit s divide by ds.
         tau = sigma * d_file.norm(dim=-1, keepdim=True) * dt
         weights = comp.compositing_weights(tau, torch.ones_like(tau))
-        colour, depth, opacity = comp.composite(weights, rgb, t, self._background, t[:, -1:])
+        colour, depth, opacity = comp.composite(weights, rgb, t, self._background,
+                                                  self.rayspace.t_background(rays_o))
         sigma_s = tau / torch.diff(edges, dim=-1)
         return TeacherRender(colour, depth, opacity, s, sigma_s)
 
