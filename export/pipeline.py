@@ -21,6 +21,11 @@ import numpy as np
 from nerdf.runtime.cli_common import run_command
 
 
+# A grid sized to the 128x96 built-in views (the grid teacher's NDC defaults are sized for
+# 504x378 captures such as horns); measured: 22.6 dB after 2 minutes on a loaded machine.
+TEACHER_GRID = {"res_init": [48, 48, 24], "res_final": [128, 128, 64]}
+
+
 def _log(msg: str) -> None:
     print(f"[nerdf-pipeline] {msg}", file=sys.stderr, flush=True)
 
@@ -37,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=256, help="student width (paper default 384)")
     p.add_argument("--K", dest="n_fourier", type=int, default=12)
     p.add_argument("--path-frames", type=int, default=30)
+    p.add_argument("--teacher-cache", type=int, default=128,
+                   help="OVS batches the teacher renders once up front (it is the slow part)")
     p.add_argument("--provider", default="cpu")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--debug", action="store_true")
@@ -84,7 +91,8 @@ def run(args) -> int:
     _log(f"2/5 training the grid teacher from the images ({args.teacher_minutes} min)")
     teacher_path = out / "teacher.pt"
     teacher_metrics = train_teacher(dataset, model_type="grid", out_path=teacher_path,
-                                    minutes=args.teacher_minutes, seed=args.seed, log=_log)
+                                    minutes=args.teacher_minutes, seed=args.seed, log=_log,
+                                    config=TEACHER_GRID)
     teacher = load_teacher(teacher_path)
     stage("teacher", t0)
 
@@ -94,7 +102,7 @@ def run(args) -> int:
     student_path = out / "student.pt"
     depths = dataset.depths[dataset.split["test"]] if dataset.depths is not None else None
     cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
-                        checkpoint_every=200, seed=args.seed)
+                        checkpoint_every=200, seed=args.seed, teacher_cache=args.teacher_cache)
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier)
     last = [0.0]
 

@@ -68,7 +68,8 @@ def _brute_force(field, m_world_from_file, rays_o, rays_d, t0, t1, n=40000, back
         pts = o[i] + t[:, None] * d[i]
         sigma, rgb = field.query(pts, (d[i] / d[i].norm()).expand(n, 3))
         tau = sigma * d[i].norm() * dt
-        trans = torch.exp(-torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(tau, 0)[:-1]]))
+        zero = torch.zeros(1, dtype=torch.float64)
+        trans = torch.exp(-torch.cat([zero, torch.cumsum(tau, 0)[:-1]]))
         w = trans * (1 - torch.exp(-tau))
         out_rgb.append((w[:, None] * rgb).sum(0) + (1 - w.sum()) * torch.tensor(background))
         out_op.append(w.sum())
@@ -164,6 +165,7 @@ TINY_GRID = {"res_init": [12, 12, 12], "res_final": [24, 24, 24], "n_density": [
              "n_app": [6, 6, 6], "app_dim": 12, "mlp_width": 16, "n_samples": 32,
              "occ_res": [16, 16, 16]}
 TINY_OPTS = {"upsample_at": [0.3, 0.6], "occupancy_at": [0.5], "occupancy_min_steps": 20,
+             "samples_schedule": [],
              "batch_rays": 256}
 
 

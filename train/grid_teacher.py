@@ -6,8 +6,9 @@ has features from three plane/line pairs,
 
     f_c(x) = P^xy_c(x, y) L^z_c(z)  (+)  P^xz_c(x, z) L^y_c(y)  (+)  P^yz_c(y, z) L^x_c(x)
 
-(bilinear planes, linear lines; channels-last tables looked up with ``F.embedding_bag``). Density is softplus(sum of the density
-features + shift) * scale (per model-space unit length); colour is a small head on a linear
+(bilinear planes, linear lines; channels-last tables looked up with ``F.embedding_bag``).
+Density is softplus(sum of the density features + shift) * scale (per model-space unit length);
+colour is a small head on a linear
 projection of the appearance features: a 2-layer MLP with the encoded view direction, or
 spherical-harmonic coefficients. Forward-facing scenes spend most components on the xy (image)
 plane, as TensoRF does for LLFF.
@@ -26,7 +27,6 @@ The view direction given to the colour head is the unit ray direction in the loa
 from __future__ import annotations
 
 import copy
-import math
 from typing import Any
 
 import torch
@@ -61,7 +61,7 @@ DEFAULTS: dict[str, Any] = {
     "density_shift": -5.0,     # initial density ~0.17 per unit (softplus tail below: slow start)
     "density_scale": 25.0,
     "init_std": 0.1,
-    "n_samples": 128,          # samples per ray in s (training and rendering)
+    "n_samples": 64,           # samples per ray in s (training and rendering; training may raise it)
     "occ_res": [128, 128, 128],
     "occ_threshold": 1e-4,     # alpha over one sample step below which a cell counts as empty
     "app_threshold": 1e-4,     # compositing weight below which colour is not evaluated
@@ -168,7 +168,8 @@ class _VMGrid(nn.Module):
         self.lines = nn.ParameterList()
         for k, ((a, b), c_axis) in enumerate(PAIRS):
             c = int(comps[k])
-            self.planes.append(nn.Parameter(std * torch.randn(res[b], res[a], c, generator=generator)))
+            plane = std * torch.randn(res[b], res[a], c, generator=generator)
+            self.planes.append(nn.Parameter(plane))
             self.lines.append(nn.Parameter(std * torch.randn(res[c_axis], c, generator=generator)))
 
     def forward(self, x: Tensor, sum_all: bool = False) -> Tensor:
@@ -350,7 +351,8 @@ class GridTeacher(nn.Module):
             ray_of = torch.div(cidx, m, rounding_mode="floor")
             rgb = rgb.index_put((cidx,), self._colour(xn[cidx].clamp(-1.0, 1.0), dirs[ray_of]))
         zeros = torch.zeros_like(weights)
-        colour, _, _ = comp.composite(weights, rgb.view(r, m, 3), zeros, self.background, zeros[:, :1])
+        colour, _, _ = comp.composite(weights, rgb.view(r, m, 3), zeros, self.background,
+                                      zeros[:, :1])
         return colour, int(cidx.numel())
 
     def _colour_top_k(self, weights: Tensor, xn: Tensor, dirs: Tensor, k: int

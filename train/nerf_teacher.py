@@ -80,7 +80,8 @@ class NerfMLP(nn.Module):
                 h = torch.cat([h, ex], dim=-1)
             h = torch.relu(layer(h))
         sigma_raw = self.sigma(h)[..., 0]
-        v = torch.relu(self.view(torch.cat([self.feature(h), positional_encoding(d, self.pe_dir)], -1)))
+        view_in = torch.cat([self.feature(h), positional_encoding(d, self.pe_dir)], -1)
+        v = torch.relu(self.view(view_in))
         return sigma_raw, torch.sigmoid(self.rgb(v))
 
 
@@ -149,7 +150,7 @@ class NerfTeacher(nn.Module):
 
     def _shade(self, net: NerfMLP, o_s: Tensor, d_s: Tensor, dirs: Tensor, s: Tensor,
                d_norm: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Evaluate a network at samples s [R, M]; returns (sigma_s [R, M], rgb [R, M, 3], weights)."""
+        """Evaluate a network at samples s [R, M] -> (sigma_s [R, M], rgb [R, M, 3], weights)."""
         r, m = s.shape
         pts = o_s[:, None, :] + s[..., None] * d_s[:, None, :]
         sigma_raw, rgb = net(pts.reshape(-1, 3), dirs[:, None, :].expand(r, m, 3).reshape(-1, 3))

@@ -39,19 +39,21 @@ class TeacherTrainingError(ValueError):
     """Training cannot go on (bad arguments, a non-finite loss, a checkpoint that does not fit)."""
 
 
+# Chosen by measurement on llff_horns (see the report in the metrics file): batch 2048 and lr 0.08
+# beat batch 4096 / lr 0.02 (TensoRF's values) by ~2 dB at equal CPU time early on; a weak TV prior.
 GRID_TRAIN_DEFAULTS: dict[str, Any] = {
-    "batch_rays": 4096,
-    "lr": 0.02,               # grids
+    "batch_rays": 2048,
+    "lr": 0.08,               # grids
     "lr_network": 1e-3,       # basis + colour head
     "lr_final_ratio": 0.1,
-    "tv_density": 1.0,
-    "tv_app": 1.0,
+    "tv_density": 0.1,
+    "tv_app": 0.1,
     "tv_every": 4,            # TV prior every k steps, weighted by k (it touches every texel)
-    "distortion": 0.0,        # weight of the weight-distortion prior (grid_teacher.distortion_loss)
-    "upsample_at": [0.05, 0.1, 0.17, 0.25],   # fractions of the run
-    "occupancy_at": [0.08, 0.2, 0.35, 0.5, 0.7],
-    "occupancy_min_steps": 400,  # an update due earlier waits: a young field is all "empty"
-    "samples_schedule": None,  # optional list of [fraction, n_samples]
+    "distortion": 0.01,       # weight of the weight-distortion prior (grid_teacher.distortion_loss)
+    "upsample_at": [0.04, 0.08, 0.13, 0.2],     # fractions of the run
+    "occupancy_at": [0.1, 0.2, 0.35, 0.5, 0.7],
+    "occupancy_min_steps": 500,  # an update due earlier waits: a young field is all "empty"
+    "samples_schedule": [[0.3, 96], [0.6, 128]],  # [fraction, samples per ray]
 }
 NERF_TRAIN_DEFAULTS: dict[str, Any] = {
     "batch_rays": 1024,
@@ -338,7 +340,8 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
             loss = loss + opts["distortion"] * distortion_loss(out["weights"], out["s"])
         if not torch.isfinite(loss):
             raise TeacherTrainingError(
-                f"{out_path}: non-finite loss ({float(loss.detach())}) at step {state['step']}; the last "
+                f"{out_path}: non-finite loss ({float(loss.detach())}) at step {state['step']}; "
+                f"the last "
                 f"good checkpoint (if any) is kept at {out_path}")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
