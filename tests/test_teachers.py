@@ -333,6 +333,11 @@ def test_nerf_teacher_trains_and_round_trips(synthetic, tmp_path):
     assert isinstance(teacher, NerfTeacher)
     again = evaluate(teacher, synthetic, synthetic.split["test"], stride=2)
     assert again["psnr"] == pytest.approx(metrics["psnr_test"], abs=1e-9)
+    # bf16 autocast of the MLPs trains too (compositing stays float32).
+    bf16 = train_teacher(synthetic, "nerf", tmp_path / "bf16.pt", steps=5, seed=0, config=TINY_NERF,
+                         train_options={"batch_rays": 64, "autocast_bf16": True},
+                         log=lambda *_: None, final_eval_stride=3)
+    assert math.isfinite(bf16["psnr_test"])
 
 
 def _sample_pdf_searchsorted(edges, weights, u):

@@ -82,7 +82,8 @@ class NerfMLP(nn.Module):
         sigma_raw = self.sigma(h)[..., 0]
         view_in = torch.cat([self.feature(h), positional_encoding(d, self.pe_dir)], -1)
         v = torch.relu(self.view(view_in))
-        return sigma_raw, torch.sigmoid(self.rgb(v))
+        # float32 out even under bf16 autocast: compositing (cumsum, exp) must not run in bf16.
+        return sigma_raw.float(), torch.sigmoid(self.rgb(v)).float()
 
 
 def sample_pdf(edges: Tensor, weights: Tensor, u: Tensor) -> Tensor:

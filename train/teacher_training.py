@@ -60,6 +60,9 @@ NERF_TRAIN_DEFAULTS: dict[str, Any] = {
     "lr": 5e-4,
     "lr_network": 5e-4,
     "lr_final_ratio": 0.1,
+    # bf16 autocast of the MLPs (CPU AMX): measured 2.2x faster steps on horns (6.5 vs 14 s CPU
+    # per 1024-ray step); off by default so the reference recipe stays float32.
+    "autocast_bf16": False,
 }
 
 
@@ -325,6 +328,9 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         target = colours[idx]
         if model_type == "grid":
             out = model(rays_o[idx], rays_d[idx], stratified=True, generator=gen)
+        elif opts["autocast_bf16"]:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                out = model.training_forward(rays_o[idx], rays_d[idx], generator=gen)
         else:
             out = model.training_forward(rays_o[idx], rays_d[idx], generator=gen)
         mse = torch.mean((out["rgb"] - target) ** 2)
