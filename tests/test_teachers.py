@@ -239,6 +239,37 @@ def test_grid_teacher_save_load_renders_identically(tmp_path, synthetic):
     assert torch.equal(loaded.occupancy, model.occupancy)
 
 
+def test_top_k_colour_is_exact_for_compact_weights(synthetic):
+    """With each ray's density inside <= k samples, top-k colour equals exact compositing."""
+    cfg = {**TINY_GRID, "density_shift": 0.0}
+    model = GridTeacher({**cfg, "colour_samples": 6}, synthetic.scene, seed=0)
+    model.occupancy.zero_()
+    model.occupancy[6:8] = True          # density only in a slab 1/8 of the z range thick
+    exact = GridTeacher({**cfg, "colour_samples": 0, "app_threshold": 0.0}, synthetic.scene,
+                        seed=0)
+    exact.load_state_dict(model.state_dict())
+    o, d, _ = camera_pixel_rays(synthetic.cameras[0], 3)
+    o, d = torch.from_numpy(o), torch.from_numpy(d)
+    a, b = model(o, d), exact(o, d)
+    assert int(((a["weights"] > 0).sum(-1)).max()) <= 6
+    assert float(a["opacity"].max()) > 0.5
+    assert torch.allclose(a["rgb"], b["rgb"], atol=1e-6)
+    assert torch.allclose(a["depth"], b["depth"])
+
+
+def test_distortion_loss_matches_pairwise_sum():
+    from nerdf.train.grid_teacher import distortion_loss
+
+    g = torch.Generator().manual_seed(0)
+    s = sample_s(4, 11, True, g, dtype=torch.float64)
+    w = torch.rand(4, 11, generator=g, dtype=torch.float64) / 11
+    e = interval_edges(s)
+    mid, ds = 0.5 * (e[:, 1:] + e[:, :-1]), e[:, 1:] - e[:, :-1]
+    pairwise = (w[:, :, None] * w[:, None, :] * (mid[:, :, None] - mid[:, None, :]).abs()).sum((1, 2))
+    expected = (pairwise + (w ** 2 * ds).sum(-1) / 3).mean()
+    assert float(distortion_loss(w, s)) == pytest.approx(float(expected), rel=1e-12)
+
+
 def test_grid_teacher_resume_continues_a_killed_run(synthetic, tmp_path):
     straight = tmp_path / "straight.pt"
     train_teacher(synthetic, "grid", straight, steps=40, seed=1, config=TINY_GRID,

@@ -121,11 +121,21 @@ class BatchSource:
         return {"rays_o": rays_o, "rays_d": rays_d, "rgb": target.rgb.float(),
                 "s": target.s[:, ::stride].float(), "sigma": target.sigma_s[:, ::stride].float()}
 
+    def build_cache(self, log: Callable[[str], None] = lambda m: None) -> None:
+        """Render the cached OVS batches once (a slow teacher's cost, paid up front)."""
+        n = self.cfg.teacher_cache
+        self.cache = []
+        start = time.monotonic()
+        for i in range(n):
+            self.cache.append(self._fresh())
+            if (i + 1) % max(1, n // 8) == 0 or i + 1 == n:
+                log(f"teacher cache: {i + 1}/{n} batches rendered ({time.monotonic() - start:.0f} s)")
+
     def next(self) -> dict:
         if self.cfg.teacher_cache <= 0:
             return self._fresh()
         if self.cache is None:
-            self.cache = [self._fresh() for _ in range(self.cfg.teacher_cache)]
+            self.build_cache()
         return self.cache[int(torch.randint(len(self.cache), (1,), generator=self.generator))]
 
     def state(self) -> dict:
@@ -215,6 +225,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         student.train()
         return result
 
+    if cfg.teacher_cache > 0 and step < (total or 1) and not (budget_s and elapsed() >= budget_s):
+        source.build_cache(log)
     student.train()
     while not done():
         t0 = time.monotonic()

@@ -211,9 +211,10 @@ def load_teacher(path_or_spec: str | Path, cache: str | Path | None = None,
         from nerdf.train import builtin
 
         folder = Path(cache) if cache is not None else Path.home() / ".cache" / "nerdf"
-        dataset = builtin.load_builtin(spec, folder)[0]
-        rig = builtin.parse_builtin(spec)
-        return builtin.builtin_teacher_for(dataset, rig, n_samples=n_samples or 256)
+        teacher = builtin.load_builtin(spec, folder)[1]
+        if n_samples is not None:
+            teacher.n_samples = int(n_samples)
+        return teacher
 
     from nerdf.train.checkpoint import CheckpointError, load_checkpoint
 
