@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=256, help="student width (paper default 384)")
     p.add_argument("--K", dest="n_fourier", type=int, default=12)
     p.add_argument("--path-frames", type=int, default=30)
-    p.add_argument("--teacher-cache", type=int, default=128,
+    p.add_argument("--teacher-cache", type=int, default=32,
                    help="OVS batches the teacher renders once up front (it is the slow part)")
     p.add_argument("--provider", default="cpu")
     p.add_argument("--threads", type=int, default=None)
