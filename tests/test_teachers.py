@@ -416,12 +416,9 @@ def test_nerf_teacher_exports_to_onnx(tmp_path):
     o, d = _some_rays(6)
     o, d = torch.tensor(o, dtype=torch.float32), torch.tensor(d, dtype=torch.float32)
     path = tmp_path / "nerf.onnx"
-    try:
-        torch.onnx.export(model, (o, d), str(path), input_names=["rays_o", "rays_d"],
-                          output_names=["rgb", "depth", "opacity"], dynamo=False,
-                          dynamic_axes={"rays_o": {0: "n"}, "rays_d": {0: "n"}}, opset_version=17)
-    except Exception as err:  # pragma: no cover - exporter machinery missing
-        pytest.skip(f"ONNX export unavailable: {err}")
+    torch.onnx.export(model, (o, d), str(path), input_names=["rays_o", "rays_d"],
+                      output_names=["rgb", "depth", "opacity"], dynamo=False,
+                      dynamic_axes={"rays_o": {0: "n"}, "rays_d": {0: "n"}}, opset_version=17)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     o2, d2 = _some_rays(9, seed=1)
     got = sess.run(None, {"rays_o": o2.astype(np.float32), "rays_d": d2.astype(np.float32)})
