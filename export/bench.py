@@ -708,18 +708,23 @@ def write_plot(path: Path, result: dict) -> None:
         colour, marker = styles.get(method, ("tab:gray", "x"))
         ax.scatter([p["fps"] for p in pts], [p["psnr"] for p in pts], color=colour, marker=marker,
                    alpha=0.8, zorder=3)
-        front = _pareto(pts)
-        ax.plot([p["fps"] for p in front], [p["psnr"] for p in front], color=colour,
-                marker=marker, label=f"{method} (line: Pareto front)" if len(pts) > 2 else method,
+        # A sweep's curve is its Pareto front (every size is still a dot); a method measured at
+        # a few settings (the teacher's 64 and 64+128 samples) is one line through them all.
+        sweep = method in ("NeRDF", "NeLF") and len(pts) > 2
+        line = _pareto(pts) if sweep else sorted(pts, key=lambda p: p["fps"])
+        ax.plot([p["fps"] for p in line], [p["psnr"] for p in line], color=colour,
+                marker=marker, label=f"{method} (line: Pareto front)" if sweep else method,
                 zorder=2)
-        for p in pts:
-            ax.annotate(p["size"], (p["fps"], p["psnr"]), fontsize=7, alpha=0.7,
+        for p in line:  # labels on the curve only; the table names every point
+            ax.annotate(p["size"], (p["fps"], p["psnr"]), fontsize=7, alpha=0.8,
                         xytext=(4, 3), textcoords="offset points")
     right = result.get("right_sized")
     if right and _ok(right):
         ax.scatter([right["fps"]], [right["psnr"]], s=320, marker="*", facecolors="none",
                    edgecolors="red", linewidths=1.8, zorder=4,
                    label=f"right-sized NeRDF {right['size']}")
+        ax.annotate(right["size"], (right["fps"], right["psnr"]), fontsize=7, color="red",
+                    xytext=(6, -10), textcoords="offset points")
     if not points:
         ax.text(0.5, 0.5, "no point was measured", transform=ax.transAxes, ha="center")
     ax.set_xscale("log")
