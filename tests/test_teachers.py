@@ -250,7 +250,8 @@ def test_top_k_colour_is_exact_for_compact_weights(synthetic):
     exact.load_state_dict(model.state_dict())
     o, d, _ = camera_pixel_rays(synthetic.cameras[0], 3)
     o, d = torch.from_numpy(o), torch.from_numpy(d)
-    a, b = model(o, d), exact(o, d)
+    with torch.no_grad():
+        a, b = model(o, d), exact(o, d)
     assert int(((a["weights"] > 0).sum(-1)).max()) <= 6
     assert float(a["opacity"].max()) > 0.5
     assert torch.allclose(a["rgb"], b["rgb"], atol=1e-6)
