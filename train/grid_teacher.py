@@ -38,7 +38,7 @@ from nerdf.train import compositing as comp
 from nerdf.train.encoding import positional_encoding, spherical_harmonics
 from nerdf.train.rayspace import RaySpace
 from nerdf.train.teachers import (TeacherError, TeacherRender, interval_edges, interval_lengths,
-                                   sample_s)
+                                   render_in_chunks, sample_s)
 
 # (plane axes, line axis) of the three VM pairs; axis 0 = x, 1 = y, 2 = z.
 PAIRS = (((0, 1), 2), ((0, 2), 1), ((1, 2), 0))
@@ -377,12 +377,7 @@ class GridTeacher(nn.Module):
     @torch.no_grad()
     def render(self, rays_o: Tensor, rays_d: Tensor, chunk: int = 8192) -> TeacherRender:
         """Teacher protocol: bin-centre samples, no gradients, chunked. World rays [R, 3]."""
-        rays_o = torch.as_tensor(rays_o, dtype=torch.float32)
-        rays_d = torch.as_tensor(rays_d, dtype=torch.float32)
-        outs = [self.forward(rays_o[i:i + chunk], rays_d[i:i + chunk])
-                for i in range(0, rays_o.shape[0], chunk)]
-        return TeacherRender(*(torch.cat([o[k] for o in outs]) for k in
-                               ("rgb", "depth", "opacity", "s", "sigma_s")))
+        return render_in_chunks(self.forward, rays_o, rays_d, chunk)
 
     # ------------------------------------------------------------------------------------------
     # Training-time structure changes

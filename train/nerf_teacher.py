@@ -25,7 +25,7 @@ from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.encoding import positional_encoding
 from nerdf.train.rayspace import RaySpace
-from nerdf.train.teachers import TeacherError, TeacherRender, interval_edges, sample_s
+from nerdf.train.teachers import TeacherError, TeacherRender, interval_edges, render_in_chunks, sample_s
 
 DEFAULTS: dict[str, Any] = {
     "type": "nerf",
@@ -207,12 +207,7 @@ class NerfTeacher(nn.Module):
     @torch.no_grad()
     def render(self, rays_o: Tensor, rays_d: Tensor, chunk: int = 1024) -> TeacherRender:
         """Teacher protocol (deterministic samples, no gradients, chunked)."""
-        rays_o = torch.as_tensor(rays_o, dtype=torch.float32)
-        rays_d = torch.as_tensor(rays_d, dtype=torch.float32)
-        outs = [self.render_rays(rays_o[i:i + chunk], rays_d[i:i + chunk])
-                for i in range(0, rays_o.shape[0], chunk)]
-        return TeacherRender(*(torch.cat([o[k] for o in outs]) for k in
-                               ("rgb", "depth", "opacity", "s", "sigma_s")))
+        return render_in_chunks(self.render_rays, rays_o, rays_d, chunk)
 
     def flops_per_ray(self) -> int:
         """2 x multiply-adds of the MLP evaluations per ray (coarse, plus fine when used)."""

@@ -69,6 +69,16 @@ class Teacher(Protocol):
 # Shared quadrature helpers
 
 
+def render_in_chunks(render_fn, rays_o, rays_d, chunk: int) -> TeacherRender:
+    """Run ``render_fn(o, d) -> dict`` over chunks of world rays [R, 3] and join the pieces."""
+    rays_o = torch.as_tensor(rays_o, dtype=torch.float32)
+    rays_d = torch.as_tensor(rays_d, dtype=torch.float32)
+    outs = [render_fn(rays_o[i:i + chunk], rays_d[i:i + chunk])
+            for i in range(0, rays_o.shape[0], chunk)]
+    return TeacherRender(*(torch.cat([o[k] for o in outs]) for k in
+                           ("rgb", "depth", "opacity", "s", "sigma_s")))
+
+
 def sample_s(n_rays: int, n_samples: int, stratified: bool, generator: torch.Generator | None = None,
              device=None, dtype=torch.float32) -> Tensor:
     """Sample positions in s: bin centres (j + 0.5) / M, or one uniform draw inside each bin.
