@@ -328,21 +328,27 @@ def _parse_ours(doc: dict, loc: str, default: Camera | None, has_pose: bool) -> 
 # --------------------------------------------------------------------------- foreign formats
 
 
-def _parse_transforms(doc: dict, loc_file: str, default: Camera | None,
-                      override: tuple[int | None, int | None]) -> list[Camera]:
-    """Blender / nerfstudio / instant-ngp transforms.json (per-frame values beat top-level ones)."""
-    frames = doc["frames"]
+def _frame_objects(doc: dict, key: str, pose_key: str, loc_file: str):
+    """Yield (index, location, frame) of a non-empty list of frame objects that carry pose_key."""
+    frames = doc[key]
     if not isinstance(frames, list):
-        raise _fail(loc_file, f"frames must be a list, got {_json_kind(frames)}")
+        raise _fail(loc_file, f"{key} must be a list, got {_json_kind(frames)}")
     if not frames:
-        raise _fail(loc_file, "frames is empty")
-    cams = []
+        raise _fail(loc_file, f"{key} is empty")
     for i, frame in enumerate(frames):
         loc = f"{loc_file}: frame {i}"
         if not isinstance(frame, dict):
             raise _fail(loc, f"frame must be a JSON object, got {_json_kind(frame)}")
-        if "transform_matrix" not in frame:
-            raise _fail(loc, "transform_matrix is missing")
+        if pose_key not in frame:
+            raise _fail(loc, f"{pose_key} is missing")
+        yield i, loc, frame
+
+
+def _parse_transforms(doc: dict, loc_file: str, default: Camera | None,
+                      override: tuple[int | None, int | None]) -> list[Camera]:
+    """Blender / nerfstudio / instant-ngp transforms.json (per-frame values beat top-level ones)."""
+    cams = []
+    for i, loc, frame in _frame_objects(doc, "frames", "transform_matrix", loc_file):
         c2w = _pose(frame["transform_matrix"], loc, "transform_matrix")
         model = _get(frame, doc, "camera_model")
         if model is not _MISSING and (not isinstance(model, str) or model.upper() not in PINHOLE_MODELS):
@@ -400,18 +406,8 @@ def _parse_camera_path(doc: dict, loc_file: str) -> list[Camera]:
     w = _size(doc["render_width"], loc_file, "render_width")
     h = _size(doc["render_height"], loc_file, "render_height")
     _check_area(w, h, loc_file)
-    path = doc["camera_path"]
-    if not isinstance(path, list):
-        raise _fail(loc_file, f"camera_path must be a list, got {_json_kind(path)}")
-    if not path:
-        raise _fail(loc_file, "camera_path is empty")
     cams = []
-    for i, frame in enumerate(path):
-        loc = f"{loc_file}: frame {i}"
-        if not isinstance(frame, dict):
-            raise _fail(loc, f"frame must be a JSON object, got {_json_kind(frame)}")
-        if "camera_to_world" not in frame:
-            raise _fail(loc, "camera_to_world is missing")
+    for i, loc, frame in _frame_objects(doc, "camera_path", "camera_to_world", loc_file):
         c2w = _pose(frame["camera_to_world"], loc, "camera_to_world")
         if "aspect" in frame:
             _positive(frame["aspect"], loc, "aspect")  # informational: the size is render_width/height
