@@ -405,6 +405,40 @@ def test_overload_answers_503_with_retry_after(model_path):
         assert srv.stop() == 0
 
 
+def _load_script():
+    """scripts/serve_load.py as a module (the load generator the benchmark command runs)."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / "serve_load.py"
+    spec = importlib.util.spec_from_file_location("serve_load", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("serve_load", module)  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_thousand_requests_at_8_concurrent_no_5xx_bounded_memory(model_path):
+    """Issue 7 load: 1,000 requests (one in ten malformed) from 8 clients over loopback.
+
+    Every request gets exactly its expected status (200, or the 4xx of a malformed one): no 5xx,
+    no 503 from the render-slot cap (8 clients on 2 slots wait behind at most 3 renders, well
+    inside the 10 s queue timeout), no failed connection. Memory stays bounded: the resident set
+    after the load is within 64 MiB of the one after warm-up, and the peak is under 1 GiB.
+    """
+    load = _load_script()
+    figures, plan, results = load.load_figures(model_path, n_requests=1000, concurrency=8)
+    print(f"\nnerdf-serve issue-7 load: {json.dumps(figures)}")
+    assert len(results) == len(plan) == 1000
+    assert figures["n_5xx"] == 0 and figures["n_failed"] == 0, figures
+    wrong = [(k, r.path, r.expect, res[0]) for k, (r, res) in enumerate(zip(plan, results))
+             if res[0] != r.expect]
+    assert not wrong, wrong[:10]
+    assert figures["statuses"]["200"] == 900 and "503" not in figures["statuses"]
+    assert figures["server_alive_after_load"] and figures["server_exit_code"] == 0
+    assert figures["server_rss_end_mib"] - figures["server_rss_after_warmup_mib"] < 64, figures
+    assert figures["server_peak_rss_mib"] < 1024, figures
+    assert figures["p99_ms"] < 10_000, figures  # inside the queue timeout, with room
+
+
 def test_client_disconnect_mid_response(model_path):
     """Clients that hang up during a large response do not take the server down."""
     srv = Server(model_path, "--max-concurrency", "2")

@@ -1,0 +1,254 @@
+#!/usr/bin/env python
+"""Load a running nerdf-serve over loopback and report status counts, latency and server memory.
+
+    python scripts/serve_load.py [--model scene.onnx] [--requests 1000] [--concurrency 8]
+                                 [--max-concurrency 2] [--queue-timeout 10]
+
+Without --model a tiny random-weight student is exported to a temporary folder first (needs the
+[train] extra: torch). The script starts ``python -m nerdf.runtime.serve MODEL --port 0`` itself,
+sends the requests from --concurrency client threads (one connection per request, as the server
+closes each), and prints one JSON line: requests, concurrency, statuses, count of 5xx, latency
+p50 / p90 / p99 / max in ms (client side: connect to last byte), requests/s, and the server's
+peak resident memory (VmHWM from /proc) plus its resident memory after warm-up and at the end.
+
+One request in ten is a malformed one (bad JSON, a negative focal length, a frame over the size
+limit, an unknown endpoint) whose 4xx answer is checked too: a server under load must keep
+telling bad requests from good ones. tests/test_serve.py runs this with 1,000 requests at 8
+concurrent and asserts zero 5xx; BENCHMARKS.md ("Issue 7: reliability") records the figures.
+
+Why the server's default two render slots with a 10 s queue timeout: 8 clients on 2 slots means
+a request waits behind at most 3 others (tens of ms on an idle machine), and 10 s keeps a loaded
+CI machine from turning that bounded wait into 503s. Overload past the cap (503 + Retry-After)
+is a separate test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import http.client
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+SERVE_CMD = [sys.executable, "-m", "nerdf.runtime.serve"]
+BAD_EVERY = 10  # every BAD_EVERY-th request of a plan is a malformed one
+
+
+@dataclass(frozen=True)
+class Request:
+    """One planned request and the status it must get."""
+
+    method: str
+    path: str
+    body: bytes | None
+    expect: int
+
+
+def _look_at(eye: np.ndarray) -> list[list[float]]:
+    """Camera-to-world (OpenGL axes) at ``eye`` looking at the origin, z up."""
+    from nerdf.runtime.poses import look_at
+
+    return look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0])).tolist()
+
+
+def orbit_cameras(n: int = 12, radius: float = 4.0, height: float = 1.0) -> list[dict]:
+    """n request bodies on a circle around the origin; every other one with its own size."""
+    cams = []
+    for k, a in enumerate(np.linspace(0.0, 2 * np.pi, n, endpoint=False)):
+        cam = {"camera_to_world": _look_at(np.array([radius * np.cos(a), radius * np.sin(a),
+                                                     height]))}
+        if k % 2:
+            cam.update(width=40, height=24, fov_y=50.0)
+        cams.append(cam)
+    return cams
+
+
+BAD_REQUESTS = (
+    Request("POST", "/render", b"{", 400),
+    Request("POST", "/render", b'{"fx": -1}', 400),
+    Request("POST", "/render", b'{"width": 5000, "height": 10}', 400),
+    Request("POST", "/render", b'{"camera_to_world": [1, 2, 3]}', 400),
+    Request("GET", "/nope", None, 404),
+)
+
+
+def request_plan(n: int, cameras: list[dict], bad_every: int = BAD_EVERY) -> list[Request]:
+    """n requests: renders of the given cameras (png, one in four exr) and, every bad_every-th,
+    a malformed request from BAD_REQUESTS. Deterministic."""
+    plan = []
+    for k in range(n):
+        if bad_every and k % bad_every == bad_every - 1:
+            plan.append(BAD_REQUESTS[(k // bad_every) % len(BAD_REQUESTS)])
+            continue
+        path = "/render?format=exr" if k % 4 == 3 else "/render"
+        body = json.dumps(cameras[k % len(cameras)]).encode()
+        plan.append(Request("POST", path, body, 200))
+    return plan
+
+
+def send(port: int, req: Request, timeout: float = 60.0) -> tuple[int, float, int]:
+    """-> (status, seconds from connect to the last byte, body bytes); status 0 if the
+    connection failed (counted as a failure, never as a success)."""
+    t0 = time.perf_counter()
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=timeout)
+    try:
+        conn.request(req.method, req.path, body=req.body,
+                     headers={"Content-Type": "application/json"} if req.body else {})
+        resp = conn.getresponse()
+        data = resp.read()
+        return resp.status, time.perf_counter() - t0, len(data)
+    except OSError:
+        return 0, time.perf_counter() - t0, 0
+    finally:
+        conn.close()
+
+
+def run_load(port: int, plan: list[Request], concurrency: int) -> list[tuple[int, float, int]]:
+    """Send the plan from ``concurrency`` threads; results in plan order."""
+    with cf.ThreadPoolExecutor(concurrency) as pool:
+        return list(pool.map(lambda r: send(port, r), plan))
+
+
+def proc_memory_mb(pid: int) -> dict[str, float]:
+    """VmRSS and VmHWM (peak resident set) of a process, in MiB (Linux /proc)."""
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key = line.split(":", 1)[0]
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = int(line.split()[1]) / 1024.0
+    return out
+
+
+def summarise(plan: list[Request], results: list[tuple[int, float, int]], wall_s: float,
+              concurrency: int) -> dict:
+    """Figures of one load run: status counts, mismatches, 5xx, latency percentiles, rate."""
+    statuses = [r[0] for r in results]
+    lat_ms = np.array([r[1] for r in results]) * 1000.0
+    counts: dict[str, int] = {}
+    for s in statuses:
+        counts[str(s)] = counts.get(str(s), 0) + 1
+    return {
+        "requests": len(plan), "concurrency": concurrency,
+        "statuses": dict(sorted(counts.items())),
+        "n_5xx": sum(1 for s in statuses if s >= 500),
+        "n_failed": sum(1 for s in statuses if s == 0),
+        "n_unexpected": sum(1 for r, s in zip(plan, statuses) if s != r.expect),
+        "p50_ms": round(float(np.percentile(lat_ms, 50)), 1),
+        "p90_ms": round(float(np.percentile(lat_ms, 90)), 1),
+        "p99_ms": round(float(np.percentile(lat_ms, 99)), 1),
+        "max_ms": round(float(lat_ms.max()), 1),
+        "rps": round(len(plan) / wall_s, 1), "wall_s": round(wall_s, 2),
+    }
+
+
+class ServeProcess:
+    """``nerdf-serve MODEL --port 0 ...`` as a subprocess; its stderr is drained by a thread."""
+
+    def __init__(self, model: Path, *args: str, start_timeout: float = 60.0) -> None:
+        self.proc = subprocess.Popen([*SERVE_CMD, str(model), "--port", "0", *args],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.lines: list[str] = []
+        self.port = 0
+        ready = threading.Event()
+
+        def read() -> None:
+            for line in self.proc.stderr:
+                self.lines.append(line.rstrip("\n"))
+                if not self.port and " on http://127.0.0.1:" in line:
+                    self.port = int(line.rsplit(":", 1)[1])
+                    ready.set()
+            ready.set()
+
+        threading.Thread(target=read, daemon=True).start()
+        if not ready.wait(start_timeout) or not self.port:
+            self.proc.kill()
+            raise RuntimeError(f"nerdf-serve did not start: {self.lines[-5:]}")
+
+    def stop(self, timeout: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+
+def load_figures(model: Path, n_requests: int = 1000, concurrency: int = 8,
+                 server_args: tuple[str, ...] = ("--max-concurrency", "2", "--queue-timeout", "10",
+                                                 "--quiet"),
+                 warmup: int = 50) -> tuple[dict, list[Request], list]:
+    """Start a server, warm it up, run the load, stop it. -> (figures, plan, results)."""
+    cameras = orbit_cameras()
+    srv = ServeProcess(model, *server_args)
+    try:
+        run_load(srv.port, request_plan(warmup, cameras), concurrency)
+        before = proc_memory_mb(srv.proc.pid)
+        plan = request_plan(n_requests, cameras)
+        t0 = time.perf_counter()
+        results = run_load(srv.port, plan, concurrency)
+        wall = time.perf_counter() - t0
+        after = proc_memory_mb(srv.proc.pid)
+        alive = srv.proc.poll() is None
+    finally:
+        code = srv.stop()
+    figures = summarise(plan, results, wall, concurrency)
+    figures.update({"server_args": list(server_args),
+                    "server_rss_after_warmup_mib": round(before["VmRSS"], 1),
+                    "server_rss_end_mib": round(after["VmRSS"], 1),
+                    "server_peak_rss_mib": round(after["VmHWM"], 1),
+                    "server_alive_after_load": alive, "server_exit_code": code})
+    return figures, plan, results
+
+
+def build_tiny_model(path: Path) -> Path:
+    """Export a tiny random-weight NeRDF student (bounded orbit scene, 48x32 default camera),
+    the model tests/test_serve.py serves."""
+    import torch
+
+    from nerdf.export.onnx_export import export_student
+    from nerdf.runtime.contract import SceneInfo
+    from nerdf.runtime.pose_stats import pose_distribution
+    from nerdf.train.student import Student, StudentConfig
+
+    c2ws = np.array([c["camera_to_world"] for c in orbit_cameras()])
+    default = {"camera_to_world": c2ws[0].tolist(), "fx": 40.0, "fy": 40.0, "cx": 24.0,
+               "cy": 16.0, "width": 48, "height": 32}
+    scene = SceneInfo(kind="bounded", near=2.0, far=6.0, background=[1.0, 1.0, 1.0],
+                      pos_scale=2.0, default_camera=default,
+                      pose_distribution=pose_distribution(c2ws, "orbit"))
+    torch.manual_seed(0)
+    config = StudentConfig(depth=2, width=32, n_fourier=4, n_points=4, n_samples=16, pe_freqs=4,
+                           sh_degrees=2)
+    export_student(Student(config, scene), path, bench=False)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", type=Path, help="model to serve (default: a tiny exported one)")
+    p.add_argument("--requests", type=int, default=1000)
+    p.add_argument("--concurrency", type=int, default=8)
+    p.add_argument("--max-concurrency", default="2", help="the server's render slots")
+    p.add_argument("--queue-timeout", default="10", help="the server's wait for a slot (s)")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="nerdf-load-") as tmp:
+        model = args.model or build_tiny_model(Path(tmp) / "scene.onnx")
+        figures, _, _ = load_figures(model, args.requests, args.concurrency,
+                                     ("--max-concurrency", args.max_concurrency,
+                                      "--queue-timeout", args.queue_timeout, "--quiet"))
+    print(json.dumps(figures))
+    return 0 if figures["n_5xx"] == 0 and figures["n_unexpected"] == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
