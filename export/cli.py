@@ -149,6 +149,7 @@ def _emit(text: str) -> None:
 
 def _export(args: argparse.Namespace) -> int:
     from nerdf.export.onnx_export import export_student, export_teacher
+    from nerdf.train.checkpoint import check_writable
 
     checkpoint = Path(args.checkpoint)
     out = Path(args.output) if args.output else _default_output(checkpoint)
@@ -160,11 +161,16 @@ def _export(args: argparse.Namespace) -> int:
         raise ValueError(f"--opset must be in 13..21, got {args.opset}")
     if out.resolve() == checkpoint.resolve():
         raise ValueError(f"{out}: output would overwrite the checkpoint")
+    check_writable(out)  # an unwritable folder fails before the export's minutes of work
     module, kind = load_exportable(checkpoint)
     held_out = load_held_out(args.data, module.scene, args.max_views) if args.data else None
     export = export_student if kind == "student" else export_teacher
-    report = export(module, out, opset=args.opset, int8=args.int8, held_out_rays=held_out,
-                    bench=not args.no_bench)
+    try:
+        report = export(module, out, opset=args.opset, int8=args.int8, held_out_rays=held_out,
+                        bench=not args.no_bench)
+    except OSError as err:  # full disk, size limit: the exporter's own message names a temp file
+        raise OSError(f"{out}: cannot write the model ({err.strerror or err}); nothing was "
+                      f"written") from None
     _emit(json.dumps(report, indent=1) if args.json else format_report(report))
     return 0
 

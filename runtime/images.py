@@ -71,7 +71,11 @@ def _atomic(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ImageError(f"{path}: cannot create folder {path.parent} ({err.strerror or err})") from None
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    except OSError as err:
+        raise ImageError(f"{path}: cannot write to the folder {path.parent} "
+                         f"({err.strerror or err})") from None
     os.close(fd)
     try:
         write(tmp)
@@ -96,6 +100,27 @@ def _write_oiio(tmp: str, fmt_name: str, pixels: np.ndarray, spec: oiio.ImageSpe
     out.close()
     if not ok:
         raise ImageError(f"{target}: write failed ({err})")
+    if fmt_name == "png" and not _ends_with_iend(tmp):
+        raise ImageError(f"{target}: write failed (the file is truncated: disk full or file size "
+                         f"limit?)")
+
+
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # the last chunk of every PNG, always these bytes
+
+
+def _ends_with_iend(path: str) -> bool:
+    """True when a PNG file ends with its IEND chunk.
+
+    OpenImageIO's PNG writer reports success even when the disk fills up or a file size limit
+    cuts the file short (libpng's write errors are not passed on), so a truncated frame would
+    otherwise be renamed into place as if it were whole. Every truncation loses the IEND chunk.
+    """
+    with open(path, "rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        if fh.tell() < len(_PNG_IEND):
+            return False
+        fh.seek(-len(_PNG_IEND), os.SEEK_END)
+        return fh.read() == _PNG_IEND
 
 
 # --------------------------------------------------------------------------- PNG / EXR

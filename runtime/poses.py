@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import tempfile
 from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
@@ -654,7 +655,34 @@ def write_camera_path(path: str | os.PathLike, cameras: Sequence[Camera], fps: f
         "seconds": len(frames) / fps,
         "camera_path": frames,
     }
-    Path(path).write_text(json.dumps(doc, indent=1) + "\n")
+    write_text_atomic(path, json.dumps(doc, indent=1) + "\n")
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write a text file through a temp file beside it and a rename.
+
+    A full disk or an unwritable folder raises OSError naming ``path`` and leaves the previous
+    file (if any) as it was, with no temp file behind.
+    """
+    path = Path(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise OSError(f"{path}: cannot write to the folder {path.parent} "
+                      f"({err.strerror or err})") from None
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        Path(tmp).unlink(missing_ok=True)
+        raise OSError(f"{path}: cannot write ({err.strerror or err}); the previous file, if "
+                      f"any, is unchanged") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 # --------------------------------------------------------------------------- path generators

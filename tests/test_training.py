@@ -3,6 +3,7 @@ refuses bad checkpoints, it stops cleanly on a non-finite loss, and two DDP rank
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -117,43 +118,98 @@ def test_non_finite_loss_stops_with_clear_error_and_keeps_checkpoint(tiny_forwar
     assert out.read_bytes() == good
 
 
-def _train_cmd(cache, out, steps):
+def _train_cmd(cache, out, steps, every=25):
     return [sys.executable, "-m", "nerdf.train.cli_train", "student", "--scene", "builtin:forward",
             "--cache", str(cache), "--scene-views", str(TINY["n_views"]),
             "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out),
             "--steps", str(steps), "--depth", "2", "--width", "64", "--K", "6", "--points", "8",
-            "--samples", "32", "--batch", "512", "--eval-every", "0", "--checkpoint-every", "25",
-            "--threads", "1", "--quiet"]
+            "--samples", "32", "--batch", "512", "--eval-every", "0", "--checkpoint-every",
+            str(every), "--threads", "1", "--quiet"]
 
 
-def test_sigkill_then_resume_continues_from_checkpoint(scene_cache, tmp_path):
-    out = tmp_path / "s.pt"
-    steps = 150
-    proc = subprocess.Popen(_train_cmd(scene_cache, out, steps), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
-    while time.time() < deadline:
-        if out.exists() and load_checkpoint(out)["step"] >= 50:
-            break
+def _file_id(path: Path):
+    """(inode, mtime) of a file, None if absent: os.replace gives every new checkpoint a new one."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_mtime_ns
+
+
+def _kill_at_a_random_moment(proc, out: Path, rng: random.Random, timeout: float = 120.0) -> None:
+    """SIGKILL ``proc`` at a random moment between two of its checkpoint saves.
+
+    Waits until the checkpoint file has been replaced twice by this process (so every life makes
+    progress), measures that save interval, then sleeps a random fraction of it: the kill lands
+    mid-step, mid-evaluation or mid-save, wherever chance puts it.
+    """
+    seen, changes = _file_id(out), []
+    deadline = time.monotonic() + timeout
+    while len(changes) < 2:
         if proc.poll() is not None:
-            pytest.fail(f"training exited early: {proc.stderr.read()}")
-        time.sleep(0.2)
+            pytest.fail(f"training ended before the kill (exit {proc.returncode}): "
+                        f"{proc.stderr.read()[-2000:]}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail("no checkpoint progress within the timeout")
+        now = _file_id(out)
+        if now != seen:
+            seen = now
+            changes.append(time.monotonic())
+        time.sleep(0.02)
+    time.sleep(rng.uniform(0.0, 1.0) * (changes[1] - changes[0]))
+    assert proc.poll() is None, "training finished before the kill"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    killed_at = load_checkpoint(out)["step"]
-    assert 50 <= killed_at < steps
 
-    resumed = subprocess.run(_train_cmd(scene_cache, out, steps) + ["--resume"],
-                             capture_output=True, text=True, timeout=600)
-    assert resumed.returncode == 0, resumed.stderr
-    assert f"from step {killed_at}" in resumed.stderr
-    assert load_checkpoint(out)["step"] == steps
 
-    reference = tmp_path / "ref.pt"
-    subprocess.run(_train_cmd(scene_cache, reference, steps), check=True, capture_output=True,
-                   timeout=600)
-    a = json.loads((tmp_path / "s.pt.metrics.json").read_text())["held_out"]["psnr"]
-    b = json.loads((tmp_path / "ref.pt.metrics.json").read_text())["held_out"]["psnr"]
+@pytest.mark.slow
+def test_sigkill_three_times_then_resume_matches_an_uninterrupted_run(scene_cache, tmp_path):
+    """Issue 7 faults: killed at three random moments, resumed each time, the run finishes with
+    the uninterrupted run's PSNR (same seed); every checkpoint left by a kill loads cleanly."""
+    steps, every, kills = 100, 10, 3
+    out = tmp_path / "run" / "s.pt"
+    out.parent.mkdir()
+    reference = tmp_path / "ref" / "ref.pt"
+    reference.parent.mkdir()
+    # The uninterrupted run goes alongside (it is independent; on a machine with a free core
+    # that halves the wall time of the test).
+    ref_proc = subprocess.Popen(_train_cmd(scene_cache, reference, steps, every),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    rng = random.Random(7)
+    resumed_from, stderr = [], []
+    for life in range(kills + 1):
+        cmd = _train_cmd(scene_cache, out, steps, every) + (["--resume"] if life else [])
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        if life == kills:
+            _, err = proc.communicate(timeout=600)
+            assert proc.returncode == 0, err
+            stderr.append(err)
+            break
+        _kill_at_a_random_moment(proc, out, rng)
+        stderr.append(proc.stderr.read())
+        # The checkpoint a kill leaves behind is whole: it loads, at a save boundary, ahead of
+        # where this life started.
+        ckpt = load_checkpoint(out, kind="student")
+        killed_at = ckpt["step"]
+        assert killed_at % every == 0 and killed_at < steps, killed_at
+        assert killed_at >= (resumed_from[-1] if resumed_from else 0) + 2 * every
+        resumed_from.append(killed_at)
+    for k, at in enumerate(resumed_from):
+        assert f"from step {at}" in stderr[k + 1], stderr[k + 1][-2000:]
+    final = load_checkpoint(out, kind="student")
+    assert final["step"] == steps
+    # Only the finished outputs remain: temp files of saves that a kill interrupted are gone.
+    assert sorted(p.name for p in out.parent.iterdir()) == ["s.pt", "s.pt.metrics.json"]
+
+    _, ref_err = ref_proc.communicate(timeout=600)
+    assert ref_proc.returncode == 0, ref_err
+    a = json.loads((out.parent / "s.pt.metrics.json").read_text())["held_out"]["psnr"]
+    b = json.loads((reference.parent / "ref.pt.metrics.json").read_text())["held_out"]["psnr"]
+    same = all(torch.equal(final["state_dict"][k], v)
+               for k, v in load_checkpoint(reference)["state_dict"].items())
+    print(f"\nkill-and-resume: killed at steps {resumed_from}, PSNR resumed {a:.4f} dB vs "
+          f"uninterrupted {b:.4f} dB (difference {a - b:+.4f}), identical weights: {same}")
     assert abs(a - b) < 0.2, (a, b)
 
 

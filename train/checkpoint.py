@@ -14,10 +14,12 @@ reads it and no pickled class is ever executed):
 
 from __future__ import annotations
 
+import glob
+import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -28,24 +30,92 @@ class CheckpointError(ValueError):
     """A checkpoint file is missing, corrupt, of another version or of the wrong kind."""
 
 
-def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
-    """Write atomically: a temp file in the same folder, fsync, then rename over the target.
+class CheckpointWriteError(OSError):
+    """A checkpoint (or its metrics file) cannot be written: unwritable folder, full disk, file
+    size limit. The message names the target; the previous file, if any, is left as it was."""
 
-    A crash at any moment leaves either the previous checkpoint or the new one, never a torn file.
+
+def _temp_prefix(path: Path) -> str:
+    return f".{path.name}."
+
+
+def _remove_stale_temps(path: Path) -> None:
+    """Delete temp files of earlier saves of ``path`` that a SIGKILL cut short.
+
+    One process writes a given checkpoint (rank 0 under DDP), so once its own save has been
+    renamed into place every other ``.NAME.*.tmp`` beside it is debris of a killed run.
     """
-    path = Path(path)
-    payload = {"nerdf_checkpoint": FORMAT_VERSION, **payload}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    pattern = f"{glob.escape(_temp_prefix(path))}{'?' * 8}.tmp"  # mkstemp's 8 random characters
+    for stale in path.parent.glob(pattern):
+        stale.unlink(missing_ok=True)
+
+
+def _write_error(path: Path, err: BaseException, written: int | None = None) -> CheckpointWriteError:
+    if isinstance(err, OSError):
+        reason = err.strerror or str(err)
+    else:  # torch's zip writer reports a failed write as RuntimeError, without errno
+        reason = "the write failed" + (f" after {written} bytes" if written is not None else "") + \
+                 ": disk full or a file size limit?"
+    return CheckpointWriteError(f"{path}: cannot write ({reason}); the previous file, if any, is "
+                                f"unchanged")
+
+
+def _open_temp(path: Path) -> tuple[int, str]:
+    """A new temp file beside ``path`` (folder created); CheckpointWriteError naming ``path``."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return tempfile.mkstemp(prefix=_temp_prefix(path), suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise CheckpointWriteError(f"{path}: cannot write to the folder {path.parent} "
+                                   f"({err.strerror or err})") from None
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
+    """``write(file object)`` into a temp file beside ``path``, fsync, rename over ``path``.
+
+    A crash at any moment leaves either the previous file or the new one, never a torn file; a
+    failed write removes its temp file and raises CheckpointWriteError.
+    """
+    fd, tmp = _open_temp(path)
     try:
         with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
+            write(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
+        written = os.path.getsize(tmp) if os.path.exists(tmp) else None
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(err, (OSError, RuntimeError)):
+            raise _write_error(path, err, written) from None
         raise
+    _remove_stale_temps(path)
+
+
+def check_writable(path: str | Path) -> None:
+    """Fail at once, not after hours of training, when ``path`` could not be saved to.
+
+    Creates the folder if needed and a probe temp file there (removed again).
+    Raises CheckpointWriteError naming the path.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise CheckpointWriteError(f"{path}: is a folder, not a file name")
+    fd, tmp = _open_temp(path)
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    """Write atomically (temp file in the same folder, fsync, rename over the target)."""
+    payload = {"nerdf_checkpoint": FORMAT_VERSION, **payload}
+    _atomic_write(Path(path), lambda fh: torch.save(payload, fh))
+
+
+def write_json(path: str | Path, obj: Any, indent: int = 2) -> None:
+    """Write a JSON file (a checkpoint's metrics) atomically, like save_checkpoint."""
+    data = (json.dumps(obj, indent=indent) + "\n").encode("utf-8")
+    _atomic_write(Path(path), lambda fh: fh.write(data))
 
 
 def load_checkpoint(path: str | Path, kind: str | None = None) -> dict[str, Any]:

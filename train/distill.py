@@ -16,7 +16,6 @@ generator's state, so ``resume=True`` continues a killed run exactly where its c
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -29,7 +28,8 @@ from torch.nn.parallel import DistributedDataParallel
 
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
-from nerdf.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from nerdf.train.checkpoint import (CheckpointError, check_writable, load_checkpoint,
+                                    save_checkpoint, write_json)
 from nerdf.train.distributed import Dist, broadcast_flag
 from nerdf.train.evaluation import evaluate_views
 from nerdf.train.student import Student, StudentConfig
@@ -167,6 +167,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     out_path = Path(out_path)
     if cfg.steps is None and not cfg.minutes:
         raise ValueError("distillation needs a budget: steps or minutes")
+    check_writable(out_path)  # an unwritable -o fails now, not at the first checkpoint
     torch.manual_seed(cfg.seed)
     student = Student(student_config, scene)
     optimiser = torch.optim.Adam(student.parameters(), lr=cfg.lr)
@@ -277,10 +278,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     }
     checkpoint(metrics)
     if dist.is_main:
-        metrics_path = out_path.with_name(out_path.name + ".metrics.json")
-        tmp = metrics_path.with_name(metrics_path.name + ".tmp")
-        tmp.write_text(json.dumps(metrics, indent=2))
-        tmp.replace(metrics_path)
+        write_json(out_path.with_name(out_path.name + ".metrics.json"), metrics)
     return metrics, student
 
 

@@ -20,9 +20,7 @@ Protocol (what the metrics file reports):
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -32,7 +30,8 @@ import torch
 from torch import Tensor
 
 from nerdf.runtime.cameras import Camera, rays_for_pixels
-from nerdf.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from nerdf.train.checkpoint import (CheckpointError, check_writable, load_checkpoint,
+                                    save_checkpoint, write_json)
 
 
 class TeacherTrainingError(ValueError):
@@ -238,6 +237,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
     if clock not in ("wall", "cpu"):
         raise TeacherTrainingError(f"train_teacher: clock must be 'wall' or 'cpu', got {clock!r}")
     out_path = Path(out_path)
+    check_writable(out_path)  # an unwritable -o fails now, not at the first checkpoint
     rank, world = _distributed()
     defaults = GRID_TRAIN_DEFAULTS if model_type == "grid" else NERF_TRAIN_DEFAULTS
     if model_type not in ("grid", "nerf"):
@@ -399,10 +399,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
     }
     if rank == 0:
         save(metrics)
-        metrics_path = Path(str(out_path) + ".metrics.json")
-        tmp = metrics_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(metrics, indent=1))
-        os.replace(tmp, metrics_path)
+        write_json(Path(str(out_path) + ".metrics.json"), metrics, indent=1)
         log(f"final test psnr {metrics['psnr_test']:.2f} dB after {state['step']} steps, "
             f"{state['elapsed']:.0f} s training; wrote {out_path}")
     return metrics

@@ -1,0 +1,288 @@
+"""Issue 7 faults: a full disk and an unwritable output folder, for every command that writes.
+
+Each command runs as a real subprocess (``python -m ...``, as its console script would):
+
+- full disk: RLIMIT_FSIZE in the child caps every file it writes (Python ignores SIGXFSZ, so an
+  over-limit write fails with EFBIG exactly where a full disk fails with ENOSPC); it needs no
+  root, no mount and no real disk to fill;
+- unwritable folder: mode 0555. Root ignores modes, so for root the child drops
+  CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH from its capability bounding set before exec; where
+  that is impossible the tests skip (the folder would not really be unwritable).
+
+Each must give exit code 2, exactly one ``PROG: error:`` line naming the output file (or folder),
+no traceback, and leave the output folder byte-for-byte as it was: earlier outputs intact, no
+partial or temp file.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import resource
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import TINY
+
+PR_CAPBSET_DROP = 24
+CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH = 1, 2
+ENV = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "OMP_NUM_THREADS": "1"}
+
+
+# --------------------------------------------------------------------------- fault injection
+
+
+def file_size_limit(nbytes: int):
+    """preexec_fn: no file the child writes may grow past ``nbytes`` (a full disk)."""
+    def apply() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+    return apply
+
+
+def obey_permissions() -> None:
+    """preexec_fn: make root subject to file modes, like any other user (no-op for others)."""
+    if os.geteuid() != 0:
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    for cap in (CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH):
+        if libc.prctl(PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP)")
+
+
+def run(args: list[str], preexec=None, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
+                          timeout=timeout, env=ENV, preexec_fn=preexec)
+
+
+@pytest.fixture
+def unwritable(tmp_path) -> Path:
+    """A folder (mode 0555) that the children started with ``obey_permissions`` cannot write."""
+    folder = tmp_path / "readonly"
+    folder.mkdir()
+    (folder / "earlier.txt").write_text("an earlier output\n")
+    folder.chmod(0o555)
+    try:
+        probe = subprocess.run([sys.executable, "-c", f"open({str(folder / 'p')!r}, 'w')"],
+                               capture_output=True, preexec_fn=obey_permissions, env=ENV)
+    except subprocess.SubprocessError as err:
+        folder.chmod(0o755)
+        pytest.skip(f"cannot drop root's override of file modes here ({err})")
+    if probe.returncode == 0:
+        folder.chmod(0o755)
+        pytest.skip("this user can write into a mode-0555 folder")
+    yield folder
+    folder.chmod(0o755)
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` (hidden ones too) with its bytes."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+def assert_clean_failure(result: subprocess.CompletedProcess, prog: str, *names: str) -> str:
+    """Exit 2, one error line (the last; warnings may precede it) naming ``names``, no
+    traceback. Returns the error line."""
+    assert result.returncode == 2, (result.returncode, result.stderr[-3000:])
+    assert "Traceback" not in result.stderr, result.stderr[-3000:]
+    lines = result.stderr.strip().splitlines()
+    errors = [line for line in lines if line.startswith(f"{prog}: error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0], lines
+    assert all(line.startswith(f"{prog}: warning:") for line in lines[:-1]), lines
+    for name in names:
+        assert name in errors[0], errors[0]
+    return errors[0]
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    """A tiny student checkpoint (what nerdf-export reads)."""
+    from test_export import make_student, ndc_scene, write_checkpoint
+
+    return write_checkpoint(tmp_path_factory.mktemp("ckpt") / "run.pt", make_student(ndc_scene()))
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory) -> Path:
+    """A tiny exported model with a 32x24 default camera (what nerdf-render reads)."""
+    from test_export import make_student, ndc_scene
+
+    from nerdf.export.onnx_export import export_student
+
+    path = tmp_path_factory.mktemp("model") / "scene.onnx"
+    export_student(make_student(ndc_scene()), path, bench=False)
+    return path
+
+
+def pose_file(folder: Path, x: float = 0.0) -> Path:
+    c2w = np.eye(4)
+    c2w[0, 3] = x
+    path = folder / f"pose_{x:g}.json"
+    path.write_text(json.dumps({"camera_to_world": c2w.tolist()}))
+    return path
+
+
+def train_cmd(cache: Path, out: Path, steps: int, command: str = "student") -> list[str]:
+    source = ["--scene", "builtin:forward"] if command == "student" else ["builtin:forward"]
+    student = ["--depth", "2", "--width", "64", "--K", "6", "--points", "8", "--samples", "32",
+               "--batch", "512", "--eval-every", "0", "--checkpoint-every", "25"]
+    return ["nerdf.train.cli_train", command, *source, "--cache", str(cache),
+            "--scene-views", str(TINY["n_views"]),
+            "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out),
+            "--steps", str(steps), "--threads", "1", "--quiet",
+            *(student if command == "student" else [])]
+
+
+# --------------------------------------------------------------------------- nerdf-train
+
+
+@pytest.mark.slow
+def test_train_full_disk_keeps_the_earlier_checkpoint(scene_cache, tmp_path):
+    out = tmp_path / "run" / "s.pt"
+    first = run(train_cmd(scene_cache, out, 5))
+    assert first.returncode == 0, first.stderr
+    before = snapshot(out.parent)
+    assert set(before) == {"s.pt", "s.pt.metrics.json"}
+    # The checkpoint is ~600 kB: a 20 kB limit fails its first save, at step 25.
+    result = run(train_cmd(scene_cache, out, 30), preexec=file_size_limit(20_000))
+    line = assert_clean_failure(result, "nerdf-train", str(out))
+    assert "disk full" in line and "unchanged" in line
+    assert snapshot(out.parent) == before
+
+
+@pytest.mark.parametrize("command", ["student", "teacher"])
+def test_train_unwritable_folder_fails_before_training(scene_cache, unwritable, command):
+    out = unwritable / "s.pt"
+    # A budget of hours: only a check made up front can fail within the subprocess timeout.
+    result = run(train_cmd(scene_cache, out, 10_000_000), preexec=obey_permissions, timeout=120)
+    assert_clean_failure(result, "nerdf-train", str(out), "Permission denied")
+    assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
+
+
+# --------------------------------------------------------------------------- nerdf-export
+
+
+def test_export_full_disk_keeps_the_earlier_model(checkpoint, model, tmp_path):
+    folder = tmp_path / "out"
+    folder.mkdir()
+    (folder / "scene.onnx").write_bytes(model.read_bytes())  # an earlier export
+    before = snapshot(folder)
+    result = run(["nerdf.export.cli", str(checkpoint), "-o", str(folder / "scene.onnx"),
+                  "--no-bench", "--int8"], preexec=file_size_limit(50_000))
+    assert_clean_failure(result, "nerdf-export", str(folder / "scene.onnx"), "File too large")
+    assert snapshot(folder) == before
+
+
+def test_export_unwritable_folder(checkpoint, unwritable):
+    result = run(["nerdf.export.cli", str(checkpoint), "-o", str(unwritable / "scene.onnx"),
+                  "--no-bench"], preexec=obey_permissions)
+    assert_clean_failure(result, "nerdf-export", str(unwritable / "scene.onnx"),
+                         "Permission denied")
+    assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
+
+
+# --------------------------------------------------------------------------- nerdf-render
+
+
+def _render(pose: Path, model: Path, out: Path, *extra: str) -> list[str]:
+    return ["nerdf.runtime.cli_render", str(pose), "-m", str(model), "-o", str(out), "--quiet",
+            *extra]
+
+
+@pytest.mark.parametrize("fmt", ["png", "exr"])
+def test_render_full_disk_keeps_earlier_frames(model, tmp_path, fmt):
+    out = tmp_path / "frames"
+    size = ["--width", "128", "--height", "96", "--format", fmt, "--depth"]
+    earlier = run(_render(pose_file(tmp_path, 0.0), model, out, *size))
+    assert earlier.returncode == 0, earlier.stderr
+    before = snapshot(out)
+    assert set(before) == {f"frame_00000.{fmt}", "depth_00000.png"}
+    # A 128x96 frame is several kB in either format; 1 kB cuts every one of them short. (The
+    # PNG writer reports success on a short write: the runtime must notice by itself.)
+    result = run(_render(pose_file(tmp_path, 0.05), model, out, *size),
+                 preexec=file_size_limit(1000))
+    assert_clean_failure(result, "nerdf-render", str(out / f"frame_00000.{fmt}"))
+    assert snapshot(out) == before
+
+
+def test_render_unwritable_folder(model, tmp_path, unwritable):
+    pose = pose_file(tmp_path)
+    result = run(_render(pose, model, unwritable), preexec=obey_permissions)
+    assert_clean_failure(result, "nerdf-render", str(unwritable / "frame_00000.png"),
+                         "Permission denied")
+    result = run(_render(pose, model, unwritable / "new"), preexec=obey_permissions)
+    assert_clean_failure(result, "nerdf-render", str(unwritable / "new"), "Permission denied")
+    assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
+
+
+# --------------------------------------------------------------------------- nerdf-data
+
+
+def test_make_path_full_disk_and_unwritable_folder(model, tmp_path, unwritable):
+    out = tmp_path / "paths" / "camera_path.json"
+    out.parent.mkdir()
+    cmd = lambda o, n: ["nerdf.train.cli_data", "make-path", str(o), "--model", str(model),
+                        "--frames", str(n)]
+    assert run(cmd(out, 4)).returncode == 0
+    before = snapshot(out.parent)
+    result = run(cmd(out, 400), preexec=file_size_limit(4000))  # ~250 bytes a frame
+    assert_clean_failure(result, "nerdf-data", str(out), "File too large")
+    assert snapshot(out.parent) == before
+    result = run(cmd(unwritable / "camera_path.json", 4), preexec=obey_permissions)
+    assert_clean_failure(result, "nerdf-data", str(unwritable / "camera_path.json"),
+                         "Permission denied")
+    assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
+
+
+# --------------------------------------------------------------------------- the helpers
+
+
+def test_checkpoint_write_errors_name_the_target_and_clean_up(tmp_path, monkeypatch):
+    """save_checkpoint / write_json / check_writable in-process: what the CLIs report."""
+    import torch
+
+    from nerdf.train import checkpoint as ck
+
+    target = tmp_path / "c.pt"
+    ck.save_checkpoint(target, {"kind": "student", "model": {}, "scene": {}, "state_dict": {}})
+    good = target.read_bytes()
+
+    def failing_save(obj, fh):
+        fh.write(b"PK partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 10")
+
+    monkeypatch.setattr(torch, "save", failing_save)
+    with pytest.raises(ck.CheckpointWriteError, match=r"c\.pt: cannot write.*after 10 bytes"):
+        ck.save_checkpoint(target, {"kind": "student"})
+    assert target.read_bytes() == good and sorted(p.name for p in tmp_path.iterdir()) == ["c.pt"]
+
+    with pytest.raises(ck.CheckpointWriteError, match="is a folder"):
+        ck.check_writable(tmp_path)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ck.CheckpointWriteError, match=r"x\.pt: cannot write to the folder"):
+        ck.check_writable(tmp_path / "file" / "x.pt")
+    ck.check_writable(tmp_path / "new" / "x.pt")  # creates the folder, leaves nothing in it
+    assert list((tmp_path / "new").iterdir()) == []
+
+
+def test_save_removes_temp_files_of_killed_saves_only(tmp_path):
+    from nerdf.train.checkpoint import save_checkpoint, write_json
+
+    debris = [".c.pt.ab3_x9qz.tmp", ".c.pt.metrics.json.k2j4h5g6.tmp"]
+    keep = [".c.pt.notes", "c.pt.tmp", ".d.pt.ab3_x9qz.tmp", ".c.pt.toolongname.tmp"]
+    for name in debris + keep:
+        (tmp_path / name).write_text("x")
+    save_checkpoint(tmp_path / "c.pt", {"kind": "student", "model": {}, "scene": {},
+                                        "state_dict": {}})
+    write_json(tmp_path / "c.pt.metrics.json", {"psnr": 1.0})
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(keep + ["c.pt",
+                                                                        "c.pt.metrics.json"])
+    assert json.loads((tmp_path / "c.pt.metrics.json").read_text()) == {"psnr": 1.0}
