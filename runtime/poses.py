@@ -671,6 +671,7 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         raise OSError(f"{path}: cannot write to the folder {path.parent} "
                       f"({err.strerror or err})") from None
     try:
+        os.fchmod(fd, 0o644)  # what write_text gave (mkstemp's 0600 would hide it from others)
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.flush()
