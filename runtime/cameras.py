@@ -16,9 +16,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Rays whose NDC denominators (origin z or direction z) come closer to zero than this are clamped
-# so that forward-facing conversion stays finite for grazing and backwards rays.
+# Rays whose NDC denominator (the z of the direction scaled to max |d_i| = 1) comes closer to zero
+# than this are clamped so that forward-facing conversion stays finite for grazing and backwards
+# rays.
 NDC_EPS = 1e-6
+# Numerical safety (shared with train.rayspace, which puts the same clamps into the ONNX graph):
+# - directions with max |d_i| below MIN_DIRECTION count as zero-length (they are never divided by
+#   anything smaller);
+# - model-space (NDC / bounded) coordinates are clamped to +-MODEL_LIMIT. Rays that see the scene
+#   have O(1) model-space coordinates; only rays grazing the near plane or starting absurdly far
+#   away get near the bound, and it keeps |d_s|^2 (the interval length) and the student's inputs
+#   finite in float32;
+# - world ray parameters t (the near-plane shift, rendered depths) are clamped to +-DEPTH_LIMIT.
+MIN_DIRECTION = 1e-30
+MODEL_LIMIT = 1e6
+DEPTH_LIMIT = 1e30
+# Rays are float32 in the graph: a camera whose rays would not fit is refused (CameraError).
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class CameraError(ValueError):
@@ -68,6 +82,18 @@ class Camera:
             value = getattr(self, key)
             if int(value) != value or int(value) <= 0:
                 raise CameraError(f"{where}{key} must be a positive integer, got {value}")
+        # The graph takes float32 rays: refuse poses whose rays would overflow there (they become
+        # Inf, hence NaN) instead of rendering garbage. max_i |d_i| <= |(x, y, -1)| <= sqrt(3) x the
+        # largest of |x|, |y|, 1 over the image corners.
+        cx, cy, fx, fy = (float(getattr(self, k)) for k in ("cx", "cy", "fx", "fy"))
+        extent_x = max(abs(cx), abs(int(self.width) - cx)) / fx
+        extent_y = max(abs(cy), abs(int(self.height) - cy)) / fy
+        direction = float(np.sqrt(3.0)) * max(extent_x, extent_y, 1.0)
+        origin = float(np.max(np.abs(c2w[:3, 3])))
+        if not (direction < FLOAT32_MAX and origin < FLOAT32_MAX):
+            raise CameraError(f"{where}rays do not fit float32 (|direction| up to {direction:.3g}, "
+                              f"|origin| {origin:.3g}; limit {FLOAT32_MAX:.3g}): intrinsics or "
+                              f"translation out of range")
         object.__setattr__(self, "c2w", c2w)
         object.__setattr__(self, "width", int(self.width))
         object.__setattr__(self, "height", int(self.height))
@@ -152,9 +178,15 @@ def ndc_rays(rays_o: np.ndarray, rays_d: np.ndarray, width: int, height: int, fo
         o' = (a_x o_x / o_z, a_y o_y / o_z, 1 + 2 near / o_z)
         d' = (a_x (d_x/d_z - o_x/o_z), a_y (d_y/d_z - o_y/o_z), -2 near / o_z)
     A point o' + s d' with s in [0, 1] runs from the near plane (s = 0) to infinity (s = 1).
+    On that plane o_z = -near exactly, so o'_z = -1 and d'_z = 2: they are written as such, since
+    computing o_z + t d_z cancels catastrophically for origins far from the plane.
 
-    Rays with d_z >= -NDC_EPS (grazing or pointing backwards) and origins with o_z >= -NDC_EPS are
-    clamped so the result stays finite; such rays see nothing meaningful but never produce NaN.
+    Numerical safety (numpy twin of train.rayspace.RaySpace, which the ONNX graph runs):
+    - d is first divided by max |d_i| (NDC depends on the direction only), so the grazing clamp
+      d_z <= -NDC_EPS acts on the angle to the near plane whatever |d| is;
+    - rays with d_z >= -NDC_EPS (grazing or pointing backwards) are clamped there, the near-plane
+      shift t to +-DEPTH_LIMIT and the outputs to +-MODEL_LIMIT: such rays see nothing meaningful
+      but never produce Inf or NaN. A zero-length d becomes the ray along -z.
 
     Args:
         rays_o, rays_d: [..., 3] world rays (in the recentred LLFF frame).
@@ -163,17 +195,18 @@ def ndc_rays(rays_o: np.ndarray, rays_d: np.ndarray, width: int, height: int, fo
     """
     rays_o = np.asarray(rays_o)
     rays_d = np.asarray(rays_d)
-    dz = np.minimum(rays_d[..., 2], -NDC_EPS)
-    t = -(near + rays_o[..., 2]) / dz
-    o = rays_o + t[..., None] * np.concatenate([rays_d[..., :2], dz[..., None]], -1)
-    oz = np.minimum(o[..., 2], -NDC_EPS)
+    scale = np.maximum(np.abs(rays_d).max(axis=-1, keepdims=True), MIN_DIRECTION)
+    d = rays_d / scale
+    dz = np.minimum(d[..., 2], -NDC_EPS)
+    t = np.clip(-(near + rays_o[..., 2]) / dz, -DEPTH_LIMIT, DEPTH_LIMIT)
+    ox, oy = rays_o[..., 0] + t * d[..., 0], rays_o[..., 1] + t * d[..., 1]
     ax, ay = -2.0 * focal / width, -2.0 * focal / height
-    o_ndc = np.stack([ax * o[..., 0] / oz, ay * o[..., 1] / oz, 1.0 + 2.0 * near / oz], -1)
-    d_ndc = np.stack([
-        ax * (rays_d[..., 0] / dz - o[..., 0] / oz),
-        ay * (rays_d[..., 1] / dz - o[..., 1] / oz),
-        -2.0 * near / oz,
-    ], -1)
+    ones = np.ones_like(ox)
+    o_ndc = np.stack([-ax / near * ox, -ay / near * oy, -ones], -1)
+    d_ndc = np.stack([ax * (d[..., 0] / dz + ox / near), ay * (d[..., 1] / dz + oy / near),
+                      2.0 * ones], -1)
+    o_ndc = np.clip(o_ndc, -MODEL_LIMIT, MODEL_LIMIT)
+    d_ndc = np.clip(d_ndc, -MODEL_LIMIT, MODEL_LIMIT)
     return o_ndc.astype(rays_o.dtype), d_ndc.astype(rays_o.dtype)
 
 

@@ -205,16 +205,23 @@ class NerdfModel:
         """Render world rays.
 
         Args:
-            rays_o, rays_d: [N, 3] (any float dtype; run as float32). Directions need not be unit.
+            rays_o, rays_d: [N, 3] (any float dtype; run as float32). Directions need not be unit
+                and may be zero; non-finite values raise ValueError.
             chunk: rays per onnxruntime call.
         Returns:
             {"rgb": [N, 3], "depth": [N], "opacity": [N]} float32.
         """
         chunk = _check_chunk(chunk)
-        o = np.ascontiguousarray(rays_o, dtype=np.float32)
-        d = np.ascontiguousarray(rays_d, dtype=np.float32)
+        with np.errstate(over="ignore"):  # beyond float32: Inf, refused below with a clear error
+            o = np.ascontiguousarray(rays_o, dtype=np.float32)
+            d = np.ascontiguousarray(rays_d, dtype=np.float32)
         if o.ndim != 2 or o.shape[1] != 3 or o.shape != d.shape:
             raise ValueError(f"rays_o and rays_d must both be [N, 3], got {o.shape} and {d.shape}")
+        # The graph is finite for every finite float32 ray (zero-length directions included), so
+        # only NaN / Inf can make NaN: say so instead (values beyond float32 become Inf above).
+        if not (np.isfinite(o).all() and np.isfinite(d).all()):
+            raise ValueError("rays_o and rays_d must be finite in float32 (got NaN, Inf or "
+                             "|x| > 3.4e38)")
         n = o.shape[0]
         out = {"rgb": np.empty((n, 3), np.float32), "depth": np.empty(n, np.float32),
                "opacity": np.empty(n, np.float32)}

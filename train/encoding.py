@@ -11,6 +11,8 @@ import math
 import torch
 from torch import Tensor
 
+from nerdf.runtime.cameras import MIN_DIRECTION
+
 
 # Octaves evaluated with a real sin/cos; the ones between come from double-angle identities.
 # Restarting every 5 octaves keeps the float32 error of the top octave near 1e-6 (a chain of 9
@@ -111,6 +113,19 @@ def stratified_s(n_rays: int, n_points: int, jitter: bool, generator: torch.Gene
     return edges[None] + u / n_points
 
 
+def unit_directions(d: Tensor, min_scale: float = MIN_DIRECTION) -> Tensor:
+    """d / |d| for any finite d, [..., 3] -> [..., 3], without overflow or underflow.
+
+        u = d / m, m = max(max_i |d_i|, min_scale);   d_unit = u / max(|u|, 1)
+
+    Scaling by the largest component first puts |u| in [1, sqrt 3], so |u|^2 neither overflows
+    (|d| > 1.8e19 in float32) nor underflows (|d| < 1e-19) as |d|^2 would; a zero-length d (max
+    |d_i| < min_scale) maps continuously to ~0, whose spherical harmonics are finite.
+    """
+    u = d / torch.clamp(d.abs().amax(dim=-1, keepdim=True), min=min_scale)
+    return u / torch.sqrt(torch.clamp((u * u).sum(-1, keepdim=True), min=1.0))
+
+
 def encode_rays(o_s: Tensor, d_s: Tensor, s_points: Tensor, n_freqs: int = 10,
                 n_sh_degrees: int = 8) -> Tensor:
     """Encode model-space rays for the student MLP.
@@ -120,8 +135,9 @@ def encode_rays(o_s: Tensor, d_s: Tensor, s_points: Tensor, n_freqs: int = 10,
         s_points: [R, N] or [1, N] positions of the path points.
     Returns:
         [R, pe_dim(3, L) * (1 + N) + n_sh_degrees^2]: [PE(o_s), SH(d_s/|d_s|), PE(p(s_1..N))].
+        (d_s / |d_s| via unit_directions: safe for any finite d_s, zero included.)
     """
-    d_unit = d_s / torch.sqrt(torch.clamp((d_s * d_s).sum(-1, keepdim=True), min=1e-24))
+    d_unit = unit_directions(d_s)
     points = o_s[:, None, :] + s_points[..., None] * d_s[:, None, :]        # [R, N, 3]
     points = points.reshape(o_s.shape[0], -1)                               # [R, 3N]
     return torch.cat([

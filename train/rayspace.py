@@ -11,6 +11,17 @@ Densities learned in model space integrate with delta = |d_s| * ds (DESIGN secti
 gives the world ray parameter t (point = o + t d, d unnormalised) of a model-space s, for depth.
 
 This module is the torch twin of ``nerdf.runtime.cameras.ndc_rays``; tests check they agree.
+
+Numerical safety (what the exported graph relies on; tests/test_numerics.py): for every finite
+float32 ray the outputs are finite. NDC directions are scaled to max |d_i| = 1 first (NDC depends on
+the direction only, so the grazing clamp d_z <= -NDC_EPS is an angle, not a length); the origin's
+NDC z is the constant -1 it is on the near plane (computing it cancels catastrophically for far
+origins); the near-plane shift and world depths are clamped to +-DEPTH_LIMIT and model-space
+coordinates to +-MODEL_LIMIT, which keeps |d_s|^2 (the interval length) finite. Zero-length
+directions (max |d_i| < MIN_DIRECTION) are handled, not rejected, because the graph can be run
+without our runtime: in bounded scenes they have zero extent (nothing is hit: background, opacity
+0); in NDC they become the ray along -z, with depth clamped. None of these clamps acts on a ray that
+sees the scene.
 """
 
 from __future__ import annotations
@@ -18,7 +29,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from nerdf.runtime.cameras import NDC_EPS
+from nerdf.runtime.cameras import DEPTH_LIMIT, MIN_DIRECTION, MODEL_LIMIT, NDC_EPS
 from nerdf.runtime.contract import SceneInfo
 
 
@@ -40,22 +51,30 @@ class RaySpace(nn.Module):
             self.ay = -2.0 * float(scene.ndc["focal"]) / float(scene.ndc["height"])
 
     def forward(self, rays_o: Tensor, rays_d: Tensor) -> tuple[Tensor, Tensor]:
-        """World rays [R, 3] -> model-space (o_s [R, 3], d_s [R, 3])."""
+        """World rays [R, 3] -> model-space (o_s [R, 3], d_s [R, 3]), each within +-MODEL_LIMIT."""
         if self.kind == "bounded":
             o_s = (rays_o + self.near * rays_d) / self.pos_scale
             d_s = rays_d * ((self.far - self.near) / self.pos_scale)
-            return o_s, d_s
-        # NDC, as runtime.cameras.ndc_rays: clamp so grazing/backward rays stay finite.
-        dz = torch.clamp(rays_d[:, 2:3], max=-NDC_EPS)
-        t = -(self.ndc_near + rays_o[:, 2:3]) / dz
-        o = rays_o + t * torch.cat([rays_d[:, :2], dz], dim=1)
-        oz = torch.clamp(o[:, 2:3], max=-NDC_EPS)
-        o_s = torch.cat([self.ax * o[:, 0:1] / oz, self.ay * o[:, 1:2] / oz,
-                         1.0 + 2.0 * self.ndc_near / oz], dim=1)
-        d_s = torch.cat([self.ax * (rays_d[:, 0:1] / dz - o[:, 0:1] / oz),
-                         self.ay * (rays_d[:, 1:2] / dz - o[:, 1:2] / oz),
-                         -2.0 * self.ndc_near / oz], dim=1)
-        return o_s, d_s
+        else:
+            # NDC, as runtime.cameras.ndc_rays; on the near plane o_z = -near, so
+            # o' = (-a_x o_x / near, -a_y o_y / near, -1), d' = (a_x (d_x/d_z + o_x/near), ..., 2).
+            d, dz, t = self._near_plane(rays_o, rays_d)
+            o_xy = rays_o[:, :2] + t * d[:, :2]
+            a_xy = rays_o.new_tensor([self.ax, self.ay])
+            ones = torch.ones_like(dz)
+            o_s = torch.cat([(-a_xy / self.ndc_near) * o_xy, -ones], dim=1)
+            d_s = torch.cat([a_xy * (d[:, :2] / dz + o_xy / self.ndc_near), 2.0 * ones], dim=1)
+        return (torch.clamp(o_s, -MODEL_LIMIT, MODEL_LIMIT),
+                torch.clamp(d_s, -MODEL_LIMIT, MODEL_LIMIT))
+
+    def _near_plane(self, rays_o: Tensor, rays_d: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """NDC only: the scaled direction d = rays_d / m, m = max(max_i |rays_d_i|, MIN_DIRECTION)
+        [R, 3], its clamped z [R, 1] (<= -NDC_EPS) and the shift t [R, 1] (within +-DEPTH_LIMIT)
+        that takes the origin onto the near plane: (rays_o + t d)_z = -near."""
+        d = rays_d / direction_scale(rays_d)
+        dz = torch.clamp(d[:, 2:3], max=-NDC_EPS)
+        t = torch.clamp(-(self.ndc_near + rays_o[:, 2:3]) / dz, -DEPTH_LIMIT, DEPTH_LIMIT)
+        return d, dz, t
 
     def t_background(self, rays_o: Tensor) -> Tensor:
         """[R, 1] depth given to light from behind the volume: the scene's far bound.
@@ -77,8 +96,15 @@ class RaySpace(nn.Module):
         if self.kind == "bounded":
             return (self.near + s * (self.far - self.near)).expand(rays_o.shape[0], -1)
         # Origin moved to the near plane at t_near; then NDC z of s is -1 + 2 s, i.e. world
-        # z = -near / (1 - s), reached after a further -near * s / ((1 - s) d_z).
-        dz = torch.clamp(rays_d[:, 2:3], max=-NDC_EPS)
-        t_near = -(self.ndc_near + rays_o[:, 2:3]) / dz
+        # z = -near / (1 - s), reached after a further -near * s / ((1 - s) d_z). Both are in units
+        # of the scaled direction d = rays_d / m; t of rays_d is that divided by m.
+        _, dz, t_near = self._near_plane(rays_o, rays_d)
         s = torch.clamp(s, max=1.0 - 1e-4)
-        return t_near - self.ndc_near * s / ((1.0 - s) * dz)
+        t = (t_near - self.ndc_near * s / ((1.0 - s) * dz)) / direction_scale(rays_d)
+        return torch.clamp(t, -DEPTH_LIMIT, DEPTH_LIMIT)
+
+
+def direction_scale(d: Tensor) -> Tensor:
+    """[R, 3] -> [R, 1]: m = max(max_i |d_i|, MIN_DIRECTION), so that d / m has max |.| = 1 (or
+    is ~0 for a zero-length d) and nothing is ever divided by zero."""
+    return torch.clamp(d.abs().amax(dim=-1, keepdim=True), min=MIN_DIRECTION)
