@@ -530,7 +530,10 @@ def _resize(cams: list[Camera], size: tuple[int | None, int | None], loc_file: s
         if (cw, ch) == (cam.width, cam.height):
             out.append(cam)
             continue
-        r = cam.resized(cw, ch)
+        try:  # scaling can overflow intrinsics that were finite (fx = 1e308 at width 1)
+            r = cam.resized(cw, ch)
+        except CameraError as err:
+            raise _fail(loc, f"at the size {cw}x{ch} asked for: {err}") from None
         out.append(_camera(r.c2w, r.fx, r.fy, r.cx, r.cy, cw, ch, cam.name, loc))
     return out
 

@@ -154,6 +154,8 @@ def parse_json_body(body: bytes) -> Any:
                              f"column {err.colno}") from None
     except ValueError as err:  # NaN / Infinity, refused by _reject_constant
         raise HTTPError(400, f"request body: {err}") from None
+    except RecursionError:  # "[[[[...": a 64 kB body can nest deeper than json's stack allows
+        raise HTTPError(400, "request body is not valid JSON: nested too deeply") from None
 
 
 def parse_query(query: str) -> str:
