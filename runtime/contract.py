@@ -15,6 +15,7 @@ file and the checkpoint it came from describe the scene identically.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -36,6 +37,18 @@ REQUIRED_METADATA = (
 
 class ContractError(ValueError):
     """A model file or scene description does not follow the contract; the message says where."""
+
+
+def _number(value: Any, field: str) -> float:
+    """A finite float from a scene field (a file's JSON or a checkpoint); ContractError naming
+    the field otherwise."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise ContractError(f"scene.{field} must be a number, got {value!r:.60}") from None
+    if not math.isfinite(x):
+        raise ContractError(f"scene.{field} must be finite, got {x}")
+    return x
 
 
 @dataclass
@@ -70,13 +83,14 @@ class SceneInfo:
         if self.kind == "ndc":
             if not self.ndc or not all(k in self.ndc for k in ("width", "height", "focal", "near")):
                 raise ContractError("scene.ndc needs width, height, focal and near for an NDC scene")
-        if not (float(self.far) > float(self.near)):
+        self.near, self.far = _number(self.near, "near"), _number(self.far, "far")
+        if not self.far > self.near:
             raise ContractError(f"scene.far ({self.far}) must exceed scene.near ({self.near})")
-        if len(self.background) != 3:
-            raise ContractError("scene.background must have 3 entries")
-        self.near, self.far = float(self.near), float(self.far)
-        self.background = [float(c) for c in self.background]
-        self.pos_scale = float(self.pos_scale)
+        if not isinstance(self.background, (list, tuple)) or len(self.background) != 3:
+            raise ContractError(f"scene.background must be a list of 3 numbers, got "
+                                f"{self.background!r:.60}")
+        self.background = [_number(c, "background") for c in self.background]
+        self.pos_scale = _number(self.pos_scale, "pos_scale")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -117,5 +131,9 @@ def decode_metadata(props: dict[str, str], source: str = "model") -> dict[str, A
                             f"(this runtime reads {FORMAT_VERSION})")
     if meta["head"] not in HEADS:
         raise ContractError(f"{source}: metadata head {meta['head']!r} is not one of {HEADS}")
-    meta["scene"] = SceneInfo.from_dict(meta["scene"])
+    try:
+        meta["scene"] = SceneInfo.from_dict(meta["scene"])
+    except (ValueError, TypeError) as err:  # TypeError: e.g. a number where a list belongs
+        text = str(err) if str(err).startswith("scene") else f"scene: {err}"
+        raise ContractError(f"{source}: metadata {text}") from None
     return meta
