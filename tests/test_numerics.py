@@ -141,12 +141,14 @@ FAR_BEHIND = batch([[0.0, 0.0, 1e8]], [[1e8, 1e8, 1e-8]])
 
 
 def assert_contract_outputs(out: dict, where: str) -> None:
-    """Finite outputs in their ranges: rgb in [0, 1], opacity in [0, 1], depth finite."""
+    """Finite outputs in their ranges: rgb and opacity in [0, 1] up to float32 rounding of the
+    weight sums (1.0000001 was seen for an opaque white ray), depth finite."""
     for key in contract.OUTPUTS:
         value = np.asarray(out[key])
         assert np.all(np.isfinite(value)), f"{where}: non-finite {key}: {value}"
-    assert np.all((out["rgb"] >= 0) & (out["rgb"] <= 1)), where
-    assert np.all((out["opacity"] >= 0) & (out["opacity"] <= 1 + 1e-5)), where
+    for key in ("rgb", "opacity"):
+        value = np.asarray(out[key])
+        assert np.all((value >= 0) & (value <= 1 + 1e-5)), f"{where}: {key} outside [0, 1]: {value}"
 
 
 def torch_outputs(student: Student, o: np.ndarray, d: np.ndarray) -> dict:
