@@ -31,14 +31,16 @@ from test_datasets import _corrupt, make_blender, make_llff
 from test_faults import obey_permissions, run, unwritable  # noqa: F401 (fixture)
 
 
-def assert_bad_input(code: int, err: str, prog: str, *words: str) -> str:
-    """Exit 2 and one error line (the last) containing every word; returns that line."""
+def assert_bad_input(code: int, err: str, prog: str, *words: str,
+                     info: tuple[str, ...] = ()) -> str:
+    """Exit 2 and one error line (the last) containing every word; returns that line. Lines
+    before it may only be warnings, or progress lines starting with one of ``info``."""
     assert code == 2, (code, err[-2000:])
     assert "Traceback" not in err, err[-2000:]
     lines = err.strip().splitlines()
     errors = [line for line in lines if line.startswith(f"{prog}: error:")]
     assert len(errors) == 1 and lines[-1] == errors[0], lines
-    assert all(line.startswith(f"{prog}: warning:") for line in lines[:-1]), lines
+    assert all(line.startswith((f"{prog}: warning:", *info)) for line in lines[:-1]), lines
     # Words are looked for with folders stripped from paths: a pytest folder named after the
     # test case must not supply them.
     message = re.sub(r"/[^\s:'\"]*/", "", errors[0])
@@ -353,6 +355,34 @@ def test_pose_files_for_render(model, tmp_path, capsys, case):
     code = render_main([str(pose), "-m", str(model), "-o", str(tmp_path / "out"), "--quiet"])
     assert_bad_input(code, capsys.readouterr().err, "nerdf-render", "bad.json", *words)
     assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------------------------- arguments
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--views", "0"], ["n_views"]),
+    (["--views", "-3"], ["n_views"]),
+    (["--size", "0x10"], ["width"]),
+    (["--size", "100000x100000"], ["width", "limit"]),  # was a MemoryError (exit 1)
+    (["--size", "big"], ["--size"]),
+    (["--samples", "0"], ["n_samples"]),
+])
+def test_make_scene_arguments(tmp_path, capsys, args, words):
+    """Refused before anything is written: no half-made scene folder."""
+    out = tmp_path / "scene"
+    code = data_main(["make-scene", str(out), "--rig", "forward", *args])
+    assert_bad_input(code, capsys.readouterr().err, "nerdf-data", *words)
+    assert not out.exists()
+
+
+def test_train_absurd_builtin_scene_size(tmp_path, capsys):
+    code = train_main(["student", "--scene", "builtin:forward", "--cache", str(tmp_path / "c"),
+                       "--scene-size", "100000x100000", "-o", str(tmp_path / "s.pt"),
+                       "--steps", "1", "--quiet"])
+    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "width", "limit",
+                     info=("generating built-in",))
+    assert not (tmp_path / "s.pt").exists()
 
 
 # --------------------------------------------------------------------------- --debug

@@ -313,6 +313,8 @@ def test_pose_risk_header_grows_off_the_training_poses(server):
     ("POST", "/render", '{"width": 100, "height": 4097}', 400, ["height", "--max-side"]),
     ("POST", "/render", '{"width": 2000, "height": 1500}', 413, ["pixels", "--max-pixels"]),
     ("POST", "/render", '{"width": 20000}', 400, ["width"]),
+    ("POST", "/render", '{"cameras": [{}, {}]}', 400, ["'cameras'"]),  # one frame per request
+    ("POST", "/render", '{"path": "/etc/passwd"}', 400, ["'path'"]),  # no paths from requests
     ("POST", "/render?format=jpg", "{}", 400, ["format", "'jpg'"]),
     ("POST", "/render?format=png&format=exr", "{}", 400, ["format"]),
     ("POST", "/render?path=/etc/passwd", "{}", 400, ["'path'"]),

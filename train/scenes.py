@@ -562,10 +562,18 @@ def _camera(c2w: np.ndarray, width: int, height: int, name: str) -> Camera:
     return Camera(c2w, focal, focal, width / 2.0, height / 2.0, width, height, name)
 
 
+# Largest side of a generated view: each view is rendered by quadrature in memory, and past this
+# size a single frame needs tens of GB (100000x100000 was a MemoryError, an internal error).
+MAX_VIEW_SIDE = 4096
+
+
 def _check_rig_args(where: str, n_views: int, width: int, height: int) -> None:
     for key, value in (("n_views", n_views), ("width", width), ("height", height)):
         if int(value) != value or int(value) < 1:
             raise SceneError(f"{where}: {key} must be a positive integer, got {value!r}")
+    for key, value in (("width", width), ("height", height)):
+        if value > MAX_VIEW_SIDE:
+            raise SceneError(f"{where}: {key} {value} exceeds the limit of {MAX_VIEW_SIDE} pixels")
 
 
 def forward_rig(n_views: int, width: int, height: int, seed: int = 0) -> list[Camera]:
@@ -745,10 +753,12 @@ def make_scene(out_dir, rig: str = "forward", n_views: int = 30, width: int = 12
 def _make_scene(out_dir: Path, rig: str, n_views: int, width: int, height: int, seed: int,
                 n_samples: int, background: Sequence[float]) -> dict:
     start = time.perf_counter()
-    out_dir.mkdir(parents=True, exist_ok=True)
     field = AnalyticField(rig, seed, background)
     near, far = RIG_BOUNDS[rig]
     cams = (forward_rig if rig == "forward" else orbit_rig)(n_views, width, height, seed)
+    if int(n_samples) != n_samples or n_samples < 1:
+        raise SceneError(f"make_scene: n_samples must be a positive integer, got {n_samples!r}")
+    out_dir.mkdir(parents=True, exist_ok=True)  # only once the arguments are known to be good
     views = []
     if rig == "forward":
         (out_dir / "images").mkdir(exist_ok=True)
