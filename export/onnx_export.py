@@ -461,15 +461,17 @@ def gemm_to_matmul(model: onnx.ModelProto) -> list[str]:
     """Rewrite Gemm(A, W, b) with constant W into MatMul(A, W') + Add(b), in place.
 
     onnxruntime's dynamic quantiser handles MatMul but not Gemm, and the TorchScript exporter
-    writes nn.Linear on 2-D inputs as Gemm. Returns the names of the new MatMul nodes (the MLP
-    layers), so only they are quantised and the Fourier decode stays in float.
+    writes nn.Linear on 2-D inputs as Gemm. A Gemm with transA (the first MLP layer, fed the
+    channel-major encoding) gets an explicit Transpose of A first. Returns the names of the new
+    MatMul nodes (the MLP layers), so only they are quantised and the Fourier decode stays in
+    float.
     """
     inits = {init.name: init for init in model.graph.initializer}
     new_nodes, matmuls = [], []
     for node in model.graph.node:
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
         ok = (node.op_type == "Gemm" and node.input[1] in inits and attrs.get("alpha", 1.0) == 1.0
-              and attrs.get("beta", 1.0) == 1.0 and not attrs.get("transA", 0))
+              and attrs.get("beta", 1.0) == 1.0)
         if not ok:
             new_nodes.append(node)
             continue
@@ -481,8 +483,12 @@ def gemm_to_matmul(model: onnx.ModelProto) -> list[str]:
         model.graph.initializer.append(w_init)
         has_bias = len(node.input) > 2 and node.input[2]
         mm_out = f"{name}_out" if has_bias else node.output[0]
-        new_nodes.append(onnx.helper.make_node("MatMul", [node.input[0], w_init.name], [mm_out],
-                                               name=name))
+        a = node.input[0]
+        if attrs.get("transA", 0):
+            new_nodes.append(onnx.helper.make_node("Transpose", [a], [f"{name}_a"], perm=[1, 0],
+                                                   name=f"{name}_transpose"))
+            a = f"{name}_a"
+        new_nodes.append(onnx.helper.make_node("MatMul", [a, w_init.name], [mm_out], name=name))
         if has_bias:
             new_nodes.append(onnx.helper.make_node("Add", [mm_out, node.input[2]],
                                                    [node.output[0]], name=f"{name}_bias"))
@@ -499,7 +505,14 @@ def gemm_to_matmul(model: onnx.ModelProto) -> list[str]:
 
 def quantize_int8(fp32_model: onnx.ModelProto, out_path: Path, per_channel: bool,
                   skip_first: bool = False) -> None:
-    """Dynamic int8 quantisation of the MLP weights (MatMul only) written to ``out_path``."""
+    """Dynamic 8-bit quantisation of the MLP weights (MatMul only) written to ``out_path``.
+
+    Weights are unsigned (QUInt8), so onnxruntime runs u8 x u8 kernels. The u8 x s8 kernels that
+    signed weights select are faster on CPUs with VNNI, but on x86 without it (AVX2/AVX-512 only)
+    their pairwise products saturate int16: measured here on a no-VNNI Xeon, rgb error 0.23 max /
+    0.031 mean against 0.015 / 0.002 for u8 x u8. The machine that runs the file is unknown at
+    export time, so the export takes the kernel that is exact everywhere.
+    """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     model = onnx.ModelProto()
@@ -513,7 +526,7 @@ def quantize_int8(fp32_model: onnx.ModelProto, out_path: Path, per_channel: bool
     root.setLevel(logging.ERROR)  # the quantiser logs a "consider pre-processing" hint each call
     try:
         quantize_dynamic(model, str(out_path), op_types_to_quantize=["MatMul"],
-                         per_channel=per_channel, weight_type=QuantType.QInt8,
+                         per_channel=per_channel, weight_type=QuantType.QUInt8,
                          nodes_to_quantize=names)
     finally:
         root.setLevel(level)
@@ -709,7 +722,7 @@ def _export_int8(model: onnx.ModelProto, meta: dict, module: nn.Module, exporter
     int8_model = onnx.load(str(tmp8))
     _set_metadata(int8_model, {**_full_metadata(meta, module, exporter, opset, "int8", worst),
                                "quantization": {"method": "onnxruntime quantize_dynamic",
-                                                "weights": "int8", "ops": ["MatMul"],
+                                                "weights": "uint8", "ops": ["MatMul"],
                                                 "per_channel": best_pc}})
     _save(int8_model, tmp8)
     report["ops"] = op_histogram(int8_model)

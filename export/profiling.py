@@ -174,7 +174,8 @@ def profile_model(model_path: str | Path, rays_o: np.ndarray, rays_d: np.ndarray
     the calls). Returns:
         {"stages": {stage: {"ms": per-frame kernel ms, "share": of the kernel total}},
          "kernel_ms", "wall_ms" (per frame, from model_run), "kernel_vs_wall",
-         "mlp_flops_per_ray", "mlp_gflops" (achieved), "rays", "top_nodes": [...], "rule"}.
+         "mlp_flops_per_ray", "mlp_gflops" (achieved), "rays", "by_op" ({stage: {op type: ms}}),
+         "top_nodes": [the 8 slowest nodes of each stage], "rule"}.
     """
     o = np.ascontiguousarray(rays_o, np.float32)
     d = np.ascontiguousarray(rays_d, np.float32)
@@ -211,7 +212,12 @@ def profile_model(model_path: str | Path, rays_o: np.ndarray, rays_d: np.ndarray
     wall_ms = sum(float(e["dur"]) for e in runs) / 1000.0 / frames
     flops = mlp_flops_per_row(optimized, stages)
     mlp_s = totals["mlp"] / 1000.0
-    top = sorted(per_node.items(), key=lambda kv: -kv[1])[:12]
+    top = [kv for stage in STAGES[:3] for kv in sorted(
+        ((n, ms) for n, ms in per_node.items() if stages.get(n, "other") == stage),
+        key=lambda kv: -kv[1])[:8]]
+    by_op: dict[str, dict[str, float]] = {s: collections.defaultdict(float) for s in STAGES}
+    for name, ms in per_node.items():
+        by_op[stages.get(name, "other")][ops.get(name, "?")] += ms
     return {
         "stages": {s: {"ms": round(totals[s], 3),
                        "share": totals[s] / kernel_ms if kernel_ms > 0 else None} for s in STAGES},
@@ -221,6 +227,8 @@ def profile_model(model_path: str | Path, rays_o: np.ndarray, rays_d: np.ndarray
         "mlp_flops_per_ray": flops,
         "mlp_gflops": flops * o.shape[0] / mlp_s / 1e9 if mlp_s > 0 else None,
         "nodes": {s: sum(1 for v in stages.values() if v == s) for s in STAGES[:3]},
+        "by_op": {s: {op: round(ms, 3) for op, ms in sorted(v.items(), key=lambda kv: -kv[1])}
+                  for s, v in by_op.items() if v},
         "top_nodes": [{"node": n, "op": ops.get(n, "?"), "stage": stages.get(n, "other"),
                        "ms": round(ms, 3)} for n, ms in top],
         "rule": ("encoding = ancestors of the first MLP layer (the MatMul/Gemm fed by the encoding "

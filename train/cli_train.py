@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch", type=int, default=None, help="rays per step")
     t.add_argument("--lr", type=float, default=None)
     t.add_argument("--eval-every", type=int, default=None)
+    t.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                   help="what --minutes counts: wall time, or this process's CPU time (fair "
+                        "budgets on a shared machine)")
     _add_common(t)
 
     s = sub.add_parser("student", help="distil a NeRDF (or NeLF) student from a teacher")
@@ -80,7 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
     s.add_argument("--no-vdc", action="store_true", help="no volume density constraint")
     s.add_argument("--vdc-weight", type=float, default=0.1)
-    s.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    prec = s.add_mutually_exclusive_group()
+    prec.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    prec.add_argument("--bf16", action="store_true",
+                      help="bf16 autocast of the MLP (default: only on CPUs with AMX)")
     s.add_argument("--eval-every", type=int, default=1000)
     s.add_argument("--checkpoint-every", type=int, default=500)
     s.add_argument("--teacher-cache", type=int, default=0,
@@ -149,7 +155,8 @@ def run_student(args) -> int:
     steps = args.steps if args.steps or args.minutes else 20000
     cfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch, lr=args.lr,
                         vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
-                        bf16=not args.fp32, eval_every=args.eval_every,
+                        bf16=False if args.fp32 else (True if args.bf16 else None),
+                        eval_every=args.eval_every,
                         checkpoint_every=args.checkpoint_every, teacher_cache=args.teacher_cache,
                         seed=args.seed)
     dist = init_distributed()
@@ -182,8 +189,8 @@ def run_teacher(args) -> int:
     options = {k: v for k, v in {"batch_rays": args.batch, "lr": args.lr,
                                  "eval_every": args.eval_every}.items() if v is not None}
     metrics = train_teacher(dataset, model_type=args.model, out_path=args.output, steps=args.steps,
-                            minutes=args.minutes, seed=args.seed, resume=args.resume,
-                            log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)),
+                            minutes=args.minutes, clock=args.clock, seed=args.seed,
+                            resume=args.resume, log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)),
                             **options)
     print(json.dumps({"output": str(args.output),
                       **{k: v for k, v in metrics.items() if isinstance(v, (int, float, str))}}))

@@ -102,11 +102,41 @@ def composite(weights: Tensor, rgb: Tensor, t: Tensor, background: Tensor, t_bac
     Returns:
         rgb [R, 3], depth [R], opacity [R]
     """
-    opacity = weights.sum(dim=-1)
-    rest = (1.0 - opacity)[:, None]
-    colour = (weights[..., None] * rgb).sum(dim=1) + rest * background
-    depth = (weights * t).sum(dim=-1) + rest[:, 0] * t_background[:, 0]
+    depth, opacity = composite_depth(weights, t, t_background)
+    colour = (weights[..., None] * rgb).sum(dim=1) + (1.0 - opacity)[:, None] * background
     return colour, depth, opacity
+
+
+def composite_depth(weights: Tensor, t: Tensor, t_background: Tensor) -> tuple[Tensor, Tensor]:
+    """Expected depth and opacity: depth = sum_j w_j t_j + (1 - opacity) t_background.
+
+    Args:
+        weights, t: [R, S]; t_background: [R, 1].
+    Returns:
+        depth [R], opacity [R]
+    """
+    opacity = weights.sum(dim=-1)
+    depth = (weights * t).sum(dim=-1) + (1.0 - opacity) * t_background[:, 0]
+    return depth, opacity
+
+
+def composite_channels(weights: Tensor, values: Tensor, background: Tensor) -> Tensor:
+    """Composite C per-sample channels stored channel-major, over a background.
+
+        out_c = sum_j w_j v_cj + (1 - sum_j w_j) * background_c
+
+    The same sum as ``composite``'s colour, for values laid out [R, C, S] as the Fourier decode
+    produces them: the samples stay the contiguous axis, which in the exported graph avoids an
+    [R, S, C] transpose and a broadcast multiply whose inner axis is only C = 3 wide (onnxruntime
+    profiled that one Mul at 1.5 s of a 40 s frame).
+
+    Args:
+        weights: [R, S]; values: [R, C, S]; background: [C].
+    Returns:
+        [R, C]
+    """
+    rest = 1.0 - weights.sum(dim=-1, keepdim=True)
+    return (values * weights[:, None, :]).sum(dim=-1) + rest * background
 
 
 def normalise_along_ray(sigma: Tensor, eps: float = 1e-8) -> Tensor:

@@ -40,6 +40,16 @@ class TrainingError(RuntimeError):
     """Training cannot go on (non-finite loss, incompatible resume, ...); message says why."""
 
 
+def bf16_is_fast() -> bool:
+    """Whether bf16 autocast speeds the CPU student step up: only with AMX tiles.
+
+    Measured with scripts/bench_step.py (D=8, W=384): on a CPU with AMX the bf16 step was 1.97x
+    the fp32 one at equal accuracy; on an AVX-512 Xeon without AMX or VNNI it was 2.5x slower
+    (1127 vs 455 ms), because autocast then only adds conversions.
+    """
+    return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
+
+
 @dataclass
 class DistillConfig:
     steps: int | None = 20000
@@ -52,7 +62,7 @@ class DistillConfig:
     vdc_weight: float = 0.1
     vdc_samples: int = 64              # teacher samples the VDC compares (strided subset)
     ovs: bool = True
-    bf16: bool = True                  # bf16 autocast of the MLP (AMX on this CPU)
+    bf16: bool | None = None           # bf16 autocast of the MLP; None: where it is fast (bf16_is_fast)
     eval_every: int = 1000
     eval_views: int = 2                # held-out views scored periodically (all at the end)
     checkpoint_every: int = 500
@@ -207,6 +217,9 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             "metrics": {**metrics, "history": history},
         })
 
+    use_bf16 = bf16_is_fast() if cfg.bf16 is None else bool(cfg.bf16)
+    log(f"student step precision: {'bf16 autocast' if use_bf16 else 'float32'}"
+        f"{' (auto)' if cfg.bf16 is None else ''}")
     start = time.monotonic()
     elapsed = lambda: elapsed_before + time.monotonic() - start
     budget_s = cfg.minutes * 60.0 if cfg.minutes else None
@@ -235,7 +248,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         progress_frac = max(step / total if total else 0.0, elapsed() / budget_s if budget_s else 0.0)
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(cfg, step, progress_frac)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
             out = model(batch["rays_o"], batch["rays_d"], jitter=True, generator=jitter)
         rgb_loss = torch.mean((out["rgb"].float() - batch["rgb"]) ** 2)
         loss = rgb_loss
@@ -268,7 +281,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     final = score(None) if dist.is_main else {}
     metrics = {
         "kind": "student", "head": student_config.head, "steps": step,
-        "wall_seconds": round(train_seconds, 2),
+        "wall_seconds": round(train_seconds, 2), "precision": "bf16" if use_bf16 else "fp32",
         "step_ms_median": round(1000 * float(np.median(step_times)), 2) if step_times else None,
         "final_loss": last_loss, "held_out": {k: v for k, v in final.items() if k != "per_view"},
         "per_view": final.get("per_view"),

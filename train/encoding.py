@@ -20,7 +20,7 @@ from nerdf.runtime.cameras import MIN_DIRECTION
 RESTART_EVERY = 5
 
 
-def positional_encoding(x: Tensor, n_freqs: int) -> Tensor:
+def positional_encoding(x: Tensor, n_freqs: int, dim: int = -1) -> Tensor:
     """NeRF positional encoding with the raw input included.
 
         gamma(x) = [x, sin(2^0 x), cos(2^0 x), ..., sin(2^(L-1) x), cos(2^(L-1) x)]
@@ -31,7 +31,8 @@ def positional_encoding(x: Tensor, n_freqs: int) -> Tensor:
     what makes the exported encoding cheap. Training uses this same function.
 
     Args:
-        x: [..., C]
+        x: [..., C] (or channels along ``dim``)
+        dim: the channel axis; encode_rays passes 0 (channel-major [C, R] tensors, see there).
     Returns:
         [..., C * (1 + 2 L)], ordered [x, sin_0, cos_0, sin_1, cos_1, ...] with each block [..., C].
     """
@@ -44,7 +45,7 @@ def positional_encoding(x: Tensor, n_freqs: int) -> Tensor:
         else:
             sin, cos = 2.0 * sin * cos, (cos - sin) * (cos + sin)
         parts += [sin, cos]
-    return torch.cat(parts, dim=-1)
+    return torch.cat(parts, dim=dim)
 
 
 def pe_dim(channels: int, n_freqs: int) -> int:
@@ -57,7 +58,7 @@ def _sh_normalisation(l: int, m: int) -> float:
     return k * (math.sqrt(2.0) if m != 0 else 1.0)
 
 
-def spherical_harmonics(dirs: Tensor, n_degrees: int = 8) -> Tensor:
+def spherical_harmonics(dirs: Tensor, n_degrees: int = 8, dim: int = -1) -> Tensor:
     """Real, orthonormal spherical harmonics of unit directions, degrees l = 0 .. n_degrees - 1.
 
     Built from polynomials only (no trig), so the same code exports to ONNX:
@@ -68,11 +69,12 @@ def spherical_harmonics(dirs: Tensor, n_degrees: int = 8) -> Tensor:
     Condon-Shortley phase), computed by the standard three-term recurrence in l.
 
     Args:
-        dirs: [..., 3] unit vectors.
+        dirs: [..., 3] unit vectors (or the 3 components along ``dim``).
+        dim: the component axis, also the axis the harmonics are stacked along.
     Returns:
         [..., n_degrees^2], ordered l = 0.., and within l by m = -l .. l.
     """
-    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    x, y, z = dirs.unbind(dim)
     # Re/Im of (x + i y)^m for m = 0 .. L-1.
     cos_m, sin_m = [torch.ones_like(x)], [torch.zeros_like(x)]
     for _ in range(1, n_degrees):
@@ -96,7 +98,7 @@ def spherical_harmonics(dirs: Tensor, n_degrees: int = 8) -> Tensor:
             a = abs(m)
             angular = cos_m[a] if m >= 0 else sin_m[a]
             out.append(_sh_normalisation(l, a) * q[l, a] * angular)
-    return torch.stack(out, dim=-1)
+    return torch.stack(out, dim=dim)
 
 
 def stratified_s(n_rays: int, n_points: int, jitter: bool, generator: torch.Generator | None = None,
@@ -130,21 +132,33 @@ def encode_rays(o_s: Tensor, d_s: Tensor, s_points: Tensor, n_freqs: int = 10,
                 n_sh_degrees: int = 8) -> Tensor:
     """Encode model-space rays for the student MLP.
 
+    The features are built channel-major, as [F, R] with every ray along the contiguous axis,
+    and returned as its transposed view [R, F]. The values and their order are those of
+    concatenating [R, .] blocks, but each concatenation then copies a few long rows instead of
+    ~100 short pieces per ray: in the exported graph the [R, F]-wise concat of the 43 encoding
+    blocks cost more than all sin/cos together (profiled: 1.5 s of a 40 s frame), while the
+    transposed view folds into the first MLP layer's GEMM (transA) for free.
+
     Args:
         o_s, d_s: [R, 3] model-space ray (rayspace.RaySpace), point p(s) = o_s + s d_s.
         s_points: [R, N] or [1, N] positions of the path points.
     Returns:
-        [R, pe_dim(3, L) * (1 + N) + n_sh_degrees^2]: [PE(o_s), SH(d_s/|d_s|), PE(p(s_1..N))].
+        [R, pe_dim(3, L) * (1 + N) + n_sh_degrees^2]: [PE(o_s), SH(d_s/|d_s|), PE(p(s_1..N))],
+        p(s_n) at columns 3n .. 3n+2 of the points block. A non-contiguous view.
         (d_s / |d_s| via unit_directions: safe for any finite d_s, zero included.)
     """
-    d_unit = unit_directions(d_s)
-    points = o_s[:, None, :] + s_points[..., None] * d_s[:, None, :]        # [R, N, 3]
-    points = points.reshape(o_s.shape[0], -1)                               # [R, 3N]
-    return torch.cat([
-        positional_encoding(o_s, n_freqs),
-        spherical_harmonics(d_unit, n_sh_degrees),
-        positional_encoding(points, n_freqs),
-    ], dim=-1)
+    n_points = s_points.shape[-1]
+    o_t, d_t = o_s.t(), d_s.t()                                             # [3, R]
+    d_unit_t = unit_directions(d_s).t()
+    # Row 3n + c of the points block is o_c + s_n d_c.
+    s_t = s_points.t().repeat_interleave(3, dim=0)                          # [3N, R] or [3N, 1]
+    points_t = o_t.repeat(n_points, 1) + s_t * d_t.repeat(n_points, 1)      # [3N, R]
+    features_t = torch.cat([
+        positional_encoding(o_t, n_freqs, dim=0),
+        spherical_harmonics(d_unit_t, n_sh_degrees, dim=0),
+        positional_encoding(points_t, n_freqs, dim=0),
+    ], dim=0)
+    return features_t.t()
 
 
 def encoding_dim(n_freqs: int = 10, n_sh_degrees: int = 8, n_points: int = 16) -> int:

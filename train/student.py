@@ -117,12 +117,12 @@ class Student(nn.Module):
         """Decode [R, 4, 2K] coefficients on the S bin centres and composite."""
         values = comp.decode_series(coeffs, self.render_basis)                 # [R, 4, S]
         sigma = comp.density_activation(values[:, 0], self.config.density_activation)
-        colour = torch.sigmoid(values[:, 1:]).transpose(1, 2)                  # [R, S, 3]
+        colour = torch.sigmoid(values[:, 1:])                                  # [R, 3, S]
         delta = torch.sqrt((d_s * d_s).sum(-1, keepdim=True)) / self.config.n_samples
         weights = comp.compositing_weights(sigma, delta)
         t = self.rayspace.t_of_s(rays_o, rays_d, self.render_s)
-        rgb, depth, opacity = comp.composite(weights, colour, t, self.background,
-                                             self.rayspace.t_background(rays_o))
+        rgb = comp.composite_channels(weights, colour, self.background)
+        depth, opacity = comp.composite_depth(weights, t, self.rayspace.t_background(rays_o))
         return {"rgb": rgb, "depth": depth, "opacity": opacity, "weights": weights}
 
     def density_at(self, coeffs: Tensor, s: Tensor) -> Tensor:
