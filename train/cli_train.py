@@ -91,6 +91,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint-every", type=int, default=500)
     s.add_argument("--teacher-cache", type=int, default=0,
                    help="pre-render this many OVS batches once (for slow teachers)")
+    size = s.add_argument_group("size search (--size auto: model no more than the scene needs)")
+    size.add_argument("--size", choices=["fixed", "auto"], default="fixed",
+                      help="fixed: --depth/--width/--K/--samples; auto: short runs from small to "
+                           "large pick them (recorded in the metrics file)")
+    size.add_argument("--max-loss", type=float, default=0.5,
+                      help="auto: stop growing when the next size gains less than this (dB)")
+    goal = size.add_mutually_exclusive_group()
+    goal.add_argument("--target-psnr", type=float, default=None,
+                      help="auto: the cheapest size reaching this held-out PSNR on its short run")
+    goal.add_argument("--target-fps", type=float, default=None,
+                      help="auto: only sizes at least this fast (onnxruntime, one test frame)")
+    size.add_argument("--search-steps", type=int, default=300, help="auto: steps per short run")
+    size.add_argument("--size-ladder", default=None,
+                      help="auto: candidates DxWxKxS,... (default: 2x64x4x32 .. 8x384x12x64)")
     _add_common(s)
     return parser
 
@@ -153,6 +167,10 @@ def run_student(args) -> int:
                                 n_samples=args.n_samples, pe_freqs=args.pe_freqs,
                                 sh_degrees=args.sh_degrees, density_activation=args.density)
     steps = args.steps if args.steps or args.minutes else 20000
+    extra: dict = {}
+    if args.size == "auto":
+        student_cfg, extra["size_search"] = _search_size(args, teacher, train_cams, test_cams,
+                                                         test_images, dataset.scene, student_cfg)
     cfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch, lr=args.lr,
                         vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
                         bf16=False if args.fp32 else (True if args.bf16 else None),
@@ -166,7 +184,7 @@ def run_student(args) -> int:
                           dataset.scene, student_cfg, cfg, args.output, resume=args.resume,
                           dist=dist, progress=update,
                           extra_metrics={"source": args.scene or args.teacher,
-                                         "data": str(args.data or args.scene)},
+                                         "data": str(args.data or args.scene), **extra},
                           log=lambda m: print(m, file=sys.stderr))
     finally:
         close()
@@ -175,6 +193,85 @@ def run_student(args) -> int:
         print(json.dumps({"output": str(args.output), **metrics["held_out"],
                           "steps": metrics["steps"], "wall_seconds": metrics["wall_seconds"]}))
     return 0
+
+
+def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_cfg):
+    """--size auto: run train.size_search over the ladder; returns (chosen config, record)."""
+    import dataclasses
+    import tempfile
+
+    from nerdf.train import size_search as ss
+    from nerdf.train.distill import DistillConfig, HeldOut, distill
+    from nerdf.train.student import Student
+
+    ladder = ss.parse_ladder(args.size_ladder) if args.size_ladder else \
+        [ss.Candidate(*c) for c in ss.DEFAULT_LADDER]
+    if args.search_steps < 1:
+        raise ValueError("--search-steps must be >= 1")
+    search = ss.SizeSearch(ladder, args.max_loss, args.target_psnr, args.target_fps)
+    log = lambda m: print(m, file=sys.stderr)
+
+    def config(c: ss.Candidate):
+        return dataclasses.replace(base_cfg, depth=c.depth, width=c.width, n_fourier=c.n_fourier,
+                                   n_samples=c.n_samples)
+
+    def flops(c: ss.Candidate) -> int:
+        return Student(config(c), scene).flops_per_ray()
+
+    fps_cam = test_cams[0]
+    cache: dict = {}
+
+    def time_fps(c: ss.Candidate) -> float:
+        if c not in cache:
+            cache[c] = _graph_fps(Student(config(c), scene).eval(), fps_cam, args.threads)
+        return cache[c]
+
+    with tempfile.TemporaryDirectory(prefix="nerdf_size_") as tmp:
+        def short_run(c: ss.Candidate):
+            dcfg = DistillConfig(steps=args.search_steps, batch_rays=args.batch, lr=args.lr,
+                                 warmup_steps=max(1, min(100, args.search_steps // 10)),
+                                 vdc_weight=0.0 if args.no_vdc else args.vdc_weight,
+                                 ovs=not args.no_ovs,
+                                 bf16=False if args.fp32 else (True if args.bf16 else None),
+                                 eval_every=0, checkpoint_every=0, seed=args.seed)
+            metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images), scene,
+                                 config(c), dcfg, Path(tmp) / f"{c.label}.pt", log=lambda m: None)
+            return float(metrics["held_out"]["psnr"]), int(metrics["steps"]), \
+                float(metrics["wall_seconds"])
+
+        chosen = search.run(flops, time_fps, short_run, log)
+    record = search.record()
+    paper = ss.Candidate(*ss.PAPER_DEFAULT)
+    record["paper_default"] = {"size": paper.label, "flops_per_ray": flops(paper),
+                               "fps": time_fps(paper)}
+    record["chosen_flops_per_ray"] = flops(chosen)
+    record["chosen_fps"] = time_fps(chosen)
+    record["flops_saving_vs_paper_default"] = flops(paper) / flops(chosen)
+    record["fps_frame"] = f"{fps_cam.width}x{fps_cam.height}"
+    log(f"size search: chosen {chosen.label} ({search.reason}); "
+        f"{record['flops_saving_vs_paper_default']:.1f}x fewer FLOPs than {paper.label}")
+    return config(chosen), record
+
+
+def _graph_fps(student, cam, threads: int | None) -> float:
+    """Frames per second of ``student`` exported to ONNX, on one frame of ``cam`` (best of 2)."""
+    import tempfile
+    import time
+
+    from nerdf.export.onnx_export import export_student
+    from nerdf.runtime.model import NerdfModel
+
+    with tempfile.TemporaryDirectory(prefix="nerdf_fps_") as tmp:
+        path = Path(tmp) / "candidate.onnx"
+        export_student(student, path, bench=False)
+        model = NerdfModel.open(path, "cpu", threads)
+        model.render_camera(cam)  # warm-up
+        best = float("inf")
+        for _ in range(2):
+            start = time.perf_counter()
+            model.render_camera(cam)
+            best = min(best, time.perf_counter() - start)
+    return 1.0 / best
 
 
 def run_teacher(args) -> int:
