@@ -111,6 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher-cache", type=int, default=0,
                    help="distillation: pre-render this many teacher batches per model and cycle "
                    "over them (faster with a slow teacher, fewer distinct rays; default 0 = off)")
+    p.add_argument("--ablations", action="store_true",
+                   help="instead of the sweep: the paper's ablations (Tables 5-7: heads, OVS, "
+                   "VDC, K, encoding) at --ablation-size, into bench.json and bench.md")
+    p.add_argument("--ablation-size", default=None,
+                   help="DxW of the ablation students (default 4x128, --quick 2x16)")
     p.add_argument("--depths", default=None, help="student depths (default 4,8)")
     p.add_argument("--widths", default=None, help="student widths (default 128,256,384)")
     p.add_argument("--Ks", dest="ks", default=None, help="NeRDF Fourier K values (default 8,12)")
@@ -168,6 +173,8 @@ def settings_from_args(args) -> dict[str, Any]:
         "scene_size": parse_size(args.scene_size or ("32x24" if q else "128x96"), "--scene-size"),
         "gemm_rows": 4096 if q else 65536,
         "teacher_cache": args.teacher_cache,
+        "ablation_size": parse_size(args.ablation_size or ("2x16" if q else "4x128"),
+                                    "--ablation-size"),
     }
     if s["steps"] is None and s["minutes"] is None:
         s["steps"] = 25 if q else 2000
@@ -285,14 +292,17 @@ def _measure_point(row: dict, onnx_path: Path, ctx: dict, chunk: int, max_rays: 
 # --------------------------------------------------------------------------- the sweep
 
 
-def _distill_one(cfg, ctx: dict, settings: dict, path: Path):
+def _distill_one(cfg, ctx: dict, settings: dict, path: Path, overrides: dict | None = None):
+    """Distil one student with the run's shared budget; ``overrides`` set DistillConfig fields
+    (the ablations' ovs / vdc_weight)."""
     from nerdf.train.distill import DistillConfig, HeldOut, distill
 
     steps = settings["steps"]
     warmup = 100 if steps is None else max(1, min(100, steps // 10))
     dcfg = DistillConfig(steps=steps, minutes=settings["minutes"], batch_rays=settings["batch"],
                          warmup_steps=warmup, eval_every=0, checkpoint_every=0,
-                         teacher_cache=settings["teacher_cache"], seed=settings["seed"])
+                         teacher_cache=settings["teacher_cache"], seed=settings["seed"],
+                         **(overrides or {}))
     last = [time.monotonic()]
 
     def progress(step, total, info):
@@ -300,7 +310,7 @@ def _distill_one(cfg, ctx: dict, settings: dict, path: Path):
             last[0] = time.monotonic()
             _log(f"   step {step}/{total or '?'}: " + ", ".join(f"{k} {v}" for k, v in info.items()))
 
-    held = HeldOut(ctx["eval_cams"], ctx["eval_images"])
+    held = HeldOut(ctx["eval_cams"], ctx["eval_images"], ctx.get("eval_depths"))
     metrics, student = distill(ctx["distill_teacher"], ctx["train_cams"], held, ctx["scene"], cfg,
                                dcfg, path, progress=progress, log=_log)
     return metrics, student.eval()
@@ -786,6 +796,8 @@ def _load(args, settings: dict) -> dict:
     return {"dataset": dataset, "scene": dataset.scene, "source": source,
             "train_cams": train_cams, "eval_cams": test_cams[:n_eval],
             "eval_images": test_images[:n_eval],
+            "eval_depths": (dataset.depths[dataset.split["test"]][:n_eval]
+                            if dataset.depths is not None else None),
             "fps_cams": [c.resized(w, h) for c in test_cams[:settings["fps_frames"]]],
             "analytic": analytic, "given_teacher": given}
 
@@ -864,6 +876,8 @@ def run(args) -> int:
     _log(f"{ctx['source']}: {len(ctx['train_cams'])} train / {len(ctx['eval_cams'])} held-out "
          f"views; FPS at {settings['size'][0]}x{settings['size'][1]}, {threads} threads")
 
+    if args.ablations:
+        return run_ablation_study(args, settings, ctx, t_start)
     teacher, teacher_info = nerf_teacher(ctx, settings, args)
     if ctx["analytic"] is not None:
         ctx["distill_teacher"] = ctx["analytic"]
@@ -961,6 +975,48 @@ def run(args) -> int:
               f"{right['fps']:.3g} FPS, {right['flops_per_ray']:,} FLOPs/ray)")
     for k in RATIO_KEYS:
         print(f"{k}: {_fmt(ratios[k], '.3g')}  ({notes[k]})")
+    return 0
+
+
+def run_ablation_study(args, settings: dict, ctx: dict, t_start: float) -> int:
+    """--ablations: distil every variant of export/ablations.py and write its tables."""
+    from nerdf.export import ablations
+    from nerdf.train.student import StudentConfig
+
+    if ctx["analytic"] is not None:
+        ctx["distill_teacher"], distill_from = ctx["analytic"], f"the analytic field of {ctx['source']}"
+    elif ctx["given_teacher"] is not None:
+        ctx["distill_teacher"], distill_from = ctx["given_teacher"], f"--teacher {args.teacher}"
+    else:
+        raise BenchError("--ablations on a dataset needs --teacher (a trained teacher checkpoint)")
+    depth, width = settings["ablation_size"]
+    base = StudentConfig(head="fourier", depth=depth, width=width,
+                         n_fourier=min(settings["ks"], key=lambda k: abs(k - PAPER_DEFAULT[2])))
+
+    def distil(cfg, overrides, path):
+        metrics, _ = _distill_one(cfg, ctx, settings, path, overrides)
+        _log(f"   {metrics['held_out'].get('psnr', float('nan')):.2f} dB in "
+             f"{metrics['wall_seconds']:.0f} s")
+        return metrics
+
+    study = ablations.run_ablations(base, distil, ctx["models"], _log)
+    result = {"version": 1, "command": " ".join([PROG, *(args.argv or sys.argv[1:])]),
+              "scene": ctx["source"], "distilled_from": distill_from,
+              "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()},
+              "budget": (f"{settings['steps']} steps" if settings["steps"] else
+                         f"{settings['minutes']} min") + f", batch {settings['batch']} rays",
+              "eval": {"views": len(ctx["eval_cams"]),
+                       "size": f"{ctx['eval_cams'][0].width}x{ctx['eval_cams'][0].height}"},
+              "ablations": study, "seconds": round(time.monotonic() - t_start, 1)}
+    out = ctx["out"]
+    _atomic_write(out / "bench.json", json.dumps(result, indent=2, default=_json_default))
+    lines = [f"# nerdf-bench --ablations: {ctx['source']}", "",
+             f"`{result['command']}`", "", f"Distilled from {distill_from}; {result['budget']}; "
+             f"{result['eval']['views']} held-out views at {result['eval']['size']}.", ""]
+    _atomic_write(out / "bench.md", "\n".join(lines + ablations.markdown(study)) + "\n")
+    _log(f"wrote {out / 'bench.json'} and bench.md in {result['seconds']:.0f} s")
+    for r in study["rows"]:
+        print(f"table {r['table']}: {r['name']}: {_fmt(r['psnr'], '.2f')} dB")
     return 0
 
 

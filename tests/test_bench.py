@@ -159,3 +159,38 @@ def test_ratios_are_null_with_reasons_when_nothing_was_measured():
                                          {"int8": {"status": "no int8"}}, None)
     assert set(ratios) == set(bench.RATIO_KEYS) and all(v is None for v in ratios.values())
     assert all(notes[k] for k in bench.RATIO_KEYS)
+
+
+@pytest.mark.slow
+def test_quick_ablations_write_the_three_paper_tables(scene_cache, tmp_path):
+    out = tmp_path / "ablations"
+    cmd = [sys.executable, "-m", "nerdf.export.bench", "--scene", "builtin:forward", "--quick",
+           "--ablations", "--cache", str(scene_cache), "--scene-views", str(TINY["n_views"]),
+           "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out), "--threads", "1",
+           "--steps", "10"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    rows = json.loads((out / "bench.json").read_text())["ablations"]["rows"]
+    by_table = {t: [r for r in rows if r["table"] == t] for t in ("5", "6", "7")}
+    assert [len(v) for v in by_table.values()] == [4, 5, 5]
+    assert all(math.isfinite(r["psnr"]) and r["steps"] == 10 for r in rows)
+    assert [r["config"]["n_fourier"] for r in by_table["6"]] == [4, 8, 12, 16, 24]
+    assert {r["config"]["encoding"] for r in by_table["7"]} == {
+        "origin,direction", "points", "direction,points", "origin,points", "origin,direction,points"}
+    assert by_table["5"][1]["config"]["head"] == "rgb"
+    assert by_table["5"][2]["train"] == {"ovs": False} and by_table["5"][3]["train"] == {"vdc_weight": 0.0}
+    # The built-in scene has exact depth: the distribution-head rows report its error.
+    assert by_table["5"][0]["depth_abs_rel"] is not None and by_table["5"][1]["depth_abs_rel"] is None
+    md = (out / "bench.md").read_text()
+    for title in ("Table 5", "Table 6", "Table 7"):
+        assert title in md
+    assert md.count("| variant | PSNR dB | Δ dB | SSIM | depth abs rel |") == 3
+
+
+def test_ablations_on_a_dataset_need_a_teacher(tmp_path, capsys):
+    from nerdf.train.scenes import make_scene
+
+    make_scene(tmp_path / "scene", rig="forward", n_views=4, width=16, height=12, seed=0)
+    rc = bench.main([str(tmp_path / "scene"), "--ablations", "--quick", "-o", str(tmp_path / "o")])
+    assert rc == 2
+    assert "--ablations on a dataset needs --teacher" in capsys.readouterr().err

@@ -97,3 +97,28 @@ def test_encoding_finite_for_extreme_magnitudes(scale):
     o = torch.full((4, 3), scale)
     d = torch.full((4, 3), scale)
     assert torch.isfinite(encode_rays(o, d, stratified_s(4, 16, False))).all()
+
+
+@pytest.mark.parametrize("components", [("direction", "origin"), ("points",), ("direction", "points"),
+                                        ("origin", "points")])
+def test_encoding_components_are_blocks_of_the_full_encoding(components):
+    """Each Table-7 variant is the full encoding with the other blocks left out, in order."""
+    from nerdf.train.encoding import COMPONENTS, parse_components
+
+    g = torch.Generator().manual_seed(3)
+    o, d = torch.randn(6, 3, generator=g), torch.randn(6, 3, generator=g)
+    s = stratified_s(6, 4, False)
+    full = encode_rays(o, d, s, 3, 4)
+    blocks = dict(zip(COMPONENTS, torch.split(full, [21, 16, 4 * 21], dim=1)))
+    names = parse_components(",".join(components))
+    got = encode_rays(o, d, s, 3, 4, names)
+    assert got.shape == (6, encoding_dim(3, 4, 4, names))
+    assert torch.equal(got, torch.cat([blocks[n] for n in names], dim=1))
+
+
+@pytest.mark.parametrize("text", ["", "origin,colour", ","])
+def test_bad_encoding_components(text):
+    from nerdf.train.encoding import parse_components
+
+    with pytest.raises(ValueError, match="encoding components"):
+        parse_components(text)

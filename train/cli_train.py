@@ -78,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--pe-freqs", type=int, default=10)
     s.add_argument("--sh-degrees", type=int, default=8)
     s.add_argument("--density", choices=["softplus", "relu"], default="softplus")
+    s.add_argument("--encoding", default="origin,direction,points",
+                   help="encoded ray components, a subset of origin,direction,points (ablations)")
     s.add_argument("--batch", type=int, default=2048)
     s.add_argument("--lr", type=float, default=5e-4)
     s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
@@ -165,7 +167,8 @@ def run_student(args) -> int:
     student_cfg = StudentConfig(head=args.head, depth=args.depth, width=args.width,
                                 n_fourier=args.n_fourier, n_points=args.n_points,
                                 n_samples=args.n_samples, pe_freqs=args.pe_freqs,
-                                sh_degrees=args.sh_degrees, density_activation=args.density)
+                                sh_degrees=args.sh_degrees, density_activation=args.density,
+                                encoding=args.encoding)
     steps = args.steps if args.steps or args.minutes else 20000
     extra: dict = {}
     if args.size == "auto":

@@ -128,8 +128,22 @@ def unit_directions(d: Tensor, min_scale: float = MIN_DIRECTION) -> Tensor:
     return u / torch.sqrt(torch.clamp((u * u).sum(-1, keepdim=True), min=1.0))
 
 
+COMPONENTS = ("origin", "direction", "points")
+
+
+def parse_components(text: str) -> tuple[str, ...]:
+    """'origin,direction,points' (any non-empty subset, any order) -> the canonical-order tuple.
+    The paper's Table 7 ablates exactly these three."""
+    names = {v.strip() for v in text.split(",") if v.strip()}
+    unknown = names - set(COMPONENTS)
+    if unknown or not names:
+        raise ValueError(f"encoding components must be a non-empty subset of "
+                         f"{','.join(COMPONENTS)}, got {text!r}")
+    return tuple(c for c in COMPONENTS if c in names)
+
+
 def encode_rays(o_s: Tensor, d_s: Tensor, s_points: Tensor, n_freqs: int = 10,
-                n_sh_degrees: int = 8) -> Tensor:
+                n_sh_degrees: int = 8, components: tuple[str, ...] = COMPONENTS) -> Tensor:
     """Encode model-space rays for the student MLP.
 
     The features are built channel-major, as [F, R] with every ray along the contiguous axis,
@@ -142,6 +156,7 @@ def encode_rays(o_s: Tensor, d_s: Tensor, s_points: Tensor, n_freqs: int = 10,
     Args:
         o_s, d_s: [R, 3] model-space ray (rayspace.RaySpace), point p(s) = o_s + s d_s.
         s_points: [R, N] or [1, N] positions of the path points.
+        components: which of PE(origin), SH(direction), PE(points) to include (ablations).
     Returns:
         [R, pe_dim(3, L) * (1 + N) + n_sh_degrees^2]: [PE(o_s), SH(d_s/|d_s|), PE(p(s_1..N))],
         p(s_n) at columns 3n .. 3n+2 of the points block. A non-contiguous view.
@@ -149,17 +164,20 @@ def encode_rays(o_s: Tensor, d_s: Tensor, s_points: Tensor, n_freqs: int = 10,
     """
     n_points = s_points.shape[-1]
     o_t, d_t = o_s.t(), d_s.t()                                             # [3, R]
-    d_unit_t = unit_directions(d_s).t()
-    # Row 3n + c of the points block is o_c + s_n d_c.
-    s_t = s_points.t().repeat_interleave(3, dim=0)                          # [3N, R] or [3N, 1]
-    points_t = o_t.repeat(n_points, 1) + s_t * d_t.repeat(n_points, 1)      # [3N, R]
-    features_t = torch.cat([
-        positional_encoding(o_t, n_freqs, dim=0),
-        spherical_harmonics(d_unit_t, n_sh_degrees, dim=0),
-        positional_encoding(points_t, n_freqs, dim=0),
-    ], dim=0)
-    return features_t.t()
+    blocks = []
+    if "origin" in components:
+        blocks.append(positional_encoding(o_t, n_freqs, dim=0))
+    if "direction" in components:
+        blocks.append(spherical_harmonics(unit_directions(d_s).t(), n_sh_degrees, dim=0))
+    if "points" in components:
+        # Row 3n + c of the points block is o_c + s_n d_c.
+        s_t = s_points.t().repeat_interleave(3, dim=0)                      # [3N, R] or [3N, 1]
+        points_t = o_t.repeat(n_points, 1) + s_t * d_t.repeat(n_points, 1)  # [3N, R]
+        blocks.append(positional_encoding(points_t, n_freqs, dim=0))
+    return torch.cat(blocks, dim=0).t()
 
 
-def encoding_dim(n_freqs: int = 10, n_sh_degrees: int = 8, n_points: int = 16) -> int:
-    return pe_dim(3, n_freqs) * (1 + n_points) + n_sh_degrees ** 2
+def encoding_dim(n_freqs: int = 10, n_sh_degrees: int = 8, n_points: int = 16,
+                 components: tuple[str, ...] = COMPONENTS) -> int:
+    return (pe_dim(3, n_freqs) * (("origin" in components) + n_points * ("points" in components))
+            + n_sh_degrees ** 2 * ("direction" in components))

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
-from nerdf.train.encoding import encode_rays, encoding_dim, stratified_s
+from nerdf.train.encoding import COMPONENTS, encode_rays, encoding_dim, parse_components, stratified_s
 from nerdf.train.rayspace import RaySpace
 
 
@@ -34,6 +34,7 @@ class StudentConfig:
     pe_freqs: int = 10             # positional-encoding octaves L
     sh_degrees: int = 8            # SH degrees 0 .. sh_degrees-1 (64 coefficients)
     density_activation: str = "softplus"
+    encoding: str = ",".join(COMPONENTS)   # encoded components (paper Table 7 ablates them)
 
     def __post_init__(self) -> None:
         if self.head not in ("fourier", "rgb"):
@@ -43,6 +44,11 @@ class StudentConfig:
                 raise ValueError(f"student {key} must be >= 1, got {getattr(self, key)}")
         if self.pe_freqs < 0:
             raise ValueError("student pe_freqs must be >= 0")
+        self.encoding = ",".join(parse_components(self.encoding))
+
+    @property
+    def components(self) -> tuple[str, ...]:
+        return parse_components(self.encoding)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -80,7 +86,8 @@ class Student(nn.Module):
         self.config = config
         self.scene = scene
         self.rayspace = RaySpace(scene)
-        in_dim = encoding_dim(config.pe_freqs, config.sh_degrees, config.n_points)
+        in_dim = encoding_dim(config.pe_freqs, config.sh_degrees, config.n_points,
+                              config.components)
         self.mlp = ResidualMLP(in_dim, config.width, config.depth, config.n_outputs)
         self.register_buffer("background", torch.tensor(scene.background, dtype=torch.float32),
                              persistent=False)
@@ -95,7 +102,9 @@ class Student(nn.Module):
         o_s, d_s = self.rayspace(rays_o, rays_d)
         s_points = stratified_s(rays_o.shape[0], self.config.n_points, jitter, generator,
                                 device=rays_o.device, dtype=rays_o.dtype)
-        return encode_rays(o_s, d_s, s_points, self.config.pe_freqs, self.config.sh_degrees), o_s, d_s
+        features = encode_rays(o_s, d_s, s_points, self.config.pe_freqs, self.config.sh_degrees,
+                               self.config.components)
+        return features, o_s, d_s
 
     def forward(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
                 generator: torch.Generator | None = None) -> dict[str, Tensor]:
@@ -134,7 +143,7 @@ class Student(nn.Module):
     def flops_per_ray(self) -> int:
         """2 x multiply-adds of the MLP (the dominant cost) plus the Fourier decode."""
         c = self.config
-        in_dim = encoding_dim(c.pe_freqs, c.sh_degrees, c.n_points)
+        in_dim = encoding_dim(c.pe_freqs, c.sh_degrees, c.n_points, c.components)
         macs = in_dim * c.width + (c.depth - 1) * c.width * c.width + c.width * c.n_outputs
         if c.head == "fourier":
             macs += 4 * 2 * c.n_fourier * c.n_samples
