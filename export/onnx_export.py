@@ -507,11 +507,13 @@ def quantize_int8(fp32_model: onnx.ModelProto, out_path: Path, per_channel: bool
                   skip_first: bool = False) -> None:
     """Dynamic 8-bit quantisation of the MLP weights (MatMul only) written to ``out_path``.
 
-    Weights are unsigned (QUInt8), so onnxruntime runs u8 x u8 kernels. The u8 x s8 kernels that
-    signed weights select are faster on CPUs with VNNI, but on x86 without it (AVX2/AVX-512 only)
-    their pairwise products saturate int16: measured here on a no-VNNI Xeon, rgb error 0.23 max /
-    0.031 mean against 0.015 / 0.002 for u8 x u8. The machine that runs the file is unknown at
-    export time, so the export takes the kernel that is exact everywhere.
+    Signed weights in the reduced 7-bit range (QInt8, reduce_range): onnxruntime then runs its
+    u8 x s8 kernels, whose pairwise int16 sums cannot saturate (255 * 64 * 2 < 32768). Full 8-bit
+    signed weights saturate on x86 CPUs without VNNI (AVX2/AVX-512 only); measured on such a
+    Xeon: rgb error 0.23 max / 0.031 mean, against 0.021 / 0.003 with the reduced range. Unsigned
+    weights (u8 x u8) are as accurate but ran at 0.87x the float32 graph there, the reduced
+    range at 1.18x. The machine that runs the file is unknown at export time, so the export takes
+    the kernel that is exact everywhere.
     """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
@@ -526,7 +528,7 @@ def quantize_int8(fp32_model: onnx.ModelProto, out_path: Path, per_channel: bool
     root.setLevel(logging.ERROR)  # the quantiser logs a "consider pre-processing" hint each call
     try:
         quantize_dynamic(model, str(out_path), op_types_to_quantize=["MatMul"],
-                         per_channel=per_channel, weight_type=QuantType.QUInt8,
+                         per_channel=per_channel, weight_type=QuantType.QInt8, reduce_range=True,
                          nodes_to_quantize=names)
     finally:
         root.setLevel(level)
@@ -722,7 +724,7 @@ def _export_int8(model: onnx.ModelProto, meta: dict, module: nn.Module, exporter
     int8_model = onnx.load(str(tmp8))
     _set_metadata(int8_model, {**_full_metadata(meta, module, exporter, opset, "int8", worst),
                                "quantization": {"method": "onnxruntime quantize_dynamic",
-                                                "weights": "uint8", "ops": ["MatMul"],
+                                                "weights": "int8 (7-bit range)", "ops": ["MatMul"],
                                                 "per_channel": best_pc}})
     _save(int8_model, tmp8)
     report["ops"] = op_histogram(int8_model)
