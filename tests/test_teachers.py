@@ -300,6 +300,23 @@ def test_grid_teacher_resume_continues_a_killed_run(synthetic, tmp_path):
         assert torch.allclose(a[key].float(), b[key].float(), atol=1e-5), key
 
 
+def test_resume_with_a_new_budget_replaces_the_checkpoints(synthetic, tmp_path):
+    path = tmp_path / "t.pt"
+    train_teacher(synthetic, "grid", path, steps=10, seed=1, config=TINY_GRID,
+                  train_options=TINY_OPTS, eval_every=100, log=lambda *_: None, final_eval_stride=4)
+    logs = []
+    longer = train_teacher(synthetic, "grid", path, steps=15, seed=1, resume=True,
+                           config=TINY_GRID, train_options=TINY_OPTS, eval_every=100,
+                           log=logs.append, final_eval_stride=4)
+    assert longer["steps"] == 15 and load_checkpoint(path)["step"] == 15
+    assert any("replaced by 15 steps" in m for m in logs)
+    # Without a budget the checkpoint's own (now 15 steps) is kept: nothing left to do.
+    again = train_teacher(synthetic, "grid", path, steps=None, seed=1, resume=True,
+                          config=TINY_GRID, train_options=TINY_OPTS, eval_every=100,
+                          log=lambda *_: None, final_eval_stride=4)
+    assert again["steps"] == 15
+
+
 def test_non_finite_loss_raises_and_keeps_last_good_checkpoint(synthetic, tmp_path):
     bad = SimpleNamespace(**vars(synthetic))
     bad.images = synthetic.images.copy()

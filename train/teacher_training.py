@@ -228,7 +228,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
     Returns:
         the metrics dict (also written as JSON).
     """
-    if steps is None and minutes is None:
+    if steps is None and minutes is None and not (resume and Path(out_path).is_file()):
         raise TeacherTrainingError("train_teacher: give steps and/or minutes")
     if steps is not None and int(steps) < 1:
         raise TeacherTrainingError(f"train_teacher: steps must be >= 1, got {steps}")
@@ -264,7 +264,15 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
                                   f"cannot resume it as {model_type!r}")
         state.update(ckpt.get("train", {}).get("state", {}))
         opts.update(ckpt.get("train", {}).get("options", {}))
-        steps, minutes, clock = state["steps"], state["minutes"], state.get("clock", "wall")
+        if steps is None and minutes is None:
+            steps, minutes = state["steps"], state["minutes"]
+        elif (steps, minutes) != (state["steps"], state["minutes"]):
+            # A budget given with --resume replaces the checkpoint's (to cut a run short or
+            # extend it); the learning-rate schedule follows the new budget from here on.
+            log(f"resume: budget {state['steps']} steps / {state['minutes']} min replaced by "
+                f"{steps} steps / {minutes} min")
+            state["steps"], state["minutes"] = steps, minutes
+        clock = state.get("clock", "wall")
         model = build_model(model_type, ckpt["model"], dataset.scene, seed)
         model.load_state_dict(ckpt["state_dict"])
         log(f"resumed {out_path} at step {state['step']} ({state['elapsed']:.0f} s trained)")
