@@ -27,11 +27,11 @@ def scripted(psnrs: list[float], fps: list[float] | None = None):
 
 def test_max_loss_stops_when_the_gain_falls_below_the_tolerance():
     flops, timer, run, trained = scripted([20.0, 22.0, 22.3])
-    search = ss.SizeSearch(list(reversed(LADDER)), max_loss=0.5)  # tried cheapest first anyway
+    search = ss.SizeSearch(list(reversed(LADDER)), max_loss=0.5, patience=1)  # cheapest first
     assert search.run(flops, timer, run) == LADDER[1]
     assert trained == LADDER  # the third was needed to see the gain stall
     rec = search.record()
-    assert rec["chosen"] == "D4W128K8S48" and "+0.30 dB" in rec["reason"]
+    assert rec["chosen"] == "D4W128K8S48" and "less than --max-loss 0.5" in rec["reason"]
     assert [t["psnr"] for t in rec["trials"]] == [20.0, 22.0, 22.3]
 
 
@@ -42,8 +42,18 @@ def test_max_loss_takes_the_largest_when_every_step_pays():
 
 def test_a_worse_larger_size_is_never_chosen():
     flops, timer, run, trained = scripted([22.0, 21.0, 25.0])
-    assert ss.SizeSearch(LADDER, max_loss=0.5).run(flops, timer, run) == LADDER[0]
+    assert ss.SizeSearch(LADDER, max_loss=0.5, patience=1).run(flops, timer, run) == LADDER[0]
     assert trained == LADDER[:2]
+
+
+def test_patience_looks_past_one_stall():
+    """The default patience 2 trains on after one sub-tolerance step and finds the real gain."""
+    flops, timer, run, trained = scripted([21.2, 21.25, 23.5])
+    search = ss.SizeSearch(LADDER, max_loss=0.5)
+    assert search.run(flops, timer, run) == LADDER[2] and trained == LADDER
+    # Two stalls in a row stop it, and the cheapest within max_loss of the best is kept.
+    flops, timer, run, trained = scripted([21.2, 21.25, 21.6])
+    assert ss.SizeSearch(LADDER, max_loss=0.5).run(flops, timer, run) == LADDER[0]
 
 
 def test_target_psnr_takes_the_cheapest_size_reaching_it():
@@ -72,6 +82,7 @@ def test_target_fps_out_of_reach_is_a_clear_error():
 @pytest.mark.parametrize("kwargs, words", [
     ({"max_loss": 0.0}, "--max-loss"), ({"max_loss": float("nan")}, "--max-loss"),
     ({"target_psnr": 20.0, "target_fps": 5.0}, "alternatives"), ({"target_fps": -1.0}, "--target-fps"),
+    ({"patience": 0}, "--patience"),
 ])
 def test_bad_options(kwargs, words):
     with pytest.raises(ss.SizeSearchError, match=words):

@@ -104,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="auto: the cheapest size reaching this held-out PSNR on its short run")
     goal.add_argument("--target-fps", type=float, default=None,
                       help="auto: only sizes at least this fast (onnxruntime, one test frame)")
-    size.add_argument("--search-steps", type=int, default=300, help="auto: steps per short run")
+    size.add_argument("--search-steps", type=int, default=500, help="auto: steps per short run")
+    size.add_argument("--patience", type=int, default=2,
+                      help="auto: stop after this many sizes in a row gain less than --max-loss")
     size.add_argument("--size-ladder", default=None,
                       help="auto: candidates DxWxKxS,... (default: 2x64x4x32 .. 8x384x12x64)")
     _add_common(s)
@@ -211,7 +213,8 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
         [ss.Candidate(*c) for c in ss.DEFAULT_LADDER]
     if args.search_steps < 1:
         raise ValueError("--search-steps must be >= 1")
-    search = ss.SizeSearch(ladder, args.max_loss, args.target_psnr, args.target_fps)
+    search = ss.SizeSearch(ladder, args.max_loss, args.target_psnr, args.target_fps,
+                           patience=args.patience)
     log = lambda m: print(m, file=sys.stderr)
 
     def config(c: ss.Candidate):

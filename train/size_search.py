@@ -7,9 +7,11 @@ Each is distilled for a short run (``search_steps``) and scored on the held-out 
 from a caller-supplied timer (the CLI times the exported graph in onnxruntime on one frame), so
 the rules below can use it:
 
-- ``max_loss`` (the default rule, 0.5 dB): keep growing while the next size gains at least
-  ``max_loss`` over the best PSNR so far; the first size whose successor gains less is chosen
-  (the larger one would cost more for less than the tolerance).
+- ``max_loss`` (the default rule, 0.5 dB): keep growing while a size gains at least
+  ``max_loss`` over the best PSNR so far; stop after ``patience`` sizes in a row gain less, and
+  choose the cheapest size tried within ``max_loss`` of the best. One stall is not enough to stop
+  by default (patience 2): short runs under-rate the larger sizes (on the built-in forward scene
+  D=4 W=128 gained only 0.06 dB over D=2 W=64 after 200 steps, yet 2 dB after 1000).
 - ``target_psnr``: the first (cheapest) size whose short-run PSNR reaches the target; the
   largest tried when none does.
 - ``target_fps``: sizes slower than the target are not trained at all; among the rest the
@@ -92,6 +94,7 @@ class SizeSearch:
     max_loss: float = 0.5
     target_psnr: float | None = None
     target_fps: float | None = None
+    patience: int = 2
     trials: list[Trial] = field(default_factory=list)
     chosen: Candidate | None = None
     reason: str = ""
@@ -103,6 +106,8 @@ class SizeSearch:
             raise SizeSearchError(f"--max-loss must be a positive number of dB, got {self.max_loss}")
         if self.target_psnr is not None and self.target_fps is not None:
             raise SizeSearchError("--target-psnr and --target-fps are alternatives; give one")
+        if int(self.patience) < 1:
+            raise SizeSearchError(f"--patience must be >= 1, got {self.patience}")
         if self.target_fps is not None and not self.target_fps > 0:
             raise SizeSearchError(f"--target-fps must be > 0, got {self.target_fps}")
 
@@ -120,6 +125,7 @@ class SizeSearch:
         """
         ladder = sorted(self.ladder, key=flops)
         best: Trial | None = None
+        stalls = 0
         for cand in ladder:
             trial = Trial(cand, int(flops(cand)))
             self.trials.append(trial)
@@ -138,9 +144,14 @@ class SizeSearch:
                     return self._choose(cand, f"cheapest size reaching --target-psnr "
                                               f"{self.target_psnr:g} dB")
             elif best is not None and trial.psnr - best.psnr < self.max_loss:
-                return self._choose(best.candidate,
-                                    f"{cand.label} gains {trial.psnr - best.psnr:+.2f} dB "
-                                    f"(< --max-loss {self.max_loss:g} dB) over {best.candidate.label}")
+                stalls += 1
+                if stalls >= self.patience:
+                    if trial.psnr > best.psnr:
+                        best = trial
+                    return self._choose_within(best, f"{stalls} size(s) in a row gained less "
+                                                     f"than --max-loss {self.max_loss:g} dB")
+            else:
+                stalls = 0
             if best is None or trial.psnr > best.psnr:
                 best = trial
         if best is None:
@@ -149,10 +160,16 @@ class SizeSearch:
         if self.target_psnr is not None:
             return self._choose(best.candidate, f"no size reached --target-psnr "
                                                 f"{self.target_psnr:g} dB; the best one")
-        if any(t.skipped for t in self.trials):
-            return self._choose(best.candidate, f"the best size within --target-fps "
-                                                f"{self.target_fps:g}")
-        return self._choose(best.candidate, "every step up the ladder gained at least --max-loss")
+        limit = (f"within --target-fps {self.target_fps:g}; "
+                 if any(t.skipped for t in self.trials) else "")
+        return self._choose_within(best, f"{limit}the ladder ended")
+
+    def _choose_within(self, best: Trial, why: str) -> Candidate:
+        """The cheapest trained size within max_loss of the best PSNR."""
+        ok = [t for t in self.trials if t.psnr is not None and t.psnr >= best.psnr - self.max_loss]
+        pick = min(ok, key=lambda t: t.flops_per_ray)
+        return self._choose(pick.candidate, f"{why}; cheapest within {self.max_loss:g} dB of "
+                                            f"{best.candidate.label} ({best.psnr:.2f} dB)")
 
     def _choose(self, cand: Candidate, reason: str) -> Candidate:
         self.chosen, self.reason = cand, reason
@@ -162,6 +179,6 @@ class SizeSearch:
         return {"rule": ("target_psnr" if self.target_psnr is not None else
                          "target_fps+max_loss" if self.target_fps is not None else "max_loss"),
                 "max_loss_db": self.max_loss, "target_psnr": self.target_psnr,
-                "target_fps": self.target_fps,
+                "target_fps": self.target_fps, "patience": self.patience,
                 "chosen": self.chosen.label if self.chosen else None, "reason": self.reason,
                 "trials": [t.to_dict() for t in self.trials]}
