@@ -55,6 +55,7 @@ class DistillConfig:
     steps: int | None = 20000
     minutes: float | None = None       # wall-clock budget; the run stops at whichever comes first
     batch_rays: int = 2048
+    poses_per_batch: int = 16          # camera poses the batch's rays are drawn from
     lr: float = 5e-4                   # paper's learning rate
     lr_final: float = 5e-5             # exponential decay to this over the budget
     warmup_steps: int = 100
@@ -116,15 +117,22 @@ class BatchSource:
         self.generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
         self.cache: list[dict] | None = None
 
-    def _fresh(self) -> dict:
+    def _pose(self):
+        """One (template camera, c2w): an OVS draw, or a random training camera."""
         if self.sampler is not None:
-            c2w = self.sampler.sample(self.generator)
-            template = self.sampler.template
-        else:
-            index = int(torch.randint(len(self.cameras), (1,), generator=self.generator))
-            template = self.cameras[index]
-            c2w = template.c2w
-        rays_o, rays_d = sample_rays(template, c2w, self.cfg.batch_rays, self.generator)
+            return self.sampler.template, self.sampler.sample(self.generator)
+        index = int(torch.randint(len(self.cameras), (1,), generator=self.generator))
+        return self.cameras[index], self.cameras[index].c2w
+
+    def _fresh(self) -> dict:
+        # The batch's rays come from several poses: one pose per step gives every gradient a
+        # single viewpoint's bias.
+        n_poses = max(1, min(self.cfg.poses_per_batch, self.cfg.batch_rays))
+        counts = [self.cfg.batch_rays // n_poses + (i < self.cfg.batch_rays % n_poses)
+                  for i in range(n_poses)]
+        parts = [sample_rays(*self._pose(), n, self.generator) for n in counts]
+        rays_o = torch.cat([p[0] for p in parts])
+        rays_d = torch.cat([p[1] for p in parts])
         with torch.no_grad():
             target = self.teacher.render(rays_o, rays_d)
         stride = max(1, target.s.shape[1] // self.cfg.vdc_samples)
