@@ -439,6 +439,7 @@ def optimize_graph(model: onnx.ModelProto) -> list[str]:
 
 def _tmp_path(target: Path) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp.onnx", dir=target.parent)
+    os.fchmod(fd, 0o644)  # a model file others (a container's user) can read, not mkstemp's 0600
     os.close(fd)
     return Path(tmp)
 

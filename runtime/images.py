@@ -76,6 +76,7 @@ def _atomic(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
     except OSError as err:
         raise ImageError(f"{path}: cannot write to the folder {path.parent} "
                          f"({err.strerror or err})") from None
+    os.fchmod(fd, 0o644)  # frames readable like any written file, not mkstemp's 0600
     os.close(fd)
     try:
         write(tmp)

@@ -215,6 +215,7 @@ def test_int8_export_with_bounded_error(tmp_path):
     diff = np.abs(int8.render_rays(o, d)["rgb"] - NerdfModel.open(out).render_rays(o, d)["rgb"])
     assert diff.max() < 0.05
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.int8.onnx", "scene.onnx"]
+    assert {p.stat().st_mode & 0o777 for p in tmp_path.iterdir()} == {0o644}  # not mkstemp's 0600
 
 
 def test_failed_parity_leaves_no_file(tmp_path):
