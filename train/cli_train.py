@@ -83,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--batch", type=int, default=2048)
     s.add_argument("--lr", type=float, default=5e-4)
     s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
+    s.add_argument("--poses-per-batch", type=int, default=16,
+                   help="camera poses each batch's rays are drawn from")
     s.add_argument("--no-vdc", action="store_true", help="no volume density constraint")
     s.add_argument("--vdc-weight", type=float, default=0.1)
     prec = s.add_mutually_exclusive_group()
@@ -171,6 +173,8 @@ def run_student(args) -> int:
                                 n_samples=args.n_samples, pe_freqs=args.pe_freqs,
                                 sh_degrees=args.sh_degrees, density_activation=args.density,
                                 encoding=args.encoding)
+    if args.poses_per_batch < 1:
+        raise ValueError(f"--poses-per-batch must be >= 1, got {args.poses_per_batch}")
     steps = args.steps if args.steps or args.minutes else 20000
     extra: dict = {}
     if args.size == "auto":
@@ -179,7 +183,7 @@ def run_student(args) -> int:
     cfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch, lr=args.lr,
                         vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
                         bf16=False if args.fp32 else (True if args.bf16 else None),
-                        eval_every=args.eval_every,
+                        poses_per_batch=args.poses_per_batch, eval_every=args.eval_every,
                         checkpoint_every=args.checkpoint_every, teacher_cache=args.teacher_cache,
                         seed=args.seed)
     dist = init_distributed()
