@@ -944,15 +944,7 @@ def run(args) -> int:
     right = right_sized(points)
     ratios, notes = compute_ratios(points, stages, precision, teacher_rows[-1])
     result = {
-        "version": 1,
-        "command": " ".join([PROG, *sys.argv[1:]]) if args.argv is None else
-                   " ".join([PROG, *args.argv]),
-        "scene": ctx["source"], "distilled_from": distill_from,
-        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()},
-        "budget": (f"{settings['steps']} steps" if settings["steps"] else
-                   f"{settings['minutes']} min") + f", batch {settings['batch']} rays",
-        "eval": {"views": len(ctx["eval_cams"]),
-                 "size": f"{ctx['eval_cams'][0].width}x{ctx['eval_cams'][0].height}"},
+        **_run_header(args, settings, ctx, distill_from),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                     "processor": platform.processor(), "onnxruntime": ort.__version__,
                     "torch": torch.__version__, "numpy": np.__version__,
@@ -978,6 +970,20 @@ def run(args) -> int:
     return 0
 
 
+def _run_header(args, settings: dict, ctx: dict, distill_from: str) -> dict[str, Any]:
+    """The keys every bench.json starts with: command, scene, teacher, settings, budget, eval."""
+    return {
+        "version": 1,
+        "command": " ".join([PROG, *(sys.argv[1:] if args.argv is None else args.argv)]),
+        "scene": ctx["source"], "distilled_from": distill_from,
+        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()},
+        "budget": (f"{settings['steps']} steps" if settings["steps"] else
+                   f"{settings['minutes']} min") + f", batch {settings['batch']} rays",
+        "eval": {"views": len(ctx["eval_cams"]),
+                 "size": f"{ctx['eval_cams'][0].width}x{ctx['eval_cams'][0].height}"},
+    }
+
+
 def run_ablation_study(args, settings: dict, ctx: dict, t_start: float) -> int:
     """--ablations: distil every variant of export/ablations.py and write its tables."""
     from nerdf.export import ablations
@@ -1000,13 +1006,7 @@ def run_ablation_study(args, settings: dict, ctx: dict, t_start: float) -> int:
         return metrics
 
     study = ablations.run_ablations(base, distil, ctx["models"], _log)
-    result = {"version": 1, "command": " ".join([PROG, *(args.argv or sys.argv[1:])]),
-              "scene": ctx["source"], "distilled_from": distill_from,
-              "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()},
-              "budget": (f"{settings['steps']} steps" if settings["steps"] else
-                         f"{settings['minutes']} min") + f", batch {settings['batch']} rays",
-              "eval": {"views": len(ctx["eval_cams"]),
-                       "size": f"{ctx['eval_cams'][0].width}x{ctx['eval_cams'][0].height}"},
+    result = {**_run_header(args, settings, ctx, distill_from),
               "ablations": study, "seconds": round(time.monotonic() - t_start, 1)}
     out = ctx["out"]
     _atomic_write(out / "bench.json", json.dumps(result, indent=2, default=_json_default))
