@@ -37,7 +37,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from --output if it exists")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or progress messages")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--cache", type=Path, default=None,
                    help="where built-in scenes are generated (default $NERDF_CACHE or "
@@ -194,8 +194,7 @@ def run_student(args) -> int:
                           dist=dist, progress=update,
                           extra_metrics={"source": args.scene or args.teacher,
                                          "data": str(args.data or args.scene), **extra},
-                          log=(lambda m: None) if args.quiet else
-                              (lambda m: print(m, file=sys.stderr)))
+                          log=lambda m: print(m, file=sys.stderr))
     finally:
         close()
         shutdown(dist)

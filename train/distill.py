@@ -225,9 +225,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             "metrics": {**metrics, "history": history},
         })
 
-    use_bf16 = bf16_is_fast() if cfg.bf16 is None else bool(cfg.bf16)
-    log(f"student step precision: {'bf16 autocast' if use_bf16 else 'float32'}"
-        f"{' (auto)' if cfg.bf16 is None else ''}")
+    use_bf16 = bf16_is_fast() if cfg.bf16 is None else bool(cfg.bf16)  # in the metrics file
     start = time.monotonic()
     elapsed = lambda: elapsed_before + time.monotonic() - start
     budget_s = cfg.minutes * 60.0 if cfg.minutes else None
