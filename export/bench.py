@@ -98,6 +98,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", help="builtin:forward or builtin:orbit (distilled from the exact "
                    "analytic field)")
     p.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    p.add_argument("--suite", choices=("speed", "stability"), default="speed",
+                   help="speed: PSNR against FPS of every method (default); stability: where "
+                   "view synthesis breaks (export/stability.py; DATA is then a real capture "
+                   "scored alongside the built-in cases)")
+    stab = p.add_argument_group("--suite stability")
+    stab.add_argument("--seeds", type=int, default=None, help="seeds per case (default 3)")
+    stab.add_argument("--sparse", default=None, help="training-view counts of the sparse cases "
+                      "(default 5,10,20)")
+    stab.add_argument("--factors", default=None, help="extrapolation distances in training pose "
+                      "spreads (default 0,1,1.25,1.5,2,3)")
+    stab.add_argument("--real", action="append", default=None, metavar="DATA",
+                      help="a real capture to score too (repeatable), e.g. llff_beer_360")
+    stab.add_argument("--resume", action="store_true", help="keep the finished runs of an "
+                      "interrupted suite in OUTDIR (runs.jsonl; same options only)")
     p.add_argument("--quick", action="store_true",
                    help="tiny sweep and budgets (the test suite's mode): two sizes per method, "
                    f"few steps, a {QUICK_SIZE} frame")
@@ -857,6 +871,9 @@ def run(args) -> int:
     from nerdf.export import profiling
     from nerdf.train.student import StudentConfig
 
+    if args.suite == "stability":
+        from nerdf.export.stability import run_stability
+        return run_stability(args, _log)
     t_start = time.monotonic()
     settings = settings_from_args(args)
     settings["seed"] = args.seed
