@@ -107,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     stab.add_argument("--sparse", default=None, help="training-view counts of the sparse cases "
                       "(default 5,10,20)")
     stab.add_argument("--factors", default=None, help="extrapolation distances in training pose "
-                      "spreads (default 0,1,1.25,1.5,2,3)")
+                      "spreads (default 0,1,1.25,1.5,2,3,4,6,8)")
     stab.add_argument("--real", action="append", default=None, metavar="DATA",
                       help="a real capture to score too (repeatable), e.g. llff_beer_360")
     stab.add_argument("--resume", action="store_true", help="keep the finished runs of an "

@@ -9,7 +9,8 @@ case's evaluation cameras (students through onnxruntime, the teacher in PyTorch)
 
 - ``forward``: the built-in forward-facing scene, all training views. Also scored on extrapolated
   cameras: the mean training pose moved along the principal axes of the training positions to
-  0x, 1x, 1.25x, 1.5x, 2x (and 3x) of their extent, ground truth rendered from the analytic field;
+  0x, 1x, 1.25x, 1.5x, 2x of their extent (and on to 8x, far enough for every method to lose
+  3 dB), ground truth rendered from the analytic field;
   each camera's ``pose_risk`` (runtime/pose_stats.py) is recorded, which calibrates the score
   (the risk at which PSNR has dropped by 3 dB against the 0x camera).
 - ``sparse-N``: the same scene with only N training views (evenly spaced over the capture).
@@ -83,16 +84,17 @@ def stability_settings(args) -> dict[str, Any]:
         "scene_views": args.scene_views or (12 if q else 30),
         "orbit_views": 9 if q else 30,
         "sparse": [int(v) for v in _floats(args.sparse or ("5" if q else "5,10,20"), "--sparse")],
-        "factors": _floats(args.factors or ("0,1,2" if q else "0,1,1.25,1.5,2,3,4"), "--factors"),
+        "factors": _floats(args.factors or ("0,1,2" if q else "0,1,1.25,1.5,2,3,4,6,8"),
+                           "--factors"),
         # Small models: the suite trains 2 students and a teacher per case and seed on a CPU;
         # what it compares is methods of equal size under the same budget, not peak quality.
         "teacher": ({"depth": 2, "width": 32, "n_coarse": 16, "n_fine": 16} if q else
                     {"depth": 4, "width": 64, "n_coarse": 32, "n_fine": 32}),
-        "teacher_steps": args.teacher_steps or (30 if q else 600),
+        "teacher_steps": args.teacher_steps or (30 if q else 400),
         "teacher_batch": 256 if q else 512,
         "student": (2, 32, 4) if q else (4, 128, 8),
         "student_samples": 16 if q else 64,
-        "steps": args.steps or (20 if q else 400),
+        "steps": args.steps or (20 if q else 300),
         "batch": args.batch or (256 if q else 512),
         "real": [str(p) for p in ([args.data] if args.data else []) + list(args.real or [])],
         "factor": args.factor or 8,

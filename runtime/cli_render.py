@@ -28,10 +28,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .cli_common import EXIT_BAD_INPUT, run_command
+from .pose_stats import RISK_3DB, risk_level
 
 PROG = "nerdf-render"
 FORMATS = ("png", "exr")
-RISK_WARN = 1.0          # pose_risk above this: outside the spread of the training poses
 RISK_LIST = 5            # frames named in the warning
 
 
@@ -114,14 +114,18 @@ def pose_risks(model, cameras) -> list[float] | None:
 def _warn_risk(risks: list[float] | None, cameras, pose: str) -> None:
     if not risks:
         return
-    far = [i for i, r in enumerate(risks) if r > RISK_WARN]
+    from .pose_stats import RISK_INSIDE
+
+    far = [i for i, r in enumerate(risks) if r > RISK_INSIDE]
     if not far:
         return
     worst = max(far, key=lambda i: risks[i])
     named = ", ".join(str(i) for i in far[:RISK_LIST]) + (", ..." if len(far) > RISK_LIST else "")
+    expect = (f"pose risk >= {RISK_3DB:g} lost 3 dB or more in the calibration"
+              if risks[worst] >= RISK_3DB else "expect artefacts there")
     print(f"{PROG}: warning: {pose}: {len(far)} of {len(cameras)} frames lie outside the training "
-          f"poses (pose risk > {RISK_WARN:g}; max {risks[worst]:.2f} at frame {worst}; frames "
-          f"{named}); expect artefacts there", file=sys.stderr)
+          f"poses (pose risk > {RISK_INSIDE:g}; max {risks[worst]:.2f} at frame {worst}; frames "
+          f"{named}); {expect}", file=sys.stderr)
 
 
 def _emit(text: str) -> None:
@@ -195,6 +199,9 @@ def _render(args: argparse.Namespace) -> int:
         "outputs": outputs,
         "depth_outputs": depth_outputs,
         "max_pose_risk": max(risks) if risks else None,
+        "pose_risk_level": risk_level(max(risks)) if risks else None,
+        "pose_risks": risks,
+        "pose_risk_3db": RISK_3DB,
         "seconds": wall,
     }
     if args.json:

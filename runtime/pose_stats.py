@@ -23,6 +23,14 @@ orbit rig (cameras around a centre c, looking at it)
     look      angle(v, c - p) / max(5 deg, max over training): how far the view turns off the centre.
 
 ``pose_risk`` is max(terms); ``pose_risk_terms`` returns them all (for messages).
+
+What a score means (``risk_level``), calibrated by ``nerdf-bench --suite stability`` (cameras moved
+out of the built-in forward scene's capture, ground truth exact; BENCHMARKS.md, issue 6):
+    "inside"   risk <= 1: within the spread of the training poses.
+    "outside"  1 < risk < RISK_3DB: extrapolating; quality falls off gradually.
+    "far"      risk >= RISK_3DB: in the calibration, held-out PSNR had dropped by 3 dB or more
+               against the typical pose (NeRDF, mean of 3 seeds). Scene-dependent: it is where a
+               small model of a simple scene lost 3 dB; a sharper model loses it sooner.
 """
 
 from __future__ import annotations
@@ -40,6 +48,9 @@ ELEVATION_EDGE_FLOOR_DEG = 2.0
 LOOK_EDGE_FLOOR_DEG = 5.0
 FULL_CIRCLE_GAP_DEG = 45.0
 MAX_STORED_POSES = 1000         # c2ws kept in the distribution (evenly subsampled beyond this)
+RISK_INSIDE = 1.0               # every training pose scores <= 1 by construction
+RISK_3DB = 4.0                  # measured: see the module docstring and BENCHMARKS.md
+RISK_LEVELS = ("inside", "outside", "far")
 
 
 class PoseDistributionError(ValueError):
@@ -344,3 +355,10 @@ def pose_risk(dist: dict, c2w: Any) -> float:
         c2w: [4, 4] or [3, 4] camera-to-world matrix (or a Camera).
     """
     return float(max(pose_risk_terms(dist, c2w).values()))
+
+
+def risk_level(risk: float) -> str:
+    """"inside" / "outside" / "far" for a pose_risk value (thresholds in the module docstring)."""
+    if not risk < RISK_3DB:        # NaN counts as far
+        return "far"
+    return "inside" if risk <= RISK_INSIDE else "outside"

@@ -13,7 +13,9 @@ Endpoints
                                   200 with image/png (8-bit, the bytes nerdf-render writes) or
                                   image/x-exr (float R, G, B, A = opacity, Z = depth), and the
                                   headers X-Nerdf-Render-Ms and (when the model carries its
-                                  training-pose statistics) X-Nerdf-Pose-Risk.
+                                  training-pose statistics) X-Nerdf-Pose-Risk and
+                                  X-Nerdf-Pose-Risk-Level (inside / outside / far:
+                                  runtime/pose_stats.py: risk_level).
 Every error is a JSON body {"error": "..."} that names the field or limit at fault.
 
 Why the standard library (http.server.ThreadingHTTPServer) and not an ASGI stack: the edge image
@@ -250,7 +252,9 @@ class RenderService:
             print(f"{PROG}: warning: scene.pose_distribution is unusable ({err}); "
                   f"X-Nerdf-Pose-Risk is disabled", file=sys.stderr)
             return None
-        self._pose_risk = pose_risk
+        from .pose_stats import risk_level
+
+        self._pose_risk, self._risk_level = pose_risk, risk_level
         return dist
 
     def count(self, key: str) -> None:
@@ -274,6 +278,7 @@ class RenderService:
             try:
                 risk = float(self._pose_risk(self.pose_distribution, cam.c2w))
                 headers["X-Nerdf-Pose-Risk"] = f"{risk:.4f}"
+                headers["X-Nerdf-Pose-Risk-Level"] = self._risk_level(risk)
             except ValueError:  # a pose the statistics cannot score: render it, say nothing
                 pass
 

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from nerdf.runtime.cameras import Camera, rays_for_pixels
 from nerdf.runtime.pose_stats import (
+    RISK_3DB, RISK_INSIDE, RISK_LEVELS, risk_level,
     PoseDistributionError,
     look_at_centre,
     pose_distribution,
@@ -768,6 +769,14 @@ def test_forward_risk_zero_at_mean_and_monotone_along_axes():
                                         [np.zeros((1, 3)), np.ones((1, 1))]]))
               for a in np.radians(np.linspace(0, 90, 19))]
     assert np.all(np.diff(turned) > 0) and turned[-1] > 5
+
+
+def test_risk_levels_follow_the_calibrated_thresholds():
+    assert risk_level(0.0) == risk_level(RISK_INSIDE) == "inside"
+    assert risk_level(np.nextafter(RISK_INSIDE, 2.0)) == "outside"
+    assert risk_level(np.nextafter(RISK_3DB, 0.0)) == "outside"
+    assert risk_level(RISK_3DB) == risk_level(1e300) == risk_level(float("nan")) == "far"
+    assert RISK_LEVELS == ("inside", "outside", "far") and RISK_INSIDE < RISK_3DB
 
 
 def test_orbit_risk_terms():

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from nerdf.runtime import images
+from nerdf.runtime.pose_stats import RISK_3DB
 from nerdf.runtime.cli_render import main as render_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,7 +103,12 @@ def test_far_pose_warns(model_path, tmp_path, capsys):
                         str(out), "--json", "--quiet"]) == 0
     captured = capsys.readouterr()
     assert "warning" in captured.err and "outside the training poses" in captured.err
-    assert json.loads(captured.out)["max_pose_risk"] > 1
+    summary = json.loads(captured.out)
+    assert summary["max_pose_risk"] > 1 and summary["max_pose_risk"] == max(summary["pose_risks"])
+    assert summary["pose_risk_level"] in ("outside", "far")
+    assert summary["pose_risk_3db"] == RISK_3DB
+    if summary["max_pose_risk"] >= RISK_3DB:
+        assert "lost 3 dB" in captured.err
 
 
 @pytest.mark.parametrize("bad, field", [

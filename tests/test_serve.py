@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from nerdf.runtime import serve
+from nerdf.runtime.pose_stats import risk_level
 from nerdf.runtime.images import channel_names, encode_exr, encode_png, read_image
 from nerdf.runtime.model import NerdfModel
 from nerdf.runtime.poses import look_at
@@ -295,7 +296,11 @@ def test_pose_risk_header_grows_off_the_training_poses(server):
     far = look_at(np.array([0.0, 0.0, 12.0]), np.zeros(3), np.array([0.0, 1.0, 0.0]))
     status, headers, _ = server.render({"camera_to_world": far.tolist()})
     assert status == 200
-    assert float(headers["x-nerdf-pose-risk"]) > 1.0
+    risk = float(headers["x-nerdf-pose-risk"])
+    assert risk > 1.0
+    assert headers["x-nerdf-pose-risk-level"] == risk_level(risk) != "inside"
+    status, headers, _ = server.render({})      # the default camera: a training-like pose
+    assert status == 200 and headers["x-nerdf-pose-risk-level"] == "inside"
 
 
 # --------------------------------------------------------------------------- client errors
