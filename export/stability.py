@@ -490,7 +490,7 @@ def _ms(v: dict | None, spec: str = ".2f") -> str:
 
 def write_markdown(path: Path, result: dict) -> None:
     s = result["summary"]
-    lines = [f"# nerdf-bench --suite stability", "", f"`{result['command']}`", "",
+    lines = ["# nerdf-bench --suite stability", "", f"`{result['command']}`", "",
              f"Each figure: mean ± std over {result['settings']['seeds']} seeds (PSNR dB on "
              "held-out views unless said). Teacher: NeRF "
              f"{result['settings']['teacher']}; students D{result['settings']['student'][0]} "

@@ -213,24 +213,9 @@ def load_figures(model: Path, n_requests: int = 1000, concurrency: int = 8,
 def build_tiny_model(path: Path) -> Path:
     """Export a tiny random-weight NeRDF student (bounded orbit scene, 48x32 default camera),
     the model tests/test_serve.py serves."""
-    import torch
+    from nerdf.export.tiny_model import export_tiny_model
 
-    from nerdf.export.onnx_export import export_student
-    from nerdf.runtime.contract import SceneInfo
-    from nerdf.runtime.pose_stats import pose_distribution
-    from nerdf.train.student import Student, StudentConfig
-
-    c2ws = np.array([c["camera_to_world"] for c in orbit_cameras()])
-    default = {"camera_to_world": c2ws[0].tolist(), "fx": 40.0, "fy": 40.0, "cx": 24.0,
-               "cy": 16.0, "width": 48, "height": 32}
-    scene = SceneInfo(kind="bounded", near=2.0, far=6.0, background=[1.0, 1.0, 1.0],
-                      pos_scale=2.0, default_camera=default,
-                      pose_distribution=pose_distribution(c2ws, "orbit"))
-    torch.manual_seed(0)
-    config = StudentConfig(depth=2, width=32, n_fourier=4, n_points=4, n_samples=16, pe_freqs=4,
-                           sh_degrees=2)
-    export_student(Student(config, scene), path, bench=False)
-    return path
+    return export_tiny_model(path)
 
 
 def main(argv: list[str] | None = None) -> int:

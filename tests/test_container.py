@@ -27,7 +27,6 @@ import threading
 import urllib.request
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -162,25 +161,10 @@ def test_dockerignore_keeps_the_context_small():
 
 
 def _export_tiny_model(path: Path) -> None:
-    torch = pytest.importorskip("torch")
-    from nerdf.export.onnx_export import export_student
-    from nerdf.runtime.contract import SceneInfo
-    from nerdf.runtime.pose_stats import pose_distribution
-    from nerdf.runtime.poses import look_at
-    from nerdf.train.student import Student, StudentConfig
+    pytest.importorskip("torch")
+    from nerdf.export.tiny_model import export_tiny_model
 
-    c2ws = np.stack([look_at(np.array([4 * np.cos(a), 4 * np.sin(a), 1.0]), np.zeros(3),
-                             np.array([0.0, 0.0, 1.0]))
-                     for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
-    default = {"camera_to_world": c2ws[0].tolist(), "fx": 30.0, "fy": 30.0, "cx": 16.0,
-               "cy": 12.0, "width": 32, "height": 24}
-    scene = SceneInfo(kind="bounded", near=2.0, far=6.0, background=[1.0, 1.0, 1.0],
-                      pos_scale=2.0, default_camera=default,
-                      pose_distribution=pose_distribution(c2ws, "orbit"))
-    torch.manual_seed(1)
-    config = StudentConfig(depth=2, width=16, n_fourier=2, n_points=2, n_samples=8, pe_freqs=2,
-                           sh_degrees=2)
-    export_student(Student(config, scene), path, bench=False)
+    export_tiny_model(path, width=32, height=24, n_views=8, size="tiny", seed=1)
 
 
 def replay_builder(stage: list[tuple[str, str]], root: Path) -> Path:

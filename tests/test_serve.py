@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nerdf.export.tiny_model import export_tiny_model, orbit_c2ws
 from nerdf.runtime import serve
 from nerdf.runtime.pose_stats import risk_level
 from nerdf.runtime.images import channel_names, encode_exr, encode_png, read_image
@@ -35,34 +36,15 @@ N_CLIENTS = 8
 FAKE_CHECKPOINT = "/home/someone/private/runs/ckpt_final.pt"  # must not reach /info
 
 
-def _orbit(n: int = 12, radius: float = 4.0, height: float = 1.0) -> np.ndarray:
-    """[n, 4, 4] cameras on a circle around the origin, looking at it (z up)."""
-    eyes = [np.array([radius * np.cos(a), radius * np.sin(a), height])
-            for a in np.linspace(0.0, 2 * np.pi, n, endpoint=False)]
-    return np.stack([look_at(e, np.zeros(3), np.array([0.0, 0.0, 1.0])) for e in eyes])
+_orbit = orbit_c2ws
 
 
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory) -> Path:
     """A tiny NeRDF student exported by the project's own exporter (random weights)."""
-    torch = pytest.importorskip("torch")
-    from nerdf.export.onnx_export import export_student
-    from nerdf.runtime.contract import SceneInfo
-    from nerdf.runtime.pose_stats import pose_distribution
-    from nerdf.train.student import Student, StudentConfig
-
-    c2ws = _orbit()
-    default = {"camera_to_world": c2ws[0].tolist(), "fx": 40.0, "fy": 40.0, "cx": 24.0,
-               "cy": 16.0, "width": 48, "height": 32}
-    scene = SceneInfo(kind="bounded", near=2.0, far=6.0, background=[1.0, 1.0, 1.0],
-                      pos_scale=2.0, default_camera=default,
-                      pose_distribution=pose_distribution(c2ws, "orbit"))
-    torch.manual_seed(0)
-    config = StudentConfig(depth=2, width=32, n_fourier=4, n_points=4, n_samples=16, pe_freqs=4,
-                           sh_degrees=2)
+    pytest.importorskip("torch")
     path = tmp_path_factory.mktemp("serve_model") / "scene.onnx"
-    export_student(Student(config, scene), path, bench=False,
-                   extra_meta={"source_checkpoint": FAKE_CHECKPOINT})
+    export_tiny_model(path, extra_meta={"source_checkpoint": FAKE_CHECKPOINT})
     return path
 
 
