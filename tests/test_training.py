@@ -44,6 +44,16 @@ def test_distillation_measurably_improves_psnr(tiny_forward, tmp_path):
     metrics = json.loads((tmp_path / "s.pt.metrics.json").read_text())
     assert metrics["steps"] == 600 and metrics["held_out"]["psnr"] == pytest.approx(after)
     assert "depth_abs_rel" in metrics["held_out"]
+    # the gradient diagnostics of the seed study: a real norm, and the clip counted against it
+    assert 0 < metrics["grad_norm_max"] < 1e3 and metrics["nonfinite_grad_steps"] == 0
+    assert 0 <= metrics["clipped_steps"] <= 600
+
+
+def test_clipped_steps_count_where_the_norm_exceeds_the_clip(tiny_forward, tmp_path):
+    tight = run(tiny_forward, tmp_path / "t.pt", 10, grad_clip=1e-6)
+    assert tight["clipped_steps"] == 10 and tight["grad_norm_max"] > 1e-6
+    off = run(tiny_forward, tmp_path / "o.pt", 10, grad_clip=0.0)
+    assert off["clipped_steps"] == 0 and off["grad_norm_max"] > 0
 
 
 def test_checkpoint_describes_itself(tiny_forward, tmp_path):

@@ -231,6 +231,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     budget_s = cfg.minutes * 60.0 if cfg.minutes else None
     total = cfg.steps
     last_loss, step_times = float("nan"), []
+    grad_max, clipped, bad_grads = 0.0, 0, 0   # over this run's steps (a resume restarts them)
 
     def done() -> bool:
         over = (total is not None and step >= total) or (budget_s is not None and elapsed() >= budget_s)
@@ -266,8 +267,15 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
                                 f"checkpoint {out_path} (if any) is left as it was")
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip)
+        # The norm is taken every step (clipping or not) so the metrics can show whether the
+        # clip is doing anything: grad_norm_max and clipped_steps.
+        norm = float(torch.nn.utils.clip_grad_norm_(
+            student.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else math.inf))
+        if math.isfinite(norm):
+            grad_max = max(grad_max, norm)
+        else:
+            bad_grads += 1
+        clipped += int(cfg.grad_clip > 0 and norm > cfg.grad_clip)
         optimiser.step()
         step += 1
         last_loss = float(loss.detach())
@@ -289,7 +297,9 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         "kind": "student", "head": student_config.head, "steps": step,
         "wall_seconds": round(train_seconds, 2), "precision": "bf16" if use_bf16 else "fp32",
         "step_ms_median": round(1000 * float(np.median(step_times)), 2) if step_times else None,
-        "final_loss": last_loss, "held_out": {k: v for k, v in final.items() if k != "per_view"},
+        "final_loss": last_loss, "grad_norm_max": grad_max, "clipped_steps": clipped,
+        "nonfinite_grad_steps": bad_grads,
+        "held_out": {k: v for k, v in final.items() if k != "per_view"},
         "per_view": final.get("per_view"),
         "params": student.n_params(), "flops_per_ray": student.flops_per_ray(),
         "config": {"student": student_config.to_dict(), "train": cfg.to_dict()},
