@@ -139,31 +139,46 @@ def _mean_rotation(rots: np.ndarray) -> np.ndarray:
 
 def extrapolation_cameras(train_cams: list[Camera], factors: list[float], like: Camera,
                           n_directions: int = 4) -> list[dict[str, Any]]:
-    """Cameras at ``factor`` times the spread of the training positions.
+    """Cameras at ``factor`` times the spread of the training positions, still aimed at the scene.
 
     The mean training position moves along the two principal axes of the training positions
     (directions at 360/n_directions degree steps in that plane) by factor times the largest
-    extent of the training positions along that direction's axis; all cameras keep the mean
-    training rotation and the intrinsics of ``like``. Factor 0 is the mean pose (one camera), 1 the
-    edge of the capture, 2 twice as far out.
+    extent of the training positions along that direction's axis. Each camera looks at the point
+    the training cameras look at (pose_stats.look_at_centre), up along the mean training up, so
+    the view keeps the scene in frame and what changes is the viewpoint (a camera translated
+    without turning would look past the scene at large factors: easy background, not
+    extrapolation); without such a point (parallel optical axes) it keeps the mean training
+    rotation. Intrinsics from ``like``. Factor 0 is the mean pose (one camera), 1 the edge of the
+    capture, 2 twice as far out.
 
     Returns:
         [{"factor", "direction" (degrees), "camera"}], in factor order.
     """
-    pos = np.stack([c.c2w[:3, 3] for c in train_cams])
+    from nerdf.runtime.pose_stats import look_at_centre
+    from nerdf.runtime.poses import look_at
+
+    c2ws = np.stack([c.c2w for c in train_cams])
+    pos = c2ws[:, :3, 3]
     mu = pos.mean(0)
     _, _, vt = np.linalg.svd(pos - mu, full_matrices=False)
     axes = vt[:2]
     extent = np.abs((pos - mu) @ axes.T).max(0)                         # [2]
-    rot = _mean_rotation(np.stack([c.c2w[:3, :3] for c in train_cams]))
+    rot = _mean_rotation(c2ws[:, :3, :3])
+    try:
+        target = look_at_centre(c2ws)
+    except ValueError:
+        target = None
     out = []
     for f in factors:
         angles = [0.0] if f == 0 else [360.0 * k / n_directions for k in range(n_directions)]
         for deg in angles:
             a = math.radians(deg)
-            offset = f * (math.cos(a) * extent[0] * axes[0] + math.sin(a) * extent[1] * axes[1])
-            c2w = np.eye(4)
-            c2w[:3, :3], c2w[:3, 3] = rot, mu + offset
+            eye = mu + f * (math.cos(a) * extent[0] * axes[0] + math.sin(a) * extent[1] * axes[1])
+            if target is not None:
+                c2w = look_at(eye, target, rot[:, 1])
+            else:
+                c2w = np.eye(4)
+                c2w[:3, :3], c2w[:3, 3] = rot, eye
             cam = Camera(c2w, like.fx, like.fy, like.cx, like.cy, like.width, like.height,
                          f"x{f:g}_{deg:.0f}")
             out.append({"factor": float(f), "direction": deg, "camera": cam})
@@ -269,23 +284,42 @@ def _load_case(case: Case, settings: dict, cache: Path, log) -> tuple[Any, bool]
     return _with_pose_distribution(dataset), is_builtin
 
 
-def run_case(case: Case, seed: int, settings: dict, ctx: dict, log) -> dict[str, Any]:
-    """Train the teacher, distil both students, export, render and score one case at one seed."""
+def train_key(case: Case, seed: int, settings: dict, n_train: int) -> dict[str, Any]:
+    """Everything the trained models of one case and seed depend on (not how they are scored)."""
+    keys = ("teacher", "teacher_steps", "teacher_batch", "student", "student_samples", "steps",
+            "batch", "scene_size", "scene_views", "orbit_views", "factor")
+    return json.loads(json.dumps({"case": dataclasses.asdict(case), "seed": seed,
+                                  "n_train": n_train, **{k: settings[k] for k in keys}}))
+
+
+def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
+                 log: Callable[[str], None] = lambda m: None) -> tuple[dict, Any, dict[str, Path]]:
+    """The NeRF teacher, then NeRDF and NeLF distilled from it and exported (fp32 + int8).
+
+    A folder whose train.json equals this run's train_key (written once everything trained and
+    exported) is reused as it is: rescoring with other evaluation cameras costs no training.
+
+    Returns:
+        (training record per model, the teacher, {method: onnx path}).
+    """
     from nerdf.export.onnx_export import ExportError, export_student
-    from nerdf.runtime.pose_stats import pose_risk
     from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill
     from nerdf.train.student import StudentConfig
     from nerdf.train.teacher_training import TeacherTrainingError, train_teacher
     from nerdf.train.teachers import load_teacher
 
-    dataset, truth = ctx["datasets"][case.name]
-    folder = ctx["models"] / f"{case.name.replace(':', '_')}_seed{seed}"
-    folder.mkdir(parents=True, exist_ok=True)
-    record: dict[str, Any] = {"case": case.name, "seed": seed,
-                              "n_train": len(dataset.split["train"]), "training": {}, "eval": {}}
-    train_cams, _ = dataset.subset("train")
-    test_cams, test_images = dataset.subset("test")
+    key = train_key(case, seed, settings, len(dataset.split["train"]))
+    names = {"NeRDF": "nerdf", "NeLF": "nelf"}
+    onnx = {m: folder / f"{n}{ext}" for m0, n in names.items()
+            for m, ext in ((m0, ".onnx"), (f"{m0} int8", ".int8.onnx"))}
+    marker = folder / "train.json"
+    if marker.is_file() and json.loads(marker.read_text()).get("key") == key \
+            and all(p.is_file() for p in onnx.values()):
+        log(f"   reusing the models trained in {folder} (train.json matches)")
+        return json.loads(marker.read_text())["training"], load_teacher(folder / "teacher.pt"), onnx
 
+    marker.unlink(missing_ok=True)
+    training: dict[str, Any] = {}
     t0 = time.monotonic()
     try:
         metrics = train_teacher(dataset, "nerf", folder / "teacher.pt",
@@ -293,18 +327,19 @@ def run_case(case: Case, seed: int, settings: dict, ctx: dict, log) -> dict[str,
                                 seed=seed, log=lambda m: None, config=dict(settings["teacher"]),
                                 eval_every=settings["teacher_steps"], eval_views=1, eval_stride=4,
                                 final_eval_stride=4, checkpoint_every_s=600.0)
-    except TeacherTrainingError as err:
-        record["training"]["teacher"] = {"status": f"failed: {err}", "finite": False}
-        return record
-    record["training"]["teacher"] = {"status": "ok", "finite": math.isfinite(
-        metrics.get("final_loss", 0.0) or 0.0), "steps": metrics["steps"],
-        "seconds": round(time.monotonic() - t0, 1)}
+    except TeacherTrainingError as err:          # raised on a non-finite loss, among others
+        training["teacher"] = {"status": f"failed: {err}", "finite": False}
+        return training, None, {}
+    # finished = the loss was finite at every step (a non-finite one raises above)
+    training["teacher"] = {"status": "ok", "finite": True, "steps": metrics["steps"],
+                           "seconds": round(time.monotonic() - t0, 1)}
     teacher = load_teacher(folder / "teacher.pt")
 
     depth, width, k = settings["student"]
-    held = HeldOut(test_cams, test_images)
-    onnx: dict[str, Path] = {}
-    for name, head in STUDENTS.items():
+    train_cams, _ = dataset.subset("train")
+    held = HeldOut(*dataset.subset("test"))
+    done: dict[str, Path] = {}
+    for method, head in STUDENTS.items():
         cfg = StudentConfig(head=head, depth=depth, width=width, n_samples=settings["student_samples"],
                             **({"n_fourier": k} if head == "fourier" else {}))
         steps = settings["steps"]
@@ -314,23 +349,44 @@ def run_case(case: Case, seed: int, settings: dict, ctx: dict, log) -> dict[str,
         t0 = time.monotonic()
         try:
             m, student = distill(teacher, train_cams, held, dataset.scene, cfg, dcfg,
-                                 folder / f"{name.lower()}.pt")
+                                 folder / f"{names[method]}.pt")
         except TrainingError as err:
-            record["training"][name] = {"status": f"failed: {err}", "finite": False}
+            training[method] = {"status": f"failed: {err}", "finite": False}
             continue
-        record["training"][name] = {"status": "ok", "finite": math.isfinite(m["final_loss"]),
-                                    "final_loss": m["final_loss"], "steps": m["steps"],
-                                    "seconds": round(time.monotonic() - t0, 1)}
-        path = folder / f"{name.lower()}.onnx"
+        training[method] = {"status": "ok", "finite": math.isfinite(m["final_loss"]),
+                            "final_loss": m["final_loss"], "steps": m["steps"],
+                            "grad_norm_max": m.get("grad_norm_max"),
+                            "clipped_steps": m.get("clipped_steps"),
+                            "seconds": round(time.monotonic() - t0, 1)}
         try:
-            export_student(student.eval(), path, int8=True, bench=False, held_out_rays=held)
+            export_student(student.eval(), onnx[method], int8=True, bench=False, held_out_rays=held)
         except ExportError as err:
-            record["training"][name]["export"] = f"failed: {err}"
+            training[method]["export"] = f"failed: {err}"
             continue
-        onnx[name] = path
-        int8 = path.with_name(path.stem + ".int8.onnx")
-        if int8.is_file():
-            onnx[f"{name} int8"] = int8
+        done[method] = onnx[method]
+        if onnx[f"{method} int8"].is_file():
+            done[f"{method} int8"] = onnx[f"{method} int8"]
+    if done.keys() == onnx.keys():
+        tmp = marker.with_name("train.json.tmp")
+        tmp.write_text(json.dumps({"key": key, "training": training}, default=_json_default))
+        tmp.replace(marker)
+    return training, teacher, done
+
+
+def run_case(case: Case, seed: int, settings: dict, ctx: dict, log) -> dict[str, Any]:
+    """Train (or reuse) the teacher and both students, render and score one case at one seed."""
+    from nerdf.runtime.pose_stats import pose_risk
+
+    dataset, truth = ctx["datasets"][case.name]
+    folder = ctx["models"] / f"{case.name.replace(':', '_')}_seed{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    record: dict[str, Any] = {"case": case.name, "seed": seed,
+                              "n_train": len(dataset.split["train"]), "training": {}, "eval": {}}
+    train_cams, _ = dataset.subset("train")
+    test_cams, test_images = dataset.subset("test")
+    record["training"], teacher, onnx = train_models(case, seed, settings, dataset, folder, log)
+    if teacher is None:
+        return record
 
     render = _renderers(teacher, onnx, ctx["threads"])
     views = {"test": [{"camera": c, "rgb": img} for c, img in zip(test_cams, test_images)]}

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from nerdf.export import stability
-from nerdf.runtime.pose_stats import pose_risk
+from nerdf.runtime.pose_stats import look_at_centre, pose_risk
 from conftest import TINY
 
 
@@ -74,6 +74,11 @@ def test_quick_suite_writes_report_json_and_charts(tmp_path):
     assert again.returncode == 0, again.stderr[-2000:]
     assert again.stderr.count("kept from") == 6
     assert json.loads((out / "stability.json").read_text())["summary"] == data["summary"]
+    # without --resume every run is scored again, on the models already trained (train.json)
+    rescored = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert rescored.returncode == 0, rescored.stderr[-2000:]
+    assert rescored.stderr.count("reusing the models") == 6
+    assert json.loads((out / "stability.json").read_text())["summary"] == data["summary"]
 
 
 # --------------------------------------------------------------------------- exceptions
@@ -132,16 +137,20 @@ def test_extrapolated_cameras_scale_with_the_spread_and_raise_the_risk(tiny_forw
     assert [c["factor"] for c in cams] == [0.0] + [1.0] * 4 + [2.0] * 4
     centre = cams[0]["camera"].c2w[:3, 3]
     np.testing.assert_allclose(centre, np.mean([c.c2w[:3, 3] for c in train], 0), atol=1e-9)
+    target = look_at_centre(np.stack([c.c2w for c in train]))
     for one, two in zip(cams[1:5], cams[5:]):
         off1 = one["camera"].c2w[:3, 3] - centre
         off2 = two["camera"].c2w[:3, 3] - centre
         np.testing.assert_allclose(off2, 2.0 * off1, atol=1e-9)       # linear in the factor
-        np.testing.assert_allclose(one["camera"].c2w[:3, :3], cams[0]["camera"].c2w[:3, :3])
+        for c in (one, two):                 # still aimed at the point the capture looks at
+            c2w = c["camera"].c2w
+            to_target = (target - c2w[:3, 3]) / np.linalg.norm(target - c2w[:3, 3])
+            np.testing.assert_allclose(-c2w[:3, 2], to_target, atol=1e-9)
     dist = dataset.scene.pose_distribution
     risk = {f: np.mean([pose_risk(dist, c["camera"].c2w) for c in cams if c["factor"] == f])
             for f in (0.0, 1.0, 2.0)}
     assert risk[0.0] < 0.1 < risk[1.0] < risk[2.0]
-    np.testing.assert_allclose(risk[2.0], 2.0 * risk[1.0], rtol=0.05)  # risk grows linearly
+    assert 1.6 < risk[2.0] / risk[1.0] < 2.4            # about linear in the distance
 
 
 # --------------------------------------------------------------------------- calibration
