@@ -42,6 +42,7 @@ import numpy as np
 from nerdf.runtime.cameras import Camera, camera_rays
 
 FAIL_DB = 3.0                       # a drop this large (dB) counts as "fails"
+TEACHER_GAP_DB = 1.0                # a student this far below its own teacher did not distil it
 REGIONS = ("thin", "texture", "transparent", "edge")
 STUDENTS = {"NeRDF": "fourier", "NeLF": "rgb"}
 METHOD_ORDER = ("teacher", "NeRDF", "NeLF", "NeRDF int8", "NeLF int8")
@@ -504,7 +505,9 @@ def training_stability(runs: list[dict]) -> dict[str, Any]:
 
 
 def failures(summary: dict, calibration: dict) -> list[str]:
-    """Plain sentences: where each method loses FAIL_DB or more, and by how much."""
+    """Plain sentences: where each method loses FAIL_DB or more (against its own forward-scene
+    figure, inside the hard regions, with extrapolation) or, for a student, TEACHER_GAP_DB against
+    the teacher it was distilled from, and by how much."""
     lines = []
     base = summary.get("forward", {}).get("methods", {})
     for m in METHOD_ORDER:
@@ -527,6 +530,13 @@ def failures(summary: dict, calibration: dict) -> list[str]:
         if cal.get("factor") is not None:
             found.append(f"extrapolation beyond {cal['factor']:.2f}x the training spread "
                          f"(pose_risk {cal['pose_risk']:.2f}: -{FAIL_DB:g} dB against the mean pose)")
+        if m != "teacher":
+            for case, s in summary.items():
+                e, t = s["methods"].get(m), s["methods"].get("teacher")
+                if e and t and e["psnr"]["mean"] is not None and t["psnr"]["mean"] is not None \
+                        and t["psnr"]["mean"] - e["psnr"]["mean"] >= TEACHER_GAP_DB:
+                    found.append(f"distilling {case} ({t['psnr']['mean'] - e['psnr']['mean']:.1f}"
+                                 " dB below its teacher)")
         n_bad = sum(s["methods"].get(m, {}).get("non_finite_views", 0) for s in summary.values())
         if n_bad:
             found.append(f"{n_bad} renders with NaN/Inf")

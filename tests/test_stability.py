@@ -190,3 +190,15 @@ def test_non_finite_renders_are_counted_not_scored():
     bad[0, 0, 0] = np.nan
     assert stability.score_view(bad, gt, None) == {"finite": False}
     assert stability.score_view(gt + 0.1, gt, None)["psnr"] == pytest.approx(20.0)
+
+
+def test_failures_name_a_student_that_falls_behind_its_teacher():
+    def entry(v):
+        return {"psnr": {"mean": v, "std": 0.0, "n": 1}, "regions": {}}
+    s = {"forward": {"n_train": 8, "methods": {"teacher": entry(20.0), "NeLF": entry(19.8)}},
+         "orbit": {"n_train": 8, "methods": {"teacher": entry(18.0), "NeLF": entry(15.0)}}}
+    teacher, nelf = stability.failures(s, {})
+    assert "nothing measured here loses 3 dB" in teacher
+    assert "orbit (15.00 dB, -4.8 dB against forward)" in nelf
+    assert "distilling orbit (3.0 dB below its teacher)" in nelf
+    assert "distilling forward" not in nelf                  # 0.2 dB is within TEACHER_GAP_DB
