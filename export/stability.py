@@ -45,7 +45,8 @@ FAIL_DB = 3.0                       # a drop this large (dB) counts as "fails"
 TEACHER_GAP_DB = 1.0                # a student this far below its own teacher did not distil it
 REGIONS = ("thin", "texture", "transparent", "edge")
 STUDENTS = {"NeRDF": "fourier", "NeLF": "rgb"}
-METHOD_ORDER = ("teacher", "NeRDF", "NeLF", "NeRDF int8", "NeLF int8")
+METHOD_ORDER = ("teacher", "NeRDF", "NeLF", "NeRDF int8", "NeLF int8",
+                "NeRDF (exact teacher)", "NeLF (exact teacher)")
 
 
 class StabilityError(ValueError):
@@ -262,8 +263,9 @@ def _renderers(teacher, onnx: dict[str, Path], threads: int) -> dict[str, Callab
 # --------------------------------------------------------------------------- one case, one seed
 
 
-def _load_case(case: Case, settings: dict, cache: Path, log) -> tuple[Any, bool]:
-    """(dataset with the case's training split and pose statistics, is_builtin)."""
+def _load_case(case: Case, settings: dict, cache: Path, log) -> tuple[Any, Any]:
+    """(dataset with the case's training split and pose statistics, the exact analytic teacher
+    of a built-in case or None)."""
     from nerdf.train import builtin
     from nerdf.train.cli_train import _with_pose_distribution
     from nerdf.train.datasets import load_dataset
@@ -271,10 +273,9 @@ def _load_case(case: Case, settings: dict, cache: Path, log) -> tuple[Any, bool]
     if case.source.startswith("builtin:"):
         w, h = settings["scene_size"]
         views = settings["orbit_views"] if case.source.endswith("orbit") else settings["scene_views"]
-        dataset, _ = builtin.load_builtin(case.source, cache, views, w, h, 0, log=log)
-        is_builtin = True
+        dataset, analytic = builtin.load_builtin(case.source, cache, views, w, h, 0, log=log)
     else:
-        dataset, is_builtin = load_dataset(case.source, factor=settings["factor"]), False
+        dataset, analytic = load_dataset(case.source, factor=settings["factor"]), None
     if case.n_train is not None:
         train = dataset.split["train"]
         if case.n_train > len(train):
@@ -282,7 +283,7 @@ def _load_case(case: Case, settings: dict, cache: Path, log) -> tuple[Any, bool]
         keep = np.linspace(0, len(train) - 1, case.n_train).round().astype(int)
         dataset = dataclasses.replace(dataset, split={**dataset.split,
                                                       "train": [train[i] for i in keep]})
-    return _with_pose_distribution(dataset), is_builtin
+    return _with_pose_distribution(dataset), analytic
 
 
 def train_key(case: Case, seed: int, settings: dict, n_train: int) -> dict[str, Any]:
@@ -303,9 +304,6 @@ def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
     Returns:
         (training record per model, the teacher, {method: onnx path}).
     """
-    from nerdf.export.onnx_export import ExportError, export_student
-    from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill
-    from nerdf.train.student import StudentConfig
     from nerdf.train.teacher_training import TeacherTrainingError, train_teacher
     from nerdf.train.teachers import load_teacher
 
@@ -336,37 +334,12 @@ def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
                            "seconds": round(time.monotonic() - t0, 1)}
     teacher = load_teacher(folder / "teacher.pt")
 
-    depth, width, k = settings["student"]
-    train_cams, _ = dataset.subset("train")
-    held = HeldOut(*dataset.subset("test"))
     done: dict[str, Path] = {}
     for method, head in STUDENTS.items():
-        cfg = StudentConfig(head=head, depth=depth, width=width, n_samples=settings["student_samples"],
-                            **({"n_fourier": k} if head == "fourier" else {}))
-        steps = settings["steps"]
-        dcfg = DistillConfig(steps=steps, batch_rays=settings["batch"],
-                             warmup_steps=max(1, min(100, steps // 10)), eval_every=0,
-                             checkpoint_every=0, seed=seed)
-        t0 = time.monotonic()
-        try:
-            m, student = distill(teacher, train_cams, held, dataset.scene, cfg, dcfg,
-                                 folder / f"{names[method]}.pt")
-        except TrainingError as err:
-            training[method] = {"status": f"failed: {err}", "finite": False}
-            continue
-        training[method] = {"status": "ok", "finite": math.isfinite(m["final_loss"]),
-                            "final_loss": m["final_loss"], "steps": m["steps"],
-                            "grad_norm_max": m.get("grad_norm_max"),
-                            "clipped_steps": m.get("clipped_steps"),
-                            "seconds": round(time.monotonic() - t0, 1)}
-        try:
-            export_student(student.eval(), onnx[method], int8=True, bench=False, held_out_rays=held)
-        except ExportError as err:
-            training[method]["export"] = f"failed: {err}"
-            continue
-        done[method] = onnx[method]
-        if onnx[f"{method} int8"].is_file():
-            done[f"{method} int8"] = onnx[f"{method} int8"]
+        training[method], paths = distil_and_export(head, teacher, dataset, settings, seed,
+                                                    folder / names[method], int8=True)
+        done.update({m: p for m, p in ((method, paths.get("fp32")),
+                                       (f"{method} int8", paths.get("int8"))) if p})
     if done.keys() == onnx.keys():
         tmp = marker.with_name("train.json.tmp")
         tmp.write_text(json.dumps({"key": key, "training": training}, default=_json_default))
@@ -374,11 +347,79 @@ def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
     return training, teacher, done
 
 
+def distil_and_export(head: str, teacher, dataset, settings: dict, seed: int, stem: Path,
+                      int8: bool) -> tuple[dict[str, Any], dict[str, Path]]:
+    """Distil one student (the suite's size and budget) from ``teacher`` on the dataset's
+    training cameras and export it to ``stem``.onnx (and .int8.onnx). Returns (training record,
+    {"fp32": path, "int8": path} of what was written)."""
+    from nerdf.export.onnx_export import ExportError, export_student
+    from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill
+    from nerdf.train.student import StudentConfig
+
+    depth, width, k = settings["student"]
+    cfg = StudentConfig(head=head, depth=depth, width=width, n_samples=settings["student_samples"],
+                        **({"n_fourier": k} if head == "fourier" else {}))
+    steps = settings["steps"]
+    dcfg = DistillConfig(steps=steps, batch_rays=settings["batch"],
+                         warmup_steps=max(1, min(100, steps // 10)), eval_every=0,
+                         checkpoint_every=0, seed=seed)
+    train_cams, _ = dataset.subset("train")
+    held = HeldOut(*dataset.subset("test"))
+    t0 = time.monotonic()
+    try:
+        m, student = distill(teacher, train_cams, held, dataset.scene, cfg, dcfg,
+                             stem.with_suffix(".pt"))
+    except TrainingError as err:          # raised on a non-finite loss
+        return {"status": f"failed: {err}", "finite": False}, {}
+    record = {"status": "ok", "finite": math.isfinite(m["final_loss"]),
+              "final_loss": m["final_loss"], "steps": m["steps"],
+              "grad_norm_max": m.get("grad_norm_max"), "clipped_steps": m.get("clipped_steps"),
+              "seconds": round(time.monotonic() - t0, 1)}
+    path = stem.with_suffix(".onnx")
+    try:
+        export_student(student.eval(), path, int8=int8, bench=False, held_out_rays=held)
+    except ExportError as err:
+        record["export"] = f"failed: {err}"
+        return record, {}
+    paths = {"fp32": path}
+    if int8 and path.with_suffix(".int8.onnx").is_file():
+        paths["int8"] = path.with_suffix(".int8.onnx")
+    return record, paths
+
+
+def train_exact_students(case: Case, seed: int, settings: dict, dataset, analytic, folder: Path,
+                         log: Callable[[str], None] = lambda m: None
+                         ) -> tuple[dict, dict[str, Path]]:
+    """NeRDF and NeLF distilled from the exact analytic field instead of the trained teacher: what
+    each student fails at by itself, with no teacher error to inherit (built-in forward and
+    orbit cases). Reused like train_models, through train_exact.json."""
+    key = train_key(case, seed, settings, len(dataset.split["train"]))
+    onnx = {f"{m} (exact teacher)": folder / f"{n}_exact.onnx"
+            for m, n in (("NeRDF", "nerdf"), ("NeLF", "nelf"))}
+    marker = folder / "train_exact.json"
+    if marker.is_file() and json.loads(marker.read_text()).get("key") == key \
+            and all(p.is_file() for p in onnx.values()):
+        log(f"   reusing the exact-teacher students in {folder}")
+        return json.loads(marker.read_text())["training"], onnx
+    training, done = {}, {}
+    for (method, path), head in zip(onnx.items(), STUDENTS.values()):
+        training[method], paths = distil_and_export(head, analytic, dataset, settings, seed,
+                                                    path.with_suffix(""), int8=False)
+        if "fp32" in paths:
+            done[method] = paths["fp32"]
+    if done.keys() == onnx.keys():
+        tmp = marker.with_name("train_exact.json.tmp")
+        tmp.write_text(json.dumps({"key": key, "training": training}, default=_json_default))
+        tmp.replace(marker)
+    return training, done
+
+
 def run_case(case: Case, seed: int, settings: dict, ctx: dict, log) -> dict[str, Any]:
     """Train (or reuse) the teacher and both students, render and score one case at one seed."""
     from nerdf.runtime.pose_stats import pose_risk
 
-    dataset, truth = ctx["datasets"][case.name]
+    dataset, analytic = ctx["datasets"][case.name]
+    truth = analytic is not None
     folder = ctx["models"] / f"{case.name.replace(':', '_')}_seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)
     record: dict[str, Any] = {"case": case.name, "seed": seed,
@@ -388,6 +429,11 @@ def run_case(case: Case, seed: int, settings: dict, ctx: dict, log) -> dict[str,
     record["training"], teacher, onnx = train_models(case, seed, settings, dataset, folder, log)
     if teacher is None:
         return record
+    if truth and case.n_train is None:
+        exact_training, exact_onnx = train_exact_students(case, seed, settings, dataset, analytic,
+                                                          folder, log)
+        record["training"].update(exact_training)
+        onnx.update(exact_onnx)
 
     render = _renderers(teacher, onnx, ctx["threads"])
     views = {"test": [{"camera": c, "rgb": img} for c, img in zip(test_cams, test_images)]}

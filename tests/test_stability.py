@@ -41,7 +41,8 @@ def test_quick_suite_writes_report_json_and_charts(tmp_path):
     assert data["summary"]["sparse-5"]["n_train"] == 5
     for case, s in data["summary"].items():
         assert s["seeds"] == 2
-        assert set(s["methods"]) == set(stability.METHOD_ORDER), case
+        assert set(s["methods"]) == set(stability.METHOD_ORDER) - (
+            set() if case != "sparse-5" else {"NeRDF (exact teacher)", "NeLF (exact teacher)"}), case
         for m, e in s["methods"].items():
             assert e["psnr"]["n"] == 2 and math.isfinite(e["psnr"]["mean"]), (case, m)
             assert e["psnr"]["std"] >= 0
@@ -56,8 +57,11 @@ def test_quick_suite_writes_report_json_and_charts(tmp_path):
         assert e["extrapolation"][0]["drop_db"]["mean"] == 0.0
     assert set(data["calibration"]) == set(fwd)
     ts = data["training_stability"]
-    assert set(ts) == {"teacher", "NeRDF", "NeLF"}
-    assert all(t["runs"] == 6 and t["finite"] == 6 for t in ts.values()), ts
+    exact = {"NeRDF (exact teacher)", "NeLF (exact teacher)"}
+    assert set(ts) == {"teacher", "NeRDF", "NeLF"} | exact
+    # the pipeline models train in every case and seed, the exact-teacher students in forward
+    # and orbit; every one of them finished with a finite loss
+    assert all(t["runs"] == (4 if k in exact else 6) == t["finite"] for k, t in ts.items()), ts
     assert data["non_finite_views"] == 0
     assert len(data["failures"]) == len(stability.METHOD_ORDER)
 
@@ -78,6 +82,7 @@ def test_quick_suite_writes_report_json_and_charts(tmp_path):
     rescored = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert rescored.returncode == 0, rescored.stderr[-2000:]
     assert rescored.stderr.count("reusing the models") == 6
+    assert rescored.stderr.count("reusing the exact-teacher students") == 4
     assert json.loads((out / "stability.json").read_text())["summary"] == data["summary"]
 
 
