@@ -29,9 +29,11 @@ out of the built-in forward scene's capture, ground truth exact; BENCHMARKS.md, 
     "inside"   risk <= 1: within the spread of the training poses.
     "outside"  1 < risk < RISK_3DB: extrapolating; quality falls off gradually.
     "far"      risk >= RISK_3DB: in the calibration, PSNR had dropped by 3 dB or more against the
-               typical pose (NeRDF: -3.0 dB at risk 2.68, 3.0x the spread; NeLF and the NeRF
-               teacher at 2.80 and 2.65; mean of 3 seeds; -0.5 dB at 2x, risk 1.8). Scene- and
-               model-dependent: where a small model of a simple scene lost 3 dB.
+               typical pose. Measured (mean of 3 seeds, -3 dB points): NeRDF distilled from the
+               exact field at risk 1.98 (2.2x the spread; NeLF 2.25), NeRDF distilled from a
+               trained 19 dB NeRF teacher at 2.68 (NeLF 2.80, the teacher itself 2.65). The
+               threshold is the sharper model's: the better a model is inside the capture, the
+               sooner it loses 3 dB outside it.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ LOOK_EDGE_FLOOR_DEG = 5.0
 FULL_CIRCLE_GAP_DEG = 45.0
 MAX_STORED_POSES = 1000         # c2ws kept in the distribution (evenly subsampled beyond this)
 RISK_INSIDE = 1.0               # every training pose scores <= 1 by construction
-RISK_3DB = 2.7                  # measured: see the module docstring and BENCHMARKS.md
+RISK_3DB = 2.0                  # measured: see the module docstring and BENCHMARKS.md
 RISK_LEVELS = ("inside", "outside", "far")
 
 
