@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -602,12 +603,15 @@ def _ms(v: dict | None, spec: str = ".2f") -> str:
 
 def write_markdown(path: Path, result: dict) -> None:
     s = result["summary"]
+    st, t = result["settings"], result["settings"]["teacher"]
     lines = ["# nerdf-bench --suite stability", "", f"`{result['command']}`", "",
-             f"Each figure: mean ± std over {result['settings']['seeds']} seeds (PSNR dB on "
-             "held-out views unless said). Teacher: NeRF "
-             f"{result['settings']['teacher']}; students D{result['settings']['student'][0]} "
-             f"W{result['settings']['student'][1]} (NeRDF K {result['settings']['student'][2]}), "
-             f"{result['settings']['steps']} distillation steps; {result['seconds']:.0f} s.", "",
+             f"Each figure: mean ± std over {st['seeds']} seeds (PSNR dB on held-out views unless "
+             f"said). Teacher: NeRF {t['depth']}x{t['width']}, {t['n_coarse']}+{t['n_fine']} "
+             f"samples, {st['teacher_steps']} steps of {st['teacher_batch']} rays; students "
+             f"D{st['student'][0]} W{st['student'][1]} (NeRDF K {st['student'][2]}), "
+             f"{st['steps']} distillation steps of {st['batch']} rays; \"(exact teacher)\": "
+             f"distilled from the analytic field instead; {result['seconds']:.0f} s in this "
+             "invocation (runs kept by --resume not counted).", "",
              "## Where each method fails", "", *result["failures"], "",
              "## Cases", "", "| case | train views | " + " | ".join(METHOD_ORDER) + " |",
              "|---|---|" + "---|" * len(METHOD_ORDER)]
@@ -777,7 +781,7 @@ def run_stability(args, log: Callable[[str], None]) -> int:
            if p in ort.get_available_providers()]
     result = {
         "version": 1, "suite": "stability",
-        "command": " ".join(["nerdf-bench", *(args.argv if args.argv is not None else [])]),
+        "command": " ".join(["nerdf-bench", *(sys.argv[1:] if args.argv is None else args.argv)]),
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()},
         "threads": threads, "cases": [dataclasses.asdict(c) for c in cases],
         "runs": runs, "summary": summary, "calibration": calibration,
