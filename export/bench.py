@@ -768,6 +768,8 @@ def write_plot(path: Path, result: dict) -> None:
 def _json_default(o):
     if isinstance(o, (np.floating, np.integer)):
         return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON-able: {type(o).__name__}")

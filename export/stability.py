@@ -41,6 +41,8 @@ from typing import Any, Callable
 import numpy as np
 
 from nerdf.runtime.cameras import Camera, camera_rays
+from nerdf.export.bench import _json_default
+from nerdf.runtime.poses import write_text_atomic
 
 FAIL_DB = 3.0                       # a drop this large (dB) counts as "fails"
 TEACHER_GAP_DB = 1.0                # a student this far below its own teacher did not distil it
@@ -188,10 +190,11 @@ def extrapolation_cameras(train_cams: list[Camera], factors: list[float], like: 
     return out
 
 
-def exact_views(dataset, cams: list[Camera], n_samples: int = 1024) -> list[dict[str, np.ndarray]]:
-    """Ground truth of a built-in scene at any camera of the loaded frame: the analytic field
-    rendered exactly as the dataset's images were (train/scenes.py: render_field over the rig's
-    [near, far] in the file frame), plus the region masks of each view.
+def exact_views(analytic, cams: list[Camera], n_samples: int = 1024) -> list[dict[str, np.ndarray]]:
+    """Ground truth of a built-in scene at any camera of the loaded frame: the analytic field of
+    ``analytic`` (train/teachers.py: AnalyticTeacher) rendered exactly as the dataset's images were
+    (train/scenes.py: render_field over the rig's [near, far] in the file frame), plus the region
+    masks of each view.
 
     Returns:
         per camera {"rgb" [H, W, 3], "masks": {region: bool [H, W]}}.
@@ -200,23 +203,16 @@ def exact_views(dataset, cams: list[Camera], n_samples: int = 1024) -> list[dict
 
     from nerdf.train import scenes
 
-    info = dataset.info["scene_json"]
-    rig, seed = info["rig"], int(info["seed"])
-    field = scenes.AnalyticField(rig, seed, tuple(info["background"]))
-    near, far = scenes.RIG_BOUNDS[rig]
-    m = np.asarray(dataset.world_from_file, np.float64)
-    scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
-    rot = m[:3, :3] / scale
-    a, b = rot.T / scale, -(rot.T @ m[:3, 3]) / scale              # x_file = a x + b
+    field, scale = analytic.field, analytic.file_scale
+    near, far = scenes.RIG_BOUNDS[field.kind]
     out = []
     for cam in cams:
         o, d = camera_rays(cam)
-        o_file, d_file = o @ a.T + b, d @ a.T
-        # camera_rays gives t = z-depth in the loaded frame; the file frame is 1/scale of it, so
-        # the rig's file-frame bounds are scale times larger in t
-        res = scenes.render_field(field, torch.from_numpy(o_file.astype(np.float32)),
-                                  torch.from_numpy(d_file.astype(np.float32)), near * scale,
-                                  far * scale, n_samples, field.background, parts=True)
+        o_file, d_file = analytic.rays_to_file(torch.from_numpy(o), torch.from_numpy(d))
+        # camera_rays gives t = z-depth in the loaded frame, scale times the file frame's, so the
+        # rig's file-frame bounds are scale times larger in t
+        res = scenes.render_field(field, o_file, d_file, near * scale, far * scale, n_samples,
+                                  field.background, parts=True)
         h, w = cam.height, cam.width
         depth = res["depth"].numpy().reshape(h, w) / scale
         masks = scenes.region_masks(res["parts"].numpy().reshape(h, w, -1), depth)
@@ -295,6 +291,19 @@ def train_key(case: Case, seed: int, settings: dict, n_train: int) -> dict[str, 
                                   "n_train": n_train, **{k: settings[k] for k in keys}}))
 
 
+def _reusable(marker: Path, key: dict, files) -> dict | None:
+    """The training record in ``marker`` when it was written for ``key`` and ``files`` exist."""
+    if not marker.is_file() or not all(Path(p).is_file() for p in files):
+        return None
+    saved = json.loads(marker.read_text())
+    return saved["training"] if saved.get("key") == key else None
+
+
+def _mark_trained(marker: Path, key: dict, training: dict) -> None:
+    write_text_atomic(marker, json.dumps({"key": key, "training": training},
+                                         default=_json_default))
+
+
 def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
                  log: Callable[[str], None] = lambda m: None) -> tuple[dict, Any, dict[str, Path]]:
     """The NeRF teacher, then NeRDF and NeLF distilled from it and exported (fp32 + int8).
@@ -313,10 +322,10 @@ def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
     onnx = {m: folder / f"{n}{ext}" for m0, n in names.items()
             for m, ext in ((m0, ".onnx"), (f"{m0} int8", ".int8.onnx"))}
     marker = folder / "train.json"
-    if marker.is_file() and json.loads(marker.read_text()).get("key") == key \
-            and all(p.is_file() for p in onnx.values()):
+    kept = _reusable(marker, key, onnx.values())
+    if kept is not None:
         log(f"   reusing the models trained in {folder} (train.json matches)")
-        return json.loads(marker.read_text())["training"], load_teacher(folder / "teacher.pt"), onnx
+        return kept, load_teacher(folder / "teacher.pt"), onnx
 
     marker.unlink(missing_ok=True)
     training: dict[str, Any] = {}
@@ -342,9 +351,7 @@ def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
         done.update({m: p for m, p in ((method, paths.get("fp32")),
                                        (f"{method} int8", paths.get("int8"))) if p})
     if done.keys() == onnx.keys():
-        tmp = marker.with_name("train.json.tmp")
-        tmp.write_text(json.dumps({"key": key, "training": training}, default=_json_default))
-        tmp.replace(marker)
+        _mark_trained(marker, key, training)
     return training, teacher, done
 
 
@@ -398,10 +405,10 @@ def train_exact_students(case: Case, seed: int, settings: dict, dataset, analyti
     onnx = {f"{m} (exact teacher)": folder / f"{n}_exact.onnx"
             for m, n in (("NeRDF", "nerdf"), ("NeLF", "nelf"))}
     marker = folder / "train_exact.json"
-    if marker.is_file() and json.loads(marker.read_text()).get("key") == key \
-            and all(p.is_file() for p in onnx.values()):
+    kept = _reusable(marker, key, onnx.values())
+    if kept is not None:
         log(f"   reusing the exact-teacher students in {folder}")
-        return json.loads(marker.read_text())["training"], onnx
+        return kept, onnx
     training, done = {}, {}
     for (method, path), head in zip(onnx.items(), STUDENTS.values()):
         training[method], paths = distil_and_export(head, analytic, dataset, settings, seed,
@@ -409,57 +416,59 @@ def train_exact_students(case: Case, seed: int, settings: dict, dataset, analyti
         if "fp32" in paths:
             done[method] = paths["fp32"]
     if done.keys() == onnx.keys():
-        tmp = marker.with_name("train_exact.json.tmp")
-        tmp.write_text(json.dumps({"key": key, "training": training}, default=_json_default))
-        tmp.replace(marker)
+        _mark_trained(marker, key, training)
     return training, done
+
+
+def evaluation_views(case: Case, dataset, analytic, settings: dict) -> dict[str, list[dict]]:
+    """What every method of a case is scored on, the same for every seed: {"test": held-out views
+    (with region masks on built-in cases), "extrapolation": extrapolated cameras with exact ground
+    truth (cases that extrapolate)}; each view {"camera", "rgb", "pose_risk", ["masks"],
+    ["factor", "direction"]}."""
+    from nerdf.runtime.pose_stats import pose_risk
+
+    train_cams, _ = dataset.subset("train")
+    test_cams, test_images = dataset.subset("test")
+    views = {"test": [{"camera": c, "rgb": img} for c, img in zip(test_cams, test_images)]}
+    if analytic is not None:
+        for v, ex in zip(views["test"], exact_views(analytic, test_cams)):
+            v["masks"] = ex["masks"]
+    if case.extrapolate:
+        extra = extrapolation_cameras(train_cams, settings["factors"], test_cams[0],
+                                      settings["directions"])
+        for v, ex in zip(extra, exact_views(analytic, [e["camera"] for e in extra])):
+            v.update(rgb=ex["rgb"], masks=ex["masks"])
+        views["extrapolation"] = extra
+    dist = dataset.scene.pose_distribution
+    for v in (v for group in views.values() for v in group):
+        v["pose_risk"] = float(pose_risk(dist, v["camera"].c2w))
+    return views
 
 
 def run_case(case: Case, seed: int, settings: dict, ctx: dict, log) -> dict[str, Any]:
     """Train (or reuse) the teacher and both students, render and score one case at one seed."""
-    from nerdf.runtime.pose_stats import pose_risk
-
     dataset, analytic = ctx["datasets"][case.name]
-    truth = analytic is not None
     folder = ctx["models"] / f"{case.name.replace(':', '_')}_seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)
     record: dict[str, Any] = {"case": case.name, "seed": seed,
                               "n_train": len(dataset.split["train"]), "training": {}, "eval": {}}
-    train_cams, _ = dataset.subset("train")
-    test_cams, test_images = dataset.subset("test")
     record["training"], teacher, onnx = train_models(case, seed, settings, dataset, folder, log)
     if teacher is None:
         return record
-    if truth and case.n_train is None:
+    if analytic is not None and case.n_train is None:
         exact_training, exact_onnx = train_exact_students(case, seed, settings, dataset, analytic,
                                                           folder, log)
         record["training"].update(exact_training)
         onnx.update(exact_onnx)
 
-    render = _renderers(teacher, onnx, ctx["threads"])
-    views = {"test": [{"camera": c, "rgb": img} for c, img in zip(test_cams, test_images)]}
-    if truth:
-        for v, ex in zip(views["test"], exact_views(dataset, test_cams)):
-            v["masks"] = ex["masks"]
-    if case.extrapolate:
-        extra = extrapolation_cameras(train_cams, settings["factors"], test_cams[0],
-                                      settings["directions"])
-        for v, ex in zip(extra, exact_views(dataset, [e["camera"] for e in extra])):
-            v.update(rgb=ex["rgb"], masks=ex["masks"])
-        views["extrapolation"] = extra
-    dist = dataset.scene.pose_distribution
-    for method, fn in render.items():
-        ev: dict[str, Any] = {}
-        for group, items in views.items():
-            rows = []
-            for v in items:
-                row = score_view(fn(v["camera"]), v["rgb"], v.get("masks"))
-                row["pose_risk"] = float(pose_risk(dist, v["camera"].c2w))
-                if "factor" in v:
-                    row["factor"], row["direction"] = v["factor"], v["direction"]
-                rows.append(row)
-            ev[group] = rows
-        record["eval"][method] = ev
+    if case.name not in ctx["views"]:         # rendered once per case, scored for every seed
+        ctx["views"][case.name] = evaluation_views(case, dataset, analytic, settings)
+    for method, fn in _renderers(teacher, onnx, ctx["threads"]).items():
+        record["eval"][method] = {
+            group: [{**score_view(fn(v["camera"]), v["rgb"], v.get("masks")),
+                     **{k: v[k] for k in ("pose_risk", "factor", "direction") if k in v}}
+                    for v in items]
+            for group, items in ctx["views"][case.name].items()}
     return record
 
 
@@ -657,9 +666,7 @@ def write_markdown(path: Path, result: dict) -> None:
                      + (f"; failed: {'; '.join(t['failed'])}" if t["failed"] else ""))
     lines.append(f"- renders with NaN/Inf: {result['non_finite_views']}")
     lines += ["", "Charts: extrapolation.png, sparse.png, regions.png.", ""]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(path)
+    write_text_atomic(path, "\n".join(lines))
 
 
 def _fmt(v, spec: str = ".2f") -> str:
@@ -747,7 +754,8 @@ def run_stability(args, log: Callable[[str], None]) -> int:
     out = Path(args.output)
     (out / "models").mkdir(parents=True, exist_ok=True)
     cases = suite_cases(settings)
-    ctx: dict[str, Any] = {"models": out / "models", "threads": threads, "datasets": {}}
+    ctx: dict[str, Any] = {"models": out / "models", "threads": threads, "datasets": {},
+                           "views": {}}
     for case in cases:
         ctx["datasets"][case.name] = _load_case(case, settings, args.cache, log)
     # Each finished (case, seed) is appended to runs.jsonl at once, so a killed suite loses at
@@ -794,9 +802,7 @@ def run_stability(args, log: Callable[[str], None]) -> int:
     }
     result["failures"] = failures(summary, calibration)
     result["seconds"] = round(time.monotonic() - start, 1)
-    tmp = out / "stability.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2, default=_json_default))
-    tmp.replace(out / "stability.json")
+    write_text_atomic(out / "stability.json", json.dumps(result, indent=2, default=_json_default))
     write_markdown(out / "stability.md", result)
     result["charts"] = write_charts(out, result)
     log(f"wrote {out / 'stability.json'}, stability.md, {', '.join(result['charts'])} "
@@ -830,13 +836,3 @@ def _read_journal(path: Path, settings: dict) -> dict[tuple[str, int], dict]:
                                  "rerun without --resume (or with the same options)")
         out[key] = run
     return out
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .cli_common import EXIT_BAD_INPUT, run_command
-from .pose_stats import RISK_3DB, risk_level
+from .pose_stats import RISK_3DB, RISK_INSIDE, risk_level
 
 PROG = "nerdf-render"
 FORMATS = ("png", "exr")
@@ -114,8 +114,6 @@ def pose_risks(model, cameras) -> list[float] | None:
 def _warn_risk(risks: list[float] | None, cameras, pose: str) -> None:
     if not risks:
         return
-    from .pose_stats import RISK_INSIDE
-
     far = [i for i, r in enumerate(risks) if r > RISK_INSIDE]
     if not far:
         return

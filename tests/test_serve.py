@@ -36,9 +36,6 @@ N_CLIENTS = 8
 FAKE_CHECKPOINT = "/home/someone/private/runs/ckpt_final.pt"  # must not reach /info
 
 
-_orbit = orbit_c2ws
-
-
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory) -> Path:
     """A tiny NeRDF student exported by the project's own exporter (random weights)."""
@@ -130,7 +127,7 @@ def server(model_path):
 
 def _cameras(n: int = 4) -> list[dict]:
     """n distinct request bodies: training-orbit poses, some with their own sizes."""
-    c2ws = _orbit()
+    c2ws = orbit_c2ws()
     out = []
     for k in range(n):
         cam = {"camera_to_world": c2ws[(3 * k) % len(c2ws)].tolist()}

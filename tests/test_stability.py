@@ -122,9 +122,9 @@ def test_resume_refuses_a_journal_of_other_settings(tmp_path):
 def test_exact_views_reproduce_the_dataset_images(tiny_forward):
     """Round trip: the analytic field rendered at a dataset camera of the loaded frame is that
     view's image (to 8-bit quantisation), so extrapolated cameras get true ground truth."""
-    dataset, _ = tiny_forward
+    dataset, analytic = tiny_forward
     cams, images = dataset.subset("test")
-    views = stability.exact_views(dataset, cams[:2], n_samples=TINY["n_samples"])
+    views = stability.exact_views(analytic, cams[:2], n_samples=TINY["n_samples"])
     for v, img in zip(views, images[:2]):
         assert v["rgb"].shape == img.shape
         assert np.abs(v["rgb"] - img).max() <= 1.0 / 255 + 1e-4

@@ -269,8 +269,12 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         loss.backward()
         # The norm is taken every step (clipping or not) so the metrics can show whether the
         # clip is doing anything: grad_norm_max and clipped_steps.
-        norm = float(torch.nn.utils.clip_grad_norm_(
-            student.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else math.inf))
+        if cfg.grad_clip > 0:
+            norm = float(torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip))
+        else:
+            norm = float(torch.linalg.vector_norm(torch.stack(
+                [torch.linalg.vector_norm(p.grad) for p in student.parameters()
+                 if p.grad is not None])))
         if math.isfinite(norm):
             grad_max = max(grad_max, norm)
         else:

@@ -160,6 +160,7 @@ class AnalyticTeacher:
         # file_from_world applied to points: x_file = A x + b with A = R^T / c, b = -R^T T / c.
         self._a = torch.tensor(rot.T / scale, dtype=torch.float32)
         self._b = torch.tensor(-(rot.T @ m[:3, 3]) / scale, dtype=torch.float32)
+        self.file_scale = scale          # loaded units per file unit
         self._background = torch.tensor(scene.background, dtype=torch.float32)
 
     def render(self, rays_o: Tensor, rays_d: Tensor, generator: torch.Generator | None = None,
@@ -174,6 +175,10 @@ class AnalyticTeacher:
         return TeacherRender(*(torch.cat([getattr(p, k) for p in parts]) for k in
                                ("rgb", "depth", "opacity", "s", "sigma_s")))
 
+    def rays_to_file(self, rays_o: Tensor, rays_d: Tensor) -> tuple[Tensor, Tensor]:
+        """World rays [R, 3] -> the same rays in the field's file frame (same ray parameter t)."""
+        return rays_o @ self._a.T + self._b, rays_d @ self._a.T
+
     @torch.no_grad()
     def _render_chunk(self, rays_o: Tensor, rays_d: Tensor, generator) -> TeacherRender:
         r, m = rays_o.shape[0], self.n_samples
@@ -181,8 +186,7 @@ class AnalyticTeacher:
         edges = interval_edges(s)
         t = self.rayspace.t_of_s(rays_o, rays_d, s)                          # [R, M]
         dt = torch.diff(self.rayspace.t_of_s(rays_o, rays_d, edges), dim=-1)  # [R, M]
-        o_file = rays_o @ self._a.T + self._b
-        d_file = rays_d @ self._a.T
+        o_file, d_file = self.rays_to_file(rays_o, rays_d)
         points = o_file[:, None, :] + t[..., None] * d_file[:, None, :]
         d_unit = d_file / d_file.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         sigma, rgb = self.field.query(points.reshape(-1, 3),
