@@ -188,7 +188,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     check_writable(out_path)  # an unwritable -o fails now, not at the first checkpoint
     torch.manual_seed(cfg.seed)
     student = Student(student_config, scene)
-    optimiser = torch.optim.Adam(student.parameters(), lr=cfg.lr)
+    # Parameter groups may scale the schedule's rate (a feature grid learns at a higher one).
+    optimiser = torch.optim.Adam(student.parameter_groups(), lr=cfg.lr)
     source = BatchSource(teacher, train_cameras, _rig(scene), cfg, dist.rank)
     jitter = torch.Generator().manual_seed(cfg.seed * 1000 + dist.rank + 7)
     step, elapsed_before, history = 0, 0.0, []
@@ -254,7 +255,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         batch = source.next()
         progress_frac = max(step / total if total else 0.0, elapsed() / budget_s if budget_s else 0.0)
         for group in optimiser.param_groups:
-            group["lr"] = learning_rate(cfg, step, progress_frac)
+            group["lr"] = learning_rate(cfg, step, progress_frac) * group.get("lr_scale", 1.0)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
             out = model(batch["rays_o"], batch["rays_d"], jitter=True, generator=jitter)
         rgb_loss = torch.mean((out["rgb"].float() - batch["rgb"]) ** 2)

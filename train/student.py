@@ -140,6 +140,10 @@ class Student(nn.Module):
         raw = (basis * coeffs[:, None, 0, :]).sum(-1)
         return comp.density_activation(raw, self.config.density_activation)
 
+    def parameter_groups(self) -> list[dict]:
+        """Optimiser parameter groups; each may carry ``lr_scale``, a factor on the schedule's rate."""
+        return [{"params": list(self.parameters()), "lr_scale": 1.0}]
+
     def flops_per_ray(self) -> int:
         """2 x multiply-adds of the MLP (the dominant cost) plus the Fourier decode."""
         c = self.config
