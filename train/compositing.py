@@ -30,10 +30,51 @@ def fourier_basis(s: Tensor, n_freqs: int) -> Tensor:
     Returns:
         [..., 2K]
     """
+    if (s.dim() >= 2 and s.dtype in (torch.float32, torch.float64) and not s.requires_grad
+            and not _tracing()):
+        # The same numbers, 3-4x faster on a [2048, 64] batch (the VDC's teacher positions): one
+        # cos and one sin per basis function, each over a contiguous [..., K] phase (a strided
+        # slice falls off torch's vectorised path, ~15x slower), interleaved by the complex
+        # pair (cos, sin) -> [..., K, 2] (a stack along the last axis copies ~6x slower), in
+        # place of cos and sin of all 2K phases and a broadcast where. Per-ray positions only:
+        # the result views a complex tensor's storage, which a saved or exported buffer (the
+        # student's 1-D render_basis) should not.
+        two_k = torch.arange(0, 2 * n_freqs, 2, device=s.device, dtype=s.dtype)
+        cos = torch.cos(s[..., None] * (two_k * math.pi))           # cos(2 pi k s), k = 0..K-1
+        sin = torch.sin(s[..., None] * ((two_k + 2) * math.pi))     # sin(2 pi k s), k = 1..K
+        return torch.view_as_real(torch.complex(cos, sin)).flatten(-2)
     i = torch.arange(2 * n_freqs, device=s.device, dtype=s.dtype)
     freq = torch.where(i % 2 == 0, i, i + 1) * math.pi
     phase = s[..., None] * freq
     return torch.where(i % 2 == 0, torch.cos(phase), torch.sin(phase))
+
+
+def _tracing() -> bool:
+    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+
+
+def decode_at(coeffs: Tensor, s: Tensor, n_freqs: int) -> Tensor:
+    """One Fourier series per ray evaluated at that ray's own positions, in float32 whatever the
+    autocast (the VDC's student density at the teacher's samples).
+
+        out[r, m] = sum_i coeffs[r, i] B_i(s[r, m])
+
+    When every ray has the same positions (a teacher's bin centres: the grid and analytic
+    teachers render at bin centres) they share one [M, 2K] basis and the sum is one matrix
+    product; otherwise a per-ray [R, M, 2K] basis and a batched matrix-vector product. Equal to
+    ``(fourier_basis(s, K) * coeffs[:, None]).sum(-1)`` to float rounding (the summation order).
+
+    Args:
+        coeffs: [R, 2K]; s: [R, M] or [1, M] positions in [0, 1].
+    Returns:
+        [R, M]
+    """
+    with torch.autocast(coeffs.device.type, enabled=False):
+        coeffs = coeffs.float() if coeffs.dtype in (torch.float16, torch.bfloat16) else coeffs
+        s = s.to(coeffs.dtype)
+        if s.shape[0] == 1 or bool((s == s[:1]).all()):
+            return coeffs @ fourier_basis(s[0], n_freqs).t()
+        return torch.bmm(fourier_basis(s, n_freqs), coeffs[..., None])[..., 0]
 
 
 def bin_centres(n_samples: int, device=None, dtype=torch.float32) -> Tensor:
