@@ -122,9 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     budget.add_argument("--steps", type=int, default=None, help="distillation steps per model")
     budget.add_argument("--minutes", type=float, default=None, help="distillation minutes per model")
     p.add_argument("--batch", type=int, default=None, help="distillation rays per step")
-    p.add_argument("--teacher-cache", type=int, default=0,
-                   help="distillation: pre-render this many teacher batches per model and cycle "
-                   "over them (faster with a slow teacher, fewer distinct rays; default 0 = off)")
+    p.add_argument("--bank-max-uses", type=int, default=4,
+                   help="distillation: the ray bank hands each teacher ray out at most this "
+                   "often (1 = fresh rays every step)")
     p.add_argument("--ablations", action="store_true",
                    help="instead of the sweep: the paper's ablations (Tables 5-7: heads, OVS, "
                    "VDC, K, encoding) at --ablation-size, into bench.json and bench.md")
@@ -186,7 +186,7 @@ def settings_from_args(args) -> dict[str, Any]:
         "scene_views": args.scene_views or (10 if q else 30),
         "scene_size": parse_size(args.scene_size or ("32x24" if q else "128x96"), "--scene-size"),
         "gemm_rows": 4096 if q else 65536,
-        "teacher_cache": args.teacher_cache,
+        "bank_max_uses": args.bank_max_uses,
         "ablation_size": parse_size(args.ablation_size or ("2x16" if q else "4x128"),
                                     "--ablation-size"),
     }
@@ -199,8 +199,8 @@ def settings_from_args(args) -> dict[str, Any]:
     s["teacher_steps"], s["teacher_minutes"] = args.teacher_steps, args.teacher_minutes
     if s["teacher_steps"] is None and s["teacher_minutes"] is None:
         s["teacher_steps"], s["teacher_minutes"] = s["steps"], s["minutes"]
-    if s["teacher_cache"] < 0:
-        raise BenchError(f"--teacher-cache must be >= 0, got {s['teacher_cache']}")
+    if not 1 <= s["bank_max_uses"] <= 1000:
+        raise BenchError(f"--bank-max-uses must be in 1..1000, got {s['bank_max_uses']}")
     for key in ("fps_frames", "repeats", "batch", "scene_views"):
         if s[key] < 1:
             raise BenchError(f"--{key.replace('_', '-')} must be >= 1, got {s[key]}")
@@ -315,7 +315,7 @@ def _distill_one(cfg, ctx: dict, settings: dict, path: Path, overrides: dict | N
     warmup = 100 if steps is None else max(1, min(100, steps // 10))
     dcfg = DistillConfig(steps=steps, minutes=settings["minutes"], batch_rays=settings["batch"],
                          warmup_steps=warmup, eval_every=0, checkpoint_every=0,
-                         teacher_cache=settings["teacher_cache"], seed=settings["seed"],
+                         bank_max_uses=settings["bank_max_uses"], seed=settings["seed"],
                          **(overrides or {}))
     last = [time.monotonic()]
 

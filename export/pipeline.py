@@ -42,8 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=256, help="student width (paper default 384)")
     p.add_argument("--K", dest="n_fourier", type=int, default=12)
     p.add_argument("--path-frames", type=int, default=30)
-    p.add_argument("--teacher-cache", type=int, default=32,
-                   help="OVS batches the teacher renders once up front (it is the slow part)")
+    p.add_argument("--bank-max-uses", type=int, default=4,
+                   help="the ray bank hands each teacher ray to the student at most this often")
     p.add_argument("--provider", default="cpu")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--debug", action="store_true")
@@ -102,7 +102,7 @@ def run(args) -> int:
     student_path = out / "student.pt"
     depths = dataset.depths[dataset.split["test"]] if dataset.depths is not None else None
     cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
-                        checkpoint_every=200, seed=args.seed, teacher_cache=args.teacher_cache)
+                        checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses)
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier)
     last = [0.0]
 
@@ -148,6 +148,10 @@ def run(args) -> int:
         "teacher_psnr": teacher_metrics["psnr_test"],
         "student_psnr_torch": student_metrics["held_out"]["psnr"],
         "student_psnr_onnx": float(np.mean(onnx_psnr)),
+        # Both on the same held-out views; negative when the student is worse than its teacher.
+        "teacher_psnr_held_out": student_metrics["teacher_held_out_psnr"],
+        "student_minus_teacher_db": student_metrics["student_minus_teacher_db"],
+        "ray_bank": student_metrics["ray_bank"],
         "student_ssim_torch": student_metrics["held_out"].get("ssim"),
         "student_depth_abs_rel": student_metrics["held_out"].get("depth_abs_rel"),
         "parity_max_abs": report["parity_max_abs"],
@@ -165,6 +169,9 @@ def run(args) -> int:
     tmp.write_text(json.dumps(summary, indent=2))
     tmp.replace(out / "summary.json")
     print(json.dumps(summary, indent=2))
+    _log(f"student {summary['student_psnr_torch']:.2f} dB vs teacher "
+         f"{summary['teacher_psnr_held_out']:.2f} dB on the held-out views: "
+         f"student_minus_teacher_db {summary['student_minus_teacher_db']:+.2f}")
     return 0
 
 

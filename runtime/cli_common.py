@@ -16,8 +16,8 @@ def run_command(name: str, body: Callable[[], int | None], debug: bool = False) 
     """Run a command body, turning exceptions into one-line messages and exit codes."""
     try:
         return int(body() or 0)
-    except KeyboardInterrupt:
-        print(f"{name}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as err:  # Ctrl-C, or a trainer stopped by SIGTERM (which says so)
+        print(f"{name}: interrupted" + (f": {err}" if str(err) else ""), file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
             PermissionError) as err:

@@ -18,7 +18,7 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
         [sys.executable, "-m", "nerdf.export.pipeline", "--out", str(out), "--views", "10",
          "--size", "48x36", "--teacher-minutes", "0.2", "--student-minutes", "0.2",
          "--depth", "2", "--width", "64", "--path-frames", "3", "--threads", "1",
-         "--teacher-cache", "8"],
+         "--bank-max-uses", "4"],
         capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())

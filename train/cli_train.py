@@ -80,6 +80,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--density", choices=["softplus", "relu"], default="softplus")
     s.add_argument("--encoding", default="origin,direction,points",
                    help="encoded ray components, a subset of origin,direction,points (ablations)")
+    grid = s.add_argument_group("feature grid (learned planes at the path points, "
+                                "train/feature_grid.py)")
+    grid.add_argument("--grid", choices=["none", "planes"], default="none",
+                      help="none: the paper's encoding only; planes: multi-resolution tri-plane "
+                           "features of the N path points beside it")
+    grid.add_argument("--grid-res", type=int, default=64, help="coarsest plane resolution")
+    grid.add_argument("--grid-levels", type=int, default=2,
+                      help="plane levels, resolution doubling per level")
+    grid.add_argument("--grid-channels", type=int, default=8, help="features per level")
+    grid.add_argument("--grid-combine", choices=["product", "sum"], default="product",
+                      help="how a level's three planes combine per point")
+    grid.add_argument("--grid-lr-scale", type=float, default=20.0,
+                      help="the planes' learning rate as a multiple of --lr")
     s.add_argument("--batch", type=int, default=2048)
     s.add_argument("--lr", type=float, default=5e-4)
     s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
@@ -93,8 +106,22 @@ def build_parser() -> argparse.ArgumentParser:
                       help="bf16 autocast of the MLP (default: only on CPUs with AMX)")
     s.add_argument("--eval-every", type=int, default=1000)
     s.add_argument("--checkpoint-every", type=int, default=500)
-    s.add_argument("--teacher-cache", type=int, default=0,
-                   help="pre-render this many OVS batches once (for slow teachers)")
+    bank = s.add_argument_group("ray bank (teacher rays rendered in the background while the "
+                                "student trains; train/ray_bank.py)")
+    bank.add_argument("--bank-mb", type=float, default=256.0,
+                      help="memory bound of the bank in MiB (default 256: ~0.9 M rays)")
+    bank.add_argument("--bank-max-uses", type=int, default=4,
+                      help="no teacher ray is handed out more often than this (1: fresh rays "
+                           "every step, the teacher's full cost)")
+    bank.add_argument("--bank-refill", choices=["lockstep", "adaptive"], default="lockstep",
+                      help="lockstep: batch/max-uses fresh rays a step, deterministic per seed; "
+                           "adaptive: all the teacher thread renders (lower reuse, timing-dependent)")
+    bank.add_argument("--teacher-threads", type=int, default=None,
+                      help="torch threads of the teacher thread (default 1)")
+    bank.add_argument("--mining", type=float, default=0.0,
+                      help="fraction of each batch drawn in proportion to the student's error "
+                           "(hard-ray mining, 0..1)")
+    s.add_argument("--teacher-cache", type=int, default=None, help=argparse.SUPPRESS)
     size = s.add_argument_group("size search (--size auto: model no more than the scene needs)")
     size.add_argument("--size", choices=["fixed", "auto"], default="fixed",
                       help="fixed: --depth/--width/--K/--samples; auto: short runs from small to "
@@ -145,6 +172,26 @@ def _with_pose_distribution(dataset):
     return dataset
 
 
+# Beyond these the planes' memory (3 x C x r^2 floats per level) outgrows a CPU student.
+MAX_GRID_RES = 2048
+MAX_GRID_LEVELS = 8
+
+
+def _check_grid_flags(args) -> None:
+    """Clear errors naming the flag, before anything is loaded."""
+    if not 2 <= args.grid_res <= MAX_GRID_RES:
+        raise ValueError(f"--grid-res must be in 2..{MAX_GRID_RES}, got {args.grid_res}")
+    if not 1 <= args.grid_levels <= MAX_GRID_LEVELS:
+        raise ValueError(f"--grid-levels must be in 1..{MAX_GRID_LEVELS}, got {args.grid_levels}")
+    if args.grid_res * 2 ** (args.grid_levels - 1) > MAX_GRID_RES:
+        raise ValueError(f"--grid-res {args.grid_res} with --grid-levels {args.grid_levels} makes "
+                         f"a finest level above {MAX_GRID_RES}")
+    if args.grid_channels < 1:
+        raise ValueError(f"--grid-channels must be >= 1, got {args.grid_channels}")
+    if not (args.grid_lr_scale > 0 and args.grid_lr_scale < float("inf")):
+        raise ValueError(f"--grid-lr-scale must be a positive number, got {args.grid_lr_scale}")
+
+
 def run_student(args) -> int:
     import torch
 
@@ -153,6 +200,7 @@ def run_student(args) -> int:
     from nerdf.train.student import StudentConfig
     from nerdf.train.teachers import load_teacher
 
+    _check_grid_flags(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.scene:
@@ -172,9 +220,22 @@ def run_student(args) -> int:
                                 n_fourier=args.n_fourier, n_points=args.n_points,
                                 n_samples=args.n_samples, pe_freqs=args.pe_freqs,
                                 sh_degrees=args.sh_degrees, density_activation=args.density,
-                                encoding=args.encoding)
+                                encoding=args.encoding, grid=args.grid, grid_res=args.grid_res,
+                                grid_levels=args.grid_levels, grid_channels=args.grid_channels,
+                                grid_combine=args.grid_combine, grid_lr_scale=args.grid_lr_scale)
     if args.poses_per_batch < 1:
         raise ValueError(f"--poses-per-batch must be >= 1, got {args.poses_per_batch}")
+    if args.teacher_cache is not None:
+        raise ValueError("--teacher-cache was replaced by the ray bank: use --bank-max-uses N "
+                         "(how often a teacher ray may be reused) and --bank-mb")
+    if not 0.0 <= args.mining <= 1.0:
+        raise ValueError(f"--mining must be in 0..1, got {args.mining}")
+    if not 1 <= args.bank_max_uses <= 1000:
+        raise ValueError(f"--bank-max-uses must be in 1..1000, got {args.bank_max_uses}")
+    if not args.bank_mb > 0:
+        raise ValueError(f"--bank-mb must be > 0, got {args.bank_mb}")
+    if args.teacher_threads is not None and args.teacher_threads < 1:
+        raise ValueError(f"--teacher-threads must be >= 1, got {args.teacher_threads}")
     steps = args.steps if args.steps or args.minutes else 20000
     extra: dict = {}
     if args.size == "auto":
@@ -184,8 +245,9 @@ def run_student(args) -> int:
                         vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
                         bf16=False if args.fp32 else (True if args.bf16 else None),
                         poses_per_batch=args.poses_per_batch, eval_every=args.eval_every,
-                        checkpoint_every=args.checkpoint_every, teacher_cache=args.teacher_cache,
-                        seed=args.seed)
+                        checkpoint_every=args.checkpoint_every, bank_mb=args.bank_mb,
+                        bank_max_uses=args.bank_max_uses, bank_refill=args.bank_refill,
+                        teacher_threads=args.teacher_threads, mining=args.mining, seed=args.seed)
     dist = init_distributed()
     update, close = _progress_bar(steps, f"student ({args.head})", dist.is_main and not args.quiet)
     try:
@@ -200,7 +262,14 @@ def run_student(args) -> int:
         shutdown(dist)
     if dist.is_main:
         print(json.dumps({"output": str(args.output), **metrics["held_out"],
+                          "teacher_psnr": metrics["teacher_held_out_psnr"],
+                          "student_minus_teacher_db": metrics["student_minus_teacher_db"],
                           "steps": metrics["steps"], "wall_seconds": metrics["wall_seconds"]}))
+        if metrics["student_minus_teacher_db"] is not None:
+            print(f"student {metrics['held_out']['psnr']:.2f} dB, teacher "
+                  f"{metrics['teacher_held_out_psnr']:.2f} dB on the same held-out views: "
+                  f"student_minus_teacher_db {metrics['student_minus_teacher_db']:+.2f}",
+                  file=sys.stderr)
     return 0
 
 

@@ -1,22 +1,28 @@
 """Distil a NeRDF (or NeLF) student from a teacher: online view sampling + volume density constraint.
 
 One step:
-    1. OVS draws a new pose from the training-pose distribution and 2048 random rays of it
-       (``--no-ovs``: a random training camera instead).
-    2. The teacher renders the rays: colour, and its density at its sample positions s.
-    3. The student renders the same rays; loss = |rgb_s - rgb_t|^2
+    1. A background thread keeps rendering teacher rays (train/teacher_stream.py): OVS draws new
+       poses from the training-pose distribution and random rays of them (``--no-ovs``: random
+       training cameras instead); the teacher gives their colour and its density at its sample
+       positions s. They go into a bounded ray bank (train/ray_bank.py) that never hands a ray
+       out more than ``bank_max_uses`` times; each step takes its 2048 rays from the bank.
+    2. The student renders the same rays; loss = |rgb_s - rgb_t|^2
        + vdc_weight * mean_j (sigma_s(s_j)/sum sigma_s - sigma_t(s_j)/sum sigma_t)^2,
        where sigma_s is decoded from the student's Fourier series at the teacher's s_j: the VDC
        constrains exactly the density that is rendered.
-    4. Adam, lr warm-up then exponential decay, gradient clipping.
+    3. Adam, lr warm-up then exponential decay, gradient clipping.
 
-Checkpoints (atomic, periodic) hold weights, optimiser, step, elapsed time and every random
-generator's state, so ``resume=True`` continues a killed run exactly where its checkpoint was.
+Checkpoints (atomic, periodic, and on SIGTERM) hold weights, optimiser, step, elapsed time, every
+random generator's state, the teacher stream's position and the bank's live rays, so
+``resume=True`` continues a killed run exactly where its checkpoint was.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -24,6 +30,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 
 from nerdf.runtime.contract import SceneInfo
@@ -32,12 +39,45 @@ from nerdf.train.checkpoint import (CheckpointError, check_writable, load_checkp
                                     save_checkpoint, write_json)
 from nerdf.train.distributed import Dist, broadcast_flag
 from nerdf.train.evaluation import evaluate_views
+from nerdf.train.ray_bank import RayBank, bytes_per_ray, capacity_for, lockstep_chunk
 from nerdf.train.student import Student, StudentConfig
-from nerdf.train.view_sampling import make_sampler, sample_rays
+from nerdf.train.teacher_stream import TeacherStream, TeacherWorker
 
 
 class TrainingError(RuntimeError):
     """Training cannot go on (non-finite loss, incompatible resume, ...); message says why."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGTERM stopped the run at a step boundary, after writing a checkpoint of that step."""
+
+
+@contextlib.contextmanager
+def stop_on_sigterm():
+    """Within the block, SIGTERM sets a flag (read by the returned callable) instead of killing
+    the process, so the training loop can stop at a step boundary with a checkpoint. Outside the
+    main thread (where handlers cannot be installed) the flag simply stays False."""
+    flag = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag.is_set
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: flag.set())
+    try:
+        yield flag.is_set
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def teacher_held_out(teacher, held_out: HeldOut) -> dict:
+    """The teacher's PSNR on the student's held-out views (the reference for the gap).
+
+    Its render runs once per distillation, after training; a teacher checkpoint's own test score
+    may be on other views, or its render may differ (an analytic field is not its images).
+    """
+    try:
+        return evaluate_views(lambda o, d: teacher.render(o, d), held_out.cameras, held_out.images)
+    except (AttributeError, TypeError):  # a teacher that cannot render whole views
+        return {}
 
 
 def bf16_is_fast() -> bool:
@@ -67,7 +107,11 @@ class DistillConfig:
     eval_every: int = 1000
     eval_views: int = 2                # held-out views scored periodically (all at the end)
     checkpoint_every: int = 500
-    teacher_cache: int = 0             # >0: pre-render this many OVS batches and cycle over them
+    bank_mb: float = 256.0             # ray bank memory bound (MiB); see train/ray_bank.py
+    bank_max_uses: int = 4             # no teacher ray is handed out more often than this
+    bank_refill: str = "lockstep"      # lockstep (deterministic per seed) or adaptive
+    teacher_threads: int | None = None  # torch threads of the teacher worker (None: 1)
+    mining: float = 0.0                # fraction of each batch drawn by the student's error
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -106,61 +150,94 @@ def vdc_loss(student_sigma: torch.Tensor, teacher_sigma: torch.Tensor) -> torch.
     return (diff * diff).mean()
 
 
-class BatchSource:
-    """Rays and teacher targets for each step: OVS poses (or training cameras), optionally cached."""
+class BankedBatches:
+    """Each step's batch, drawn from a ray bank that a background teacher worker keeps refilling.
+
+    lockstep refill (default): every step first adds exactly one chunk of
+    ceil(batch / max_uses) fresh teacher rays (waiting for the worker only if it is behind), so the
+    uses supplied match the uses taken and the bank's content at step k depends on the seed and k
+    alone: the run is deterministic per seed. Before the first step the bank is warmed with
+    max_uses batches' worth of rays (a few teacher renders, never a full bank).
+    adaptive refill: every chunk the worker has finished goes in, and the student waits only when
+    fewer than a batch of rays has uses left: a fast teacher lowers the reuse, a slow one is
+    never asked for more than the bound needs. Not deterministic (it depends on timing).
+    """
 
     def __init__(self, teacher, train_cameras: list, rig: str, cfg: DistillConfig, rank: int) -> None:
-        self.teacher = teacher
-        self.cameras = train_cameras
+        if cfg.bank_refill not in ("lockstep", "adaptive"):
+            raise ValueError(f"bank_refill must be 'lockstep' or 'adaptive', got {cfg.bank_refill!r}")
         self.cfg = cfg
-        self.sampler = make_sampler(train_cameras, rig) if cfg.ovs else None
+        chunk = lockstep_chunk(cfg.batch_rays, cfg.bank_max_uses)
+        poses = max(1, round(cfg.poses_per_batch * chunk / cfg.batch_rays))
+        self.stream = TeacherStream(teacher, train_cameras, rig, chunk, poses, cfg.vdc_samples,
+                                    cfg.ovs, cfg.seed, rank)
+        capacity = capacity_for(cfg.bank_mb, cfg.vdc_samples)
+        warm = chunk * cfg.bank_max_uses ** 2  # = batch * max_uses rays (rounded up to chunks)
+        if capacity < warm + chunk:
+            raise ValueError(f"--bank-mb {cfg.bank_mb} holds {capacity} rays; this batch and "
+                             f"--bank-max-uses need at least {warm + chunk} "
+                             f"({(warm + chunk) * bytes_per_ray(cfg.vdc_samples) / 2**20:.1f} MB)")
+        self.bank = RayBank(capacity, cfg.vdc_samples, cfg.bank_max_uses)
+        self.warm_chunks = warm // chunk
         self.generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
-        self.cache: list[dict] | None = None
+        self.next_chunk = 0          # the stream position the bank has consumed up to
+        self.worker: TeacherWorker | None = None
 
-    def _pose(self):
-        """One (template camera, c2w): an OVS draw, or a random training camera."""
-        if self.sampler is not None:
-            return self.sampler.template, self.sampler.sample(self.generator)
-        index = int(torch.randint(len(self.cameras), (1,), generator=self.generator))
-        return self.cameras[index], self.cameras[index].c2w
+    def start(self) -> None:
+        threads = self.cfg.teacher_threads
+        if threads is None:  # one core for the teacher when there are two or more
+            threads = 1
+        self.worker = TeacherWorker(self.stream, first=self.next_chunk, threads=threads)
 
-    def _fresh(self) -> dict:
-        # The batch's rays come from several poses: one pose per step gives every gradient a
-        # single viewpoint's bias.
-        n_poses = max(1, min(self.cfg.poses_per_batch, self.cfg.batch_rays))
-        counts = [self.cfg.batch_rays // n_poses + (i < self.cfg.batch_rays % n_poses)
-                  for i in range(n_poses)]
-        parts = [sample_rays(*self._pose(), n, self.generator) for n in counts]
-        rays_o = torch.cat([p[0] for p in parts])
-        rays_d = torch.cat([p[1] for p in parts])
-        with torch.no_grad():
-            target = self.teacher.render(rays_o, rays_d)
-        stride = max(1, target.s.shape[1] // self.cfg.vdc_samples)
-        return {"rays_o": rays_o, "rays_d": rays_d, "rgb": target.rgb.float(),
-                "s": target.s[:, ::stride].float(), "sigma": target.sigma_s[:, ::stride].float()}
+    def stop(self) -> None:
+        if self.worker is not None:
+            self.worker.stop()
 
-    def build_cache(self, log: Callable[[str], None] = lambda m: None) -> None:
-        """Render the cached OVS batches once (a slow teacher's cost, paid up front)."""
-        n = self.cfg.teacher_cache
-        self.cache = []
-        start = time.monotonic()
-        for i in range(n):
-            self.cache.append(self._fresh())
-            if (i + 1) % max(1, n // 8) == 0 or i + 1 == n:
-                log(f"teacher cache: {i + 1}/{n} batches rendered ({time.monotonic() - start:.0f} s)")
+    def _take_chunk(self, block: bool = True) -> bool:
+        item = self.worker.get(block)
+        if item is None:
+            return False
+        self.bank.insert(item.rays_o, item.rays_d, item.rgb, item.s, item.sigma)
+        self.next_chunk = item.index + 1
+        return True
 
-    def next(self) -> dict:
-        if self.cfg.teacher_cache <= 0:
-            return self._fresh()
-        if self.cache is None:
-            self.build_cache()
-        return self.cache[int(torch.randint(len(self.cache), (1,), generator=self.generator))]
+    def next(self) -> tuple[dict, Tensor]:
+        """(the batch as float32 tensors, its bank slots for ``record_errors``)."""
+        if self.worker is None:
+            self.start()
+        n = self.cfg.batch_rays
+        while self.next_chunk < self.warm_chunks:
+            self._take_chunk()
+        if self.cfg.bank_refill == "lockstep":
+            self._take_chunk()
+        else:
+            while self._take_chunk(block=False):
+                pass
+        while self.bank.available() < n:
+            self._take_chunk()
+        slots = self.bank.sample(n, self.generator, self.cfg.mining)
+        return self.bank.batch(slots), slots
+
+    def stats(self, wall_seconds: float) -> dict:
+        stats = self.bank.stats()
+        busy = self.worker.busy_seconds if self.worker else 0.0
+        stats.update({
+            "refill": self.cfg.bank_refill, "mining": self.cfg.mining,
+            "teacher_seconds": round(busy, 2),
+            "teacher_share_of_wall": round(busy / wall_seconds, 3) if wall_seconds > 0 else None,
+            "student_wait_seconds": round(self.worker.wait_seconds if self.worker else 0.0, 2),
+        })
+        return stats
 
     def state(self) -> dict:
-        return {"generator": self.generator.get_state()}
+        return {"generator": self.generator.get_state(), "next_chunk": self.next_chunk,
+                "bank": self.bank.state_dict()}
 
-    def load_state(self, state: dict) -> None:
+    def load_state(self, state: dict, log: Callable[[str], None]) -> None:
         self.generator.set_state(state["generator"])
+        self.next_chunk = int(state.get("next_chunk", 0))
+        if "bank" in state and not self.bank.load_state_dict(state["bank"]):
+            log("ray bank: the checkpoint kept no rays (too many were live); refilling from the teacher")
 
 
 def _rig(scene: SceneInfo) -> str:
@@ -190,7 +267,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     student = Student(student_config, scene)
     # Parameter groups may scale the schedule's rate (a feature grid learns at a higher one).
     optimiser = torch.optim.Adam(student.parameter_groups(), lr=cfg.lr)
-    source = BatchSource(teacher, train_cameras, _rig(scene), cfg, dist.rank)
+    source = BankedBatches(teacher, train_cameras, _rig(scene), cfg, dist.rank)
     jitter = torch.Generator().manual_seed(cfg.seed * 1000 + dist.rank + 7)
     step, elapsed_before, history = 0, 0.0, []
 
@@ -203,7 +280,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         optimiser.load_state_dict(ckpt["optimizer"])
         step, elapsed_before = int(ckpt["step"]), float(ckpt["train_state"]["elapsed"])
         history = list(ckpt["metrics"].get("history", []))
-        source.load_state(ckpt["rng"]["source"])
+        source.load_state(ckpt["rng"]["source"], log)
         jitter.set_state(ckpt["rng"]["jitter"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         log(f"resuming {out_path} from step {step} ({elapsed_before:.0f} s already trained)")
@@ -247,57 +324,68 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         student.train()
         return result
 
-    if cfg.teacher_cache > 0 and step < (total or 1) and not (budget_s and elapsed() >= budget_s):
-        source.build_cache(log)
     student.train()
-    while not done():
-        t0 = time.monotonic()
-        batch = source.next()
-        progress_frac = max(step / total if total else 0.0, elapsed() / budget_s if budget_s else 0.0)
-        for group in optimiser.param_groups:
-            group["lr"] = learning_rate(cfg, step, progress_frac) * group.get("lr_scale", 1.0)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
-            out = model(batch["rays_o"], batch["rays_d"], jitter=True, generator=jitter)
-        rgb_loss = torch.mean((out["rgb"].float() - batch["rgb"]) ** 2)
-        loss = rgb_loss
-        if student_config.head == "fourier" and cfg.vdc_weight > 0:
-            sigma = student.density_at(out["coeffs"], batch["s"])
-            loss = loss + cfg.vdc_weight * vdc_loss(sigma, batch["sigma"])
-        if not torch.isfinite(loss):
-            raise TrainingError(f"loss became {loss.item()} at step {step}; stopping. The last good "
-                                f"checkpoint {out_path} (if any) is left as it was")
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        # The norm is taken every step (clipping or not) so the metrics can show whether the
-        # clip is doing anything: grad_norm_max and clipped_steps.
-        if cfg.grad_clip > 0:
-            norm = float(torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip))
-        else:
-            norm = float(torch.linalg.vector_norm(torch.stack(
-                [torch.linalg.vector_norm(p.grad) for p in student.parameters()
-                 if p.grad is not None])))
-        if math.isfinite(norm):
-            grad_max = max(grad_max, norm)
-        else:
-            bad_grads += 1
-        clipped += int(cfg.grad_clip > 0 and norm > cfg.grad_clip)
-        optimiser.step()
-        step += 1
-        last_loss = float(loss.detach())
-        step_times.append(time.monotonic() - t0)
-        if progress and (step % 10 == 0 or step == 1):
-            rate = len(step_times[-50:]) / max(sum(step_times[-50:]), 1e-9)
-            progress(step, total, {"loss": f"{last_loss:.4f}",
-                                   "psnr": f"{-10 * math.log10(max(float(rgb_loss.detach()), 1e-10)):.2f}",
-                                   "it/s": f"{rate:.1f}"})
-        if cfg.eval_every and step % cfg.eval_every == 0 and dist.is_main:
-            ev = score(cfg.eval_views)
-            history.append({"step": step, "seconds": round(elapsed(), 1), "psnr": ev["psnr"]})
-        if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
-            checkpoint({"loss": last_loss})
-
+    # SIGTERM (an orchestrator stopping the job) ends the run at the next step boundary with
+    # a checkpoint, like the end of the budget; the teacher worker is stopped either way.
+    with stop_on_sigterm() as stop_requested:
+        try:
+            while not done() and not stop_requested():
+                t0 = time.monotonic()
+                batch, slots = source.next()
+                progress_frac = max(step / total if total else 0.0, elapsed() / budget_s if budget_s else 0.0)
+                for group in optimiser.param_groups:
+                    group["lr"] = learning_rate(cfg, step, progress_frac) * group.get("lr_scale", 1.0)
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
+                    out = model(batch["rays_o"], batch["rays_d"], jitter=True, generator=jitter)
+                ray_error = ((out["rgb"].float() - batch["rgb"]) ** 2).mean(dim=-1)   # [B]
+                rgb_loss = ray_error.mean()
+                loss = rgb_loss
+                if student_config.head == "fourier" and cfg.vdc_weight > 0:
+                    sigma = student.density_at(out["coeffs"], batch["s"])
+                    loss = loss + cfg.vdc_weight * vdc_loss(sigma, batch["sigma"])
+                if not torch.isfinite(loss):
+                    raise TrainingError(f"loss became {loss.item()} at step {step}; stopping. The last good "
+                                        f"checkpoint {out_path} (if any) is left as it was")
+                optimiser.zero_grad(set_to_none=True)
+                loss.backward()
+                # The norm is taken every step (clipping or not) so the metrics can show whether the
+                # clip is doing anything: grad_norm_max and clipped_steps.
+                if cfg.grad_clip > 0:
+                    norm = float(torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip))
+                else:
+                    norm = float(torch.linalg.vector_norm(torch.stack(
+                        [torch.linalg.vector_norm(p.grad) for p in student.parameters()
+                         if p.grad is not None])))
+                if math.isfinite(norm):
+                    grad_max = max(grad_max, norm)
+                else:
+                    bad_grads += 1
+                clipped += int(cfg.grad_clip > 0 and norm > cfg.grad_clip)
+                optimiser.step()
+                source.bank.record_errors(slots, ray_error)   # hard-ray mining's priority
+                step += 1
+                last_loss = float(loss.detach())
+                step_times.append(time.monotonic() - t0)
+                if progress and (step % 10 == 0 or step == 1):
+                    rate = len(step_times[-50:]) / max(sum(step_times[-50:]), 1e-9)
+                    progress(step, total, {"loss": f"{last_loss:.4f}",
+                                           "psnr": f"{-10 * math.log10(max(float(rgb_loss.detach()), 1e-10)):.2f}",
+                                           "it/s": f"{rate:.1f}"})
+                if cfg.eval_every and step % cfg.eval_every == 0 and dist.is_main:
+                    ev = score(cfg.eval_views)
+                    history.append({"step": step, "seconds": round(elapsed(), 1), "psnr": ev["psnr"]})
+                if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
+                    checkpoint({"loss": last_loss})
+            if stop_requested():
+                checkpoint({"loss": last_loss})
+                raise TrainingInterrupted(f"stopped by SIGTERM at step {step}; {out_path} holds "
+                                          f"that step (continue with --resume)")
+        finally:
+            source.stop()
     train_seconds = elapsed()
     final = score(None) if dist.is_main else {}
+    teacher_score = teacher_held_out(teacher, held_out) if dist.is_main else {}
+    gap = (final["psnr"] - teacher_score["psnr"]) if teacher_score.get("psnr") is not None else None
     metrics = {
         "kind": "student", "head": student_config.head, "steps": step,
         "wall_seconds": round(train_seconds, 2), "precision": "bf16" if use_bf16 else "fp32",
@@ -306,6 +394,10 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         "nonfinite_grad_steps": bad_grads,
         "held_out": {k: v for k, v in final.items() if k != "per_view"},
         "per_view": final.get("per_view"),
+        # The student's loss against its teacher on the same held-out views (negative: worse).
+        "teacher_held_out_psnr": teacher_score.get("psnr"),
+        "student_minus_teacher_db": round(gap, 3) if gap is not None else None,
+        "ray_bank": source.stats(train_seconds),
         "params": student.n_params(), "flops_per_ray": student.flops_per_ray(),
         "config": {"student": student_config.to_dict(), "train": cfg.to_dict()},
         "history": history, **(extra_metrics or {}),

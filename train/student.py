@@ -18,7 +18,10 @@ from torch import Tensor, nn
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.encoding import COMPONENTS, encode_rays, encoding_dim, parse_components, stratified_s
+from nerdf.train.feature_grid import BOX, COMBINES, TriPlaneGrid
 from nerdf.train.rayspace import RaySpace
+
+GRIDS = ("none", "planes")
 
 
 @dataclass
@@ -35,6 +38,14 @@ class StudentConfig:
     sh_degrees: int = 8            # SH degrees 0 .. sh_degrees-1 (64 coefficients)
     density_activation: str = "softplus"
     encoding: str = ",".join(COMPONENTS)   # encoded components (paper Table 7 ablates them)
+    # Learned feature planes at the path points (train/feature_grid.py); "none": the paper's
+    # student. The defaults keep checkpoints written before these fields loading unchanged.
+    grid: str = "none"             # "none" or "planes"
+    grid_res: int = 64             # coarsest plane resolution r_0
+    grid_levels: int = 2           # L levels, r_l = grid_res * 2^l
+    grid_channels: int = 8         # C features per level
+    grid_combine: str = "product"  # "product" (K-planes) or "sum" of the three planes
+    grid_lr_scale: float = 20.0    # the planes' learning rate as a multiple of the MLP's
 
     def __post_init__(self) -> None:
         if self.head not in ("fourier", "rgb"):
@@ -44,6 +55,16 @@ class StudentConfig:
                 raise ValueError(f"student {key} must be >= 1, got {getattr(self, key)}")
         if self.pe_freqs < 0:
             raise ValueError("student pe_freqs must be >= 0")
+        if self.grid not in GRIDS:
+            raise ValueError(f"student grid must be one of {GRIDS}, got {self.grid!r}")
+        if self.grid_combine not in COMBINES:
+            raise ValueError(f"student grid_combine must be one of {COMBINES}, "
+                             f"got {self.grid_combine!r}")
+        for key, low in (("grid_res", 2), ("grid_levels", 1), ("grid_channels", 1)):
+            if int(getattr(self, key)) < low:
+                raise ValueError(f"student {key} must be >= {low}, got {getattr(self, key)}")
+        if not self.grid_lr_scale > 0:
+            raise ValueError(f"student grid_lr_scale must be > 0, got {self.grid_lr_scale}")
         self.encoding = ",".join(parse_components(self.encoding))
 
     @property
@@ -86,8 +107,11 @@ class Student(nn.Module):
         self.config = config
         self.scene = scene
         self.rayspace = RaySpace(scene)
-        in_dim = encoding_dim(config.pe_freqs, config.sh_degrees, config.n_points,
-                              config.components)
+        self.grid = None
+        if config.grid == "planes":
+            self.grid = TriPlaneGrid(config.grid_res, config.grid_levels, config.grid_channels,
+                                     BOX[scene.kind], config.grid_combine)
+        in_dim = self.in_dim()
         self.mlp = ResidualMLP(in_dim, config.width, config.depth, config.n_outputs)
         self.register_buffer("background", torch.tensor(scene.background, dtype=torch.float32),
                              persistent=False)
@@ -98,13 +122,39 @@ class Student(nn.Module):
 
     def encode(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
                generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
-        """Returns (features [R, F], o_s, d_s)."""
+        """Returns (features [R, F], o_s, d_s), F = in_dim().
+
+        Features: the paper's encoding (encoding.encode_rays, its configured components), then,
+        with a grid, the N path points' plane features as [R, N * L * C] (point-major: column
+        n * L * C + j is feature j of p(s_n)). The grid sees the same (jittered) s_n as the
+        encoding.
+        """
         o_s, d_s = self.rayspace(rays_o, rays_d)
         s_points = stratified_s(rays_o.shape[0], self.config.n_points, jitter, generator,
                                 device=rays_o.device, dtype=rays_o.dtype)
         features = encode_rays(o_s, d_s, s_points, self.config.pe_freqs, self.config.sh_degrees,
                                self.config.components)
+        if self.grid is None:
+            return features, o_s, d_s
+        # Lookups and planes in float32 whatever the autocast: the MLP casts its input itself.
+        with torch.autocast(rays_o.device.type, enabled=False):
+            n_rays = o_s.shape[0]
+            points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
+            grid = self.grid(points.reshape(-1, 3))                             # [LC, N*R]
+            # [LC, N, R] -> [N, LC, R] -> [N*LC, R]: channel-major like encode_rays' blocks,
+            # so one concatenation of long rows and a transposed view feed the first layer.
+            grid = grid.reshape(-1, self.config.n_points, n_rays).transpose(0, 1)
+            grid = grid.reshape(-1, n_rays)
+            features = torch.cat([features.t().float(), grid], dim=0).t()
         return features, o_s, d_s
+
+    def in_dim(self) -> int:
+        """Width of the MLP input: the paper's encoding plus N * L * C grid features."""
+        c = self.config
+        dim = encoding_dim(c.pe_freqs, c.sh_degrees, c.n_points, c.components)
+        if self.grid is not None:
+            dim += c.n_points * self.grid.out_channels
+        return dim
 
     def forward(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
                 generator: torch.Generator | None = None) -> dict[str, Tensor]:
@@ -141,14 +191,26 @@ class Student(nn.Module):
         return comp.density_activation(raw, self.config.density_activation)
 
     def parameter_groups(self) -> list[dict]:
-        """Optimiser parameter groups; each may carry ``lr_scale``, a factor on the schedule's rate."""
-        return [{"params": list(self.parameters()), "lr_scale": 1.0}]
+        """Optimiser parameter groups; each may carry ``lr_scale``, a factor on the schedule's rate.
+
+        The feature planes get their own group at ``grid_lr_scale`` x the MLP's rate: each texel
+        only sees the gradient of the few points that land near it, so at the MLP's rate the
+        planes would barely move in a short budget (K-planes / instant-ngp use ~1e-2).
+        """
+        if self.grid is None:
+            return [{"params": list(self.parameters()), "lr_scale": 1.0}]
+        grid_ids = {id(p) for p in self.grid.parameters()}
+        rest = [p for p in self.parameters() if id(p) not in grid_ids]
+        return [{"params": rest, "lr_scale": 1.0},
+                {"params": list(self.grid.parameters()), "lr_scale": float(self.config.grid_lr_scale)}]
 
     def flops_per_ray(self) -> int:
-        """2 x multiply-adds of the MLP (the dominant cost) plus the Fourier decode."""
+        """2 x multiply-adds of the MLP (the dominant cost), the grid lookups and the Fourier
+        decode."""
         c = self.config
-        in_dim = encoding_dim(c.pe_freqs, c.sh_degrees, c.n_points, c.components)
-        macs = in_dim * c.width + (c.depth - 1) * c.width * c.width + c.width * c.n_outputs
+        macs = self.in_dim() * c.width + (c.depth - 1) * c.width * c.width + c.width * c.n_outputs
+        if self.grid is not None:
+            macs += c.n_points * self.grid.macs_per_point()
         if c.head == "fourier":
             macs += 4 * 2 * c.n_fourier * c.n_samples
         return 2 * macs

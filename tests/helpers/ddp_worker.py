@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from conftest import TINY  # noqa: E402
 
 from nerdf.train.builtin import load_builtin  # noqa: E402
-from nerdf.train.distill import BatchSource, DistillConfig, HeldOut, distill  # noqa: E402
+from nerdf.train.distill import BankedBatches, DistillConfig, HeldOut, distill  # noqa: E402
 from nerdf.train.distributed import init_distributed  # noqa: E402
 from nerdf.train.student import StudentConfig  # noqa: E402
 
@@ -31,8 +31,7 @@ def main(cache: str, out_dir: str) -> None:
     mine = torch.cat([p.detach().flatten() for p in student.parameters()])
     reference = mine.clone()
     dist.broadcast(reference, src=0)
-    first_pose = BatchSource(teacher, cams, "forward", cfg, d.rank).sampler.sample(
-        torch.Generator().manual_seed(cfg.seed * 1000 + d.rank)).tolist()
+    first_pose = BankedBatches(teacher, cams, "forward", cfg, d.rank).stream.chunk(0).rays_o[0].tolist()
     report = {"rank": d.rank, "first_pose": first_pose,
               "checksum": hashlib.sha256(mine.numpy().tobytes()).hexdigest(),
               "max_abs_diff": float((mine - reference).abs().max())}
