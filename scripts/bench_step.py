@@ -409,9 +409,11 @@ def main(argv: list[str] | None = None) -> int:
         student_ms = sum(med[s] for s in STUDENT_STAGES)
         total_ms = student_ms + med["rays"] + med["teacher"]
         gemm_ms = med["mlp_fwd"] + med["bwd_mlp"]
-        ceiling = gemm_ceiling(args.width, args.rays, dtypes, conf.threads, max(3, args.repeats))
+        ceiling = gemm_ceiling(args.width, args.rays, dtypes, conf.threads, max(5, args.repeats))
         prec = "bf16" if conf.bf16 else "fp32"
-        ceil = max(ceiling[f"{'bfloat16' if conf.bf16 else 'float32'}_{k}"]["gflops_median"]
+        # The ceiling is the best timing (what the machine can do; on a machine shared with
+        # other jobs the median of a 2-thread mm can fall 10x below it).
+        ceil = max(ceiling[f"{'bfloat16' if conf.bf16 else 'float32'}_{k}"]["gflops_best"]
                    for k in ("square", "layer"))
         results[conf.label] = {
             "threads": conf.threads, "precision": prec, "variant": conf.variant,
