@@ -89,9 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     grid.add_argument("--grid-levels", type=int, default=2,
                       help="plane levels, resolution doubling per level")
     grid.add_argument("--grid-channels", type=int, default=8, help="features per level")
-    grid.add_argument("--grid-combine", choices=["product", "sum"], default="product",
+    grid.add_argument("--grid-combine", choices=["sum", "product"], default="sum",
                       help="how a level's three planes combine per point")
-    grid.add_argument("--grid-lr-scale", type=float, default=20.0,
+    grid.add_argument("--grid-lr-scale", type=float, default=50.0,
                       help="the planes' learning rate as a multiple of --lr")
     s.add_argument("--batch", type=int, default=2048)
     s.add_argument("--lr", type=float, default=5e-4)
@@ -104,6 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     prec.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     prec.add_argument("--bf16", action="store_true",
                       help="bf16 autocast of the MLP (default: only on CPUs with AMX)")
+    s.add_argument("--device", default="auto",
+                   help="auto (CUDA when present), cpu, cuda or cuda:N")
     s.add_argument("--eval-every", type=int, default=1000)
     s.add_argument("--checkpoint-every", type=int, default=500)
     bank = s.add_argument_group("ray bank (teacher rays rendered in the background while the "
@@ -247,7 +249,8 @@ def run_student(args) -> int:
                         poses_per_batch=args.poses_per_batch, eval_every=args.eval_every,
                         checkpoint_every=args.checkpoint_every, bank_mb=args.bank_mb,
                         bank_max_uses=args.bank_max_uses, bank_refill=args.bank_refill,
-                        teacher_threads=args.teacher_threads, mining=args.mining, seed=args.seed)
+                        teacher_threads=args.teacher_threads, mining=args.mining, seed=args.seed,
+                        device=args.device)
     dist = init_distributed()
     update, close = _progress_bar(steps, f"student ({args.head})", dist.is_main and not args.quiet)
     try:

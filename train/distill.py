@@ -35,13 +35,14 @@ from torch.nn.parallel import DistributedDataParallel
 
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
+from nerdf.train.device import bf16_is_fast, mixed_precision, pick_device  # noqa: F401
 from nerdf.train.checkpoint import (CheckpointError, check_writable, load_checkpoint,
                                     save_checkpoint, write_json)
 from nerdf.train.distributed import Dist, broadcast_flag
 from nerdf.train.evaluation import evaluate_views
 from nerdf.train.ray_bank import RayBank, bytes_per_ray, capacity_for, lockstep_chunk
 from nerdf.train.student import Student, StudentConfig
-from nerdf.train.teacher_stream import TeacherStream, TeacherWorker
+from nerdf.train.teacher_stream import TeacherStream, TeacherWorker, teacher_device
 
 
 class TrainingError(RuntimeError):
@@ -75,19 +76,11 @@ def teacher_held_out(teacher, held_out: HeldOut) -> dict:
     may be on other views, or its render may differ (an analytic field is not its images).
     """
     try:
-        return evaluate_views(lambda o, d: teacher.render(o, d), held_out.cameras, held_out.images)
+        return evaluate_views(lambda o, d: teacher.render(o.to(teacher_device(teacher)),
+                                                          d.to(teacher_device(teacher))),
+                              held_out.cameras, held_out.images)
     except (AttributeError, TypeError):  # a teacher that cannot render whole views
         return {}
-
-
-def bf16_is_fast() -> bool:
-    """Whether bf16 autocast speeds the CPU student step up: only with AMX tiles.
-
-    Measured with scripts/bench_step.py (D=8, W=384): on a CPU with AMX the bf16 step was 1.97x
-    the fp32 one at equal accuracy; on an AVX-512 Xeon without AMX or VNNI it was 2.5x slower
-    (1127 vs 455 ms), because autocast then only adds conversions.
-    """
-    return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
 
 
 @dataclass
@@ -113,6 +106,7 @@ class DistillConfig:
     teacher_threads: int | None = None  # torch threads of the teacher worker (None: 1)
     mining: float = 0.0                # fraction of each batch drawn by the student's error
     seed: int = 0
+    device: str = "auto"               # auto: CUDA when present (train/device.py)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -263,12 +257,17 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     if cfg.steps is None and not cfg.minutes:
         raise ValueError("distillation needs a budget: steps or minutes")
     check_writable(out_path)  # an unwritable -o fails now, not at the first checkpoint
+    device = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
-    student = Student(student_config, scene)
+    student = Student(student_config, scene).to(device)
+    if device.type != "cpu" and isinstance(teacher, torch.nn.Module):
+        teacher.to(device)   # a trained teacher renders on the GPU too (the bank stays in RAM)
     # Parameter groups may scale the schedule's rate (a feature grid learns at a higher one).
-    optimiser = torch.optim.Adam(student.parameter_groups(), lr=cfg.lr)
+    # fused Adam: one kernel over all parameters (measured 3.1 -> 1.3 ms a step for D4 W256 and
+    # 12.7 -> 4.9 ms for D8 W384; scripts/bench_step.py), same result to 1.5e-8.
+    optimiser = torch.optim.Adam(student.parameter_groups(), lr=cfg.lr, fused=True)
     source = BankedBatches(teacher, train_cameras, _rig(scene), cfg, dist.rank)
-    jitter = torch.Generator().manual_seed(cfg.seed * 1000 + dist.rank + 7)
+    jitter = torch.Generator(device=device).manual_seed(cfg.seed * 1000 + dist.rank + 7)
     step, elapsed_before, history = 0, 0.0, []
 
     if resume and out_path.exists():
@@ -303,7 +302,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             "metrics": {**metrics, "history": history},
         })
 
-    use_bf16 = bf16_is_fast() if cfg.bf16 is None else bool(cfg.bf16)  # in the metrics file
+    use_bf16 = mixed_precision(device, cfg.bf16)  # in the metrics file
     start = time.monotonic()
     elapsed = lambda: elapsed_before + time.monotonic() - start
     budget_s = cfg.minutes * 60.0 if cfg.minutes else None
@@ -319,7 +318,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         student.eval()
         views = len(held_out.cameras) if n_views is None else min(n_views, len(held_out.cameras))
         depths = held_out.depths[:views] if held_out.depths is not None and student_config.head == "fourier" else None
-        result = evaluate_views(lambda o, d: student(o, d), held_out.cameras[:views],
+        result = evaluate_views(lambda o, d: student(o.to(device), d.to(device)), held_out.cameras[:views],
                                 held_out.images[:views], depths)
         student.train()
         return result
@@ -332,10 +331,11 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             while not done() and not stop_requested():
                 t0 = time.monotonic()
                 batch, slots = source.next()
+                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 progress_frac = max(step / total if total else 0.0, elapsed() / budget_s if budget_s else 0.0)
                 for group in optimiser.param_groups:
                     group["lr"] = learning_rate(cfg, step, progress_frac) * group.get("lr_scale", 1.0)
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
                     out = model(batch["rays_o"], batch["rays_d"], jitter=True, generator=jitter)
                 ray_error = ((out["rgb"].float() - batch["rgb"]) ** 2).mean(dim=-1)   # [B]
                 rgb_loss = ray_error.mean()
@@ -389,6 +389,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     metrics = {
         "kind": "student", "head": student_config.head, "steps": step,
         "wall_seconds": round(train_seconds, 2), "precision": "bf16" if use_bf16 else "fp32",
+        "device": str(device),
         "step_ms_median": round(1000 * float(np.median(step_times)), 2) if step_times else None,
         "final_loss": last_loss, "grad_norm_max": grad_max, "clipped_steps": clipped,
         "nonfinite_grad_steps": bad_grads,
@@ -405,7 +406,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     checkpoint(metrics)
     if dist.is_main:
         write_json(out_path.with_name(out_path.name + ".metrics.json"), metrics)
-    return metrics, student
+    return metrics, student.cpu()   # callers export or score it on the CPU
 
 
 def load_student(path: str | Path) -> tuple[Student, dict]:

@@ -29,9 +29,9 @@ def render_camera(render: RenderFn, cam: Camera, chunk: int = 8192) -> dict[str,
             parts[key].append(getattr(out, key) if not isinstance(out, dict) else out[key])
     shape = (cam.height, cam.width)
     return {
-        "rgb": torch.cat(parts["rgb"]).reshape(*shape, 3).float().numpy(),
-        "depth": torch.cat(parts["depth"]).reshape(shape).float().numpy(),
-        "opacity": torch.cat(parts["opacity"]).reshape(shape).float().numpy(),
+        "rgb": torch.cat(parts["rgb"]).reshape(*shape, 3).float().cpu().numpy(),
+        "depth": torch.cat(parts["depth"]).reshape(shape).float().cpu().numpy(),
+        "opacity": torch.cat(parts["opacity"]).reshape(shape).float().cpu().numpy(),
     }
 
 

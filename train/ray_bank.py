@@ -182,7 +182,7 @@ class RayBank:
 
     def record_errors(self, slots: Tensor, errors: Tensor) -> None:
         """Store the student's per-ray squared error [n] (mining priority)."""
-        self.priority[slots] = errors.detach().float().reshape(-1)
+        self.priority[slots] = errors.detach().float().reshape(-1).cpu()
 
     # -- bookkeeping -----------------------------------------------------------------------------
 

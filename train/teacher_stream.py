@@ -25,6 +25,14 @@ from torch import Tensor
 from nerdf.train.view_sampling import make_sampler, sample_rays
 
 
+def teacher_device(teacher) -> torch.device:
+    """Where a teacher's parameters live (the CPU for parameter-free analytic fields)."""
+    if isinstance(teacher, torch.nn.Module):
+        for tensor in teacher.parameters():
+            return tensor.device
+    return torch.device("cpu")
+
+
 @dataclass
 class TeacherChunk:
     """One render of the teacher: n rays and what the student is trained to match.
@@ -87,10 +95,11 @@ class TeacherStream:
         parts = [sample_rays(*self._pose(generator), c, generator) for c in counts]
         rays_o = torch.cat([p[0] for p in parts])
         rays_d = torch.cat([p[1] for p in parts])
+        device = teacher_device(self.teacher)
         with torch.no_grad():
-            target = self.teacher.render(rays_o, rays_d)
-        s, sigma = strided(target.s, target.sigma_s, self.vdc_samples)
-        return TeacherChunk(index, rays_o, rays_d, target.rgb.float(), s, sigma,
+            target = self.teacher.render(rays_o.to(device), rays_d.to(device))
+        s, sigma = strided(target.s.cpu(), target.sigma_s.cpu(), self.vdc_samples)
+        return TeacherChunk(index, rays_o, rays_d, target.rgb.float().cpu(), s, sigma,
                             time.perf_counter() - start)
 
 
