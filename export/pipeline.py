@@ -44,6 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--path-frames", type=int, default=30)
     p.add_argument("--bank-max-uses", type=int, default=4,
                    help="the ray bank hands each teacher ray to the student at most this often")
+    p.add_argument("--lr", type=float, default=5e-4, help="student learning rate")
+    p.add_argument("--finetune", type=float, default=0.0,
+                   help="final fraction of the student's budget on the real training pixels")
+    p.add_argument("--mining", type=float, default=0.0,
+                   help="fraction of each batch drawn by the student's error (hard-ray mining)")
     p.add_argument("--provider", default="cpu")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--debug", action="store_true")
@@ -84,7 +89,7 @@ def run(args) -> int:
                                           log=_log)
     dataset = _with_pose_distribution(load_dataset(folder))
     test_cams, test_images = dataset.subset("test")
-    train_cams, _ = dataset.subset("train")
+    train_cams, train_images = dataset.subset("train")
     stage("scene", t0)
 
     t0 = time.monotonic()
@@ -102,7 +107,8 @@ def run(args) -> int:
     student_path = out / "student.pt"
     depths = dataset.depths[dataset.split["test"]] if dataset.depths is not None else None
     cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
-                        checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses)
+                        checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses,
+                        finetune=args.finetune, mining=args.mining, lr=args.lr)
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier)
     last = [0.0]
 
@@ -113,7 +119,7 @@ def run(args) -> int:
 
     student_metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
                                  dataset.scene, student_cfg, cfg, student_path, progress=progress,
-                                 log=_log)
+                                 log=_log, train_images=train_images)
     stage("student", t0)
 
     t0 = time.monotonic()

@@ -266,3 +266,15 @@ def test_bank_beats_a_small_replayed_cache_at_equal_steps(tiny_forward, tmp_path
     print(f"\nbank {bank['held_out']['psnr']:.2f} dB vs 4-batch cache "
           f"{cache['held_out']['psnr']:.2f} dB")
     assert bank["held_out"]["psnr"] > cache["held_out"]["psnr"] + 0.3
+
+
+def test_final_finetune_trains_on_the_training_pixels(tiny_forward, tmp_path):
+    dataset, _ = tiny_forward
+    cams, images = dataset.subset("train")
+    with pytest.raises(ValueError, match="train_images"):
+        distil(tiny_forward, tmp_path / "x.pt", 10, finetune=0.2)
+    metrics, _ = distill(tiny_forward[1], cams, held_out(dataset), dataset.scene, SMALL,
+                         DistillConfig(steps=50, batch_rays=256, eval_every=0, checkpoint_every=0,
+                                       finetune=0.2), tmp_path / "f.pt", train_images=images)
+    assert metrics["finetune_steps"] == 10      # the last 20 % of 50 steps
+    assert metrics["ray_bank"]["rays_handed_out"] == 40 * 256

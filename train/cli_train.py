@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     prec.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     prec.add_argument("--bf16", action="store_true",
                       help="bf16 autocast of the MLP (default: only on CPUs with AMX)")
+    s.add_argument("--finetune", type=float, default=0.0,
+                   help="final fraction of the budget trained on the real training pixels "
+                        "(colour only), 0..0.9")
     s.add_argument("--device", default="auto",
                    help="auto (CUDA when present), cpu, cuda or cuda:N")
     s.add_argument("--eval-every", type=int, default=1000)
@@ -213,7 +216,7 @@ def run_student(args) -> int:
         dataset, _ = _load_data(args.data, args)
         teacher = load_teacher(args.teacher)
     dataset = _with_pose_distribution(dataset)
-    train_cams, _ = dataset.subset("train")
+    train_cams, train_images = dataset.subset("train")
     test_cams, test_images = dataset.subset("test")
     depths = None
     if dataset.depths is not None:
@@ -230,6 +233,8 @@ def run_student(args) -> int:
     if args.teacher_cache is not None:
         raise ValueError("--teacher-cache was replaced by the ray bank: use --bank-max-uses N "
                          "(how often a teacher ray may be reused) and --bank-mb")
+    if not 0.0 <= args.finetune <= 0.9:
+        raise ValueError(f"--finetune must be in 0..0.9, got {args.finetune}")
     if not 0.0 <= args.mining <= 1.0:
         raise ValueError(f"--mining must be in 0..1, got {args.mining}")
     if not 1 <= args.bank_max_uses <= 1000:
@@ -250,7 +255,7 @@ def run_student(args) -> int:
                         checkpoint_every=args.checkpoint_every, bank_mb=args.bank_mb,
                         bank_max_uses=args.bank_max_uses, bank_refill=args.bank_refill,
                         teacher_threads=args.teacher_threads, mining=args.mining, seed=args.seed,
-                        device=args.device)
+                        device=args.device, finetune=args.finetune)
     dist = init_distributed()
     update, close = _progress_bar(steps, f"student ({args.head})", dist.is_main and not args.quiet)
     try:
@@ -259,7 +264,7 @@ def run_student(args) -> int:
                           dist=dist, progress=update,
                           extra_metrics={"source": args.scene or args.teacher,
                                          "data": str(args.data or args.scene), **extra},
-                          log=lambda m: print(m, file=sys.stderr))
+                          log=lambda m: print(m, file=sys.stderr), train_images=train_images)
     finally:
         close()
         shutdown(dist)

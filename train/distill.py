@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 
+from nerdf.runtime.cameras import camera_rays
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.device import bf16_is_fast, mixed_precision, pick_device  # noqa: F401
@@ -105,6 +106,7 @@ class DistillConfig:
     bank_refill: str = "lockstep"      # lockstep (deterministic per seed) or adaptive
     teacher_threads: int | None = None  # torch threads of the teacher worker (None: 1)
     mining: float = 0.0                # fraction of each batch drawn by the student's error
+    finetune: float = 0.0              # final fraction of the budget on the real training pixels
     seed: int = 0
     device: str = "auto"               # auto: CUDA when present (train/device.py)
 
@@ -234,6 +236,34 @@ class BankedBatches:
             log("ray bank: the checkpoint kept no rays (too many were live); refilling from the teacher")
 
 
+class PixelBatches:
+    """Random pixels of the real training images (the final fine-tune): colour targets only.
+
+    The teacher's own errors bound what distillation can reach; a short last phase on the
+    photographs themselves lets the student correct some of them (no VDC: no teacher densities).
+    """
+
+    def __init__(self, cameras: list, images, seed: int, rank: int) -> None:
+        os_, ds_, cs_ = [], [], []
+        for cam, image in zip(cameras, images):
+            o, d = camera_rays(cam)
+            os_.append(o)
+            ds_.append(d)
+            cs_.append(np.asarray(image, np.float32).reshape(-1, 3))
+        self.rays_o = torch.from_numpy(np.concatenate(os_))
+        self.rays_d = torch.from_numpy(np.concatenate(ds_))
+        self.rgb = torch.from_numpy(np.concatenate(cs_))
+        self.generator = torch.Generator().manual_seed(cfg_seed(seed, rank) + 11)
+
+    def next(self, n: int) -> dict:
+        idx = torch.randint(self.rgb.shape[0], (n,), generator=self.generator)
+        return {"rays_o": self.rays_o[idx], "rays_d": self.rays_d[idx], "rgb": self.rgb[idx]}
+
+
+def cfg_seed(seed: int, rank: int) -> int:
+    return seed * 1000 + rank
+
+
 def _rig(scene: SceneInfo) -> str:
     return "forward" if scene.kind == "ndc" else "orbit"
 
@@ -241,13 +271,15 @@ def _rig(scene: SceneInfo) -> str:
 def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             student_config: StudentConfig, cfg: DistillConfig, out_path: str | Path,
             resume: bool = False, dist: Dist = Dist(), progress: Callable | None = None,
-            extra_metrics: dict | None = None, log: Callable[[str], None] = lambda m: None
-            ) -> tuple[dict, Student]:
+            extra_metrics: dict | None = None, log: Callable[[str], None] = lambda m: None,
+            train_images=None) -> tuple[dict, Student]:
     """Train a student and write ``out_path`` (checkpoint) and ``<out_path>.metrics.json``.
 
     Args:
         teacher: has ``render(rays_o, rays_d) -> TeacherRender`` (train/teachers.py).
         train_cameras: training cameras only: OVS is fitted to these.
+        train_images: their images [n, H, W, 3], needed only for the final fine-tune
+            (``cfg.finetune`` > 0).
         held_out: test cameras/images (and depths) for evaluation.
         progress: ``progress(step, total, info: dict)`` called every few steps (a tqdm bar).
     Returns:
@@ -256,6 +288,10 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     out_path = Path(out_path)
     if cfg.steps is None and not cfg.minutes:
         raise ValueError("distillation needs a budget: steps or minutes")
+    if not 0.0 <= cfg.finetune < 1.0:
+        raise ValueError(f"finetune must be in [0, 1), got {cfg.finetune}")
+    if cfg.finetune > 0 and train_images is None:
+        raise ValueError("finetune > 0 needs the training images (train_images)")
     check_writable(out_path)  # an unwritable -o fails now, not at the first checkpoint
     device = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
@@ -267,6 +303,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     # 12.7 -> 4.9 ms for D8 W384; scripts/bench_step.py), same result to 1.5e-8.
     optimiser = torch.optim.Adam(student.parameter_groups(), lr=cfg.lr, fused=True)
     source = BankedBatches(teacher, train_cameras, _rig(scene), cfg, dist.rank)
+    pixels = PixelBatches(train_cameras, train_images, cfg.seed, dist.rank) if cfg.finetune > 0 else None
+    finetune_steps = 0
     jitter = torch.Generator(device=device).manual_seed(cfg.seed * 1000 + dist.rank + 7)
     step, elapsed_before, history = 0, 0.0, []
 
@@ -282,6 +320,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         source.load_state(ckpt["rng"]["source"], log)
         jitter.set_state(ckpt["rng"]["jitter"])
         torch.set_rng_state(ckpt["rng"]["torch"])
+        if pixels is not None and ckpt["rng"].get("pixels") is not None:
+            pixels.generator.set_state(ckpt["rng"]["pixels"])
         log(f"resuming {out_path} from step {step} ({elapsed_before:.0f} s already trained)")
 
     model = DistributedDataParallel(student) if dist.enabled else student
@@ -298,7 +338,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             "step": step,
             "train_state": {"elapsed": elapsed(), "config": cfg.to_dict()},
             "rng": {"source": source.state(), "jitter": jitter.get_state(),
-                    "torch": torch.get_rng_state()},
+                    "torch": torch.get_rng_state(),
+                    "pixels": pixels.generator.get_state() if pixels is not None else None},
             "metrics": {**metrics, "history": history},
         })
 
@@ -330,9 +371,14 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         try:
             while not done() and not stop_requested():
                 t0 = time.monotonic()
-                batch, slots = source.next()
-                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 progress_frac = max(step / total if total else 0.0, elapsed() / budget_s if budget_s else 0.0)
+                photos = pixels is not None and progress_frac >= 1.0 - cfg.finetune
+                if photos:   # the final fine-tune on the training images
+                    batch, slots = pixels.next(cfg.batch_rays), None
+                    finetune_steps += 1
+                else:
+                    batch, slots = source.next()
+                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 for group in optimiser.param_groups:
                     group["lr"] = learning_rate(cfg, step, progress_frac) * group.get("lr_scale", 1.0)
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
@@ -340,7 +386,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
                 ray_error = ((out["rgb"].float() - batch["rgb"]) ** 2).mean(dim=-1)   # [B]
                 rgb_loss = ray_error.mean()
                 loss = rgb_loss
-                if student_config.head == "fourier" and cfg.vdc_weight > 0:
+                if student_config.head == "fourier" and cfg.vdc_weight > 0 and not photos:
                     sigma = student.density_at(out["coeffs"], batch["s"])
                     loss = loss + cfg.vdc_weight * vdc_loss(sigma, batch["sigma"])
                 if not torch.isfinite(loss):
@@ -362,7 +408,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
                     bad_grads += 1
                 clipped += int(cfg.grad_clip > 0 and norm > cfg.grad_clip)
                 optimiser.step()
-                source.bank.record_errors(slots, ray_error)   # hard-ray mining's priority
+                if slots is not None:
+                    source.bank.record_errors(slots, ray_error)   # hard-ray mining's priority
                 step += 1
                 last_loss = float(loss.detach())
                 step_times.append(time.monotonic() - t0)
@@ -399,6 +446,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         "teacher_held_out_psnr": teacher_score.get("psnr"),
         "student_minus_teacher_db": round(gap, 3) if gap is not None else None,
         "ray_bank": source.stats(train_seconds),
+        "finetune_steps": finetune_steps,
         "params": student.n_params(), "flops_per_ray": student.flops_per_ray(),
         "config": {"student": student_config.to_dict(), "train": cfg.to_dict()},
         "history": history, **(extra_metrics or {}),
