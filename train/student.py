@@ -1,6 +1,8 @@
 """The NeRDF student (distribution head) and the NeLF baseline (rgb head).
 
     world ray --RaySpace--> model-space ray --encode_rays--> [R, 1135] --MLP--> head
+                                            `--TriPlaneGrid at the N path points--> [R, N L C]
+                                               (optional, grid="planes"; concatenated before the MLP)
     fourier head: 8K numbers = 2K Fourier coefficients for density and for each colour channel,
                   decoded on S bin centres and volume-composited (one network evaluation per ray).
     rgb head:     3 numbers through a sigmoid (R2L-style light field), identical encoding and MLP.
@@ -44,8 +46,8 @@ class StudentConfig:
     grid_res: int = 64             # coarsest plane resolution r_0
     grid_levels: int = 2           # L levels, r_l = grid_res * 2^l
     grid_channels: int = 8         # C features per level
-    grid_combine: str = "product"  # "product" (K-planes) or "sum" of the three planes
-    grid_lr_scale: float = 20.0    # the planes' learning rate as a multiple of the MLP's
+    grid_combine: str = "sum"      # "sum" or "product" (K-planes) of the three planes
+    grid_lr_scale: float = 50.0    # the planes' learning rate as a multiple of the MLP's
 
     def __post_init__(self) -> None:
         if self.head not in ("fourier", "rgb"):
