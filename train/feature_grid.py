@@ -18,7 +18,9 @@ a fixed, small cost per point (4 taps x C per plane), and GridSample is a standa
 Choices, measured on builtin:forward (analytic teacher, 1 thread, shared machine): "sum" beat
 "product" (27.4 vs 26.5 dB after 90 s, planes at 20x the MLP's rate) and 50x beat 20x (27.6 dB);
 grid features in place of the points' positional encoding beat grid + the full encoding (31.2
-vs 29.6 dB after 3 min, D4 W256). The cost is at inference: onnxruntime's CPU GridSample is a
+vs 29.6 dB after 3 min, D4 W256). Against the main job's grid teacher (32.95 dB), 6 min, D4
+W256: the paper's encoding 27.41 dB, planes at N = 8 points without the points' encoding 32.01
+dB (1320 vs 1150 steps, one thread each, run side by side). The cost is at inference: onnxruntime's CPU GridSample is a
 slow kernel (a 128^2 level took about as long per frame as the whole D4 W256 MLP's GEMMs), so the
 exported grid student renders fewer frames per second than the paper's at equal MLP size.
 """
