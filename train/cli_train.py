@@ -73,18 +73,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--depth", type=int, default=8)
     s.add_argument("--width", type=int, default=384)
     s.add_argument("--K", dest="n_fourier", type=int, default=12, help="Fourier frequencies")
-    s.add_argument("--points", dest="n_points", type=int, default=16)
+    s.add_argument("--points", dest="n_points", type=int, default=None,
+                   help="path points per ray (default: 8 with --grid planes, 16 without, as the "
+                        "paper)")
     s.add_argument("--samples", dest="n_samples", type=int, default=64)
     s.add_argument("--pe-freqs", type=int, default=10)
     s.add_argument("--sh-degrees", type=int, default=8)
     s.add_argument("--density", choices=["softplus", "relu"], default="softplus")
-    s.add_argument("--encoding", default="origin,direction,points",
-                   help="encoded ray components, a subset of origin,direction,points (ablations)")
+    s.add_argument("--encoding", default=None,
+                   help="encoded ray components, a subset of origin,direction,points (default: "
+                        "origin,direction with --grid planes, whose features replace the "
+                        "points' encoding; all three without)")
     grid = s.add_argument_group("feature grid (learned planes at the path points, "
                                 "train/feature_grid.py)")
-    grid.add_argument("--grid", choices=["none", "planes"], default="none",
-                      help="none: the paper's encoding only; planes: multi-resolution tri-plane "
-                           "features of the N path points beside it")
+    grid.add_argument("--grid", choices=["none", "planes"], default="planes",
+                      help="planes (default): multi-resolution tri-plane features of the N path "
+                           "points (measured at equal time on the main job: +4.6 dB over the "
+                           "paper's encoding, BENCHMARKS.md); none: the paper's encoding only")
     grid.add_argument("--grid-res", type=int, default=64, help="coarsest plane resolution")
     grid.add_argument("--grid-levels", type=int, default=2,
                       help="plane levels, resolution doubling per level")
@@ -221,6 +226,11 @@ def run_student(args) -> int:
     depths = None
     if dataset.depths is not None:
         depths = dataset.depths[dataset.split["test"]]
+    planes = args.grid == "planes"
+    if args.n_points is None:
+        args.n_points = 8 if planes else 16
+    if args.encoding is None:
+        args.encoding = "origin,direction" if planes else "origin,direction,points"
     student_cfg = StudentConfig(head=args.head, depth=args.depth, width=args.width,
                                 n_fourier=args.n_fourier, n_points=args.n_points,
                                 n_samples=args.n_samples, pe_freqs=args.pe_freqs,
@@ -320,7 +330,8 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
                                  vdc_weight=0.0 if args.no_vdc else args.vdc_weight,
                                  ovs=not args.no_ovs,
                                  bf16=False if args.fp32 else (True if args.bf16 else None),
-                                 eval_every=0, checkpoint_every=0, seed=args.seed)
+                                 eval_every=0, checkpoint_every=0, seed=args.seed,
+                                 score_teacher=False)   # the size search compares students only
             metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images), scene,
                                  config(c), dcfg, Path(tmp) / f"{c.label}.pt", log=lambda m: None)
             return float(metrics["held_out"]["psnr"]), int(metrics["steps"]), \

@@ -109,6 +109,7 @@ class DistillConfig:
     finetune: float = 0.0              # final fraction of the budget on the real training pixels
     seed: int = 0
     device: str = "auto"               # auto: CUDA when present (train/device.py)
+    score_teacher: bool = True         # also score the teacher on the held-out views (the gap)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -431,7 +432,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             source.stop()
     train_seconds = elapsed()
     final = score(None) if dist.is_main else {}
-    teacher_score = teacher_held_out(teacher, held_out) if dist.is_main else {}
+    teacher_score = teacher_held_out(teacher, held_out) if dist.is_main and cfg.score_teacher else {}
     gap = (final["psnr"] - teacher_score["psnr"]) if teacher_score.get("psnr") is not None else None
     metrics = {
         "kind": "student", "head": student_config.head, "steps": step,

@@ -187,9 +187,12 @@ class Student(nn.Module):
         return {"rgb": rgb, "depth": depth, "opacity": opacity, "weights": weights}
 
     def density_at(self, coeffs: Tensor, s: Tensor) -> Tensor:
-        """Student density decoded at arbitrary positions s [R, M] (the teacher's samples)."""
-        basis = comp.fourier_basis(s, self.config.n_fourier)                   # [R, M, 2K]
-        raw = (basis * coeffs[:, None, 0, :]).sum(-1)
+        """Student density decoded at arbitrary positions s [R, M] (the teacher's samples).
+
+        One [R, 2K] x [2K, M] product when the rays share their positions (measured: the VDC's
+        forward 29 -> 2.2 ms a step, D4 W256 bf16; scripts/bench_step.py).
+        """
+        raw = comp.decode_at(coeffs[:, 0], s, self.config.n_fourier)           # [R, M]
         return comp.density_activation(raw, self.config.density_activation)
 
     def parameter_groups(self) -> list[dict]:
