@@ -5,7 +5,9 @@
 
 With the same threads and frame size for everything it
 1. distils NeRDF students (head fourier) at every depth x width x K of the sweep and NeLF
-   students (head rgb) at the same depth x width, exports each to ONNX (parity-checked), scores it
+   students (head rgb) at the same depth x width, on the paper's encoding, and the same two heads
+   on learned tri-plane features at the path points (NeRDF+planes, NeLF+planes; train/
+   feature_grid.py; skipped with --no-planes), exports each to ONNX (parity-checked), scores it
    on the held-out views rendered through onnxruntime (PSNR, SSIM at the dataset's resolution) and
    times it (FPS: onnxruntime CPU on held-out cameras resized to --size; the model's time on the
    frame's rays, ray generation excluded, best of --repeats, mean over --fps-frames frames);
@@ -16,9 +18,11 @@ With the same threads and frame size for everything it
    onnxruntime's profiler (encoding / MLP / rendering shares, MLP GFLOP/s against a fp32 GEMM
    ceiling measured in the same run, PyTorch eager on the same rays), and measures its int8 copy
    and, when installed, the OpenVINO execution provider;
-4. writes OUTDIR/bench.json, bench.md and psnr_vs_fps.png, and prints the ratios.
+4. writes OUTDIR/bench.json, bench.md and psnr_vs_fps.png, and prints the ratios (among them
+   planes against the paper's encoding at equal D, W, K: PSNR gain and FPS ratio).
 
-The right-sized model is the cheapest NeRDF (FLOPs per ray) within 0.5 dB of the best NeRDF.
+The right-sized model is the cheapest NeRDF (FLOPs per ray) within 0.5 dB of the best NeRDF (the
+paper's encoding). --ablations reproduces the paper's tables, on the paper's encoding only.
 Progress goes to stderr; the ratios go to stdout at the end.
 """
 
@@ -36,6 +40,7 @@ import platform
 import re
 import sys
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,10 +55,111 @@ RIGHT_SIZE_TOL_DB = 0.5
 PAPER_DEFAULT = (8, 384, 12)          # D, W, K of the paper's NeRDF
 RATIO_KEYS = ("onnx_vs_torch_eager", "overhead_share", "mlp_vs_gemm_ceiling",
               "nerdf_vs_teacher_speedup", "int8_speedup", "int8_psnr_loss",
-              "nerdf_minus_nelf_db_at_equal_fps")
+              "nerdf_minus_nelf_db_at_equal_fps", "planes_minus_paper_db_at_equal_size",
+              "planes_vs_paper_fps_at_equal_size")
 POINT_KEYS = ("method", "size", "depth", "width", "K", "params", "mb", "flops_per_ray", "psnr",
               "ssim", "fps")
-METHODS = {"fourier": "NeRDF", "rgb": "NeLF"}
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """A student's learned tri-plane encoding (StudentConfig's grid fields, train/feature_grid.py):
+    ``levels`` levels of three [channels, r, r] planes, r = res * 2^level, at ``n_points`` path
+    points, fed to the MLP beside the paper's encoding of ``encoding`` only (the points' own
+    positional encoding is replaced by the planes, as recommended)."""
+
+    res: int = 64
+    levels: int = 2
+    channels: int = 8
+    combine: str = "sum"
+    lr_scale: float = 50.0
+    n_points: int = 8
+    encoding: str = "origin,direction"
+
+    def student_fields(self) -> dict[str, Any]:
+        return {"grid": "planes", "grid_res": self.res, "grid_levels": self.levels,
+                "grid_channels": self.channels, "grid_combine": self.combine,
+                "grid_lr_scale": self.lr_scale, "n_points": self.n_points,
+                "encoding": self.encoding}
+
+    def describe(self) -> str:
+        res = "/".join(f"{self.res * 2 ** lv}" for lv in range(self.levels))
+        return (f"{self.encoding} + planes ({self.combine}) r {res}, C {self.channels}, "
+                f"N {self.n_points}")
+
+
+GRID_FULL = GridSpec()
+GRID_QUICK = GridSpec(res=8, levels=2, channels=4)  # --quick: a few thousand texels
+
+
+@dataclass(frozen=True)
+class Method:
+    """One curve of the sweep: a student head on an encoding.
+
+    name: the label in bench.json, the table and the chart; head: StudentConfig.head ("fourier":
+    the distribution head, "rgb": the NeLF light field); grid: None for the paper's encoding, else
+    the tri-plane features; baseline: the method with the same head on the paper's encoding (the
+    equal-size comparison), None for the paper's methods themselves."""
+
+    name: str
+    head: str
+    grid: GridSpec | None = None
+    baseline: str | None = None
+
+    @property
+    def uses_k(self) -> bool:
+        return self.head == "fourier"
+
+    def config(self, depth: int, width: int, k: int | None = None):
+        from nerdf.train.student import StudentConfig
+
+        fields: dict[str, Any] = {"head": self.head, "depth": depth, "width": width}
+        if self.uses_k and k is not None:
+            fields["n_fourier"] = k
+        if self.grid is not None:
+            fields.update(self.grid.student_fields())
+        return StudentConfig(**fields)
+
+    def label(self, cfg) -> str:
+        return size_label(cfg.depth, cfg.width, cfg.n_fourier if self.uses_k else None)
+
+    def stem(self, cfg) -> str:
+        """File stem of the student's checkpoint and graph (nerdf_D4-W256-K8, nerdf_planes_...)."""
+        return f"{self.name.lower().replace('+', '_')}_{self.label(cfg)}"
+
+    def encoding(self, cfg) -> str:
+        if self.grid is None:
+            return f"{cfg.encoding}, N {cfg.n_points} (paper)"
+        return self.grid.describe()
+
+
+NERDF = Method("NeRDF", "fourier")
+NELF = Method("NeLF", "rgb")
+PAPER_METHODS = (NERDF, NELF)
+NERDF_PLANES_NAME, NELF_PLANES_NAME = "NeRDF+planes", "NeLF+planes"
+
+
+def planes_methods(grid: GridSpec = GRID_FULL) -> tuple[Method, Method]:
+    """NeRDF and NeLF on the tri-plane encoding ``grid``."""
+    return (Method(NERDF_PLANES_NAME, "fourier", grid, baseline=NERDF.name),
+            Method(NELF_PLANES_NAME, "rgb", grid, baseline=NELF.name))
+
+
+def sweep_methods(settings: dict) -> list[Method]:
+    """The methods of the speed sweep: the paper's two, then (unless --no-planes) the planes."""
+    methods = list(PAPER_METHODS)
+    if settings.get("planes", True):
+        methods += planes_methods(GRID_QUICK if settings.get("quick") else GRID_FULL)
+    return methods
+
+
+def sweep_configs(settings: dict) -> list[tuple[Method, Any]]:
+    """(method, StudentConfig) of every student of the sweep: each method at every depth x width
+    (x K for the fourier head), in method order."""
+    return [(m, m.config(d, w, k)) for m in sweep_methods(settings)
+            for d in settings["depths"] for w in settings["widths"]
+            for k in (settings["ks"] if m.uses_k else [None])]
+
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
@@ -114,7 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
                       "interrupted suite in OUTDIR (runs.jsonl; same options only)")
     p.add_argument("--quick", action="store_true",
                    help="tiny sweep and budgets (the test suite's mode): two sizes per method, "
-                   f"few steps, a {QUICK_SIZE} frame")
+                   f"few steps, a {QUICK_SIZE} frame, small planes")
+    p.add_argument("--no-planes", action="store_true",
+                   help="skip the students on learned tri-plane features (NeRDF+planes, "
+                   "NeLF+planes): the paper's encoding only")
     p.add_argument("--threads", type=int, default=None,
                    help="threads for torch and onnxruntime alike (default: torch's default)")
     p.add_argument("--size", default=None, help=f"FPS frame WxH (default {DEFAULT_SIZE})")
@@ -127,7 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "often (1 = fresh rays every step)")
     p.add_argument("--ablations", action="store_true",
                    help="instead of the sweep: the paper's ablations (Tables 5-7: heads, OVS, "
-                   "VDC, K, encoding) at --ablation-size, into bench.json and bench.md")
+                   "VDC, K, encoding) at --ablation-size, into bench.json and bench.md (the "
+                   "paper's encoding, no planes)")
     p.add_argument("--ablation-size", default=None,
                    help="DxW of the ablation students (default 4x128, --quick 2x16)")
     p.add_argument("--depths", default=None, help="student depths (default 4,8)")
@@ -173,6 +283,7 @@ def settings_from_args(args) -> dict[str, Any]:
     q = args.quick
     s: dict[str, Any] = {
         "quick": q,
+        "planes": not getattr(args, "no_planes", False),
         "size": parse_size(args.size or (QUICK_SIZE if q else DEFAULT_SIZE)),
         "depths": _ints(args.depths or ("2" if q else "4,8"), "--depths"),
         "widths": _ints(args.widths or ("16,32" if q else "128,256,384"), "--widths"),
@@ -330,16 +441,18 @@ def _distill_one(cfg, ctx: dict, settings: dict, path: Path, overrides: dict | N
     return metrics, student.eval()
 
 
-def bench_student(cfg, ctx: dict, settings: dict, args, int8: bool) -> tuple[dict, Any]:
-    """Distil, export, score and time one student. Returns (row, student)."""
+def bench_student(method: Method, cfg, ctx: dict, settings: dict, args, int8: bool
+                  ) -> tuple[dict, Any]:
+    """Distil, export, score and time one student (``cfg``, a StudentConfig of ``method``).
+    Returns (row, student)."""
     from nerdf.export.onnx_export import ExportError, export_student
     from nerdf.train.distill import HeldOut
 
-    method = METHODS[cfg.head]
-    label = size_label(cfg.depth, cfg.width, cfg.n_fourier if cfg.head == "fourier" else None)
-    row = _point(method, label, cfg.depth, cfg.width,
-                 cfg.n_fourier if cfg.head == "fourier" else None)
-    stem = f"{method.lower()}_{label}"
+    row = _point(method.name, method.label(cfg), cfg.depth, cfg.width,
+                 cfg.n_fourier if method.uses_k else None, head=method.head,
+                 encoding=method.encoding(cfg), baseline=method.baseline,
+                 grid=asdict(method.grid) if method.grid is not None else None)
+    stem = method.stem(cfg)
     metrics, student = _distill_one(cfg, ctx, settings, ctx["models"] / f"{stem}.pt")
     row.update(params=int(student.n_params()), flops_per_ray=int(student.flops_per_ray()),
                train_steps=int(metrics["steps"]), train_seconds=float(metrics["wall_seconds"]),
@@ -535,9 +648,33 @@ def nerdf_minus_nelf(point: dict, nelf: list[dict]) -> tuple[float | None, str]:
     return None, f"no NeLF point at NeRDF {point['size']}'s FPS or size was measured"
 
 
+def planes_vs_paper(points: list[dict]) -> list[dict]:
+    """Each measured planes student against its baseline (same head, the paper's encoding) at the
+    same depth, width and K: PSNR gain (dB, planes - paper) and FPS, params, MB and FLOPs ratios
+    (planes / paper). Sizes without both points measured are left out."""
+    out = []
+    for p in points:
+        if not p.get("baseline") or not _ok(p):
+            continue
+        twin = next((q for q in points if q["method"] == p["baseline"] and _ok(q)
+                     and (q["depth"], q["width"], q["K"]) == (p["depth"], p["width"], p["K"])), None)
+        if twin is None:
+            continue
+        ratio = lambda key: (p[key] / twin[key] if p.get(key) and twin.get(key) else None)
+        out.append({"method": p["method"], "baseline": twin["method"], "size": p["size"],
+                    "depth": p["depth"], "width": p["width"], "K": p["K"],
+                    "psnr": p["psnr"], "psnr_baseline": twin["psnr"],
+                    "psnr_gain_db": p["psnr"] - twin["psnr"],
+                    "fps": p["fps"], "fps_baseline": twin["fps"], "fps_ratio": ratio("fps"),
+                    "params_ratio": ratio("params"), "mb_ratio": ratio("mb"),
+                    "flops_ratio": ratio("flops_per_ray")})
+    return out
+
+
 def compute_ratios(points: list[dict], stages: dict | None, precision: dict,
                    teacher_full: dict | None) -> tuple[dict, dict]:
-    """The seven ratios (None where unmeasurable) and a note for each saying how or why not.
+    """The ratios of RATIO_KEYS (None where unmeasurable) and a note for each saying how or why
+    not.
 
     Args:
         points: every measured row; stages: stage_breakdown of the reference NeRDF (or a dict
@@ -605,6 +742,25 @@ def compute_ratios(points: list[dict], stages: dict | None, precision: dict,
         notes["nerdf_minus_nelf_db_at_equal_fps"] = f"right-sized NeRDF {target['size']}: {how}"
     else:
         notes["nerdf_minus_nelf_db_at_equal_fps"] = "no NeRDF point was measured"
+    pairs = [c for c in planes_vs_paper(points) if c["method"] == NERDF_PLANES_NAME]
+    if pairs:
+        d, w, k = PAPER_DEFAULT
+        c = min(pairs, key=lambda c: (abs(math.log(c["width"] / w)) + abs(c["depth"] - d) / 8
+                                      + abs((c["K"] or 0) - k) / 24))
+        r["planes_minus_paper_db_at_equal_size"] = c["psnr_gain_db"]
+        r["planes_vs_paper_fps_at_equal_size"] = c["fps_ratio"]
+        where = (f"{NERDF_PLANES_NAME} {c['size']} against {c['baseline']} {c['size']} (the "
+                 f"paper's encoding), the measured size closest to the paper's D{d} W{w} K{k}")
+        notes["planes_minus_paper_db_at_equal_size"] = (
+            f"held-out PSNR {c['psnr']:.2f} - {c['psnr_baseline']:.2f} dB: {where}; every size "
+            "in planes_vs_paper")
+        notes["planes_vs_paper_fps_at_equal_size"] = (
+            f"FPS {c['fps']:.3g} / {c['fps_baseline']:.3g}: {where} (params x"
+            f"{_fmt(c['params_ratio'], '.2f')}, FLOPs/ray x{_fmt(c['flops_ratio'], '.2f')})")
+    else:
+        notes["planes_minus_paper_db_at_equal_size"] = notes["planes_vs_paper_fps_at_equal_size"] = (
+            f"no {NERDF_PLANES_NAME} point with a NeRDF point of the same size was measured "
+            "(--no-planes, or an export failed)")
     for k, v in r.items():
         if v is not None and not math.isfinite(v):
             r[k] = None
@@ -642,8 +798,9 @@ def write_markdown(path: Path, result: dict) -> None:
              f"model: {result['budget']}. Load average at start/end: "
              f"{result['machine']['load_start']} / {result['machine']['load_end']}.", "",
              "## Speed against accuracy", "",
-             "| method | size | depth | width | K | params | MB | FLOPs/ray | PSNR | SSIM | FPS | note |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| method | size | depth | width | K | params | MB | FLOPs/ray | PSNR | SSIM | FPS "
+             "| encoding | note |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     right = result.get("right_sized") or {}
     for p in result["points"]:
         note = [] if p["status"] == "ok" else [p["status"]]
@@ -656,7 +813,7 @@ def write_markdown(path: Path, result: dict) -> None:
             f"| {p['method']} | {p['size']} | {_fmt(p['depth'], 'd')} | {_fmt(p['width'], 'd')} "
             f"| {_fmt(p['K'], 'd')} | {_int(p['params'])} | {_fmt(p['mb'], '.2f')} "
             f"| {_int(p['flops_per_ray'])} | {_fmt(p['psnr'], '.2f')} | {_fmt(p['ssim'], '.3f')} "
-            f"| {_fmt(p['fps'], '.3g')} | {note_text} |")
+            f"| {_fmt(p['fps'], '.3g')} | {p.get('encoding') or '-'} | {note_text} |")
     lines += ["", "## Right-sized model", ""]
     if right:
         ref = result.get("reference_point") or {}
@@ -703,6 +860,22 @@ def write_markdown(path: Path, result: dict) -> None:
     for k in RATIO_KEYS:
         lines.append(f"| {k} | {_fmt(result['ratios'][k], '.3g')} | "
                      f"{result['ratio_notes'][k].replace('|', '/')} |")
+    lines += ["", "### Planes against the paper's encoding at equal size", ""]
+    pairs = result.get("planes_vs_paper") or []
+    if pairs:
+        lines += ["| planes | paper | size | PSNR planes | PSNR paper | gain dB | FPS planes "
+                  "| FPS paper | FPS ratio | params ratio | MB ratio | FLOPs ratio |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for c in pairs:
+            lines.append(
+                f"| {c['method']} | {c['baseline']} | {c['size']} | {_fmt(c['psnr'], '.2f')} "
+                f"| {_fmt(c['psnr_baseline'], '.2f')} | {_fmt(c['psnr_gain_db'], '+.2f')} "
+                f"| {_fmt(c['fps'], '.3g')} | {_fmt(c['fps_baseline'], '.3g')} "
+                f"| {_fmt(c['fps_ratio'], '.2f')} | {_fmt(c['params_ratio'], '.2f')} "
+                f"| {_fmt(c['mb_ratio'], '.2f')} | {_fmt(c['flops_ratio'], '.2f')} |")
+    else:
+        lines.append("Not measured (--no-planes, or no planes student was exported beside its "
+                     "baseline).")
     lines.append("")
     path.write_text("\n".join(lines))
 
@@ -715,43 +888,112 @@ def _pareto(pts: list[dict]) -> list[dict]:
     return sorted(front, key=lambda p: p["fps"])
 
 
-def write_plot(path: Path, result: dict) -> None:
-    """PSNR against log FPS, one curve (Pareto front line + all points) per method."""
+PLOT_STYLES: dict[str, tuple[str, str]] = {   # method -> (colour, marker), one each
+    "NeRDF": ("tab:blue", "o"), "NeLF": ("tab:orange", "s"),
+    NERDF_PLANES_NAME: ("tab:cyan", "h"), NELF_PLANES_NAME: ("tab:pink", "X"),
+    "NeRF teacher": ("tab:green", "^"), "grid teacher": ("tab:olive", "v"),
+    "NeRDF int8": ("tab:purple", "D"), "NeRDF OpenVINO": ("tab:brown", "P")}
+_SPARE_STYLES = (("tab:gray", "x"), ("black", "+"), ("tab:gray", "1"), ("black", "*"))
+
+# Where a point's label may go, tried in order: (dx, dy) in points from the point, horizontal and
+# vertical alignment of the text; the last ones are farther out, with a leader line.
+_LABEL_SLOTS = [(dx, dy, ha, va) for dx, dy, ha, va in (
+    (5, 3, "left", "bottom"), (5, -3, "left", "top"), (-5, 3, "right", "bottom"),
+    (-5, -3, "right", "top"), (0, 7, "center", "bottom"), (0, -7, "center", "top"),
+    (9, 0, "left", "center"), (-9, 0, "right", "center"))] + [
+    (dx, dy, ha, va) for r in (16, 26) for dx, dy, ha, va in (
+        (r, r, "left", "bottom"), (r, -r, "left", "top"), (-r, r, "right", "bottom"),
+        (-r, -r, "right", "top"), (0, r + 4, "center", "bottom"), (0, -r - 4, "center", "top"))]
+
+
+def plot_styles(methods: list[str]) -> dict[str, tuple[str, str]]:
+    """(colour, marker) of each method: PLOT_STYLES, then spare ones no other method uses."""
+    spare = [st for st in _SPARE_STYLES if st not in PLOT_STYLES.values()]
+    out = {}
+    for m in methods:
+        out[m] = PLOT_STYLES[m] if m in PLOT_STYLES else (spare.pop(0) if spare else
+                                                          ("tab:gray", f"${len(out)}$"))
+    return out
+
+
+def _place_labels(fig, ax, items: list[tuple[str, float, float, str]],
+                  markers: list[tuple[float, ...]] | None = None, marker_pt: float = 4.0
+                  ) -> list[tuple[str, tuple[float, float, float, float]]]:
+    """Annotate (text, x, y, colour) items so that no two labels overlap, no label covers a
+    marker and every label stays inside the axes: each takes the first free slot of _LABEL_SLOTS
+    (the far ones with a leader line); one with no free slot is left out (the table names every
+    point). ``markers``: (x, y) or (x, y, radius in points) of every marker (default: the items',
+    radius ``marker_pt``). Call after the axes' limits are final. Returns (text, display bbox x0, y0, x1, y1)
+    of each label placed."""
+    from matplotlib.text import Text
+    from matplotlib.transforms import Bbox
+
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    inside = ax.get_window_extent(renderer)
+    taken = []
+    for m in (markers if markers is not None else [i[1:3] for i in items]):
+        px, py = ax.transData.transform(m[:2])
+        r = (m[2] if len(m) > 2 else marker_pt) * fig.dpi / 72.0
+        taken.append(Bbox.from_extents(px - r, py - r, px + r, py + r))
+    placed = []
+    for text, x, y, colour in items:
+        for dx, dy, ha, va in _LABEL_SLOTS:
+            far = max(abs(dx), abs(dy)) > 10
+            ann = ax.annotate(text, (x, y), xytext=(dx, dy), textcoords="offset points", ha=ha,
+                              va=va, fontsize=7, color=colour, zorder=5,
+                              arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.6,
+                                          "alpha": 0.7} if far else None)
+            ann.get_window_extent(renderer)           # positions the text
+            box = Text.get_window_extent(ann, renderer).padded(1.0)
+            free = (inside.x0 <= box.x0 and box.x1 <= inside.x1 and inside.y0 <= box.y0
+                    and box.y1 <= inside.y1 and not any(box.overlaps(b) for b in taken))
+            if free:
+                taken.append(box)
+                placed.append((text, (box.x0, box.y0, box.x1, box.y1)))
+                break
+            ann.remove()
+    return placed
+
+
+def write_plot(path: Path, result: dict) -> list[tuple[str, tuple[float, float, float, float]]]:
+    """PSNR against log FPS, one curve (Pareto front line + all points) per method, each method
+    its own colour and marker, the legend outside the axes and the curve points labelled with
+    their size without overlaps (_place_labels). Returns the labels placed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 5.5))
-    styles = {"NeRDF": ("tab:blue", "o"), "NeLF": ("tab:orange", "s"),
-              "NeRF teacher": ("tab:green", "^"), "grid teacher": ("tab:olive", "v"),
-              "NeRDF int8": ("tab:purple", "D"), "NeRDF OpenVINO": ("tab:brown", "P")}
+    fig, ax = plt.subplots(figsize=(10, 5.5), dpi=120)
     points = [p for p in result["points"] if _ok(p)]
-    for method in dict.fromkeys(p["method"] for p in points):
+    sweeps = {m["name"] for m in result.get("methods") or []} or {m.name for m in PAPER_METHODS}
+    methods = list(dict.fromkeys(p["method"] for p in points))
+    styles = plot_styles(methods)
+    labels: list[tuple[str, float, float, str]] = []
+    for method in methods:
         pts = [p for p in points if p["method"] == method]
-        colour, marker = styles.get(method, ("tab:gray", "x"))
+        colour, marker = styles[method]
         ax.scatter([p["fps"] for p in pts], [p["psnr"] for p in pts], color=colour, marker=marker,
                    alpha=0.8, zorder=3)
         # A sweep's curve is its Pareto front (every size is still a dot); a method measured at
         # a few settings (the teacher's 64 and 64+128 samples) is one line through them all.
-        sweep = method in ("NeRDF", "NeLF") and len(pts) > 2
+        sweep = method in sweeps and len(pts) > 2
         line = _pareto(pts) if sweep else sorted(pts, key=lambda p: p["fps"])
         ax.plot([p["fps"] for p in line], [p["psnr"] for p in line], color=colour,
                 marker=marker, label=f"{method} (line: Pareto front)" if sweep else method,
                 zorder=2)
-        for p in line:  # labels on the curve only; the table names every point
-            ax.annotate(p["size"], (p["fps"], p["psnr"]), fontsize=7, alpha=0.8,
-                        xytext=(4, 3), textcoords="offset points")
+        labels += [(p["size"], p["fps"], p["psnr"], colour) for p in line]  # the curve only
     right = result.get("right_sized")
     if right and _ok(right):
         ax.scatter([right["fps"]], [right["psnr"]], s=320, marker="*", facecolors="none",
                    edgecolors="red", linewidths=1.8, zorder=4,
                    label=f"right-sized NeRDF {right['size']}")
-        ax.annotate(right["size"], (right["fps"], right["psnr"]), fontsize=7, color="red",
-                    xytext=(6, -10), textcoords="offset points")
     if not points:
         ax.text(0.5, 0.5, "no point was measured", transform=ax.transAxes, ha="center")
     ax.set_xscale("log")
+    if points:  # room for the labels at the edges
+        ax.margins(x=0.12, y=0.1)
     s = result["settings"]
     ax.set_xlabel(f"FPS (onnxruntime CPU, {s['size'][0]}x{s['size'][1]}, {s['threads']} threads; "
                   "log scale)")
@@ -759,10 +1001,15 @@ def write_plot(path: Path, result: dict) -> None:
     ax.set_title(f"nerdf-bench: {result['scene']}")
     ax.grid(True, which="both", alpha=0.3)
     if points:
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
+    markers = [(p["fps"], p["psnr"]) for p in points]
+    if right and _ok(right):
+        markers.append((right["fps"], right["psnr"], 10.0))  # the star, s=320: about 10 pt
+    placed = _place_labels(fig, ax, labels, markers)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    return placed
 
 
 def _json_default(o):
@@ -871,7 +1118,6 @@ def run(args) -> int:
     import torch
 
     from nerdf.export import profiling
-    from nerdf.train.student import StudentConfig
 
     if args.suite == "stability":
         from nerdf.export.stability import run_stability
@@ -909,18 +1155,14 @@ def run(args) -> int:
         distill_from = "the NeRF teacher trained in this run"
 
     ref_dwk = _reference_config(settings)
-    configs = [StudentConfig(head="fourier", depth=d, width=w, n_fourier=k)
-               for d in settings["depths"] for w in settings["widths"] for k in settings["ks"]]
-    configs += [StudentConfig(head="rgb", depth=d, width=w)
-                for d in settings["depths"] for w in settings["widths"]]
+    configs = sweep_configs(settings)
     points: list[dict] = []
     reference_student, reference_row = None, None
-    for i, cfg in enumerate(configs, 1):
-        is_ref = cfg.head == "fourier" and (cfg.depth, cfg.width, cfg.n_fourier) == ref_dwk
-        label = size_label(cfg.depth, cfg.width, cfg.n_fourier if cfg.head == "fourier" else None)
-        _log(f"[{i}/{len(configs)}] {METHODS[cfg.head]} {label}: distil from {distill_from}, "
-             f"export{' (+ int8)' if is_ref else ''}, measure")
-        row, student = bench_student(cfg, ctx, settings, args, int8=is_ref)
+    for i, (method, cfg) in enumerate(configs, 1):
+        is_ref = method is NERDF and (cfg.depth, cfg.width, cfg.n_fourier) == ref_dwk
+        _log(f"[{i}/{len(configs)}] {method.name} {method.label(cfg)}: distil from "
+             f"{distill_from}, export{' (+ int8)' if is_ref else ''}, measure")
+        row, student = bench_student(method, cfg, ctx, settings, args, int8=is_ref)
         row["reference"] = is_ref
         points.append(row)
         _log(f"   {_row_summary(row)}")
@@ -957,7 +1199,8 @@ def run(args) -> int:
                              reference_row["width"], reference_row["K"],
                              params=reference_row["params"], mb=v["mb"],
                              flops_per_ray=reference_row["flops_per_ray"], psnr=v["psnr"],
-                             ssim=v["ssim"], fps=v["fps"], provider=v["provider"], onnx=v["file"])
+                             ssim=v["ssim"], fps=v["fps"], provider=v["provider"], onnx=v["file"],
+                             encoding=reference_row.get("encoding"))
                 points.append(row)
 
     right = right_sized(points)
@@ -968,6 +1211,7 @@ def run(args) -> int:
                     "processor": platform.processor(), "onnxruntime": ort.__version__,
                     "torch": torch.__version__, "numpy": np.__version__,
                     "load_start": load_start, "load_end": [round(v, 2) for v in os.getloadavg()]},
+        "methods": [asdict(m) for m in sweep_methods(settings)],
         "points": points,
         "right_sized": right,
         "right_size_rule": f"cheapest NeRDF by FLOPs per ray within {RIGHT_SIZE_TOL_DB} dB of "
@@ -975,6 +1219,7 @@ def run(args) -> int:
         "reference_point": reference_row,
         "stages": stages, "precision": precision, "teacher": teacher_info,
         "ratios": ratios, "ratio_notes": notes,
+        "planes_vs_paper": planes_vs_paper(points),
         "seconds": round(time.monotonic() - t_start, 1),
     }
     _atomic_write(out / "bench.json", json.dumps(result, indent=2, default=_json_default))

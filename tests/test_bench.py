@@ -42,13 +42,24 @@ def test_quick_bench_writes_json_table_and_plot(scene_cache, tmp_path):
             assert key in p, (p["method"], key)
     methods = [p["method"] for p in points]
     assert methods.count("NeRDF") == 2 and methods.count("NeLF") == 2
+    # The tri-plane students: the same sizes as the paper's encoding, same measurements.
+    assert methods.count("NeRDF+planes") == 2 and methods.count("NeLF+planes") == 2
+    by_method = lambda m: {p["size"] for p in points if p["method"] == m}
+    assert by_method("NeRDF+planes") == by_method("NeRDF")
+    assert by_method("NeLF+planes") == by_method("NeLF")
+    for p in points:
+        if p["method"].endswith("+planes"):
+            assert p["grid"]["n_points"] == 8 and "planes" in p["encoding"], p
+            assert p["baseline"] == p["method"].split("+")[0]
+    assert {m["name"] for m in data["methods"]} == {"NeRDF", "NeLF", "NeRDF+planes",
+                                                      "NeLF+planes"}
     teacher = {p["size"]: p for p in points if p["method"] == "NeRF teacher"}
     assert set(teacher) == {"64", "64+128"}
     assert teacher["64+128"]["flops_per_ray"] > teacher["64"]["flops_per_ray"]
     grid = [p for p in points if p["method"] == "grid teacher"]
     assert len(grid) == 1 and grid[0]["status"]  # measured, or says why not
     for p in points:
-        if p["method"] in ("NeRDF", "NeLF", "NeRF teacher"):
+        if p["method"] in ("NeRDF", "NeLF", "NeRDF+planes", "NeLF+planes", "NeRF teacher"):
             assert p["status"] == "ok", p["status"]
             for key in ("psnr", "ssim", "fps", "mb", "params", "flops_per_ray"):
                 assert isinstance(p[key], (int, float)) and math.isfinite(p[key]), (p["size"], key)
@@ -62,6 +73,19 @@ def test_quick_bench_writes_json_table_and_plot(scene_cache, tmp_path):
     shares = data["stages"]["stages"]
     assert set(shares) >= {"encoding", "mlp", "rendering"}
     assert abs(sum(v["share"] for v in shares.values()) - 1.0) < 1e-6
+    # Planes against the paper's encoding at equal size: both heads, every size.
+    for key in ("planes_minus_paper_db_at_equal_size", "planes_vs_paper_fps_at_equal_size"):
+        assert isinstance(data["ratios"][key], float) and math.isfinite(data["ratios"][key]), key
+        assert "NeRDF+planes" in data["ratio_notes"][key]
+    pairs = data["planes_vs_paper"]
+    assert {(c["method"], c["baseline"]) for c in pairs} == {("NeRDF+planes", "NeRDF"),
+                                                            ("NeLF+planes", "NeLF")}
+    assert len(pairs) == 4
+    for c in pairs:
+        assert math.isfinite(c["psnr_gain_db"]) and c["fps_ratio"] > 0 and c["params_ratio"] > 0
+    assert data["ratios"]["planes_minus_paper_db_at_equal_size"] == pytest.approx(
+        next(c["psnr_gain_db"] for c in pairs if c["method"] == "NeRDF+planes"
+             and c["size"] == data["reference_point"]["size"]))
     assert data["stages"]["ceiling"]["ceiling_gflops"] > 0
     assert data["stages"]["torch_eager_seconds"] > 0
     assert data["precision"]["int8"]["fps"] > 0
@@ -72,10 +96,71 @@ def test_quick_bench_writes_json_table_and_plot(scene_cache, tmp_path):
     md = (out / "bench.md").read_text()
     assert TABLE_HEADER in md
     assert "right-sized" in md and "## Ratios" in md
+    assert "| NeRDF+planes | D2-W16-K4 |" in md and "| NeLF+planes | D2-W32 |" in md
+    assert "### Planes against the paper's encoding at equal size" in md
+    assert "| NeRDF+planes | NeRDF | D2-W16-K4 |" in md
 
     png = (out / "psnr_vs_fps.png").read_bytes()
     w, h = _png_size(png)
     assert w >= 400 and h >= 300 and len(png) > 10_000
+
+
+def test_no_planes_and_ablations_keep_the_paper_encoding():
+    args = bench.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x", "--quick"])
+    names = [m.name for m in bench.sweep_methods(bench.settings_from_args(args))]
+    assert names == ["NeRDF", "NeLF", "NeRDF+planes", "NeLF+planes"]
+    configs = bench.sweep_configs({**bench.settings_from_args(args), "ks": [4, 8]})
+    planes = [cfg for m, cfg in configs if m.name == "NeRDF+planes"]
+    assert [c.n_fourier for c in planes] == [4, 8, 4, 8] and all(c.grid == "planes" for c in planes)
+    assert all(cfg.grid == "none" for m, cfg in configs if m.grid is None)
+    args = bench.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x", "--no-planes"])
+    assert [m.name for m in bench.sweep_methods(bench.settings_from_args(args))] == ["NeRDF", "NeLF"]
+    full = bench.sweep_methods(bench.settings_from_args(
+        bench.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x"])))
+    assert full[2].grid == bench.GRID_FULL and full[2].config(4, 256, 12).n_points == 8
+
+
+def test_plot_labels_do_not_overlap(tmp_path):
+    """A crowded chart: every method its own style, no two labels overlapping."""
+    from matplotlib.transforms import Bbox
+
+    rng = np.random.default_rng(0)
+    pts = []
+    for method, base in (("NeRDF", 27.0), ("NeLF", 26.0), ("NeRDF+planes", 27.5), ("NeLF+planes", 26.5)):
+        for d in (4, 8):
+            for w in (128, 256, 384):
+                pts.append(_pt(method, d, w, None, base + d / 8 + w / 384 + rng.normal(0, 0.1),
+                               30.0 * 128 / w * 4 / d * rng.uniform(0.9, 1.1), d * w * w))
+    result = {"points": pts, "settings": {"size": [64, 48], "threads": 1}, "scene": "crowded",
+              "methods": [{"name": n} for n in ("NeRDF", "NeLF", "NeRDF+planes", "NeLF+planes")],
+              "right_sized": bench.right_sized(pts)}
+    placed = bench.write_plot(tmp_path / "p.png", result)
+    assert len(placed) >= 8
+    boxes = [Bbox.from_extents(*b) for _, b in placed]
+    assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+    styles = bench.plot_styles([p["method"] for p in pts] + ["NeRF teacher", "something new"])
+    assert len(set(styles.values())) == len(styles)
+    assert (tmp_path / "p.png").stat().st_size > 10_000
+
+
+def test_planes_vs_paper_pairs_equal_sizes():
+    pts = [_pt("NeRDF", 4, 128, 8, 27.0, 20.0, 100), _pt("NeRDF", 8, 384, 12, 28.0, 4.0, 900),
+           _pt("NeRDF+planes", 4, 128, 8, 30.0, 10.0, 150),
+           _pt("NeRDF+planes", 8, 384, 12, 32.5, 2.0, 1000),
+           _pt("NeLF+planes", 4, 128, None, 29.0, 11.0, 140)]  # no NeLF twin: left out
+    for p in pts:
+        p["params"], p["mb"] = 10, 1.0
+        if "+" in p["method"]:
+            p["baseline"], p["params"], p["mb"] = p["method"].split("+")[0], 30, 2.0
+    pairs = bench.planes_vs_paper(pts)
+    assert [(c["method"], c["size"]) for c in pairs] == [("NeRDF+planes", "D4-W128-K8"),
+                                                          ("NeRDF+planes", "D8-W384-K12")]
+    assert pairs[0]["psnr_gain_db"] == pytest.approx(3.0) and pairs[0]["fps_ratio"] == pytest.approx(0.5)
+    assert pairs[0]["params_ratio"] == pytest.approx(3.0) and pairs[0]["mb_ratio"] == pytest.approx(2.0)
+    ratios, notes = bench.compute_ratios(pts, {}, {}, None)
+    assert ratios["planes_minus_paper_db_at_equal_size"] == pytest.approx(4.5)  # the paper's size
+    assert ratios["planes_vs_paper_fps_at_equal_size"] == pytest.approx(0.5)
+    assert "D8-W384-K12" in notes["planes_vs_paper_fps_at_equal_size"]
 
 
 def test_bad_arguments_exit_2(tmp_path, capsys):
