@@ -368,15 +368,9 @@ def distil_and_export(head: str, teacher, dataset, settings: dict, seed: int, st
     cfg = StudentConfig(head=head, depth=depth, width=width, n_samples=settings["student_samples"],
                         **({"n_fourier": k} if head == "fourier" else {}))
     steps = settings["steps"]
-    # The ray bank stores exactly vdc_samples teacher samples per ray: no more than the teacher
-    # has (the --quick teacher's 16 + 16 are fewer than the default 64).
-    tcfg = getattr(teacher, "config", None)
-    tcfg = tcfg if isinstance(tcfg, dict) else {}
-    n_teacher = int(tcfg.get("n_coarse", 0)) + int(tcfg.get("n_fine", 0))
-    vdc = min(DistillConfig.vdc_samples, n_teacher) if n_teacher else DistillConfig.vdc_samples
     dcfg = DistillConfig(steps=steps, batch_rays=settings["batch"],
                          warmup_steps=max(1, min(100, steps // 10)), eval_every=0,
-                         checkpoint_every=0, seed=seed, vdc_samples=vdc)
+                         checkpoint_every=0, seed=seed)
     train_cams, _ = dataset.subset("train")
     held = HeldOut(*dataset.subset("test"))
     t0 = time.monotonic()

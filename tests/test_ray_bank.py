@@ -278,3 +278,16 @@ def test_final_finetune_trains_on_the_training_pixels(tiny_forward, tmp_path):
                                        finetune=0.2), tmp_path / "f.pt", train_images=images)
     assert metrics["finetune_steps"] == 10      # the last 20 % of 50 steps
     assert metrics["ray_bank"]["rays_handed_out"] == 40 * 256
+
+
+def test_a_teacher_with_fewer_samples_than_the_vdc_asks_for_still_distils(tiny_forward, tmp_path):
+    _, analytic = tiny_forward
+
+    class CoarseTeacher:   # renders 32 samples a ray; the VDC's default asks for 64
+        def render(self, o, d):
+            r = analytic.render(o, d)
+            r.s, r.sigma_s = r.s[:, ::8], r.sigma_s[:, ::8]
+            return r
+
+    metrics, _ = distil(tiny_forward, tmp_path / "s.pt", 5, teacher=CoarseTeacher())
+    assert metrics["steps"] == 5

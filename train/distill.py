@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 
-from nerdf.runtime.cameras import camera_rays
+from nerdf.runtime.cameras import camera_rays, rays_for_pixels
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.device import bf16_is_fast, mixed_precision, pick_device  # noqa: F401
@@ -166,15 +166,18 @@ class BankedBatches:
         self.cfg = cfg
         chunk = lockstep_chunk(cfg.batch_rays, cfg.bank_max_uses)
         poses = max(1, round(cfg.poses_per_batch * chunk / cfg.batch_rays))
-        self.stream = TeacherStream(teacher, train_cameras, rig, chunk, poses, cfg.vdc_samples,
+        # The bank stores a fixed number of teacher samples per ray: vdc_samples, or fewer when
+        # the teacher renders fewer (a small teacher). One probe ray tells.
+        vdc = min(cfg.vdc_samples, teacher_samples(teacher, train_cameras[0]))
+        self.stream = TeacherStream(teacher, train_cameras, rig, chunk, poses, vdc,
                                     cfg.ovs, cfg.seed, rank)
-        capacity = capacity_for(cfg.bank_mb, cfg.vdc_samples)
+        capacity = capacity_for(cfg.bank_mb, vdc)
         warm = chunk * cfg.bank_max_uses ** 2  # = batch * max_uses rays (rounded up to chunks)
         if capacity < warm + chunk:
             raise ValueError(f"--bank-mb {cfg.bank_mb} holds {capacity} rays; this batch and "
                              f"--bank-max-uses need at least {warm + chunk} "
-                             f"({(warm + chunk) * bytes_per_ray(cfg.vdc_samples) / 2**20:.1f} MB)")
-        self.bank = RayBank(capacity, cfg.vdc_samples, cfg.bank_max_uses)
+                             f"({(warm + chunk) * bytes_per_ray(vdc) / 2**20:.1f} MB)")
+        self.bank = RayBank(capacity, vdc, cfg.bank_max_uses)
         self.warm_chunks = warm // chunk
         self.generator = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
         self.next_chunk = 0          # the stream position the bank has consumed up to
@@ -235,6 +238,16 @@ class BankedBatches:
         self.next_chunk = int(state.get("next_chunk", 0))
         if "bank" in state and not self.bank.load_state_dict(state["bank"]):
             log("ray bank: the checkpoint kept no rays (too many were live); refilling from the teacher")
+
+
+def teacher_samples(teacher, camera) -> int:
+    """How many samples along a ray the teacher renders (one probe ray through the centre)."""
+    o, d = rays_for_pixels(camera, np.array([camera.width / 2]), np.array([camera.height / 2]))
+    device = teacher_device(teacher)
+    with torch.no_grad():
+        out = teacher.render(torch.from_numpy(o).float().to(device),
+                             torch.from_numpy(d).float().to(device))
+    return int(out.s.shape[1])
 
 
 class PixelBatches:
