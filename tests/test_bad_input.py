@@ -408,3 +408,18 @@ def test_debug_shows_the_traceback(model, student_ckpt, tmp_path, capsys):
         assert code == 2, (prog, err[-1000:])
         assert "Traceback (most recent call last)" in err, prog
         assert err.strip().splitlines()[-1].startswith(f"{prog}: error:"), (prog, err[-500:])
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--teacher-cache", "32"], ("--teacher-cache", "ray bank", "--bank-max-uses")),
+    (["--bank-max-uses", "0"], ("--bank-max-uses", "1..1000")),
+    (["--bank-mb", "0"], ("--bank-mb", "> 0")),
+    (["--mining", "1.5"], ("--mining", "0..1")),
+    (["--finetune", "0.95"], ("--finetune", "0..0.9")),
+    (["--teacher-threads", "0"], ("--teacher-threads", ">= 1")),
+])
+def test_train_ray_bank_flags(tmp_path, capsys, flags, words):
+    code = train_main(["student", "--scene", "builtin:forward", "--cache", str(tmp_path / "c"),
+                       "-o", str(tmp_path / "s.pt"), "--steps", "1", "--quiet", *flags])
+    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", *words)
+    assert not (tmp_path / "s.pt").exists() and not (tmp_path / "c").exists()   # checked first

@@ -187,6 +187,23 @@ MAX_GRID_RES = 2048
 MAX_GRID_LEVELS = 8
 
 
+def _check_bank_flags(args) -> None:
+    """The ray bank's and the fine-tune's flags, checked before any data is loaded."""
+    if args.teacher_cache is not None:
+        raise ValueError("--teacher-cache was replaced by the ray bank: use --bank-max-uses N "
+                         "(how often a teacher ray may be reused) and --bank-mb")
+    if not 0.0 <= args.finetune <= 0.9:
+        raise ValueError(f"--finetune must be in 0..0.9, got {args.finetune}")
+    if not 0.0 <= args.mining <= 1.0:
+        raise ValueError(f"--mining must be in 0..1, got {args.mining}")
+    if not 1 <= args.bank_max_uses <= 1000:
+        raise ValueError(f"--bank-max-uses must be in 1..1000, got {args.bank_max_uses}")
+    if not args.bank_mb > 0:
+        raise ValueError(f"--bank-mb must be > 0, got {args.bank_mb}")
+    if args.teacher_threads is not None and args.teacher_threads < 1:
+        raise ValueError(f"--teacher-threads must be >= 1, got {args.teacher_threads}")
+
+
 def _check_grid_flags(args) -> None:
     """Clear errors naming the flag, before anything is loaded."""
     if not 2 <= args.grid_res <= MAX_GRID_RES:
@@ -211,6 +228,7 @@ def run_student(args) -> int:
     from nerdf.train.teachers import load_teacher
 
     _check_grid_flags(args)
+    _check_bank_flags(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.scene:
@@ -240,19 +258,6 @@ def run_student(args) -> int:
                                 grid_combine=args.grid_combine, grid_lr_scale=args.grid_lr_scale)
     if args.poses_per_batch < 1:
         raise ValueError(f"--poses-per-batch must be >= 1, got {args.poses_per_batch}")
-    if args.teacher_cache is not None:
-        raise ValueError("--teacher-cache was replaced by the ray bank: use --bank-max-uses N "
-                         "(how often a teacher ray may be reused) and --bank-mb")
-    if not 0.0 <= args.finetune <= 0.9:
-        raise ValueError(f"--finetune must be in 0..0.9, got {args.finetune}")
-    if not 0.0 <= args.mining <= 1.0:
-        raise ValueError(f"--mining must be in 0..1, got {args.mining}")
-    if not 1 <= args.bank_max_uses <= 1000:
-        raise ValueError(f"--bank-max-uses must be in 1..1000, got {args.bank_max_uses}")
-    if not args.bank_mb > 0:
-        raise ValueError(f"--bank-mb must be > 0, got {args.bank_mb}")
-    if args.teacher_threads is not None and args.teacher_threads < 1:
-        raise ValueError(f"--teacher-threads must be >= 1, got {args.teacher_threads}")
     steps = args.steps if args.steps or args.minutes else 20000
     extra: dict = {}
     if args.size == "auto":
