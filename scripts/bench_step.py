@@ -52,7 +52,8 @@ from pathlib import Path
 import torch
 
 from nerdf.train import compositing as comp
-from nerdf.train.distill import bf16_is_fast, vdc_loss
+from nerdf.train.device import bf16_is_fast
+from nerdf.train.distill import vdc_loss
 from nerdf.train.student import Student, StudentConfig
 from nerdf.train.view_sampling import make_sampler, sample_rays
 
