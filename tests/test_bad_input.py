@@ -423,3 +423,16 @@ def test_train_ray_bank_flags(tmp_path, capsys, flags, words):
                        "-o", str(tmp_path / "s.pt"), "--steps", "1", "--quiet", *flags])
     assert_bad_input(code, capsys.readouterr().err, "nerdf-train", *words)
     assert not (tmp_path / "s.pt").exists() and not (tmp_path / "c").exists()   # checked first
+
+
+def test_test_views_scores_an_evenly_spaced_subset(tmp_path, capsys):
+    make_llff(tmp_path / "llff", n=24)   # LLFF holds out every 8th view: 0, 8, 16
+    out = tmp_path / "t.pt"
+    code = train_main(["teacher", str(tmp_path / "llff"), "-o", str(out), "--steps", "2",
+                       "--test-views", "2", "--quiet", "--threads", "1"])
+    assert code == 0, capsys.readouterr().err
+    metrics = json.loads(out.with_name("t.pt.metrics.json").read_text())
+    assert len(metrics["psnr_test_per_view"]) == 2
+    code = train_main(["teacher", str(tmp_path / "llff"), "-o", str(out), "--steps", "2",
+                       "--test-views", "0", "--quiet"])
+    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "--test-views", ">= 1")

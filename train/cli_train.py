@@ -45,6 +45,9 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene-views", type=int, default=30)
     p.add_argument("--scene-size", default="128x96", help="built-in scene WxH")
     p.add_argument("--factor", type=int, default=None, help="image downscale factor (LLFF)")
+    p.add_argument("--test-views", type=int, default=None,
+                   help="score on this many held-out views, evenly spaced over the test split "
+                        "(default: all; Blender's lego has 200)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -162,6 +165,8 @@ def _size(text: str) -> tuple[int, int]:
 
 def _load_data(spec: str, args):
     """A dataset from a folder or a built-in spec, plus the builtin teacher when it is one."""
+    import numpy as np
+
     from nerdf.train import builtin
     from nerdf.train.datasets import load_dataset
 
@@ -169,7 +174,15 @@ def _load_data(spec: str, args):
         w, h = _size(args.scene_size)
         return builtin.load_builtin(spec, args.cache or builtin.DEFAULT_CACHE, args.scene_views, w, h, args.seed,
                                     log=lambda m: print(m, file=sys.stderr))
-    return load_dataset(spec, factor=args.factor), None
+    dataset = load_dataset(spec, factor=args.factor)
+    if args.test_views is not None:
+        if args.test_views < 1:
+            raise ValueError(f"--test-views must be >= 1, got {args.test_views}")
+        test = list(dataset.split.get("test", []))
+        if len(test) > args.test_views:
+            keep = np.linspace(0, len(test) - 1, args.test_views).round().astype(int)
+            dataset.split["test"] = [test[i] for i in keep]
+    return dataset, None
 
 
 def _with_pose_distribution(dataset):
