@@ -51,6 +51,44 @@ def _number(value: Any, field: str) -> float:
     return x
 
 
+# How far a world_from_file's bottom row may be from 0 0 0 1, and its rotation part (divided by
+# the scale) from orthonormal: max |R^T R - I|, the tolerance runtime.poses uses for poses.
+BOTTOM_ROW_TOL = 1e-6
+ORTHO_TOL = 1e-3
+
+
+def similarity_matrix(value: Any, field: str = "world_from_file") -> list[list[float]]:
+    """A 4x4 similarity (s R | t; R a rotation, s > 0) as nested lists of floats.
+
+    Accepts nested rows (lists, tuples or anything with ``tolist()``, e.g. a numpy array); raises
+    ContractError naming ``field`` otherwise. Pure Python: the contract needs no numpy.
+    """
+    if hasattr(value, "tolist"):
+        value = value.tolist()
+    if not isinstance(value, (list, tuple)) or len(value) != 4 or not all(
+            isinstance(row, (list, tuple)) and len(row) == 4 for row in value):
+        raise ContractError(f"{field} must be a 4x4 matrix (4 rows of 4 numbers), got "
+                            f"{value!r:.80}")
+    m = [[_number(x, f"world_from_file[{r}][{c}]") for c, x in enumerate(row)]
+         for r, row in enumerate(value)]
+    if max(abs(a - b) for a, b in zip(m[3], (0.0, 0.0, 0.0, 1.0))) > BOTTOM_ROW_TOL:
+        raise ContractError(f"{field} bottom row must be [0, 0, 0, 1], got {m[3]}")
+    a = [row[:3] for row in m[:3]]
+    det = (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+           - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+           + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))
+    if not det > 0:
+        raise ContractError(f"{field} must keep handedness (det {det:.4g} <= 0)")
+    scale = det ** (1.0 / 3.0)
+    for i in range(3):
+        for j in range(3):
+            dot = sum(a[k][i] * a[k][j] for k in range(3)) / (scale * scale)
+            if abs(dot - (1.0 if i == j else 0.0)) > ORTHO_TOL:
+                raise ContractError(f"{field} must be a rotation, uniform scale and translation")
+    m[3] = [0.0, 0.0, 0.0, 1.0]
+    return m
+
+
 @dataclass
 class SceneInfo:
     """How rays of a scene are parameterised; identical in checkpoints and model files.
@@ -66,6 +104,11 @@ class SceneInfo:
         default_camera: a camera in our JSON schema (runtime.poses), used when a pose file gives
             no intrinsics.
         pose_distribution: statistics of the TRAINING poses (runtime.pose_stats.pose_risk reads them).
+        world_from_file: the capture's frame, a 4x4 similarity (rotation, uniform scale,
+            translation; nested rows) with x_model = world_from_file @ x_file: what the dataset
+            loader applied to the capture's own pose files (LLFF recentring, nerfstudio
+            rescaling; the identity for Blender). None when unknown (models and checkpoints
+            made before it was recorded, procedural scenes): poses are then in the model's frame.
     """
 
     kind: str
@@ -76,6 +119,7 @@ class SceneInfo:
     pos_scale: float = 1.0
     default_camera: dict | None = None
     pose_distribution: dict = field(default_factory=dict)
+    world_from_file: list | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("ndc", "bounded"):
@@ -91,6 +135,8 @@ class SceneInfo:
                                 f"{self.background!r:.60}")
         self.background = [_number(c, "background") for c in self.background]
         self.pos_scale = _number(self.pos_scale, "pos_scale")
+        if self.world_from_file is not None:
+            self.world_from_file = similarity_matrix(self.world_from_file, "scene.world_from_file")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -179,6 +179,14 @@ class NerdfModel:
         return self._metadata["scene"]
 
     @property
+    def world_from_file(self) -> np.ndarray | None:
+        """[4, 4] similarity from the capture's frame to the model's (x_model = M @ x_file), or
+        None when the model does not carry it (files exported before it was recorded, procedural
+        scenes): poses in the capture's own files can then not be placed."""
+        m = self.scene.world_from_file
+        return None if m is None else np.asarray(m, np.float64)
+
+    @property
     def head(self) -> str:
         return self._metadata["head"]
 

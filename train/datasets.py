@@ -78,7 +78,8 @@ class Dataset:
         cameras: N cameras, c2w in the loaded frame, intrinsics at the loaded resolution.
         images: [N, H, W, 3] float32 in [0, 1], RGBA composited over ``scene.background``.
         split: "train", "test" (and "val" when the dataset has it) -> indices into cameras/images.
-        scene: the SceneInfo the model will carry (pose_distribution left empty).
+        scene: the SceneInfo the model will carry (pose_distribution left empty; its
+            world_from_file is the one below).
         depths: [N, H, W] float32 z-depth in loaded units (the ray parameter t), or None when no
             view has a depth map (views without one, when others have it, are NaN).
         world_from_file: [4, 4] similarity, x_loaded = world_from_file @ x_file.
@@ -362,7 +363,10 @@ def _holdout_split(n: int, holdout: int) -> dict[str, list[int]]:
 
 
 def _scene(kind: str, near: float, far: float, background: np.ndarray, cameras: list[Camera],
-           split: dict[str, list[int]], pos_scale: float, where: Path) -> SceneInfo:
+           split: dict[str, list[int]], pos_scale: float, where: Path,
+           world_from_file: np.ndarray) -> SceneInfo:
+    """The SceneInfo a model trained on these cameras carries, world_from_file included (so the
+    capture's own pose files can be rendered in the model's frame, runtime.poses)."""
     first = split["train"][0] if split.get("train") else 0
     cam = cameras[first]
     ndc = None
@@ -371,7 +375,7 @@ def _scene(kind: str, near: float, far: float, background: np.ndarray, cameras: 
     try:
         return SceneInfo(kind=kind, near=near, far=far, background=[float(c) for c in background],
                          ndc=ndc, pos_scale=pos_scale, default_camera=cam.to_dict(),
-                         pose_distribution={})
+                         pose_distribution={}, world_from_file=world_from_file)
     except ContractError as err:
         raise DatasetError(f"{where}: {err}") from None
 
@@ -588,7 +592,7 @@ def _plan_llff(root: Path, *, factor, background, max_views, splits, holdout, ki
     focal = float(hwf[2]) / total
     cameras = [_camera(loaded[i], (focal, focal), (w / 2.0, h / 2.0), (h, w), files[i].stem,
                        f"{pb} view {i}") for i in keep]
-    scene = _scene(kind, near_v, far_v, bg, cameras, split, pos_scale, pb)
+    scene = _scene(kind, near_v, far_v, bg, cameras, split, pos_scale, pb, world_from_file)
 
     _check_stacked_depth(root / "depth.npy", n, (h0, w0))
     all_refs = _find_depths(root, files, [None] * n, [(root / "depth.npy", list(range(n)))])
@@ -716,7 +720,7 @@ def _plan_blender(root: Path, *, factor, background, max_views, splits, near, fa
     keep, split = _select(split_of, splits, max_views)
     cameras = _scaled_cameras([mats[i] for i in keep], [intr[i] for i in keep], size, load_factor,
                               [files[i].stem for i in keep], [wheres[i] for i in keep])
-    scene = _scene("bounded", near_v, far_v, bg, cameras, split, far_v, root)
+    scene = _scene("bounded", near_v, far_v, bg, cameras, split, far_v, root, np.eye(4))
 
     stacked = [(root / f"depth_{s}.npy", idx) for s, idx in split_of.items()]
     stacked.append((root / "depth.npy", list(range(n))))
@@ -826,7 +830,7 @@ def _plan_nerfstudio(root: Path, *, factor, background, max_views, splits, holdo
     cameras = _scaled_cameras([loaded[i] for i in keep], [intr[i] for i in keep], size,
                               load_factor, [files[i].stem for i in keep],
                               [wheres[i] for i in keep])
-    scene = _scene("bounded", near_v, far_v, bg, cameras, split, far_v, path)
+    scene = _scene("bounded", near_v, far_v, bg, cameras, split, far_v, path, world_from_file)
 
     rels = [f.relative_to(root) if f.is_relative_to(root) else None for f in files]
     _check_stacked_depth(root / "depth.npy", n, size)
