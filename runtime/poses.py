@@ -13,6 +13,17 @@ Formats, told apart by content (not by file name):
 - LLFF ``poses_bounds.npy``: an (N, 17) array, each row a 3x5 [down, right, back, translation,
   hwf] matrix followed by the near/far bounds.
 
+Pose frames. A model is trained in the frame its dataset loader moved the capture into (LLFF
+recentring and rescaling, nerfstudio rescaling; ``x_model = world_from_file @ x_file``) and
+carries that similarity as ``scene.world_from_file``. Files in the capture's own formats
+(CAPTURE_FORMATS) hold poses in the capture's frame; our camera JSON holds poses in the model's
+frame, as does a camera_path.json that write_camera_path marked ``"nerdf_frame": "model"``.
+``load_pose_file(..., frame="auto")`` picks the frame from that (see resolve_pose_frame) and
+says which it used; ``load_poses`` applies a world_from_file only when it is given one.
+
+This module is also the one reader of the capture formats' pose conventions for training
+(train/datasets.py uses PINHOLE_MODELS, llff_to_opengl and average_pose from here).
+
 Every pose is checked (shape, finite numbers, orthonormal rotation, bottom row 0 0 0 1) and every
 failure raises PoseError whose message names the file, the frame and the field, e.g.
 ``camera_path.json: frame 3: camera_to_world must have 16 numbers ..., got 15``.
@@ -27,6 +38,8 @@ import tempfile
 from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -51,12 +64,35 @@ FORMATS = ("nerdf camera json", "nerdf camera list", "blender transforms", "nerf
 # Lens models whose pinhole part we can use (distortion of the capture camera does not matter for
 # rendering a new, ideal pinhole view); anything else is not a pinhole camera at all.
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "OPENCV", "SIMPLE_RADIAL", "RADIAL")
+# Formats whose poses are in the capture's frame (where load_pose_file's "auto" applies the model's
+# world_from_file); our camera JSON is in the model's frame.
+CAPTURE_FORMATS = ("blender transforms", "nerfstudio transforms", "nerfstudio camera_path",
+                   "llff poses_bounds.npy")
+POSE_FRAMES = ("auto", "model", "capture")
+FRAME_KEY = "nerdf_frame"          # camera_path.json: which frame write_camera_path wrote
 _NPY_MAGIC = b"\x93NUMPY"
 _MISSING = object()
 
 
 class PoseError(ValueError):
     """A pose file or camera description is invalid; the message names file, frame and field."""
+
+
+def is_pinhole_model(model: Any) -> bool:
+    """Whether a ``camera_model`` value (COLMAP / nerfstudio name, any case) is a pinhole camera."""
+    return isinstance(model, str) and model.upper() in PINHOLE_MODELS
+
+
+def llff_to_opengl(poses: np.ndarray) -> np.ndarray:
+    """LLFF [N, 3, 5] rows [down, right, back, translation, hwf] -> [N, 4, 4] OpenGL c2w
+    ([right, up, back] axes), in the file's frame. No checks: callers validate."""
+    poses = np.asarray(poses, np.float64)
+    c2w = np.tile(np.eye(4), (len(poses), 1, 1))
+    c2w[:, :3, 0] = poses[:, :, 1]
+    c2w[:, :3, 1] = -poses[:, :, 0]
+    c2w[:, :3, 2] = poses[:, :, 2]
+    c2w[:, :3, 3] = poses[:, :, 3]
+    return c2w
 
 
 # --------------------------------------------------------------------------- small validators
@@ -352,7 +388,7 @@ def _parse_transforms(doc: dict, loc_file: str, default: Camera | None,
     for i, loc, frame in _frame_objects(doc, "frames", "transform_matrix", loc_file):
         c2w = _pose(frame["transform_matrix"], loc, "transform_matrix")
         model = _get(frame, doc, "camera_model")
-        if model is not _MISSING and (not isinstance(model, str) or model.upper() not in PINHOLE_MODELS):
+        if model is not _MISSING and not is_pinhole_model(model):
             raise _fail(loc, f"camera_model {model!r} is not a pinhole model ({', '.join(PINHOLE_MODELS)})")
 
         fl_x, fl_y = _get(frame, doc, "fl_x"), _get(frame, doc, "fl_y")
@@ -454,9 +490,7 @@ def _parse_llff(path: Path, loc_file: str) -> list[Camera]:
         if not np.all(np.isfinite(row[15:])):
             raise _fail(loc, "bounds have non-finite numbers")
         m = row[:15].reshape(3, 5)
-        c2w = np.eye(4)
-        # [down, right, back] -> OpenGL [right, up, back]
-        c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = m[:, 1], -m[:, 0], m[:, 2], m[:, 3]
+        c2w = llff_to_opengl(m[None])[0]
         _check_pose(c2w, loc, "pose")
         height, width, focal = m[:, 4]
         h = _size(round(height) if abs(height - round(height)) < 1e-3 else height, loc, "hwf height")
@@ -507,6 +541,15 @@ def _to_world(cams: list[Camera], world_from_file: Any, loc_file: str) -> list[C
         _check_pose(c2w, f"{loc_file}: frame {i}", "world_from_file @ pose")
         out.append(Camera(c2w, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, cam.name))
     return out
+
+
+def to_model_frame(cameras: Sequence[Camera], world_from_file: Any, where: str = ""
+                   ) -> list[Camera]:
+    """Cameras in a capture's frame -> the model's frame (x_model = world_from_file @ x_file);
+    rotations stay orthonormal, intrinsics unchanged. Raises PoseError naming ``where``."""
+    if world_from_file is None:
+        raise _fail(where, "world_from_file is required to map poses from the capture's frame")
+    return _to_world(list(cameras), world_from_file, where)
 
 
 def _override_size(width: Any, height: Any) -> tuple[int | None, int | None]:
@@ -571,6 +614,36 @@ def detect_format(doc: Any) -> str:
                     f"{', '.join(FORMATS)}")
 
 
+def _read_pose_file(path: str | os.PathLike, default: Camera | None, has_pose: bool,
+                    size: tuple[int | None, int | None]) -> tuple[str, list[Camera], str | None]:
+    """(format, cameras in the file's own frame, the frame the file declares or None)."""
+    p = Path(path)
+    loc_file = str(path)
+    try:
+        with open(p, "rb") as fh:
+            magic = fh.read(len(_NPY_MAGIC))
+    except OSError as err:
+        raise _fail(loc_file, f"cannot read ({err.strerror or err})") from None
+    if magic == _NPY_MAGIC:
+        return "llff poses_bounds.npy", _parse_llff(p, loc_file), None
+    doc = _read_json(p, loc_file)
+    try:
+        fmt = detect_format(doc)
+    except PoseError as err:
+        raise _fail(loc_file, str(err)) from None
+    declared = None
+    if fmt == "nerfstudio camera_path":
+        declared = doc.get(FRAME_KEY)
+        if declared is not None and declared not in ("model", "capture"):
+            raise _fail(loc_file, f"{FRAME_KEY} must be 'model' or 'capture', got {declared!r:.40}")
+        cams = _parse_camera_path(doc, loc_file)
+    elif fmt.endswith("transforms"):
+        cams = _parse_transforms(doc, loc_file, default, size)
+    else:
+        cams = _parse_ours(doc, loc_file, default, has_pose)
+    return fmt, cams, declared
+
+
 def load_poses(path: str | os.PathLike, default_camera: dict | Camera | None = None,
                width: int | None = None, height: int | None = None,
                world_from_file: Any = None) -> list[Camera]:
@@ -584,36 +657,81 @@ def load_poses(path: str | os.PathLike, default_camera: dict | Camera | None = N
             and the other follows each camera's aspect ratio.
         world_from_file: optional 4x4 similarity (rotation, uniform scale, translation) mapping the
             file's world frame into the model's (e.g. LLFF recentring); poses become
-            ``[R_w R | s R_w t + t_w]``, so their rotations stay orthonormal.
+            ``[R_w R | s R_w t + t_w]``, so their rotations stay orthonormal. None: the poses are
+            used as they are (load_pose_file chooses it from the file's format).
     Returns:
         list of Camera (c2w OpenGL camera-to-world), at least one.
     Raises:
         PoseError naming the file, the frame index and the field.
     """
-    p = Path(path)
-    loc_file = str(path)
     size = _override_size(width, height)
     default, has_pose = _default(default_camera)
-    try:
-        with open(p, "rb") as fh:
-            magic = fh.read(len(_NPY_MAGIC))
-    except OSError as err:
-        raise _fail(loc_file, f"cannot read ({err.strerror or err})") from None
-    if magic == _NPY_MAGIC:
-        cams = _parse_llff(p, loc_file)
-    else:
-        doc = _read_json(p, loc_file)
-        try:
-            fmt = detect_format(doc)
-        except PoseError as err:
-            raise _fail(loc_file, str(err)) from None
-        if fmt == "nerfstudio camera_path":
-            cams = _parse_camera_path(doc, loc_file)
-        elif fmt.endswith("transforms"):
-            cams = _parse_transforms(doc, loc_file, default, size)
+    _, cams, _ = _read_pose_file(path, default, has_pose, size)
+    return _resize(_to_world(cams, world_from_file, str(path)), size, str(path))
+
+
+@dataclass(frozen=True)
+class PoseFile:
+    """What load_pose_file read: the cameras (in the model's frame), the file's format (one of
+    FORMATS) and the frame its poses were taken to be in ("model" or "capture")."""
+
+    cameras: list[Camera]
+    format: str
+    frame: str
+
+
+def resolve_pose_frame(requested: str, fmt: str, world_from_file: Any,
+                       declared: str | None = None, where: str = "") -> str:
+    """The frame ("model" or "capture") poses of a file of format ``fmt`` are in.
+
+    Args:
+        requested: "auto", "model" or "capture". "auto": the frame the file declares (a
+            camera_path.json written by write_camera_path), else "capture" for CAPTURE_FORMATS
+            when the model carries a world_from_file, else "model".
+        world_from_file: the model's ``scene.world_from_file`` (None: the model does not know its
+            capture's frame).
+        declared: the file's own ``nerdf_frame``, if any.
+    Raises:
+        PoseError for an unknown request, and for "capture" (asked for, or declared by the file)
+        when the model has no world_from_file.
+    """
+    if requested not in POSE_FRAMES:
+        raise _fail(where, f"pose frame must be one of {', '.join(POSE_FRAMES)}, got "
+                           f"{requested!r:.40}")
+    if requested == "auto":
+        if declared is not None:
+            requested = declared
         else:
-            cams = _parse_ours(doc, loc_file, default, has_pose)
-    return _resize(_to_world(cams, world_from_file, loc_file), size, loc_file)
+            capture = fmt in CAPTURE_FORMATS and world_from_file is not None
+            return "capture" if capture else "model"
+    if requested == "capture" and world_from_file is None:
+        raise _fail(where, "poses in the capture's frame need the model's scene.world_from_file, "
+                           "which this model does not carry (exported before it was recorded, "
+                           "or not trained on a capture); give poses in the model's frame "
+                           "(pose frame 'model')")
+    return requested
+
+
+def load_pose_file(path: str | os.PathLike, *, frame: str = "auto", world_from_file: Any = None,
+                   default_camera: dict | Camera | None = None, width: int | None = None,
+                   height: int | None = None) -> PoseFile:
+    """Read a pose file and bring its poses into the model's frame.
+
+    Args:
+        frame: "auto" | "model" | "capture" (see resolve_pose_frame).
+        world_from_file: the model's ``scene.world_from_file`` (x_model = M @ x_file) or None.
+        default_camera, width, height: as for load_poses.
+    Returns:
+        PoseFile(cameras in the model's frame, format, frame used).
+    Raises:
+        PoseError naming the file (and frame index and field).
+    """
+    size = _override_size(width, height)
+    default, has_pose = _default(default_camera)
+    fmt, cams, declared = _read_pose_file(path, default, has_pose, size)
+    used = resolve_pose_frame(frame, fmt, world_from_file, declared, str(path))
+    cams = _to_world(cams, world_from_file if used == "capture" else None, str(path))
+    return PoseFile(_resize(cams, size, str(path)), fmt, used)
 
 
 # --------------------------------------------------------------------------- writing
@@ -626,9 +744,13 @@ def _is_plain(cam: Camera) -> bool:
             and math.isclose(cam.cy, 0.5 * cam.height, rel_tol=0, abs_tol=1e-9))
 
 
-def write_camera_path(path: str | os.PathLike, cameras: Sequence[Camera], fps: float = 30.0) -> None:
+def write_camera_path(path: str | os.PathLike, cameras: Sequence[Camera], fps: float = 30.0,
+                      frame: str | None = "model") -> None:
     """Write cameras as a nerfstudio camera_path.json (readable by load_poses and ns-render).
 
+    ``frame`` ("model", "capture" or None) is written as ``nerdf_frame``, so nerdf-render's
+    "auto" pose frame reads the file in the frame it was made in (nerfstudio ignores the key);
+    the default "model" fits paths made from a dataset's loaded cameras or a model's metadata.
     All cameras must share one size. A camera that is not plain (fx != fy or an off-centre
     principal point) also gets a ``nerdf_intrinsics`` {fx, fy, cx, cy} entry, which load_poses
     prefers over ``fov``; nerfstudio ignores it.
@@ -636,6 +758,8 @@ def write_camera_path(path: str | os.PathLike, cameras: Sequence[Camera], fps: f
     if not cameras:
         raise PoseError(f"{path}: no cameras to write")
     fps = _positive(fps, str(path), "fps")
+    if frame not in (None, "model", "capture"):
+        raise PoseError(f"{path}: frame must be 'model', 'capture' or None, got {frame!r:.40}")
     w, h = cameras[0].width, cameras[0].height
     frames = []
     for i, cam in enumerate(cameras):
@@ -658,6 +782,8 @@ def write_camera_path(path: str | os.PathLike, cameras: Sequence[Camera], fps: f
         "seconds": len(frames) / fps,
         "camera_path": frames,
     }
+    if frame is not None:
+        doc[FRAME_KEY] = frame
     write_text_atomic(path, json.dumps(doc, indent=1) + "\n")
 
 
@@ -716,9 +842,21 @@ def _stack(cameras: Sequence[Camera]) -> np.ndarray:
 
 
 def average_pose(c2ws: np.ndarray) -> np.ndarray:
-    """[4, 4] mean pose of [N, 4, 4] cameras: mean position, mean backward axis, mean up."""
+    """[4, 4] mean pose of [N, 4, 4] cameras (NeRF's LLFF recentring and the spiral's centre).
+
+    Mean position; z = the normalised mean backward axis; x = (mean up) x z, normalised; y = z x x.
+    When the mean up is parallel to z (a full ring of cameras tilted about one axis, where both
+    means point along it) x is cameras[0]'s right axis made orthogonal to z, so the result stays
+    a rotation instead of amplifying rounding noise. Raises PoseError when the mean backward
+    axis is zero (no common view direction).
+    """
+    c2ws = np.asarray(c2ws, np.float64)
     z = _unit(c2ws[:, :3, 2].mean(0), "average_pose: mean view axis")
-    x = _unit(np.cross(c2ws[:, :3, 1].mean(0), z), "average_pose: mean up x mean view axis")
+    x = np.cross(c2ws[:, :3, 1].mean(0), z)
+    if not np.linalg.norm(x) > 1e-6:
+        right = c2ws[0, :3, 0]
+        x = right - (right @ z) * z
+    x = _unit(x, "average_pose: mean up x mean view axis")
     y = np.cross(z, x)
     out = np.eye(4)
     out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = x, y, z, c2ws[:, :3, 3].mean(0)

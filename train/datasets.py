@@ -44,6 +44,10 @@ import numpy as np
 
 from nerdf.runtime.cameras import Camera, CameraError
 from nerdf.runtime.contract import ContractError, SceneInfo
+# The capture formats' pose conventions are read in one place, torch-free: runtime.poses (which
+# nerdf-render uses on the same files). average_pose is re-exported for callers of this module.
+from nerdf.runtime.poses import (PINHOLE_MODELS, PoseError, average_pose, is_pinhole_model,
+                                 llff_to_opengl)
 
 FORMATS = ("llff", "blender", "nerfstudio")
 SPLITS = ("train", "val", "test")
@@ -60,7 +64,6 @@ BOUNDED_FAR_MARGIN = 1.1
 BLENDER_NEAR, BLENDER_FAR = 2.0, 6.0
 NERFSTUDIO_NEAR, NERFSTUDIO_FAR = 0.05, 2.0
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
-PINHOLE_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
 BUILTIN_GENERATOR = "nerdf builtin"
 
 
@@ -484,32 +487,8 @@ def _llff_folder(root: Path, hwf: np.ndarray, factor: int | None, pb: Path
     return folder, ratio, load_factor, (h, w)
 
 
-def _llff_to_opengl(poses: np.ndarray) -> np.ndarray:
-    """LLFF [N, 3, 5] [down, right, back, t, hwf] -> [N, 4, 4] c2w with [right, up, back] axes."""
-    c2w = np.tile(np.eye(4), (len(poses), 1, 1))
-    c2w[:, :3, 0] = poses[:, :, 1]
-    c2w[:, :3, 1] = -poses[:, :, 0]
-    c2w[:, :3, 2] = poses[:, :, 2]
-    c2w[:, :3, 3] = poses[:, :, 3]
-    return c2w
-
-
 def _normalize(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
-
-
-def average_pose(c2w: np.ndarray) -> np.ndarray:
-    """NeRF's average camera [4, 4] of poses [N, 4, 4]: mean centre, mean back axis, mean up axis.
-
-    The back axis is the normalised sum of the z axes; x = up x z and y = z x x, both normalised.
-    """
-    z = _normalize(c2w[:, :3, 2].sum(0))
-    up = c2w[:, :3, 1].sum(0)
-    x = _normalize(np.cross(up, z))
-    y = _normalize(np.cross(z, x))
-    out = np.eye(4)
-    out[:3, :4] = np.stack([x, y, z, c2w[:, :3, 3].mean(0)], axis=1)
-    return out
 
 
 def _axis_angles_deg(c2w: np.ndarray) -> np.ndarray:
@@ -556,11 +535,14 @@ def _plan_llff(root: Path, *, factor, background, max_views, splits, holdout, ki
             raise DatasetError(f"{f}: image is {size[1]}x{size[0]}, the others {w0}x{h0}")
 
     # Poses into the loaded frame: scale so BD_FACTOR * min(near) = 1, then recentre.
-    file_c2w = _llff_to_opengl(poses)
+    file_c2w = llff_to_opengl(poses)
     scale = 1.0 / (float(bounds.min()) * BD_FACTOR)
     scaled = file_c2w.copy()
     scaled[:, :3, 3] *= scale
-    inv_avg = np.linalg.inv(average_pose(scaled))
+    try:
+        inv_avg = np.linalg.inv(average_pose(scaled))
+    except PoseError as err:  # e.g. view axes that cancel out: no average camera to recentre on
+        raise DatasetError(f"{pb}: {err}") from None
     world_from_file = inv_avg @ np.diag([scale, scale, scale, 1.0])
     loaded = inv_avg @ scaled
     bounds_loaded = bounds * scale
@@ -737,7 +719,7 @@ def _plan_blender(root: Path, *, factor, background, max_views, splits, near, fa
 def _distortion(src: dict, where: str) -> dict:
     """Non-zero distortion coefficients of a frame or the top level; fails on non-pinhole models."""
     model = src.get("camera_model")
-    if model is not None and model not in PINHOLE_MODELS:
+    if model is not None and not is_pinhole_model(model):
         raise DatasetError(f"{where} key 'camera_model' is {model!r}; only pinhole cameras are "
                            f"supported ({', '.join(PINHOLE_MODELS)} with zero distortion)")
     return {k: src[k] for k in DISTORTION_KEYS
