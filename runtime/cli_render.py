@@ -9,6 +9,14 @@ POSE is any format runtime.poses reads (our camera JSON, Blender / nerfstudio tr
 nerfstudio camera_path, LLFF poses_bounds.npy); intrinsics and size it leaves out come from the
 model's default camera, and --width/--height rescale every camera.
 
+Pose frames (--pose-frame, default auto): a model is trained in the frame its loader moved the
+capture into and carries that similarity (scene.world_from_file). The capture's own files (LLFF
+poses_bounds.npy, Blender / nerfstudio transforms*.json, nerfstudio camera_path.json) are read in
+the capture's frame and mapped through it; our camera JSON, and camera paths nerdf wrote
+("nerdf_frame": "model"), are in the model's frame. --pose-frame model|capture overrides that.
+A model without world_from_file (older exports) reads every file in its own frame. The frame used
+is named on stderr and in --json ("pose_frame").
+
 Outputs in OUTDIR: frame_00000.png ... (8-bit rgb), or frame_00000.exr ... (float R, G, B,
 A = opacity, Z = depth); with --depth also depth_00000.png ... (colour-mapped inverse depth,
 near = bright, one range for the whole path so a video does not flicker). Every pose is parsed
@@ -29,6 +37,7 @@ from typing import Any, Callable
 
 from .cli_common import EXIT_BAD_INPUT, run_command
 from .pose_stats import RISK_3DB, RISK_INSIDE, risk_level
+from .poses import CAPTURE_FORMATS, POSE_FRAMES
 
 PROG = "nerdf-render"
 FORMATS = ("png", "exr")
@@ -65,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"rays per onnxruntime call (default {DEFAULT_CHUNK}; memory grows with it)")
     p.add_argument("--width", type=_positive_int, help="render width (intrinsics scale with it)")
     p.add_argument("--height", type=_positive_int, help="render height (intrinsics scale with it)")
+    p.add_argument("--pose-frame", default="auto", choices=POSE_FRAMES,
+                   help="frame of the poses in POSE: 'capture' (the capture's own frame, mapped "
+                        "through the model's world_from_file), 'model' (the frame the model was "
+                        "trained in), or 'auto' (default: capture for LLFF / Blender / nerfstudio "
+                        "files when the model carries world_from_file, else model)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--info", action="store_true", help="print the model's metadata as JSON and exit")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -126,6 +140,21 @@ def _warn_risk(risks: list[float] | None, cameras, pose: str) -> None:
           f"{named}); {expect}", file=sys.stderr)
 
 
+def _report_frame(poses, args: argparse.Namespace, model) -> None:
+    """One stderr line naming the frame the poses were read in (and a warning when a capture's
+    own file has to be read in the model's frame because the model lacks world_from_file)."""
+    if (poses.frame == "model" and poses.format in CAPTURE_FORMATS and args.pose_frame == "auto"
+            and model.scene.world_from_file is None):
+        print(f"{PROG}: warning: {args.pose}: {poses.format} poses are normally in the capture's "
+              f"frame, but {model.path.name} carries no world_from_file (exported before it was "
+              f"recorded?); reading them in the model's frame", file=sys.stderr)
+    elif not args.quiet:
+        how = ("capture's frame, mapped by the model's world_from_file" if poses.frame == "capture"
+               else "model's frame")
+        print(f"{PROG}: {args.pose}: {poses.format}, poses read in the {how} (--pose-frame "
+              f"{args.pose_frame})", file=sys.stderr)
+
+
 def _emit(text: str) -> None:
     """Print to stdout; a reader that went away (``| head``) is not an error."""
     try:
@@ -138,7 +167,7 @@ def _emit(text: str) -> None:
 def _render(args: argparse.Namespace) -> int:
     from .images import depth_range, depth_to_png, write_exr, write_png
     from .model import NerdfModel
-    from .poses import load_poses
+    from .poses import load_pose_file
 
     model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads)
     if args.info:
@@ -155,8 +184,12 @@ def _render(args: argparse.Namespace) -> int:
         raise NotADirectoryError(f"{out_dir}: output exists and is not a folder")
 
     # Parse and check every pose before rendering or creating anything.
-    cameras = load_poses(args.pose, default_camera=model.scene.default_camera,
-                         width=args.width, height=args.height)
+    poses = load_pose_file(args.pose, frame=args.pose_frame,
+                           world_from_file=model.scene.world_from_file,
+                           default_camera=model.scene.default_camera,
+                           width=args.width, height=args.height)
+    cameras = poses.cameras
+    _report_frame(poses, args, model)
     risks = pose_risks(model, cameras)
     _warn_risk(risks, cameras, args.pose)
 
@@ -193,6 +226,8 @@ def _render(args: argparse.Namespace) -> int:
         "provider": model.provider,
         "providers": model.providers,
         "width": cameras[0].width, "height": cameras[0].height,
+        "pose_format": poses.format,
+        "pose_frame": poses.frame,
         "format": args.format,
         "outputs": outputs,
         "depth_outputs": depth_outputs,

@@ -8,11 +8,17 @@ Endpoints
     GET  /healthz                 200 {"status": "ok"}
     GET  /info                    the model's metadata as JSON (no absolute paths) plus a
                                   "server" section (limits, providers, formats)
-    POST /render?format=png|exr   body: one camera in our JSON schema (docs/camera_json.md);
-                                  missing fields come from the model's default camera.
+    POST /render?format=png|exr&pose_frame=model|capture
+                                  body: one camera in our JSON schema (docs/camera_json.md);
+                                  missing fields come from the model's default camera. Its pose
+                                  is in the model's frame (pose_frame=model, the default; auto
+                                  means the same for this schema) or in the capture's frame
+                                  (pose_frame=capture: mapped through the model's
+                                  scene.world_from_file; 400 when the model has none).
                                   200 with image/png (8-bit, the bytes nerdf-render writes) or
                                   image/x-exr (float R, G, B, A = opacity, Z = depth), and the
-                                  headers X-Nerdf-Render-Ms and (when the model carries its
+                                  headers X-Nerdf-Render-Ms, X-Nerdf-Pose-Frame (the frame the
+                                  pose was read in) and (when the model carries its
                                   training-pose statistics) X-Nerdf-Pose-Risk and
                                   X-Nerdf-Pose-Risk-Level (inside / outside / far:
                                   runtime/pose_stats.py: risk_level).
@@ -74,6 +80,7 @@ MAX_CONNECTIONS = 64          # connections handled at once (each holds one thre
 SOCKET_TIMEOUT_S = 10.0       # per socket operation: a stalled client is let go after this
 DRAIN_LIMIT = 1 << 20         # an over-limit body up to this size is read and discarded so the
 #                               client sees the 413 instead of a connection reset
+QUERY_KEYS = ("format", "pose_frame")   # POST /render's query parameters
 ENDPOINTS = {"/healthz": ("GET", "HEAD"), "/info": ("GET", "HEAD"), "/render": ("POST",)}
 _DISCONNECTS = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError)
 
@@ -160,25 +167,39 @@ def parse_json_body(body: bytes) -> Any:
         raise HTTPError(400, "request body is not valid JSON: nested too deeply") from None
 
 
-def parse_query(query: str) -> str:
-    """The query string of POST /render -> image format ("png" default); HTTPError 400 otherwise."""
+def parse_render_query(query: str) -> tuple[str, str]:
+    """The query string of POST /render -> (image format, pose frame); "png" and "model" by
+    default ("auto" is "model": the body is our camera JSON). HTTPError 400 otherwise."""
     try:
         pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
     except ValueError:
         raise HTTPError(400, f"query string {query[:100]!r} is malformed") from None
-    fmt = "png"
+    fmt, frame = "png", "model"
     seen = set()
     for key, value in pairs:
-        if key != "format":
-            raise HTTPError(400, f"unknown query parameter {key[:50]!r} (expected: format)")
+        if key not in QUERY_KEYS:
+            raise HTTPError(400, f"unknown query parameter {key[:50]!r} (expected: "
+                                 f"{', '.join(QUERY_KEYS)})")
         if key in seen:
-            raise HTTPError(400, "query parameter format is given more than once")
+            raise HTTPError(400, f"query parameter {key} is given more than once")
         seen.add(key)
-        fmt = value.lower()
-        if fmt not in FORMATS:
-            raise HTTPError(400, f"format {value[:20]!r} is not supported "
-                                 f"(expected one of: {', '.join(FORMATS)})")
-    return fmt
+        if key == "format":
+            fmt = value.lower()
+            if fmt not in FORMATS:
+                raise HTTPError(400, f"format {value[:20]!r} is not supported "
+                                     f"(expected one of: {', '.join(FORMATS)})")
+        else:
+            frame = value.lower()
+            if frame not in ("auto", "model", "capture"):
+                raise HTTPError(400, f"pose_frame {value[:20]!r} is not supported "
+                                     f"(expected one of: auto, model, capture)")
+            frame = "model" if frame == "auto" else frame
+    return fmt, frame
+
+
+def parse_query(query: str) -> str:
+    """The query string of POST /render -> image format ("png" default); HTTPError 400 otherwise."""
+    return parse_render_query(query)[0]
 
 
 def check_resolution(width: int, height: int, limits: Limits) -> None:
@@ -213,9 +234,10 @@ class RenderService:
 
     def __init__(self, model: Any, limits: Limits, model_name: str = "model.onnx") -> None:
         from .images import encode_exr, encode_png  # OpenImageIO loads with the image module
-        from .poses import parse_camera_dict
+        from .poses import parse_camera_dict, to_model_frame
 
         self.model = model
+        self._to_model_frame = to_model_frame
         self.limits = limits
         self._encode_png, self._encode_exr = encode_png, encode_exr
         self._parse_camera = parse_camera_dict
@@ -228,11 +250,15 @@ class RenderService:
         self.default_camera = default if isinstance(default, dict) else model.default_camera
         dist = _scene_field(scene, "pose_distribution")
         self.pose_distribution = self._checked_distribution(dist)
+        self.world_from_file = _scene_field(scene, "world_from_file")
         info = public_json(dict(model.metadata))
         info["server"] = {
             "model_file": Path(model_name).name,
             "providers": list(getattr(model, "providers", []) or []),
             "formats": list(FORMATS),
+            # What pose_frame= accepts: "capture" only when the model carries world_from_file.
+            "pose_frames": ["model", "capture"] if self.world_from_file is not None else ["model"],
+            "pose_frame_default": "model",
             "limits": {k: v for k, v in dataclasses.asdict(limits).items()
                        if k in ("max_concurrency", "max_body", "max_pixels", "max_side",
                                 "queue_timeout")},
@@ -266,14 +292,23 @@ class RenderService:
 
         Raises HTTPError for every client mistake and for "all render slots are busy" (503).
         """
-        fmt = parse_query(query)
+        fmt, frame = parse_render_query(query)
+        if frame == "capture" and self.world_from_file is None:
+            raise HTTPError(400, "pose_frame=capture needs the model's scene.world_from_file, "
+                                 "which this model does not carry; send the pose in the model's "
+                                 "frame (pose_frame=model)")
         obj = parse_json_body(body)
+        if frame == "capture" and isinstance(obj, dict) and "camera_to_world" not in obj:
+            raise HTTPError(400, "request body: pose_frame=capture needs camera_to_world (the "
+                                 "default camera's pose is in the model's frame)")
         try:
             cam = self._parse_camera(obj, self.default_camera, where="request body")
+            if frame == "capture":
+                cam = self._to_model_frame([cam], self.world_from_file, "request body")[0]
         except ValueError as err:  # PoseError and the Camera's own checks
             raise HTTPError(400, str(err)) from None
         check_resolution(cam.width, cam.height, self.limits)
-        headers = {}
+        headers = {"X-Nerdf-Pose-Frame": frame}
         if self.pose_distribution is not None:
             try:
                 risk = float(self._pose_risk(self.pose_distribution, cam.c2w))
