@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -219,6 +220,59 @@ def test_llff_images_n_folder_gives_factor(tmp_path):
     make_llff(tmp_path / "b", full=(24, 32), folder="images_4", stored=(12, 16))
     with pytest.raises(DatasetError, match=r"IMG_000\.png.*hwf"):
         load_dataset(tmp_path / "b")
+
+
+def test_llff_default_factor_is_8(tmp_path):
+    # A capture whose poses say 4x the size of images_4/, with images_8/ beside it: the default
+    # is the field's factor 8 (images_8/), said in one line since images_4/ is finer; a factor
+    # still chooses, silently.
+    root = tmp_path / "a"
+    truth = make_llff(root, full=(48, 64), focal=56.0, folder="images_4", stored=(12, 16))
+    eighth = np.random.default_rng(3).integers(0, 256, size=(10, 6, 8, 3), dtype=np.uint8)
+    for i in range(10):
+        write_png(root / "images_8" / f"IMG_{i:03d}.png", eighth[i])
+    notes = []
+    d = load_dataset(root, log=notes.append)
+    assert (d.width, d.height, d.info["image_dir"], d.info["factor"]) == (8, 6, "images_8", 8)
+    assert d.cameras[0].fx == pytest.approx(7.0)
+    assert np.abs(d.images - eighth / 255.0).max() <= 1 / 255
+    four = load_dataset(root, factor=4, log=notes.append)
+    assert (four.width, four.height, four.info["image_dir"]) == (16, 12, "images_4")
+    assert np.abs(four.images - truth["pixels"] / 255.0).max() <= 1 / 255
+    assert len(notes) == 1 and notes[0] == d.info["default_downscale"]
+    assert "8x6" in notes[0] and "images_8/" in notes[0] and "factor 8" in notes[0]
+    assert summary(root, log=notes.append)["width"] == 8 and len(notes) == 2
+    # images_8/ alone (the shared horns layout): factor 8 is what is on disk, nothing to say.
+    shutil.rmtree(root / "images_4")
+    notes.clear()
+    assert load_dataset(root, log=notes.append).width == 8 and notes == []
+
+
+def test_llff_large_capture_defaults_to_factor_8_with_a_message(tmp_path, capsys):
+    # Poses for a 2400x1800 capture, only images_4/ (600x450) on disk: area-averaged x2 to 1/8.
+    root = tmp_path / "big"
+    truth = make_llff(root, n=3, full=(1800, 2400), focal=2000.0, folder="images_4",
+                      stored=(450, 600))
+    d = load_dataset(root)
+    line = capsys.readouterr().err.strip()
+    assert (d.width, d.height, d.info["factor"]) == (300, 225, 8)
+    assert d.cameras[0].fx == pytest.approx(250.0)
+    want = (truth["pixels"] / 255.0).reshape(3, 225, 2, 300, 2, 3).mean(axis=(2, 4))
+    assert np.abs(d.images - want).max() < 1e-5
+    assert "\n" not in line and "300x225" in line and "factor 8" in line and str(root) in line
+    assert line == f"nerdf: {d.info['default_downscale']}"
+    # Told otherwise, it loads what it is told, silently.
+    assert load_dataset(root, factor=4).width == 600 and capsys.readouterr().err == ""
+
+
+def test_blender_above_1600_px_is_downscaled_with_a_message(tmp_path):
+    make_blender(tmp_path / "b", counts=(2, 0, 1), size=(8, 1700))
+    notes = []
+    d = load_dataset(tmp_path / "b", log=notes.append)
+    assert (d.width, d.height, d.info["factor"]) == (850, 4, 2)
+    assert len(notes) == 1 and "850x4" in notes[0] and "1600 px" in notes[0]
+    full = load_dataset(tmp_path / "b", factor=1, log=notes.append)
+    assert full.width == 1700 and len(notes) == 1
 
 
 def test_llff_factor_area_averages_images(tmp_path):

@@ -35,10 +35,11 @@ from __future__ import annotations
 import json
 import math
 import re
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -65,6 +66,13 @@ BLENDER_NEAR, BLENDER_FAR = 2.0, 6.0
 NERFSTUDIO_NEAR, NERFSTUDIO_FAR = 0.05, 2.0
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 BUILTIN_GENERATOR = "nerdf builtin"
+# Resolution defaults when no factor is given. LLFF loads at the field's factor 8 (a 4032x3024
+# capture -> 504x378, the resolution the paper and NeRF report) when the capture ships images_8/
+# or is larger than MAX_DEFAULT_SIDE; any dataset whose loaded long side would still exceed
+# MAX_DEFAULT_SIDE is area-averaged by the smallest whole factor that brings it under. Both say so
+# in one line (load_dataset's ``log``).
+LLFF_DEFAULT_FACTOR = 8
+MAX_DEFAULT_SIDE = 1600
 
 
 class DatasetError(ValueError):
@@ -487,6 +495,39 @@ def _llff_folder(root: Path, hwf: np.ndarray, factor: int | None, pb: Path
     return folder, ratio, load_factor, (h, w)
 
 
+def _cap_factor(size: tuple[int, int]) -> int:
+    """The smallest whole factor that brings (height, width)'s long side to MAX_DEFAULT_SIDE."""
+    return max(1, math.ceil(max(size) / MAX_DEFAULT_SIDE))
+
+
+def _llff_default(root: Path, hwf: np.ndarray, pb: Path
+                  ) -> tuple[Path, float, int, tuple[int, int], str | None]:
+    """_llff_folder without a factor: the resolution defaults (LLFF_DEFAULT_FACTOR, then the
+    MAX_DEFAULT_SIDE cap), plus the one-line note to log when they downscaled (else None)."""
+    as_stored = _llff_folder(root, hwf, None, pb)  # images/ or the finest images_N, as stored
+    folder, ratio, load_factor, (h0, w0) = as_stored
+    why = None
+    has_8 = (root / f"images_{LLFF_DEFAULT_FACTOR}").is_dir()
+    if has_8 or max(float(hwf[0]), float(hwf[1])) > MAX_DEFAULT_SIDE:
+        try:
+            folder, ratio, load_factor, (h0, w0) = _llff_folder(root, hwf, LLFF_DEFAULT_FACTOR, pb)
+            why = f"the field's LLFF factor {LLFF_DEFAULT_FACTOR}"
+        except DatasetError:
+            pass  # no folder reaches factor 8 (e.g. images/ at 1/3): the size cap below decides
+    cap = _cap_factor((h0 // load_factor, w0 // load_factor))
+    if cap > 1:
+        load_factor *= cap
+        why = f"the default cap of {MAX_DEFAULT_SIDE} px on the long side"
+    if ratio * load_factor == as_stored[1]:
+        return folder, ratio, load_factor, (h0, w0), None  # what is on disk: nothing to say
+    h, w = h0 // load_factor, w0 // load_factor
+    src = f"{folder.name}/" + (f" area-averaged x{load_factor}" if load_factor > 1 else "")
+    note = (f"{root}: loading at {w}x{h} ({src}; 1/{ratio * load_factor:g} of the capture's "
+            f"{float(hwf[1]):g}x{float(hwf[0]):g}), {why}; pass a factor (--factor 1: full "
+            f"resolution) to choose")
+    return folder, ratio, load_factor, (h0, w0), note
+
+
 def _normalize(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
@@ -525,7 +566,11 @@ def _plan_llff(root: Path, *, factor, background, max_views, splits, holdout, ki
     if np.any(bounds <= 0):
         raise DatasetError(f"{pb}: depth bounds (last two columns) must be positive")
 
-    folder, ratio, load_factor, (h0, w0) = _llff_folder(root, hwf, factor, pb)
+    note = None
+    if factor is None:
+        folder, ratio, load_factor, (h0, w0), note = _llff_default(root, hwf, pb)
+    else:
+        folder, ratio, load_factor, (h0, w0) = _llff_folder(root, hwf, factor, pb)
     files = _list_images(folder)
     if len(files) != n:
         raise DatasetError(f"{folder}: {len(files)} images but {pb.name} has {n} poses")
@@ -580,7 +625,7 @@ def _plan_llff(root: Path, *, factor, background, max_views, splits, holdout, ki
     all_refs = _find_depths(root, files, [None] * n, [(root / "depth.npy", list(range(n)))])
     info = {**_builtin_info(meta), "factor": total, "image_dir": folder.name,
             "file_c2w": file_c2w[keep], "view_ids": keep, "bounds": bounds_loaded[keep],
-            "max_axis_angle_deg": float(angles.max())}
+            "max_axis_angle_deg": float(angles.max()), "default_downscale": note}
     return _Plan("llff", root, cameras, [files[i] for i in keep], split, scene, world_from_file,
                  scale, (h0, w0), load_factor,
                  None if all_refs is None else [all_refs[i] for i in keep], info)
@@ -667,6 +712,21 @@ def _scaled_cameras(c2w: list[np.ndarray], intr: list[tuple], size: tuple[int, i
             for m, k, name, where in zip(c2w, intr, names, wheres)]
 
 
+def _stored_factor(factor: int | None, size: tuple[int, int], root: Path
+                   ) -> tuple[int, str | None]:
+    """Blender / nerfstudio load factor: the one given, else 1 unless the files' (height, width)
+    exceed MAX_DEFAULT_SIDE on the long side; plus the note to log when that cap applied."""
+    if factor is not None:
+        return factor, None
+    cap = _cap_factor(size)
+    if cap == 1:
+        return 1, None
+    return cap, (f"{root}: loading at {size[1] // cap}x{size[0] // cap} (the images are "
+                 f"{size[1]}x{size[0]}, area-averaged x{cap}), the default cap of "
+                 f"{MAX_DEFAULT_SIDE} px on the long side; pass a factor (--factor 1: full "
+                 f"resolution) to choose")
+
+
 def _plan_blender(root: Path, *, factor, background, max_views, splits, near, far, **_) -> _Plan:
     split_of, files, rels, mats, wheres, sources = {}, [], [], [], [], []
     for s in SPLITS:
@@ -698,7 +758,7 @@ def _plan_blender(root: Path, *, factor, background, max_views, splits, near, fa
     far_v = far if far is not None else float((meta or {}).get("far", BLENDER_FAR))
     bg = background if background is not None else np.asarray(
         (meta or {}).get("background", [1.0, 1.0, 1.0]), np.float64)
-    load_factor = factor or 1
+    load_factor, note = _stored_factor(factor, size, root)
     keep, split = _select(split_of, splits, max_views)
     cameras = _scaled_cameras([mats[i] for i in keep], [intr[i] for i in keep], size, load_factor,
                               [files[i].stem for i in keep], [wheres[i] for i in keep])
@@ -711,7 +771,8 @@ def _plan_blender(root: Path, *, factor, background, max_views, splits, near, fa
     _check_stacked_depth(root / "depth.npy", n, size)
     refs = _find_depths(root, files, rels, stacked)
     info = {**_builtin_info(meta), "factor": load_factor, "image_dir": None,
-            "file_c2w": np.stack([mats[i] for i in keep]), "view_ids": keep}
+            "file_c2w": np.stack([mats[i] for i in keep]), "view_ids": keep,
+            "default_downscale": note}
     return _Plan("blender", root, cameras, [files[i] for i in keep], split, scene, np.eye(4), 1.0,
                  size, load_factor, None if refs is None else [refs[i] for i in keep], info)
 
@@ -808,7 +869,7 @@ def _plan_nerfstudio(root: Path, *, factor, background, max_views, splits, holdo
         (meta or {}).get("background", [0.0, 0.0, 0.0]), np.float64)
     split_all = _named_split(data, path, files, root) or _holdout_split(n, holdout)
     keep, split = _select(split_all, splits, max_views)
-    load_factor = factor or 1
+    load_factor, note = _stored_factor(factor, size, root)
     cameras = _scaled_cameras([loaded[i] for i in keep], [intr[i] for i in keep], size,
                               load_factor, [files[i].stem for i in keep],
                               [wheres[i] for i in keep])
@@ -819,6 +880,7 @@ def _plan_nerfstudio(root: Path, *, factor, background, max_views, splits, holdo
     refs = _find_depths(root, files, rels, [(root / "depth.npy", list(range(n)))])
     info = {**_builtin_info(meta), "factor": load_factor, "image_dir": None,
             "file_c2w": np.stack([mats[i] for i in keep]), "view_ids": keep,
+            "default_downscale": note,
             "ignored_keys": sorted(k for k in ("applied_transform", "aabb_scale", "scale",
                                                "offset") if k in data)}
     return _Plan("nerfstudio", root, cameras, [files[i] for i in keep], split, scene,
@@ -857,8 +919,13 @@ def detect_format(path: str | Path) -> tuple[str, Path]:
 _PLANNERS = {"llff": _plan_llff, "blender": _plan_blender, "nerfstudio": _plan_nerfstudio}
 
 
+def _stderr_log(msg: str) -> None:
+    print(f"nerdf: {msg}", file=sys.stderr, flush=True)
+
+
 def _plan(path, *, fmt=None, factor=None, background=None, max_views=None, splits=None,
-          holdout=LLFF_HOLDOUT, kind=None, near=None, far=None, allow_distortion=False) -> _Plan:
+          holdout=LLFF_HOLDOUT, kind=None, near=None, far=None, allow_distortion=False,
+          log: Callable[[str], None] | None = None) -> _Plan:
     detected, root = detect_format(path)
     if fmt is not None:
         if fmt not in FORMATS:
@@ -877,6 +944,8 @@ def _plan(path, *, fmt=None, factor=None, background=None, max_views=None, split
         allow_distortion=allow_distortion)
     if not plan.cameras:
         raise DatasetError(f"{root}: no views left after choosing splits {splits!r}")
+    if plan.info.get("default_downscale"):
+        (log or _stderr_log)(plan.info["default_downscale"])
     missing = [k for k, ref in enumerate(plan.depth_refs or []) if ref is None]
     plan.info["depth_missing"] = missing
     if missing:
@@ -910,15 +979,21 @@ def load_dataset(path: str | Path, *, factor: int | None = None,
                  background: Sequence[float] | None = None, max_views: int | None = None,
                  splits: Sequence[str] | None = None, holdout: int = LLFF_HOLDOUT,
                  kind: str | None = None, near: float | None = None, far: float | None = None,
-                 allow_distortion: bool = False, fmt: str | None = None) -> Dataset:
+                 allow_distortion: bool = False, fmt: str | None = None,
+                 log: Callable[[str], None] | None = None) -> Dataset:
     """Load a posed-image dataset (format detected from the files).
 
     Args:
         path: the dataset folder, or its poses_bounds.npy / transforms*.json.
         factor: downsampling factor. LLFF: relative to the full resolution in poses_bounds.npy
             (images_<factor>/ when present, else images/ area-averaged on load); Blender and
-            nerfstudio: relative to the image files. None: LLFF uses images/ if present, else the
-            highest-resolution images_N/ (N taken from the name); others load as stored.
+            nerfstudio: relative to the image files. None: the resolution defaults. LLFF loads
+            at LLFF_DEFAULT_FACTOR (8) when the capture has images_8/ or its poses' size exceeds
+            MAX_DEFAULT_SIDE (1600 px) on the long side, else as stored (images/ if present, else
+            the highest-resolution images_N/); then any dataset still above MAX_DEFAULT_SIDE on
+            the long side is area-averaged by the smallest whole factor that brings it under.
+            Such a default downscale is reported in one line through ``log`` and recorded in
+            ``info["default_downscale"]``.
         background: [3] colour behind RGBA images and the scene (default: scene.json's, else white
             for Blender, black otherwise).
         max_views: keep at most this many views of each split (the first ones, in file order).
@@ -929,6 +1004,7 @@ def load_dataset(path: str | Path, *, factor: int | None = None,
         near, far: override the scene's near/far in loaded units.
         allow_distortion: nerfstudio: warn about lens distortion instead of failing.
         fmt: force the format ("llff", "blender", "nerfstudio") instead of detecting it.
+        log: receives the one-line note of a default downscale (default: printed on stderr).
     Returns:
         a Dataset; images [N, H, W, 3] float32, depths [N, H, W] float32 or None.
     Raises:
@@ -936,7 +1012,7 @@ def load_dataset(path: str | Path, *, factor: int | None = None,
     """
     plan = _plan(path, fmt=fmt, factor=factor, background=background, max_views=max_views,
                  splits=splits, holdout=holdout, kind=kind, near=near, far=far,
-                 allow_distortion=allow_distortion)
+                 allow_distortion=allow_distortion, log=log)
     bg = np.asarray(plan.scene.background, np.float32)
     h, w = plan.cameras[0].height, plan.cameras[0].width
     images = np.empty((len(plan.image_paths), h, w, 3), np.float32)
