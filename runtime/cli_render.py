@@ -2,12 +2,20 @@
 
     nerdf-render POSE -m scene.onnx -o frames/ [--provider cpu|cuda|tensorrt|openvino|auto]
                  [--format png|exr] [--depth] [--threads N] [--chunk N] [--width W] [--height H]
-                 [--json] [--quiet] [--debug]
+                 [--video out.mp4 [--fps F]] [--json] [--quiet] [--debug]
     nerdf-render --info -m scene.onnx
 
 POSE is any format runtime.poses reads (our camera JSON, Blender / nerfstudio transforms,
 nerfstudio camera_path, LLFF poses_bounds.npy); intrinsics and size it leaves out come from the
-model's default camera, and --width/--height rescale every camera.
+model's default camera, and --width/--height rescale every camera. Without --width/--height, files
+whose sizes are the capture's photos (LLFF poses_bounds.npy hwf, a transforms.json's w/h) render at
+the model's training resolution (its default camera; one stderr line says so); our camera JSON's
+width/height and a camera_path's render_width/height are render requests and are kept.
+
+--video PATH also writes the frames as an H.264 mp4 (runtime.video, PyAV: the ``video`` extra),
+at --fps when given, else the pose file's own ``fps`` (camera_path.json, our camera list), else
+30. With --video, -o is optional (no image files then). The video is written through a temp file
+and renamed when complete: a failure leaves no partial file.
 
 Pose frames (--pose-frame, default auto): a model is trained in the frame its loader moved the
 capture into and carries that similarity (scene.world_from_file). The capture's own files (LLFF
@@ -41,6 +49,7 @@ from .poses import CAPTURE_FORMATS, POSE_FRAMES
 
 PROG = "nerdf-render"
 FORMATS = ("png", "exr")
+DEFAULT_FPS = 30.0
 RISK_LIST = 5            # frames named in the warning
 
 
@@ -69,6 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", default="png", choices=FORMATS, help="image format (default png)")
     p.add_argument("--depth", action="store_true",
                    help="also write colour-mapped depth PNGs (depth_00000.png ...)")
+    p.add_argument("--video", metavar="PATH",
+                   help="also write the frames as an H.264 mp4 (needs the video extra: "
+                        "pip install 'nerdf[video]'); -o is then optional")
+    p.add_argument("--fps", type=float, default=None,
+                   help=f"video frame rate (default: the pose file's fps, else {DEFAULT_FPS:g})")
     p.add_argument("--threads", type=_positive_int, help="onnxruntime intra-op threads")
     p.add_argument("--chunk", type=_positive_int, default=DEFAULT_CHUNK,
                    help=f"rays per onnxruntime call (default {DEFAULT_CHUNK}; memory grows with it)")
@@ -108,6 +122,48 @@ def _progress(enabled: bool, total: int) -> tuple[Callable[[int, float], None], 
             print(file=sys.stderr, flush=True)
 
     return update, close
+
+
+def _training_size(cameras, model, args: argparse.Namespace, pose_format: str):
+    """Without --width/--height, cameras whose size is the capture's (CAPTURE_SIZED_FORMATS) render
+    at the model's training resolution; says so on stderr when that changed a size."""
+    from .poses import CAPTURE_SIZED_FORMATS, at_size
+
+    train = model.default_camera
+    if args.width is not None or args.height is not None or train is None:
+        return cameras
+    if pose_format not in CAPTURE_SIZED_FORMATS:
+        return cameras
+    sized = at_size(cameras, train.width, train.height, str(args.pose))
+    if not args.quiet and any((a.width, a.height) != (b.width, b.height)
+                              for a, b in zip(cameras, sized)):
+        print(f"{PROG}: {args.pose}: rendering at {sized[0].width}x{sized[0].height}, the model's "
+              f"training resolution (the file's cameras are {cameras[0].width}x"
+              f"{cameras[0].height}, the capture's photos); --width/--height choose another",
+              file=sys.stderr)
+    return sized
+
+
+def _open_video(args: argparse.Namespace):
+    """A VideoWriter for --video (fps: --fps, else the pose file's, else DEFAULT_FPS), or None.
+    Opened before anything renders, so a bad path or a missing PyAV fails at once."""
+    if not args.video:
+        return None
+    from .poses import pose_file_info
+    from .video import VideoWriter, check_fps, check_path
+
+    check_path(args.video)
+    if args.fps is not None:
+        fps = check_fps(args.fps, "--fps")
+    else:
+        fps = pose_file_info(args.pose)["fps"] or DEFAULT_FPS
+    folder = Path(args.video).parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OSError(f"{args.video}: cannot create the folder {folder} "
+                      f"({err.strerror or err})") from None
+    return VideoWriter(args.video, fps=fps)
 
 
 def pose_risks(model, cameras) -> list[float] | None:
@@ -177,11 +233,13 @@ def _render(args: argparse.Namespace) -> int:
         return 0
     if not args.pose:
         raise ValueError("a POSE file is required (or --info)")
-    if not args.output:
-        raise ValueError("-o/--output OUTDIR is required")
-    out_dir = Path(args.output)
-    if out_dir.exists() and not out_dir.is_dir():
+    if not args.output and not args.video:
+        raise ValueError("-o/--output OUTDIR (or --video PATH) is required")
+    out_dir = Path(args.output) if args.output else None
+    if out_dir is not None and out_dir.exists() and not out_dir.is_dir():
         raise NotADirectoryError(f"{out_dir}: output exists and is not a folder")
+    if args.fps is not None and not args.video:
+        raise ValueError("--fps is the frame rate of --video; give --video PATH too")
 
     # Parse and check every pose before rendering or creating anything.
     poses = load_pose_file(args.pose, frame=args.pose_frame,
@@ -192,8 +250,11 @@ def _render(args: argparse.Namespace) -> int:
     _report_frame(poses, args, model)
     risks = pose_risks(model, cameras)
     _warn_risk(risks, cameras, args.pose)
+    cameras = _training_size(cameras, model, args, poses.format)
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    video = _open_video(args)
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
     update, close = _progress(not args.quiet, len(cameras))
     outputs, depth_outputs = [], []
     render_s, start = 0.0, time.perf_counter()
@@ -203,6 +264,11 @@ def _render(args: argparse.Namespace) -> int:
             t0 = time.perf_counter()
             out = model.render_camera(cam, chunk=args.chunk)
             render_s += time.perf_counter() - t0
+            if video is not None:
+                video.write(out["rgb"])
+            if out_dir is None:
+                update(k + 1, (k + 1) / render_s if render_s > 0 else 0.0)
+                continue
             name = f"frame_{k:05d}.{args.format}"
             if args.format == "png":
                 write_png(out_dir / name, out["rgb"])
@@ -216,8 +282,12 @@ def _render(args: argparse.Namespace) -> int:
                 depth_to_png(dname, out["depth"], out["opacity"], *depth_span)
                 depth_outputs.append(str(dname))
             update(k + 1, (k + 1) / render_s if render_s > 0 else 0.0)
+        if video is not None:
+            video.close()
     finally:
         close()
+        if video is not None:
+            video.abort()  # after close() a no-op; after an error it drops the temp file
     wall = time.perf_counter() - start
     summary: dict[str, Any] = {
         "frames": len(cameras),
@@ -231,6 +301,8 @@ def _render(args: argparse.Namespace) -> int:
         "format": args.format,
         "outputs": outputs,
         "depth_outputs": depth_outputs,
+        "video": str(video.path) if video is not None else None,
+        "video_fps": video.fps if video is not None else None,
         "max_pose_risk": max(risks) if risks else None,
         "pose_risk_level": risk_level(max(risks)) if risks else None,
         "pose_risks": risks,
@@ -240,8 +312,10 @@ def _render(args: argparse.Namespace) -> int:
     if args.json:
         _emit(json.dumps(summary))
     elif not args.quiet:
-        print(f"{PROG}: wrote {len(outputs)} frames to {out_dir} "
-              f"({summary['mean_fps']:.2f} fps rendering, {model.provider})", file=sys.stderr)
+        where = " and ".join(([f"{len(outputs)} frames to {out_dir}"] if out_dir else [])
+                             + ([f"{video.path} ({video.fps:g} fps)"] if video else []))
+        print(f"{PROG}: wrote {where} ({summary['mean_fps']:.2f} fps rendering, "
+              f"{model.provider})", file=sys.stderr)
     return 0
 
 

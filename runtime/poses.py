@@ -581,6 +581,19 @@ def _resize(cams: list[Camera], size: tuple[int | None, int | None], loc_file: s
     return out
 
 
+def at_size(cameras: Sequence[Camera], width: int, height: int, loc_file: str = ""
+            ) -> list[Camera]:
+    """Cameras rendered at a model's training size ``width`` x ``height``: a camera of (about) that
+    aspect ratio gets exactly that size, any other keeps its aspect at that height; intrinsics
+    scale with the size (Camera.resized). Used for the sizes of capture files (nerdf-render)."""
+    out = []
+    for i, cam in enumerate(cameras):
+        w = max(1, round(height * cam.width / cam.height))
+        size = (width, height) if abs(w - width) <= 1 else (w, height)
+        out += _resize([cam], size, f"{loc_file}: frame {i}" if loc_file else f"frame {i}")
+    return out
+
+
 def _read_json(path: Path, loc_file: str) -> Any:
     try:
         text = path.read_bytes().decode("utf-8")
@@ -732,6 +745,40 @@ def load_pose_file(path: str | os.PathLike, *, frame: str = "auto", world_from_f
     used = resolve_pose_frame(frame, fmt, world_from_file, declared, str(path))
     cams = _to_world(cams, world_from_file if used == "capture" else None, str(path))
     return PoseFile(_resize(cams, size, str(path)), fmt, used)
+
+
+# --------------------------------------------------------------------------- file facts
+
+
+# Formats whose image sizes are those of the capture's photos (LLFF hwf, a transforms.json's w/h),
+# not a render request (our camera JSON's width/height, a camera_path's render_width/height):
+# nerdf-render renders them at the model's training size unless told otherwise (at_size).
+CAPTURE_SIZED_FORMATS = ("blender transforms", "nerfstudio transforms", "llff poses_bounds.npy")
+
+
+def pose_file_info(path: str | os.PathLike) -> dict[str, Any]:
+    """{"format": one of FORMATS, "fps": the file's frame rate or None} of a pose file.
+
+    fps is a camera_path's (nerfstudio) or a camera list's (ours) top-level ``fps``. Raises
+    PoseError naming the file for what load_poses would refuse as well.
+    """
+    p, loc_file = Path(path), str(path)
+    try:
+        with open(p, "rb") as fh:
+            magic = fh.read(len(_NPY_MAGIC))
+    except OSError as err:
+        raise _fail(loc_file, f"cannot read ({err.strerror or err})") from None
+    if magic == _NPY_MAGIC:
+        return {"format": "llff poses_bounds.npy", "fps": None}
+    doc = _read_json(p, loc_file)
+    try:
+        fmt = detect_format(doc)
+    except PoseError as err:
+        raise _fail(loc_file, str(err)) from None
+    fps = None
+    if fmt in ("nerfstudio camera_path", "nerdf camera list") and "fps" in doc:
+        fps = _positive(doc["fps"], loc_file, "fps")
+    return {"format": fmt, "fps": fps}
 
 
 # --------------------------------------------------------------------------- writing

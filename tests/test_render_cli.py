@@ -90,6 +90,35 @@ def test_size_override_threads_chunk(model_path, tmp_path, capsys):
     assert images.read_image(out / "frame_00000.png").shape == (12, 16, 3)
 
 
+def test_capture_sizes_render_at_the_training_resolution(model_path, tmp_path, capsys):
+    # poses_bounds.npy's hwf is the capture's photo size (here 4x the model's 32x24): without
+    # --width/--height the frames come out at the training resolution, with one stderr line.
+    rows = np.zeros((2, 17))
+    for k in range(2):
+        m = np.zeros((3, 5))
+        m[:, 0], m[:, 1], m[:, 2] = [0, -1, 0], [1, 0, 0], [0, 0, 1]   # [down, right, back]
+        m[:, 3] = [0.03 * k, 0.0, 0.0]
+        m[:, 4] = [96, 128, 4 * 30.0]                                  # h, w, focal
+        rows[k, :15], rows[k, 15:] = m.reshape(-1), [1.0, 10.0]
+    llff = tmp_path / "poses_bounds.npy"
+    np.save(llff, rows)
+    out = tmp_path / "llff"
+    assert render_main([str(llff), "-m", str(model_path), "-o", str(out), "--json"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert (summary["width"], summary["height"]) == (32, 24)
+    assert images.read_image(out / "frame_00001.png").shape == (24, 32, 3)
+    assert "32x24, the model's training resolution" in captured.err and "128x96" in captured.err
+    # --width/--height still choose; a camera JSON's own size is a request and is kept.
+    assert render_main([str(llff), "-m", str(model_path), "-o", str(tmp_path / "w"), "--json",
+                        "--quiet", "--height", "48"]) == 0
+    assert json.loads(capsys.readouterr().out)["width"] == 64
+    asked = pose_file(tmp_path, n=1, name="asked.json", width=40, height=30)
+    assert render_main([str(asked), "-m", str(model_path), "-o", str(tmp_path / "a"), "--json",
+                        "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["width"] == 40
+
+
 def test_info_needs_no_pose(model_path, capsys):
     assert render_main(["--info", "-m", str(model_path)]) == 0
     info = json.loads(capsys.readouterr().out)
