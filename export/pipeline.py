@@ -148,12 +148,28 @@ def run(args) -> int:
         write_png(frames_dir / "test" / f"view_{i:03d}.png", res["rgb"])
     path = spiral_path(train_cams, n_frames=args.path_frames,
                        focus_depth=focus_depth_from_bounds(dataset.scene.near, dataset.scene.far))
-    write_camera_path(out / "camera_path.json", path)
-    for i, cam in enumerate(path):
-        t1 = time.perf_counter()
-        res = model.render_camera(cam)
-        frame_times.append(time.perf_counter() - t1)
-        write_png(frames_dir / "path" / f"frame_{i:05d}.png", res["rgb"])
+    path_fps = 30.0
+    write_camera_path(out / "camera_path.json", path, fps=path_fps)
+    # The path also as an H.264 mp4 at the camera path's fps (PyAV, in the train extra).
+    from nerdf.runtime.video import VideoError, VideoWriter
+    try:
+        video = VideoWriter(out / "camera_path.mp4", fps=path_fps)
+    except VideoError as err:
+        video = None
+        _log(f"   no camera_path.mp4: {err}")
+    try:
+        for i, cam in enumerate(path):
+            t1 = time.perf_counter()
+            res = model.render_camera(cam)
+            frame_times.append(time.perf_counter() - t1)
+            write_png(frames_dir / "path" / f"frame_{i:05d}.png", res["rgb"])
+            if video is not None:
+                video.write(res["rgb"])
+        if video is not None:
+            _log(f"   wrote {video.close()} ({video.frames} frames, {path_fps:g} fps)")
+    finally:
+        if video is not None:
+            video.abort()  # a no-op once closed; drops the temp file after an error
     stage("render", t0)
 
     summary = {

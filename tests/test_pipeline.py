@@ -33,3 +33,12 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
     assert len(list((out / "frames" / "path").glob("frame_*.png"))) == 3
     assert (out / "scene.onnx").is_file() and (out / "camera_path.json").is_file()
     assert "1/5" in result.stderr and "5/5" in result.stderr  # progress is shown
+    # The camera path as an H.264 mp4 at the path's fps (PyAV comes with the train extra).
+    import av
+
+    path_fps = json.loads((out / "camera_path.json").read_text())["fps"]
+    with av.open(str(out / "camera_path.mp4")) as container:
+        stream = container.streams.video[0]
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+        assert stream.codec_context.name == "h264" and float(stream.average_rate) == path_fps
+    assert len(frames) == 3 and frames[0].shape == (36, 48, 3)
