@@ -622,7 +622,9 @@ def detect_format(doc: Any) -> str:
         return "nerdf camera list"
     if "camera_to_world" in doc or (doc and set(doc) <= OUR_CAMERA_KEYS):
         return "nerdf camera json"
-    keys = ", ".join(sorted(map(str, doc))[:8]) or "none"
+    # Keys are quoted the way JSON writes them (escapes visible, 40 characters at most): a key
+    # holding a newline must not break the one-line error.
+    keys = ", ".join(json.dumps(str(k))[:40] for k in sorted(map(str, doc))[:8]) or "none"
     raise PoseError(f"unknown pose format (top-level keys: {keys}); expected one of "
                     f"{', '.join(FORMATS)}")
 

@@ -357,12 +357,18 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
 
         chosen = search.run(flops, time_fps, short_run, log)
     record = search.record()
+    # The reference is the paper's model as published: its size and its encoding (16 path points
+    # with positional encoding, no planes), whatever encoding the search itself used.
     paper = ss.Candidate(*ss.PAPER_DEFAULT)
-    record["paper_default"] = {"size": paper.label, "flops_per_ray": flops(paper),
-                               "fps": time_fps(paper)}
+    paper_student = Student(dataclasses.replace(config(paper), grid="none", n_points=16,
+                                                encoding="origin,direction,points"), scene)
+    paper_flops = paper_student.flops_per_ray()
+    record["paper_default"] = {"size": paper.label, "encoding": "paper",
+                               "flops_per_ray": paper_flops,
+                               "fps": _graph_fps(paper_student.eval(), fps_cam, args.threads)}
     record["chosen_flops_per_ray"] = flops(chosen)
     record["chosen_fps"] = time_fps(chosen)
-    record["flops_saving_vs_paper_default"] = flops(paper) / flops(chosen)
+    record["flops_saving_vs_paper_default"] = paper_flops / flops(chosen)
     record["fps_frame"] = f"{fps_cam.width}x{fps_cam.height}"
     log(f"size search: chosen {chosen.label} ({search.reason}); "
         f"{record['flops_saving_vs_paper_default']:.1f}x fewer FLOPs than {paper.label}")
