@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from nerdf.runtime.cli_common import run_command
+from nerdf.runtime.cli_common import add_version, run_command
 
 PROG = "nerdf-bench"
 DEFAULT_SIZE = "504x378"
@@ -200,6 +200,7 @@ def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    add_version(p)
     p.add_argument("data", nargs="?", help="dataset folder (LLFF / Blender / nerfstudio)")
     p.add_argument("--scene", help="builtin:forward or builtin:orbit (distilled from the exact "
                    "analytic field)")

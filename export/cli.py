@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from nerdf.runtime.cli_common import run_command
+from nerdf.runtime.cli_common import add_version, run_command
 
 PROG = "nerdf-export"
 DEFAULT_MAX_VIEWS = 4
@@ -28,6 +28,7 @@ DEFAULT_MAX_VIEWS = 4
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Export a nerdf checkpoint (student or NeRF "
                                 "teacher) as one ONNX graph with the nerdf metadata.")
+    add_version(p)
     p.add_argument("checkpoint", help="checkpoint .pt written by nerdf-train")
     p.add_argument("-o", "--output", help="model file to write (default: the checkpoint's name "
                    "with .onnx)")

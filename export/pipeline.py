@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nerdf.runtime.cli_common import run_command
+from nerdf.runtime.cli_common import add_version, run_command
 
 
 # A grid sized to the 128x96 built-in views (the grid teacher's NDC defaults are sized for
@@ -32,7 +32,9 @@ def _log(msg: str) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nerdf-pipeline", description=__doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=Path("runs/demo"))
+    add_version(p)
+    p.add_argument("-o", "--output", "--out", dest="out", type=Path, default=Path("runs/demo"),
+                   help="output folder (default runs/demo; --out is the older spelling)")
     p.add_argument("--views", type=int, default=30)
     p.add_argument("--size", default="128x96")
     p.add_argument("--seed", type=int, default=0)

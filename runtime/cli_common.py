@@ -8,6 +8,8 @@ import sys
 import traceback
 from typing import Callable
 
+from nerdf.runtime.contract import FORMAT_VERSION
+
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
 
@@ -36,3 +38,19 @@ def run_command(name: str, body: Callable[[], int | None], debug: bool = False) 
         print(f"{name}: internal error: {type(err).__name__}: {err} (rerun with --debug)",
               file=sys.stderr)
         return EXIT_INTERNAL
+
+
+def package_version() -> str:
+    """The installed nerdf distribution's version ("unknown" when run from an uninstalled tree)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("nerdf")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def add_version(parser) -> None:
+    """``--version`` on a command: the package version and the ONNX model format it reads."""
+    parser.add_argument("--version", action="version",
+                        version=f"%(prog)s {package_version()} (model format {FORMAT_VERSION})")

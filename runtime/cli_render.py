@@ -43,7 +43,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from .cli_common import EXIT_BAD_INPUT, run_command
+from .cli_common import EXIT_BAD_INPUT, add_version, run_command
 from .pose_stats import RISK_3DB, RISK_INSIDE, risk_level
 from .poses import CAPTURE_FORMATS, POSE_FRAMES
 
@@ -68,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog=PROG, description="Render the cameras of a pose file with a "
                                 "nerdf model (ONNX), or print the model's metadata with --info.")
+    add_version(p)
     p.add_argument("pose", nargs="?", help="pose file (camera JSON, transforms.json, "
                    "camera_path.json, poses_bounds.npy)")
     p.add_argument("-m", "--model", required=True, help="model file written by nerdf-export")

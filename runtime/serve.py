@@ -72,7 +72,7 @@ from urllib.parse import parse_qsl, urlsplit
 
 import numpy as np
 
-from .cli_common import run_command
+from .cli_common import add_version, run_command
 
 PROG = "nerdf-serve"
 FORMATS = {"png": "image/png", "exr": "image/x-exr"}
@@ -652,6 +652,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG, description="Serve renders of a nerdf model over HTTP: GET /healthz, "
         "GET /info, POST /render?format=png|exr with a camera JSON body (docs/camera_json.md).")
+    add_version(p)
     p.add_argument("model", help="the model file (model.onnx written by nerdf-export)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1, loopback only; use 0.0.0.0 to "

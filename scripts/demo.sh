@@ -4,4 +4,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-exec .venv/bin/nerdf-pipeline --out runs/demo "$@"
+exec .venv/bin/nerdf-pipeline -o runs/demo "$@"

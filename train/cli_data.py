@@ -12,11 +12,12 @@ import json
 import sys
 from pathlib import Path
 
-from nerdf.runtime.cli_common import run_command
+from nerdf.runtime.cli_common import add_version, run_command
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nerdf-data", description=__doc__.splitlines()[0])
+    add_version(parser)
     sub = parser.add_subparsers(dest="command", required=True)
 
     m = sub.add_parser("make-scene", help="generate a built-in procedural scene")

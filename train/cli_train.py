@@ -10,7 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-from nerdf.runtime.cli_common import run_command
+from nerdf.runtime.cli_common import add_version, run_command
 
 
 
@@ -52,6 +52,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nerdf-train", description=__doc__.splitlines()[0])
+    add_version(parser)
     sub = parser.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("teacher", help="train a teacher radiance field from posed images")
