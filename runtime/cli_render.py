@@ -145,19 +145,19 @@ def _training_size(cameras, model, args: argparse.Namespace, pose_format: str):
     return sized
 
 
-def _open_video(args: argparse.Namespace):
-    """A VideoWriter for --video (fps: --fps, else the pose file's, else DEFAULT_FPS), or None.
-    Opened before anything renders, so a bad path or a missing PyAV fails at once."""
+def _open_video(args: argparse.Namespace, file_fps):
+    """A VideoWriter for --video (fps: --fps, else the pose file's ``file_fps``, else
+    DEFAULT_FPS), or None. Opened before anything renders, so a bad path or a missing PyAV fails
+    at once."""
     if not args.video:
         return None
-    from .poses import pose_file_info
     from .video import VideoWriter, check_fps, check_path
 
     check_path(args.video)
     if args.fps is not None:
         fps = check_fps(args.fps, "--fps")
     else:
-        fps = pose_file_info(args.pose)["fps"] or DEFAULT_FPS
+        fps = DEFAULT_FPS if file_fps is None else check_fps(file_fps, f"{args.pose}: fps")
     folder = Path(args.video).parent
     try:
         folder.mkdir(parents=True, exist_ok=True)
@@ -253,7 +253,7 @@ def _render(args: argparse.Namespace) -> int:
     _warn_risk(risks, cameras, args.pose)
     cameras = _training_size(cameras, model, args, poses.format)
 
-    video = _open_video(args)
+    video = _open_video(args, poses.fps)
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
     update, close = _progress(not args.quiet, len(cameras))

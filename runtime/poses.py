@@ -630,8 +630,10 @@ def detect_format(doc: Any) -> str:
 
 
 def _read_pose_file(path: str | os.PathLike, default: Camera | None, has_pose: bool,
-                    size: tuple[int | None, int | None]) -> tuple[str, list[Camera], str | None]:
-    """(format, cameras in the file's own frame, the frame the file declares or None)."""
+                    size: tuple[int | None, int | None]
+                    ) -> tuple[str, list[Camera], str | None, Any]:
+    """(format, cameras in the file's own frame, the frame the file declares or None, the frame
+    rate it declares or None: a camera_path's or a camera list's top-level ``fps``)."""
     p = Path(path)
     loc_file = str(path)
     try:
@@ -640,7 +642,7 @@ def _read_pose_file(path: str | os.PathLike, default: Camera | None, has_pose: b
     except OSError as err:
         raise _fail(loc_file, f"cannot read ({err.strerror or err})") from None
     if magic == _NPY_MAGIC:
-        return "llff poses_bounds.npy", _parse_llff(p, loc_file), None
+        return "llff poses_bounds.npy", _parse_llff(p, loc_file), None, None
     doc = _read_json(p, loc_file)
     try:
         fmt = detect_format(doc)
@@ -656,7 +658,9 @@ def _read_pose_file(path: str | os.PathLike, default: Camera | None, has_pose: b
         cams = _parse_transforms(doc, loc_file, default, size)
     else:
         cams = _parse_ours(doc, loc_file, default, has_pose)
-    return fmt, cams, declared
+    # The declared frame rate as written: only a video needs it, and checks it (video.check_fps).
+    fps = doc.get("fps") if fmt in ("nerfstudio camera_path", "nerdf camera list") else None
+    return fmt, cams, declared, fps
 
 
 def load_poses(path: str | os.PathLike, default_camera: dict | Camera | None = None,
@@ -681,18 +685,20 @@ def load_poses(path: str | os.PathLike, default_camera: dict | Camera | None = N
     """
     size = _override_size(width, height)
     default, has_pose = _default(default_camera)
-    _, cams, _ = _read_pose_file(path, default, has_pose, size)
+    _, cams, _, _ = _read_pose_file(path, default, has_pose, size)
     return _resize(_to_world(cams, world_from_file, str(path)), size, str(path))
 
 
 @dataclass(frozen=True)
 class PoseFile:
     """What load_pose_file read: the cameras (in the model's frame), the file's format (one of
-    FORMATS) and the frame its poses were taken to be in ("model" or "capture")."""
+    FORMATS), the frame its poses were taken to be in ("model" or "capture") and the frame rate
+    the file declares, unchecked (None if it declares none)."""
 
     cameras: list[Camera]
     format: str
     frame: str
+    fps: Any = None
 
 
 def resolve_pose_frame(requested: str, fmt: str, world_from_file: Any,
@@ -743,10 +749,10 @@ def load_pose_file(path: str | os.PathLike, *, frame: str = "auto", world_from_f
     """
     size = _override_size(width, height)
     default, has_pose = _default(default_camera)
-    fmt, cams, declared = _read_pose_file(path, default, has_pose, size)
+    fmt, cams, declared, fps = _read_pose_file(path, default, has_pose, size)
     used = resolve_pose_frame(frame, fmt, world_from_file, declared, str(path))
     cams = _to_world(cams, world_from_file if used == "capture" else None, str(path))
-    return PoseFile(_resize(cams, size, str(path)), fmt, used)
+    return PoseFile(_resize(cams, size, str(path)), fmt, used, fps)
 
 
 # --------------------------------------------------------------------------- file facts
@@ -756,31 +762,6 @@ def load_pose_file(path: str | os.PathLike, *, frame: str = "auto", world_from_f
 # not a render request (our camera JSON's width/height, a camera_path's render_width/height):
 # nerdf-render renders them at the model's training size unless told otherwise (at_size).
 CAPTURE_SIZED_FORMATS = ("blender transforms", "nerfstudio transforms", "llff poses_bounds.npy")
-
-
-def pose_file_info(path: str | os.PathLike) -> dict[str, Any]:
-    """{"format": one of FORMATS, "fps": the file's frame rate or None} of a pose file.
-
-    fps is a camera_path's (nerfstudio) or a camera list's (ours) top-level ``fps``. Raises
-    PoseError naming the file for what load_poses would refuse as well.
-    """
-    p, loc_file = Path(path), str(path)
-    try:
-        with open(p, "rb") as fh:
-            magic = fh.read(len(_NPY_MAGIC))
-    except OSError as err:
-        raise _fail(loc_file, f"cannot read ({err.strerror or err})") from None
-    if magic == _NPY_MAGIC:
-        return {"format": "llff poses_bounds.npy", "fps": None}
-    doc = _read_json(p, loc_file)
-    try:
-        fmt = detect_format(doc)
-    except PoseError as err:
-        raise _fail(loc_file, str(err)) from None
-    fps = None
-    if fmt in ("nerfstudio camera_path", "nerdf camera list") and "fps" in doc:
-        fps = _positive(doc["fps"], loc_file, "fps")
-    return {"format": fmt, "fps": fps}
 
 
 # --------------------------------------------------------------------------- writing
