@@ -127,7 +127,9 @@ def run(args) -> int:
 
     student_metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
                                  dataset.scene, student_cfg, cfg, student_path, progress=progress,
-                                 log=_log, train_images=train_images)
+                                 log=_log, train_images=train_images,
+                                 # scored on the same test views at every pixel just above
+                                 teacher_psnr=teacher_metrics["psnr_test"])
     stage("student", t0)
 
     t0 = time.monotonic()

@@ -15,9 +15,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from nerdf.runtime.cameras import camera_rays, rays_for_pixels
+from nerdf.runtime.cameras import rays_for_pixels
 from nerdf.train.ray_bank import RayBank, bytes_per_ray, capacity_for, lockstep_chunk
 from nerdf.train.teacher_stream import TeacherStream, TeacherWorker, teacher_device
+from nerdf.train.teacher_training import pixel_rays
 
 if TYPE_CHECKING:  # only for annotations: distill imports this module
     from nerdf.train.distill import DistillConfig
@@ -60,10 +61,9 @@ class BankedBatches:
         self.worker: TeacherWorker | None = None
 
     def start(self) -> None:
-        threads = self.cfg.teacher_threads
-        if threads is None:  # one core for the teacher when there are two or more
-            threads = 1
-        self.worker = TeacherWorker(self.stream, first=self.next_chunk, threads=threads)
+        # One torch thread for the teacher unless told: the student keeps the rest of the cores.
+        self.worker = TeacherWorker(self.stream, first=self.next_chunk,
+                                    threads=self.cfg.teacher_threads or 1)
 
     def stop(self) -> None:
         if self.worker is not None:
@@ -134,15 +134,7 @@ class PixelBatches:
     """
 
     def __init__(self, cameras: list, images, seed: int, rank: int) -> None:
-        os_, ds_, cs_ = [], [], []
-        for cam, image in zip(cameras, images):
-            o, d = camera_rays(cam)
-            os_.append(o)
-            ds_.append(d)
-            cs_.append(np.asarray(image, np.float32).reshape(-1, 3))
-        self.rays_o = torch.from_numpy(np.concatenate(os_))
-        self.rays_d = torch.from_numpy(np.concatenate(ds_))
-        self.rgb = torch.from_numpy(np.concatenate(cs_))
+        self.rays_o, self.rays_d, self.rgb = pixel_rays(cameras, images)
         self.generator = torch.Generator().manual_seed(seed * 1000 + rank + 11)
 
     def next(self, n: int) -> dict:

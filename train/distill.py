@@ -74,9 +74,9 @@ def teacher_held_out(teacher, held_out: HeldOut) -> dict:
     Its render runs once per distillation, after training; a teacher checkpoint's own test score
     may be on other views, or its render may differ (an analytic field is not its images).
     """
+    device = teacher_device(teacher)
     try:
-        return evaluate_views(lambda o, d: teacher.render(o.to(teacher_device(teacher)),
-                                                          d.to(teacher_device(teacher))),
+        return evaluate_views(lambda o, d: teacher.render(o.to(device), d.to(device)),
                               held_out.cameras, held_out.images)
     except (AttributeError, TypeError):  # a teacher that cannot render whole views
         return {}
@@ -153,7 +153,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             student_config: StudentConfig, cfg: DistillConfig, out_path: str | Path,
             resume: bool = False, dist: Dist = Dist(), progress: Callable | None = None,
             extra_metrics: dict | None = None, log: Callable[[str], None] = lambda m: None,
-            train_images=None) -> tuple[dict, Student]:
+            train_images=None, teacher_psnr: float | None = None) -> tuple[dict, Student]:
     """Train a student and write ``out_path`` (checkpoint) and ``<out_path>.metrics.json``.
 
     Args:
@@ -161,6 +161,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         train_cameras: training cameras only: OVS is fitted to these.
         train_images: their images [n, H, W, 3], needed only for the final fine-tune
             (``cfg.finetune`` > 0).
+        teacher_psnr: the teacher's PSNR on exactly these held-out views when the caller already
+            has it (the main job scores its teacher on them): the gap then needs no second render.
         held_out: test cameras/images (and depths) for evaluation.
         progress: ``progress(step, total, info: dict)`` called every few steps (a tqdm bar).
     Returns:
@@ -312,7 +314,12 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             source.stop()
     train_seconds = elapsed()
     final = score(None) if dist.is_main else {}
-    teacher_score = teacher_held_out(teacher, held_out) if dist.is_main and cfg.score_teacher else {}
+    if teacher_psnr is not None:
+        teacher_score = {"psnr": float(teacher_psnr)}
+    elif dist.is_main and cfg.score_teacher:
+        teacher_score = teacher_held_out(teacher, held_out)
+    else:
+        teacher_score = {}
     gap = (final["psnr"] - teacher_score["psnr"]) if teacher_score.get("psnr") is not None else None
     metrics = {
         "kind": "student", "head": student_config.head, "steps": step,

@@ -82,18 +82,24 @@ def camera_pixel_rays(cam: Camera, stride: int = 1) -> tuple[np.ndarray, np.ndar
     return o.astype(np.float32), d.astype(np.float32), (rows, cols)
 
 
+def pixel_rays(cameras: list[Camera], images) -> tuple[Tensor, Tensor, Tensor]:
+    """Every pixel of the given views: rays_o, rays_d, rgb, each [n, 3] float32 (row-major)."""
+    os_, ds_, cs_ = [], [], []
+    for cam, image in zip(cameras, images):
+        o, d, _ = camera_pixel_rays(cam)
+        os_.append(o)
+        ds_.append(d)
+        cs_.append(np.asarray(image, np.float32).reshape(-1, 3))
+    return (torch.from_numpy(np.concatenate(os_)), torch.from_numpy(np.concatenate(ds_)),
+            torch.from_numpy(np.concatenate(cs_)))
+
+
 def training_rays(dataset) -> tuple[Tensor, Tensor, Tensor]:
     """All pixels of the train views: rays_o, rays_d, rgb, each [n, 3] float32."""
     if "train" not in dataset.split or not dataset.split["train"]:
         raise TeacherTrainingError(f"{dataset.root}: the dataset has no train views")
-    os_, ds_, cs_ = [], [], []
-    for i in dataset.split["train"]:
-        o, d, _ = camera_pixel_rays(dataset.cameras[i])
-        os_.append(o)
-        ds_.append(d)
-        cs_.append(np.asarray(dataset.images[i], np.float32).reshape(-1, 3))
-    return (torch.from_numpy(np.concatenate(os_)), torch.from_numpy(np.concatenate(ds_)),
-            torch.from_numpy(np.concatenate(cs_)))
+    train = dataset.split["train"]
+    return pixel_rays([dataset.cameras[i] for i in train], [dataset.images[i] for i in train])
 
 
 def psnr(mse: float) -> float:
