@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from nerdf.runtime.cli_common import add_version, run_command
+from nerdf.train.student import ENCODING_DEFAULTS
 
 PROG = "nerdf-bench"
 DEFAULT_SIZE = "504x378"
@@ -73,8 +74,8 @@ class GridSpec:
     channels: int = 8
     combine: str = "sum"
     lr_scale: float = 50.0
-    n_points: int = 8
-    encoding: str = "origin,direction"
+    n_points: int = ENCODING_DEFAULTS["planes"]["n_points"]
+    encoding: str = ENCODING_DEFAULTS["planes"]["encoding"]
 
     def student_fields(self) -> dict[str, Any]:
         return {"grid": "planes", "grid_res": self.res, "grid_levels": self.levels,

@@ -72,7 +72,7 @@ def run(args) -> int:
     from nerdf.train.datasets import load_dataset
     from nerdf.train.distill import DistillConfig, HeldOut, distill, load_student
     from nerdf.train.evaluation import psnr
-    from nerdf.train.student import StudentConfig
+    from nerdf.train.student import ENCODING_DEFAULTS, StudentConfig
     from nerdf.train.teacher_training import train_teacher
     from nerdf.train.teachers import load_teacher
 
@@ -114,10 +114,8 @@ def run(args) -> int:
     cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
                         checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses,
                         finetune=args.finetune, mining=args.mining, lr=args.lr)
-    planes = args.grid == "planes"
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,
-                                grid=args.grid, n_points=8 if planes else 16,
-                                encoding="origin,direction" if planes else "origin,direction,points")
+                                grid=args.grid, **ENCODING_DEFAULTS[args.grid])
     last = [0.0]
 
     def progress(step, total, info):

@@ -238,7 +238,7 @@ def run_student(args) -> int:
 
     from nerdf.train.distill import DistillConfig, HeldOut, distill
     from nerdf.train.distributed import init_distributed, shutdown
-    from nerdf.train.student import StudentConfig
+    from nerdf.train.student import ENCODING_DEFAULTS, StudentConfig
     from nerdf.train.teachers import load_teacher
 
     _check_grid_flags(args)
@@ -258,11 +258,11 @@ def run_student(args) -> int:
     depths = None
     if dataset.depths is not None:
         depths = dataset.depths[dataset.split["test"]]
-    planes = args.grid == "planes"
+    defaults = ENCODING_DEFAULTS[args.grid]
     if args.n_points is None:
-        args.n_points = 8 if planes else 16
+        args.n_points = defaults["n_points"]
     if args.encoding is None:
-        args.encoding = "origin,direction" if planes else "origin,direction,points"
+        args.encoding = defaults["encoding"]
     student_cfg = StudentConfig(head=args.head, depth=args.depth, width=args.width,
                                 n_fourier=args.n_fourier, n_points=args.n_points,
                                 n_samples=args.n_samples, pe_freqs=args.pe_freqs,
@@ -317,7 +317,7 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
 
     from nerdf.train import size_search as ss
     from nerdf.train.distill import DistillConfig, HeldOut, distill
-    from nerdf.train.student import Student
+    from nerdf.train.student import ENCODING_DEFAULTS, Student
 
     ladder = ss.parse_ladder(args.size_ladder) if args.size_ladder else \
         [ss.Candidate(*c) for c in ss.DEFAULT_LADDER]
@@ -361,8 +361,8 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
     # The reference is the paper's model as published: its size and its encoding (16 path points
     # with positional encoding, no planes), whatever encoding the search itself used.
     paper = ss.Candidate(*ss.PAPER_DEFAULT)
-    paper_student = Student(dataclasses.replace(config(paper), grid="none", n_points=16,
-                                                encoding="origin,direction,points"), scene)
+    paper_student = Student(dataclasses.replace(config(paper), grid="none",
+                                                **ENCODING_DEFAULTS["none"]), scene)
     paper_flops = paper_student.flops_per_ray()
     record["paper_default"] = {"size": paper.label, "encoding": "paper",
                                "flops_per_ray": paper_flops,

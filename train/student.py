@@ -26,6 +26,15 @@ from nerdf.train.rayspace import RaySpace
 GRIDS = ("none", "planes")
 
 
+# The path points and encoded components that go with each kind of student, written once: the
+# paper's (16 points with their positional encoding) and the planes student's (8 points whose
+# plane features replace that encoding; measured best at equal time, BENCHMARKS.md issue 12).
+ENCODING_DEFAULTS = {
+    "none": {"n_points": 16, "encoding": "origin,direction,points"},
+    "planes": {"n_points": 8, "encoding": "origin,direction"},
+}
+
+
 @dataclass
 class StudentConfig:
     """Plain-typed student configuration, stored in checkpoints as a dict."""
