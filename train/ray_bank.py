@@ -12,7 +12,7 @@ Storage per ray (M = VDC samples kept per ray):
     rgb              [C, 3]  float16   (colour in [0, 1]: 1e-3 relative precision, below 8-bit)
     s                [C, M]  float16   (sample positions in [0, 1]: spacing <= 4.9e-4)
     density          [C, M]  float16   (teacher density normalised along the ray, in [0, 1]:
-                                        the VDC compares normalised densities, so this is lossless
+                                        the VDC compares normalised densities (distill.vdc_loss), so this is lossless
                                         for it up to the fp16 rounding)
     uses             [C]     int16     (how often the ray was handed out; -1: empty slot)
     serial           [C]     int64     (insertion order, for evicting the oldest first)
@@ -32,6 +32,8 @@ import math
 import torch
 from torch import Tensor
 
+from nerdf.train.compositing import normalise_along_ray
+
 EMPTY = -1
 
 
@@ -45,11 +47,6 @@ def capacity_for(megabytes: float, vdc_samples: int) -> int:
     if not megabytes > 0:
         raise ValueError(f"ray bank memory must be > 0 MB, got {megabytes}")
     return max(1, int(megabytes * 2 ** 20 // bytes_per_ray(vdc_samples)))
-
-
-def normalise_density(sigma: Tensor, eps: float = 1e-8) -> Tensor:
-    """[R, M] -> [R, M]: sigma / sum_j sigma_j (the form the VDC compares; see distill.vdc_loss)."""
-    return sigma / (sigma.sum(dim=-1, keepdim=True) + eps)
 
 
 class RayBank:
@@ -110,7 +107,7 @@ class RayBank:
         self.rays_d[slots] = rays_d.float()
         self.rgb[slots] = rgb.to(torch.float16)
         self.s[slots] = s.to(torch.float16)
-        self.density[slots] = normalise_density(sigma.float()).to(torch.float16)
+        self.density[slots] = normalise_along_ray(sigma.float()).to(torch.float16)
         self.uses[slots] = 0
         self.serial[slots] = torch.arange(self.inserted, self.inserted + n)
         self.priority[slots] = float("inf")   # not yet seen by the student: first in line

@@ -172,7 +172,3 @@ class TeacherWorker:
         """Ask the thread to finish and wait for it (it finishes its current render first)."""
         self._stop.set()
         self._thread.join(timeout)
-
-    @property
-    def alive(self) -> bool:
-        return self._thread.is_alive()
