@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "through the model's world_from_file), 'model' (the frame the model was "
                         "trained in), or 'auto' (default: capture for LLFF / Blender / nerfstudio "
                         "files when the model carries world_from_file, else model)")
+    p.add_argument("--ignore-distortion", action="store_true",
+                   help="render the pinhole part (fx, fy, cx, cy) of capture cameras that have "
+                        "lens distortion or a fisheye flag (default: refuse them, since the "
+                        "renderer makes pinhole views)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--info", action="store_true", help="print the model's metadata as JSON and exit")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -246,7 +250,8 @@ def _render(args: argparse.Namespace) -> int:
     poses = load_pose_file(args.pose, frame=args.pose_frame,
                            world_from_file=model.scene.world_from_file,
                            default_camera=model.scene.default_camera,
-                           width=args.width, height=args.height)
+                           width=args.width, height=args.height,
+                           lens="pinhole" if args.ignore_distortion else "refuse")
     cameras = poses.cameras
     _report_frame(poses, args, model)
     risks = pose_risks(model, cameras)

@@ -283,3 +283,14 @@ def channel_names(path: str | os.PathLike) -> list[str]:
         return list(inp.spec().channelnames)
     finally:
         inp.close()
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image file from its header alone."""
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ImageError(f"{path}: cannot open image ({oiio.geterror().strip()})")
+    try:
+        return int(inp.spec().width), int(inp.spec().height)
+    finally:
+        inp.close()

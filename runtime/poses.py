@@ -1,17 +1,15 @@
-"""Camera pose files -> Camera objects, torch-free (numpy + json only).
+"""Pose files -> Camera objects for rendering, torch-free (numpy + json only).
 
 Formats, told apart by content (not by file name):
 
 - ours (docs/camera_json.md): one camera ``{"camera_to_world", "fx"/"fy"/"cx"/"cy" or "fov_y",
-  "width", "height"}``, or a path ``{"cameras": [camera, ...]}``;
-- Blender ``transforms*.json``: ``camera_angle_x`` (horizontal fov, radians) and
-  ``frames[].transform_matrix``;
-- nerfstudio / instant-ngp ``transforms.json``: pixel intrinsics ``fl_x, fl_y, cx, cy, w, h`` at the
-  top level or per frame, ``frames[].transform_matrix``;
-- nerfstudio ``camera_path.json``: ``render_width, render_height, camera_path[].camera_to_world``
-  (16 numbers row-major) and ``fov`` (vertical, degrees);
-- LLFF ``poses_bounds.npy``: an (N, 17) array, each row a 3x5 [down, right, back, translation,
-  hwf] matrix followed by the near/far bounds.
+  "width", "height"}``, or a path ``{"cameras": [camera, ...]}``; read here;
+- the capture formats (LLFF ``poses_bounds.npy``, Blender / nerfstudio / instant-ngp
+  ``transforms*.json``, nerfstudio ``camera_path.json``, IDR / NeuS ``cameras.npz``), read by
+  ``runtime/capture_files.py``, the same readers the training loader uses; this module turns
+  their views into pinhole cameras at a render size. A view with lens distortion or a fisheye
+  flag is refused unless ``lens="pinhole"`` (nerdf-render ``--ignore-distortion``) asks for its
+  pinhole part: it is never silently dropped.
 
 Pose frames. A model is trained in the frame its dataset loader moved the capture into (LLFF
 recentring and rescaling, nerfstudio rescaling; ``x_model = world_from_file @ x_file``) and
@@ -20,9 +18,6 @@ carries that similarity as ``scene.world_from_file``. Files in the capture's own
 frame, as does a camera_path.json that write_camera_path marked ``"nerdf_frame": "model"``.
 ``load_pose_file(..., frame="auto")`` picks the frame from that (see resolve_pose_frame) and
 says which it used; ``load_poses`` applies a world_from_file only when it is given one.
-
-This module is also the one reader of the capture formats' pose conventions for training
-(train/datasets.py uses PINHOLE_MODELS, llff_to_opengl and average_pose from here).
 
 Every pose is checked (shape, finite numbers, orthonormal rotation, bottom row 0 0 0 1) and every
 failure raises PoseError whose message names the file, the frame and the field, e.g.
@@ -39,208 +34,35 @@ from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
+from . import capture_files
 from .cameras import Camera, CameraError
+from .capture_files import llff_to_opengl  # noqa: F401  (re-exported for callers)
+from .pose_checks import (BOTTOM_ROW_TOL, MAX_PIXELS, ORTHO_TOL, PoseError, angle, check_area, check_pose, fail,  # noqa: F401
+                          focal_from_fov, json_kind, make_camera, number, pose, positive, side)
 from .pose_stats import estimate_up, look_at_centre
 
-# Limits on what a pose file may ask for; beyond them a request is a mistake or an attack on the
-# renderer's memory, not a real camera.
-MAX_SIDE = 16384                   # pixels per image side
-MAX_PIXELS = 64 * 1024 * 1024      # pixels per frame (8192 x 8192)
-MAX_TRANSLATION = 1e9              # |camera position| in world units: keeps float32 rays finite
-MAX_RAY_SLOPE = 1e4                # |x/z| of a corner ray: a field of view of ~179.99 degrees
-ORTHO_TOL = 1e-3                   # same tolerance as Camera's own check
-BOTTOM_ROW_TOL = 1e-6
 BLENDER_DEFAULT_SIZE = 800         # NeRF-synthetic renders when a Blender file gives no w/h
 
 OUR_CAMERA_KEYS = frozenset(
     {"camera_to_world", "fx", "fy", "cx", "cy", "fov_y", "width", "height", "name"})
 OUR_PATH_KEYS = frozenset({"cameras", "fps"})
-FORMATS = ("nerdf camera json", "nerdf camera list", "blender transforms", "nerfstudio transforms",
-           "nerfstudio camera_path", "llff poses_bounds.npy")
-# Lens models whose pinhole part we can use (distortion of the capture camera does not matter for
-# rendering a new, ideal pinhole view); anything else is not a pinhole camera at all.
-PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "OPENCV", "SIMPLE_RADIAL", "RADIAL")
+OURS = ("nerdf camera json", "nerdf camera list")
+FORMATS = OURS + capture_files.CAPTURE_FORMATS
 # Formats whose poses are in the capture's frame (where load_pose_file's "auto" applies the model's
 # world_from_file); our camera JSON is in the model's frame.
-CAPTURE_FORMATS = ("blender transforms", "nerfstudio transforms", "nerfstudio camera_path",
-                   "llff poses_bounds.npy")
+CAPTURE_FORMATS = capture_files.CAPTURE_FORMATS
 POSE_FRAMES = ("auto", "model", "capture")
-FRAME_KEY = "nerdf_frame"          # camera_path.json: which frame write_camera_path wrote
-_NPY_MAGIC = b"\x93NUMPY"
-_MISSING = object()
-
-
-class PoseError(ValueError):
-    """A pose file or camera description is invalid; the message names file, frame and field."""
-
-
-def is_pinhole_model(model: Any) -> bool:
-    """Whether a ``camera_model`` value (COLMAP / nerfstudio name, any case) is a pinhole camera."""
-    return isinstance(model, str) and model.upper() in PINHOLE_MODELS
-
-
-def llff_to_opengl(poses: np.ndarray) -> np.ndarray:
-    """LLFF [N, 3, 5] rows [down, right, back, translation, hwf] -> [N, 4, 4] OpenGL c2w
-    ([right, up, back] axes), in the file's frame. No checks: callers validate."""
-    poses = np.asarray(poses, np.float64)
-    c2w = np.tile(np.eye(4), (len(poses), 1, 1))
-    c2w[:, :3, 0] = poses[:, :, 1]
-    c2w[:, :3, 1] = -poses[:, :, 0]
-    c2w[:, :3, 2] = poses[:, :, 2]
-    c2w[:, :3, 3] = poses[:, :, 3]
-    return c2w
-
-
-# --------------------------------------------------------------------------- small validators
-
-
-def _fail(loc: str, msg: str) -> PoseError:
-    return PoseError(f"{loc}: {msg}" if loc else msg)
-
-
-def _json_kind(value: Any) -> str:
-    """The JSON name of a value's type, for error messages."""
-    if value is None:
-        return "null"
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, str):
-        return "a string"
-    if isinstance(value, (list, tuple)):
-        return "a list"
-    if isinstance(value, dict):
-        return "an object"
-    if isinstance(value, (int, float)):
-        return "a number"
-    return type(value).__name__
-
-
-def _number(value: Any, loc: str, field: str) -> float:
-    """A finite real number (JSON number; booleans and strings are refused)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise _fail(loc, f"{field} must be a number, got {_json_kind(value)}")
-    try:
-        x = float(value)
-    except OverflowError:
-        raise _fail(loc, f"{field} is too large to be a float") from None
-    if not math.isfinite(x):
-        raise _fail(loc, f"{field} must be finite, got {x}")
-    return x
-
-
-def _positive(value: Any, loc: str, field: str) -> float:
-    x = _number(value, loc, field)
-    if x <= 0:
-        raise _fail(loc, f"{field} must be positive, got {x}")
-    return x
-
-
-def _size(value: Any, loc: str, field: str) -> int:
-    """An image side in pixels: a positive integer (integral floats such as 504.0 pass)."""
-    x = _number(value, loc, field)
-    if x != math.floor(x):
-        raise _fail(loc, f"{field} must be an integer, got {x}")
-    if x <= 0:
-        raise _fail(loc, f"{field} must be positive, got {int(x)}")
-    if x > MAX_SIDE:
-        raise _fail(loc, f"{field} {int(x)} exceeds the limit of {MAX_SIDE} pixels")
-    return int(x)
-
-
-def _check_area(width: int, height: int, loc: str) -> None:
-    if width * height > MAX_PIXELS:
-        raise _fail(loc, f"{width}x{height} is {width * height} pixels per frame, more than the "
-                         f"limit of {MAX_PIXELS}")
-
-
-def _angle(value: Any, loc: str, field: str, full: float, unit: str) -> float:
-    """A field-of-view angle strictly inside (0, full)."""
-    x = _number(value, loc, field)
-    if not 0.0 < x < full:
-        raise _fail(loc, f"{field} must be in (0, {full:g}) {unit}, got {x}")
-    return x
-
-
-def _focal_from_fov(fov_rad: float, size: int) -> float:
-    return 0.5 * size / math.tan(0.5 * fov_rad)
-
-
-def _matrix(value: Any, loc: str, field: str) -> np.ndarray:
-    """A 4x4 or 3x4 matrix given as nested rows or as 16 / 12 numbers, row-major -> [4, 4]."""
-    if not isinstance(value, (list, tuple)):
-        raise _fail(loc, f"{field} must be a list (4x4 or 3x4 rows, or 16/12 numbers row-major), "
-                         f"got {_json_kind(value)}")
-    if value and all(isinstance(row, (list, tuple)) for row in value):
-        if len(value) not in (3, 4):
-            raise _fail(loc, f"{field} must have 4 or 3 rows, got {len(value)}")
-        numbers = []
-        for r, row in enumerate(value):
-            if len(row) != 4:
-                raise _fail(loc, f"{field} row {r} must have 4 numbers, got {len(row)}")
-            numbers += [_number(x, loc, f"{field}[{r}][{c}]") for c, x in enumerate(row)]
-    else:
-        if len(value) not in (16, 12):
-            raise _fail(loc, f"{field} must have 16 numbers (or 12, or 4x4/3x4 nested rows), "
-                             f"got {len(value)}")
-        numbers = [_number(x, loc, f"{field}[{k}]") for k, x in enumerate(value)]
-    m = np.asarray(numbers, dtype=np.float64).reshape(-1, 4)
-    if m.shape[0] == 3:
-        return np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
-    if np.max(np.abs(m[3] - [0.0, 0.0, 0.0, 1.0])) > BOTTOM_ROW_TOL:
-        raise _fail(loc, f"{field} bottom row must be [0, 0, 0, 1], got {m[3].tolist()}")
-    m[3] = [0.0, 0.0, 0.0, 1.0]
-    return m
-
-
-def _check_pose(m: np.ndarray, loc: str, field: str) -> np.ndarray:
-    """Reject camera-to-world matrices whose rotation is not a rotation, or absurd positions."""
-    rot = m[:3, :3]
-    if np.max(np.abs(rot)) > 1.5:  # no rotation has such entries (and R^T R could overflow)
-        raise _fail(loc, f"{field} rotation is not orthonormal with det +1 "
-                         f"(entry of magnitude {np.max(np.abs(rot)):.3g})")
-    err = float(np.max(np.abs(rot.T @ rot - np.eye(3))))
-    det = float(np.linalg.det(rot))
-    if err > ORTHO_TOL or det <= 0:
-        raise _fail(loc, f"{field} rotation is not orthonormal with det +1 "
-                         f"(max |R^T R - I| = {err:.3g}, det = {det:.4g})")
-    if np.max(np.abs(m[:3, 3])) > MAX_TRANSLATION:
-        raise _fail(loc, f"{field} translation exceeds {MAX_TRANSLATION:g} in magnitude")
-    return m
-
-
-def _pose(value: Any, loc: str, field: str) -> np.ndarray:
-    return _check_pose(_matrix(value, loc, field), loc, field)
-
-
-def _check_ray_slope(fx: float, fy: float, cx: float, cy: float, width: int, height: int,
-                     loc: str) -> None:
-    """Corner rays must stay finite in float32: bounds the field of view and the principal point."""
-    slope = max(max(abs(cx), abs(width - cx)) / fx, max(abs(cy), abs(height - cy)) / fy)
-    if slope > MAX_RAY_SLOPE:
-        raise _fail(loc, f"fx/fy/cx/cy give a field of view too wide to render (corner ray slope "
-                         f"{slope:.3g} > {MAX_RAY_SLOPE:g})")
-
-
-def _camera(c2w: np.ndarray, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
-            name: str, loc: str) -> Camera:
-    """Build a Camera, turning its own CameraError into a PoseError that names file and frame."""
-    _check_area(width, height, loc)
-    _check_ray_slope(fx, fy, cx, cy, width, height, loc)
-    try:
-        return Camera(c2w, fx, fy, cx, cy, width, height, name)
-    except CameraError as err:
-        raise _fail(loc, str(err)) from None
-
-
-def _get(frame: dict, doc: dict, key: str) -> Any:
-    """A per-frame value, else the file's top-level value, else _MISSING."""
-    if key in frame:
-        return frame[key]
-    return doc.get(key, _MISSING)
+FRAME_KEY = capture_files.FRAME_KEY  # camera_path.json: which frame write_camera_path wrote
+# What the renderer does with a capture camera that is not a pinhole (distortion, fisheye):
+# "refuse" (the default: a one-line error naming --ignore-distortion) or "pinhole" (render its
+# pinhole part fx, fy, cx, cy, as asked).
+LENS_POLICIES = ("refuse", "pinhole")
+IMAGE_DIRS = ("image", "images", "rgb")  # where IDR / NeuS captures keep their photos
 
 
 # --------------------------------------------------------------------------- our schema
@@ -254,7 +76,7 @@ def _default(default_camera: dict | Camera | None, where: str = "default_camera"
     if isinstance(default_camera, Camera):
         return default_camera, True
     if not isinstance(default_camera, dict):
-        raise _fail(where, f"must be a JSON object, got {_json_kind(default_camera)}")
+        raise fail(where, f"must be a JSON object, got {json_kind(default_camera)}")
     has_pose = "camera_to_world" in default_camera
     obj = default_camera if has_pose else {**default_camera, "camera_to_world": np.eye(4).tolist()}
     return _resolve_ours(obj, None, where, ()), has_pose
@@ -264,29 +86,29 @@ def _resolve_ours(obj: Any, default: Camera | None, loc: str, allow_extra: Colle
                   default_has_pose: bool = False) -> Camera:
     """One camera in our schema; missing fields come from ``default`` (see docs/camera_json.md)."""
     if not isinstance(obj, dict):
-        raise _fail(loc, f"camera must be a JSON object, got {_json_kind(obj)}")
+        raise fail(loc, f"camera must be a JSON object, got {json_kind(obj)}")
     unknown = sorted(set(obj) - OUR_CAMERA_KEYS - set(allow_extra))
     if unknown:
-        raise _fail(loc, f"unknown field {unknown[0]!r} (expected some of "
+        raise fail(loc, f"unknown field {unknown[0]!r} (expected some of "
                          f"{', '.join(sorted(OUR_CAMERA_KEYS))})")
     name = obj.get("name", "")
     if not isinstance(name, str):
-        raise _fail(loc, f"name must be a string, got {_json_kind(name)}")
+        raise fail(loc, f"name must be a string, got {json_kind(name)}")
 
     # Size: given, or the default's, or one side given and the other kept in the default's aspect.
-    w = _size(obj["width"], loc, "width") if "width" in obj else None
-    h = _size(obj["height"], loc, "height") if "height" in obj else None
+    w = side(obj["width"], loc, "width") if "width" in obj else None
+    h = side(obj["height"], loc, "height") if "height" in obj else None
     if w is None or h is None:
         if default is None:
             missing = "width" if w is None else "height"
-            raise _fail(loc, f"{missing} is required (there is no default camera)")
+            raise fail(loc, f"{missing} is required (there is no default camera)")
         if w is None and h is None:
             w, h = default.width, default.height
         elif w is None:
             w = max(1, round(h * default.width / default.height))
         else:
             h = max(1, round(w * default.height / default.width))
-    _check_area(w, h, loc)
+    check_area(w, h, loc)
 
     # Intrinsics: explicit, or from fov_y, or the default resized to (w, h). A single given focal
     # keeps the default's pixel aspect (square pixels without a default).
@@ -296,29 +118,29 @@ def _resolve_ours(obj: Any, default: Camera | None, loc: str, allow_extra: Colle
     aspect = base.fx / base.fy if base is not None else 1.0
     has_focal = "fx" in obj or "fy" in obj
     if has_focal and "fov_y" in obj:
-        raise _fail(loc, "give either fx/fy or fov_y, not both")
+        raise fail(loc, "give either fx/fy or fov_y, not both")
     if "fov_y" in obj:
-        fy = _focal_from_fov(math.radians(_angle(obj["fov_y"], loc, "fov_y", 180.0, "degrees")), h)
+        fy = focal_from_fov(math.radians(angle(obj["fov_y"], loc, "fov_y", 180.0, "degrees")), h)
         fx = fy * aspect
     elif has_focal:
-        fx = _positive(obj["fx"], loc, "fx") if "fx" in obj else None
-        fy = _positive(obj["fy"], loc, "fy") if "fy" in obj else None
+        fx = positive(obj["fx"], loc, "fx") if "fx" in obj else None
+        fy = positive(obj["fy"], loc, "fy") if "fy" in obj else None
         fx = fy * aspect if fx is None else fx
         fy = fx / aspect if fy is None else fy
     elif base is not None:
         fx, fy = base.fx, base.fy
     else:
-        raise _fail(loc, "needs fx/fy or fov_y (there is no default camera)")
-    cx = _number(obj["cx"], loc, "cx") if "cx" in obj else (base.cx if base else 0.5 * w)
-    cy = _number(obj["cy"], loc, "cy") if "cy" in obj else (base.cy if base else 0.5 * h)
+        raise fail(loc, "needs fx/fy or fov_y (there is no default camera)")
+    cx = number(obj["cx"], loc, "cx") if "cx" in obj else (base.cx if base else 0.5 * w)
+    cy = number(obj["cy"], loc, "cy") if "cy" in obj else (base.cy if base else 0.5 * h)
 
     if "camera_to_world" in obj:
-        c2w = _pose(obj["camera_to_world"], loc, "camera_to_world")
+        c2w = pose(obj["camera_to_world"], loc, "camera_to_world")
     elif default is not None and default_has_pose:
         c2w = default.c2w
     else:
-        raise _fail(loc, "camera_to_world is required")
-    return _camera(c2w, fx, fy, cx, cy, w, h, name, loc)
+        raise fail(loc, "camera_to_world is required")
+    return make_camera(c2w, fx, fy, cx, cy, w, h, name, loc)
 
 
 def parse_camera_dict(obj: Any, default_camera: dict | Camera | None = None, where: str = "", *,
@@ -351,153 +173,103 @@ def _parse_ours(doc: dict, loc: str, default: Camera | None, has_pose: bool) -> 
         return [_resolve_ours(doc, default, loc, (), has_pose)]
     unknown = sorted(set(doc) - OUR_PATH_KEYS)
     if unknown:
-        raise _fail(loc, f"unknown field {unknown[0]!r} beside 'cameras'")
+        raise fail(loc, f"unknown field {unknown[0]!r} beside 'cameras'")
     if "fps" in doc:
-        _positive(doc["fps"], loc, "fps")
+        positive(doc["fps"], loc, "fps")
     cams = doc["cameras"]
     if not isinstance(cams, list):
-        raise _fail(loc, f"cameras must be a list, got {_json_kind(cams)}")
+        raise fail(loc, f"cameras must be a list, got {json_kind(cams)}")
     if not cams:
-        raise _fail(loc, "cameras is empty")
+        raise fail(loc, "cameras is empty")
     return [_resolve_ours(c, default, f"{loc}: frame {i}", (), has_pose) for i, c in enumerate(cams)]
 
 
-# --------------------------------------------------------------------------- foreign formats
+# --------------------------------------------------------------------------- capture files
 
 
-def _frame_objects(doc: dict, key: str, pose_key: str, loc_file: str):
-    """Yield (index, location, frame) of a non-empty list of frame objects that carry pose_key."""
-    frames = doc[key]
-    if not isinstance(frames, list):
-        raise _fail(loc_file, f"{key} must be a list, got {_json_kind(frames)}")
-    if not frames:
-        raise _fail(loc_file, f"{key} is empty")
-    for i, frame in enumerate(frames):
-        loc = f"{loc_file}: frame {i}"
-        if not isinstance(frame, dict):
-            raise _fail(loc, f"frame must be a JSON object, got {_json_kind(frame)}")
-        if pose_key not in frame:
-            raise _fail(loc, f"{pose_key} is missing")
-        yield i, loc, frame
+def _check_lens(view: capture_files.CaptureView, lens: str) -> None:
+    if lens == "refuse" and not view.is_pinhole:
+        raise fail(view.where, f"{view.lens()}: nerdf renders pinhole views and this lens is not "
+                               f"one; pass --ignore-distortion (lens='pinhole') to render the "
+                               f"pinhole part (fx, fy, cx, cy) of these cameras")
 
 
-def _parse_transforms(doc: dict, loc_file: str, default: Camera | None,
-                      override: tuple[int | None, int | None]) -> list[Camera]:
-    """Blender / nerfstudio / instant-ngp transforms.json (per-frame values beat top-level ones)."""
+def _transforms_size(view: capture_files.CaptureView, default: Camera | None,
+                     override: tuple[int | None, int | None]) -> tuple[int, int]:
+    """A transforms frame's image size: stated, else the size asked for (for fov intrinsics),
+    else the default camera's, else NeRF-synthetic's 800x800."""
+    if view.size is not None:
+        return view.size
+    if view.focal is not None:
+        raise fail(view.where, "w and h are required with fl_x/fl_y (focal lengths are in pixels)")
+    if override[0] is not None and override[1] is not None:
+        return override
+    if default is not None:
+        return default.width, default.height
+    return BLENDER_DEFAULT_SIZE, BLENDER_DEFAULT_SIZE
+
+
+def _capture_cameras(capture: capture_files.CaptureFile, default: Camera | None,
+                     override: tuple[int | None, int | None], lens: str) -> list[Camera]:
+    """The pinhole cameras of a capture file's views, in the file's frame."""
     cams = []
-    for i, loc, frame in _frame_objects(doc, "frames", "transform_matrix", loc_file):
-        c2w = _pose(frame["transform_matrix"], loc, "transform_matrix")
-        model = _get(frame, doc, "camera_model")
-        if model is not _MISSING and not is_pinhole_model(model):
-            raise _fail(loc, f"camera_model {model!r} is not a pinhole model ({', '.join(PINHOLE_MODELS)})")
-
-        fl_x, fl_y = _get(frame, doc, "fl_x"), _get(frame, doc, "fl_y")
-        pixel_focal = fl_x is not _MISSING or fl_y is not _MISSING
-        w, h = _get(frame, doc, "w"), _get(frame, doc, "h")
-        if (w is _MISSING) != (h is _MISSING):
-            raise _fail(loc, f"{'w' if w is _MISSING else 'h'} is missing (w and h go together)")
-        if w is not _MISSING:
-            w, h = _size(w, loc, "w"), _size(h, loc, "h")
-        elif pixel_focal:
-            raise _fail(loc, "w and h are required with fl_x/fl_y (focal lengths are in pixels)")
-        elif override[0] is not None and override[1] is not None:
-            w, h = override          # fov-based intrinsics: build at the size asked for
-        elif default is not None:
-            w, h = default.width, default.height
+    for view in capture.views:
+        _check_lens(view, lens)
+        if capture.format in capture_files.TRANSFORMS_FORMATS:
+            w, h = _transforms_size(view, default, override)
+            check_area(w, h, view.where)
+            if not view.has_intrinsics:
+                if default is None:
+                    raise fail(view.where, "no intrinsics: needs fl_x/fl_y or camera_angle_x")
+                base = default if (default.width, default.height) == (w, h) else \
+                    default.resized(w, h)
+                cams.append(make_camera(view.c2w, base.fx, base.fy, base.cx, base.cy, w, h,
+                                        view.name, view.where))
+                continue
+            cams.append(view.camera(w, h))
         else:
-            w = h = BLENDER_DEFAULT_SIZE
-        _check_area(w, h, loc)
-
-        if pixel_focal:
-            fx = _positive(fl_x, loc, "fl_x") if fl_x is not _MISSING else None
-            fy = _positive(fl_y, loc, "fl_y") if fl_y is not _MISSING else fx
-            fx = fy if fx is None else fx
-        elif _get(frame, doc, "camera_angle_x") is not _MISSING:
-            ax = _angle(_get(frame, doc, "camera_angle_x"), loc, "camera_angle_x", math.pi, "radians")
-            fx = _focal_from_fov(ax, w)
-            ay = _get(frame, doc, "camera_angle_y")
-            fy = fx if ay is _MISSING else _focal_from_fov(
-                _angle(ay, loc, "camera_angle_y", math.pi, "radians"), h)
-        elif default is not None:
-            base = default if (default.width, default.height) == (w, h) else default.resized(w, h)
-            fx, fy = base.fx, base.fy
-        else:
-            raise _fail(loc, "no intrinsics: needs fl_x/fl_y or camera_angle_x")
-        cx, cy = _get(frame, doc, "cx"), _get(frame, doc, "cy")
-        cx = 0.5 * w if cx is _MISSING else _number(cx, loc, "cx")
-        cy = 0.5 * h if cy is _MISSING else _number(cy, loc, "cy")
-        name = frame.get("file_path")
-        name = name if isinstance(name, str) else f"{i:04d}"
-        cams.append(_camera(c2w, fx, fy, cx, cy, w, h, name, loc))
+            cams.append(view.camera())
     return cams
 
 
-def _parse_camera_path(doc: dict, loc_file: str) -> list[Camera]:
-    """nerfstudio camera_path.json: fov is vertical (degrees) against render_height."""
-    kind = doc.get("camera_type", "perspective")
-    if not isinstance(kind, str) or kind.lower() != "perspective":
-        raise _fail(loc_file, f"camera_type {kind!r} is not supported (only 'perspective')")
-    for key in ("render_width", "render_height"):
-        if key not in doc:
-            raise _fail(loc_file, f"{key} is missing")
-    w = _size(doc["render_width"], loc_file, "render_width")
-    h = _size(doc["render_height"], loc_file, "render_height")
-    _check_area(w, h, loc_file)
-    cams = []
-    for i, loc, frame in _frame_objects(doc, "camera_path", "camera_to_world", loc_file):
-        c2w = _pose(frame["camera_to_world"], loc, "camera_to_world")
-        if "aspect" in frame:
-            _positive(frame["aspect"], loc, "aspect")  # informational: the size is render_width/height
-        if "nerdf_intrinsics" in frame:
-            # Our extension (write_camera_path) for cameras a single vertical fov cannot describe.
-            intr = frame["nerdf_intrinsics"]
-            if not isinstance(intr, dict):
-                raise _fail(loc, f"nerdf_intrinsics must be an object, got {_json_kind(intr)}")
-            for key in ("fx", "fy", "cx", "cy"):
-                if key not in intr:
-                    raise _fail(loc, f"nerdf_intrinsics.{key} is missing")
-            fx = _positive(intr["fx"], loc, "nerdf_intrinsics.fx")
-            fy = _positive(intr["fy"], loc, "nerdf_intrinsics.fy")
-            cx = _number(intr["cx"], loc, "nerdf_intrinsics.cx")
-            cy = _number(intr["cy"], loc, "nerdf_intrinsics.cy")
-        else:
-            if "fov" not in frame:
-                raise _fail(loc, "fov is missing")
-            fx = fy = _focal_from_fov(math.radians(_angle(frame["fov"], loc, "fov", 180.0, "degrees")), h)
-            cx, cy = 0.5 * w, 0.5 * h
-        cams.append(_camera(c2w, fx, fy, cx, cy, w, h, f"{i:04d}", loc))
-    return cams
+def _idr_image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an IDR / NeuS capture's photos: cameras.npz does not say; its image/
+    folder beside it does."""
+    from .images import image_size
+
+    for name in IMAGE_DIRS:
+        folder = path.parent / name
+        if folder.is_dir():
+            files = sorted(p for p in folder.iterdir() if p.suffix.lower() in
+                           (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff"))
+            if files:
+                return image_size(files[0])
+    raise fail(str(path), f"cameras.npz does not give the image size; put the capture's image "
+                          f"folder ({'/, '.join(IMAGE_DIRS)}/) beside it")
 
 
-def _parse_llff(path: Path, loc_file: str) -> list[Camera]:
-    """LLFF poses_bounds.npy: rows of 3x5 [down, right, back, t, hwf] + 2 bounds, file's frame."""
+def read_capture(path: str | os.PathLike, doc: Any = None) -> capture_files.CaptureFile:
+    """The capture file at ``path`` by its content (npy, npz or JSON), with its views sized (IDR
+    files take their photos' size). ``doc``: the parsed JSON, when the caller has it."""
+    p = Path(path)
+    kind = capture_files.binary_kind(p) if doc is None else None
+    if kind == capture_files.LLFF:
+        return capture_files.read_llff(p)
+    if kind == capture_files.IDR:
+        capture = capture_files.read_idr(p)
+        size = _idr_image_size(p)
+        views = [dataclasses.replace(v, size=size) for v in capture.views]
+        return dataclasses.replace(capture, views=views)
+    doc = capture_files.read_json(p) if doc is None else doc
     try:
-        arr = np.load(path, allow_pickle=False)
-    except Exception as err:  # numpy raises many kinds (ValueError, EOFError, OSError, ...)
-        raise _fail(loc_file, f"not a readable .npy array ({type(err).__name__}: {err})") from None
-    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
-        raise _fail(loc_file, "poses_bounds must be a numeric array")
-    if arr.ndim != 2 or arr.shape[1] != 17:
-        raise _fail(loc_file, f"poses_bounds must have shape (N, 17), got {arr.shape}")
-    if arr.shape[0] == 0:
-        raise _fail(loc_file, "poses_bounds has no poses")
-    arr = arr.astype(np.float64)
-    cams = []
-    for i, row in enumerate(arr):
-        loc = f"{loc_file}: frame {i}"
-        if not np.all(np.isfinite(row[:15])):
-            raise _fail(loc, "pose has non-finite numbers")
-        if not np.all(np.isfinite(row[15:])):
-            raise _fail(loc, "bounds have non-finite numbers")
-        m = row[:15].reshape(3, 5)
-        c2w = llff_to_opengl(m[None])[0]
-        _check_pose(c2w, loc, "pose")
-        height, width, focal = m[:, 4]
-        h = _size(round(height) if abs(height - round(height)) < 1e-3 else height, loc, "hwf height")
-        w = _size(round(width) if abs(width - round(width)) < 1e-3 else width, loc, "hwf width")
-        f = _positive(focal, loc, "hwf focal")
-        cams.append(_camera(c2w, f, f, 0.5 * w, 0.5 * h, w, h, f"{i:03d}", loc))
-    return cams
+        fmt = detect_format(doc)
+    except PoseError as err:
+        raise fail(str(path), str(err)) from None
+    if fmt == capture_files.CAMERA_PATH:
+        return capture_files.read_camera_path(p, doc)
+    if fmt in capture_files.TRANSFORMS_FORMATS:
+        return capture_files.read_transforms(p, doc)
+    raise fail(str(path), f"holds {fmt}, not a capture file")
 
 
 # --------------------------------------------------------------------------- load_poses
@@ -537,8 +309,8 @@ def _to_world(cams: list[Camera], world_from_file: Any, loc_file: str) -> list[C
         with np.errstate(over="ignore", invalid="ignore"):  # caught by the check below
             c2w[:3, 3] = scale * rot @ cam.c2w[:3, 3] + trans
         if not np.all(np.isfinite(c2w)):
-            raise _fail(f"{loc_file}: frame {i}", "world_from_file @ pose overflows")
-        _check_pose(c2w, f"{loc_file}: frame {i}", "world_from_file @ pose")
+            raise fail(f"{loc_file}: frame {i}", "world_from_file @ pose overflows")
+        check_pose(c2w, f"{loc_file}: frame {i}", "world_from_file @ pose")
         out.append(Camera(c2w, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, cam.name))
     return out
 
@@ -548,13 +320,13 @@ def to_model_frame(cameras: Sequence[Camera], world_from_file: Any, where: str =
     """Cameras in a capture's frame -> the model's frame (x_model = world_from_file @ x_file);
     rotations stay orthonormal, intrinsics unchanged. Raises PoseError naming ``where``."""
     if world_from_file is None:
-        raise _fail(where, "world_from_file is required to map poses from the capture's frame")
+        raise fail(where, "world_from_file is required to map poses from the capture's frame")
     return _to_world(list(cameras), world_from_file, where)
 
 
 def _override_size(width: Any, height: Any) -> tuple[int | None, int | None]:
-    w = None if width is None else _size(width, "", "width override")
-    h = None if height is None else _size(height, "", "height override")
+    w = None if width is None else side(width, "", "width override")
+    h = None if height is None else side(height, "", "height override")
     return w, h
 
 
@@ -569,15 +341,15 @@ def _resize(cams: list[Camera], size: tuple[int | None, int | None], loc_file: s
         cw = w if w is not None else max(1, round(h * cam.width / cam.height))
         ch = h if h is not None else max(1, round(w * cam.height / cam.width))
         loc = f"{loc_file}: frame {i}"
-        _size(cw, loc, "width"), _size(ch, loc, "height")
+        side(cw, loc, "width"), side(ch, loc, "height")
         if (cw, ch) == (cam.width, cam.height):
             out.append(cam)
             continue
         try:  # scaling can overflow intrinsics that were finite (fx = 1e308 at width 1)
             r = cam.resized(cw, ch)
         except CameraError as err:
-            raise _fail(loc, f"at the size {cw}x{ch} asked for: {err}") from None
-        out.append(_camera(r.c2w, r.fx, r.fy, r.cx, r.cy, cw, ch, cam.name, loc))
+            raise fail(loc, f"at the size {cw}x{ch} asked for: {err}") from None
+        out.append(make_camera(r.c2w, r.fx, r.fy, r.cx, r.cy, cw, ch, cam.name, loc))
     return out
 
 
@@ -594,30 +366,14 @@ def at_size(cameras: Sequence[Camera], width: int, height: int, loc_file: str = 
     return out
 
 
-def _read_json(path: Path, loc_file: str) -> Any:
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise _fail(loc_file, f"not UTF-8 text ({err.reason} at byte {err.start})") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as err:
-        raise _fail(loc_file, f"malformed JSON: {err.msg} at line {err.lineno} column {err.colno}") from None
-    except RecursionError:
-        raise _fail(loc_file, "malformed JSON: nested too deeply") from None
-
-
 def detect_format(doc: Any) -> str:
     """Which of FORMATS a parsed JSON document is; raises PoseError (without a file name) if none."""
     if not isinstance(doc, dict):
-        raise PoseError(f"a pose file must hold a JSON object, got {_json_kind(doc)}")
+        raise PoseError(f"a pose file must hold a JSON object, got {json_kind(doc)}")
     if "camera_path" in doc:
         return "nerfstudio camera_path"
     if "frames" in doc:
-        pixel = any(k in doc for k in ("fl_x", "fl_y")) or any(
-            isinstance(f, dict) and ("fl_x" in f or "fl_y" in f) for f in
-            (doc["frames"] if isinstance(doc["frames"], list) else []))
-        return "nerfstudio transforms" if pixel else "blender transforms"
+        return capture_files.transforms_format(doc)
     if "cameras" in doc:
         return "nerdf camera list"
     if "camera_to_world" in doc or (doc and set(doc) <= OUR_CAMERA_KEYS):
@@ -630,42 +386,32 @@ def detect_format(doc: Any) -> str:
 
 
 def _read_pose_file(path: str | os.PathLike, default: Camera | None, has_pose: bool,
-                    size: tuple[int | None, int | None]
+                    size: tuple[int | None, int | None], lens: str = "refuse"
                     ) -> tuple[str, list[Camera], str | None, Any]:
     """(format, cameras in the file's own frame, the frame the file declares or None, the frame
     rate it declares or None: a camera_path's or a camera list's top-level ``fps``)."""
+    if lens not in LENS_POLICIES:
+        raise PoseError(f"lens must be one of {', '.join(LENS_POLICIES)}, got {lens!r:.40}")
     p = Path(path)
     loc_file = str(path)
-    try:
-        with open(p, "rb") as fh:
-            magic = fh.read(len(_NPY_MAGIC))
-    except OSError as err:
-        raise _fail(loc_file, f"cannot read ({err.strerror or err})") from None
-    if magic == _NPY_MAGIC:
-        return "llff poses_bounds.npy", _parse_llff(p, loc_file), None, None
-    doc = _read_json(p, loc_file)
-    try:
-        fmt = detect_format(doc)
-    except PoseError as err:
-        raise _fail(loc_file, str(err)) from None
-    declared = None
-    if fmt == "nerfstudio camera_path":
-        declared = doc.get(FRAME_KEY)
-        if declared is not None and declared not in ("model", "capture"):
-            raise _fail(loc_file, f"{FRAME_KEY} must be 'model' or 'capture', got {declared!r:.40}")
-        cams = _parse_camera_path(doc, loc_file)
-    elif fmt.endswith("transforms"):
-        cams = _parse_transforms(doc, loc_file, default, size)
-    else:
-        cams = _parse_ours(doc, loc_file, default, has_pose)
-    # The declared frame rate as written: only a video needs it, and checks it (video.check_fps).
-    fps = doc.get("fps") if fmt in ("nerfstudio camera_path", "nerdf camera list") else None
-    return fmt, cams, declared, fps
+    doc = None
+    if capture_files.binary_kind(p) is None:
+        doc = capture_files.read_json(p)
+        try:
+            fmt = detect_format(doc)
+        except PoseError as err:
+            raise fail(loc_file, str(err)) from None
+        if fmt in OURS:
+            fps = doc.get("fps") if fmt == "nerdf camera list" else None
+            return fmt, _parse_ours(doc, loc_file, default, has_pose), None, fps
+    capture = read_capture(p, doc)
+    return (capture.format, _capture_cameras(capture, default, size, lens),
+            capture.declared_frame, capture.fps)
 
 
 def load_poses(path: str | os.PathLike, default_camera: dict | Camera | None = None,
                width: int | None = None, height: int | None = None,
-               world_from_file: Any = None) -> list[Camera]:
+               world_from_file: Any = None, lens: str = "refuse") -> list[Camera]:
     """Read a pose file of any supported format (see the module docstring) -> cameras.
 
     Args:
@@ -678,6 +424,8 @@ def load_poses(path: str | os.PathLike, default_camera: dict | Camera | None = N
             file's world frame into the model's (e.g. LLFF recentring); poses become
             ``[R_w R | s R_w t + t_w]``, so their rotations stay orthonormal. None: the poses are
             used as they are (load_pose_file chooses it from the file's format).
+        lens: "refuse" a capture camera with distortion or a fisheye lens, or render its
+            "pinhole" part (LENS_POLICIES).
     Returns:
         list of Camera (c2w OpenGL camera-to-world), at least one.
     Raises:
@@ -685,7 +433,7 @@ def load_poses(path: str | os.PathLike, default_camera: dict | Camera | None = N
     """
     size = _override_size(width, height)
     default, has_pose = _default(default_camera)
-    _, cams, _, _ = _read_pose_file(path, default, has_pose, size)
+    _, cams, _, _ = _read_pose_file(path, default, has_pose, size, lens)
     return _resize(_to_world(cams, world_from_file, str(path)), size, str(path))
 
 
@@ -717,7 +465,7 @@ def resolve_pose_frame(requested: str, fmt: str, world_from_file: Any,
         when the model has no world_from_file.
     """
     if requested not in POSE_FRAMES:
-        raise _fail(where, f"pose frame must be one of {', '.join(POSE_FRAMES)}, got "
+        raise fail(where, f"pose frame must be one of {', '.join(POSE_FRAMES)}, got "
                            f"{requested!r:.40}")
     if requested == "auto":
         if declared is not None:
@@ -726,7 +474,7 @@ def resolve_pose_frame(requested: str, fmt: str, world_from_file: Any,
             capture = fmt in CAPTURE_FORMATS and world_from_file is not None
             return "capture" if capture else "model"
     if requested == "capture" and world_from_file is None:
-        raise _fail(where, "poses in the capture's frame need the model's scene.world_from_file, "
+        raise fail(where, "poses in the capture's frame need the model's scene.world_from_file, "
                            "which this model does not carry (exported before it was recorded, "
                            "or not trained on a capture); give poses in the model's frame "
                            "(pose frame 'model')")
@@ -735,13 +483,13 @@ def resolve_pose_frame(requested: str, fmt: str, world_from_file: Any,
 
 def load_pose_file(path: str | os.PathLike, *, frame: str = "auto", world_from_file: Any = None,
                    default_camera: dict | Camera | None = None, width: int | None = None,
-                   height: int | None = None) -> PoseFile:
+                   height: int | None = None, lens: str = "refuse") -> PoseFile:
     """Read a pose file and bring its poses into the model's frame.
 
     Args:
         frame: "auto" | "model" | "capture" (see resolve_pose_frame).
         world_from_file: the model's ``scene.world_from_file`` (x_model = M @ x_file) or None.
-        default_camera, width, height: as for load_poses.
+        default_camera, width, height, lens: as for load_poses.
     Returns:
         PoseFile(cameras in the model's frame, format, frame used).
     Raises:
@@ -749,7 +497,7 @@ def load_pose_file(path: str | os.PathLike, *, frame: str = "auto", world_from_f
     """
     size = _override_size(width, height)
     default, has_pose = _default(default_camera)
-    fmt, cams, declared, fps = _read_pose_file(path, default, has_pose, size)
+    fmt, cams, declared, fps = _read_pose_file(path, default, has_pose, size, lens)
     used = resolve_pose_frame(frame, fmt, world_from_file, declared, str(path))
     cams = _to_world(cams, world_from_file if used == "capture" else None, str(path))
     return PoseFile(_resize(cams, size, str(path)), fmt, used, fps)
@@ -761,7 +509,8 @@ def load_pose_file(path: str | os.PathLike, *, frame: str = "auto", world_from_f
 # Formats whose image sizes are those of the capture's photos (LLFF hwf, a transforms.json's w/h),
 # not a render request (our camera JSON's width/height, a camera_path's render_width/height):
 # nerdf-render renders them at the model's training size unless told otherwise (at_size).
-CAPTURE_SIZED_FORMATS = ("blender transforms", "nerfstudio transforms", "llff poses_bounds.npy")
+CAPTURE_SIZED_FORMATS = (capture_files.BLENDER, capture_files.NERFSTUDIO, capture_files.INSTANT_NGP,
+                         capture_files.LLFF, capture_files.IDR)
 
 
 # --------------------------------------------------------------------------- writing
@@ -787,7 +536,7 @@ def write_camera_path(path: str | os.PathLike, cameras: Sequence[Camera], fps: f
     """
     if not cameras:
         raise PoseError(f"{path}: no cameras to write")
-    fps = _positive(fps, str(path), "fps")
+    fps = positive(fps, str(path), "fps")
     if frame not in (None, "model", "capture"):
         raise PoseError(f"{path}: frame must be 'model', 'capture' or None, got {frame!r:.40}")
     w, h = cameras[0].width, cameras[0].height
@@ -944,7 +693,7 @@ def spiral_path(cameras: Sequence[Camera], n_frames: int = 60, *, focus_depth: f
         n_frames Cameras.
     """
     n = _frames(n_frames)
-    focus_depth = _positive(focus_depth, "spiral_path", "focus_depth")
+    focus_depth = positive(focus_depth, "spiral_path", "focus_depth")
     c2ws = _stack(cameras)
     avg = average_pose(c2ws)
     rot, centre = avg[:3, :3], avg[:3, 3]
@@ -962,8 +711,8 @@ def spiral_path(cameras: Sequence[Camera], n_frames: int = 60, *, focus_depth: f
 
 def focus_depth_from_bounds(near: float, far: float, weight: float = 0.75) -> float:
     """A spiral focus depth between the scene bounds, weighted in disparity (1/depth) as LLFF does."""
-    near = _positive(near, "focus_depth_from_bounds", "near")
-    far = _positive(far, "focus_depth_from_bounds", "far")
+    near = positive(near, "focus_depth_from_bounds", "near")
+    far = positive(far, "focus_depth_from_bounds", "far")
     return 1.0 / ((1.0 - weight) / near + weight / far)
 
 

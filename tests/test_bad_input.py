@@ -278,7 +278,7 @@ def test_llff_datasets(tmp_path, capsys, case):
     ("malformed json", lambda r: (r / "transforms_train.json").write_text('{"frames": [,]}'),
      ["transforms_train.json", "JSON"]),
     ("not orthonormal", lambda r: _edit_blender(r, lambda d: d["frames"][1].update(
-        transform_matrix=(2 * np.eye(4)).tolist())), ["transforms_train.json", "frame 1",
+        transform_matrix=np.diag([2.0, 2, 2, 1]).tolist())), ["transforms_train.json", "frame 1",
                                                      "orthonormal"]),
     ("non-finite angle", lambda r: (r / "transforms_train.json").write_text(
         (r / "transforms_train.json").read_text().replace('"camera_angle_x": 0.8',

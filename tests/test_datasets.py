@@ -151,6 +151,29 @@ def make_nerfstudio(root: Path, *, n=10, size=(6, 8), seed=RNG_SEED, extra=None,
     return {"c2w": c2w, "pixels": pixels}
 
 
+def make_idr(root: Path, *, n=8, size=(6, 8), seed=RNG_SEED, centre=(0.3, -0.2, 5.0),
+             radius=2.5, file="cameras_sphere.npz") -> dict:
+    """An IDR / NeuS capture: image/NNNNNN.png and cameras_sphere.npz (world_mat_i = K [R | t]
+    in OpenCV axes, scale_mat_i: the unit sphere -> the object's sphere in the world)."""
+    rng = np.random.default_rng(seed)
+    h, w = size
+    K = np.array([[9.0, 0.0, 4.2, 0.0], [0.0, 9.5, 2.8, 0.0], [0.0, 0.0, 1.0, 0.0],
+                  [0.0, 0.0, 0.0, 1.0]])
+    scale_mat = np.diag([radius, radius, radius, 1.0])
+    scale_mat[:3, 3] = centre
+    c2w = orbit_poses(n, radius=3.0)
+    c2w[:, :3, 3] = c2w[:, :3, 3] * radius + np.asarray(centre)  # cameras outside the sphere
+    arrays, pixels = {}, rng.integers(0, 256, size=(n, h, w, 3), dtype=np.uint8)
+    for i in range(n):
+        cv = c2w[i].copy()
+        cv[:3, 1:3] *= -1.0  # OpenGL -> OpenCV axes
+        arrays[f"world_mat_{i}"] = K @ np.linalg.inv(cv)
+        arrays[f"scale_mat_{i}"] = scale_mat
+        write_png(root / "image" / f"{i:06d}.png", pixels[i])
+    np.savez(root / file, **arrays)
+    return {"c2w": c2w, "pixels": pixels, "K": K[:3, :3], "scale_mat": scale_mat}
+
+
 # ----------------------------------------------------------------------------------------------
 # LLFF
 
@@ -428,18 +451,116 @@ def test_nerfstudio_named_splits_and_scene_json(tmp_path):
     assert d.scene.near == pytest.approx(0.1) and d.scene.far == pytest.approx(3.0)
 
 
-def test_nerfstudio_distortion(tmp_path):
-    make_nerfstudio(tmp_path / "ns", extra={"k1": 0.02})
-    with pytest.raises(DatasetError, match=r"transforms\.json.*distortion.*k1"):
-        load_dataset(tmp_path / "ns")
-    with pytest.warns(UserWarning, match="distortion"):
-        load_dataset(tmp_path / "ns", allow_distortion=True)
+def test_nerfstudio_distortion_is_undistorted_or_ignored_never_dropped(tmp_path):
+    pytest.importorskip("kornia")
+    make_nerfstudio(tmp_path / "ns", size=(24, 32), extra={"fl_x": 30.0, "fl_y": 30.0,
+                                                           "cx": 16.0, "cy": 12.0, "k1": 0.2})
+    with pytest.warns(UserWarning, match=r"transforms\.json.*k1.*--ignore-distortion"):
+        raw = load_dataset(tmp_path / "ns", distortion="ignore")
+    d = load_dataset(tmp_path / "ns")
+    # Pincushion (k1 > 0): the undistorted view zooms in until no output pixel falls outside.
+    [lens] = d.info["lens"][:1]
+    assert lens["coefficients"] == {"k1": 0.2} and lens["zoom"] > 1.0
+    assert d.cameras[0].fx == pytest.approx(30.0 * lens["zoom"])
+    assert raw.cameras[0].fx == pytest.approx(30.0)
+    assert not np.allclose(d.images, raw.images)
+    assert len(d.info["lens"]) == len(d.cameras)
     make_nerfstudio(tmp_path / "f", frame_extra={3: {"p2": 0.001}})
-    with pytest.raises(DatasetError, match=r"frame 3.*p2"):
-        load_dataset(tmp_path / "f")
-    make_nerfstudio(tmp_path / "fish", extra={"camera_model": "OPENCV_FISHEYE"})
-    with pytest.raises(DatasetError, match="camera_model"):
-        load_dataset(tmp_path / "fish", allow_distortion=True)
+    d = load_dataset(tmp_path / "f")
+    assert [e["view"].endswith("frame 3") for e in d.info["lens"]] == [True]
+    # A fisheye (Kannala-Brandt) capture is undistorted too.
+    make_nerfstudio(tmp_path / "fish", size=(24, 32), extra={
+        "camera_model": "OPENCV_FISHEYE", "fl_x": 20.0, "fl_y": 20.0, "cx": 16.0, "cy": 12.0,
+        "k1": 0.05, "k2": 0.01})
+    d = load_dataset(tmp_path / "fish")
+    assert d.info["lens"][0]["fisheye"] and d.info["lens"][0]["zoom"] >= 1.0
+    # What cannot be undistorted is refused, naming the field and the flag that overrides.
+    make_nerfstudio(tmp_path / "k4", extra={"k4": 0.01})
+    with pytest.raises(DatasetError, match=r"k4.*--ignore-distortion"):
+        load_dataset(tmp_path / "k4")
+    make_nerfstudio(tmp_path / "eq", extra={"camera_model": "EQUIRECTANGULAR"})
+    with pytest.raises(DatasetError, match="camera_model 'EQUIRECTANGULAR'"):
+        load_dataset(tmp_path / "eq")
+
+
+def test_idr_cameras_decompose_into_the_unit_sphere_frame(tmp_path):
+    truth = make_idr(tmp_path / "idr")
+    d = load_dataset(tmp_path / "idr")
+    assert d.format == "idr" and d.info["capture_format"] == "idr cameras.npz"
+    np.testing.assert_allclose(d.info["file_c2w"], truth["c2w"][d.info["view_ids"]], atol=1e-9)
+    np.testing.assert_allclose(d.world_from_file, np.linalg.inv(truth["scale_mat"]), atol=1e-12)
+    cam = d.cameras[0]
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == pytest.approx((9.0, 9.5, 4.2, 2.8))
+    # Loaded frame: the object's sphere is the unit sphere; the orbit sits at (3 cos, 3 sin, 1).
+    dist = [np.linalg.norm(c.c2w[:3, 3]) for c in d.cameras]
+    np.testing.assert_allclose(dist, np.sqrt(10.0), rtol=1e-9)
+    assert d.scene.near < 2.0 < 4.0 < d.scene.far
+    np.testing.assert_allclose(d.images[0], truth["pixels"][d.info["view_ids"][0]] / 255.0,
+                               atol=1e-6)
+
+
+def test_idr_bad_input(tmp_path):
+    make_idr(tmp_path / "a")
+    (tmp_path / "a" / "image" / "000003.png").unlink()
+    with pytest.raises(DatasetError, match=r"image.*7 images but cameras_sphere\.npz has 8"):
+        load_dataset(tmp_path / "a")
+    make_idr(tmp_path / "b")
+    data = dict(np.load(tmp_path / "b" / "cameras_sphere.npz"))
+    data["world_mat_2"] = np.zeros((4, 4))
+    np.savez(tmp_path / "b" / "cameras_sphere.npz", **data)
+    with pytest.raises(DatasetError, match=r"cameras_sphere\.npz: frame 2: world_mat_2 is singular"):
+        load_dataset(tmp_path / "b")
+    make_idr(tmp_path / "c")
+    data = dict(np.load(tmp_path / "c" / "cameras_sphere.npz"))
+    data["scale_mat_1"] = data["scale_mat_1"] * 2
+    np.savez(tmp_path / "c" / "cameras_sphere.npz", **data)
+    with pytest.raises(DatasetError, match=r"scale_mat_<i> differ"):
+        load_dataset(tmp_path / "c")
+
+
+def test_decompose_projection_round_trip():
+    from nerdf.runtime.capture_files import decompose_projection
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        R = q * np.sign(np.linalg.det(q))
+        t = rng.normal(size=3) * 5
+        K = np.array([[rng.uniform(50, 900), rng.uniform(-1e-3, 1e-3), rng.uniform(0, 500)],
+                      [0, rng.uniform(50, 900), rng.uniform(0, 400)], [0, 0, 1]])
+        P = rng.uniform(0.1, 10) * rng.choice([-1, 1]) * K @ np.hstack([R, t[:, None]])
+        K_got, c2w = decompose_projection(P)
+        np.testing.assert_allclose(K_got, K, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(c2w[:3, 3], -R.T @ t, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(c2w[:3, :3] @ np.diag([1, -1, -1]), R.T, atol=1e-9)
+
+
+def test_undistort_round_trip_against_kornia_inverse():
+    """A photo made through a lens (by kornia's undistort_points, the inverse map) comes back
+    as the pinhole image of the zoomed camera: the pattern seen at each pixel's ray matches."""
+    torch = pytest.importorskip("torch")
+    from kornia.geometry.calibration import undistort_points
+
+    from nerdf.train.undistort import Lens, fill_zoom, undistort_image
+
+    def pattern(x, y):  # smooth, so bilinear interpolation error stays small
+        return 0.5 + 0.4 * np.sin(3.0 * x) * np.cos(2.0 * y)
+
+    w, h, f = 160, 120, 150.0
+    for coeffs in ({"k1": 0.15, "k2": 0.05}, {"k1": -0.2, "p1": 0.003, "p2": -0.002}):
+        lens = Lens(f, f, 80.0, 60.0, w, h, coeffs, fisheye=False, where="test")
+        v, u = np.mgrid[0:h, 0:w] + 0.5
+        K = torch.tensor([[f, 0, 80.0], [0, f, 60.0], [0, 0, 1]], dtype=torch.float64)
+        dist = torch.tensor([coeffs.get("k1", 0), coeffs.get("k2", 0), coeffs.get("p1", 0),
+                             coeffs.get("p2", 0), 0.0], dtype=torch.float64)
+        pts = torch.from_numpy(np.stack([u.ravel(), v.ravel()], -1))
+        ideal = undistort_points(pts, K, dist, num_iters=20).numpy()
+        photo = pattern((ideal[:, 0] - 80.0) / f, (ideal[:, 1] - 60.0) / f).reshape(h, w)
+        zoom = fill_zoom(lens)
+        assert (zoom > 1.0) == (coeffs["k1"] > 0)  # pincushion zooms in, barrel keeps zoom 1
+        out = undistort_image(np.repeat(photo[..., None], 3, -1), lens, zoom)[..., 0]
+        want = pattern((u - 80.0) / (f * zoom), (v - 60.0) / (f * zoom))
+        assert np.abs(out - want)[4:-4, 4:-4].max() < 0.01
 
 
 # ----------------------------------------------------------------------------------------------
@@ -525,17 +646,17 @@ BLENDER_CASES = {
     "matrix shape": (lambda r: _edit_json(r / "transforms_val.json",
                                           lambda d: d["frames"][0].update(
                                               transform_matrix=np.eye(3).tolist())),
-                     r"transforms_val\.json: frame 0 key 'transform_matrix' must be 4x4"),
+                     r"transforms_val\.json: frame 0: transform_matrix row 0 must have 4 numbers"),
     "matrix not rotation": (lambda r: _edit_json(r / "transforms_val.json",
                                                  lambda d: d["frames"][1].update(
-                                                     transform_matrix=(2 * np.eye(4)).tolist())),
+                                                     transform_matrix=np.diag([2.0, 2, 2, 1]).tolist())),
                             r"transforms_val\.json: frame 1.*orthonormal"),
     "missing image": (lambda r: (r / "train" / "r_2.png").unlink(),
                       r"transforms_train\.json: frame 2 \(file_path './train/r_2'\).*not found"),
     "corrupt image": (lambda r: _corrupt(r / "test" / "r_1.png"), r"test/r_1\.png"),
     "angle type": (lambda r: _edit_json(r / "transforms_train.json",
                                         lambda d: d.update(camera_angle_x="wide")),
-                   r"transforms_train\.json.*camera_angle_x.*finite number"),
+                   r"transforms_train\.json: frame 0: camera_angle_x must be a number"),
     "top level list": (lambda r: (r / "transforms_train.json").write_text("[1, 2]"),
                        r"transforms_train\.json.*JSON object"),
     "bad depth": (lambda r: np.save(r / "depth_train.npy", np.zeros((3, 2, 2), np.float32)),

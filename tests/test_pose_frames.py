@@ -21,7 +21,7 @@ from nerdf.runtime.poses import (PoseError, camera_to_json, load_pose_file, reso
 
 pytest.importorskip("torch")
 
-from test_datasets import make_blender, make_llff, make_nerfstudio  # noqa: E402
+from test_datasets import make_blender, make_idr, make_llff, make_nerfstudio  # noqa: E402
 from test_export import make_student  # noqa: E402
 
 
@@ -42,11 +42,20 @@ def _capture(kind: str, root: Path) -> tuple[object, Path]:
     if kind == "blender":
         make_blender(root, counts=(3, 0, 2))
         return load_dataset(root), root / "transforms_test.json"
+    if kind == "idr":
+        make_idr(root)
+        return load_dataset(root), root / "cameras_sphere.npz"
+    if kind == "instant-ngp":  # instant-ngp's flavour: its own keys, a fisheye flag set false
+        make_nerfstudio(root, extra={"aabb_scale": 4, "is_fisheye": False})
+        return load_dataset(root), root / "transforms.json"
     make_nerfstudio(root)
     return load_dataset(root), root / "transforms.json"
 
 
-@pytest.fixture(scope="module", params=["llff", "blender", "nerfstudio"])
+CAPTURE_KINDS = ["llff", "blender", "nerfstudio", "instant-ngp", "idr"]
+
+
+@pytest.fixture(scope="module", params=CAPTURE_KINDS)
 def capture(request, tmp_path_factory):
     """(kind, dataset, capture pose file, model path) for a tiny capture of each format."""
     root = tmp_path_factory.mktemp(request.param)
@@ -201,13 +210,20 @@ def test_serve_reports_and_applies_the_pose_frame(capture):
         service.render(b"{}", "pose_frame=capture")
 
 
-def test_load_pose_file_maps_like_the_loader(tmp_path):
-    from nerdf.train.datasets import load_dataset
-
-    make_nerfstudio(tmp_path / "ns")
-    dataset = load_dataset(tmp_path / "ns")
-    got = load_pose_file(tmp_path / "ns" / "transforms.json",
-                         world_from_file=dataset.scene.world_from_file)
-    assert got.frame == "capture" and got.format == "nerfstudio transforms"
-    for cam, ref in zip(got.cameras, dataset.cameras):
+@pytest.mark.parametrize("kind", CAPTURE_KINDS)
+def test_both_readers_give_identical_cameras(kind, tmp_path):
+    """The training loader and the renderer read a capture file through the same reader
+    (runtime.capture_files): same poses in the model's frame, same intrinsics at the same size."""
+    dataset, pose_file = _capture(kind, tmp_path / "data")
+    # As nerdf-render reads it: the model's default camera fills what a Blender file leaves out.
+    got = load_pose_file(pose_file, world_from_file=dataset.scene.world_from_file,
+                         default_camera=dataset.scene.default_camera)
+    assert got.frame == "capture" and got.format == dataset.info["capture_format"]
+    views = _test_views(kind, dataset) if kind == "blender" else dataset.info["view_ids"]
+    loaded = dataset.subset("test")[0] if kind == "blender" else dataset.cameras
+    assert len(loaded) == len(views)
+    for ref, view in zip(loaded, views):
+        cam = got.cameras[view]
         np.testing.assert_allclose(cam.c2w, ref.c2w, atol=1e-9)
+        assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height) == pytest.approx(
+            (ref.fx, ref.fy, ref.cx, ref.cy, ref.width, ref.height), rel=1e-12)

@@ -119,7 +119,7 @@ def nerfstudio_doc(cams, per_frame=False) -> dict:
         return {"camera_model": "OPENCV", "frames": frames}
     frames = [{"file_path": f"images/{i}.png", "transform_matrix": c.c2w.tolist()}
               for i, c in enumerate(cams)]
-    return {"camera_model": "OPENCV", "k1": 0.01, **intr(cams[0]), "frames": frames}
+    return {"camera_model": "OPENCV", "k1": 0.0, **intr(cams[0]), "frames": frames}
 
 
 def camera_path_doc(cams) -> dict:
@@ -207,6 +207,19 @@ def test_nerfstudio_frame_value_beats_top_level(tmp_path):
     doc["frames"][1]["fl_x"] = 999.0
     out = load_poses(dump(tmp_path / "transforms.json", doc))
     assert out[0].fx == cams[0].fx and out[1].fx == 999.0 and out[1].fy == cams[0].fy
+
+
+@pytest.mark.parametrize("lens", [{"k1": 0.01}, {"p2": -0.002}, {"is_fisheye": True},
+                                  {"camera_model": "OPENCV_FISHEYE"}])
+def test_renderer_refuses_distortion_and_fisheye_unless_told(tmp_path, lens):
+    """A capture camera with a lens the pinhole renderer cannot honour is refused (naming the
+    frame, the lens and the flag), never silently rendered as a pinhole; lens="pinhole" renders
+    its pinhole part on request."""
+    cams = shared(known_cameras(3, plain=False))
+    path = dump(tmp_path / "transforms.json", {**nerfstudio_doc(cams), **lens})
+    with pytest.raises(PoseError, match=r"transforms\.json: frame 0: .*--ignore-distortion"):
+        load_poses(path)
+    assert_same(load_poses(path, lens="pinhole"), cams)
 
 
 def test_camera_path_round_trip(tmp_path):

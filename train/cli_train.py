@@ -44,7 +44,12 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                         "~/.cache/nerdf/scenes)")
     p.add_argument("--scene-views", type=int, default=30)
     p.add_argument("--scene-size", default="128x96", help="built-in scene WxH")
-    p.add_argument("--factor", type=int, default=None, help="image downscale factor (LLFF)")
+    p.add_argument("--factor", type=int, default=None,
+                   help="image downscale factor (default: LLFF at 8, any capture above 1600 px "
+                        "on the long side brought under it; 1: full resolution)")
+    p.add_argument("--ignore-distortion", action="store_true",
+                   help="train on photos with lens distortion or a fisheye flag as if they were "
+                        "pinhole (default: undistort them on load)")
     p.add_argument("--test-views", type=int, default=None,
                    help="score on this many held-out views, evenly spaced over the test split "
                         "(default: all; Blender's lego has 200)")
@@ -175,7 +180,8 @@ def _load_data(spec: str, args):
         w, h = _size(args.scene_size)
         return builtin.load_builtin(spec, args.cache or builtin.DEFAULT_CACHE, args.scene_views, w, h, args.seed,
                                     log=lambda m: print(m, file=sys.stderr))
-    dataset = load_dataset(spec, factor=args.factor)
+    dataset = load_dataset(spec, factor=args.factor,
+                           distortion="ignore" if args.ignore_distortion else "undistort")
     if args.test_views is not None:
         if args.test_views < 1:
             raise ValueError(f"--test-views must be >= 1, got {args.test_views}")

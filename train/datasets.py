@@ -43,14 +43,20 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from nerdf.runtime import capture_files
 from nerdf.runtime.cameras import Camera, CameraError
+from nerdf.runtime.capture_files import CaptureFile, CaptureView
 from nerdf.runtime.contract import ContractError, SceneInfo
-# The capture formats' pose conventions are read in one place, torch-free: runtime.poses (which
-# nerdf-render uses on the same files). average_pose is re-exported for callers of this module.
-from nerdf.runtime.poses import (PINHOLE_MODELS, PoseError, average_pose, is_pinhole_model,
-                                 llff_to_opengl)
+from nerdf.runtime.pose_checks import PoseError
+# The capture files are read in one place, torch-free: runtime.capture_files, the readers
+# nerdf-render uses on the same files. average_pose is re-exported for callers of this module.
+from nerdf.runtime.poses import IMAGE_DIRS, average_pose
 
-FORMATS = ("llff", "blender", "nerfstudio")
+FORMATS = ("llff", "blender", "nerfstudio", "idr")
+# What the loader does with photos taken through a lens with distortion or a fisheye:
+# "undistort" them to pinhole images (train/undistort.py, the default) or "ignore" the lens and
+# train on them as if they were pinhole (a warning says so).
+DISTORTION_POLICIES = ("undistort", "ignore")
 SPLITS = ("train", "val", "test")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff")
 
@@ -64,7 +70,6 @@ BOUNDED_NEAR_MARGIN = 0.9
 BOUNDED_FAR_MARGIN = 1.1
 BLENDER_NEAR, BLENDER_FAR = 2.0, 6.0
 NERFSTUDIO_NEAR, NERFSTUDIO_FAR = 0.05, 2.0
-DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 BUILTIN_GENERATOR = "nerdf builtin"
 # Resolution defaults when no factor is given. LLFF loads at the field's factor 8 (a 4032x3024
 # capture -> 504x378, the resolution the paper and NeRF report) when the capture ships images_8/
@@ -84,7 +89,7 @@ class Dataset:
     """Posed images in the loaded frame.
 
     Attributes:
-        format: "llff" | "blender" | "nerfstudio".
+        format: "llff" | "blender" | "nerfstudio" (nerfstudio and instant-ngp) | "idr".
         root: the dataset folder.
         cameras: N cameras, c2w in the loaded frame, intrinsics at the loaded resolution.
         images: [N, H, W, 3] float32 in [0, 1], RGBA composited over ``scene.background``.
@@ -99,7 +104,9 @@ class Dataset:
             "file_c2w" ([N, 4, 4] OpenGL-axes poses in the file's frame), "view_ids" (index of each
             view in the file), and per format "bounds" ([N, 2] loaded units, LLFF),
             "max_axis_angle_deg" (LLFF), "scene_json" (the parsed scene.json, if any),
-            "depth_missing" (indices of views whose depth is NaN).
+            "depth_missing" (indices of views whose depth is NaN), "lens" (per undistorted
+            view: its model, coefficients and zoom, see train/undistort.py), "capture_format"
+            (capture_files' name of the pose file's format).
         image_paths: the file each image came from.
     """
 
@@ -160,6 +167,7 @@ class _Plan:
     load_factor: int              # area-downsampling factor applied while reading
     depth_refs: list | None       # per view: Path (npy) or (Path, index) into a stacked npy
     info: dict[str, Any]
+    lenses: list | None = None    # per view: the undistort.Lens to undo on read, or None
 
 
 def _read_json(path: Path) -> Any:
@@ -188,19 +196,12 @@ def _number(value: Any, where: str) -> float:
     return float(value)
 
 
-def _matrix4(value: Any, where: str) -> np.ndarray:
-    """A [4, 4] float64 matrix from a JSON nested list (a 3x4 gets the bottom row added)."""
+def _read_capture(read: Callable[[Path], CaptureFile], path: Path) -> CaptureFile:
+    """A capture file through its runtime.capture_files reader, failures as DatasetError."""
     try:
-        mat = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DatasetError(f"{where} is not a numeric matrix") from None
-    if mat.shape == (3, 4):
-        mat = np.vstack([mat, [0.0, 0.0, 0.0, 1.0]])
-    if mat.shape != (4, 4):
-        raise DatasetError(f"{where} must be 4x4, got shape {mat.shape}")
-    if not np.all(np.isfinite(mat)):
-        raise DatasetError(f"{where} has non-finite entries")
-    return mat
+        return read(path)
+    except PoseError as err:
+        raise DatasetError(str(err)) from None
 
 
 def _image_header(path: Path) -> tuple[int, int, int]:
@@ -545,24 +546,16 @@ def _axis_angles_deg(c2w: np.ndarray) -> np.ndarray:
 def _plan_llff(root: Path, *, factor, background, max_views, splits, holdout, kind, near, far,
                **_) -> _Plan:
     pb = root / "poses_bounds.npy"
-    arr = _read_npy(pb)
-    if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] < 1:
-        raise DatasetError(f"{pb}: must have shape (N, 17) (15 pose/hwf numbers + 2 bounds per "
-                           f"view), got {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.number) or not np.all(np.isfinite(arr)):
-        raise DatasetError(f"{pb}: must hold finite numbers")
-    arr = arr.astype(np.float64)
-    n = arr.shape[0]
-    poses = arr[:, :15].reshape(n, 3, 5)
-    bounds = arr[:, 15:17]
-    hwf = poses[0, :, 4]
-    if np.any(hwf <= 0):
-        raise DatasetError(f"{pb}: view 0 hwf (height, width, focal) must be positive, got "
-                           f"{hwf.tolist()}")
-    bad = np.flatnonzero(np.any(np.abs(poses[:, :, 4] - hwf) > 1e-3 * hwf, axis=1))
-    if bad.size:
-        raise DatasetError(f"{pb}: view {bad[0]} hwf {poses[bad[0], :, 4].tolist()} differs from "
-                           f"view 0 {hwf.tolist()} (one image size per dataset)")
+    capture = _read_capture(capture_files.read_llff, pb)
+    n = len(capture.views)
+    bounds = capture.bounds
+    view0 = capture.views[0]
+    hwf = np.array([view0.size[1], view0.size[0], view0.focal[0]], np.float64)
+    for k, view in enumerate(capture.views[1:], start=1):
+        other = np.array([view.size[1], view.size[0], view.focal[0]])
+        if np.any(np.abs(other - hwf) > 1e-3 * hwf):
+            raise DatasetError(f"{pb}: view {k} hwf {other.tolist()} differs from view 0 "
+                               f"{hwf.tolist()} (one image size per dataset)")
     if np.any(bounds <= 0):
         raise DatasetError(f"{pb}: depth bounds (last two columns) must be positive")
 
@@ -580,7 +573,7 @@ def _plan_llff(root: Path, *, factor, background, max_views, splits, holdout, ki
             raise DatasetError(f"{f}: image is {size[1]}x{size[0]}, the others {w0}x{h0}")
 
     # Poses into the loaded frame: scale so BD_FACTOR * min(near) = 1, then recentre.
-    file_c2w = llff_to_opengl(poses)
+    file_c2w = np.stack([v.c2w for v in capture.views])
     scale = 1.0 / (float(bounds.min()) * BD_FACTOR)
     scaled = file_c2w.copy()
     scaled[:, :3, 3] *= scale
@@ -624,6 +617,7 @@ def _plan_llff(root: Path, *, factor, background, max_views, splits, holdout, ki
     _check_stacked_depth(root / "depth.npy", n, (h0, w0))
     all_refs = _find_depths(root, files, [None] * n, [(root / "depth.npy", list(range(n)))])
     info = {**_builtin_info(meta), "factor": total, "image_dir": folder.name,
+            "capture_format": capture.format,
             "file_c2w": file_c2w[keep], "view_ids": keep, "bounds": bounds_loaded[keep],
             "max_axis_angle_deg": float(angles.max()), "default_downscale": note}
     return _Plan("llff", root, cameras, [files[i] for i in keep], split, scene, world_from_file,
@@ -632,28 +626,14 @@ def _plan_llff(root: Path, *, factor, background, max_views, splits, holdout, ki
 
 
 # ----------------------------------------------------------------------------------------------
-# Blender and nerfstudio (JSON transforms)
+# Blender, nerfstudio / instant-ngp (JSON transforms) and IDR (cameras.npz): the views come from
+# runtime.capture_files; what is checked here is what training adds (images, one size).
 
 
-def _frames(data: Any, path: Path) -> list[dict]:
-    if not isinstance(data, dict):
-        raise DatasetError(f"{path}: must hold a JSON object")
-    frames = data.get("frames")
-    if not isinstance(frames, list) or not frames:
-        raise DatasetError(f"{path}: key 'frames' must be a non-empty list")
-    for k, fr in enumerate(frames):
-        if not isinstance(fr, dict):
-            raise DatasetError(f"{path}: frame {k} must be a JSON object")
-        for key in ("file_path", "transform_matrix"):
-            if key not in fr:
-                raise DatasetError(f"{path}: frame {k} is missing key {key!r}")
-        if not isinstance(fr["file_path"], str) or not fr["file_path"]:
-            raise DatasetError(f"{path}: frame {k} key 'file_path' must be a non-empty string")
-    return frames
-
-
-def _frame_image(root: Path, file_path: str, where: str) -> Path:
+def _frame_image(root: Path, file_path: str | None, where: str) -> Path:
     """The image a frame's file_path names; Blender paths may lack the extension."""
+    if file_path is None:
+        raise DatasetError(f"{where} is missing key 'file_path' (the frame's image)")
     base = (root / file_path)
     tried = [base] if base.suffix.lower() in IMAGE_EXTENSIONS else []
     tried += [base.with_name(base.name + ext) for ext in (".png", ".jpg", ".jpeg", ".exr")]
@@ -675,47 +655,24 @@ def _same_size(images: list[Path]) -> tuple[int, int]:
     return h0, w0
 
 
-def _intrinsics(src: dict, size: tuple[int, int], where: str
-                ) -> tuple[float, float, float, float] | None:
-    """(fx, fy, cx, cy) at the files' resolution from fl_x/fl_y/cx/cy/w/h or camera_angle_x/y.
-
-    A given w/h must match the image size; None when the dict has no focal information.
-    """
+def _intrinsics(view: CaptureView, size: tuple[int, int], missing: str
+                ) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of a view at the files' (height, width); the size the file states, if
+    any, must be that of the images. ``missing``: the error when the view has no intrinsics."""
     h0, w0 = size
-    for key, actual in (("w", w0), ("h", h0)):
-        if key in src and _number(src[key], f"{where} key {key!r}") != actual:
-            raise DatasetError(f"{where} key {key!r} is {src[key]} but the images are {w0}x{h0}")
-    if "fl_x" in src:
-        fx = _number(src["fl_x"], f"{where} key 'fl_x'")
-        fy = _number(src["fl_y"], f"{where} key 'fl_y'") if "fl_y" in src else fx
-    elif "camera_angle_x" in src:
-        ax = _number(src["camera_angle_x"], f"{where} key 'camera_angle_x'")
-        if not 0 < ax < math.pi:
-            raise DatasetError(f"{where} key 'camera_angle_x' must be in (0, pi) radians, got {ax}")
-        fx = 0.5 * w0 / math.tan(0.5 * ax)
-        fy = fx
-        if "camera_angle_y" in src:
-            ay = _number(src["camera_angle_y"], f"{where} key 'camera_angle_y'")
-            fy = 0.5 * h0 / math.tan(0.5 * ay)
-    else:
-        return None
-    cx = _number(src["cx"], f"{where} key 'cx'") if "cx" in src else w0 / 2.0
-    cy = _number(src["cy"], f"{where} key 'cy'") if "cy" in src else h0 / 2.0
-    return fx, fy, cx, cy
-
-
-def _scaled_cameras(c2w: list[np.ndarray], intr: list[tuple], size: tuple[int, int],
-                    load_factor: int, names: list[str], wheres: list[str]) -> list[Camera]:
-    h, w = size[0] // load_factor, size[1] // load_factor
-    f = float(load_factor)
-    return [_camera(m, (k[0] / f, k[1] / f), (k[2] / f, k[3] / f), (h, w), name, where)
-            for m, k, name, where in zip(c2w, intr, names, wheres)]
+    if view.size is not None and view.size != (w0, h0):
+        key = "w" if view.size[0] != w0 else "h"
+        raise DatasetError(f"{view.where} key {key!r} is {view.size[0 if key == 'w' else 1]} but "
+                           f"the images are {w0}x{h0}")
+    if not view.has_intrinsics:
+        raise DatasetError(missing)
+    return view.intrinsics(w0, h0)
 
 
 def _stored_factor(factor: int | None, size: tuple[int, int], root: Path
                    ) -> tuple[int, str | None]:
-    """Blender / nerfstudio load factor: the one given, else 1 unless the files' (height, width)
-    exceed MAX_DEFAULT_SIDE on the long side; plus the note to log when that cap applied."""
+    """Blender / nerfstudio / IDR load factor: the one given, else 1 unless the files' (height,
+    width) exceed MAX_DEFAULT_SIDE on the long side; plus the note to log when that cap applied."""
     if factor is not None:
         return factor, None
     cap = _cap_factor(size)
@@ -727,31 +684,72 @@ def _stored_factor(factor: int | None, size: tuple[int, int], root: Path
                  f"resolution) to choose")
 
 
-def _plan_blender(root: Path, *, factor, background, max_views, splits, near, far, **_) -> _Plan:
-    split_of, files, rels, mats, wheres, sources = {}, [], [], [], [], []
+def _lenses(views: list[CaptureView], intr: list[tuple], size: tuple[int, int], policy: str
+            ) -> tuple[list, list[tuple], list[dict]]:
+    """Per view: the undistort.Lens to undo on read (or None), the intrinsics of the image the
+    student sees, and what was done (info["lens"]). "ignore": warn once and keep the pinhole part.
+    """
+    odd = [v for v in views if not v.is_pinhole]
+    if not odd:
+        return [None] * len(views), intr, []
+    if policy == "ignore":
+        more = f" (and {len(odd) - 1} more frames)" if len(odd) > 1 else ""
+        warnings.warn(f"{odd[0].where} has {odd[0].lens()}{more}; training on the photos as if "
+                      f"they were pinhole (--ignore-distortion)", stacklevel=5)
+        return [None] * len(views), intr, []
+    from nerdf.train.undistort import Lens, UndistortError, fill_zoom
+
+    h0, w0 = size
+    lenses, out, report, zooms = [], [], [], {}
+    for view, (fx, fy, cx, cy) in zip(views, intr):
+        if view.is_pinhole:
+            lenses.append(None)
+            out.append((fx, fy, cx, cy))
+            continue
+        lens = Lens(fx, fy, cx, cy, w0, h0, dict(view.distortion), view.fisheye, view.where)
+        key = (fx, fy, cx, cy, tuple(sorted(view.distortion.items())), view.fisheye)
+        try:
+            zoom = zooms[key] if key in zooms else fill_zoom(lens)
+        except UndistortError as err:
+            raise DatasetError(f"{err} (or --ignore-distortion to train on them as they are)"
+                               if "--ignore-distortion" not in str(err) else str(err)) from None
+        zooms[key] = zoom
+        lenses.append(lens)
+        out.append((fx * zoom, fy * zoom, cx, cy))
+        report.append({"view": view.where, "camera_model": view.camera_model,
+                       "fisheye": view.fisheye, "coefficients": dict(view.distortion),
+                       "zoom": zoom})
+    return lenses, out, report
+
+
+def _scaled_cameras(c2w: list[np.ndarray], intr: list[tuple], size: tuple[int, int],
+                    load_factor: int, names: list[str], wheres: list[str]) -> list[Camera]:
+    h, w = size[0] // load_factor, size[1] // load_factor
+    f = float(load_factor)
+    return [_camera(m, (k[0] / f, k[1] / f), (k[2] / f, k[3] / f), (h, w), name, where)
+            for m, k, name, where in zip(c2w, intr, names, wheres)]
+
+
+def _plan_blender(root: Path, *, factor, background, max_views, splits, near, far,
+                  distortion="undistort", **_) -> _Plan:
+    split_of, files, rels, views = {}, [], [], []
     for s in SPLITS:
         path = root / f"transforms_{s}.json"
         if not path.is_file():
             continue
-        data = _read_json(path)
+        capture = _read_capture(capture_files.read_transforms, path)
         split_of[s] = []
-        for k, fr in enumerate(_frames(data, path)):
-            where = f"{path}: frame {k}"
-            img = _frame_image(root, fr["file_path"], where)
+        for view in capture.views:
+            img = _frame_image(root, view.image, view.where)
             split_of[s].append(len(files))
             files.append(img)
             rels.append(img.relative_to(root) if img.is_relative_to(root) else None)
-            mats.append(_matrix4(fr["transform_matrix"], f"{where} key 'transform_matrix'"))
-            wheres.append(where)
-            sources.append((path, data, fr))
+            views.append(view)
     n = len(files)
     size = _same_size(files)
-    intr = []
-    for (path, data, fr), where in zip(sources, wheres):
-        k = _intrinsics(fr, size, where) or _intrinsics(data, size, str(path))
-        if k is None:
-            raise DatasetError(f"{path}: missing key 'camera_angle_x' (or fl_x)")
-        intr.append(k)
+    intr = [_intrinsics(v, size, f"{v.where.rsplit(': frame', 1)[0]}: missing key "
+                                 f"'camera_angle_x' (or fl_x)") for v in views]
+    lenses, intr, lens_report = _lenses(views, intr, size, distortion)
 
     meta = _scene_json(root)
     near_v = near if near is not None else float((meta or {}).get("near", BLENDER_NEAR))
@@ -760,8 +758,9 @@ def _plan_blender(root: Path, *, factor, background, max_views, splits, near, fa
         (meta or {}).get("background", [1.0, 1.0, 1.0]), np.float64)
     load_factor, note = _stored_factor(factor, size, root)
     keep, split = _select(split_of, splits, max_views)
-    cameras = _scaled_cameras([mats[i] for i in keep], [intr[i] for i in keep], size, load_factor,
-                              [files[i].stem for i in keep], [wheres[i] for i in keep])
+    cameras = _scaled_cameras([views[i].c2w for i in keep], [intr[i] for i in keep], size,
+                              load_factor, [files[i].stem for i in keep],
+                              [views[i].where for i in keep])
     scene = _scene("bounded", near_v, far_v, bg, cameras, split, far_v, root, np.eye(4))
 
     stacked = [(root / f"depth_{s}.npy", idx) for s, idx in split_of.items()]
@@ -771,94 +770,66 @@ def _plan_blender(root: Path, *, factor, background, max_views, splits, near, fa
     _check_stacked_depth(root / "depth.npy", n, size)
     refs = _find_depths(root, files, rels, stacked)
     info = {**_builtin_info(meta), "factor": load_factor, "image_dir": None,
-            "file_c2w": np.stack([mats[i] for i in keep]), "view_ids": keep,
-            "default_downscale": note}
+            "capture_format": capture_files.BLENDER,
+            "file_c2w": np.stack([views[i].c2w for i in keep]), "view_ids": keep,
+            "default_downscale": note, "lens": lens_report}
     return _Plan("blender", root, cameras, [files[i] for i in keep], split, scene, np.eye(4), 1.0,
-                 size, load_factor, None if refs is None else [refs[i] for i in keep], info)
+                 size, load_factor, None if refs is None else [refs[i] for i in keep], info,
+                 [lenses[i] for i in keep])
 
 
-def _distortion(src: dict, where: str) -> dict:
-    """Non-zero distortion coefficients of a frame or the top level; fails on non-pinhole models."""
-    model = src.get("camera_model")
-    if model is not None and not is_pinhole_model(model):
-        raise DatasetError(f"{where} key 'camera_model' is {model!r}; only pinhole cameras are "
-                           f"supported ({', '.join(PINHOLE_MODELS)} with zero distortion)")
-    return {k: src[k] for k in DISTORTION_KEYS
-            if k in src and _number(src[k], f"{where} key {k!r}") != 0.0}
-
-
-def _check_distortion(found: list[tuple[str, dict]], allow: bool) -> None:
-    """Raise (or warn once, with allow) when any (where, coefficients) entry is non-empty."""
-    found = [(w, c) for w, c in found if c]
-    if not found:
-        return
-    where, coeffs = found[0]
-    more = f" (and {len(found) - 1} more frames)" if len(found) > 1 else ""
-    text = (f"{where} has lens distortion {coeffs}{more}; nerdf models pinhole cameras only "
-            f"(undistort the images first)")
-    if not allow:
-        raise DatasetError(text + " or pass allow_distortion=True to ignore it")
-    warnings.warn(text + "; ignoring it (allow_distortion=True)", stacklevel=5)
-
-
-def _named_split(data: dict, path: Path, files: list[Path], root: Path) -> dict | None:
+def _named_split(capture: CaptureFile, files: list[Path], root: Path) -> dict | None:
     """nerfstudio's optional train_filenames / val_filenames / test_filenames lists."""
-    keys = [f"{s}_filenames" for s in SPLITS if f"{s}_filenames" in data]
-    if not keys:
+    if capture.split_files is None:
         return None
-    index = {}
-    for i, f in enumerate(files):
-        index[f.resolve()] = i
+    index = {f.resolve(): i for i, f in enumerate(files)}
     split = {}
-    for key in keys:
-        names = data[key]
-        if not isinstance(names, list):
-            raise DatasetError(f"{path}: key {key!r} must be a list of file names")
+    for s, names in capture.split_files.items():
         idx = []
         for name in names:
-            target = (root / str(name)).resolve()
+            target = (root / name).resolve()
             if target not in index:
-                raise DatasetError(f"{path}: key {key!r} names {name!r}, which no frame uses")
+                raise DatasetError(f"{capture.path}: key '{s}_filenames' names {name!r}, which "
+                                   f"no frame uses")
             idx.append(index[target])
-        split[key[: -len("_filenames")]] = idx
+        split[s] = idx
     return split
 
 
-def _plan_nerfstudio(root: Path, *, factor, background, max_views, splits, holdout, near, far,
-                     allow_distortion=False, **_) -> _Plan:
-    path = root / "transforms.json"
-    data = _read_json(path)
-    frames = _frames(data, path)
-    wheres = [f"{path}: frame {k}" for k in range(len(frames))]
-    files = [_frame_image(root, fr["file_path"], w) for fr, w in zip(frames, wheres)]
-    mats = [_matrix4(fr["transform_matrix"], f"{w} key 'transform_matrix'")
-            for fr, w in zip(frames, wheres)]
-    size = _same_size(files)
-    distortion = [(str(path), _distortion(data, str(path)))]
-    distortion += [(w, _distortion(fr, w)) for fr, w in zip(frames, wheres)]
-    _check_distortion(distortion, allow_distortion)
-    intr = []
-    for fr, where in zip(frames, wheres):
-        # Per-frame keys override the top level.
-        k = _intrinsics({**data, **fr}, size, where)
-        if k is None:
-            raise DatasetError(f"{where}: no intrinsics (needs fl_x or camera_angle_x at the top "
-                               f"level or in the frame)")
-        intr.append(k)
-    n = len(files)
-
-    # Recentre on the camera centroid and scale the farthest camera to distance 1.
-    centres = np.stack([m[:3, 3] for m in mats])
+def _centre_and_scale(c2w: np.ndarray) -> tuple[np.ndarray, float]:
+    """nerfstudio's loaded frame: (world_from_file moving the camera centroid to the origin and
+    the farthest camera to distance 1, that scale)."""
+    centres = c2w[:, :3, 3]
     centroid = centres.mean(0)
     radius = float(np.linalg.norm(centres - centroid, axis=1).max())
     scale = 1.0 / radius if radius > 1e-9 else 1.0
     world_from_file = np.diag([scale, scale, scale, 1.0])
     world_from_file[:3, 3] = -scale * centroid
-    loaded = []
-    for m in mats:
-        c = m.copy()
-        c[:3, 3] = scale * (m[:3, 3] - centroid)
-        loaded.append(c)
+    return world_from_file, scale
+
+
+def _to_loaded(world_from_file: np.ndarray, scale: float, c2w: np.ndarray) -> np.ndarray:
+    """File-frame poses [N, 4, 4] in the loaded frame (rotations stay orthonormal)."""
+    out = world_from_file @ c2w
+    out[:, :3, :3] /= scale
+    return out
+
+
+def _plan_nerfstudio(root: Path, *, factor, background, max_views, splits, holdout, near, far,
+                     distortion="undistort", **_) -> _Plan:
+    path = root / "transforms.json"
+    capture = _read_capture(capture_files.read_transforms, path)
+    views = capture.views
+    files = [_frame_image(root, v.image, v.where) for v in views]
+    size = _same_size(files)
+    intr = [_intrinsics(v, size, f"{v.where}: no intrinsics (needs fl_x or camera_angle_x at "
+                                 f"the top level or in the frame)") for v in views]
+    lenses, intr, lens_report = _lenses(views, intr, size, distortion)
+    n = len(files)
+
+    file_c2w = np.stack([v.c2w for v in views])
+    world_from_file, scale = _centre_and_scale(file_c2w)
+    loaded = _to_loaded(world_from_file, scale, file_c2w)
 
     meta = _scene_json(root)
     near_v = near if near is not None else (
@@ -867,25 +838,79 @@ def _plan_nerfstudio(root: Path, *, factor, background, max_views, splits, holdo
         scale * float(meta["far"]) if meta and "far" in meta else NERFSTUDIO_FAR)
     bg = background if background is not None else np.asarray(
         (meta or {}).get("background", [0.0, 0.0, 0.0]), np.float64)
-    split_all = _named_split(data, path, files, root) or _holdout_split(n, holdout)
+    split_all = _named_split(capture, files, root) or _holdout_split(n, holdout)
     keep, split = _select(split_all, splits, max_views)
     load_factor, note = _stored_factor(factor, size, root)
     cameras = _scaled_cameras([loaded[i] for i in keep], [intr[i] for i in keep], size,
                               load_factor, [files[i].stem for i in keep],
-                              [wheres[i] for i in keep])
+                              [views[i].where for i in keep])
     scene = _scene("bounded", near_v, far_v, bg, cameras, split, far_v, path, world_from_file)
 
     rels = [f.relative_to(root) if f.is_relative_to(root) else None for f in files]
     _check_stacked_depth(root / "depth.npy", n, size)
     refs = _find_depths(root, files, rels, [(root / "depth.npy", list(range(n)))])
     info = {**_builtin_info(meta), "factor": load_factor, "image_dir": None,
-            "file_c2w": np.stack([mats[i] for i in keep]), "view_ids": keep,
-            "default_downscale": note,
-            "ignored_keys": sorted(k for k in ("applied_transform", "aabb_scale", "scale",
-                                               "offset") if k in data)}
+            "capture_format": capture.format,
+            "file_c2w": file_c2w[keep], "view_ids": keep,
+            "default_downscale": note, "lens": lens_report,
+            "ignored_keys": sorted(capture.frame_keys)}
     return _Plan("nerfstudio", root, cameras, [files[i] for i in keep], split, scene,
                  world_from_file, scale, size, load_factor,
-                 None if refs is None else [refs[i] for i in keep], info)
+                 None if refs is None else [refs[i] for i in keep], info,
+                 [lenses[i] for i in keep])
+
+
+IDR_CAMERA_FILES = ("cameras_sphere.npz", "cameras.npz")
+# IDR / NeuS captures put the object inside the unit sphere (scale_mat); cameras sit outside it.
+# near / far: the camera's distance to the sphere's centre -/+ the sphere's radius, with margins.
+IDR_SPHERE_RADIUS = 1.0
+
+
+def _idr_images(root: Path) -> list[Path]:
+    for name in IMAGE_DIRS:
+        folder = root / name
+        if folder.is_dir() and _list_images(folder):
+            return _list_images(folder)
+    raise DatasetError(f"{root}: no image folder for the IDR cameras (looked for "
+                       f"{', '.join(d + '/' for d in IMAGE_DIRS)})")
+
+
+def _plan_idr(root: Path, *, factor, background, max_views, splits, holdout, near, far,
+              **_) -> _Plan:
+    path = next(root / f for f in IDR_CAMERA_FILES if (root / f).is_file())
+    capture = _read_capture(capture_files.read_idr, path)
+    views = capture.views
+    files = _idr_images(root)
+    n = len(views)
+    if len(files) != n:
+        raise DatasetError(f"{files[0].parent}: {len(files)} images but {path.name} has {n} "
+                           f"cameras (world_mat_0..{n - 1})")
+    size = _same_size(files)
+    intr = [v.intrinsics(size[1], size[0]) for v in views]  # pixels, as the projections say
+
+    file_c2w = np.stack([v.c2w for v in views])
+    if capture.normalisation is not None:
+        world_from_file = capture.normalisation
+        scale = float(np.cbrt(np.linalg.det(world_from_file[:3, :3])))
+    else:  # no object sphere given: nerfstudio's normalisation of the cameras
+        world_from_file, scale = _centre_and_scale(file_c2w)
+    loaded = _to_loaded(world_from_file, scale, file_c2w)
+    dist = np.linalg.norm(loaded[:, :3, 3], axis=1)
+    near_v = near if near is not None else max(0.05, BOUNDED_NEAR_MARGIN *
+                                              float(dist.min() - IDR_SPHERE_RADIUS))
+    far_v = far if far is not None else BOUNDED_FAR_MARGIN * float(dist.max() + IDR_SPHERE_RADIUS)
+    bg = background if background is not None else np.zeros(3)
+    keep, split = _select(_holdout_split(n, holdout), splits, max_views)
+    load_factor, note = _stored_factor(factor, size, root)
+    cameras = _scaled_cameras([loaded[i] for i in keep], [intr[i] for i in keep], size,
+                              load_factor, [files[i].stem for i in keep],
+                              [views[i].where for i in keep])
+    scene = _scene("bounded", near_v, far_v, bg, cameras, split, far_v, path, world_from_file)
+    info = {**_builtin_info(_scene_json(root)), "factor": load_factor, "image_dir": files[0].parent.name,
+            "capture_format": capture.format, "file_c2w": file_c2w[keep], "view_ids": keep,
+            "default_downscale": note, "lens": []}
+    return _Plan("idr", root, cameras, [files[i] for i in keep], split, scene, world_from_file,
+                 scale, size, load_factor, None, info)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -904,19 +929,25 @@ def detect_format(path: str | Path) -> tuple[str, Path]:
             return "blender", p.parent
         if p.name == "transforms.json":
             return "nerfstudio", p.parent
-        raise DatasetError(f"{p}: not a dataset pose file (poses_bounds.npy, transforms.json or "
-                           f"transforms_<split>.json)")
+        if p.name in IDR_CAMERA_FILES:
+            return "idr", p.parent
+        raise DatasetError(f"{p}: not a dataset pose file (poses_bounds.npy, transforms.json, "
+                           f"transforms_<split>.json, {' or '.join(IDR_CAMERA_FILES)})")
     if (p / "poses_bounds.npy").is_file():
         return "llff", p
     if any((p / f"transforms_{s}.json").is_file() for s in SPLITS):
         return "blender", p
     if (p / "transforms.json").is_file():
         return "nerfstudio", p
+    if any((p / f).is_file() for f in IDR_CAMERA_FILES):
+        return "idr", p
     raise DatasetError(f"{p}: no dataset found (looked for poses_bounds.npy, "
-                       f"transforms_{{train,val,test}}.json and transforms.json)")
+                       f"transforms_{{train,val,test}}.json, transforms.json and "
+                       f"{', '.join(IDR_CAMERA_FILES)})")
 
 
-_PLANNERS = {"llff": _plan_llff, "blender": _plan_blender, "nerfstudio": _plan_nerfstudio}
+_PLANNERS = {"llff": _plan_llff, "blender": _plan_blender, "nerfstudio": _plan_nerfstudio,
+             "idr": _plan_idr}
 
 
 def _stderr_log(msg: str) -> None:
@@ -924,13 +955,15 @@ def _stderr_log(msg: str) -> None:
 
 
 def _plan(path, *, fmt=None, factor=None, background=None, max_views=None, splits=None,
-          holdout=LLFF_HOLDOUT, kind=None, near=None, far=None, allow_distortion=False,
+          holdout=LLFF_HOLDOUT, kind=None, near=None, far=None, distortion="undistort",
           log: Callable[[str], None] | None = None) -> _Plan:
     detected, root = detect_format(path)
     if fmt is not None:
         if fmt not in FORMATS:
             raise DatasetError(f"format must be one of {FORMATS}, got {fmt!r}")
         detected = fmt
+    if distortion not in DISTORTION_POLICIES:
+        raise DatasetError(f"distortion must be one of {DISTORTION_POLICIES}, got {distortion!r}")
     if kind is not None and kind not in ("ndc", "bounded"):
         raise DatasetError(f"kind must be 'ndc' or 'bounded', got {kind!r}")
     if kind == "ndc" and detected != "llff":
@@ -941,7 +974,7 @@ def _plan(path, *, fmt=None, factor=None, background=None, max_views=None, split
     plan = _PLANNERS[detected](
         root, factor=_whole(factor, "factor"), background=_check_background(background),
         max_views=max_views, splits=splits, holdout=holdout, kind=kind, near=near, far=far,
-        allow_distortion=allow_distortion)
+        distortion=distortion)
     if not plan.cameras:
         raise DatasetError(f"{root}: no views left after choosing splits {splits!r}")
     if plan.info.get("default_downscale"):
@@ -979,7 +1012,7 @@ def load_dataset(path: str | Path, *, factor: int | None = None,
                  background: Sequence[float] | None = None, max_views: int | None = None,
                  splits: Sequence[str] | None = None, holdout: int = LLFF_HOLDOUT,
                  kind: str | None = None, near: float | None = None, far: float | None = None,
-                 allow_distortion: bool = False, fmt: str | None = None,
+                 distortion: str = "undistort", fmt: str | None = None,
                  log: Callable[[str], None] | None = None) -> Dataset:
     """Load a posed-image dataset (format detected from the files).
 
@@ -1002,8 +1035,11 @@ def load_dataset(path: str | Path, *, factor: int | None = None,
         holdout: LLFF / nerfstudio hold-out: view i is test when i % holdout == 0.
         kind: force "ndc" or "bounded" (LLFF only; default: detected from the view axes).
         near, far: override the scene's near/far in loaded units.
-        allow_distortion: nerfstudio: warn about lens distortion instead of failing.
-        fmt: force the format ("llff", "blender", "nerfstudio") instead of detecting it.
+        distortion: photos taken through a lens with distortion or a fisheye (nerfstudio /
+            instant-ngp camera_model, k1..k4, p1, p2, is_fisheye): "undistort" them into pinhole
+            images on read (train/undistort.py; the cameras get the undistorted intrinsics) or
+            "ignore" the lens with a warning (nerdf-train --ignore-distortion).
+        fmt: force the format ("llff", "blender", "nerfstudio", "idr") instead of detecting it.
         log: receives the one-line note of a default downscale (default: printed on stderr).
     Returns:
         a Dataset; images [N, H, W, 3] float32, depths [N, H, W] float32 or None.
@@ -1012,12 +1048,20 @@ def load_dataset(path: str | Path, *, factor: int | None = None,
     """
     plan = _plan(path, fmt=fmt, factor=factor, background=background, max_views=max_views,
                  splits=splits, holdout=holdout, kind=kind, near=near, far=far,
-                 allow_distortion=allow_distortion, log=log)
+                 distortion=distortion, log=log)
     bg = np.asarray(plan.scene.background, np.float32)
     h, w = plan.cameras[0].height, plan.cameras[0].width
     images = np.empty((len(plan.image_paths), h, w, 3), np.float32)
-    for k, p in enumerate(plan.image_paths):
-        images[k] = _read_image(p, bg, plan.source_size, plan.load_factor)
+    lenses = plan.lenses or [None] * len(plan.image_paths)
+    for k, (p, lens) in enumerate(zip(plan.image_paths, lenses)):
+        if lens is None:
+            images[k] = _read_image(p, bg, plan.source_size, plan.load_factor)
+        else:  # undistort at the photo's resolution, then area-average like any other image
+            from nerdf.train.undistort import undistort_image
+
+            zoom = plan.cameras[k].fx * plan.load_factor / lens.fx
+            full = undistort_image(_read_image(p, bg, plan.source_size, 1), lens, zoom)
+            images[k] = _area_downsample(full, plan.load_factor)
     depths = None
     if plan.depth_refs is not None:
         depths = np.empty((len(plan.image_paths), h, w), np.float32)
