@@ -1,7 +1,7 @@
 """``nerdf-bench``: speed against accuracy of every method, in one run, on one machine.
 
     nerdf-bench [DATA | --scene builtin:forward] -o OUTDIR [--quick] [--threads N]
-                [--size 504x378] [--steps N | --minutes M] [--teacher teacher.pt] ...
+                [--frame-size 504x378] [--steps N | --minutes M] [--teacher teacher.pt] ...
 
 With the same threads and frame size for everything it
 1. distils NeRDF students (head fourier) at every depth x width x K of the sweep and NeLF
@@ -9,7 +9,7 @@ With the same threads and frame size for everything it
    on learned tri-plane features at the path points (NeRDF+planes, NeLF+planes; train/
    feature_grid.py; skipped with --no-planes), exports each to ONNX (parity-checked), scores it
    on the held-out views rendered through onnxruntime (PSNR, SSIM at the dataset's resolution) and
-   times it (FPS: onnxruntime CPU on held-out cameras resized to --size; the model's time on the
+   times it (FPS: onnxruntime CPU on held-out cameras resized to --frame-size; the model's time on the
    frame's rays, ray generation excluded, best of --repeats, mean over --fps-frames frames);
 2. does the same for the NeRF-MLP teacher (trained briefly here, or --teacher) exported with its
    64 coarse samples only and with 64 + 128, and tries the grid teacher (reported as not exported
@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from nerdf.runtime.cli_common import add_version, run_command
+from nerdf.runtime.cli_common import add_renamed, add_version, run_command
 from nerdf.train.student import ENCODING_DEFAULTS
 
 PROG = "nerdf-bench"
@@ -188,7 +188,7 @@ def _ints(text: str, option: str) -> list[int]:
     return values
 
 
-def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
+def parse_size(text: str, option: str = "--frame-size") -> tuple[int, int]:
     """'504x378' -> (504, 378)."""
     try:
         w, h = (int(v) for v in str(text).lower().split("x"))
@@ -228,7 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "NeLF+planes): the paper's encoding only")
     p.add_argument("--threads", type=int, default=None,
                    help="threads for torch and onnxruntime alike (default: torch's default)")
-    p.add_argument("--size", default=None, help=f"FPS frame WxH (default {DEFAULT_SIZE})")
+    p.add_argument("--frame-size", default=None, help=f"FPS frame WxH (default {DEFAULT_SIZE})")
+    add_renamed(p, "--size", "--frame-size")
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=int, default=None, help="distillation steps per model")
     budget.add_argument("--minutes", type=float, default=None, help="distillation minutes per model")
@@ -286,7 +287,7 @@ def settings_from_args(args) -> dict[str, Any]:
     s: dict[str, Any] = {
         "quick": q,
         "planes": not getattr(args, "no_planes", False),
-        "size": parse_size(args.size or (QUICK_SIZE if q else DEFAULT_SIZE)),
+        "size": parse_size(args.frame_size or (QUICK_SIZE if q else DEFAULT_SIZE)),
         "depths": _ints(args.depths or ("2" if q else "4,8"), "--depths"),
         "widths": _ints(args.widths or ("16,32" if q else "128,256,384"), "--widths"),
         "ks": _ints(args.ks or ("4" if q else "8,12"), "--Ks"),

@@ -1,8 +1,9 @@
-"""``nerdf-pipeline``: the whole job on the built-in forward-facing scene, in one command.
+"""``nerdf-pipeline [DATA]``: photos to a deployed model in one command.
 
-    generate scene -> train a teacher from its images -> distil NeRDF from that teacher
-    -> export ONNX (parity-checked) -> render held-out views and a camera path through onnxruntime
-    -> summary.json
+    posed dataset (DATA), or poses recovered from a folder of plain photos (nerdf-data sfm), or
+    the built-in forward-facing scene (no DATA) -> train a teacher from the images -> distil
+    NeRDF from that teacher -> export ONNX (parity-checked) -> render the held-out views and a
+    camera path through onnxruntime (PNG frames and an H.264 mp4) -> summary.json
 
 Each stage is the same code the individual commands run; this module only chains them and times
 them. Budgets default to a run of about 10-15 minutes on a 2-core CPU.
@@ -18,7 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from nerdf.runtime.cli_common import add_version, run_command
+from nerdf.runtime.cli_common import add_renamed, add_version, run_command
+
+# Held-out views rendered and scored through onnxruntime by default (Blender's lego has 200).
+DEFAULT_TEST_VIEWS = 25
 
 
 # A grid sized to the 128x96 built-in views (the grid teacher's NDC defaults are sized for
@@ -33,20 +37,40 @@ def _log(msg: str) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nerdf-pipeline", description=__doc__.splitlines()[0])
     add_version(p)
+    p.add_argument("data", nargs="?", type=Path, default=None,
+                   help="a posed dataset (LLFF, Blender, nerfstudio / instant-ngp, IDR / NeuS "
+                        "folder) or a folder of plain photos (poses by structure from motion, "
+                        "nerdf-data sfm); default: the built-in forward-facing scene")
     p.add_argument("-o", "--output", "--out", dest="out", type=Path, default=Path("runs/demo"),
                    help="output folder (default runs/demo; --out is the older spelling)")
-    p.add_argument("--views", type=int, default=30)
-    p.add_argument("--size", default="128x96")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--teacher-minutes", type=float, default=4.0)
-    p.add_argument("--student-minutes", type=float, default=6.0)
+    p.add_argument("--factor", type=int, default=None,
+                   help="DATA's image downscale factor (default: LLFF at 8, anything above "
+                        "1600 px on the long side brought under it)")
+    p.add_argument("--ignore-distortion", action="store_true",
+                   help="train on DATA's photos as if pinhole (default: undistort them)")
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                   help="photos without poses: the COLMAP camera model structure from motion "
+                        "fits (default SIMPLE_RADIAL; SIMPLE_PINHOLE for rendered images)")
+    p.add_argument("--test-views", type=int, default=DEFAULT_TEST_VIEWS,
+                   help=f"held-out views scored, evenly spaced (default {DEFAULT_TEST_VIEWS})")
+    p.add_argument("--views", type=int, default=30, help="built-in scene: views (default 30)")
+    p.add_argument("--scene-size", default="128x96",
+                   help="built-in scene: views' WxH (default 128x96)")
+    add_renamed(p, "--size", "--scene-size")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--teacher-minutes", type=float, default=4.0,
+                   help="teacher budget, wall-clock minutes (default 4)")
+    p.add_argument("--student-minutes", type=float, default=6.0,
+                   help="student budget, wall-clock minutes (default 6)")
     p.add_argument("--depth", type=int, default=4, help="student depth (paper default 8)")
     p.add_argument("--width", type=int, default=256, help="student width (paper default 384)")
-    p.add_argument("--K", dest="n_fourier", type=int, default=12)
+    p.add_argument("--K", dest="n_fourier", type=int, default=12,
+                   help="Fourier terms per ray (default 12)")
     p.add_argument("--grid", choices=["planes", "none"], default="planes",
                    help="planes: learned tri-plane features at 8 path points (the default, +4.6 dB "
                         "at equal time); none: the paper's encoding (16 points)")
-    p.add_argument("--path-frames", type=int, default=30)
+    p.add_argument("--path-frames", type=int, default=30,
+                   help="frames of the camera path video (default 30)")
     p.add_argument("--bank-max-uses", type=int, default=4,
                    help="the ray bank hands each teacher ray to the student at most this often")
     p.add_argument("--lr", type=float, default=5e-4, help="student learning rate")
@@ -54,9 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="final fraction of the student's budget on the real training pixels")
     p.add_argument("--mining", type=float, default=0.0,
                    help="fraction of each batch drawn by the student's error (hard-ray mining)")
-    p.add_argument("--provider", default="cpu")
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--debug", action="store_true")
+    p.add_argument("--provider", default="cpu",
+                   help="onnxruntime provider for the renders (default cpu)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch and onnxruntime threads (default: all cores)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 
 
@@ -66,10 +92,7 @@ def run(args) -> int:
     from nerdf.export.onnx_export import export_student
     from nerdf.runtime.images import write_png
     from nerdf.runtime.model import NerdfModel
-    from nerdf.runtime.poses import focus_depth_from_bounds, spiral_path, write_camera_path
-    from nerdf.train import builtin
-    from nerdf.train.cli_train import _with_pose_distribution
-    from nerdf.train.datasets import load_dataset
+    from nerdf.runtime.poses import capture_path, write_camera_path
     from nerdf.train.distill import DistillConfig, HeldOut, distill, load_student
     from nerdf.train.evaluation import psnr
     from nerdf.train.student import ENCODING_DEFAULTS, StudentConfig
@@ -81,7 +104,6 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    w, h = (int(v) for v in args.size.lower().split("x"))
     stages: dict[str, float] = {}
 
     def stage(name: str, t0: float) -> None:
@@ -89,11 +111,10 @@ def run(args) -> int:
         _log(f"{name} done in {stages[name]} s (total {time.monotonic() - start:.0f} s)")
 
     t0 = time.monotonic()
-    _log(f"1/5 generating the built-in forward scene ({args.views} views, {w}x{h})")
-    folder = builtin.ensure_builtin_scene("forward", out / "scenes", args.views, w, h, args.seed,
-                                          log=_log)
-    dataset = _with_pose_distribution(load_dataset(folder))
+    dataset, source = _load_data(args, out)
+    teacher_config = TEACHER_GRID if source["kind"] == "builtin" else None
     test_cams, test_images = dataset.subset("test")
+    w, h = dataset.width, dataset.height
     train_cams, train_images = dataset.subset("train")
     stage("scene", t0)
 
@@ -102,7 +123,7 @@ def run(args) -> int:
     teacher_path = out / "teacher.pt"
     teacher_metrics = train_teacher(dataset, model_type="grid", out_path=teacher_path,
                                     minutes=args.teacher_minutes, seed=args.seed, log=_log,
-                                    config=TEACHER_GRID)
+                                    config=teacher_config)
     teacher = load_teacher(teacher_path)
     stage("teacher", t0)
 
@@ -148,8 +169,8 @@ def run(args) -> int:
         frame_times.append(time.perf_counter() - t1)
         onnx_psnr.append(psnr(res["rgb"], image))
         write_png(frames_dir / "test" / f"view_{i:03d}.png", res["rgb"])
-    path = spiral_path(train_cams, n_frames=args.path_frames,
-                       focus_depth=focus_depth_from_bounds(dataset.scene.near, dataset.scene.far))
+    _, path = capture_path(train_cams, dataset.scene.kind, dataset.scene.near, dataset.scene.far,
+                           n_frames=args.path_frames)
     path_fps = 30.0
     write_camera_path(out / "camera_path.json", path, fps=path_fps)
     # The path also as an H.264 mp4 at the camera path's fps (PyAV, in the train extra).
@@ -175,6 +196,7 @@ def run(args) -> int:
     stage("render", t0)
 
     summary = {
+        "data": source,
         "teacher_psnr": teacher_metrics["psnr_test"],
         "student_psnr_torch": student_metrics["held_out"]["psnr"],
         "student_psnr_onnx": float(np.mean(onnx_psnr)),
@@ -193,7 +215,8 @@ def run(args) -> int:
         "student": student_cfg.to_dict(),
         "student_steps": student_metrics["steps"],
         "outputs": {"teacher": "teacher.pt", "student": "student.pt", "onnx": "scene.onnx",
-                    "frames": "frames/", "camera_path": "camera_path.json"},
+                    "frames": "frames/", "camera_path": "camera_path.json",
+                    **({"video": "camera_path.mp4"} if video is not None else {})},
     }
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2))
@@ -203,6 +226,61 @@ def run(args) -> int:
          f"{summary['teacher_psnr_held_out']:.2f} dB on the held-out views: "
          f"student_minus_teacher_db {summary['student_minus_teacher_db']:+.2f}")
     return 0
+
+
+def _load_data(args, out: Path):
+    """(dataset with its pose distribution, what it came from: summary.json's "data")."""
+    import numpy as np
+
+    from nerdf.train import builtin, sfm
+    from nerdf.train.cli_train import _with_pose_distribution
+    from nerdf.train.datasets import DatasetError, detect_format, load_dataset
+
+    if args.data is None:
+        w, h = _scene_size(args.scene_size)
+        _log(f"1/5 generating the built-in forward scene ({args.views} views, {w}x{h})")
+        folder = builtin.ensure_builtin_scene("forward", out / "scenes", args.views, w, h,
+                                              args.seed, log=_log)
+        return _with_pose_distribution(load_dataset(folder)), {"kind": "builtin",
+                                                               "path": str(folder)}
+    source = {"kind": "dataset", "path": str(args.data)}
+    folder = args.data
+    try:
+        source["format"] = detect_format(folder)[0]
+    except DatasetError:
+        if not (folder.is_dir() and sfm.list_photos(folder)):
+            raise
+        _log(f"1/5 {folder} holds photos without poses: structure from motion "
+             f"(nerdf-data sfm {folder} -o {out / 'sfm'})")
+        report = sfm.photos_to_dataset(folder, out / "sfm", camera_model=args.camera_model,
+                                       threads=args.threads or 2, seed=args.seed, log=_log)
+        source.update(kind="photos", sfm=report)
+        folder = out / "sfm"
+        source["format"] = detect_format(folder)[0]
+    _log(f"1/5 loading {folder} ({source['format']})")
+    dataset = load_dataset(folder, factor=args.factor,
+                           distortion="ignore" if args.ignore_distortion else "undistort",
+                           log=_log)
+    if args.test_views < 1:
+        raise ValueError(f"--test-views must be >= 1, got {args.test_views}")
+    test = list(dataset.split.get("test", []))
+    if not test or not dataset.split.get("train"):
+        raise DatasetError(f"{folder}: needs both training and held-out (test) views, has "
+                           f"{ {k: len(v) for k, v in dataset.split.items()} }")
+    if len(test) > args.test_views:
+        keep = np.linspace(0, len(test) - 1, args.test_views).round().astype(int)
+        dataset.split["test"] = [test[i] for i in keep]
+    source.update(width=dataset.width, height=dataset.height, views=len(dataset.cameras),
+                  kind_of_scene=dataset.scene.kind)
+    return _with_pose_distribution(dataset), source
+
+
+def _scene_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--scene-size must look like 128x96, got {text!r}") from None
+    return w, h
 
 
 def main(argv: list[str] | None = None) -> int:

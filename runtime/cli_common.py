@@ -54,3 +54,18 @@ def add_version(parser) -> None:
     """``--version`` on a command: the package version and the ONNX model format it reads."""
     parser.add_argument("--version", action="version",
                         version=f"%(prog)s {package_version()} (model format {FORMAT_VERSION})")
+
+
+def add_renamed(parser, old: str, new: str) -> None:
+    """An option that was renamed: giving ``old`` fails (exit 2) with one line naming ``new``.
+
+    ``--size`` means the student's network size (nerdf-train --size fixed|auto) and nothing else;
+    image sizes are ``--scene-size`` (a built-in scene's views) and ``--frame-size`` (a benchmark
+    frame)."""
+    import argparse
+
+    class _Renamed(argparse.Action):
+        def __call__(self, parser, namespace, values, option_string=None):
+            parser.error(f"{old} is now {new} (--size is only the student's size, in nerdf-train)")
+
+    parser.add_argument(old, action=_Renamed, nargs="?", help=argparse.SUPPRESS)

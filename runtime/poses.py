@@ -716,6 +716,17 @@ def focus_depth_from_bounds(near: float, far: float, weight: float = 0.75) -> fl
     return 1.0 / ((1.0 - weight) / near + weight / far)
 
 
+def capture_path(cameras: Sequence[Camera], kind: str, near: float, far: float,
+                 n_frames: int = 60) -> tuple[str, list[Camera]]:
+    """The camera path a capture's training cameras suggest: ("spiral", an LLFF-style spiral
+    focused where the depth bounds put the scene) for a forward-facing ("ndc") scene, else
+    ("orbit", orbit_path)."""
+    if kind == "ndc":
+        focus = focus_depth_from_bounds(near, far)
+        return "spiral", spiral_path(cameras, n_frames=n_frames, focus_depth=focus)
+    return "orbit", orbit_path(cameras, n_frames=n_frames)
+
+
 def orbit_path(cameras: Sequence[Camera], n_frames: int = 60) -> list[Camera]:
     """A circle around the point the cameras look at, at their mean radius and elevation.
 

@@ -3,7 +3,7 @@
 the CPU provider and record FPS. Run it on a machine with a GPU and onnxruntime-gpu:
 
     pip install -e ".[train,gpu]"          # onnxruntime-gpu replaces the CPU wheel's providers
-    python scripts/gpu_check.py [MODEL.onnx] [--size 504x378] [--out gpu_check.json]
+    python scripts/gpu_check.py [MODEL.onnx] [--frame-size 504x378] [--out gpu_check.json]
 
 Without MODEL it distils nothing: it exports a randomly initialised paper-size student
 (D=8, W=384, K=12) on an NDC scene, which is enough for parity and speed. Exit 1 when a
@@ -55,10 +55,10 @@ def main() -> int:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("model", nargs="?", type=Path)
-    p.add_argument("--size", default="504x378")
+    p.add_argument("--frame-size", default="504x378")
     p.add_argument("--out", type=Path, default=Path("gpu_check.json"))
     args = p.parse_args()
-    w, h = (int(v) for v in args.size.split("x"))
+    w, h = (int(v) for v in args.frame_size.split("x"))
     report: dict = {"available_providers": ort.get_available_providers(), "size": [w, h]}
     with tempfile.TemporaryDirectory() as tmp:
         path = args.model or default_model(Path(tmp))

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Stage breakdown of an exported NeRDF graph against PyTorch eager, on one frame.
 
-    python scripts/profile_graph.py [--depth 8 --width 384 --K 12] [--size 504x378] [--threads 1]
+    python scripts/profile_graph.py [--depth 8 --width 384 --K 12] [--frame-size 504x378] [--threads 1]
 
 Builds a random-weight student of that size for a forward-facing NDC scene (speed
 does not depend on the weights), exports it with nerdf-export's exporter, and prints
@@ -33,12 +33,12 @@ def main() -> None:
     p.add_argument("--depth", type=int, default=8)
     p.add_argument("--width", type=int, default=384)
     p.add_argument("--K", type=int, default=12)
-    p.add_argument("--size", default="504x378")
+    p.add_argument("--frame-size", default="504x378")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--chunk", type=int, default=8192)
     p.add_argument("--repeats", type=int, default=2)
     args = p.parse_args()
-    w, h = (int(v) for v in args.size.split("x"))
+    w, h = (int(v) for v in args.frame_size.split("x"))
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     student = Student(StudentConfig(depth=args.depth, width=args.width, n_fourier=args.K),
@@ -51,7 +51,7 @@ def main() -> None:
                               args.chunk, args.repeats)
     out.pop("top_nodes", None)
     shares = {k: round(v["share"], 4) for k, v in out["stages"].items()}
-    out["summary"] = {"model": f"D{args.depth}-W{args.width}-K{args.K}", "frame": args.size,
+    out["summary"] = {"model": f"D{args.depth}-W{args.width}-K{args.K}", "frame": args.frame_size,
                       "threads": args.threads, "shares": shares,
                       "overhead_share": round(shares["encoding"] + shares["rendering"], 4),
                       "mlp_vs_gemm_ceiling": out.get("mlp_vs_gemm_ceiling"),

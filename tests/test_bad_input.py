@@ -363,9 +363,9 @@ def test_pose_files_for_render(model, tmp_path, capsys, case):
 @pytest.mark.parametrize("args, words", [
     (["--views", "0"], ["n_views"]),
     (["--views", "-3"], ["n_views"]),
-    (["--size", "0x10"], ["width"]),
-    (["--size", "100000x100000"], ["width", "limit"]),  # was a MemoryError (exit 1)
-    (["--size", "big"], ["--size"]),
+    (["--scene-size", "0x10"], ["width"]),
+    (["--scene-size", "100000x100000"], ["width", "limit"]),  # was a MemoryError (exit 1)
+    (["--scene-size", "big"], ["--scene-size"]),
     (["--samples", "0"], ["n_samples"]),
 ])
 def test_make_scene_arguments(tmp_path, capsys, args, words):

@@ -167,8 +167,12 @@ def test_bad_arguments_exit_2(tmp_path, capsys):
     assert bench.main(["-o", str(tmp_path / "x")]) == 2  # neither DATA nor --scene
     assert "exactly one" in capsys.readouterr().err
     assert bench.main(["--scene", "builtin:forward", "-o", str(tmp_path / "x"),
-                       "--size", "big"]) == 2
-    assert "--size" in capsys.readouterr().err
+                       "--frame-size", "big"]) == 2
+    assert "--frame-size" in capsys.readouterr().err
+    # --size means only the student's size: elsewhere it names the new spelling
+    with pytest.raises(SystemExit) as exit_info:
+        bench.main(["--scene", "builtin:forward", "-o", str(tmp_path / "x"), "--size", "9x9"])
+    assert exit_info.value.code == 2 and "--size is now --frame-size" in capsys.readouterr().err
 
 
 def _toy_graph() -> onnx.ModelProto:

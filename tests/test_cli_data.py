@@ -20,7 +20,7 @@ def run_cli(*args):
 
 def test_make_scene_then_info_json(tmp_path):
     out = tmp_path / "scene"
-    r = run_cli("make-scene", str(out), "--rig", "forward", "--views", "4", "--size", "16x12",
+    r = run_cli("make-scene", str(out), "--rig", "forward", "--views", "4", "--scene-size", "16x12",
                 "--samples", "128", "--json")
     assert r.returncode == 0, r.stderr
     made = json.loads(r.stdout)[0]
@@ -48,8 +48,10 @@ def test_bad_input_exits_2_with_one_line(tmp_path):
     r = run_cli("info", str(tmp_path / "missing"))
     assert r.returncode == 2
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = run_cli("make-scene", str(tmp_path / "x"), "--size", "big")
-    assert r.returncode == 2 and "--size" in r.stderr
+    r = run_cli("make-scene", str(tmp_path / "x"), "--scene-size", "big")
+    assert r.returncode == 2 and "--scene-size" in r.stderr
+    r = run_cli("make-scene", str(tmp_path / "x"), "--size", "16x12")
+    assert r.returncode == 2 and "--size is now --scene-size" in r.stderr
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "transforms_train.json").write_text("{not json")
     r = run_cli("info", str(tmp_path / "bad"))

@@ -16,7 +16,7 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
     out = tmp_path / "demo"
     result = subprocess.run(
         [sys.executable, "-m", "nerdf.export.pipeline", "--out", str(out), "--views", "10",
-         "--size", "48x36", "--teacher-minutes", "0.2", "--student-minutes", "0.2",
+         "--scene-size", "48x36", "--teacher-minutes", "0.2", "--student-minutes", "0.2",
          "--depth", "2", "--width", "64", "--path-frames", "3", "--threads", "1",
          "--bank-max-uses", "4"],
         capture_output=True, text=True, timeout=600)

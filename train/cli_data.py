@@ -1,8 +1,9 @@
 """``nerdf-data``: make built-in scenes, summarise datasets, write camera paths.
 
-    nerdf-data make-scene OUT --rig forward|orbit [--views 30] [--size 128x96] [--seed 0]
+    nerdf-data make-scene OUT --rig forward|orbit [--views 30] [--scene-size 128x96] [--seed 0]
     nerdf-data info PATH [--json] [--factor N]
     nerdf-data make-path OUT.json (--data PATH | --model scene.onnx) [--frames 60]
+    nerdf-data sfm PHOTOS -o DATASET [--camera-model SIMPLE_RADIAL]
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from nerdf.runtime.cli_common import add_version, run_command
+from nerdf.runtime.cli_common import add_renamed, add_version, run_command
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,30 +22,46 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     m = sub.add_parser("make-scene", help="generate a built-in procedural scene")
-    m.add_argument("out", type=Path)
-    m.add_argument("--rig", choices=["forward", "orbit", "both"], default="both")
-    m.add_argument("--views", type=int, default=30)
-    m.add_argument("--size", default="128x96", help="WxH")
-    m.add_argument("--seed", type=int, default=0)
-    m.add_argument("--samples", type=int, default=1024, help="quadrature samples per ray")
-    m.add_argument("--json", action="store_true")
+    m.add_argument("out", type=Path, help="output folder")
+    m.add_argument("--rig", choices=["forward", "orbit", "both"], default="both",
+                   help="forward-facing (LLFF layout), orbit (Blender layout) or both (default)")
+    m.add_argument("--views", type=int, default=30, help="views per rig (default 30)")
+    m.add_argument("--scene-size", default="128x96", help="views' WxH (default 128x96)")
+    add_renamed(m, "--size", "--scene-size")
+    m.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    m.add_argument("--samples", type=int, default=1024,
+                   help="quadrature samples per ray (default 1024)")
+    m.add_argument("--json", action="store_true", help="print JSON")
 
-    i = sub.add_parser("info", help="summarise a dataset (LLFF, Blender, nerfstudio)")
-    i.add_argument("path", type=Path)
-    i.add_argument("--json", action="store_true")
-    i.add_argument("--factor", type=int, default=None)
+    i = sub.add_parser("info", help="summarise a dataset (LLFF, Blender, nerfstudio / "
+                                    "instant-ngp, IDR / NeuS)")
+    i.add_argument("path", type=Path, help="dataset folder or its pose file")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    i.add_argument("--factor", type=int, default=None,
+                   help="image downscale factor (default: the loader's resolution defaults)")
+
+    f = sub.add_parser("sfm", help="pose a folder of plain photos by structure from motion "
+                                   "(pycolmap) and write an LLFF dataset")
+    f.add_argument("photos", type=Path, help="folder of photos (png, jpg, tif)")
+    f.add_argument("-o", "--output", type=Path, required=True, help="dataset folder to write")
+    f.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                   help="COLMAP camera model shared by all photos (default SIMPLE_RADIAL; "
+                        "SIMPLE_PINHOLE for undistorted or rendered images)")
+    f.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
+    f.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    f.add_argument("--json", action="store_true", help="print the report as JSON")
 
     p = sub.add_parser("make-path", help="write a nerfstudio camera_path.json")
-    p.add_argument("out", type=Path)
+    p.add_argument("out", type=Path, help="camera_path.json to write")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="dataset whose training poses the path follows")
     src.add_argument("--model", type=Path, help="exported model (its training-pose metadata)")
-    p.add_argument("--frames", type=int, default=60)
-    p.add_argument("--factor", type=int, default=None)
-    p.add_argument("--fps", type=float, default=24.0)
+    p.add_argument("--frames", type=int, default=60, help="cameras on the path (default 60)")
+    p.add_argument("--factor", type=int, default=None, help="--data's image downscale factor")
+    p.add_argument("--fps", type=float, default=24.0, help="the path's frame rate (default 24)")
 
-    for sp in (m, i, p):
-        sp.add_argument("--debug", action="store_true")
+    for sp in (m, i, p, f):
+        sp.add_argument("--debug", action="store_true", help="show tracebacks")
     return parser
 
 
@@ -52,14 +69,14 @@ def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--size must look like 128x96, got {text!r}") from None
+        raise ValueError(f"--scene-size must look like 128x96, got {text!r}") from None
     return w, h
 
 
 def make_scene_cmd(args) -> int:
     from nerdf.train.scenes import make_scene
 
-    w, h = _size(args.size)
+    w, h = _size(args.scene_size)
     rigs = ["forward", "orbit"] if args.rig == "both" else [args.rig]
     results = []
     for rig in rigs:
@@ -90,7 +107,7 @@ def make_path_cmd(args) -> int:
     import numpy as np
 
     from nerdf.runtime.cameras import Camera
-    from nerdf.runtime.poses import focus_depth_from_bounds, orbit_path, spiral_path, write_camera_path
+    from nerdf.runtime.poses import capture_path, write_camera_path
 
     if args.data is not None:
         from nerdf.train.datasets import load_dataset
@@ -112,19 +129,27 @@ def make_path_cmd(args) -> int:
         kind, scene = model.scene.kind, model.scene
     if args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
-    if kind == "ndc":  # LLFF-style spiral focused where the scene's depth bounds put it
-        focus = focus_depth_from_bounds(scene.near, scene.far)
-        path = spiral_path(cams, n_frames=args.frames, focus_depth=focus)
-    else:
-        path = orbit_path(cams, n_frames=args.frames)
+    shape, path = capture_path(cams, kind, scene.near, scene.far, n_frames=args.frames)
     write_camera_path(args.out, path, fps=args.fps)
-    print(f"wrote {len(path)} cameras ({'spiral' if kind == 'ndc' else 'orbit'}) to {args.out}")
+    print(f"wrote {len(path)} cameras ({shape}) to {args.out}")
+    return 0
+
+
+def sfm_cmd(args) -> int:
+    from nerdf.train.sfm import photos_to_dataset
+
+    report = photos_to_dataset(args.photos, args.output, camera_model=args.camera_model,
+                               threads=args.threads, seed=args.seed,
+                               log=lambda m: print(m, file=sys.stderr))
+    if args.json:
+        print(json.dumps(report, indent=2))
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    body = {"make-scene": make_scene_cmd, "info": info_cmd, "make-path": make_path_cmd}[args.command]
+    body = {"make-scene": make_scene_cmd, "info": info_cmd, "make-path": make_path_cmd,
+            "sfm": sfm_cmd}[args.command]
     return run_command("nerdf-data", lambda: body(args), debug=args.debug)
 
 
