@@ -274,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "--quick 10)")
     p.add_argument("--scene-size", default=None, help="built-in WxH (default 128x96, --quick 32x24)")
     p.add_argument("--factor", type=int, default=None, help="image downscale factor (LLFF)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 

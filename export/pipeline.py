@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nerdf.runtime.cli_common import add_renamed, add_version, run_command
+from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
 
 # Held-out views rendered and scored through onnxruntime by default (Blender's lego has 200).
 DEFAULT_TEST_VIEWS = 25
@@ -237,7 +237,7 @@ def _load_data(args, out: Path):
     from nerdf.train.datasets import DatasetError, detect_format, load_dataset
 
     if args.data is None:
-        w, h = _scene_size(args.scene_size)
+        w, h = parse_wxh(args.scene_size, "--scene-size")
         _log(f"1/5 generating the built-in forward scene ({args.views} views, {w}x{h})")
         folder = builtin.ensure_builtin_scene("forward", out / "scenes", args.views, w, h,
                                               args.seed, log=_log)
@@ -273,14 +273,6 @@ def _load_data(args, out: Path):
     source.update(width=dataset.width, height=dataset.height, views=len(dataset.cameras),
                   kind_of_scene=dataset.scene.kind)
     return _with_pose_distribution(dataset), source
-
-
-def _scene_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--scene-size must look like 128x96, got {text!r}") from None
-    return w, h
 
 
 def main(argv: list[str] | None = None) -> int:

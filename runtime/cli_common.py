@@ -69,3 +69,13 @@ def add_renamed(parser, old: str, new: str) -> None:
             parser.error(f"{old} is now {new} (--size is only the student's size, in nerdf-train)")
 
     parser.add_argument(old, action=_Renamed, nargs="?", help=argparse.SUPPRESS)
+
+
+def parse_wxh(text: str, option: str) -> tuple[int, int]:
+    """``WxH`` (e.g. ``128x96``) -> (width, height); ValueError naming ``option`` otherwise.
+    Range checks belong to whoever uses the size (a camera, a scene)."""
+    try:
+        w, h = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise ValueError(f"{option} must look like 128x96, got {text!r}") from None
+    return w, h

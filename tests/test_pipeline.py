@@ -42,3 +42,43 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
         frames = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
         assert stream.codec_context.name == "h264" and float(stream.average_rate) == path_fps
     assert len(frames) == 3 and frames[0].shape == (36, 48, 3)
+
+
+@pytest.mark.slow
+def test_pipeline_on_a_folder_of_photos(tmp_path):
+    """Photos without poses -> structure from motion -> teacher -> student -> ONNX -> frames and
+    an mp4, with the built-in job's summary.json plus where the data came from."""
+    pytest.importorskip("pycolmap")
+    from nerdf.train.scenes import make_scene
+
+    make_scene(tmp_path / "scene", rig="forward", n_views=12, width=192, height=144, seed=1,
+               n_samples=512)
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for p in (tmp_path / "scene" / "images").iterdir():
+        (photos / p.name).write_bytes(p.read_bytes())
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-m", "nerdf.export.pipeline", str(photos), "-o", str(out),
+         "--camera-model", "SIMPLE_PINHOLE", "--teacher-minutes", "0.2",
+         "--student-minutes", "0.2", "--depth", "2", "--width", "64", "--path-frames", "3",
+         "--threads", "1", "--test-views", "2"],
+        capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    for key in KEYS:
+        assert key in summary, key
+    assert summary["data"]["kind"] == "photos" and summary["data"]["format"] == "llff"
+    assert summary["data"]["sfm"]["registered"] >= 10
+    assert summary["frame_size"] == [192, 144]
+    assert summary["outputs"]["video"] == "camera_path.mp4" and (out / "camera_path.mp4").is_file()
+    assert len(list((out / "frames" / "test").glob("view_*.png"))) == 2
+    assert (out / "sfm" / "poses_bounds.npy").is_file()
+
+
+def test_pipeline_bad_data_is_one_line(tmp_path):
+    (tmp_path / "empty").mkdir()
+    result = subprocess.run([sys.executable, "-m", "nerdf.export.pipeline", str(tmp_path / "empty"),
+                             "-o", str(tmp_path / "run")], capture_output=True, text=True)
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().count("\n") == 0 and "no dataset found" in result.stderr

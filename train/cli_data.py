@@ -13,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from nerdf.runtime.cli_common import add_renamed, add_version, run_command
+from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,18 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--scene-size must look like 128x96, got {text!r}") from None
-    return w, h
-
-
 def make_scene_cmd(args) -> int:
     from nerdf.train.scenes import make_scene
 
-    w, h = _size(args.scene_size)
+    w, h = parse_wxh(args.scene_size, "--scene-size")
     rigs = ["forward", "orbit"] if args.rig == "both" else [args.rig]
     results = []
     for rig in rigs:

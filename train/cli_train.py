@@ -10,7 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-from nerdf.runtime.cli_common import add_version, run_command
+from nerdf.runtime.cli_common import add_version, parse_wxh, run_command
 
 
 
@@ -34,7 +34,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", required=True, help="checkpoint to write (atomically)")
     p.add_argument("--steps", type=int, default=None, help="step budget")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--resume", action="store_true", help="continue from --output if it exists")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -42,7 +42,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=None,
                    help="where built-in scenes are generated (default $NERDF_CACHE or "
                         "~/.cache/nerdf/scenes)")
-    p.add_argument("--scene-views", type=int, default=30)
+    p.add_argument("--scene-views", type=int, default=30, help="built-in scene views (default 30)")
     p.add_argument("--scene-size", default="128x96", help="built-in scene WxH")
     p.add_argument("--factor", type=int, default=None,
                    help="image downscale factor (default: LLFF at 8, any capture above 1600 px "
@@ -65,8 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--model", choices=["grid", "nerf"], default="grid",
                    help="grid: factorised grid (fast on CPU); nerf: vanilla NeRF MLP")
     t.add_argument("--batch", type=int, default=None, help="rays per step")
-    t.add_argument("--lr", type=float, default=None)
-    t.add_argument("--eval-every", type=int, default=None)
+    t.add_argument("--lr", type=float, default=None,
+                   help="learning rate (default: the teacher model's own)")
+    t.add_argument("--eval-every", type=int, default=None,
+                   help="steps between held-out evaluations (default: the model's own)")
     t.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                    help="what --minutes counts: wall time, or this process's CPU time (fair "
                         "budgets on a shared machine)")
@@ -79,16 +81,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", help="dataset the teacher was trained on (held-out views, poses)")
     s.add_argument("--head", choices=["fourier", "rgb"], default="fourier",
                    help="fourier: NeRDF; rgb: NeLF baseline with identical encoding and MLP")
-    s.add_argument("--depth", type=int, default=8)
-    s.add_argument("--width", type=int, default=384)
+    s.add_argument("--depth", type=int, default=8, help="MLP layers (default 8, the paper)")
+    s.add_argument("--width", type=int, default=384, help="MLP width (default 384, the paper)")
     s.add_argument("--K", dest="n_fourier", type=int, default=12, help="Fourier frequencies")
     s.add_argument("--points", dest="n_points", type=int, default=None,
                    help="path points per ray (default: 8 with --grid planes, 16 without, as the "
                         "paper)")
-    s.add_argument("--samples", dest="n_samples", type=int, default=64)
-    s.add_argument("--pe-freqs", type=int, default=10)
-    s.add_argument("--sh-degrees", type=int, default=8)
-    s.add_argument("--density", choices=["softplus", "relu"], default="softplus")
+    s.add_argument("--samples", dest="n_samples", type=int, default=64,
+                   help="quadrature samples per ray of the Fourier rendering (default 64)")
+    s.add_argument("--pe-freqs", type=int, default=10,
+                   help="positional-encoding frequencies (default 10)")
+    s.add_argument("--sh-degrees", type=int, default=8,
+                   help="spherical-harmonic degrees of the ray direction (default 8)")
+    s.add_argument("--density", choices=["softplus", "relu"], default="softplus",
+                   help="activation of the decoded density (default softplus)")
     s.add_argument("--encoding", default=None,
                    help="encoded ray components, a subset of origin,direction,points (default: "
                         "origin,direction with --grid planes, whose features replace the "
@@ -107,13 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
                       help="how a level's three planes combine per point")
     grid.add_argument("--grid-lr-scale", type=float, default=50.0,
                       help="the planes' learning rate as a multiple of --lr")
-    s.add_argument("--batch", type=int, default=2048)
-    s.add_argument("--lr", type=float, default=5e-4)
+    s.add_argument("--batch", type=int, default=2048, help="rays per step (default 2048)")
+    s.add_argument("--lr", type=float, default=5e-4, help="learning rate (default 5e-4)")
     s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
     s.add_argument("--poses-per-batch", type=int, default=16,
                    help="camera poses each batch's rays are drawn from")
     s.add_argument("--no-vdc", action="store_true", help="no volume density constraint")
-    s.add_argument("--vdc-weight", type=float, default=0.1)
+    s.add_argument("--vdc-weight", type=float, default=0.1,
+                   help="weight of the volume density constraint (default 0.1)")
     prec = s.add_mutually_exclusive_group()
     prec.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     prec.add_argument("--bf16", action="store_true",
@@ -123,8 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(colour only), 0..0.9")
     s.add_argument("--device", default="auto",
                    help="auto (CUDA when present), cpu, cuda or cuda:N")
-    s.add_argument("--eval-every", type=int, default=1000)
-    s.add_argument("--checkpoint-every", type=int, default=500)
+    s.add_argument("--eval-every", type=int, default=1000,
+                   help="steps between held-out evaluations (default 1000)")
+    s.add_argument("--checkpoint-every", type=int, default=500,
+                   help="steps between checkpoints (default 500)")
     bank = s.add_argument_group("ray bank (teacher rays rendered in the background while the "
                                 "student trains; train/ray_bank.py)")
     bank.add_argument("--bank-mb", type=float, default=256.0,
@@ -161,14 +170,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--scene-size must look like 128x96, got {text!r}") from None
-    return w, h
-
-
 def _load_data(spec: str, args):
     """A dataset from a folder or a built-in spec, plus the builtin teacher when it is one."""
     import numpy as np
@@ -177,7 +178,7 @@ def _load_data(spec: str, args):
     from nerdf.train.datasets import load_dataset
 
     if builtin.is_builtin(spec):
-        w, h = _size(args.scene_size)
+        w, h = parse_wxh(args.scene_size, "--scene-size")
         return builtin.load_builtin(spec, args.cache or builtin.DEFAULT_CACHE, args.scene_views, w, h, args.seed,
                                     log=lambda m: print(m, file=sys.stderr))
     dataset = load_dataset(spec, factor=args.factor,
