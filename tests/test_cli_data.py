@@ -56,3 +56,19 @@ def test_bad_input_exits_2_with_one_line(tmp_path):
     (tmp_path / "bad" / "transforms_train.json").write_text("{not json")
     r = run_cli("info", str(tmp_path / "bad"))
     assert r.returncode == 2 and "transforms_train.json" in r.stderr
+
+
+def test_output_as_option_or_positional(tmp_path):
+    r = run_cli("make-scene", "-o", str(tmp_path / "a"), "--rig", "forward", "--views", "3",
+                "--scene-size", "8x6", "--samples", "16")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "a" / "poses_bounds.npy").is_file()
+    r = run_cli("make-path", "--output", str(tmp_path / "p.json"), "--data", str(tmp_path / "a"),
+                "--frames", "4")
+    assert r.returncode == 0, r.stderr
+    assert len(load_poses(tmp_path / "p.json")) == 4
+    r = run_cli("make-path", str(tmp_path / "q.json"), "-o", str(tmp_path / "r.json"), "--data",
+                str(tmp_path / "a"))
+    assert r.returncode == 2 and "give the output once" in r.stderr
+    r = run_cli("make-path", "--data", str(tmp_path / "a"))
+    assert r.returncode == 2 and "-o/--output" in r.stderr

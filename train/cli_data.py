@@ -1,8 +1,8 @@
 """``nerdf-data``: make built-in scenes, summarise datasets, write camera paths.
 
-    nerdf-data make-scene OUT --rig forward|orbit [--views 30] [--scene-size 128x96] [--seed 0]
+    nerdf-data make-scene -o OUT --rig forward|orbit [--views 30] [--scene-size 128x96] [--seed 0]
     nerdf-data info PATH [--json] [--factor N]
-    nerdf-data make-path OUT.json (--data PATH | --model scene.onnx) [--frames 60]
+    nerdf-data make-path -o OUT.json (--data PATH | --model scene.onnx) [--frames 60]
     nerdf-data sfm PHOTOS -o DATASET [--camera-model SIMPLE_RADIAL]
 """
 
@@ -22,7 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     m = sub.add_parser("make-scene", help="generate a built-in procedural scene")
-    m.add_argument("out", type=Path, help="output folder")
+    _add_output(m, "output folder")
     m.add_argument("--rig", choices=["forward", "orbit", "both"], default="both",
                    help="forward-facing (LLFF layout), orbit (Blender layout) or both (default)")
     m.add_argument("--views", type=int, default=30, help="views per rig (default 30)")
@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--json", action="store_true", help="print the report as JSON")
 
     p = sub.add_parser("make-path", help="write a nerfstudio camera_path.json")
-    p.add_argument("out", type=Path, help="camera_path.json to write")
+    _add_output(p, "camera_path.json to write")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="dataset whose training poses the path follows")
     src.add_argument("--model", type=Path, help="exported model (its training-pose metadata)")
@@ -65,6 +65,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _add_output(parser, what: str) -> None:
+    """OUT as -o/--output (every command's spelling) or, as before, the positional argument."""
+    parser.add_argument("out_positional", nargs="?", type=Path, metavar="OUT",
+                        help=f"{what} (or -o/--output)")
+    parser.add_argument("-o", "--output", dest="out", type=Path, default=None, help=what)
+
+
+def _output(args) -> Path:
+    if args.out is not None and args.out_positional is not None:
+        raise ValueError(f"give the output once: OUT {args.out_positional} or -o {args.out}")
+    out = args.out if args.out is not None else args.out_positional
+    if out is None:
+        raise ValueError(f"nerdf-data {args.command}: the output is missing (-o/--output OUT)")
+    return out
+
+
 def make_scene_cmd(args) -> int:
     from nerdf.train.scenes import make_scene
 
@@ -72,7 +88,7 @@ def make_scene_cmd(args) -> int:
     rigs = ["forward", "orbit"] if args.rig == "both" else [args.rig]
     results = []
     for rig in rigs:
-        out = args.out / rig if args.rig == "both" else args.out
+        out = _output(args) / rig if args.rig == "both" else _output(args)
         info = make_scene(out, rig=rig, n_views=args.views, width=w, height=h, seed=args.seed,
                           n_samples=args.samples)
         results.append({"rig": rig, "out_dir": str(out), "n_views": info["n_views"],
@@ -122,8 +138,9 @@ def make_path_cmd(args) -> int:
     if args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
     shape, path = capture_path(cams, kind, scene.near, scene.far, n_frames=args.frames)
-    write_camera_path(args.out, path, fps=args.fps)
-    print(f"wrote {len(path)} cameras ({shape}) to {args.out}")
+    out = _output(args)
+    write_camera_path(out, path, fps=args.fps)
+    print(f"wrote {len(path)} cameras ({shape}) to {out}")
     return 0
 
 
