@@ -28,6 +28,8 @@ DEFAULT_TEST_VIEWS = 25
 # A grid sized to the 128x96 built-in views (the grid teacher's NDC defaults are sized for
 # 504x378 captures such as horns); measured: 22.6 dB after 2 minutes on a loaded machine.
 TEACHER_GRID = {"res_init": [48, 48, 24], "res_final": [128, 128, 64]}
+# The width the grid teacher's NDC defaults are sized for (LLFF at factor 8).
+NDC_REFERENCE_WIDTH = 504
 
 
 def _log(msg: str) -> None:
@@ -112,7 +114,7 @@ def run(args) -> int:
 
     t0 = time.monotonic()
     dataset, source = _load_data(args, out)
-    teacher_config = TEACHER_GRID if source["kind"] == "builtin" else None
+    teacher_config = _teacher_config(dataset, source)
     test_cams, test_images = dataset.subset("test")
     w, h = dataset.width, dataset.height
     train_cams, train_images = dataset.subset("train")
@@ -197,6 +199,7 @@ def run(args) -> int:
 
     summary = {
         "data": source,
+        "teacher_grid": teacher_config,
         "teacher_psnr": teacher_metrics["psnr_test"],
         "student_psnr_torch": student_metrics["held_out"]["psnr"],
         "student_psnr_onnx": float(np.mean(onnx_psnr)),
@@ -226,6 +229,23 @@ def run(args) -> int:
          f"{summary['teacher_psnr_held_out']:.2f} dB on the held-out views: "
          f"student_minus_teacher_db {summary['student_minus_teacher_db']:+.2f}")
     return 0
+
+
+def _teacher_config(dataset, source: dict) -> dict | None:
+    """The grid teacher's resolution for this capture: TEACHER_GRID for the built-in scene; a
+    forward-facing capture narrower than NDC_REFERENCE_WIDTH gets the NDC defaults scaled with
+    its width (grid cells finer than its pixels only cost time; never coarser than
+    TEACHER_GRID); anything else the defaults (None)."""
+    if source["kind"] == "builtin":
+        return TEACHER_GRID
+    if dataset.scene.kind != "ndc" or dataset.width >= NDC_REFERENCE_WIDTH:
+        return None
+    from nerdf.train.grid_teacher import SCENE_DEFAULTS
+
+    scale = dataset.width / NDC_REFERENCE_WIDTH
+    return {key: [max(floor, 8 * round(r * scale / 8)) for r, floor in
+                  zip(SCENE_DEFAULTS["ndc"][key], TEACHER_GRID[key])]
+            for key in ("res_init", "res_final")}
 
 
 def _load_data(args, out: Path):
