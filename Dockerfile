@@ -20,12 +20,13 @@ FROM ${PYTHON_IMAGE} AS builder
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_INPUT=1
 WORKDIR /src
-# Only what the wheel is built from. train/ and export/ are packaged by pyproject but need torch,
+# Only what the wheel is built from. train/, export/ and bench/ are packaged by pyproject but need torch,
 # which the image does not carry; their modules are present and not importable.
 COPY pyproject.toml ./
 COPY runtime/ runtime/
 COPY train/ train/
 COPY export/ export/
+COPY bench/ bench/
 # The runtime dependency set is pyproject's base `dependencies` and nothing else: the project
 # wheel is installed without extras, so no torch. tests/test_container.py replays these commands.
 RUN python -m venv /opt/venv \

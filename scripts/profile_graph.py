@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from nerdf.export.onnx_export import export_student, scene_camera
-from nerdf.export.profiling import stage_breakdown
+from nerdf.bench.profiling import stage_breakdown
 from nerdf.runtime.cameras import camera_rays
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train.student import Student, StudentConfig

@@ -10,7 +10,7 @@ the checkpoint goes to runs/sparse_teacher/.
 import argparse, json, sys
 from pathlib import Path
 import torch
-from nerdf.export import stability as st
+from nerdf.bench import stability as st
 from nerdf.train.teacher_training import train_teacher
 n = int(sys.argv[1]); steps = int(sys.argv[2])
 torch.set_num_threads(1)

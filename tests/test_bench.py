@@ -12,7 +12,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from nerdf.export import bench, profiling
+from nerdf.bench import analysis, cli, methods as bench_methods, profiling, report, sweep
 from conftest import TINY
 
 TABLE_HEADER = "| method | size | depth | width | K | params | MB | FLOPs/ray | PSNR | SSIM | FPS |"
@@ -27,7 +27,7 @@ def _png_size(data: bytes) -> tuple[int, int]:
 @pytest.mark.slow
 def test_quick_bench_writes_json_table_and_plot(scene_cache, tmp_path):
     out = tmp_path / "bench"
-    cmd = [sys.executable, "-m", "nerdf.export.bench", "--scene", "builtin:forward", "--quick",
+    cmd = [sys.executable, "-m", "nerdf.bench.cli", "--scene", "builtin:forward", "--quick",
            "--cache", str(scene_cache), "--scene-views", str(TINY["n_views"]),
            "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out), "--threads", "1"]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
@@ -38,7 +38,7 @@ def test_quick_bench_writes_json_table_and_plot(scene_cache, tmp_path):
     data = json.loads((out / "bench.json").read_text())
     points = data["points"]
     for p in points:
-        for key in bench.POINT_KEYS:
+        for key in bench_methods.POINT_KEYS:
             assert key in p, (p["method"], key)
     methods = [p["method"] for p in points]
     assert methods.count("NeRDF") == 2 and methods.count("NeLF") == 2
@@ -64,8 +64,8 @@ def test_quick_bench_writes_json_table_and_plot(scene_cache, tmp_path):
             for key in ("psnr", "ssim", "fps", "mb", "params", "flops_per_ray"):
                 assert isinstance(p[key], (int, float)) and math.isfinite(p[key]), (p["size"], key)
 
-    assert set(data["ratios"]) == set(bench.RATIO_KEYS)
-    for key in bench.RATIO_KEYS:
+    assert set(data["ratios"]) == set(bench_methods.RATIO_KEYS)
+    for key in bench_methods.RATIO_KEYS:
         value, note = data["ratios"][key], data["ratio_notes"][key]
         assert note, key
         assert value is None or (isinstance(value, (int, float)) and math.isfinite(value)), key
@@ -106,18 +106,18 @@ def test_quick_bench_writes_json_table_and_plot(scene_cache, tmp_path):
 
 
 def test_no_planes_and_ablations_keep_the_paper_encoding():
-    args = bench.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x", "--quick"])
-    names = [m.name for m in bench.sweep_methods(bench.settings_from_args(args))]
+    args = cli.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x", "--quick"])
+    names = [m.name for m in bench_methods.sweep_methods(cli.settings_from_args(args))]
     assert names == ["NeRDF", "NeLF", "NeRDF+planes", "NeLF+planes"]
-    configs = bench.sweep_configs({**bench.settings_from_args(args), "ks": [4, 8]})
+    configs = bench_methods.sweep_configs({**cli.settings_from_args(args), "ks": [4, 8]})
     planes = [cfg for m, cfg in configs if m.name == "NeRDF+planes"]
     assert [c.n_fourier for c in planes] == [4, 8, 4, 8] and all(c.grid == "planes" for c in planes)
     assert all(cfg.grid == "none" for m, cfg in configs if m.grid is None)
-    args = bench.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x", "--no-planes"])
-    assert [m.name for m in bench.sweep_methods(bench.settings_from_args(args))] == ["NeRDF", "NeLF"]
-    full = bench.sweep_methods(bench.settings_from_args(
-        bench.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x"])))
-    assert full[2].grid == bench.GRID_FULL and full[2].config(4, 256, 12).n_points == 8
+    args = cli.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x", "--no-planes"])
+    assert [m.name for m in bench_methods.sweep_methods(cli.settings_from_args(args))] == ["NeRDF", "NeLF"]
+    full = bench_methods.sweep_methods(cli.settings_from_args(
+        cli.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x"])))
+    assert full[2].grid == bench_methods.GRID_FULL and full[2].config(4, 256, 12).n_points == 8
 
 
 def test_plot_labels_do_not_overlap(tmp_path):
@@ -133,12 +133,12 @@ def test_plot_labels_do_not_overlap(tmp_path):
                                30.0 * 128 / w * 4 / d * rng.uniform(0.9, 1.1), d * w * w))
     result = {"points": pts, "settings": {"size": [64, 48], "threads": 1}, "scene": "crowded",
               "methods": [{"name": n} for n in ("NeRDF", "NeLF", "NeRDF+planes", "NeLF+planes")],
-              "right_sized": bench.right_sized(pts)}
-    placed = bench.write_plot(tmp_path / "p.png", result)
+              "right_sized": analysis.right_sized(pts)}
+    placed = report.write_plot(tmp_path / "p.png", result)
     assert len(placed) >= 8
     boxes = [Bbox.from_extents(*b) for _, b in placed]
     assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
-    styles = bench.plot_styles([p["method"] for p in pts] + ["NeRF teacher", "something new"])
+    styles = report.plot_styles([p["method"] for p in pts] + ["NeRF teacher", "something new"])
     assert len(set(styles.values())) == len(styles)
     assert (tmp_path / "p.png").stat().st_size > 10_000
 
@@ -152,26 +152,26 @@ def test_planes_vs_paper_pairs_equal_sizes():
         p["params"], p["mb"] = 10, 1.0
         if "+" in p["method"]:
             p["baseline"], p["params"], p["mb"] = p["method"].split("+")[0], 30, 2.0
-    pairs = bench.planes_vs_paper(pts)
+    pairs = analysis.planes_vs_paper(pts)
     assert [(c["method"], c["size"]) for c in pairs] == [("NeRDF+planes", "D4-W128-K8"),
                                                           ("NeRDF+planes", "D8-W384-K12")]
     assert pairs[0]["psnr_gain_db"] == pytest.approx(3.0) and pairs[0]["fps_ratio"] == pytest.approx(0.5)
     assert pairs[0]["params_ratio"] == pytest.approx(3.0) and pairs[0]["mb_ratio"] == pytest.approx(2.0)
-    ratios, notes = bench.compute_ratios(pts, {}, {}, None)
+    ratios, notes = analysis.compute_ratios(pts, {}, {}, None)
     assert ratios["planes_minus_paper_db_at_equal_size"] == pytest.approx(4.5)  # the paper's size
     assert ratios["planes_vs_paper_fps_at_equal_size"] == pytest.approx(0.5)
     assert "D8-W384-K12" in notes["planes_vs_paper_fps_at_equal_size"]
 
 
 def test_bad_arguments_exit_2(tmp_path, capsys):
-    assert bench.main(["-o", str(tmp_path / "x")]) == 2  # neither DATA nor --scene
+    assert cli.main(["-o", str(tmp_path / "x")]) == 2  # neither DATA nor --scene
     assert "exactly one" in capsys.readouterr().err
-    assert bench.main(["--scene", "builtin:forward", "-o", str(tmp_path / "x"),
+    assert cli.main(["--scene", "builtin:forward", "-o", str(tmp_path / "x"),
                        "--frame-size", "big"]) == 2
     assert "--frame-size" in capsys.readouterr().err
     # --size means only the student's size: elsewhere it names the new spelling
     with pytest.raises(SystemExit) as exit_info:
-        bench.main(["--scene", "builtin:forward", "-o", str(tmp_path / "x"), "--size", "9x9"])
+        cli.main(["--scene", "builtin:forward", "-o", str(tmp_path / "x"), "--size", "9x9"])
     assert exit_info.value.code == 2 and "--size is now --frame-size" in capsys.readouterr().err
 
 
@@ -220,40 +220,40 @@ def test_classify_nodes_needs_a_matmul():
 
 
 def _pt(method, d, w, k, psnr, fps, flops):
-    return bench._point(method, bench.size_label(d, w, k), d, w, k, psnr=psnr, fps=fps,
+    return sweep._point(method, bench_methods.size_label(d, w, k), d, w, k, psnr=psnr, fps=fps,
                         flops_per_ray=flops)
 
 
 def test_right_sized_is_cheapest_within_half_a_db():
     pts = [_pt("NeRDF", 8, 384, 12, 30.0, 1.0, 3000), _pt("NeRDF", 4, 256, 8, 29.6, 3.0, 900),
            _pt("NeRDF", 4, 128, 8, 29.0, 8.0, 300), _pt("NeLF", 4, 128, None, 31.0, 9.0, 250)]
-    assert bench.right_sized(pts)["size"] == "D4-W256-K8"
-    assert bench.right_sized([p for p in pts if p["method"] == "NeLF"]) is None
+    assert analysis.right_sized(pts)["size"] == "D4-W256-K8"
+    assert analysis.right_sized([p for p in pts if p["method"] == "NeLF"]) is None
 
 
 def test_nerdf_minus_nelf_interpolates_in_log_fps_else_equal_size():
     nelf = [_pt("NeLF", 4, 128, None, 26.0, 1.0, 1), _pt("NeLF", 4, 256, None, 28.0, 100.0, 1)]
     point = _pt("NeRDF", 4, 256, 8, 30.0, 10.0, 1)  # log10 FPS halfway: NeLF 27 dB there
-    diff, how = bench.nerdf_minus_nelf(point, nelf)
+    diff, how = analysis.nerdf_minus_nelf(point, nelf)
     assert diff == pytest.approx(3.0) and "interpolated" in how
     fast = _pt("NeRDF", 4, 256, 8, 30.0, 1000.0, 1)  # beyond the NeLF curve: equal size
-    diff, how = bench.nerdf_minus_nelf(fast, nelf)
+    diff, how = analysis.nerdf_minus_nelf(fast, nelf)
     assert diff == pytest.approx(2.0) and "equal size" in how
     lone = _pt("NeRDF", 2, 32, 4, 30.0, 1000.0, 1)
-    assert bench.nerdf_minus_nelf(lone, nelf)[0] is None
+    assert analysis.nerdf_minus_nelf(lone, nelf)[0] is None
 
 
 def test_ratios_are_null_with_reasons_when_nothing_was_measured():
-    ratios, notes = bench.compute_ratios([], {"status": "not exported"},
+    ratios, notes = analysis.compute_ratios([], {"status": "not exported"},
                                          {"int8": {"status": "no int8"}}, None)
-    assert set(ratios) == set(bench.RATIO_KEYS) and all(v is None for v in ratios.values())
-    assert all(notes[k] for k in bench.RATIO_KEYS)
+    assert set(ratios) == set(bench_methods.RATIO_KEYS) and all(v is None for v in ratios.values())
+    assert all(notes[k] for k in bench_methods.RATIO_KEYS)
 
 
 @pytest.mark.slow
 def test_quick_ablations_write_the_three_paper_tables(scene_cache, tmp_path):
     out = tmp_path / "ablations"
-    cmd = [sys.executable, "-m", "nerdf.export.bench", "--scene", "builtin:forward", "--quick",
+    cmd = [sys.executable, "-m", "nerdf.bench.cli", "--scene", "builtin:forward", "--quick",
            "--ablations", "--cache", str(scene_cache), "--scene-views", str(TINY["n_views"]),
            "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out), "--threads", "1",
            "--steps", "10"]
@@ -280,6 +280,6 @@ def test_ablations_on_a_dataset_need_a_teacher(tmp_path, capsys):
     from nerdf.train.scenes import make_scene
 
     make_scene(tmp_path / "scene", rig="forward", n_views=4, width=16, height=12, seed=0)
-    rc = bench.main([str(tmp_path / "scene"), "--ablations", "--quick", "-o", str(tmp_path / "o")])
+    rc = cli.main([str(tmp_path / "scene"), "--ablations", "--quick", "-o", str(tmp_path / "o")])
     assert rc == 2
     assert "--ablations on a dataset needs --teacher" in capsys.readouterr().err

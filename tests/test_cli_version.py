@@ -3,10 +3,10 @@ the main job takes -o/--output like every other command."""
 
 import pytest
 
-from nerdf.export.bench import main as bench_main
+from nerdf.bench.cli import main as bench_main
 from nerdf.export.cli import main as export_main
-from nerdf.export.pipeline import build_parser as pipeline_parser
-from nerdf.export.pipeline import main as pipeline_main
+from nerdf.bench.main_job import build_parser as pipeline_parser
+from nerdf.bench.main_job import main as pipeline_main
 from nerdf.runtime.cli_common import package_version
 from nerdf.runtime.cli_render import main as render_main
 from nerdf.runtime.contract import FORMAT_VERSION

@@ -15,7 +15,7 @@ KEYS = ("teacher_psnr", "student_psnr_torch", "student_psnr_onnx", "parity_max_a
 def test_pipeline_writes_summary_and_frames(tmp_path):
     out = tmp_path / "demo"
     result = subprocess.run(
-        [sys.executable, "-m", "nerdf.export.pipeline", "--out", str(out), "--views", "10",
+        [sys.executable, "-m", "nerdf.bench.main_job", "--out", str(out), "--views", "10",
          "--scene-size", "48x36", "--teacher-minutes", "0.2", "--student-minutes", "0.2",
          "--depth", "2", "--width", "64", "--path-frames", "3", "--threads", "1",
          "--bank-max-uses", "4"],
@@ -59,7 +59,7 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
         (photos / p.name).write_bytes(p.read_bytes())
     out = tmp_path / "run"
     result = subprocess.run(
-        [sys.executable, "-m", "nerdf.export.pipeline", str(photos), "-o", str(out),
+        [sys.executable, "-m", "nerdf.bench.main_job", str(photos), "-o", str(out),
          "--camera-model", "SIMPLE_PINHOLE", "--teacher-minutes", "0.2",
          "--student-minutes", "0.2", "--depth", "2", "--width", "64", "--path-frames", "3",
          "--threads", "1", "--test-views", "2"],
@@ -78,7 +78,7 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
 
 def test_pipeline_bad_data_is_one_line(tmp_path):
     (tmp_path / "empty").mkdir()
-    result = subprocess.run([sys.executable, "-m", "nerdf.export.pipeline", str(tmp_path / "empty"),
+    result = subprocess.run([sys.executable, "-m", "nerdf.bench.main_job", str(tmp_path / "empty"),
                              "-o", str(tmp_path / "run")], capture_output=True, text=True)
     assert result.returncode == 2, result.stderr
     assert result.stderr.strip().count("\n") == 0 and "no dataset found" in result.stderr

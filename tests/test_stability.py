@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from nerdf.export import stability
+from nerdf.bench import stability
 from nerdf.runtime.pose_stats import look_at_centre, pose_risk
 from conftest import TINY
 
@@ -30,7 +30,7 @@ def _args(**kw):
 @pytest.mark.slow
 def test_quick_suite_writes_report_json_and_charts(tmp_path):
     out = tmp_path / "stab"
-    cmd = [sys.executable, "-m", "nerdf.export.bench", "--suite", "stability", "--quick",
+    cmd = [sys.executable, "-m", "nerdf.bench.cli", "--suite", "stability", "--quick",
            "--cache", str(tmp_path / "scenes"), "-o", str(out), "--threads", "1"]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -97,7 +97,7 @@ def test_quick_suite_writes_report_json_and_charts(tmp_path):
     (["--scene", "builtin:forward"], "--scene"),
 ])
 def test_bad_options_are_one_line_errors(tmp_path, argv, needle):
-    cmd = [sys.executable, "-m", "nerdf.export.bench", "--suite", "stability", "--quick",
+    cmd = [sys.executable, "-m", "nerdf.bench.cli", "--suite", "stability", "--quick",
            "-o", str(tmp_path / "o"), *argv]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2

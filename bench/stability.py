@@ -41,7 +41,7 @@ from typing import Any, Callable
 import numpy as np
 
 from nerdf.runtime.cameras import Camera, camera_rays
-from nerdf.export.bench import _json_default
+from nerdf.bench.report import json_default
 from nerdf.runtime.poses import write_text_atomic
 
 FAIL_DB = 3.0                       # a drop this large (dB) counts as "fails"
@@ -301,7 +301,7 @@ def _reusable(marker: Path, key: dict, files) -> dict | None:
 
 def _mark_trained(marker: Path, key: dict, training: dict) -> None:
     write_text_atomic(marker, json.dumps({"key": key, "training": training},
-                                         default=_json_default))
+                                         default=json_default))
 
 
 def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
@@ -777,7 +777,7 @@ def run_stability(args, log: Callable[[str], None]) -> int:
         runs.append(record)
         with open(journal, "a") as f:
             f.write(json.dumps({"settings": _comparable(settings), "run": record},
-                               default=_json_default) + "\n")
+                               default=json_default) + "\n")
         psnrs = ", ".join(f"{m} {_fmt(_view_mean(e['test'], 'psnr'))}"
                           for m, e in record["eval"].items())
         log(f"   {psnrs} dB ({time.monotonic() - t0:.0f} s)")
@@ -802,7 +802,7 @@ def run_stability(args, log: Callable[[str], None]) -> int:
     }
     result["failures"] = failures(summary, calibration)
     result["seconds"] = round(time.monotonic() - start, 1)
-    write_text_atomic(out / "stability.json", json.dumps(result, indent=2, default=_json_default))
+    write_text_atomic(out / "stability.json", json.dumps(result, indent=2, default=json_default))
     write_markdown(out / "stability.md", result)
     result["charts"] = write_charts(out, result)
     log(f"wrote {out / 'stability.json'}, stability.md, {', '.join(result['charts'])} "
@@ -816,7 +816,7 @@ def run_stability(args, log: Callable[[str], None]) -> int:
 
 def _comparable(settings: dict) -> dict:
     """The settings a finished run depends on, as JSON would give them back."""
-    return json.loads(json.dumps(settings, default=_json_default))
+    return json.loads(json.dumps(settings, default=json_default))
 
 
 def _read_journal(path: Path, settings: dict) -> dict[tuple[str, int], dict]:

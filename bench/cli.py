@@ -1,0 +1,185 @@
+"""``nerdf-bench``: the command line. Parses and checks every option into SweepSettings, then runs
+the speed/accuracy sweep (bench/sweep.py), the paper's ablations (--ablations) or the stability
+suite (--suite stability)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+from nerdf.runtime.cli_common import add_renamed, add_version, run_command
+from nerdf.bench import sweep
+from nerdf.bench.methods import DEFAULT_SIZE, PROG, QUICK_SIZE, BenchError
+from nerdf.bench.sweep import log
+
+
+# --------------------------------------------------------------------------- arguments
+
+
+def _ints(text: str, option: str) -> list[int]:
+    try:
+        values = [int(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise BenchError(f"{option} must be comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise BenchError(f"{option} must list positive integers, got {text!r}")
+    return values
+
+
+def parse_size(text: str, option: str = "--frame-size") -> tuple[int, int]:
+    """'504x378' -> (504, 378)."""
+    try:
+        w, h = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise BenchError(f"{option} must look like 504x378, got {text!r}") from None
+    if w < 1 or h < 1:
+        raise BenchError(f"{option} must be positive, got {text!r}")
+    return w, h
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    add_version(p)
+    p.add_argument("data", nargs="?", help="dataset folder (LLFF / Blender / nerfstudio)")
+    p.add_argument("--scene", help="builtin:forward or builtin:orbit (distilled from the exact "
+                   "analytic field)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    p.add_argument("--suite", choices=("speed", "stability"), default="speed",
+                   help="speed: PSNR against FPS of every method (default); stability: where "
+                   "view synthesis breaks (bench/stability.py; DATA is then a real capture "
+                   "scored alongside the built-in cases)")
+    stab = p.add_argument_group("--suite stability")
+    stab.add_argument("--seeds", type=int, default=None, help="seeds per case (default 3)")
+    stab.add_argument("--sparse", default=None, help="training-view counts of the sparse cases "
+                      "(default 5,10,20)")
+    stab.add_argument("--factors", default=None, help="extrapolation distances in training pose "
+                      "spreads (default 0,1,1.25,1.5,2,3,4,6,8)")
+    stab.add_argument("--real", action="append", default=None, metavar="DATA",
+                      help="a real capture to score too (repeatable), e.g. llff_beer_360")
+    stab.add_argument("--resume", action="store_true", help="keep the finished runs of an "
+                      "interrupted suite in OUTDIR (runs.jsonl; same options only)")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny sweep and budgets (the test suite's mode): two sizes per method, "
+                   f"few steps, a {QUICK_SIZE} frame, small planes")
+    p.add_argument("--no-planes", action="store_true",
+                   help="skip the students on learned tri-plane features (NeRDF+planes, "
+                   "NeLF+planes): the paper's encoding only")
+    p.add_argument("--threads", type=int, default=None,
+                   help="threads for torch and onnxruntime alike (default: torch's default)")
+    p.add_argument("--frame-size", default=None, help=f"FPS frame WxH (default {DEFAULT_SIZE})")
+    add_renamed(p, "--size", "--frame-size")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--steps", type=int, default=None, help="distillation steps per model")
+    budget.add_argument("--minutes", type=float, default=None, help="distillation minutes per model")
+    p.add_argument("--batch", type=int, default=None, help="distillation rays per step")
+    p.add_argument("--bank-max-uses", type=int, default=4,
+                   help="distillation: the ray bank hands each teacher ray out at most this "
+                   "often (1 = fresh rays every step)")
+    p.add_argument("--ablations", action="store_true",
+                   help="instead of the sweep: the paper's ablations (Tables 5-7: heads, OVS, "
+                   "VDC, K, encoding) at --ablation-size, into bench.json and bench.md (the "
+                   "paper's encoding, no planes)")
+    p.add_argument("--ablation-size", default=None,
+                   help="DxW of the ablation students (default 4x128, --quick 2x16)")
+    p.add_argument("--depths", default=None, help="student depths (default 4,8)")
+    p.add_argument("--widths", default=None, help="student widths (default 128,256,384)")
+    p.add_argument("--Ks", dest="ks", default=None, help="NeRDF Fourier K values (default 8,12)")
+    p.add_argument("--teacher", default=None,
+                   help="teacher checkpoint: a NeRF teacher is benchmarked as is (else one is "
+                   "trained briefly); a grid teacher is tried for export. For DATA it is also "
+                   "the distillation teacher")
+    p.add_argument("--teacher-size", default=None,
+                   help="DxW of the NeRF teacher trained here (default 8x256, --quick 2x32)")
+    p.add_argument("--teacher-steps", type=int, default=None,
+                   help="NeRF teacher training steps (default: the per-model budget)")
+    p.add_argument("--teacher-minutes", type=float, default=None,
+                   help="NeRF teacher training minutes (default: the per-model budget)")
+    p.add_argument("--teacher-fps-rays", type=int, default=8192,
+                   help="teachers are timed on at most this many rays of a frame, extrapolated "
+                   "to the whole frame (default 8192; 0 = the whole frame)")
+    p.add_argument("--fps-rays", type=int, default=0,
+                   help="students likewise (default 0 = the whole frame)")
+    p.add_argument("--fps-frames", type=int, default=None, help="frames timed (default 2)")
+    p.add_argument("--repeats", type=int, default=None, help="best of N (default 3)")
+    p.add_argument("--eval-views", type=int, default=None,
+                   help="held-out views scored (default: all test views)")
+    p.add_argument("--chunk", type=int, default=8192, help="rays per onnxruntime call (students)")
+    p.add_argument("--teacher-chunk", type=int, default=1024,
+                   help="rays per onnxruntime call (teachers: 192-256 samples per ray)")
+    p.add_argument("--cache", type=Path, default=Path("runs") / "scenes",
+                   help="where built-in scenes are generated (default runs/scenes)")
+    p.add_argument("--scene-views", type=int, default=None, help="built-in views (default 30, "
+                   "--quick 10)")
+    p.add_argument("--scene-size", default=None, help="built-in WxH (default 128x96, --quick 32x24)")
+    p.add_argument("--factor", type=int, default=None, help="image downscale factor (LLFF)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def settings_from_args(args) -> dict[str, Any]:
+    """Resolve defaults (full or --quick) into one plain dict, checking every option."""
+    if bool(args.data) == bool(args.scene):
+        raise BenchError("give a dataset folder or --scene builtin:forward|orbit (exactly one)")
+    q = args.quick
+    s: dict[str, Any] = {
+        "quick": q,
+        "planes": not getattr(args, "no_planes", False),
+        "size": parse_size(args.frame_size or (QUICK_SIZE if q else DEFAULT_SIZE)),
+        "depths": _ints(args.depths or ("2" if q else "4,8"), "--depths"),
+        "widths": _ints(args.widths or ("16,32" if q else "128,256,384"), "--widths"),
+        "ks": _ints(args.ks or ("4" if q else "8,12"), "--Ks"),
+        "steps": args.steps, "minutes": args.minutes,
+        "batch": args.batch or (256 if q else 2048),
+        "teacher_size": parse_size(args.teacher_size or ("2x32" if q else "8x256"),
+                                   "--teacher-size"),
+        "fps_frames": args.fps_frames or (1 if q else 2),
+        "repeats": args.repeats or (2 if q else 3),
+        "scene_views": args.scene_views or (10 if q else 30),
+        "scene_size": parse_size(args.scene_size or ("32x24" if q else "128x96"), "--scene-size"),
+        "gemm_rows": 4096 if q else 65536,
+        "bank_max_uses": args.bank_max_uses,
+        "ablation_size": parse_size(args.ablation_size or ("2x16" if q else "4x128"),
+                                    "--ablation-size"),
+    }
+    if s["steps"] is None and s["minutes"] is None:
+        s["steps"] = 25 if q else 2000
+    if s["steps"] is not None and s["steps"] < 1:
+        raise BenchError(f"--steps must be >= 1, got {s['steps']}")
+    if s["minutes"] is not None and not s["minutes"] > 0:
+        raise BenchError(f"--minutes must be > 0, got {s['minutes']}")
+    s["teacher_steps"], s["teacher_minutes"] = args.teacher_steps, args.teacher_minutes
+    if s["teacher_steps"] is None and s["teacher_minutes"] is None:
+        s["teacher_steps"], s["teacher_minutes"] = s["steps"], s["minutes"]
+    if not 1 <= s["bank_max_uses"] <= 1000:
+        raise BenchError(f"--bank-max-uses must be in 1..1000, got {s['bank_max_uses']}")
+    for key in ("fps_frames", "repeats", "batch", "scene_views"):
+        if s[key] < 1:
+            raise BenchError(f"--{key.replace('_', '-')} must be >= 1, got {s[key]}")
+    for key in ("chunk", "teacher_chunk"):
+        if getattr(args, key) < 1:
+            raise BenchError(f"--{key.replace('_', '-')} must be >= 1")
+    if args.threads is not None and args.threads < 1:
+        raise BenchError(f"--threads must be >= 1, got {args.threads}")
+    return s
+
+
+
+def run(args) -> int:
+    if args.suite == "stability":
+        from nerdf.bench.stability import run_stability
+
+        return run_stability(args, log)
+    return sweep.run(args, settings_from_args(args))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    return run_command(PROG, lambda: run(args), debug=args.debug)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

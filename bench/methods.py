@@ -1,0 +1,136 @@
+"""The sweep's vocabulary, shared by the sweep, its analysis and its report: the methods (a head on
+an encoding), the sizes swept, the constants the ratios use, and what a good point is."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from nerdf.train.student import ENCODING_DEFAULTS
+
+PROG = "nerdf-bench"
+DEFAULT_SIZE = "504x378"
+QUICK_SIZE = "64x48"
+RIGHT_SIZE_TOL_DB = 0.5
+PAPER_DEFAULT = (8, 384, 12)          # D, W, K of the paper's NeRDF
+RATIO_KEYS = ("onnx_vs_torch_eager", "overhead_share", "mlp_vs_gemm_ceiling",
+              "nerdf_vs_teacher_speedup", "int8_speedup", "int8_psnr_loss",
+              "nerdf_minus_nelf_db_at_equal_fps", "planes_minus_paper_db_at_equal_size",
+              "planes_vs_paper_fps_at_equal_size")
+POINT_KEYS = ("method", "size", "depth", "width", "K", "params", "mb", "flops_per_ray", "psnr",
+              "ssim", "fps")
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """A student's learned tri-plane encoding (StudentConfig's grid fields, train/feature_grid.py):
+    ``levels`` levels of three [channels, r, r] planes, r = res * 2^level, at ``n_points`` path
+    points, fed to the MLP beside the paper's encoding of ``encoding`` only (the points' own
+    positional encoding is replaced by the planes, as recommended)."""
+
+    res: int = 64
+    levels: int = 2
+    channels: int = 8
+    combine: str = "sum"
+    lr_scale: float = 50.0
+    n_points: int = ENCODING_DEFAULTS["planes"]["n_points"]
+    encoding: str = ENCODING_DEFAULTS["planes"]["encoding"]
+
+    def student_fields(self) -> dict[str, Any]:
+        return {"grid": "planes", "grid_res": self.res, "grid_levels": self.levels,
+                "grid_channels": self.channels, "grid_combine": self.combine,
+                "grid_lr_scale": self.lr_scale, "n_points": self.n_points,
+                "encoding": self.encoding}
+
+    def describe(self) -> str:
+        res = "/".join(f"{self.res * 2 ** lv}" for lv in range(self.levels))
+        return (f"{self.encoding} + planes ({self.combine}) r {res}, C {self.channels}, "
+                f"N {self.n_points}")
+
+
+GRID_FULL = GridSpec()
+GRID_QUICK = GridSpec(res=8, levels=2, channels=4)  # --quick: a few thousand texels
+
+
+@dataclass(frozen=True)
+class Method:
+    """One curve of the sweep: a student head on an encoding.
+
+    name: the label in bench.json, the table and the chart; head: StudentConfig.head ("fourier":
+    the distribution head, "rgb": the NeLF light field); grid: None for the paper's encoding, else
+    the tri-plane features; baseline: the method with the same head on the paper's encoding (the
+    equal-size comparison), None for the paper's methods themselves."""
+
+    name: str
+    head: str
+    grid: GridSpec | None = None
+    baseline: str | None = None
+
+    @property
+    def uses_k(self) -> bool:
+        return self.head == "fourier"
+
+    def config(self, depth: int, width: int, k: int | None = None):
+        from nerdf.train.student import StudentConfig
+
+        fields: dict[str, Any] = {"head": self.head, "depth": depth, "width": width}
+        if self.uses_k and k is not None:
+            fields["n_fourier"] = k
+        if self.grid is not None:
+            fields.update(self.grid.student_fields())
+        return StudentConfig(**fields)
+
+    def label(self, cfg) -> str:
+        return size_label(cfg.depth, cfg.width, cfg.n_fourier if self.uses_k else None)
+
+    def stem(self, cfg) -> str:
+        """File stem of the student's checkpoint and graph (nerdf_D4-W256-K8, nerdf_planes_...)."""
+        return f"{self.name.lower().replace('+', '_')}_{self.label(cfg)}"
+
+    def encoding(self, cfg) -> str:
+        if self.grid is None:
+            return f"{cfg.encoding}, N {cfg.n_points} (paper)"
+        return self.grid.describe()
+
+
+NERDF = Method("NeRDF", "fourier")
+NELF = Method("NeLF", "rgb")
+PAPER_METHODS = (NERDF, NELF)
+NERDF_PLANES_NAME, NELF_PLANES_NAME = "NeRDF+planes", "NeLF+planes"
+
+
+def planes_methods(grid: GridSpec = GRID_FULL) -> tuple[Method, Method]:
+    """NeRDF and NeLF on the tri-plane encoding ``grid``."""
+    return (Method(NERDF_PLANES_NAME, "fourier", grid, baseline=NERDF.name),
+            Method(NELF_PLANES_NAME, "rgb", grid, baseline=NELF.name))
+
+
+def sweep_methods(settings: dict) -> list[Method]:
+    """The methods of the speed sweep: the paper's two, then (unless --no-planes) the planes."""
+    methods = list(PAPER_METHODS)
+    if settings.get("planes", True):
+        methods += planes_methods(GRID_QUICK if settings.get("quick") else GRID_FULL)
+    return methods
+
+
+def sweep_configs(settings: dict) -> list[tuple[Method, Any]]:
+    """(method, StudentConfig) of every student of the sweep: each method at every depth x width
+    (x K for the fourier head), in method order."""
+    return [(m, m.config(d, w, k)) for m in sweep_methods(settings)
+            for d in settings["depths"] for w in settings["widths"]
+            for k in (settings["ks"] if m.uses_k else [None])]
+
+
+def size_label(depth: int, width: int, k: int | None = None) -> str:
+    return f"D{depth}-W{width}" + (f"-K{k}" if k else "")
+
+
+class BenchError(ValueError):
+    """Bad arguments or inputs to nerdf-bench; the message names the option or file."""
+
+
+def is_ok(row: dict) -> bool:
+    """A point that was measured: status ok and finite PSNR and FPS."""
+    return row.get("status") == "ok" and all(
+        isinstance(row.get(k), (int, float)) and math.isfinite(row[k]) for k in ("psnr", "fps"))
