@@ -106,6 +106,30 @@ def check_writable(path: str | Path) -> None:
     os.unlink(tmp)
 
 
+def build_checkpoint(kind: str, model: dict[str, Any], scene: dict[str, Any],
+                     state_dict: dict[str, Any], *, optimizer: dict | None = None,
+                     step: int = 0, metrics: dict | None = None, train: dict | None = None,
+                     rng: dict | None = None) -> dict[str, Any]:
+    """The one layout of a checkpoint (see the module docstring); save_checkpoint writes it.
+
+    Args:
+        kind: "student" | "teacher".
+        model: the model's config as a plain dict with its "type".
+        scene: SceneInfo.to_dict().
+        state_dict: the weights.
+        optimizer, step, metrics: for --resume and the record.
+        train: the run's own state and options (elapsed time, config) for --resume.
+        rng: random generator states for an exact resume.
+    """
+    if kind not in ("student", "teacher"):
+        raise ValueError(f"checkpoint kind must be 'student' or 'teacher', got {kind!r}")
+    if "type" not in model:
+        raise ValueError("checkpoint model config needs its 'type'")
+    return {"kind": kind, "model": model, "scene": scene, "state_dict": state_dict,
+            "optimizer": optimizer, "step": int(step), "metrics": metrics or {},
+            "train": train or {}, "rng": rng}
+
+
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     """Write atomically (temp file in the same folder, fsync, rename over the target)."""
     payload = {"nerdf_checkpoint": FORMAT_VERSION, **payload}

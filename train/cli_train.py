@@ -384,16 +384,29 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
 
 
 def _graph_fps(student, cam, threads: int | None) -> float:
-    """Frames per second of ``student`` exported to ONNX, on one frame of ``cam`` (best of 2)."""
+    """Frames per second of ``student`` as deployed, on one frame of ``cam`` (best of 2).
+
+    The candidate is written as a student checkpoint and exported by the nerdf-export command,
+    then timed through the runtime: training calls deployment as a tool and never imports it
+    (train/ must not import export/, a contract CI checks; see docs/architecture.md).
+    """
+    import subprocess
     import tempfile
     import time
 
-    from nerdf.export.onnx_export import export_student
     from nerdf.runtime.model import NerdfModel
+    from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 
     with tempfile.TemporaryDirectory(prefix="nerdf_fps_") as tmp:
-        path = Path(tmp) / "candidate.onnx"
-        export_student(student, path, bench=False)
+        ckpt, path = Path(tmp) / "candidate.pt", Path(tmp) / "candidate.onnx"
+        save_checkpoint(ckpt, build_checkpoint(
+            "student", {"type": "student", **student.config.to_dict()}, student.scene.to_dict(),
+            student.state_dict()))
+        result = subprocess.run([sys.executable, "-m", "nerdf.export.cli", str(ckpt), "-o",
+                                 str(path), "--no-bench"], capture_output=True, text=True)
+        if result.returncode != 0:
+            last = (result.stderr.strip().splitlines() or ["no message"])[-1]
+            raise RuntimeError(f"size search: exporting a candidate failed: {last}")
         model = NerdfModel.open(path, "cpu", threads)
         model.render_camera(cam)  # warm-up
         best = float("inf")

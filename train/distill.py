@@ -35,7 +35,8 @@ from torch.nn.parallel import DistributedDataParallel
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.batches import BankedBatches, PixelBatches
-from nerdf.train.checkpoint import (CheckpointError, check_writable, load_checkpoint,
+from nerdf.train.checkpoint import (CheckpointError, build_checkpoint, check_writable,
+                                    load_checkpoint,
                                     save_checkpoint, write_json)
 from nerdf.train.device import mixed_precision, pick_device
 from nerdf.train.distributed import Dist, broadcast_flag
@@ -198,7 +199,9 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
                                 f"(checkpoint has {ckpt['model']})")
         student.load_state_dict(ckpt["state_dict"])
         optimiser.load_state_dict(ckpt["optimizer"])
-        step, elapsed_before = int(ckpt["step"]), float(ckpt["train_state"]["elapsed"])
+        # "train_state": the key of checkpoints written before build_checkpoint
+        run_state = ckpt.get("train") or ckpt["train_state"]
+        step, elapsed_before = int(ckpt["step"]), float(run_state["elapsed"])
         history = list(ckpt["metrics"].get("history", []))
         source.load_state(ckpt["rng"]["source"], log)
         jitter.set_state(ckpt["rng"]["jitter"])
@@ -212,19 +215,14 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     def checkpoint(metrics: dict) -> None:
         if not dist.is_main:
             return
-        save_checkpoint(out_path, {
-            "kind": "student",
-            "model": {"type": "student", **student_config.to_dict()},
-            "scene": scene.to_dict(),
-            "state_dict": student.state_dict(),
-            "optimizer": optimiser.state_dict(),
-            "step": step,
-            "train_state": {"elapsed": elapsed(), "config": cfg.to_dict()},
-            "rng": {"source": source.state(), "jitter": jitter.get_state(),
-                    "torch": torch.get_rng_state(),
-                    "pixels": pixels.generator.get_state() if pixels is not None else None},
-            "metrics": {**metrics, "history": history},
-        })
+        save_checkpoint(out_path, build_checkpoint(
+            "student", {"type": "student", **student_config.to_dict()}, scene.to_dict(),
+            student.state_dict(), optimizer=optimiser.state_dict(), step=step,
+            metrics={**metrics, "history": history},
+            train={"elapsed": elapsed(), "config": cfg.to_dict()},
+            rng={"source": source.state(), "jitter": jitter.get_state(),
+                 "torch": torch.get_rng_state(),
+                 "pixels": pixels.generator.get_state() if pixels is not None else None}))
 
     use_bf16 = mixed_precision(device, cfg.bf16)  # in the metrics file
     start = time.monotonic()

@@ -30,7 +30,8 @@ import torch
 from torch import Tensor
 
 from nerdf.runtime.cameras import Camera, rays_for_pixels
-from nerdf.train.checkpoint import (CheckpointError, check_writable, load_checkpoint,
+from nerdf.train.checkpoint import (CheckpointError, build_checkpoint, check_writable,
+                                    load_checkpoint,
                                     save_checkpoint, write_json)
 
 
@@ -313,13 +314,12 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
     def save(final_metrics: dict | None = None) -> None:
         if rank != 0:
             return
-        payload = {"kind": "teacher", "model": {**model.config, "type": model_type},
-                   "scene": dataset.scene.to_dict(), "state_dict": model.state_dict(),
-                   "optimizer": optimizer.state_dict(), "step": state["step"],
-                   "metrics": final_metrics or {"curve": state["curve"]},
-                   "train": {"state": state, "options": opts, "seed": seed},
-                   "rng": {"torch": torch.get_rng_state(), "generator": gen.get_state()}}
-        save_checkpoint(out_path, payload)
+        save_checkpoint(out_path, build_checkpoint(
+            "teacher", {**model.config, "type": model_type}, dataset.scene.to_dict(),
+            model.state_dict(), optimizer=optimizer.state_dict(), step=state["step"],
+            metrics=final_metrics or {"curve": state["curve"]},
+            train={"state": state, "options": opts, "seed": seed},
+            rng={"torch": torch.get_rng_state(), "generator": gen.get_state()}))
 
     def periodic_eval() -> None:
         if not periodic_views or rank != 0:
