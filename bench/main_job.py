@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-model", default="SIMPLE_RADIAL",
                    help="photos without poses: the COLMAP camera model structure from motion "
                         "fits (default SIMPLE_RADIAL; SIMPLE_PINHOLE for rendered images)")
+    p.add_argument("--focal", type=float, default=None,
+                   help="photos without poses: their focal length in pixels, when known (held "
+                        "fixed by structure from motion; default: estimated)")
     p.add_argument("--test-views", type=int, default=DEFAULT_TEST_VIEWS,
                    help=f"held-out views scored, evenly spaced (default {DEFAULT_TEST_VIEWS})")
     p.add_argument("--views", type=int, default=30, help="built-in scene: views (default 30)")
@@ -250,19 +253,18 @@ def _teacher_config(dataset, source: dict) -> dict | None:
 
 def _load_data(args, out: Path):
     """(dataset with its pose distribution, what it came from: summary.json's "data")."""
-    import numpy as np
 
     from nerdf.train import builtin, sfm
-    from nerdf.train.cli_train import _with_pose_distribution
-    from nerdf.train.datasets import DatasetError, detect_format, load_dataset
+    from nerdf.train.datasets import DatasetError, detect_format
+    from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
     if args.data is None:
         w, h = parse_wxh(args.scene_size, "--scene-size")
         _log(f"1/5 generating the built-in forward scene ({args.views} views, {w}x{h})")
-        folder = builtin.ensure_builtin_scene("forward", out / "scenes", args.views, w, h,
-                                              args.seed, log=_log)
-        return _with_pose_distribution(load_dataset(folder)), {"kind": "builtin",
-                                                               "path": str(folder)}
+        options = BuiltinOptions(out / "scenes", args.views, w, h, args.seed)
+        folder = builtin.builtin_dir(out / "scenes", "forward", args.views, w, h, args.seed)
+        return load_scene("builtin:forward", builtin_options=options, log=_log).dataset, {
+            "kind": "builtin", "path": str(folder)}
     source = {"kind": "dataset", "path": str(args.data)}
     folder = args.data
     try:
@@ -273,26 +275,22 @@ def _load_data(args, out: Path):
         _log(f"1/5 {folder} holds photos without poses: structure from motion "
              f"(nerdf-data sfm {folder} -o {out / 'sfm'})")
         report = sfm.photos_to_dataset(folder, out / "sfm", camera_model=args.camera_model,
-                                       threads=args.threads or 2, seed=args.seed, log=_log)
+                                       threads=args.threads or 2, seed=args.seed,
+                                       focal=args.focal, log=_log)
         source.update(kind="photos", sfm=report)
         folder = out / "sfm"
         source["format"] = detect_format(folder)[0]
     _log(f"1/5 loading {folder} ({source['format']})")
-    dataset = load_dataset(folder, factor=args.factor,
-                           distortion="ignore" if args.ignore_distortion else "undistort",
-                           log=_log)
     if args.test_views < 1:
         raise ValueError(f"--test-views must be >= 1, got {args.test_views}")
-    test = list(dataset.split.get("test", []))
-    if not test or not dataset.split.get("train"):
+    dataset = load_scene(folder, factor=args.factor, test_views=args.test_views, log=_log,
+                         distortion="ignore" if args.ignore_distortion else "undistort").dataset
+    if not dataset.split.get("test") or not dataset.split.get("train"):
         raise DatasetError(f"{folder}: needs both training and held-out (test) views, has "
                            f"{ {k: len(v) for k, v in dataset.split.items()} }")
-    if len(test) > args.test_views:
-        keep = np.linspace(0, len(test) - 1, args.test_views).round().astype(int)
-        dataset.split["test"] = [test[i] for i in keep]
     source.update(width=dataset.width, height=dataset.height, views=len(dataset.cameras),
                   kind_of_scene=dataset.scene.kind)
-    return _with_pose_distribution(dataset), source
+    return dataset, source
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -263,24 +263,16 @@ def _renderers(teacher, onnx: dict[str, Path], threads: int) -> dict[str, Callab
 def _load_case(case: Case, settings: dict, cache: Path, log) -> tuple[Any, Any]:
     """(dataset with the case's training split and pose statistics, the exact analytic teacher
     of a built-in case or None)."""
-    from nerdf.train import builtin
-    from nerdf.train.cli_train import _with_pose_distribution
-    from nerdf.train.datasets import load_dataset
+    from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
-    if case.source.startswith("builtin:"):
-        w, h = settings["scene_size"]
-        views = settings["orbit_views"] if case.source.endswith("orbit") else settings["scene_views"]
-        dataset, analytic = builtin.load_builtin(case.source, cache, views, w, h, 0, log=log)
-    else:
-        dataset, analytic = load_dataset(case.source, factor=settings["factor"]), None
-    if case.n_train is not None:
-        train = dataset.split["train"]
-        if case.n_train > len(train):
-            raise StabilityError(f"{case.name}: only {len(train)} training views exist")
-        keep = np.linspace(0, len(train) - 1, case.n_train).round().astype(int)
-        dataset = dataclasses.replace(dataset, split={**dataset.split,
-                                                      "train": [train[i] for i in keep]})
-    return _with_pose_distribution(dataset), analytic
+    w, h = settings["scene_size"]
+    views = settings["orbit_views"] if case.source.endswith("orbit") else settings["scene_views"]
+    try:
+        loaded = load_scene(case.source, factor=settings["factor"], n_train=case.n_train,
+                            builtin_options=BuiltinOptions(cache, views, w, h, 0), log=log)
+    except ValueError as err:
+        raise StabilityError(f"{case.name}: {err}") from None
+    return loaded.dataset, loaded.analytic
 
 
 def train_key(case: Case, seed: int, settings: dict, n_train: int) -> dict[str, Any]:

@@ -336,22 +336,16 @@ def _row_summary(row: dict) -> str:
 
 def _load(args, settings: dict) -> dict:
     """Dataset, cameras and teachers into a context dict."""
-    from nerdf.train import builtin
-    from nerdf.train.cli_train import _with_pose_distribution
-    from nerdf.train.datasets import load_dataset
+    from nerdf.train.scene_spec import BuiltinOptions, load_scene
     from nerdf.train.teachers import load_teacher
 
-    if args.scene:
-        w, h = settings["scene_size"]
-        dataset, analytic = builtin.load_builtin(args.scene, args.cache, settings["scene_views"],
-                                                 w, h, settings["seed"], log=log)
-        source = args.scene
-    else:
-        if not Path(args.data).is_dir():
-            raise BenchError(f"{args.data}: dataset folder not found")
-        dataset, analytic = load_dataset(args.data, factor=args.factor), None
-        source = str(args.data)
-    dataset = _with_pose_distribution(dataset)
+    if not args.scene and not Path(args.data).is_dir():
+        raise BenchError(f"{args.data}: dataset folder not found")
+    w, h = settings["scene_size"]
+    loaded = load_scene(args.scene or args.data, factor=args.factor, log=log,
+                        builtin_options=BuiltinOptions(args.cache, settings["scene_views"], w, h,
+                                                       settings["seed"]))
+    dataset, analytic, source = loaded.dataset, loaded.analytic, loaded.source
     train_cams, _ = dataset.subset("train")
     test_cams, test_images = dataset.subset("test")
     if not test_cams:

@@ -91,13 +91,9 @@ def load_held_out(spec: str, scene, max_views: int):
 
     if max_views < 1:
         raise ValueError(f"--max-views must be >= 1, got {max_views}")
-    if spec.startswith("builtin:"):
-        from nerdf.train import builtin
-        dataset = builtin.load_builtin(spec, builtin.DEFAULT_CACHE,
-                                       log=lambda m: print(m, file=sys.stderr))[0]
-    else:
-        from nerdf.train.datasets import load_dataset
-        dataset = load_dataset(spec, max_views=max_views)
+    from nerdf.train.scene_spec import load_scene
+
+    dataset = load_scene(spec, max_views=max_views).dataset
     if "test" not in dataset.split or not dataset.split["test"]:
         raise ValueError(f"{spec}: dataset has no test views for --data")
     if not _same_scene(dataset.scene, scene):

@@ -34,6 +34,7 @@ from torch import nn
 from nerdf.runtime import contract
 from nerdf.runtime.cameras import Camera, camera_rays, rays_for_pixels
 from nerdf.runtime.contract import SceneInfo
+from nerdf.runtime.files import temp_beside
 
 PARITY_TOL = 1e-4        # fp32 max |rgb_onnx - rgb_torch| allowed (DESIGN section 3)
 PARITY_RAYS = 4096
@@ -438,10 +439,9 @@ def optimize_graph(model: onnx.ModelProto) -> list[str]:
 
 
 def _tmp_path(target: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp.onnx", dir=target.parent)
-    os.fchmod(fd, 0o644)  # a model file others (a container's user) can read, not mkstemp's 0600
-    os.close(fd)
-    return Path(tmp)
+    """The temp file the model is written to before parity passes (runtime.files.temp_beside);
+    the rename over ``target`` happens only after it does."""
+    return Path(temp_beside(target, suffix=".tmp.onnx"))
 
 
 def _save(model: onnx.ModelProto, path: Path) -> None:

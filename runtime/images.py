@@ -18,6 +18,8 @@ from typing import Callable
 import numpy as np
 import OpenImageIO as oiio
 
+from .files import FolderNotWritable, atomic_write
+
 EXR_COMPRESSION = "zip"
 # (position, rgb) anchors of the depth colour map: dark violet (far) through red and orange to
 # pale yellow (near). Monotonic in lightness, so it reads correctly in greyscale too.
@@ -64,29 +66,13 @@ def to_uint8(rgb: np.ndarray) -> np.ndarray:
 
 
 def _atomic(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
-    """Run ``write(tmp)`` on a hidden temp file beside ``path`` (same extension), then rename.
-    Missing parent folders are created."""
+    """files.atomic_write with the target's extension on the temp file (OpenImageIO picks the
+    format by it); a folder that cannot be written raises ImageError naming ``path``."""
     path = Path(path)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ImageError(f"{path}: cannot create folder {path.parent} ({err.strerror or err})") from None
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    except OSError as err:
-        raise ImageError(f"{path}: cannot write to the folder {path.parent} "
-                         f"({err.strerror or err})") from None
-    os.fchmod(fd, 0o644)  # frames readable like any written file, not mkstemp's 0600
-    os.close(fd)
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+        return atomic_write(path, write, suffix=path.suffix, prefix=f".{path.stem}.")
+    except FolderNotWritable as err:
+        raise ImageError(str(err)) from None
 
 
 def _write_oiio(tmp: str, fmt_name: str, pixels: np.ndarray, spec: oiio.ImageSpec, target: Path

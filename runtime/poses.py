@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
@@ -42,6 +41,7 @@ import numpy as np
 from . import capture_files
 from .cameras import Camera, CameraError
 from .capture_files import llff_to_opengl  # noqa: F401  (re-exported for callers)
+from .files import write_text_atomic  # noqa: F401  (re-exported for callers)
 from .pose_checks import (BOTTOM_ROW_TOL, MAX_PIXELS, ORTHO_TOL, PoseError, angle, check_area, check_pose, fail,  # noqa: F401
                           focal_from_fov, json_kind, make_camera, number, pose, positive, side)
 from .pose_stats import estimate_up, look_at_centre
@@ -564,34 +564,6 @@ def write_camera_path(path: str | os.PathLike, cameras: Sequence[Camera], fps: f
     if frame is not None:
         doc[FRAME_KEY] = frame
     write_text_atomic(path, json.dumps(doc, indent=1) + "\n")
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write a text file through a temp file beside it and a rename.
-
-    A full disk or an unwritable folder raises OSError naming ``path`` and leaves the previous
-    file (if any) as it was, with no temp file behind.
-    """
-    path = Path(path)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as err:
-        raise OSError(f"{path}: cannot write to the folder {path.parent} "
-                      f"({err.strerror or err})") from None
-    try:
-        os.fchmod(fd, 0o644)  # what write_text gave (mkstemp's 0600 would hide it from others)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError as err:
-        Path(tmp).unlink(missing_ok=True)
-        raise OSError(f"{path}: cannot write ({err.strerror or err}); the previous file, if "
-                      f"any, is unchanged") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # --------------------------------------------------------------------------- path generators

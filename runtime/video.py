@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from fractions import Fraction
 from pathlib import Path
 from types import TracebackType
@@ -29,6 +28,7 @@ from typing import Iterable
 
 import numpy as np
 
+from .files import temp_beside
 from .images import to_uint8
 
 EXTRA_HINT = "install the video extra: pip install 'nerdf[video]'"
@@ -115,15 +115,9 @@ class VideoWriter:
         av = _av()
         self._codec = h264_encoder()
         self._crf = int(crf)
+        # Frames stream into a temp file beside the target; close() renames it (runtime.files).
+        self._tmp = temp_beside(self.path)
         try:
-            fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp",
-                                             dir=self.path.parent)
-        except OSError as err:
-            raise OSError(f"{self.path}: cannot write to the folder {self.path.parent} "
-                          f"({err.strerror or err})") from None
-        os.close(fd)
-        try:
-            os.chmod(self._tmp, 0o644)  # what a plain open() would give (mkstemp's is 0600)
             self._container = av.open(self._tmp, "w", format="mp4")
         except Exception as err:
             Path(self._tmp).unlink(missing_ok=True)

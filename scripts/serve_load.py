@@ -212,8 +212,9 @@ def load_figures(model: Path, n_requests: int = 1000, concurrency: int = 8,
 
 def build_tiny_model(path: Path) -> Path:
     """Export a tiny random-weight NeRDF student (bounded orbit scene, 48x32 default camera),
-    the model tests/test_serve.py serves."""
-    from nerdf.export.tiny_model import export_tiny_model
+    the model tests/test_serve.py serves (the tests' helper: this script runs from a checkout)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from helpers.tiny_model import export_tiny_model
 
     return export_tiny_model(path)
 

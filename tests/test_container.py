@@ -162,7 +162,7 @@ def test_dockerignore_keeps_the_context_small():
 
 def _export_tiny_model(path: Path) -> None:
     pytest.importorskip("torch")
-    from nerdf.export.tiny_model import export_tiny_model
+    from helpers.tiny_model import export_tiny_model
 
     export_tiny_model(path, width=32, height=24, n_views=8, size="tiny", seed=1)
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nerdf.export.tiny_model import export_tiny_model, orbit_c2ws
+from helpers.tiny_model import export_tiny_model, orbit_c2ws
 from nerdf.runtime import serve
 from nerdf.runtime.pose_stats import risk_level
 from nerdf.runtime.images import channel_names, encode_exr, encode_png, read_image

@@ -134,9 +134,9 @@ def test_exact_views_reproduce_the_dataset_images(tiny_forward):
 
 def test_extrapolated_cameras_scale_with_the_spread_and_raise_the_risk(tiny_forward):
     dataset, _ = tiny_forward
-    from nerdf.train.cli_train import _with_pose_distribution
+    from nerdf.train.scene_spec import attach_pose_distribution
 
-    dataset = _with_pose_distribution(dataset)
+    dataset = attach_pose_distribution(dataset)
     train, _ = dataset.subset("train")
     cams = stability.extrapolation_cameras(train, [0.0, 1.0, 2.0], train[0], n_directions=4)
     assert [c["factor"] for c in cams] == [0.0] + [1.0] * 4 + [2.0] * 4

@@ -17,11 +17,12 @@ from __future__ import annotations
 import glob
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
 import torch
+
+from nerdf.runtime.files import FolderNotWritable, atomic_write, temp_beside
 
 FORMAT_VERSION = 1
 
@@ -60,35 +61,27 @@ def _write_error(path: Path, err: BaseException, written: int | None = None) -> 
                                 f"unchanged")
 
 
-def _open_temp(path: Path) -> tuple[int, str]:
-    """A new temp file beside ``path`` (folder created); CheckpointWriteError naming ``path``."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return tempfile.mkstemp(prefix=_temp_prefix(path), suffix=".tmp", dir=path.parent)
-    except OSError as err:
-        raise CheckpointWriteError(f"{path}: cannot write to the folder {path.parent} "
-                                   f"({err.strerror or err})") from None
-
-
 def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
-    """``write(file object)`` into a temp file beside ``path``, fsync, rename over ``path``.
+    """``write(file object)`` through runtime.files.atomic_write (temp file beside ``path``,
+    fsync, rename): a crash at any moment leaves the previous file or the new one, never a torn
+    file; a failed write removes its temp file and raises CheckpointWriteError."""
 
-    A crash at any moment leaves either the previous file or the new one, never a torn file; a
-    failed write removes its temp file and raises CheckpointWriteError.
-    """
-    fd, tmp = _open_temp(path)
+    written: list[int] = []  # bytes on disk when a write failed (torch does not say)
+
+    def to_file(tmp: str) -> None:
+        try:
+            with open(tmp, "wb") as fh:
+                write(fh)
+        except BaseException:
+            written.append(os.path.getsize(tmp))
+            raise
+
     try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as err:
-        written = os.path.getsize(tmp) if os.path.exists(tmp) else None
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(err, (OSError, RuntimeError)):
-            raise _write_error(path, err, written) from None
-        raise
+        atomic_write(path, to_file, prefix=_temp_prefix(path))
+    except FolderNotWritable as err:
+        raise CheckpointWriteError(str(err)) from None
+    except (OSError, RuntimeError) as err:
+        raise _write_error(path, err, written[0] if written else None) from None
     _remove_stale_temps(path)
 
 
@@ -101,9 +94,10 @@ def check_writable(path: str | Path) -> None:
     path = Path(path)
     if path.is_dir():
         raise CheckpointWriteError(f"{path}: is a folder, not a file name")
-    fd, tmp = _open_temp(path)
-    os.close(fd)
-    os.unlink(tmp)
+    try:
+        os.unlink(temp_beside(path, prefix=_temp_prefix(path)))
+    except FolderNotWritable as err:
+        raise CheckpointWriteError(str(err)) from None
 
 
 def build_checkpoint(kind: str, model: dict[str, Any], scene: dict[str, Any],

@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--camera-model", default="SIMPLE_RADIAL",
                    help="COLMAP camera model shared by all photos (default SIMPLE_RADIAL; "
                         "SIMPLE_PINHOLE for undistorted or rendered images)")
+    f.add_argument("--focal", type=float, default=None,
+                   help="the photos' focal length in pixels, when known (held fixed; default: "
+                        "estimated, starting from EXIF or 1.2 x the long side)")
     f.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
     f.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     f.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -148,7 +151,7 @@ def sfm_cmd(args) -> int:
     from nerdf.train.sfm import photos_to_dataset
 
     report = photos_to_dataset(args.photos, args.output, camera_model=args.camera_model,
-                               threads=args.threads, seed=args.seed,
+                               threads=args.threads, seed=args.seed, focal=args.focal,
                                log=lambda m: print(m, file=sys.stderr))
     if args.json:
         print(json.dumps(report, indent=2))

@@ -171,36 +171,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load_data(spec: str, args):
-    """A dataset from a folder or a built-in spec, plus the builtin teacher when it is one."""
-    import numpy as np
-
+    """(dataset with its pose distribution, the built-in scene's analytic teacher or None)."""
     from nerdf.train import builtin
-    from nerdf.train.datasets import load_dataset
+    from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
-    if builtin.is_builtin(spec):
-        w, h = parse_wxh(args.scene_size, "--scene-size")
-        return builtin.load_builtin(spec, args.cache or builtin.DEFAULT_CACHE, args.scene_views, w, h, args.seed,
-                                    log=lambda m: print(m, file=sys.stderr))
-    dataset = load_dataset(spec, factor=args.factor,
-                           distortion="ignore" if args.ignore_distortion else "undistort")
-    if args.test_views is not None:
-        if args.test_views < 1:
-            raise ValueError(f"--test-views must be >= 1, got {args.test_views}")
-        test = list(dataset.split.get("test", []))
-        if len(test) > args.test_views:
-            keep = np.linspace(0, len(test) - 1, args.test_views).round().astype(int)
-            dataset.split["test"] = [test[i] for i in keep]
-    return dataset, None
-
-
-def _with_pose_distribution(dataset):
-    from nerdf.runtime.pose_stats import pose_distribution
-    import numpy as np
-
-    cams, _ = dataset.subset("train")
-    rig = "forward" if dataset.scene.kind == "ndc" else "orbit"
-    dataset.scene.pose_distribution = pose_distribution(np.stack([c.c2w for c in cams]), rig)
-    return dataset
+    w, h = parse_wxh(args.scene_size, "--scene-size")
+    loaded = load_scene(spec, factor=args.factor,
+                        distortion="ignore" if args.ignore_distortion else "undistort",
+                        test_views=args.test_views,
+                        builtin_options=BuiltinOptions(args.cache or builtin.DEFAULT_CACHE,
+                                                       args.scene_views, w, h, args.seed))
+    return loaded.dataset, loaded.analytic
 
 
 # Beyond these the planes' memory (3 x C x r^2 floats per level) outgrows a CPU student.
@@ -259,7 +240,6 @@ def run_student(args) -> int:
             raise ValueError("--data is required with --teacher (held-out views and poses)")
         dataset, _ = _load_data(args.data, args)
         teacher = load_teacher(args.teacher)
-    dataset = _with_pose_distribution(dataset)
     train_cams, train_images = dataset.subset("train")
     test_cams, test_images = dataset.subset("test")
     depths = None
@@ -425,7 +405,6 @@ def run_teacher(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     dataset, _ = _load_data(args.data, args)
-    dataset = _with_pose_distribution(dataset)
     options = {k: v for k, v in {"batch_rays": args.batch, "lr": args.lr,
                                  "eval_every": args.eval_every}.items() if v is not None}
     metrics = train_teacher(dataset, model_type=args.model, out_path=args.output, steps=args.steps,

@@ -17,7 +17,7 @@ import torch
 def bf16_is_fast() -> bool:
     """Whether bf16 autocast speeds the CPU student step up: only with AMX tiles.
 
-    Measured with scripts/bench_step.py (D=8, W=384): on a CPU with AMX the bf16 step was 1.97x
+    Measured with nerdf.bench.step_timing (D=8, W=384): on a CPU with AMX the bf16 step was 1.97x
     the fp32 one at equal accuracy; on an AVX-512 Xeon without AMX or VNNI it was 2.5x slower
     (1127 vs 455 ms), because autocast then only adds conversions.
     """

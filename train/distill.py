@@ -184,7 +184,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         teacher.to(device)   # a trained teacher renders on the GPU too (the bank stays in RAM)
     # Parameter groups may scale the schedule's rate (a feature grid learns at a higher one).
     # fused Adam: one kernel over all parameters (measured 3.1 -> 1.3 ms a step for D4 W256 and
-    # 12.7 -> 4.9 ms for D8 W384; scripts/bench_step.py), same result to 1.5e-8.
+    # 12.7 -> 4.9 ms for D8 W384; nerdf.bench.step_timing), same result to 1.5e-8.
     optimiser = torch.optim.Adam(student.parameter_groups(), lr=cfg.lr, fused=True)
     source = BankedBatches(teacher, train_cameras, _rig(scene), cfg, dist.rank)
     pixels = PixelBatches(train_cameras, train_images, cfg.seed, dist.rank) if cfg.finetune > 0 else None

@@ -85,12 +85,32 @@ def _view_bounds(rec, image, all_depths: np.ndarray) -> tuple[float, float]:
     return float(near), float(far)
 
 
+def _focal_prior(camera_model: str, focal: float, photo: Path) -> str:
+    """COLMAP's camera_params string starting the shared camera at ``focal`` pixels (principal
+    point at the centre, no distortion) for ``camera_model``."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(photo))
+    if inp is None:
+        raise SfmError(f"{photo}: cannot open image ({oiio.geterror().strip()})")
+    w, h = inp.spec().width, inp.spec().height
+    inp.close()
+    params = {"SIMPLE_PINHOLE": [focal, w / 2, h / 2], "PINHOLE": [focal, focal, w / 2, h / 2],
+              "SIMPLE_RADIAL": [focal, w / 2, h / 2, 0.0],
+              "RADIAL": [focal, w / 2, h / 2, 0.0, 0.0],
+              "OPENCV": [focal, focal, w / 2, h / 2, 0.0, 0.0, 0.0, 0.0]}[camera_model]
+    return ",".join(f"{v:g}" for v in params)
+
+
 def _reconstruct(pycolmap, photos: Path, work: Path, camera_model: str, threads: int,
-                 seed: int, log: Callable[[str], None]) -> tuple[object, dict]:
+                 seed: int, focal: float | None, log: Callable[[str], None]
+                 ) -> tuple[object, dict]:
     db = work / "database.db"
     times = {}
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
+    if focal is not None:  # known: instead of EXIF's, or COLMAP's guess of 1.2 x the long side
+        reader.camera_params = _focal_prior(camera_model, focal, list_photos(photos)[0])
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = threads
     t0 = time.perf_counter()
@@ -106,6 +126,10 @@ def _reconstruct(pycolmap, photos: Path, work: Path, camera_model: str, threads:
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = threads
     opts.random_seed = seed
+    if focal is not None:  # a known focal stays fixed: a forward rig's small baseline lets a
+        # refined focal trade off against depth (measured: 443 px -> 1167 px when refined)
+        opts.ba_refine_focal_length = False
+        opts.mapper.abs_pose_refine_focal_length = False
     (work / "sparse").mkdir()
     t0 = time.perf_counter()
     recs = pycolmap.incremental_mapping(db, photos, work / "sparse", options=opts)
@@ -120,15 +144,21 @@ def _reconstruct(pycolmap, photos: Path, work: Path, camera_model: str, threads:
 
 
 def photos_to_dataset(photos: str | Path, out: str | Path, *, camera_model: str = "SIMPLE_RADIAL",
-                      threads: int = 2, seed: int = 0,
+                      threads: int = 2, seed: int = 0, focal: float | None = None,
                       log: Callable[[str], None] = print) -> dict:
     """Pose the photos in ``photos`` and write an LLFF dataset to ``out`` (see the module
     docstring). Returns the report also written to ``out/sfm.json``.
+
+    ``focal``: the photos' focal length in pixels, when known; it is then held fixed. Without it
+    COLMAP starts from the EXIF focal, else 1.2 x the long side, and refines it, which a
+    forward-facing capture's small baseline leaves poorly determined.
 
     Raises SfmError (a ValueError) for too few photos, no pycolmap, or a failed reconstruction;
     ``out`` is written only when everything succeeded.
     """
     photos, out = Path(photos), Path(out)
+    if focal is not None and not (isinstance(focal, (int, float)) and focal > 0):
+        raise SfmError(f"focal must be a positive number of pixels, got {focal!r}")
     if camera_model not in CAMERA_MODELS:
         raise SfmError(f"camera model must be one of {', '.join(CAMERA_MODELS)}, got "
                        f"{camera_model!r}")
@@ -142,7 +172,8 @@ def photos_to_dataset(photos: str | Path, out: str | Path, *, camera_model: str 
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="nerdf-sfm-") as tmp:
         work = Path(tmp)
-        rec, times = _reconstruct(pycolmap, photos, work, camera_model, threads, seed, log)
+        rec, times = _reconstruct(pycolmap, photos, work, camera_model, threads, seed, focal,
+                                  log)
         image_dir = photos
         if camera_model not in PINHOLE:
             # COLMAP's undistorter: pinhole images and cameras, at a size it chooses.
@@ -187,7 +218,7 @@ def photos_to_dataset(photos: str | Path, out: str | Path, *, camera_model: str 
         report = {
             "photos": len(files), "registered": len(registered),
             "unregistered": sorted(set(p.name for p in files) - {im.name for im in registered}),
-            "camera_model": camera_model, "width": width, "height": height,
+            "camera_model": camera_model, "focal_prior": focal, "width": width, "height": height,
             "focal": [fx, fy], "principal_point": [cx, cy],
             "points3D": int(rec.num_points3D()),
             "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),

@@ -199,7 +199,7 @@ class Student(nn.Module):
         """Student density decoded at arbitrary positions s [R, M] (the teacher's samples).
 
         One [R, 2K] x [2K, M] product when the rays share their positions (measured: the VDC's
-        forward 29 -> 2.2 ms a step, D4 W256 bf16; scripts/bench_step.py).
+        forward 29 -> 2.2 ms a step, D4 W256 bf16; nerdf.bench.step_timing).
         """
         raw = comp.decode_at(coeffs[:, 0], s, self.config.n_fourier)           # [R, M]
         return comp.density_activation(raw, self.config.density_activation)

@@ -29,10 +29,10 @@ given for the whole step (teacher included and excluded) and for the GEMM stages
 matrix and of the layer's own shape [rays, W] x [W, W], in fp32 and, where torch reports AMX
 tiles, bf16.
 
-    python scripts/bench_step.py --depth 4 --width 256 --threads 1,2 --precision auto
-    python scripts/bench_step.py --teacher runs/teacher.pt --data DATASET_DIR
-    python scripts/bench_step.py --alternatives      # also time Adam/clip/decode variants
-    python scripts/bench_step.py --profile           # plus a torch.autograd.profiler table
+    python -m nerdf.bench.step_timing --depth 4 --width 256 --threads 1,2 --precision auto
+    python -m nerdf.bench.step_timing --teacher runs/teacher.pt --data DATASET_DIR
+    python -m nerdf.bench.step_timing --alternatives      # also time Adam/clip/decode variants
+    python -m nerdf.bench.step_timing --profile           # plus a torch.autograd.profiler table
 
 Prints one JSON object on stdout; progress on stderr.
 """

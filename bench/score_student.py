@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Score a student checkpoint on a dataset's held-out views (PSNR, SSIM, depth error).
 
-    python scripts/eval_student.py student.pt DATA_FOLDER [--json]
+    python -m nerdf.bench.score_student student.pt DATA_FOLDER [--json]
 """
 
 import argparse

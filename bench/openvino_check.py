@@ -3,7 +3,7 @@
 onnxruntime-openvino replaces the plain onnxruntime package, so it lives in its own venv:
 
     python3 -m venv /tmp/ov && /tmp/ov/bin/pip install onnxruntime-openvino numpy
-    NERDF_FP32=scene.onnx NERDF_INT8=scene.int8.onnx /tmp/ov/bin/python scripts/openvino_check.py [out.json]
+    NERDF_FP32=scene.onnx NERDF_INT8=scene.int8.onnx /tmp/ov/bin/python bench/openvino_check.py [out.json]
 
 Single-threaded, best of 3 after one warm-up, variants interleaved, on a 252x189 forward-facing
 frame; rgb is compared with the CPU provider's fp32 output.

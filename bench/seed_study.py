@@ -1,7 +1,7 @@
 """Seed study of distillation stability: does the loss stay finite for every seed, and are the
 gradient clip and the learning-rate warm-up needed?
 
-    python scripts/seed_study.py -o runs/seed_study.json [--seeds 5] [--steps 300]
+    python -m nerdf.bench.seed_study -o runs/seed_study.json [--seeds 5] [--steps 300]
 
 Distils NeRDF students from the exact analytic teacher of the built-in scenes (forward and orbit,
 small views) for every seed under four training set-ups: the defaults (warm-up 100 steps, gradient
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from nerdf.train import builtin
-    from nerdf.train.cli_train import _with_pose_distribution
+    from nerdf.train.scene_spec import attach_pose_distribution
     from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill
     from nerdf.train.student import StudentConfig
 
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         for rig in ("forward", "orbit"):
             dataset, teacher = builtin.load_builtin(f"builtin:{rig}", args.cache, 20, 48, 36, 0,
                                                     log=lambda m: print(m, file=sys.stderr))
-            dataset = _with_pose_distribution(dataset)
+            dataset = attach_pose_distribution(dataset)
             train_cams, _ = dataset.subset("train")
             held = HeldOut(*dataset.subset("test"))
             for name, overrides in SETUPS.items():
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
             clip = f"{entry['clipped_steps_mean']:.0f} / {args.steps}" if ok else "-"
             print(f"| {rig} | {name} | {len(ok)}/{len(mine)} | {psnr} | {gmax} | {clip} |")
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps({"command": " ".join(["python", "scripts/seed_study.py",
+    args.output.write_text(json.dumps({"command": " ".join(["python", "-m nerdf.bench.seed_study",
                                                             *(argv or sys.argv[1:])]),
                                        "steps": args.steps, "batch": args.batch,
                                        "rows": rows, "summary": summary}, indent=2))

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Stage breakdown of an exported NeRDF graph against PyTorch eager, on one frame.
 
-    python scripts/profile_graph.py [--depth 8 --width 384 --K 12] [--frame-size 504x378] [--threads 1]
+    python -m nerdf.bench.graph_profile [--depth 8 --width 384 --K 12] [--frame-size 504x378] [--threads 1]
 
 Builds a random-weight student of that size for a forward-facing NDC scene (speed
 does not depend on the weights), exports it with nerdf-export's exporter, and prints
