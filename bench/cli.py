@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 
-from nerdf.runtime.cli_common import add_renamed, add_version, run_command
+from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
 from nerdf.bench import sweep
 from nerdf.bench.methods import DEFAULT_SIZE, PROG, QUICK_SIZE, BenchError
 from nerdf.bench.sweep import log
@@ -31,9 +31,9 @@ def _ints(text: str, option: str) -> list[int]:
 def parse_size(text: str, option: str = "--frame-size") -> tuple[int, int]:
     """'504x378' -> (504, 378)."""
     try:
-        w, h = (int(v) for v in str(text).lower().split("x"))
-    except ValueError:
-        raise BenchError(f"{option} must look like 504x378, got {text!r}") from None
+        w, h = parse_wxh(text, option)
+    except ValueError as err:
+        raise BenchError(str(err)) from None
     if w < 1 or h < 1:
         raise BenchError(f"{option} must be positive, got {text!r}")
     return w, h

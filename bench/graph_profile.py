@@ -20,6 +20,7 @@ import torch
 from nerdf.export.onnx_export import export_student, scene_camera
 from nerdf.bench.profiling import stage_breakdown
 from nerdf.runtime.cameras import camera_rays
+from nerdf.runtime.cli_common import parse_wxh
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train.student import Student, StudentConfig
 
@@ -38,7 +39,7 @@ def main() -> None:
     p.add_argument("--chunk", type=int, default=8192)
     p.add_argument("--repeats", type=int, default=2)
     args = p.parse_args()
-    w, h = (int(v) for v in args.frame_size.split("x"))
+    w, h = parse_wxh(args.frame_size, "--frame-size")
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     student = Student(StudentConfig(depth=args.depth, width=args.width, n_fourier=args.K),

@@ -45,6 +45,8 @@ import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
+from nerdf.runtime.model import session_options
+
 MATMUL_OPS = frozenset({"MatMul", "Gemm", "FusedGemm", "FusedMatMul", "DynamicQuantizeMatMul",
                         "DynamicQuantizeLinear", "MatMulInteger", "MatMulIntegerToFloat",
                         "QGemm", "QLinearMatMul"})
@@ -138,17 +140,6 @@ def best_of(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> float:
         fn()
         best = min(best, time.perf_counter() - t0)
     return best
-
-
-def session_options(threads: int | None) -> ort.SessionOptions:
-    """CPU session options as users run them (ORT_ENABLE_ALL), ``threads`` intra-op threads."""
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.log_severity_level = 3
-    opts.inter_op_num_threads = 1
-    if threads:
-        opts.intra_op_num_threads = int(threads)
-    return opts
 
 
 def run_chunks(sess: ort.InferenceSession, o: np.ndarray, d: np.ndarray, chunk: int) -> None:

@@ -35,6 +35,8 @@ from nerdf.runtime import contract
 from nerdf.runtime.cameras import Camera, camera_rays, rays_for_pixels
 from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.files import temp_beside
+from nerdf.runtime.metrics import psnr
+from nerdf.runtime.model import session_options
 
 PARITY_TOL = 1e-4        # fp32 max |rgb_onnx - rgb_torch| allowed (DESIGN section 3)
 PARITY_RAYS = 4096
@@ -255,15 +257,6 @@ def _views(held_out: Any) -> list[dict]:
 # --------------------------------------------------------------------------- running
 
 
-def session_options(threads: int | None = None) -> ort.SessionOptions:
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.log_severity_level = 3
-    if threads:
-        opts.intra_op_num_threads = int(threads)
-    return opts
-
-
 def cpu_session(model: str | Path | bytes, threads: int | None = None) -> ort.InferenceSession:
     src = str(model) if isinstance(model, (str, Path)) else model
     return ort.InferenceSession(src, session_options(threads), providers=["CPUExecutionProvider"])
@@ -305,12 +298,6 @@ def _errors(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, flo
         "opacity_max_abs": float(np.abs(a["opacity"] - b["opacity"]).max(initial=0.0)),
         "depth_max_rel": float(depth_rel.max(initial=0.0)),
     }
-
-
-def psnr(pred: np.ndarray, target: np.ndarray) -> float:
-    """PSNR (dB) of images in [0, 1]; 10 log10(1 / MSE)."""
-    mse = float(np.mean((np.clip(pred, 0, 1) - np.clip(target, 0, 1)) ** 2))
-    return float(10.0 * np.log10(1.0 / max(mse, 1e-12)))
 
 
 # --------------------------------------------------------------------------- graph inspection

@@ -49,6 +49,21 @@ AUTO_ORDER = ("cuda", "openvino", "cpu")
 PROVIDER_CHOICES = (*PROVIDERS, "auto")
 
 
+
+def session_options(threads: int | None = None) -> ort.SessionOptions:
+    """The one onnxruntime configuration every nerdf session uses (the runtime's model, the
+    exporter's parity check, the benchmarks): all graph optimisations, ``threads`` intra-op
+    threads (None: one per physical core), one inter-op thread (a NeRDF graph is one chain of
+    ops), warnings off (provider fallback is reported by NerdfModel.open itself)."""
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3
+    if threads is not None:
+        opts.intra_op_num_threads = int(threads)
+    opts.inter_op_num_threads = 1
+    return opts
+
+
 class ModelError(ValueError):
     """A file is not a usable nerdf model (not ONNX, not ours, wrong version); names file and key."""
 
@@ -134,12 +149,7 @@ class NerdfModel:
             raise ValueError(f"threads must be a positive integer, got {threads!r}")
         if not path.is_file():
             raise ModelError(f"{path}: model file not found")
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.log_severity_level = 3  # provider-fallback chatter is handled (loudly) below
-        if threads is not None:
-            opts.intra_op_num_threads = int(threads)
-        opts.inter_op_num_threads = 1
+        opts = session_options(threads)
         try:
             session = ort.InferenceSession(str(path), opts, providers=_SESSION_PROVIDERS[name])
         except Exception as err:  # onnxruntime raises its own exception types per failure

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nerdf.runtime.cli_common import parse_wxh
+
 
 def default_model(folder: Path) -> Path:
     from nerdf.export.onnx_export import export_student
@@ -58,7 +60,7 @@ def main() -> int:
     p.add_argument("--frame-size", default="504x378")
     p.add_argument("--out", type=Path, default=Path("gpu_check.json"))
     args = p.parse_args()
-    w, h = (int(v) for v in args.frame_size.split("x"))
+    w, h = parse_wxh(args.frame_size, "--frame-size")
     report: dict = {"available_providers": ort.get_available_providers(), "size": [w, h]}
     with tempfile.TemporaryDirectory() as tmp:
         path = args.model or default_model(Path(tmp))

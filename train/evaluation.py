@@ -6,6 +6,8 @@ from typing import Callable
 
 import kornia
 import numpy as np
+
+from nerdf.runtime.metrics import psnr  # noqa: F401  (the one PSNR; re-exported)
 import torch
 
 from nerdf.runtime.cameras import Camera, camera_rays
@@ -33,17 +35,6 @@ def render_camera(render: RenderFn, cam: Camera, chunk: int = 8192) -> dict[str,
         "depth": torch.cat(parts["depth"]).reshape(shape).float().cpu().numpy(),
         "opacity": torch.cat(parts["opacity"]).reshape(shape).float().cpu().numpy(),
     }
-
-
-def psnr(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """PSNR in dB of images in [0, 1] (optionally only inside a boolean [H, W] mask)."""
-    diff = (np.clip(pred, 0, 1) - target) ** 2
-    if mask is not None:
-        if not mask.any():
-            return float("nan")
-        diff = diff[mask]
-    mse = float(diff.mean())
-    return float(10.0 * np.log10(1.0 / max(mse, 1e-12)))
 
 
 def ssim(pred: np.ndarray, target: np.ndarray) -> float:

@@ -20,13 +20,14 @@ Protocol (what the metrics file reports):
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 import torch
+
+from nerdf.runtime.metrics import psnr_from_mse
 from torch import Tensor
 
 from nerdf.runtime.cameras import Camera, rays_for_pixels
@@ -103,10 +104,6 @@ def training_rays(dataset) -> tuple[Tensor, Tensor, Tensor]:
     return pixel_rays([dataset.cameras[i] for i in train], [dataset.images[i] for i in train])
 
 
-def psnr(mse: float) -> float:
-    return float(-10.0 * math.log10(max(mse, 1e-12)))
-
-
 @torch.no_grad()
 def render_view(model, cam: Camera, stride: int = 1, chunk: int = 8192) -> np.ndarray:
     """Render a camera's stride-th pixels with model.render; returns [h, w, 3] float32."""
@@ -129,11 +126,11 @@ def evaluate(model, dataset, views: list[int], stride: int = 1) -> dict[str, Any
         pred = render_view(model, dataset.cameras[i], stride)
         gt = np.asarray(dataset.images[i], np.float32)[::stride, ::stride]
         err = float(np.square(pred - gt).mean())
-        per_view.append(psnr(err))
+        per_view.append(psnr_from_mse(err))
         sq += err * gt[..., 0].size
         count += gt[..., 0].size
     model.train(was_training)
-    return {"psnr": float(np.mean(per_view)), "psnr_pooled": psnr(sq / count),
+    return {"psnr": float(np.mean(per_view)), "psnr_pooled": psnr_from_mse(sq / count),
             "per_view": per_view, "views": list(views), "stride": stride,
             "seconds": time.perf_counter() - t0}
 
@@ -373,7 +370,7 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         value = float(mse.detach())
         loss_ema = value if loss_ema is None else 0.95 * loss_ema + 0.05 * value
         if state["step"] % eval_every == 0:
-            log(f"step {state['step']:6d}  train psnr(ema) {psnr(loss_ema):.2f}  "
+            log(f"step {state['step']:6d}  train psnr(ema) {psnr_from_mse(loss_ema):.2f}  "
                 f"{state['elapsed'] / state['step']:.3f} s/step "
                 f"(cpu {state['cpu'] / state['step']:.3f})  "
                 f"samples/ray density {out.get('n_density', 0) / opts['batch_rays']:.1f} "
