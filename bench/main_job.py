@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
+from nerdf.train.cli_options import add_loading_options, add_sfm_options, distortion_policy
 
 # Held-out views rendered and scored through onnxruntime by default (Blender's lego has 200).
 DEFAULT_TEST_VIEWS = 25
@@ -45,17 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "nerdf-data sfm); default: the built-in forward-facing scene")
     p.add_argument("-o", "--output", "--out", dest="out", type=Path, default=Path("runs/demo"),
                    help="output folder (default runs/demo; --out is the older spelling)")
-    p.add_argument("--factor", type=int, default=None,
-                   help="DATA's image downscale factor (default: LLFF at 8, anything above "
-                        "1600 px on the long side brought under it)")
-    p.add_argument("--ignore-distortion", action="store_true",
-                   help="train on DATA's photos as if pinhole (default: undistort them)")
-    p.add_argument("--camera-model", default="SIMPLE_RADIAL",
-                   help="photos without poses: the COLMAP camera model structure from motion "
-                        "fits (default SIMPLE_RADIAL; SIMPLE_PINHOLE for rendered images)")
-    p.add_argument("--focal", type=float, default=None,
-                   help="photos without poses: their focal length in pixels, when known (held "
-                        "fixed by structure from motion; default: estimated)")
+    add_loading_options(p)
+    add_sfm_options(p)  # for a folder of photos without poses
     p.add_argument("--test-views", type=int, default=DEFAULT_TEST_VIEWS,
                    help=f"held-out views scored, evenly spaced (default {DEFAULT_TEST_VIEWS})")
     p.add_argument("--views", type=int, default=30, help="built-in scene: views (default 30)")
@@ -284,7 +276,7 @@ def _load_data(args, out: Path):
     if args.test_views < 1:
         raise ValueError(f"--test-views must be >= 1, got {args.test_views}")
     dataset = load_scene(folder, factor=args.factor, test_views=args.test_views, log=_log,
-                         distortion="ignore" if args.ignore_distortion else "undistort").dataset
+                         distortion=distortion_policy(args)).dataset
     if not dataset.split.get("test") or not dataset.split.get("train"):
         raise DatasetError(f"{folder}: needs both training and held-out (test) views, has "
                            f"{ {k: len(v) for k, v in dataset.split.items()} }")

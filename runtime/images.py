@@ -271,12 +271,21 @@ def channel_names(path: str | os.PathLike) -> list[str]:
         inp.close()
 
 
-def image_size(path: str | os.PathLike) -> tuple[int, int]:
-    """(width, height) of an image file from its header alone."""
+def image_header(path: str | os.PathLike) -> tuple[int, int, int]:
+    """(width, height, channels) of an image file from its header alone (no pixels decoded)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"{path}: image file not found")
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise ImageError(f"{path}: cannot open image ({oiio.geterror().strip()})")
     try:
-        return int(inp.spec().width), int(inp.spec().height)
+        spec = inp.spec()
+        return int(spec.width), int(spec.height), int(spec.nchannels)
     finally:
         inp.close()
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image file from its header alone."""
+    return image_header(path)[:2]

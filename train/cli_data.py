@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
+from nerdf.train.cli_options import add_sfm_options
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,12 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(pycolmap) and write an LLFF dataset")
     f.add_argument("photos", type=Path, help="folder of photos (png, jpg, tif)")
     f.add_argument("-o", "--output", type=Path, required=True, help="dataset folder to write")
-    f.add_argument("--camera-model", default="SIMPLE_RADIAL",
-                   help="COLMAP camera model shared by all photos (default SIMPLE_RADIAL; "
-                        "SIMPLE_PINHOLE for undistorted or rendered images)")
-    f.add_argument("--focal", type=float, default=None,
-                   help="the photos' focal length in pixels, when known (held fixed; default: "
-                        "estimated, starting from EXIF or 1.2 x the long side)")
+    add_sfm_options(f)
     f.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
     f.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     f.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from nerdf.runtime.cli_common import add_version, parse_wxh, run_command
+from nerdf.train.cli_options import add_loading_options, distortion_policy
 
 
 
@@ -44,12 +45,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                         "~/.cache/nerdf/scenes)")
     p.add_argument("--scene-views", type=int, default=30, help="built-in scene views (default 30)")
     p.add_argument("--scene-size", default="128x96", help="built-in scene WxH")
-    p.add_argument("--factor", type=int, default=None,
-                   help="image downscale factor (default: LLFF at 8, any capture above 1600 px "
-                        "on the long side brought under it; 1: full resolution)")
-    p.add_argument("--ignore-distortion", action="store_true",
-                   help="train on photos with lens distortion or a fisheye flag as if they were "
-                        "pinhole (default: undistort them on load)")
+    add_loading_options(p)
     p.add_argument("--test-views", type=int, default=None,
                    help="score on this many held-out views, evenly spaced over the test split "
                         "(default: all; Blender's lego has 200)")
@@ -177,7 +173,7 @@ def _load_data(spec: str, args):
 
     w, h = parse_wxh(args.scene_size, "--scene-size")
     loaded = load_scene(spec, factor=args.factor,
-                        distortion="ignore" if args.ignore_distortion else "undistort",
+                        distortion=distortion_policy(args),
                         test_views=args.test_views,
                         builtin_options=BuiltinOptions(args.cache or builtin.DEFAULT_CACHE,
                                                        args.scene_views, w, h, args.seed))

@@ -206,18 +206,13 @@ def _read_capture(read: Callable[[Path], CaptureFile], path: Path) -> CaptureFil
 
 def _image_header(path: Path) -> tuple[int, int, int]:
     """(height, width, channels) of an image file without decoding its pixels."""
-    import OpenImageIO as oiio
+    from nerdf.runtime.images import ImageError, image_header
 
-    if not path.is_file():
-        raise DatasetError(f"{path}: image file not found")
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise DatasetError(f"{path}: cannot open image ({oiio.geterror().strip()})")
     try:
-        spec = inp.spec()
-        return int(spec.height), int(spec.width), int(spec.nchannels)
-    finally:
-        inp.close()
+        w, h, c = image_header(path)
+    except ImageError as err:
+        raise DatasetError(str(err)) from None
+    return h, w, c
 
 
 def _read_image(path: Path, background: np.ndarray, size: tuple[int, int],

@@ -88,13 +88,12 @@ def _view_bounds(rec, image, all_depths: np.ndarray) -> tuple[float, float]:
 def _focal_prior(camera_model: str, focal: float, photo: Path) -> str:
     """COLMAP's camera_params string starting the shared camera at ``focal`` pixels (principal
     point at the centre, no distortion) for ``camera_model``."""
-    import OpenImageIO as oiio
+    from nerdf.runtime.images import ImageError, image_size
 
-    inp = oiio.ImageInput.open(str(photo))
-    if inp is None:
-        raise SfmError(f"{photo}: cannot open image ({oiio.geterror().strip()})")
-    w, h = inp.spec().width, inp.spec().height
-    inp.close()
+    try:
+        w, h = image_size(photo)
+    except ImageError as err:
+        raise SfmError(str(err)) from None
     params = {"SIMPLE_PINHOLE": [focal, w / 2, h / 2], "PINHOLE": [focal, focal, w / 2, h / 2],
               "SIMPLE_RADIAL": [focal, w / 2, h / 2, 0.0],
               "RADIAL": [focal, w / 2, h / 2, 0.0, 0.0],
