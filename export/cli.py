@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--int8", action="store_true", help="also write a dynamically quantised int8 "
                    "copy (NAME.int8.onnx beside the output) and report its error")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    p.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript",
+                   help="torch exporter: torchscript (default; dynamo if tracing fails) or "
+                        "dynamo (torch.onnx.export(dynamo=True) only, ~15x slower to export)")
     p.add_argument("--data", help="dataset folder (or builtin:forward|orbit) whose test views are "
                    "checked for parity and score the int8 copy")
     p.add_argument("--max-views", type=int, default=DEFAULT_MAX_VIEWS,
@@ -164,7 +167,7 @@ def _export(args: argparse.Namespace) -> int:
     export = export_student if kind == "student" else export_teacher
     try:
         report = export(module, out, opset=args.opset, int8=args.int8, held_out_rays=held_out,
-                        bench=not args.no_bench)
+                        bench=not args.no_bench, exporter=args.exporter)
     except OSError as err:  # full disk, size limit: the exporter's own message names a temp file
         raise OSError(f"{out}: cannot write the model ({err.strerror or err}); nothing was "
                       f"written") from None

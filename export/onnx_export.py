@@ -361,17 +361,28 @@ def _dynamo_export(wrapped: nn.Module, o: torch.Tensor, d: torch.Tensor, opset: 
     return program.model_proto.SerializeToString()
 
 
-def trace_to_onnx(module: nn.Module, scene: SceneInfo, opset: int = 17
-                  ) -> tuple[onnx.ModelProto, str]:
+# Which of torch's exporters runs first ("torchscript": then dynamo if tracing fails; "dynamo":
+# dynamo only). TorchScript stays the default for now: on the same students the dynamo exporter
+# gives the same parity (3e-7) but takes 12-13 s an export against 0.6-0.8 s (BENCHMARKS.md,
+# issue 14), which the test suite's ~60 exports cannot afford.
+EXPORTERS = {"torchscript": (("TorchScript", _torchscript_export), ("dynamo", _dynamo_export)),
+             "dynamo": (("dynamo", _dynamo_export),)}
+
+
+def trace_to_onnx(module: nn.Module, scene: SceneInfo, opset: int = 17,
+                  exporter: str = "torchscript") -> tuple[onnx.ModelProto, str]:
     """The module's three outputs as a checked ONNX model (no metadata yet) and the exporter used.
 
-    The TorchScript exporter is tried first (predictable graphs); the dynamo exporter is the
-    fall-back when tracing fails.
+    ``exporter`` (EXPORTERS): "torchscript" tries the TorchScript exporter first (predictable
+    graphs, fast) with dynamo as the fall-back when tracing fails; "dynamo" uses the exporter
+    torch maintains (torch.onnx.export(dynamo=True)) alone.
     """
+    if exporter not in EXPORTERS:
+        raise ExportError(f"exporter must be one of {', '.join(EXPORTERS)}, got {exporter!r}")
     wrapped = GraphOutputs(module).eval()
     o, d = (torch.from_numpy(x) for x in parity_rays(scene, TRACE_RAYS, seed=1))
     errors = []
-    for kind, fn in (("TorchScript", _torchscript_export), ("dynamo", _dynamo_export)):
+    for kind, fn in EXPORTERS[exporter]:
         try:
             with torch.no_grad():
                 model = onnx.load_from_string(fn(wrapped, o, d, opset))
@@ -561,7 +572,8 @@ def benchmark(model_paths: dict[str, Path], module: nn.Module | None, scene: Sce
 def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path, opset: int = 17,
                   int8: bool = False, held_out_rays: Any = None, *, int8_path: str | Path | None = None,
                   n_parity_rays: int = PARITY_RAYS, bench: bool = True, seed: int = 0,
-                  tolerance: float = PARITY_TOL, optimize: bool = True) -> dict[str, Any]:
+                  tolerance: float = PARITY_TOL, optimize: bool = True,
+                  exporter: str = "torchscript") -> dict[str, Any]:
     """Export any module with forward(rays_o, rays_d) -> dict(rgb, depth, opacity) to ONNX.
 
     Args:
@@ -575,6 +587,7 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
             with .cameras and .images (HeldOut): checked for parity and used for the int8 report.
         optimize: apply the exact graph rewrites of GRAPH_PASSES (recorded as "graph_passes").
         bench: measure frames per second at BENCH_SIZE (ORT fp32 / int8 vs PyTorch eager).
+        exporter: which torch exporter (trace_to_onnx); the parity check is the same for both.
     Returns:
         report dict: path, size_mb, parity (errors on random / held-out rays), int8 (errors, PSNR
         loss, path), ops (op histogram), ops_optimized, audit, flops_per_ray, params, fps.
@@ -588,7 +601,7 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
     if not out_path.parent.is_dir():
         raise ExportError(f"{out_path}: output folder {out_path.parent} does not exist")
     start = time.perf_counter()
-    model, exporter = trace_to_onnx(module, scene, opset)
+    model, exporter = trace_to_onnx(module, scene, opset, exporter)
     passes = optimize_graph(model) if optimize else []
     if passes:
         meta = {**meta, "graph_passes": passes}

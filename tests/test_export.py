@@ -352,3 +352,21 @@ def test_cli_held_out_data_from_a_builtin_layout(tmp_path, capsys):
     other = write_checkpoint(tmp_path / "other.pt", make_student(ndc_scene()))
     assert export_main([str(other), "--data", str(folder), "--no-bench"]) == 2
     assert "is not the checkpoint's" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_dynamo_exporter_meets_the_same_parity_and_contract(tmp_path):
+    """--exporter dynamo: the exporter torch maintains gives a graph with the same contract
+    (inputs, outputs, dynamic N, metadata) within the same parity bound; the runtime renders it
+    like the TorchScript one."""
+    from nerdf.runtime.model import NerdfModel
+
+    student = make_student(ndc_scene())
+    report = ox.export_student(student, tmp_path / "d.onnx", bench=False, exporter="dynamo")
+    assert "dynamo" in report["exporter"] and report["parity_max_abs"] <= ox.PARITY_TOL
+    ox.export_student(student, tmp_path / "t.onnx", bench=False)
+    a, b = NerdfModel.open(tmp_path / "d.onnx", threads=1), NerdfModel.open(tmp_path / "t.onnx", threads=1)
+    cam = a.default_camera.resized(16, 12)
+    np.testing.assert_allclose(a.render_camera(cam)["rgb"], b.render_camera(cam)["rgb"], atol=1e-5)
+    with pytest.raises(ox.ExportError, match="exporter must be one of"):
+        ox.export_student(student, tmp_path / "x.onnx", bench=False, exporter="jit")

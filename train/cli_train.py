@@ -172,6 +172,8 @@ def _load_data(spec: str, args):
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
     w, h = parse_wxh(args.scene_size, "--scene-size")
+    if args.test_views is not None and args.test_views < 1:
+        raise ValueError(f"--test-views must be >= 1, got {args.test_views}")
     loaded = load_scene(spec, factor=args.factor,
                         distortion=distortion_policy(args),
                         test_views=args.test_views,
