@@ -36,7 +36,6 @@ import json
 import math
 import os
 import tempfile
-import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -46,6 +45,7 @@ import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
 from nerdf.runtime.model import session_options
+from nerdf.runtime.timing import best_of  # noqa: F401  (re-exported for the sweep)
 
 MATMUL_OPS = frozenset({"MatMul", "Gemm", "FusedGemm", "FusedMatMul", "DynamicQuantizeMatMul",
                         "DynamicQuantizeLinear", "MatMulInteger", "MatMulIntegerToFloat",
@@ -128,18 +128,6 @@ def mlp_flops_per_row(model: onnx.ModelProto, stages: dict[str, str]) -> int:
 
 
 # --------------------------------------------------------------------------- timing helpers
-
-
-def best_of(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> float:
-    """Best wall time in seconds of ``repeats`` calls of fn after ``warmup`` untimed calls."""
-    for _ in range(warmup):
-        fn()
-    best = math.inf
-    for _ in range(max(1, int(repeats))):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def run_chunks(sess: ort.InferenceSession, o: np.ndarray, d: np.ndarray, chunk: int) -> None:

@@ -36,7 +36,8 @@ from nerdf.runtime.cameras import Camera, camera_rays, rays_for_pixels
 from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.files import temp_beside
 from nerdf.runtime.metrics import psnr
-from nerdf.runtime.model import session_options
+from nerdf.runtime.model import run_rays, session_options
+from nerdf.runtime.timing import best_of
 
 PARITY_TOL = 1e-4        # fp32 max |rgb_onnx - rgb_torch| allowed (DESIGN section 3)
 PARITY_RAYS = 4096
@@ -264,13 +265,9 @@ def cpu_session(model: str | Path | bytes, threads: int | None = None) -> ort.In
 
 def run_session(sess: ort.InferenceSession, o: np.ndarray, d: np.ndarray, chunk: int = EVAL_CHUNK
                 ) -> dict[str, np.ndarray]:
-    """rgb [M,3], depth [M], opacity [M] from an ORT session, chunked."""
-    parts = collections.defaultdict(list)
-    for i in range(0, o.shape[0], chunk):
-        outs = sess.run(list(contract.OUTPUTS), {"rays_o": o[i:i + chunk], "rays_d": d[i:i + chunk]})
-        for name, value in zip(contract.OUTPUTS, outs):
-            parts[name].append(value)
-    return {k: np.concatenate(v) for k, v in parts.items()}
+    """rgb [M,3], depth [M], opacity [M] from an ORT session, chunked (runtime.model.run_rays)."""
+    return run_rays(sess, np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32),
+                    chunk)
 
 
 @torch.inference_mode()
@@ -534,13 +531,7 @@ def quantize_int8(fp32_model: onnx.ModelProto, out_path: Path, per_channel: bool
 
 
 def _timed(fn, repeats: int) -> float:
-    fn()  # warm-up: allocations, arena growth, oneDNN/MLAS packing
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
+    return best_of(fn, repeats)  # one warm-up: allocations, arena growth, oneDNN/MLAS packing
 
 
 def benchmark(model_paths: dict[str, Path], module: nn.Module | None, scene: SceneInfo,

@@ -64,6 +64,23 @@ def session_options(threads: int | None = None) -> ort.SessionOptions:
     return opts
 
 
+
+def run_rays(session: ort.InferenceSession, rays_o: np.ndarray, rays_d: np.ndarray,
+             chunk: int) -> dict[str, np.ndarray]:
+    """The one chunked run of a nerdf graph: float32 rays [N, 3] through ``session``, ``chunk``
+    rays per call -> {"rgb": [N, 3], "depth": [N], "opacity": [N]} float32 (outputs preallocated,
+    so memory is the outputs plus one chunk's intermediates)."""
+    n = rays_o.shape[0]
+    out = {"rgb": np.empty((n, 3), np.float32), "depth": np.empty(n, np.float32),
+           "opacity": np.empty(n, np.float32)}
+    for i in range(0, n, chunk):
+        values = session.run(list(contract.OUTPUTS),
+                             {"rays_o": rays_o[i:i + chunk], "rays_d": rays_d[i:i + chunk]})
+        for name, value in zip(contract.OUTPUTS, values):
+            out[name][i:i + chunk] = value
+    return out
+
+
 class ModelError(ValueError):
     """A file is not a usable nerdf model (not ONNX, not ours, wrong version); names file and key."""
 
@@ -240,15 +257,7 @@ class NerdfModel:
         if not (np.isfinite(o).all() and np.isfinite(d).all()):
             raise ValueError("rays_o and rays_d must be finite in float32 (got NaN, Inf or "
                              "|x| > 3.4e38)")
-        n = o.shape[0]
-        out = {"rgb": np.empty((n, 3), np.float32), "depth": np.empty(n, np.float32),
-               "opacity": np.empty(n, np.float32)}
-        for i in range(0, n, chunk):
-            rgb, depth, opacity = self._run(o[i:i + chunk], d[i:i + chunk])
-            out["rgb"][i:i + chunk] = rgb
-            out["depth"][i:i + chunk] = depth
-            out["opacity"][i:i + chunk] = opacity
-        return out
+        return run_rays(self.session, o, d, chunk)
 
     def render_camera(self, cam: Camera, chunk: int = DEFAULT_CHUNK) -> dict[str, np.ndarray]:
         """Render a pinhole camera; rays are generated per chunk, so memory stays bounded by

@@ -17,7 +17,6 @@ import argparse
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -41,13 +40,10 @@ def default_model(folder: Path) -> Path:
 
 
 def timed_render(model, cam, repeats: int = 3) -> tuple[dict, float]:
+    from nerdf.runtime.timing import best_of
+
     out = model.render_camera(cam, chunk=65536)  # warm-up (TensorRT builds its engine here)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = model.render_camera(cam, chunk=65536)
-        best = min(best, time.perf_counter() - t0)
-    return out, 1.0 / best
+    return out, 1.0 / best_of(lambda: model.render_camera(cam, chunk=65536), repeats, warmup=0)
 
 
 def main() -> int:

@@ -370,9 +370,9 @@ def _graph_fps(student, cam, threads: int | None) -> float:
     """
     import subprocess
     import tempfile
-    import time
 
     from nerdf.runtime.model import NerdfModel
+    from nerdf.runtime.timing import best_of
     from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 
     with tempfile.TemporaryDirectory(prefix="nerdf_fps_") as tmp:
@@ -386,13 +386,7 @@ def _graph_fps(student, cam, threads: int | None) -> float:
             last = (result.stderr.strip().splitlines() or ["no message"])[-1]
             raise RuntimeError(f"size search: exporting a candidate failed: {last}")
         model = NerdfModel.open(path, "cpu", threads)
-        model.render_camera(cam)  # warm-up
-        best = float("inf")
-        for _ in range(2):
-            start = time.perf_counter()
-            model.render_camera(cam)
-            best = min(best, time.perf_counter() - start)
-    return 1.0 / best
+        return 1.0 / best_of(lambda: model.render_camera(cam), repeats=2)
 
 
 def run_teacher(args) -> int:

@@ -144,7 +144,8 @@ def composite(weights: Tensor, rgb: Tensor, t: Tensor, background: Tensor, t_bac
         rgb [R, 3], depth [R], opacity [R]
     """
     depth, opacity = composite_depth(weights, t, t_background)
-    colour = (weights[..., None] * rgb).sum(dim=1) + (1.0 - opacity)[:, None] * background
+    rest = (1.0 - opacity).clamp(min=0.0)  # never negative, as in composite_channels
+    colour = (weights[..., None] * rgb).sum(dim=1) + rest[:, None] * background
     return colour, depth, opacity
 
 
@@ -157,7 +158,7 @@ def composite_depth(weights: Tensor, t: Tensor, t_background: Tensor) -> tuple[T
         depth [R], opacity [R]
     """
     opacity = weights.sum(dim=-1)
-    depth = (weights * t).sum(dim=-1) + (1.0 - opacity) * t_background[:, 0]
+    depth = (weights * t).sum(dim=-1) + (1.0 - opacity).clamp(min=0.0) * t_background[:, 0]
     return depth, opacity
 
 
@@ -176,7 +177,9 @@ def composite_channels(weights: Tensor, values: Tensor, background: Tensor) -> T
     Returns:
         [R, C]
     """
-    rest = 1.0 - weights.sum(dim=-1, keepdim=True)
+    # The weights' sum may round a few ulps past 1; the light left for the background is never
+    # negative (else a background channel of 1 over a black sample gives rgb = -3e-8).
+    rest = (1.0 - weights.sum(dim=-1, keepdim=True)).clamp(min=0.0)
     return (values * weights[:, None, :]).sum(dim=-1) + rest * background
 
 
