@@ -11,7 +11,7 @@ from typing import Any
 
 from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
 from nerdf.bench import sweep
-from nerdf.bench.methods import DEFAULT_SIZE, PROG, QUICK_SIZE, BenchError
+from nerdf.bench.methods import DEFAULT_SIZE, PROG, QUICK_SIZE, BenchError, SweepSettings
 from nerdf.bench.sweep import log
 
 
@@ -119,8 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def settings_from_args(args) -> dict[str, Any]:
-    """Resolve defaults (full or --quick) into one plain dict, checking every option."""
+def settings_from_args(args) -> SweepSettings:
+    """Resolve defaults (full or --quick) into SweepSettings, checking every option."""
     if bool(args.data) == bool(args.scene):
         raise BenchError("give a dataset folder or --scene builtin:forward|orbit (exactly one)")
     q = args.quick
@@ -163,7 +163,7 @@ def settings_from_args(args) -> dict[str, Any]:
             raise BenchError(f"--{key.replace('_', '-')} must be >= 1")
     if args.threads is not None and args.threads < 1:
         raise BenchError(f"--threads must be >= 1, got {args.threads}")
-    return s
+    return SweepSettings(**s)
 
 
 

@@ -4,7 +4,7 @@ an encoding), the sizes swept, the constants the ratios use, and what a good poi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 from nerdf.train.student import ENCODING_DEFAULTS
@@ -106,20 +106,51 @@ def planes_methods(grid: GridSpec = GRID_FULL) -> tuple[Method, Method]:
             Method(NELF_PLANES_NAME, "rgb", grid, baseline=NELF.name))
 
 
-def sweep_methods(settings: dict) -> list[Method]:
+@dataclass
+class SweepSettings:
+    """Every option of a sweep, resolved (bench.cli.settings_from_args; full or --quick)."""
+
+    quick: bool
+    planes: bool                   # also the tri-plane students (not --no-planes)
+    size: tuple[int, int]          # FPS frame WxH
+    depths: list[int]
+    widths: list[int]
+    ks: list[int]
+    steps: int | None
+    minutes: float | None
+    batch: int
+    teacher_size: tuple[int, int]  # NeRF teacher depth x width
+    fps_frames: int
+    repeats: int
+    scene_views: int
+    scene_size: tuple[int, int]
+    gemm_rows: int
+    bank_max_uses: int
+    ablation_size: tuple[int, int]
+    teacher_steps: int | None = None
+    teacher_minutes: float | None = None
+    seed: int = 0
+    threads: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (tuples as lists), as bench.json records it."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+def sweep_methods(settings: SweepSettings) -> list[Method]:
     """The methods of the speed sweep: the paper's two, then (unless --no-planes) the planes."""
     methods = list(PAPER_METHODS)
-    if settings.get("planes", True):
-        methods += planes_methods(GRID_QUICK if settings.get("quick") else GRID_FULL)
+    if settings.planes:
+        methods += planes_methods(GRID_QUICK if settings.quick else GRID_FULL)
     return methods
 
 
-def sweep_configs(settings: dict) -> list[tuple[Method, Any]]:
+def sweep_configs(settings: SweepSettings) -> list[tuple[Method, Any]]:
     """(method, StudentConfig) of every student of the sweep: each method at every depth x width
     (x K for the fourier head), in method order."""
     return [(m, m.config(d, w, k)) for m in sweep_methods(settings)
-            for d in settings["depths"] for w in settings["widths"]
-            for k in (settings["ks"] if m.uses_k else [None])]
+            for d in settings.depths for w in settings.widths
+            for k in (settings.ks if m.uses_k else [None])]
 
 
 def size_label(depth: int, width: int, k: int | None = None) -> str:

@@ -11,7 +11,6 @@ frame; rgb is compared with the CPU provider's fp32 output.
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 

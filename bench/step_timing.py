@@ -40,7 +40,6 @@ Prints one JSON object on stdout; progress on stderr.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import platform

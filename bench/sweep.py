@@ -39,7 +39,8 @@ import platform
 import re
 import sys
 import time
-from dataclasses import asdict
+import dataclasses
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,11 +48,34 @@ import numpy as np
 
 from nerdf.bench.analysis import compute_ratios, planes_vs_paper, right_sized
 from nerdf.bench.methods import (NERDF, PAPER_DEFAULT, PROG, RATIO_KEYS, RIGHT_SIZE_TOL_DB,
-                                 BenchError, Method, sweep_configs, sweep_methods)
+                                 BenchError, Method, SweepSettings, sweep_configs, sweep_methods)
 from nerdf.bench.report import fmt, json_default, write_markdown, write_plot
 from nerdf.runtime.poses import write_text_atomic
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+@dataclass
+class SweepContext:
+    """What a sweep measures against: the data (bench.sweep._load) and where it runs."""
+
+    dataset: Any
+    scene: Any                     # SceneInfo
+    source: str                    # the dataset folder or builtin spec
+    train_cams: list
+    eval_cams: list                # held-out cameras scored (at the dataset's resolution)
+    eval_images: np.ndarray
+    eval_depths: np.ndarray | None
+    fps_cams: list                 # held-out cameras resized to the FPS frame
+    analytic: Any                  # a built-in scene's exact teacher, else None
+    given_teacher: Any             # --teacher, else None
+    out: Path | None = None
+    models: Path | None = None     # OUTDIR/models: checkpoints and ONNX files
+    threads: int | None = None
+    repeats: int = 3
+    teacher_chunk: int = 0
+    teacher_fps_rays: int = 0
+    distill_teacher: Any = None    # what the students are distilled from
 
 
 _START = time.monotonic()
@@ -130,19 +154,19 @@ def _point(method: str, size: str, depth, width, k, **extra) -> dict[str, Any]:
     return row
 
 
-def _measure_point(row: dict, onnx_path: Path, ctx: dict, chunk: int, max_rays: int,
+def _measure_point(row: dict, onnx_path: Path, ctx: SweepContext, chunk: int, max_rays: int,
                    fps_frames: int | None = None, repeats: int | None = None,
                    provider: str = "cpu") -> Any:
     """Open the model, score it and time it; fills row in place and returns the NerdfModel."""
     from nerdf.runtime.model import NerdfModel
 
-    model = NerdfModel.open(onnx_path, provider=provider, threads=ctx["threads"])
+    model = NerdfModel.open(onnx_path, provider=provider, threads=ctx.threads)
     row["mb"] = onnx_path.stat().st_size / 1e6
-    row["onnx"] = str(onnx_path.relative_to(ctx["out"]))
-    q = evaluate_model(model, ctx["eval_cams"], ctx["eval_images"], chunk)
+    row["onnx"] = str(onnx_path.relative_to(ctx.out))
+    q = evaluate_model(model, ctx.eval_cams, ctx.eval_images, chunk)
     row.update(psnr=q["psnr"], ssim=q["ssim"], psnr_per_view=[v["psnr"] for v in q["per_view"]])
-    frames = frame_rays(ctx["fps_cams"][:fps_frames or len(ctx["fps_cams"])], max_rays)
-    timing = measure_fps({"m": model}, frames, repeats or ctx["repeats"], chunk)["m"]
+    frames = frame_rays(ctx.fps_cams[:fps_frames or len(ctx.fps_cams)], max_rays)
+    timing = measure_fps({"m": model}, frames, repeats or ctx.repeats, chunk)["m"]
     row["fps"] = timing.pop("fps")
     row["timing"] = timing
     return model
@@ -151,16 +175,16 @@ def _measure_point(row: dict, onnx_path: Path, ctx: dict, chunk: int, max_rays: 
 # --------------------------------------------------------------------------- the sweep
 
 
-def _distill_one(cfg, ctx: dict, settings: dict, path: Path, overrides: dict | None = None):
+def _distill_one(cfg, ctx: SweepContext, settings: SweepSettings, path: Path, overrides: dict | None = None):
     """Distil one student with the run's shared budget; ``overrides`` set DistillConfig fields
     (the ablations' ovs / vdc_weight)."""
     from nerdf.train.distill import DistillConfig, HeldOut, distill
 
-    steps = settings["steps"]
+    steps = settings.steps
     warmup = 100 if steps is None else max(1, min(100, steps // 10))
-    dcfg = DistillConfig(steps=steps, minutes=settings["minutes"], batch_rays=settings["batch"],
+    dcfg = DistillConfig(steps=steps, minutes=settings.minutes, batch_rays=settings.batch,
                          warmup_steps=warmup, eval_every=0, checkpoint_every=0,
-                         bank_max_uses=settings["bank_max_uses"], seed=settings["seed"],
+                         bank_max_uses=settings.bank_max_uses, seed=settings.seed,
                          **(overrides or {}))
     last = [time.monotonic()]
 
@@ -169,13 +193,13 @@ def _distill_one(cfg, ctx: dict, settings: dict, path: Path, overrides: dict | N
             last[0] = time.monotonic()
             log(f"   step {step}/{total or '?'}: " + ", ".join(f"{k} {v}" for k, v in info.items()))
 
-    held = HeldOut(ctx["eval_cams"], ctx["eval_images"], ctx.get("eval_depths"))
-    metrics, student = distill(ctx["distill_teacher"], ctx["train_cams"], held, ctx["scene"], cfg,
+    held = HeldOut(ctx.eval_cams, ctx.eval_images, ctx.eval_depths)
+    metrics, student = distill(ctx.distill_teacher, ctx.train_cams, held, ctx.scene, cfg,
                                dcfg, path, progress=progress, log=log)
     return metrics, student.eval()
 
 
-def bench_student(method: Method, cfg, ctx: dict, settings: dict, args, int8: bool
+def bench_student(method: Method, cfg, ctx: SweepContext, settings: SweepSettings, args, int8: bool
                   ) -> tuple[dict, Any]:
     """Distil, export, score and time one student (``cfg``, a StudentConfig of ``method``).
     Returns (row, student)."""
@@ -187,14 +211,14 @@ def bench_student(method: Method, cfg, ctx: dict, settings: dict, args, int8: bo
                  encoding=method.encoding(cfg), baseline=method.baseline,
                  grid=asdict(method.grid) if method.grid is not None else None)
     stem = method.stem(cfg)
-    metrics, student = _distill_one(cfg, ctx, settings, ctx["models"] / f"{stem}.pt")
+    metrics, student = _distill_one(cfg, ctx, settings, ctx.models / f"{stem}.pt")
     row.update(params=int(student.n_params()), flops_per_ray=int(student.flops_per_ray()),
                train_steps=int(metrics["steps"]), train_seconds=float(metrics["wall_seconds"]),
                psnr_torch=metrics["held_out"].get("psnr"))
-    onnx_path = ctx["models"] / f"{stem}.onnx"
+    onnx_path = ctx.models / f"{stem}.onnx"
     try:
         report = export_student(student, onnx_path, int8=int8, bench=False,
-                                held_out_rays=HeldOut(ctx["eval_cams"], ctx["eval_images"]))
+                                held_out_rays=HeldOut(ctx.eval_cams, ctx.eval_images))
     except ExportError as err:
         row["status"] = f"export failed: {_one_line(err, 400)}"
         return row, student
@@ -206,26 +230,26 @@ def bench_student(method: Method, cfg, ctx: dict, settings: dict, args, int8: bo
     return row, student
 
 
-def nerf_teacher(ctx: dict, settings: dict, args):
+def nerf_teacher(ctx: SweepContext, settings: SweepSettings, args):
     """The NeRF teacher: --teacher when it is one, else trained briefly here. Returns
     (teacher module, info dict)."""
     from nerdf.train.teacher_training import train_teacher
     from nerdf.train.teachers import load_teacher
 
-    given = ctx.get("given_teacher")
+    given = ctx.given_teacher
     if given is not None and type(given).__name__ == "NerfTeacher":
         return given, {"source": str(args.teacher), "trained_here": False}
-    depth, width = settings["teacher_size"]
-    path = ctx["models"] / "teacher_nerf.pt"
-    steps, minutes = settings["teacher_steps"], settings["teacher_minutes"]
+    depth, width = settings.teacher_size
+    path = ctx.models / "teacher_nerf.pt"
+    steps, minutes = settings.teacher_steps, settings.teacher_minutes
     log(f"training the NeRF teacher {depth}x{width} (64 + 128 samples) for "
          f"{f'{steps} steps' if steps else f'{minutes} min'}")
-    metrics = train_teacher(ctx["dataset"], model_type="nerf", out_path=path, steps=steps,
-                            minutes=minutes, batch_rays=256 if settings["quick"] else None,
-                            seed=settings["seed"], log=lambda m: log("   " + m),
+    metrics = train_teacher(ctx.dataset, model_type="nerf", out_path=path, steps=steps,
+                            minutes=minutes, batch_rays=256 if settings.quick else None,
+                            seed=settings.seed, log=lambda m: log("   " + m),
                             config={"depth": depth, "width": width},
                             eval_every=max(1, steps // 5) if steps else 200, eval_views=1,
-                            eval_stride=8, final_eval_stride=1 if settings["quick"] else 4,
+                            eval_stride=8, final_eval_stride=1 if settings.quick else 4,
                             checkpoint_every_s=600.0)
     return load_teacher(path), {"source": "trained here", "trained_here": True,
                                 "steps": metrics["steps"],
@@ -233,7 +257,7 @@ def nerf_teacher(ctx: dict, settings: dict, args):
                                 "psnr_torch": metrics.get("psnr_test")}
 
 
-def bench_nerf_teacher(teacher, info: dict, ctx: dict, args) -> list[dict]:
+def bench_nerf_teacher(teacher, info: dict, ctx: SweepContext, args) -> list[dict]:
     """Rows for the NeRF teacher exported with 64 coarse samples and with 64 + 128."""
     from nerdf.export.onnx_export import ExportError, export_teacher
 
@@ -250,13 +274,13 @@ def bench_nerf_teacher(teacher, info: dict, ctx: dict, args) -> list[dict]:
         row = _point("NeRF teacher", label, cfg["depth"], cfg["width"], None,
                      params=int(net_params), flops_per_ray=int(module.flops_per_ray()),
                      samples=int(n), teacher=info)
-        path = ctx["models"] / f"teacher_nerf_{label.replace('+', '_')}.onnx"
+        path = ctx.models / f"teacher_nerf_{label.replace('+', '_')}.onnx"
         log(f"NeRF teacher {label} samples: export and measure")
         try:
             report = export_teacher(module, path, bench=False, n_parity_rays=1024)
             row["parity_max_abs"] = report["parity_max_abs"]
             _measure_point(row, path, ctx, args.teacher_chunk, args.teacher_fps_rays,
-                           fps_frames=1, repeats=min(2, ctx["repeats"]))
+                           fps_frames=1, repeats=min(2, ctx.repeats))
         except ExportError as err:
             row["status"] = f"export failed: {_one_line(err, 400)}"
         rows.append(row)
@@ -264,20 +288,20 @@ def bench_nerf_teacher(teacher, info: dict, ctx: dict, args) -> list[dict]:
     return rows
 
 
-def bench_grid_teacher(ctx: dict) -> dict:
+def bench_grid_teacher(ctx: SweepContext) -> dict:
     """Try to export the grid teacher (--teacher when it is one, else an untrained one of this
     scene: whether a graph exports does not depend on its weights)."""
     from nerdf.export.onnx_export import export_module
     from nerdf.train.grid_teacher import GridTeacher
 
-    given = ctx.get("given_teacher")
+    given = ctx.given_teacher
     trained = given is not None and type(given).__name__ == "GridTeacher"
-    grid = given if trained else GridTeacher({}, ctx["scene"])
+    grid = given if trained else GridTeacher({}, ctx.scene)
     row = _point("grid teacher", f"{grid.config.get('n_samples', '?')} samples", None, None, None,
                  params=int(grid.n_params()), trained=trained)
-    meta = {"head": "nerf", "scene": ctx["scene"], "model": {"type": "grid", **dict(grid.config)},
+    meta = {"head": "nerf", "scene": ctx.scene, "model": {"type": "grid", **dict(grid.config)},
             "flops_per_ray": 0}
-    path = ctx["models"] / "teacher_grid.onnx"
+    path = ctx.models / "teacher_grid.onnx"
     try:
         with _quiet():  # the exporters print pages of diagnostics when a graph fails
             export_module(grid.eval(), meta, path, bench=False, n_parity_rays=1024)
@@ -289,7 +313,7 @@ def bench_grid_teacher(ctx: dict) -> dict:
                          "grid teacher with --teacher to measure it")
         path.unlink(missing_ok=True)
         return row
-    _measure_point(row, path, ctx, ctx["teacher_chunk"], ctx["teacher_fps_rays"], fps_frames=1)
+    _measure_point(row, path, ctx, ctx.teacher_chunk, ctx.teacher_fps_rays, fps_frames=1)
     return row
 
 
@@ -334,69 +358,69 @@ def _row_summary(row: dict) -> str:
 # --------------------------------------------------------------------------- the run
 
 
-def _load(args, settings: dict) -> dict:
+def _load(args, settings: SweepSettings) -> SweepContext:
     """Dataset, cameras and teachers into a context dict."""
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
     from nerdf.train.teachers import load_teacher
 
     if not args.scene and not Path(args.data).is_dir():
         raise BenchError(f"{args.data}: dataset folder not found")
-    w, h = settings["scene_size"]
+    w, h = settings.scene_size
     loaded = load_scene(args.scene or args.data, factor=args.factor, log=log,
-                        builtin_options=BuiltinOptions(args.cache, settings["scene_views"], w, h,
-                                                       settings["seed"]))
+                        builtin_options=BuiltinOptions(args.cache, settings.scene_views, w, h,
+                                                       settings.seed))
     dataset, analytic, source = loaded.dataset, loaded.analytic, loaded.source
     train_cams, _ = dataset.subset("train")
     test_cams, test_images = dataset.subset("test")
     if not test_cams:
         raise BenchError(f"{source}: the dataset has no test views to score on")
     n_eval = min(len(test_cams), args.eval_views or len(test_cams))
-    w, h = settings["size"]
+    w, h = settings.size
     given = load_teacher(args.teacher) if args.teacher else None
-    return {"dataset": dataset, "scene": dataset.scene, "source": source,
-            "train_cams": train_cams, "eval_cams": test_cams[:n_eval],
-            "eval_images": test_images[:n_eval],
-            "eval_depths": (dataset.depths[dataset.split["test"]][:n_eval]
-                            if dataset.depths is not None else None),
-            "fps_cams": [c.resized(w, h) for c in test_cams[:settings["fps_frames"]]],
-            "analytic": analytic, "given_teacher": given}
+    return SweepContext(
+        dataset=dataset, scene=dataset.scene, source=source, train_cams=train_cams,
+        eval_cams=test_cams[:n_eval], eval_images=test_images[:n_eval],
+        eval_depths=(dataset.depths[dataset.split["test"]][:n_eval]
+                     if dataset.depths is not None else None),
+        fps_cams=[c.resized(w, h) for c in test_cams[:settings.fps_frames]],
+        analytic=analytic, given_teacher=given)
 
 
-def _reference_config(settings: dict):
+def _reference_config(settings: SweepSettings):
     d, w, k = PAPER_DEFAULT
-    depth = min(settings["depths"], key=lambda v: abs(v - d))
-    width = min(settings["widths"], key=lambda v: abs(math.log(v / w)))
-    return depth, width, min(settings["ks"], key=lambda v: abs(v - k))
+    depth = min(settings.depths, key=lambda v: abs(v - d))
+    width = min(settings.widths, key=lambda v: abs(math.log(v / w)))
+    return depth, width, min(settings.ks, key=lambda v: abs(v - k))
 
 
-def _precision_and_providers(ref_row: dict, ctx: dict, args) -> dict:
+def _precision_and_providers(ref_row: dict, ctx: SweepContext, args) -> dict:
     """int8 copy and OpenVINO EP of the reference NeRDF, timed interleaved with its fp32 CPU run."""
     import onnxruntime as ort
 
     from nerdf.runtime.model import NerdfModel
 
     out: dict[str, dict] = {"int8": {}, "openvino": {}}
-    fp32_path = ctx["out"] / ref_row["onnx"]
+    fp32_path = ctx.out / ref_row["onnx"]
     int8_path = fp32_path.with_name(fp32_path.name[:-5] + ".int8.onnx")
-    models = {"fp32": NerdfModel.open(fp32_path, "cpu", ctx["threads"])}
+    models = {"fp32": NerdfModel.open(fp32_path, "cpu", ctx.threads)}
     quality = {"fp32": {"psnr": ref_row["psnr"], "ssim": ref_row["ssim"]}}
     if int8_path.is_file():
-        models["int8"] = NerdfModel.open(int8_path, "cpu", ctx["threads"])
-        quality["int8"] = evaluate_model(models["int8"], ctx["eval_cams"], ctx["eval_images"],
+        models["int8"] = NerdfModel.open(int8_path, "cpu", ctx.threads)
+        quality["int8"] = evaluate_model(models["int8"], ctx.eval_cams, ctx.eval_images,
                                          args.chunk)
     else:
         out["int8"] = {"status": f"no int8 copy was written ({ref_row.get('status')})"}
     if "OpenVINOExecutionProvider" in ort.get_available_providers():
         try:
-            models["openvino"] = NerdfModel.open(fp32_path, "openvino", ctx["threads"])
-            quality["openvino"] = evaluate_model(models["openvino"], ctx["eval_cams"],
-                                                 ctx["eval_images"], args.chunk)
+            models["openvino"] = NerdfModel.open(fp32_path, "openvino", ctx.threads)
+            quality["openvino"] = evaluate_model(models["openvino"], ctx.eval_cams,
+                                                 ctx.eval_images, args.chunk)
         except Exception as err:  # a provider that fails to start is a result, not a crash
             out["openvino"] = {"status": f"OpenVINO EP failed: {_one_line(err)}"}
     else:
         out["openvino"] = {"status": "not installed (onnxruntime has no OpenVINOExecutionProvider;"
                                      " the onnxruntime-openvino wheel provides it)"}
-    timing = measure_fps(models, frame_rays(ctx["fps_cams"], args.fps_rays), ctx["repeats"],
+    timing = measure_fps(models, frame_rays(ctx.fps_cams, args.fps_rays), ctx.repeats,
                          args.chunk)
     for name in models:
         if name == "fp32":
@@ -404,13 +428,13 @@ def _precision_and_providers(ref_row: dict, ctx: dict, args) -> dict:
         out[name] = {"model": ref_row["size"], "fps": timing[name]["fps"],
                      "fps_fp32": timing["fp32"]["fps"], "psnr": quality[name]["psnr"],
                      "ssim": quality[name]["ssim"], "psnr_fp32": quality["fp32"]["psnr"],
-                     "file": str((int8_path if name == "int8" else fp32_path).relative_to(ctx["out"])),
+                     "file": str((int8_path if name == "int8" else fp32_path).relative_to(ctx.out)),
                      "mb": (int8_path if name == "int8" else fp32_path).stat().st_size / 1e6,
                      "provider": models[name].providers[0]}
     return out
 
 
-def run(args, settings: dict) -> int:
+def run(args, settings: SweepSettings) -> int:
     """The speed/accuracy sweep (or, with --ablations, the paper's tables) with ``settings``
     (bench.cli.settings_from_args); writes OUTDIR/bench.json, bench.md and psnr_vs_fps.png."""
     import onnxruntime as ort
@@ -419,11 +443,11 @@ def run(args, settings: dict) -> int:
     from nerdf.bench import profiling
 
     t_start = time.monotonic()
-    settings["seed"] = args.seed
+    settings.seed = args.seed
     if args.threads:
         torch.set_num_threads(args.threads)
     threads = args.threads or torch.get_num_threads()
-    settings["threads"] = threads
+    settings.threads = threads
     out = args.output
     out.mkdir(parents=True, exist_ok=True)
     models_dir = out / "models"
@@ -431,22 +455,23 @@ def run(args, settings: dict) -> int:
     load_start = [round(v, 2) for v in os.getloadavg()]
 
     ctx = _load(args, settings)
-    ctx.update(out=out, models=models_dir, threads=threads, repeats=settings["repeats"],
-               teacher_chunk=args.teacher_chunk, teacher_fps_rays=args.teacher_fps_rays)
-    log(f"{ctx['source']}: {len(ctx['train_cams'])} train / {len(ctx['eval_cams'])} held-out "
-         f"views; FPS at {settings['size'][0]}x{settings['size'][1]}, {threads} threads")
+    ctx = dataclasses.replace(ctx, out=out, models=models_dir, threads=threads,
+                              repeats=settings.repeats, teacher_chunk=args.teacher_chunk,
+                              teacher_fps_rays=args.teacher_fps_rays)
+    log(f"{ctx.source}: {len(ctx.train_cams)} train / {len(ctx.eval_cams)} held-out "
+         f"views; FPS at {settings.size[0]}x{settings.size[1]}, {threads} threads")
 
     if args.ablations:
         return run_ablation_study(args, settings, ctx, t_start)
     teacher, teacher_info = nerf_teacher(ctx, settings, args)
-    if ctx["analytic"] is not None:
-        ctx["distill_teacher"] = ctx["analytic"]
-        distill_from = f"the analytic field of {ctx['source']}"
-    elif ctx["given_teacher"] is not None:
-        ctx["distill_teacher"] = ctx["given_teacher"]
+    if ctx.analytic is not None:
+        ctx.distill_teacher = ctx.analytic
+        distill_from = f"the analytic field of {ctx.source}"
+    elif ctx.given_teacher is not None:
+        ctx.distill_teacher = ctx.given_teacher
         distill_from = f"--teacher {args.teacher}"
     else:
-        ctx["distill_teacher"] = teacher
+        ctx.distill_teacher = teacher
         distill_from = "the NeRF teacher trained in this run"
 
     ref_dwk = _reference_config(settings)
@@ -477,11 +502,11 @@ def run(args, settings: dict) -> int:
     if reference_row is not None and reference_row["status"] == "ok":
         log(f"profiling the reference NeRDF {reference_row['size']} (stages, GEMM ceiling, "
              "PyTorch eager)")
-        fr = frame_rays(ctx["fps_cams"][:1])[0]
+        fr = frame_rays(ctx.fps_cams[:1])[0]
         try:
             stages = profiling.stage_breakdown(out / reference_row["onnx"], reference_student,
                                                fr["rays_o"], fr["rays_d"], threads, args.chunk,
-                                               settings["repeats"], settings["gemm_rows"])
+                                               settings.repeats, settings.gemm_rows)
             stages["model"] = f"NeRDF {reference_row['size']}"
         except ValueError as err:
             stages = {"status": f"profiling failed: {_one_line(err)}"}
@@ -529,34 +554,34 @@ def run(args, settings: dict) -> int:
     return 0
 
 
-def _run_header(args, settings: dict, ctx: dict, distill_from: str) -> dict[str, Any]:
+def _run_header(args, settings: SweepSettings, ctx: SweepContext, distill_from: str) -> dict[str, Any]:
     """The keys every bench.json starts with: command, scene, teacher, settings, budget, eval."""
     return {
         "version": 1,
         "command": " ".join([PROG, *(sys.argv[1:] if args.argv is None else args.argv)]),
-        "scene": ctx["source"], "distilled_from": distill_from,
-        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()},
-        "budget": (f"{settings['steps']} steps" if settings["steps"] else
-                   f"{settings['minutes']} min") + f", batch {settings['batch']} rays",
-        "eval": {"views": len(ctx["eval_cams"]),
-                 "size": f"{ctx['eval_cams'][0].width}x{ctx['eval_cams'][0].height}"},
+        "scene": ctx.source, "distilled_from": distill_from,
+        "settings": settings.to_dict(),
+        "budget": (f"{settings.steps} steps" if settings.steps else
+                   f"{settings.minutes} min") + f", batch {settings.batch} rays",
+        "eval": {"views": len(ctx.eval_cams),
+                 "size": f"{ctx.eval_cams[0].width}x{ctx.eval_cams[0].height}"},
     }
 
 
-def run_ablation_study(args, settings: dict, ctx: dict, t_start: float) -> int:
+def run_ablation_study(args, settings: SweepSettings, ctx: SweepContext, t_start: float) -> int:
     """--ablations: distil every variant of bench/ablations.py and write its tables."""
     from nerdf.bench import ablations
     from nerdf.train.student import StudentConfig
 
-    if ctx["analytic"] is not None:
-        ctx["distill_teacher"], distill_from = ctx["analytic"], f"the analytic field of {ctx['source']}"
-    elif ctx["given_teacher"] is not None:
-        ctx["distill_teacher"], distill_from = ctx["given_teacher"], f"--teacher {args.teacher}"
+    if ctx.analytic is not None:
+        ctx.distill_teacher, distill_from = ctx.analytic, f"the analytic field of {ctx.source}"
+    elif ctx.given_teacher is not None:
+        ctx.distill_teacher, distill_from = ctx.given_teacher, f"--teacher {args.teacher}"
     else:
         raise BenchError("--ablations on a dataset needs --teacher (a trained teacher checkpoint)")
-    depth, width = settings["ablation_size"]
+    depth, width = settings.ablation_size
     base = StudentConfig(head="fourier", depth=depth, width=width,
-                         n_fourier=min(settings["ks"], key=lambda k: abs(k - PAPER_DEFAULT[2])))
+                         n_fourier=min(settings.ks, key=lambda k: abs(k - PAPER_DEFAULT[2])))
 
     def distil(cfg, overrides, path):
         metrics, _ = _distill_one(cfg, ctx, settings, path, overrides)
@@ -564,12 +589,12 @@ def run_ablation_study(args, settings: dict, ctx: dict, t_start: float) -> int:
              f"{metrics['wall_seconds']:.0f} s")
         return metrics
 
-    study = ablations.run_ablations(base, distil, ctx["models"], log)
+    study = ablations.run_ablations(base, distil, ctx.models, log)
     result = {**_run_header(args, settings, ctx, distill_from),
               "ablations": study, "seconds": round(time.monotonic() - t_start, 1)}
-    out = ctx["out"]
+    out = ctx.out
     write_text_atomic(out / "bench.json", json.dumps(result, indent=2, default=json_default))
-    lines = [f"# nerdf-bench --ablations: {ctx['source']}", "",
+    lines = [f"# nerdf-bench --ablations: {ctx.source}", "",
              f"`{result['command']}`", "", f"Distilled from {distill_from}; {result['budget']}; "
              f"{result['eval']['views']} held-out views at {result['eval']['size']}.", ""]
     write_text_atomic(out / "bench.md", "\n".join(lines + ablations.markdown(study)) + "\n")

@@ -1,6 +1,7 @@
 """nerdf-bench: the --quick run on the tiny built-in scene writes every key, a table and a PNG;
 plus the pure pieces (stage classification, right-sizing, equal-FPS comparison)."""
 
+import dataclasses
 import json
 import math
 import struct
@@ -109,7 +110,7 @@ def test_no_planes_and_ablations_keep_the_paper_encoding():
     args = cli.build_parser().parse_args(["--scene", "builtin:forward", "-o", "x", "--quick"])
     names = [m.name for m in bench_methods.sweep_methods(cli.settings_from_args(args))]
     assert names == ["NeRDF", "NeLF", "NeRDF+planes", "NeLF+planes"]
-    configs = bench_methods.sweep_configs({**cli.settings_from_args(args), "ks": [4, 8]})
+    configs = bench_methods.sweep_configs(dataclasses.replace(cli.settings_from_args(args), ks=[4, 8]))
     planes = [cfg for m, cfg in configs if m.name == "NeRDF+planes"]
     assert [c.n_fourier for c in planes] == [4, 8, 4, 8] and all(c.grid == "planes" for c in planes)
     assert all(cfg.grid == "none" for m, cfg in configs if m.grid is None)
