@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from .cameras import Camera
-from .pose_checks import (PoseError, angle, check_pose, fail, focal_from_fov, json_kind,
+from .checks import (PoseError, angle, check_pose, fail, focal_from_fov, json_kind,
                           make_camera, number, pose, positive, side)
 
 LLFF = "llff poses_bounds.npy"

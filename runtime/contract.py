@@ -15,9 +15,10 @@ file and the checkpoint it came from describe the scene identically.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
+
+from . import checks
 
 FORMAT_VERSION = 1
 INPUTS = ("rays_o", "rays_d")
@@ -42,13 +43,7 @@ class ContractError(ValueError):
 def _number(value: Any, field: str) -> float:
     """A finite float from a scene field (a file's JSON or a checkpoint); ContractError naming
     the field otherwise."""
-    try:
-        x = float(value)
-    except (TypeError, ValueError, OverflowError):
-        raise ContractError(f"scene.{field} must be a number, got {value!r:.60}") from None
-    if not math.isfinite(x):
-        raise ContractError(f"scene.{field} must be finite, got {x}")
-    return x
+    return checks.number(value, "", f"scene.{field}", error=ContractError)
 
 
 # How far a world_from_file's bottom row may be from 0 0 0 1, and its rotation part (divided by

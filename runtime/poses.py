@@ -42,7 +42,7 @@ from . import capture_files
 from .cameras import Camera, CameraError
 from .capture_files import llff_to_opengl  # noqa: F401  (re-exported for callers)
 from .files import write_text_atomic  # noqa: F401  (re-exported for callers)
-from .pose_checks import (BOTTOM_ROW_TOL, MAX_PIXELS, ORTHO_TOL, PoseError, angle, check_area, check_pose, fail,  # noqa: F401
+from .checks import (BOTTOM_ROW_TOL, MAX_PIXELS, ORTHO_TOL, PoseError, angle, check_area, check_pose, fail,  # noqa: F401
                           focal_from_fov, json_kind, make_camera, number, pose, positive, side)
 from .pose_stats import estimate_up, look_at_centre
 

@@ -43,11 +43,11 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from nerdf.runtime import capture_files
+from nerdf.runtime import capture_files, checks
 from nerdf.runtime.cameras import Camera, CameraError
 from nerdf.runtime.capture_files import CaptureFile, CaptureView
 from nerdf.runtime.contract import ContractError, SceneInfo
-from nerdf.runtime.pose_checks import PoseError
+from nerdf.runtime.checks import PoseError
 # The capture files are read in one place, torch-free: runtime.capture_files, the readers
 # nerdf-render uses on the same files. average_pose is re-exported for callers of this module.
 from nerdf.runtime.poses import IMAGE_DIRS, average_pose
@@ -191,9 +191,7 @@ def _read_npy(path: Path, mmap: bool = False) -> np.ndarray:
 
 def _number(value: Any, where: str) -> float:
     """A finite float from a JSON value; ``where`` names the file and key for the error."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise DatasetError(f"{where} must be a finite number, got {value!r}")
-    return float(value)
+    return checks.number(value, "", where, error=DatasetError)
 
 
 def _read_capture(read: Callable[[Path], CaptureFile], path: Path) -> CaptureFile:
@@ -285,13 +283,7 @@ def _list_images(folder: Path) -> list[Path]:
 
 def _whole(value: Any, name: str, minimum: int = 1) -> int | None:
     """An optional integer option >= minimum (None passes through)."""
-    if value is None:
-        return None
-    ok = (isinstance(value, (int, np.integer, float)) and not isinstance(value, bool)
-          and math.isfinite(value) and int(value) == value and value >= minimum)
-    if not ok:
-        raise DatasetError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+    return None if value is None else checks.whole(value, "", name, minimum, DatasetError)
 
 
 def _check_background(background: Any) -> np.ndarray | None:

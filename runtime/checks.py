@@ -1,6 +1,11 @@
-"""Checks shared by every pose reader, torch-free: numbers, sizes, angles, 4x4 poses and the
-camera they build. Each failure raises PoseError whose message names the location (file, frame)
-and the field, e.g. ``camera_path.json: frame 3: camera_to_world must have 16 numbers ..., got 15``.
+"""The one validator module, torch-free (in the style of kornia's ``core/check.py``): numbers,
+whole numbers, image sides, angles, 4x4 poses and the camera they build.
+
+Every check takes the location (file, frame; may be empty) and the field, and raises an error
+whose message names both, e.g. ``camera_path.json: frame 3: camera_to_world must have 16 numbers
+..., got 15``. The error type is PoseError unless ``error=`` gives the caller's own (the dataset
+loader's DatasetError, the contract's ContractError), so each stage keeps its exception type and
+all of them word the same failure the same way.
 """
 
 from __future__ import annotations
@@ -26,8 +31,9 @@ class PoseError(ValueError):
     """A pose file or camera description is invalid; the message names file, frame and field."""
 
 
-def fail(loc: str, msg: str) -> PoseError:
-    return PoseError(f"{loc}: {msg}" if loc else msg)
+def fail(loc: str, msg: str, error: type[ValueError] = PoseError) -> ValueError:
+    """``error("loc: msg")`` (just msg without a location), to raise."""
+    return error(f"{loc}: {msg}" if loc else msg)
 
 
 def json_kind(value: Any) -> str:
@@ -47,17 +53,27 @@ def json_kind(value: Any) -> str:
     return type(value).__name__
 
 
-def number(value: Any, loc: str, field: str) -> float:
+def number(value: Any, loc: str, field: str, error: type[ValueError] = PoseError) -> float:
     """A finite real number (JSON number; booleans and strings are refused)."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise fail(loc, f"{field} must be a number, got {json_kind(value)}")
+        raise fail(loc, f"{field} must be a number, got {json_kind(value)}", error)
     try:
         x = float(value)
     except OverflowError:
-        raise fail(loc, f"{field} is too large to be a float") from None
+        raise fail(loc, f"{field} is too large to be a float", error) from None
     if not math.isfinite(x):
-        raise fail(loc, f"{field} must be finite, got {x}")
+        raise fail(loc, f"{field} must be finite, got {x}", error)
     return x
+
+
+def whole(value: Any, loc: str, field: str, minimum: int = 1,
+          error: type[ValueError] = PoseError) -> int:
+    """An integer >= ``minimum`` (integral floats such as 4.0 pass; booleans do not)."""
+    ok = (isinstance(value, (int, np.integer, float)) and not isinstance(value, bool)
+          and math.isfinite(value) and int(value) == value and value >= minimum)
+    if not ok:
+        raise fail(loc, f"{field} must be an integer >= {minimum}, got {value!r:.40}", error)
+    return int(value)
 
 
 def positive(value: Any, loc: str, field: str) -> float:
