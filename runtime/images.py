@@ -10,6 +10,7 @@ target, so a crash or a full disk never leaves a half-written image under the fi
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from pathlib import Path
@@ -242,8 +243,9 @@ def depth_to_png(path: str | os.PathLike, depth: np.ndarray, opacity: np.ndarray
 # --------------------------------------------------------------------------- reading
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """Read any image OpenImageIO knows as float32 [H, W, C] (8-bit data scaled to [0, 1])."""
+@contextlib.contextmanager
+def _opened(path: str | os.PathLike):
+    """An OpenImageIO ImageInput on ``path``, closed afterwards; ImageError naming the file."""
     path = Path(path)
     if not path.is_file():
         raise ImageError(f"{path}: image file not found")
@@ -251,39 +253,32 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     if inp is None:
         raise ImageError(f"{path}: cannot open image ({oiio.geterror().strip()})")
     try:
+        yield inp
+    finally:
+        inp.close()
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read any image OpenImageIO knows as float32 [H, W, C] (8-bit data scaled to [0, 1])."""
+    with _opened(path) as inp:
         spec = inp.spec()
         pixels = inp.read_image(0, 0, 0, spec.nchannels, "float")
         if pixels is None:
             raise ImageError(f"{path}: cannot read pixels ({inp.geterror().strip()})")
         return np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
-    finally:
-        inp.close()
 
 
 def channel_names(path: str | os.PathLike) -> list[str]:
     """The channel names of an image file (e.g. ["R", "G", "B", "A", "Z"])."""
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise ImageError(f"{path}: cannot open image ({oiio.geterror().strip()})")
-    try:
+    with _opened(path) as inp:
         return list(inp.spec().channelnames)
-    finally:
-        inp.close()
 
 
 def image_header(path: str | os.PathLike) -> tuple[int, int, int]:
     """(width, height, channels) of an image file from its header alone (no pixels decoded)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ImageError(f"{path}: image file not found")
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise ImageError(f"{path}: cannot open image ({oiio.geterror().strip()})")
-    try:
+    with _opened(path) as inp:
         spec = inp.spec()
         return int(spec.width), int(spec.height), int(spec.nchannels)
-    finally:
-        inp.close()
 
 
 def image_size(path: str | os.PathLike) -> tuple[int, int]:
