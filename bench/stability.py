@@ -31,6 +31,7 @@ charts extrapolation.png, sparse.png, regions.png.
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass, field
 import json
 import math
 import sys
@@ -56,7 +57,7 @@ class StabilityError(ValueError):
     """A suite option is invalid; the message names the option."""
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclass(frozen=True)
 class Case:
     """One suite configuration. ``source`` is "builtin:<rig>" or a dataset folder."""
 
@@ -79,8 +80,47 @@ def _floats(text: str, option: str) -> list[float]:
     return sorted(set(values))
 
 
-def stability_settings(args) -> dict[str, Any]:
-    """The suite's budgets (full or --quick) as one plain dict, every option checked."""
+@dataclass
+class StabilitySettings:
+    """The suite's budgets, resolved (stability_settings; full or --quick)."""
+
+    quick: bool
+    seeds: int
+    scene_size: tuple[int, int]
+    scene_views: int
+    orbit_views: int
+    sparse: list[int]              # training-view counts of the sparse cases
+    factors: list[float]           # pose displacement factors of the extrapolation study
+    teacher: dict[str, int]        # the NeRF teacher's size
+    teacher_steps: int
+    teacher_batch: int
+    student: tuple[int, int, int]  # depth, width, K
+    student_samples: int
+    steps: int
+    batch: int
+    real: list[str]                # real captures (--real / DATA)
+    factor: int                    # their image downscale factor
+    directions: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (tuples as lists), as stability.json and the journal record it."""
+        return {k: (list(v) if isinstance(v, tuple) else v)
+                for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclass
+class StabilityContext:
+    """Where the suite runs and what it loaded: the models folder, threads, the datasets and
+    evaluation views of every case."""
+
+    models: Path
+    threads: int
+    datasets: dict = field(default_factory=dict)   # case name -> (dataset, analytic or None)
+    views: dict = field(default_factory=dict)      # case name -> evaluation views
+
+
+def stability_settings(args) -> StabilitySettings:
+    """The suite's budgets (full or --quick), every option checked."""
     q = bool(args.quick)
     s = {
         "quick": q,
@@ -118,14 +158,14 @@ def stability_settings(args) -> dict[str, Any]:
     if args.scene:
         raise StabilityError("--suite stability builds its own built-in cases; drop --scene "
                              "(real captures go in --real)")
-    return s
+    return StabilitySettings(**s)
 
 
-def suite_cases(settings: dict) -> list[Case]:
+def suite_cases(settings: StabilitySettings) -> list[Case]:
     cases = [Case("forward", "builtin:forward", extrapolate=True)]
-    cases += [Case(f"sparse-{n}", "builtin:forward", n_train=n) for n in settings["sparse"]]
+    cases += [Case(f"sparse-{n}", "builtin:forward", n_train=n) for n in settings.sparse]
     cases.append(Case("orbit", "builtin:orbit"))
-    cases += [Case(f"real:{Path(p).name}", p) for p in settings["real"]]
+    cases += [Case(f"real:{Path(p).name}", p) for p in settings.real]
     return cases
 
 
@@ -260,27 +300,27 @@ def _renderers(teacher, onnx: dict[str, Path], threads: int) -> dict[str, Callab
 # --------------------------------------------------------------------------- one case, one seed
 
 
-def _load_case(case: Case, settings: dict, cache: Path, log) -> tuple[Any, Any]:
+def _load_case(case: Case, settings: StabilitySettings, cache: Path, log) -> tuple[Any, Any]:
     """(dataset with the case's training split and pose statistics, the exact analytic teacher
     of a built-in case or None)."""
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
-    w, h = settings["scene_size"]
-    views = settings["orbit_views"] if case.source.endswith("orbit") else settings["scene_views"]
+    w, h = settings.scene_size
+    views = settings.orbit_views if case.source.endswith("orbit") else settings.scene_views
     try:
-        loaded = load_scene(case.source, factor=settings["factor"], n_train=case.n_train,
+        loaded = load_scene(case.source, factor=settings.factor, n_train=case.n_train,
                             builtin_options=BuiltinOptions(cache, views, w, h, 0), log=log)
     except ValueError as err:
         raise StabilityError(f"{case.name}: {err}") from None
     return loaded.dataset, loaded.analytic
 
 
-def train_key(case: Case, seed: int, settings: dict, n_train: int) -> dict[str, Any]:
+def train_key(case: Case, seed: int, settings: StabilitySettings, n_train: int) -> dict[str, Any]:
     """Everything the trained models of one case and seed depend on (not how they are scored)."""
     keys = ("teacher", "teacher_steps", "teacher_batch", "student", "student_samples", "steps",
             "batch", "scene_size", "scene_views", "orbit_views", "factor")
     return json.loads(json.dumps({"case": dataclasses.asdict(case), "seed": seed,
-                                  "n_train": n_train, **{k: settings[k] for k in keys}}))
+                                  "n_train": n_train, **{k: getattr(settings, k) for k in keys}}))
 
 
 def _reusable(marker: Path, key: dict, files) -> dict | None:
@@ -296,7 +336,7 @@ def _mark_trained(marker: Path, key: dict, training: dict) -> None:
                                          default=json_default))
 
 
-def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
+def train_models(case: Case, seed: int, settings: StabilitySettings, dataset, folder: Path,
                  log: Callable[[str], None] = lambda m: None) -> tuple[dict, Any, dict[str, Path]]:
     """The NeRF teacher, then NeRDF and NeLF distilled from it and exported (fp32 + int8).
 
@@ -324,9 +364,9 @@ def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
     t0 = time.monotonic()
     try:
         metrics = train_teacher(dataset, "nerf", folder / "teacher.pt",
-                                steps=settings["teacher_steps"], batch_rays=settings["teacher_batch"],
-                                seed=seed, log=lambda m: None, config=dict(settings["teacher"]),
-                                eval_every=settings["teacher_steps"], eval_views=1, eval_stride=4,
+                                steps=settings.teacher_steps, batch_rays=settings.teacher_batch,
+                                seed=seed, log=lambda m: None, config=dict(settings.teacher),
+                                eval_every=settings.teacher_steps, eval_views=1, eval_stride=4,
                                 final_eval_stride=4, checkpoint_every_s=600.0)
     except TeacherTrainingError as err:          # raised on a non-finite loss, among others
         training["teacher"] = {"status": f"failed: {err}", "finite": False}
@@ -347,7 +387,7 @@ def train_models(case: Case, seed: int, settings: dict, dataset, folder: Path,
     return training, teacher, done
 
 
-def distil_and_export(head: str, teacher, dataset, settings: dict, seed: int, stem: Path,
+def distil_and_export(head: str, teacher, dataset, settings: StabilitySettings, seed: int, stem: Path,
                       int8: bool) -> tuple[dict[str, Any], dict[str, Path]]:
     """Distil one student (the suite's size and budget) from ``teacher`` on the dataset's
     training cameras and export it to ``stem``.onnx (and .int8.onnx). Returns (training record,
@@ -356,11 +396,11 @@ def distil_and_export(head: str, teacher, dataset, settings: dict, seed: int, st
     from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill
     from nerdf.train.student import StudentConfig
 
-    depth, width, k = settings["student"]
-    cfg = StudentConfig(head=head, depth=depth, width=width, n_samples=settings["student_samples"],
+    depth, width, k = settings.student
+    cfg = StudentConfig(head=head, depth=depth, width=width, n_samples=settings.student_samples,
                         **({"n_fourier": k} if head == "fourier" else {}))
-    steps = settings["steps"]
-    dcfg = DistillConfig(steps=steps, batch_rays=settings["batch"],
+    steps = settings.steps
+    dcfg = DistillConfig(steps=steps, batch_rays=settings.batch,
                          warmup_steps=max(1, min(100, steps // 10)), eval_every=0,
                          checkpoint_every=0, seed=seed)
     train_cams, _ = dataset.subset("train")
@@ -387,7 +427,7 @@ def distil_and_export(head: str, teacher, dataset, settings: dict, seed: int, st
     return record, paths
 
 
-def train_exact_students(case: Case, seed: int, settings: dict, dataset, analytic, folder: Path,
+def train_exact_students(case: Case, seed: int, settings: StabilitySettings, dataset, analytic, folder: Path,
                          log: Callable[[str], None] = lambda m: None
                          ) -> tuple[dict, dict[str, Path]]:
     """NeRDF and NeLF distilled from the exact analytic field instead of the trained teacher: what
@@ -412,7 +452,7 @@ def train_exact_students(case: Case, seed: int, settings: dict, dataset, analyti
     return training, done
 
 
-def evaluation_views(case: Case, dataset, analytic, settings: dict) -> dict[str, list[dict]]:
+def evaluation_views(case: Case, dataset, analytic, settings: StabilitySettings) -> dict[str, list[dict]]:
     """What every method of a case is scored on, the same for every seed: {"test": held-out views
     (with region masks on built-in cases), "extrapolation": extrapolated cameras with exact ground
     truth (cases that extrapolate)}; each view {"camera", "rgb", "pose_risk", ["masks"],
@@ -426,8 +466,8 @@ def evaluation_views(case: Case, dataset, analytic, settings: dict) -> dict[str,
         for v, ex in zip(views["test"], exact_views(analytic, test_cams)):
             v["masks"] = ex["masks"]
     if case.extrapolate:
-        extra = extrapolation_cameras(train_cams, settings["factors"], test_cams[0],
-                                      settings["directions"])
+        extra = extrapolation_cameras(train_cams, settings.factors, test_cams[0],
+                                      settings.directions)
         for v, ex in zip(extra, exact_views(analytic, [e["camera"] for e in extra])):
             v.update(rgb=ex["rgb"], masks=ex["masks"])
         views["extrapolation"] = extra
@@ -437,10 +477,10 @@ def evaluation_views(case: Case, dataset, analytic, settings: dict) -> dict[str,
     return views
 
 
-def run_case(case: Case, seed: int, settings: dict, ctx: dict, log) -> dict[str, Any]:
+def run_case(case: Case, seed: int, settings: StabilitySettings, ctx: StabilityContext, log) -> dict[str, Any]:
     """Train (or reuse) the teacher and both students, render and score one case at one seed."""
-    dataset, analytic = ctx["datasets"][case.name]
-    folder = ctx["models"] / f"{case.name.replace(':', '_')}_seed{seed}"
+    dataset, analytic = ctx.datasets[case.name]
+    folder = ctx.models / f"{case.name.replace(':', '_')}_seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)
     record: dict[str, Any] = {"case": case.name, "seed": seed,
                               "n_train": len(dataset.split["train"]), "training": {}, "eval": {}}
@@ -453,14 +493,14 @@ def run_case(case: Case, seed: int, settings: dict, ctx: dict, log) -> dict[str,
         record["training"].update(exact_training)
         onnx.update(exact_onnx)
 
-    if case.name not in ctx["views"]:         # rendered once per case, scored for every seed
-        ctx["views"][case.name] = evaluation_views(case, dataset, analytic, settings)
-    for method, fn in _renderers(teacher, onnx, ctx["threads"]).items():
+    if case.name not in ctx.views:         # rendered once per case, scored for every seed
+        ctx.views[case.name] = evaluation_views(case, dataset, analytic, settings)
+    for method, fn in _renderers(teacher, onnx, ctx.threads).items():
         record["eval"][method] = {
             group: [{**score_view(fn(v["camera"]), v["rgb"], v.get("masks")),
                      **{k: v[k] for k in ("pose_risk", "factor", "direction") if k in v}}
                     for v in items]
-            for group, items in ctx["views"][case.name].items()}
+            for group, items in ctx.views[case.name].items()}
     return record
 
 
@@ -746,10 +786,9 @@ def run_stability(args, log: Callable[[str], None]) -> int:
     out = Path(args.output)
     (out / "models").mkdir(parents=True, exist_ok=True)
     cases = suite_cases(settings)
-    ctx: dict[str, Any] = {"models": out / "models", "threads": threads, "datasets": {},
-                           "views": {}}
+    ctx = StabilityContext(out / "models", threads)
     for case in cases:
-        ctx["datasets"][case.name] = _load_case(case, settings, args.cache, log)
+        ctx.datasets[case.name] = _load_case(case, settings, args.cache, log)
     # Each finished (case, seed) is appended to runs.jsonl at once, so a killed suite loses at
     # most the run in progress: --resume keeps the finished ones (same settings only).
     journal = out / "runs.jsonl"
@@ -757,8 +796,8 @@ def run_stability(args, log: Callable[[str], None]) -> int:
     if not args.resume:
         journal.unlink(missing_ok=True)
     runs = []
-    total = len(cases) * settings["seeds"]
-    for i, (case, seed) in enumerate(((c, s) for c in cases for s in range(settings["seeds"])), 1):
+    total = len(cases) * settings.seeds
+    for i, (case, seed) in enumerate(((c, s) for c in cases for s in range(settings.seeds)), 1):
         if (case.name, seed) in done:
             runs.append(done[(case.name, seed)])
             log(f"[{i}/{total}] {case.name} seed {seed}: kept from {journal}")
@@ -773,7 +812,7 @@ def run_stability(args, log: Callable[[str], None]) -> int:
         psnrs = ", ".join(f"{m} {_fmt(_view_mean(e['test'], 'psnr'))}"
                           for m, e in record["eval"].items())
         log(f"   {psnrs} dB ({time.monotonic() - t0:.0f} s)")
-    summary = summarise(runs, settings["factors"])
+    summary = summarise(runs, settings.factors)
     calibration = {m: risk_at_drop(e["extrapolation"])
                    for m, e in summary.get("forward", {}).get("methods", {}).items()
                    if "extrapolation" in e}
@@ -782,7 +821,7 @@ def run_stability(args, log: Callable[[str], None]) -> int:
     result = {
         "version": 1, "suite": "stability",
         "command": " ".join(["nerdf-bench", *(sys.argv[1:] if args.argv is None else args.argv)]),
-        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in settings.items()},
+        "settings": settings.to_dict(),
         "threads": threads, "cases": [dataclasses.asdict(c) for c in cases],
         "runs": runs, "summary": summary, "calibration": calibration,
         "training_stability": training_stability(runs),
@@ -806,12 +845,12 @@ def run_stability(args, log: Callable[[str], None]) -> int:
     return 0
 
 
-def _comparable(settings: dict) -> dict:
+def _comparable(settings: StabilitySettings) -> dict:
     """The settings a finished run depends on, as JSON would give them back."""
-    return json.loads(json.dumps(settings, default=json_default))
+    return json.loads(json.dumps(settings.to_dict(), default=json_default))
 
 
-def _read_journal(path: Path, settings: dict) -> dict[tuple[str, int], dict]:
+def _read_journal(path: Path, settings: StabilitySettings) -> dict[tuple[str, int], dict]:
     """Finished runs of an earlier, interrupted suite with the same settings."""
     if not path.is_file():
         return {}
