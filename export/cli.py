@@ -14,12 +14,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 from pathlib import Path
 from typing import Any
 
-from nerdf.runtime.cli_common import add_version, run_command
+from nerdf.runtime.cli_common import add_version, emit, run_command
 
 PROG = "nerdf-export"
 DEFAULT_MAX_VIEWS = 4
@@ -138,15 +136,6 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _emit(text: str) -> None:
-    """Print to stdout; a reader that went away (``| head``) is not an error."""
-    try:
-        print(text, flush=True)
-    except BrokenPipeError:
-        # Point stdout at /dev/null so the interpreter's final flush does not fail again.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-
-
 def _export(args: argparse.Namespace) -> int:
     from nerdf.export.onnx_export import export_student, export_teacher
     from nerdf.train.checkpoint import check_writable
@@ -171,7 +160,7 @@ def _export(args: argparse.Namespace) -> int:
     except OSError as err:  # full disk, size limit: the exporter's own message names a temp file
         raise OSError(f"{out}: cannot write the model ({err.strerror or err}); nothing was "
                       f"written") from None
-    _emit(json.dumps(report, indent=1) if args.json else format_report(report))
+    emit(json.dumps(report, indent=1) if args.json else format_report(report))
     return 0
 
 

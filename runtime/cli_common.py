@@ -4,6 +4,7 @@ input (any ValueError, OSError about a user path), 1 for internal errors; a trac
 
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 from typing import Callable
@@ -79,3 +80,12 @@ def parse_wxh(text: str, option: str) -> tuple[int, int]:
     except ValueError:
         raise ValueError(f"{option} must look like 128x96, got {text!r}") from None
     return w, h
+
+
+def emit(text: str) -> None:
+    """Print to stdout; a reader that went away (``| head``) is not an error."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        # Point stdout at /dev/null so the interpreter's final flush does not fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -37,13 +37,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
 
-from .cli_common import EXIT_BAD_INPUT, add_version, run_command
+from .cli_common import EXIT_BAD_INPUT, add_version, emit, run_command
 from .pose_stats import RISK_3DB, RISK_INSIDE, risk_level
 from .poses import CAPTURE_FORMATS, POSE_FRAMES
 
@@ -216,15 +215,6 @@ def _report_frame(poses, args: argparse.Namespace, model) -> None:
               f"{args.pose_frame})", file=sys.stderr)
 
 
-def _emit(text: str) -> None:
-    """Print to stdout; a reader that went away (``| head``) is not an error."""
-    try:
-        print(text, flush=True)
-    except BrokenPipeError:
-        # Point stdout at /dev/null so the interpreter's final flush does not fail again.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-
-
 def _render(args: argparse.Namespace) -> int:
     from .images import depth_range, depth_to_png, write_exr, write_png
     from .model import NerdfModel
@@ -234,7 +224,7 @@ def _render(args: argparse.Namespace) -> int:
     if args.info:
         info = {"file": Path(args.model).name, "providers": model.providers,
                 **model.metadata_json()}
-        _emit(json.dumps(info, indent=2))
+        emit(json.dumps(info, indent=2))
         return 0
     if not args.pose:
         raise ValueError("a POSE file is required (or --info)")
@@ -316,7 +306,7 @@ def _render(args: argparse.Namespace) -> int:
         "seconds": wall,
     }
     if args.json:
-        _emit(json.dumps(summary))
+        emit(json.dumps(summary))
     elif not args.quiet:
         where = " and ".join(([f"{len(outputs)} frames to {out_dir}"] if out_dir else [])
                              + ([f"{video.path} ({video.fps:g} fps)"] if video else []))
