@@ -1,6 +1,6 @@
-"""Dataset loaders, a class per behaviour: synthetic LLFF / Blender / nerfstudio / IDR folders with
-real PNGs, lens distortion, bad inputs, and
-(when ../shared/data exists) the development datasets."""
+"""Dataset loaders, a class per behaviour: synthetic LLFF / Blender / nerfstudio / IDR folders
+with real PNGs, lens distortion, bad inputs, and (when ../shared/data exists) the development
+datasets."""
 
 from __future__ import annotations
 
