@@ -138,16 +138,6 @@ def _model_commands(path: Path, tmp: Path) -> dict:
     }
 
 
-@pytest.mark.parametrize("case", list(MODEL_CASES))
-def test_model_files(model, tmp_path, capsys, case):
-    make, words = MODEL_CASES[case]
-    bad = make(model, tmp_path / "bad.onnx")
-    for prog, command in _model_commands(bad, tmp_path).items():
-        code = command()
-        assert_bad_input(code, capsys.readouterr().err, prog, "bad.onnx", *words)
-        assert not (tmp_path / "out").exists(), prog
-
-
 # --------------------------------------------------------------------------- checkpoints
 
 
@@ -201,43 +191,6 @@ def _builtin_folder(scene_cache: Path) -> Path:
                                TINY["height"], TINY["seed"])
 
 
-@pytest.mark.parametrize("case", list(CHECKPOINT_CASES))
-def test_checkpoints(student_ckpt, scene_cache, tmp_path, capsys, case):
-    make, words = CHECKPOINT_CASES[case]
-    bad = make(student_ckpt, tmp_path / "bad.pt")
-    before = bad.read_bytes()
-    commands = {
-        "nerdf-export": lambda: export_main([str(bad), "-o", str(tmp_path / "m.onnx"),
-                                             "--no-bench"]),
-        "nerdf-train": lambda: train_main(["student", "--teacher", str(bad), "--data",
-                                           str(_builtin_folder(scene_cache)), "-o",
-                                           str(tmp_path / "s.pt"), *_builtin_args(scene_cache)]),
-    }
-    for prog, command in commands.items():
-        assert_bad_input(command(), capsys.readouterr().err, prog, "bad.pt", *words)
-    # --resume from a broken checkpoint refuses it and leaves it as it was
-    code = train_main(["student", "--scene", "builtin:forward", "-o", str(bad), "--resume",
-                       *_builtin_args(scene_cache)])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "bad.pt", *words)
-    assert bad.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.pt"]
-
-
-def test_checkpoint_of_the_wrong_kind(student_ckpt, scene_cache, tmp_path, capsys):
-    """A student given as --teacher, a student resumed as a teacher."""
-    code = train_main(["student", "--teacher", str(student_ckpt), "--data",
-                       str(_builtin_folder(scene_cache)), "-o", str(tmp_path / "s.pt"),
-                       *_builtin_args(scene_cache)])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "good.pt", "teacher",
-                     "student")
-    copy = tmp_path / "t.pt"
-    copy.write_bytes(student_ckpt.read_bytes())
-    code = train_main(["teacher", "builtin:forward", "-o", str(copy), "--resume",
-                       *_builtin_args(scene_cache)])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "t.pt", "teacher")
-    assert copy.read_bytes() == student_ckpt.read_bytes()
-
-
 # --------------------------------------------------------------------------- datasets
 
 
@@ -261,63 +214,11 @@ DATASET_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(DATASET_CASES))
-def test_llff_datasets(tmp_path, capsys, case):
-    root = _llff(tmp_path / "data")
-    edit, words = DATASET_CASES[case]
-    edit(root)
-    code = train_main(["teacher", str(root), "-o", str(tmp_path / "t.pt"), "--steps", "1",
-                       "--quiet"])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", *words)
-    code = data_main(["make-path", str(tmp_path / "path.json"), "--data", str(root)])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-data", *words)
-    assert not (tmp_path / "t.pt").exists() and not (tmp_path / "path.json").exists()
-
-
-@pytest.mark.parametrize("case, edit, words", [
-    ("malformed json", lambda r: (r / "transforms_train.json").write_text('{"frames": [,]}'),
-     ["transforms_train.json", "JSON"]),
-    ("not orthonormal", lambda r: _edit_blender(r, lambda d: d["frames"][1].update(
-        transform_matrix=np.diag([2.0, 2, 2, 1]).tolist())), ["transforms_train.json", "frame 1",
-                                                     "orthonormal"]),
-    ("non-finite angle", lambda r: (r / "transforms_train.json").write_text(
-        (r / "transforms_train.json").read_text().replace('"camera_angle_x": 0.8',
-                                                          '"camera_angle_x": NaN')),
-     ["transforms_train.json", "camera_angle_x"]),
-    ("image missing", lambda r: (r / "train" / "r_1.png").unlink(),
-     ["transforms_train.json", "frame 1", "r_1"]),
-])
-def test_blender_datasets(tmp_path, capsys, case, edit, words):
-    root = tmp_path / "data"
-    make_blender(root)
-    edit(root)
-    for argv, prog in ((["info", str(root)], "nerdf-data"),
-                       (["teacher", str(root), "-o", str(tmp_path / "t.pt"), "--steps", "1",
-                         "--quiet"], "nerdf-train")):
-        main = data_main if prog == "nerdf-data" else train_main
-        code = main(argv)
-        err = capsys.readouterr().err
-        if prog == "nerdf-data" and case == "image missing" and code == 0:
-            continue  # info reads headers and poses only; the images are train's to read
-        assert_bad_input(code, err, prog, *words)
-    assert not (tmp_path / "t.pt").exists()
-
-
 def _edit_blender(root: Path, edit) -> None:
     path = root / "transforms_train.json"
     doc = json.loads(path.read_text())
     edit(doc)
     path.write_text(json.dumps(doc))
-
-
-def test_unreadable_image(tmp_path, unwritable):  # noqa: F811 (the fixture checks the drop works)
-    """An image the user may not read (mode 000): the child obeys file modes even as root."""
-    root = _llff(tmp_path / "data")
-    (root / "images" / "IMG_002.png").chmod(0o000)
-    result = run(["nerdf.train.cli_train", "teacher", str(root), "-o", str(tmp_path / "t.pt"),
-                  "--steps", "1", "--quiet"], preexec=obey_permissions)
-    assert_bad_input(result.returncode, result.stderr, "nerdf-train", "IMG_002.png")
-    assert not (tmp_path / "t.pt").exists()
 
 
 # --------------------------------------------------------------------------- pose files
@@ -347,92 +248,200 @@ POSE_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(POSE_CASES))
-def test_pose_files_for_render(model, tmp_path, capsys, case):
-    text, words = POSE_CASES[case]
-    pose = tmp_path / "bad.json"
-    pose.write_text(text)
-    code = render_main([str(pose), "-m", str(model), "-o", str(tmp_path / "out"), "--quiet"])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-render", "bad.json", *words)
-    assert not (tmp_path / "out").exists()
+# --------------------------------------------------------------------------- the tests, a class per behaviour
 
 
-# --------------------------------------------------------------------------- arguments
+class TestModelFiles:
+    """Broken model files: one line naming the file, exit 2."""
+
+    @pytest.mark.parametrize("case", list(MODEL_CASES))
+    def test_model_files(self, model, tmp_path, capsys, case):
+        make, words = MODEL_CASES[case]
+        bad = make(model, tmp_path / "bad.onnx")
+        for prog, command in _model_commands(bad, tmp_path).items():
+            code = command()
+            assert_bad_input(code, capsys.readouterr().err, prog, "bad.onnx", *words)
+            assert not (tmp_path / "out").exists(), prog
 
 
-@pytest.mark.parametrize("args, words", [
-    (["--views", "0"], ["n_views"]),
-    (["--views", "-3"], ["n_views"]),
-    (["--scene-size", "0x10"], ["width"]),
-    (["--scene-size", "100000x100000"], ["width", "limit"]),  # was a MemoryError (exit 1)
-    (["--scene-size", "big"], ["--scene-size"]),
-    (["--samples", "0"], ["n_samples"]),
-])
-def test_make_scene_arguments(tmp_path, capsys, args, words):
-    """Refused before anything is written: no half-made scene folder."""
-    out = tmp_path / "scene"
-    code = data_main(["make-scene", str(out), "--rig", "forward", *args])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-data", *words)
-    assert not out.exists()
+class TestCheckpoints:
+    """Broken or foreign checkpoints: one line naming the file, exit 2."""
+
+    @pytest.mark.parametrize("case", list(CHECKPOINT_CASES))
+    def test_checkpoints(self, student_ckpt, scene_cache, tmp_path, capsys, case):
+        make, words = CHECKPOINT_CASES[case]
+        bad = make(student_ckpt, tmp_path / "bad.pt")
+        before = bad.read_bytes()
+        commands = {
+            "nerdf-export": lambda: export_main([str(bad), "-o", str(tmp_path / "m.onnx"),
+                                                 "--no-bench"]),
+            "nerdf-train": lambda: train_main(["student", "--teacher", str(bad), "--data",
+                                               str(_builtin_folder(scene_cache)), "-o",
+                                               str(tmp_path / "s.pt"), *_builtin_args(scene_cache)]),
+        }
+        for prog, command in commands.items():
+            assert_bad_input(command(), capsys.readouterr().err, prog, "bad.pt", *words)
+        # --resume from a broken checkpoint refuses it and leaves it as it was
+        code = train_main(["student", "--scene", "builtin:forward", "-o", str(bad), "--resume",
+                           *_builtin_args(scene_cache)])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "bad.pt", *words)
+        assert bad.read_bytes() == before
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.pt"]
+
+    def test_checkpoint_of_the_wrong_kind(self, student_ckpt, scene_cache, tmp_path, capsys):
+        """A student given as --teacher, a student resumed as a teacher."""
+        code = train_main(["student", "--teacher", str(student_ckpt), "--data",
+                           str(_builtin_folder(scene_cache)), "-o", str(tmp_path / "s.pt"),
+                           *_builtin_args(scene_cache)])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "good.pt", "teacher",
+                         "student")
+        copy = tmp_path / "t.pt"
+        copy.write_bytes(student_ckpt.read_bytes())
+        code = train_main(["teacher", "builtin:forward", "-o", str(copy), "--resume",
+                           *_builtin_args(scene_cache)])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "t.pt", "teacher")
+        assert copy.read_bytes() == student_ckpt.read_bytes()
 
 
-def test_train_absurd_builtin_scene_size(tmp_path, capsys):
-    code = train_main(["student", "--scene", "builtin:forward", "--cache", str(tmp_path / "c"),
-                       "--scene-size", "100000x100000", "-o", str(tmp_path / "s.pt"),
-                       "--steps", "1", "--quiet"])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "width", "limit",
-                     info=("generating built-in",))
-    assert not (tmp_path / "s.pt").exists()
+class TestDatasets:
+    """Broken datasets through the commands: one line naming the file and field."""
+
+    @pytest.mark.parametrize("case", list(DATASET_CASES))
+    def test_llff_datasets(self, tmp_path, capsys, case):
+        root = _llff(tmp_path / "data")
+        edit, words = DATASET_CASES[case]
+        edit(root)
+        code = train_main(["teacher", str(root), "-o", str(tmp_path / "t.pt"), "--steps", "1",
+                           "--quiet"])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-train", *words)
+        code = data_main(["make-path", str(tmp_path / "path.json"), "--data", str(root)])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-data", *words)
+        assert not (tmp_path / "t.pt").exists() and not (tmp_path / "path.json").exists()
+
+    @pytest.mark.parametrize("case, edit, words", [
+        ("malformed json", lambda r: (r / "transforms_train.json").write_text('{"frames": [,]}'),
+         ["transforms_train.json", "JSON"]),
+        ("not orthonormal", lambda r: _edit_blender(r, lambda d: d["frames"][1].update(
+            transform_matrix=np.diag([2.0, 2, 2, 1]).tolist())), ["transforms_train.json", "frame 1",
+                                                         "orthonormal"]),
+        ("non-finite angle", lambda r: (r / "transforms_train.json").write_text(
+            (r / "transforms_train.json").read_text().replace('"camera_angle_x": 0.8',
+                                                              '"camera_angle_x": NaN')),
+         ["transforms_train.json", "camera_angle_x"]),
+        ("image missing", lambda r: (r / "train" / "r_1.png").unlink(),
+         ["transforms_train.json", "frame 1", "r_1"]),
+    ])
+    def test_blender_datasets(self, tmp_path, capsys, case, edit, words):
+        root = tmp_path / "data"
+        make_blender(root)
+        edit(root)
+        for argv, prog in ((["info", str(root)], "nerdf-data"),
+                           (["teacher", str(root), "-o", str(tmp_path / "t.pt"), "--steps", "1",
+                             "--quiet"], "nerdf-train")):
+            main = data_main if prog == "nerdf-data" else train_main
+            code = main(argv)
+            err = capsys.readouterr().err
+            if prog == "nerdf-data" and case == "image missing" and code == 0:
+                continue  # info reads headers and poses only; the images are train's to read
+            assert_bad_input(code, err, prog, *words)
+        assert not (tmp_path / "t.pt").exists()
+
+    def test_unreadable_image(self, tmp_path, unwritable):  # noqa: F811 (the fixture checks the drop works)
+        """An image the user may not read (mode 000): the child obeys file modes even as root."""
+        root = _llff(tmp_path / "data")
+        (root / "images" / "IMG_002.png").chmod(0o000)
+        result = run(["nerdf.train.cli_train", "teacher", str(root), "-o", str(tmp_path / "t.pt"),
+                      "--steps", "1", "--quiet"], preexec=obey_permissions)
+        assert_bad_input(result.returncode, result.stderr, "nerdf-train", "IMG_002.png")
+        assert not (tmp_path / "t.pt").exists()
 
 
-# --------------------------------------------------------------------------- --debug
+class TestPoseFiles:
+    """Broken pose files through nerdf-render."""
+
+    @pytest.mark.parametrize("case", list(POSE_CASES))
+    def test_pose_files_for_render(self, model, tmp_path, capsys, case):
+        text, words = POSE_CASES[case]
+        pose = tmp_path / "bad.json"
+        pose.write_text(text)
+        code = render_main([str(pose), "-m", str(model), "-o", str(tmp_path / "out"), "--quiet"])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-render", "bad.json", *words)
+        assert not (tmp_path / "out").exists()
 
 
-def test_debug_shows_the_traceback(model, student_ckpt, tmp_path, capsys):
-    """The same bad inputs with --debug: still exit 2, now with the traceback."""
-    pose = tmp_path / "bad.json"
-    pose.write_text("{")
-    bad_ckpt = _truncated(student_ckpt, tmp_path / "bad.pt")
-    runs = {
-        "nerdf-render": lambda: render_main([str(pose), "-m", str(model), "-o",
-                                             str(tmp_path / "out"), "--debug"]),
-        "nerdf-export": lambda: export_main([str(bad_ckpt), "--no-bench", "--debug"]),
-        "nerdf-serve": lambda: serve_main([str(tmp_path / "none.onnx"), "--debug"]),
-        "nerdf-data": lambda: data_main(["info", str(tmp_path / "none"), "--debug"]),
-        "nerdf-train": lambda: train_main(["teacher", str(tmp_path / "none"), "-o",
-                                           str(tmp_path / "t.pt"), "--debug", "--quiet"]),
-    }
-    for prog, command in runs.items():
-        code = command()
-        err = capsys.readouterr().err
-        assert code == 2, (prog, err[-1000:])
-        assert "Traceback (most recent call last)" in err, prog
-        assert err.strip().splitlines()[-1].startswith(f"{prog}: error:"), (prog, err[-500:])
+class TestArguments:
+    """Bad arguments: refused before anything is written."""
+
+    @pytest.mark.parametrize("args, words", [
+        (["--views", "0"], ["n_views"]),
+        (["--views", "-3"], ["n_views"]),
+        (["--scene-size", "0x10"], ["width"]),
+        (["--scene-size", "100000x100000"], ["width", "limit"]),  # was a MemoryError (exit 1)
+        (["--scene-size", "big"], ["--scene-size"]),
+        (["--samples", "0"], ["n_samples"]),
+    ])
+    def test_make_scene_arguments(self, tmp_path, capsys, args, words):
+        """Refused before anything is written: no half-made scene folder."""
+        out = tmp_path / "scene"
+        code = data_main(["make-scene", str(out), "--rig", "forward", *args])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-data", *words)
+        assert not out.exists()
+
+    def test_train_absurd_builtin_scene_size(self, tmp_path, capsys):
+        code = train_main(["student", "--scene", "builtin:forward", "--cache", str(tmp_path / "c"),
+                           "--scene-size", "100000x100000", "-o", str(tmp_path / "s.pt"),
+                           "--steps", "1", "--quiet"])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "width", "limit",
+                         info=("generating built-in",))
+        assert not (tmp_path / "s.pt").exists()
 
 
-@pytest.mark.parametrize("flags, words", [
-    (["--teacher-cache", "32"], ("--teacher-cache", "ray bank", "--bank-max-uses")),
-    (["--bank-max-uses", "0"], ("--bank-max-uses", "1..1000")),
-    (["--bank-mb", "0"], ("--bank-mb", "> 0")),
-    (["--mining", "1.5"], ("--mining", "0..1")),
-    (["--finetune", "0.95"], ("--finetune", "0..0.9")),
-    (["--teacher-threads", "0"], ("--teacher-threads", ">= 1")),
-])
-def test_train_ray_bank_flags(tmp_path, capsys, flags, words):
-    code = train_main(["student", "--scene", "builtin:forward", "--cache", str(tmp_path / "c"),
-                       "-o", str(tmp_path / "s.pt"), "--steps", "1", "--quiet", *flags])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", *words)
-    assert not (tmp_path / "s.pt").exists() and not (tmp_path / "c").exists()   # checked first
+class TestDebugAndFlags:
+    """--debug tracebacks, and flags checked before a run starts."""
 
+    def test_debug_shows_the_traceback(self, model, student_ckpt, tmp_path, capsys):
+        """The same bad inputs with --debug: still exit 2, now with the traceback."""
+        pose = tmp_path / "bad.json"
+        pose.write_text("{")
+        bad_ckpt = _truncated(student_ckpt, tmp_path / "bad.pt")
+        runs = {
+            "nerdf-render": lambda: render_main([str(pose), "-m", str(model), "-o",
+                                                 str(tmp_path / "out"), "--debug"]),
+            "nerdf-export": lambda: export_main([str(bad_ckpt), "--no-bench", "--debug"]),
+            "nerdf-serve": lambda: serve_main([str(tmp_path / "none.onnx"), "--debug"]),
+            "nerdf-data": lambda: data_main(["info", str(tmp_path / "none"), "--debug"]),
+            "nerdf-train": lambda: train_main(["teacher", str(tmp_path / "none"), "-o",
+                                               str(tmp_path / "t.pt"), "--debug", "--quiet"]),
+        }
+        for prog, command in runs.items():
+            code = command()
+            err = capsys.readouterr().err
+            assert code == 2, (prog, err[-1000:])
+            assert "Traceback (most recent call last)" in err, prog
+            assert err.strip().splitlines()[-1].startswith(f"{prog}: error:"), (prog, err[-500:])
 
-def test_test_views_scores_an_evenly_spaced_subset(tmp_path, capsys):
-    make_llff(tmp_path / "llff", n=24)   # LLFF holds out every 8th view: 0, 8, 16
-    out = tmp_path / "t.pt"
-    code = train_main(["teacher", str(tmp_path / "llff"), "-o", str(out), "--steps", "2",
-                       "--test-views", "2", "--quiet", "--threads", "1"])
-    assert code == 0, capsys.readouterr().err
-    metrics = json.loads(out.with_name("t.pt.metrics.json").read_text())
-    assert len(metrics["psnr_test_per_view"]) == 2
-    code = train_main(["teacher", str(tmp_path / "llff"), "-o", str(out), "--steps", "2",
-                       "--test-views", "0", "--quiet"])
-    assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "--test-views", ">= 1")
+    @pytest.mark.parametrize("flags, words", [
+        (["--teacher-cache", "32"], ("--teacher-cache", "ray bank", "--bank-max-uses")),
+        (["--bank-max-uses", "0"], ("--bank-max-uses", "1..1000")),
+        (["--bank-mb", "0"], ("--bank-mb", "> 0")),
+        (["--mining", "1.5"], ("--mining", "0..1")),
+        (["--finetune", "0.95"], ("--finetune", "0..0.9")),
+        (["--teacher-threads", "0"], ("--teacher-threads", ">= 1")),
+    ])
+    def test_train_ray_bank_flags(self, tmp_path, capsys, flags, words):
+        code = train_main(["student", "--scene", "builtin:forward", "--cache", str(tmp_path / "c"),
+                           "-o", str(tmp_path / "s.pt"), "--steps", "1", "--quiet", *flags])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-train", *words)
+        assert not (tmp_path / "s.pt").exists() and not (tmp_path / "c").exists()   # checked first
+
+    def test_test_views_scores_an_evenly_spaced_subset(self, tmp_path, capsys):
+        make_llff(tmp_path / "llff", n=24)   # LLFF holds out every 8th view: 0, 8, 16
+        out = tmp_path / "t.pt"
+        code = train_main(["teacher", str(tmp_path / "llff"), "-o", str(out), "--steps", "2",
+                           "--test-views", "2", "--quiet", "--threads", "1"])
+        assert code == 0, capsys.readouterr().err
+        metrics = json.loads(out.with_name("t.pt.metrics.json").read_text())
+        assert len(metrics["psnr_test_per_view"]) == 2
+        code = train_main(["teacher", str(tmp_path / "llff"), "-o", str(out), "--steps", "2",
+                           "--test-views", "0", "--quiet"])
+        assert_bad_input(code, capsys.readouterr().err, "nerdf-train", "--test-views", ">= 1")

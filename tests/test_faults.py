@@ -141,54 +141,6 @@ def train_cmd(cache: Path, out: Path, steps: int, command: str = "student") -> l
             *(student if command == "student" else [])]
 
 
-# --------------------------------------------------------------------------- nerdf-train
-
-
-@pytest.mark.slow
-def test_train_full_disk_keeps_the_earlier_checkpoint(scene_cache, tmp_path):
-    out = tmp_path / "run" / "s.pt"
-    first = run(train_cmd(scene_cache, out, 5))
-    assert first.returncode == 0, first.stderr
-    before = snapshot(out.parent)
-    assert set(before) == {"s.pt", "s.pt.metrics.json"}
-    # The checkpoint is ~600 kB: a 20 kB limit fails its first save, at step 25.
-    result = run(train_cmd(scene_cache, out, 30), preexec=file_size_limit(20_000))
-    line = assert_clean_failure(result, "nerdf-train", str(out))
-    assert "disk full" in line and "unchanged" in line
-    assert snapshot(out.parent) == before
-
-
-@pytest.mark.parametrize("command", ["student", "teacher"])
-def test_train_unwritable_folder_fails_before_training(scene_cache, unwritable, command):
-    out = unwritable / "s.pt"
-    # A budget of hours: only a check made up front can fail within the subprocess timeout.
-    result = run(train_cmd(scene_cache, out, 10_000_000), preexec=obey_permissions, timeout=120)
-    assert_clean_failure(result, "nerdf-train", str(out), "Permission denied")
-    assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
-
-
-# --------------------------------------------------------------------------- nerdf-export
-
-
-def test_export_full_disk_keeps_the_earlier_model(checkpoint, model, tmp_path):
-    folder = tmp_path / "out"
-    folder.mkdir()
-    (folder / "scene.onnx").write_bytes(model.read_bytes())  # an earlier export
-    before = snapshot(folder)
-    result = run(["nerdf.export.cli", str(checkpoint), "-o", str(folder / "scene.onnx"),
-                  "--no-bench", "--int8"], preexec=file_size_limit(50_000))
-    assert_clean_failure(result, "nerdf-export", str(folder / "scene.onnx"), "File too large")
-    assert snapshot(folder) == before
-
-
-def test_export_unwritable_folder(checkpoint, unwritable):
-    result = run(["nerdf.export.cli", str(checkpoint), "-o", str(unwritable / "scene.onnx"),
-                  "--no-bench"], preexec=obey_permissions)
-    assert_clean_failure(result, "nerdf-export", str(unwritable / "scene.onnx"),
-                         "Permission denied")
-    assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
-
-
 # --------------------------------------------------------------------------- nerdf-render
 
 
@@ -197,92 +149,142 @@ def _render(pose: Path, model: Path, out: Path, *extra: str) -> list[str]:
             *extra]
 
 
-@pytest.mark.parametrize("fmt", ["png", "exr"])
-def test_render_full_disk_keeps_earlier_frames(model, tmp_path, fmt):
-    out = tmp_path / "frames"
-    size = ["--width", "128", "--height", "96", "--format", fmt, "--depth"]
-    earlier = run(_render(pose_file(tmp_path, 0.0), model, out, *size))
-    assert earlier.returncode == 0, earlier.stderr
-    before = snapshot(out)
-    assert set(before) == {f"frame_00000.{fmt}", "depth_00000.png"}
-    # A 128x96 frame is several kB in either format; 1 kB cuts every one of them short. (The
-    # PNG writer reports success on a short write: the runtime must notice by itself.)
-    result = run(_render(pose_file(tmp_path, 0.05), model, out, *size),
-                 preexec=file_size_limit(1000))
-    assert_clean_failure(result, "nerdf-render", str(out / f"frame_00000.{fmt}"))
-    assert snapshot(out) == before
+# --------------------------------------------------------------------------- the tests, a class per behaviour
 
 
-def test_render_unwritable_folder(model, tmp_path, unwritable):
-    pose = pose_file(tmp_path)
-    result = run(_render(pose, model, unwritable), preexec=obey_permissions)
-    assert_clean_failure(result, "nerdf-render", str(unwritable / "frame_00000.png"),
-                         "Permission denied")
-    result = run(_render(pose, model, unwritable / "new"), preexec=obey_permissions)
-    assert_clean_failure(result, "nerdf-render", str(unwritable / "new"), "Permission denied")
-    assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
+class TestTrainFaults:
+    """nerdf-train on a full disk or an unwritable folder: the earlier checkpoint survives."""
+
+    @pytest.mark.slow
+    def test_train_full_disk_keeps_the_earlier_checkpoint(self, scene_cache, tmp_path):
+        out = tmp_path / "run" / "s.pt"
+        first = run(train_cmd(scene_cache, out, 5))
+        assert first.returncode == 0, first.stderr
+        before = snapshot(out.parent)
+        assert set(before) == {"s.pt", "s.pt.metrics.json"}
+        # The checkpoint is ~600 kB: a 20 kB limit fails its first save, at step 25.
+        result = run(train_cmd(scene_cache, out, 30), preexec=file_size_limit(20_000))
+        line = assert_clean_failure(result, "nerdf-train", str(out))
+        assert "disk full" in line and "unchanged" in line
+        assert snapshot(out.parent) == before
+
+    @pytest.mark.parametrize("command", ["student", "teacher"])
+    def test_train_unwritable_folder_fails_before_training(self, scene_cache, unwritable, command):
+        out = unwritable / "s.pt"
+        # A budget of hours: only a check made up front can fail within the subprocess timeout.
+        result = run(train_cmd(scene_cache, out, 10_000_000), preexec=obey_permissions, timeout=120)
+        assert_clean_failure(result, "nerdf-train", str(out), "Permission denied")
+        assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
 
 
-# --------------------------------------------------------------------------- nerdf-data
+class TestExportFaults:
+    """nerdf-export on a full disk or an unwritable folder: the earlier model survives."""
+
+    def test_export_full_disk_keeps_the_earlier_model(self, checkpoint, model, tmp_path):
+        folder = tmp_path / "out"
+        folder.mkdir()
+        (folder / "scene.onnx").write_bytes(model.read_bytes())  # an earlier export
+        before = snapshot(folder)
+        result = run(["nerdf.export.cli", str(checkpoint), "-o", str(folder / "scene.onnx"),
+                      "--no-bench", "--int8"], preexec=file_size_limit(50_000))
+        assert_clean_failure(result, "nerdf-export", str(folder / "scene.onnx"), "File too large")
+        assert snapshot(folder) == before
+
+    def test_export_unwritable_folder(self, checkpoint, unwritable):
+        result = run(["nerdf.export.cli", str(checkpoint), "-o", str(unwritable / "scene.onnx"),
+                      "--no-bench"], preexec=obey_permissions)
+        assert_clean_failure(result, "nerdf-export", str(unwritable / "scene.onnx"),
+                             "Permission denied")
+        assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
 
 
-def test_make_path_full_disk_and_unwritable_folder(model, tmp_path, unwritable):
-    out = tmp_path / "paths" / "camera_path.json"
-    out.parent.mkdir()
-    cmd = lambda o, n: ["nerdf.train.cli_data", "make-path", str(o), "--model", str(model),
-                        "--frames", str(n)]
-    assert run(cmd(out, 4)).returncode == 0
-    before = snapshot(out.parent)
-    result = run(cmd(out, 400), preexec=file_size_limit(4000))  # ~250 bytes a frame
-    assert_clean_failure(result, "nerdf-data", str(out), "File too large")
-    assert snapshot(out.parent) == before
-    result = run(cmd(unwritable / "camera_path.json", 4), preexec=obey_permissions)
-    assert_clean_failure(result, "nerdf-data", str(unwritable / "camera_path.json"),
-                         "Permission denied")
-    assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
+class TestRenderFaults:
+    """nerdf-render on a full disk or an unwritable folder: earlier frames survive."""
+
+    @pytest.mark.parametrize("fmt", ["png", "exr"])
+    def test_render_full_disk_keeps_earlier_frames(self, model, tmp_path, fmt):
+        out = tmp_path / "frames"
+        size = ["--width", "128", "--height", "96", "--format", fmt, "--depth"]
+        earlier = run(_render(pose_file(tmp_path, 0.0), model, out, *size))
+        assert earlier.returncode == 0, earlier.stderr
+        before = snapshot(out)
+        assert set(before) == {f"frame_00000.{fmt}", "depth_00000.png"}
+        # A 128x96 frame is several kB in either format; 1 kB cuts every one of them short. (The
+        # PNG writer reports success on a short write: the runtime must notice by itself.)
+        result = run(_render(pose_file(tmp_path, 0.05), model, out, *size),
+                     preexec=file_size_limit(1000))
+        assert_clean_failure(result, "nerdf-render", str(out / f"frame_00000.{fmt}"))
+        assert snapshot(out) == before
+
+    def test_render_unwritable_folder(self, model, tmp_path, unwritable):
+        pose = pose_file(tmp_path)
+        result = run(_render(pose, model, unwritable), preexec=obey_permissions)
+        assert_clean_failure(result, "nerdf-render", str(unwritable / "frame_00000.png"),
+                             "Permission denied")
+        result = run(_render(pose, model, unwritable / "new"), preexec=obey_permissions)
+        assert_clean_failure(result, "nerdf-render", str(unwritable / "new"), "Permission denied")
+        assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
 
 
-# --------------------------------------------------------------------------- the helpers
+class TestDataFaults:
+    """nerdf-data make-path on a full disk or an unwritable folder."""
+
+    def test_make_path_full_disk_and_unwritable_folder(self, model, tmp_path, unwritable):
+        out = tmp_path / "paths" / "camera_path.json"
+        out.parent.mkdir()
+        cmd = lambda o, n: ["nerdf.train.cli_data", "make-path", str(o), "--model", str(model),
+                            "--frames", str(n)]
+        assert run(cmd(out, 4)).returncode == 0
+        before = snapshot(out.parent)
+        result = run(cmd(out, 400), preexec=file_size_limit(4000))  # ~250 bytes a frame
+        assert_clean_failure(result, "nerdf-data", str(out), "File too large")
+        assert snapshot(out.parent) == before
+        result = run(cmd(unwritable / "camera_path.json", 4), preexec=obey_permissions)
+        assert_clean_failure(result, "nerdf-data", str(unwritable / "camera_path.json"),
+                             "Permission denied")
+        assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
 
 
-def test_checkpoint_write_errors_name_the_target_and_clean_up(tmp_path, monkeypatch):
-    """save_checkpoint / write_json / check_writable in-process: what the CLIs report."""
-    import torch
+class TestAtomicWriters:
+    """The checkpoint writer in-process: errors name the target, temp files are cleaned up."""
 
-    from nerdf.train import checkpoint as ck
+    def test_checkpoint_write_errors_name_the_target_and_clean_up(self, tmp_path, monkeypatch):
+        """save_checkpoint / write_json / check_writable in-process: what the CLIs report."""
+        import torch
 
-    target = tmp_path / "c.pt"
-    ck.save_checkpoint(target, {"kind": "student", "model": {}, "scene": {}, "state_dict": {}})
-    good = target.read_bytes()
+        from nerdf.train import checkpoint as ck
 
-    def failing_save(obj, fh):
-        fh.write(b"PK partial")
-        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 10")
+        target = tmp_path / "c.pt"
+        ck.save_checkpoint(target, {"kind": "student", "model": {}, "scene": {}, "state_dict": {}})
+        good = target.read_bytes()
 
-    monkeypatch.setattr(torch, "save", failing_save)
-    with pytest.raises(ck.CheckpointWriteError, match=r"c\.pt: cannot write.*after 10 bytes"):
-        ck.save_checkpoint(target, {"kind": "student"})
-    assert target.read_bytes() == good and sorted(p.name for p in tmp_path.iterdir()) == ["c.pt"]
+        def failing_save(obj, fh):
+            fh.write(b"PK partial")
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 10")
 
-    with pytest.raises(ck.CheckpointWriteError, match="is a folder"):
-        ck.check_writable(tmp_path)
-    (tmp_path / "file").write_text("")
-    with pytest.raises(ck.CheckpointWriteError, match=r"x\.pt: cannot write to the folder"):
-        ck.check_writable(tmp_path / "file" / "x.pt")
-    ck.check_writable(tmp_path / "new" / "x.pt")  # creates the folder, leaves nothing in it
-    assert list((tmp_path / "new").iterdir()) == []
+        monkeypatch.setattr(torch, "save", failing_save)
+        with pytest.raises(ck.CheckpointWriteError, match=r"c\.pt: cannot write.*after 10 bytes"):
+            ck.save_checkpoint(target, {"kind": "student"})
+        assert target.read_bytes() == good and sorted(p.name for p in tmp_path.iterdir()) == ["c.pt"]
 
+        with pytest.raises(ck.CheckpointWriteError, match="is a folder"):
+            ck.check_writable(tmp_path)
+        (tmp_path / "file").write_text("")
+        with pytest.raises(ck.CheckpointWriteError, match=r"x\.pt: cannot write to the folder"):
+            ck.check_writable(tmp_path / "file" / "x.pt")
+        ck.check_writable(tmp_path / "new" / "x.pt")  # creates the folder, leaves nothing in it
+        assert list((tmp_path / "new").iterdir()) == []
 
-def test_save_removes_temp_files_of_killed_saves_only(tmp_path):
-    from nerdf.train.checkpoint import save_checkpoint, write_json
+    def test_save_removes_temp_files_of_killed_saves_only(self, tmp_path):
+        from nerdf.train.checkpoint import save_checkpoint, write_json
 
-    debris = [".c.pt.ab3_x9qz.tmp", ".c.pt.metrics.json.k2j4h5g6.tmp"]
-    keep = [".c.pt.notes", "c.pt.tmp", ".d.pt.ab3_x9qz.tmp", ".c.pt.toolongname.tmp"]
-    for name in debris + keep:
-        (tmp_path / name).write_text("x")
-    save_checkpoint(tmp_path / "c.pt", {"kind": "student", "model": {}, "scene": {},
-                                        "state_dict": {}})
-    write_json(tmp_path / "c.pt.metrics.json", {"psnr": 1.0})
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(keep + ["c.pt",
-                                                                        "c.pt.metrics.json"])
-    assert json.loads((tmp_path / "c.pt.metrics.json").read_text()) == {"psnr": 1.0}
+        debris = [".c.pt.ab3_x9qz.tmp", ".c.pt.metrics.json.k2j4h5g6.tmp"]
+        keep = [".c.pt.notes", "c.pt.tmp", ".d.pt.ab3_x9qz.tmp", ".c.pt.toolongname.tmp"]
+        for name in debris + keep:
+            (tmp_path / name).write_text("x")
+        save_checkpoint(tmp_path / "c.pt", {"kind": "student", "model": {}, "scene": {},
+                                            "state_dict": {}})
+        write_json(tmp_path / "c.pt.metrics.json", {"psnr": 1.0})
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(keep + ["c.pt",
+                                                                            "c.pt.metrics.json"])
+        assert json.loads((tmp_path / "c.pt.metrics.json").read_text()) == {"psnr": 1.0}

@@ -183,79 +183,6 @@ def exported(students, tmp_path_factory) -> dict[str, tuple[Student, NerdfModel]
 # --------------------------------------------------------------------------- torch model
 
 
-@pytest.mark.parametrize("kind", list(SCENES))
-@PROPERTY
-@given(rays=ray_batches())
-@example(rays=GRAZING_PAST_NEAR)
-@example(rays=FAR_BEHIND)
-def test_rayspace_is_finite_and_bounded(kind, rays):
-    """Model-space rays and depths are finite, |d_s|^2 (the interval length) too; NDC rays start
-    on the near plane (o_s z = -1, d_s z = 2 exactly); the numpy twin agrees on finiteness."""
-    space = RaySpace(SCENES[kind]())
-    o, d = (torch.from_numpy(x) for x in rays)
-    o_s, d_s = space(o, d)
-    assert torch.isfinite(o_s).all() and torch.isfinite(d_s).all()
-    assert torch.isfinite((d_s * d_s).sum(-1)).all()
-    assert torch.isfinite(space.t_of_s(o, d, torch.linspace(0, 1, 5))).all()
-    if kind == "ndc":
-        assert torch.equal(o_s[:, 2], torch.full((len(o),), -1.0))
-        assert torch.equal(d_s[:, 2], torch.full((len(o),), 2.0))
-        nd = SCENES[kind]().ndc
-        o_np, d_np = ndc_rays(*rays, nd["width"], nd["height"], nd["focal"], nd["near"])
-        assert np.all(np.isfinite(o_np)) and np.all(np.isfinite(d_np))
-
-
-@PROPERTY
-@given(o=arrays(np.int32, 3, elements=st.integers(0, 2 ** 20)),
-       ratio=arrays(np.float64, 2, elements=st.floats(-2, 2)), scale=st.integers(-8, 8))
-def test_ndc_depends_on_direction_only(o, ratio, scale):
-    """NDC rays are invariant to |d| (torch and numpy twins): a ray scaled by 1e-8 .. 1e8 is the
-    same ray, so the grazing clamp on d_z must act on the direction, not on its length; t scales as
-    1 / |d| (the same world point o + t d)."""
-    o = np.clip(MAGNITUDES[o % len(MAGNITUDES)], -1e3, 1e3)[None]  # d_z = -1: t stays O(|o|)
-    unit = np.array([[ratio[0], ratio[1], -1.0]])
-    scaled = unit * 10.0 ** scale
-    space = RaySpace(ndc_scene())
-    to = torch.from_numpy
-    for a, b in zip(space(to(o), to(unit)), space(to(o), to(scaled))):
-        np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-9, atol=1e-9)
-    nd = ndc_scene().ndc
-    args = nd["width"], nd["height"], nd["focal"], nd["near"]
-    for a, b in zip(ndc_rays(o, unit, *args), ndc_rays(o, scaled, *args)):
-        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-9)
-    s = torch.linspace(0, 0.9, 4, dtype=torch.float64)
-    t_ref = space.t_of_s(to(o), to(unit), s).numpy()
-    t_got = space.t_of_s(to(o), to(scaled), s).numpy()
-    np.testing.assert_allclose(t_got * 10.0 ** scale, t_ref, rtol=1e-9, atol=1e-9)
-
-
-@PROPERTY
-@given(d=arrays(np.float32, 3, elements=st.floats(-1, 1, width=32)).filter(
-    lambda v: np.abs(v).max() > 0.1), scale=st.integers(-29, 30))
-def test_sh_direction_encoding_is_scale_free(d, scale):
-    """The SH block of the encoding sees d_s / |d_s| for any |d_s| from 1e-30 (MIN_DIRECTION:
-    below it a direction counts as zero-length) to 1e30; |d|^2 overflows float32 above 1.8e19
-    and underflows below 1e-19."""
-    d = torch.from_numpy(d)[None]
-    s = stratified_s(1, 2, False)
-    sh = slice(3 * 5, 3 * 5 + 16)     # after PE(o_s): 3 * (1 + 2 * 2) numbers with n_freqs = 2
-    ref = spherical_harmonics(d.double() / d.double().norm(), 4).float()
-    got = encode_rays(torch.zeros(1, 3), d * 10.0 ** scale, s, n_freqs=2, n_sh_degrees=4)[:, sh]
-    assert torch.isfinite(got).all()
-    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.parametrize("kind", list(SCENES))
-@PROPERTY
-@given(rays=ray_batches())
-@example(rays=GRAZING_PAST_NEAR)
-@example(rays=FAR_BEHIND)
-def test_student_outputs_finite(students, kind, rays):
-    """Torch forward of both heads (NeRDF and NeLF) on the same risky batch."""
-    for head in ("fourier", "rgb"):
-        assert_contract_outputs(torch_outputs(students[kind, head], *rays), f"torch {kind}/{head}")
-
-
 def float32_extremes() -> tuple[np.ndarray, np.ndarray]:
     """Rays at float32's extremes, beyond the 1e8 of the properties."""
     big, tiny = 0.5 * F32_MAX, 1e-38
@@ -264,54 +191,6 @@ def float32_extremes() -> tuple[np.ndarray, np.ndarray]:
     d = [[big, big, -big], [0, 0, -1], [1, 0, 0], [tiny, 0, -tiny], [tiny, tiny, 0],
          [-big, big, big], [big, -big, 0], [-F32_MAX, -F32_MAX, -F32_MAX]]
     return batch(o, d)
-
-
-@pytest.mark.parametrize("kind", list(SCENES))
-def test_student_float32_extremes(students, kind):
-    for head in ("fourier", "rgb"):
-        out = torch_outputs(students[kind, head], *float32_extremes())
-        assert_contract_outputs(out, f"torch {kind}/{head}")
-
-
-# --------------------------------------------------------------------------- exported graph
-
-
-@pytest.mark.parametrize("kind", list(SCENES))
-@PROPERTY
-@given(rays=ray_batches())
-@example(rays=GRAZING_PAST_NEAR)
-@example(rays=FAR_BEHIND)
-def test_exported_graph_outputs_finite(exported, kind, rays):
-    """The ONNX file nerdf-export wrote, run by onnxruntime (CPU, ORT_ENABLE_ALL)."""
-    assert_contract_outputs(exported[kind][1].render_rays(*rays), f"onnxruntime {kind}")
-
-
-@pytest.mark.parametrize("kind", list(SCENES))
-def test_exported_graph_float32_extremes(exported, kind):
-    assert_contract_outputs(exported[kind][1].render_rays(*float32_extremes()),
-                            f"onnxruntime {kind}")
-
-
-@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
-def test_zero_length_direction_is_handled(students, exported, backend):
-    """Zero-length directions are rendered, not rejected: in a bounded scene the ray has zero
-    extent, so nothing lies in front of it (background, opacity 0); in NDC it is the -z ray."""
-    o = np.array([[0.1, 0.2, 3.0], [1e8, 0, 0], [0, 0, 0]], np.float32)
-    d = np.zeros_like(o)
-    for kind in SCENES:
-        if backend == "torch":
-            out = torch_outputs(students[kind, "fourier"], o, d)
-        else:
-            out = exported[kind][1].render_rays(o, d)
-        assert_contract_outputs(out, f"{backend} {kind} zero-length")
-        if kind == "bounded":
-            np.testing.assert_allclose(out["opacity"], 0.0, atol=1e-7)
-            np.testing.assert_allclose(out["rgb"], np.broadcast_to(bounded_scene().background,
-                                                                   (3, 3)))
-        else:   # the same as a ray straight down -z from the same origin (depth aside)
-            down = np.tile(np.float32([[0, 0, -1]]), (3, 1))
-            ref = torch_outputs(students[kind, "fourier"], o, down)
-            np.testing.assert_allclose(out["rgb"], ref["rgb"], atol=1e-4)
 
 
 # --------------------------------------------------------------------------- runtime pose path
@@ -339,41 +218,163 @@ def camera_from_codes(code: np.ndarray) -> Camera:
     return Camera(c2w, abs(fx) or 1e-8, abs(fy) or 1e-8, cx, cy, 1 + code[11] % 4, 1 + code[12] % 3)
 
 
-@pytest.mark.parametrize("kind", list(SCENES))
-@PROPERTY
-@given(code=arrays(np.int32, 13, elements=st.integers(0, 2 ** 20)))
-def test_runtime_camera_renders_finite(exported, kind, code):
-    """Any valid Camera (poses and intrinsics from 1e-8 to 1e8) renders finitely end to end,
-    through runtime.cameras ray generation and NerdfModel.render_camera."""
-    cam = camera_from_codes(code)
-    u, v = np.array([0.5, cam.width - 0.5]), np.array([0.5, cam.height - 0.5])
-    o, d = rays_for_pixels(cam, u, v)
-    assert np.all(np.abs(d) < F32_MAX) and np.all(np.linalg.norm(d, axis=-1) >= 1.0 - 1e-9)
-    out = exported[kind][1].render_camera(cam)
-    assert out["rgb"].shape == (cam.height, cam.width, 3)
-    assert_contract_outputs(out, f"runtime {kind}")
+# --------------------------------------------------------------------------- the tests, a class per behaviour
 
 
-@pytest.mark.parametrize("field", ["fx", "cx", "translation"])
-def test_camera_whose_rays_overflow_float32_is_rejected(field):
-    """A finite pose whose rays are not finite in float32 is refused when the Camera is made."""
-    c2w = np.eye(4)
-    kw = dict(fx=100.0, fy=100.0, cx=2.0, cy=2.0, width=4, height=4)
-    if field == "fx":
-        kw.update(fx=1e-36, cx=3e3)       # (u - cx) / fx ~ 3e39
-    elif field == "cx":
-        kw["cx"] = 1e300
-    else:
-        c2w[0, 3] = 1e39
-    with pytest.raises(CameraError, match="float32"):
-        Camera(c2w, **kw)
-    Camera(np.eye(4), fx=1e-8, fy=1e-8, cx=1e8, cy=-1e8, width=4, height=4)  # 1e16: fine
+class TestTorchModel:
+    """The torch student: finite, bounded outputs over extreme rays."""
+
+    @pytest.mark.parametrize("kind", list(SCENES))
+    @PROPERTY
+    @given(rays=ray_batches())
+    @example(rays=GRAZING_PAST_NEAR)
+    @example(rays=FAR_BEHIND)
+    def test_rayspace_is_finite_and_bounded(self, kind, rays):
+        """Model-space rays and depths are finite, |d_s|^2 (the interval length) too; NDC rays start
+        on the near plane (o_s z = -1, d_s z = 2 exactly); the numpy twin agrees on finiteness."""
+        space = RaySpace(SCENES[kind]())
+        o, d = (torch.from_numpy(x) for x in rays)
+        o_s, d_s = space(o, d)
+        assert torch.isfinite(o_s).all() and torch.isfinite(d_s).all()
+        assert torch.isfinite((d_s * d_s).sum(-1)).all()
+        assert torch.isfinite(space.t_of_s(o, d, torch.linspace(0, 1, 5))).all()
+        if kind == "ndc":
+            assert torch.equal(o_s[:, 2], torch.full((len(o),), -1.0))
+            assert torch.equal(d_s[:, 2], torch.full((len(o),), 2.0))
+            nd = SCENES[kind]().ndc
+            o_np, d_np = ndc_rays(*rays, nd["width"], nd["height"], nd["focal"], nd["near"])
+            assert np.all(np.isfinite(o_np)) and np.all(np.isfinite(d_np))
+
+    @PROPERTY
+    @given(o=arrays(np.int32, 3, elements=st.integers(0, 2 ** 20)),
+           ratio=arrays(np.float64, 2, elements=st.floats(-2, 2)), scale=st.integers(-8, 8))
+    def test_ndc_depends_on_direction_only(self, o, ratio, scale):
+        """NDC rays are invariant to |d| (torch and numpy twins): a ray scaled by 1e-8 .. 1e8 is the
+        same ray, so the grazing clamp on d_z must act on the direction, not on its length; t scales as
+        1 / |d| (the same world point o + t d)."""
+        o = np.clip(MAGNITUDES[o % len(MAGNITUDES)], -1e3, 1e3)[None]  # d_z = -1: t stays O(|o|)
+        unit = np.array([[ratio[0], ratio[1], -1.0]])
+        scaled = unit * 10.0 ** scale
+        space = RaySpace(ndc_scene())
+        to = torch.from_numpy
+        for a, b in zip(space(to(o), to(unit)), space(to(o), to(scaled))):
+            np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-9, atol=1e-9)
+        nd = ndc_scene().ndc
+        args = nd["width"], nd["height"], nd["focal"], nd["near"]
+        for a, b in zip(ndc_rays(o, unit, *args), ndc_rays(o, scaled, *args)):
+            np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-9)
+        s = torch.linspace(0, 0.9, 4, dtype=torch.float64)
+        t_ref = space.t_of_s(to(o), to(unit), s).numpy()
+        t_got = space.t_of_s(to(o), to(scaled), s).numpy()
+        np.testing.assert_allclose(t_got * 10.0 ** scale, t_ref, rtol=1e-9, atol=1e-9)
+
+    @PROPERTY
+    @given(d=arrays(np.float32, 3, elements=st.floats(-1, 1, width=32)).filter(
+        lambda v: np.abs(v).max() > 0.1), scale=st.integers(-29, 30))
+    def test_sh_direction_encoding_is_scale_free(self, d, scale):
+        """The SH block of the encoding sees d_s / |d_s| for any |d_s| from 1e-30 (MIN_DIRECTION:
+        below it a direction counts as zero-length) to 1e30; |d|^2 overflows float32 above 1.8e19
+        and underflows below 1e-19."""
+        d = torch.from_numpy(d)[None]
+        s = stratified_s(1, 2, False)
+        sh = slice(3 * 5, 3 * 5 + 16)     # after PE(o_s): 3 * (1 + 2 * 2) numbers with n_freqs = 2
+        ref = spherical_harmonics(d.double() / d.double().norm(), 4).float()
+        got = encode_rays(torch.zeros(1, 3), d * 10.0 ** scale, s, n_freqs=2, n_sh_degrees=4)[:, sh]
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+
+    @pytest.mark.parametrize("kind", list(SCENES))
+    @PROPERTY
+    @given(rays=ray_batches())
+    @example(rays=GRAZING_PAST_NEAR)
+    @example(rays=FAR_BEHIND)
+    def test_student_outputs_finite(self, students, kind, rays):
+        """Torch forward of both heads (NeRDF and NeLF) on the same risky batch."""
+        for head in ("fourier", "rgb"):
+            assert_contract_outputs(torch_outputs(students[kind, head], *rays), f"torch {kind}/{head}")
+
+    @pytest.mark.parametrize("kind", list(SCENES))
+    def test_student_float32_extremes(self, students, kind):
+        for head in ("fourier", "rgb"):
+            out = torch_outputs(students[kind, head], *float32_extremes())
+            assert_contract_outputs(out, f"torch {kind}/{head}")
 
 
-def test_render_rays_rejects_non_finite_rays(exported):
-    model = exported["ndc"][1]
-    o = np.zeros((2, 3), np.float32)
-    with pytest.raises(ValueError, match="finite"):
-        model.render_rays(o, np.array([[0, 0, -1], [np.nan, 0, -1]], np.float32))
-    with pytest.raises(ValueError, match="finite"):
-        model.render_rays(np.array([[1e39, 0, 0]]), np.array([[0.0, 0, -1]]))  # Inf in float32
+class TestExportedGraph:
+    """The exported graph under onnxruntime: finite outputs over extreme rays."""
+
+    @pytest.mark.parametrize("kind", list(SCENES))
+    @PROPERTY
+    @given(rays=ray_batches())
+    @example(rays=GRAZING_PAST_NEAR)
+    @example(rays=FAR_BEHIND)
+    def test_exported_graph_outputs_finite(self, exported, kind, rays):
+        """The ONNX file nerdf-export wrote, run by onnxruntime (CPU, ORT_ENABLE_ALL)."""
+        assert_contract_outputs(exported[kind][1].render_rays(*rays), f"onnxruntime {kind}")
+
+    @pytest.mark.parametrize("kind", list(SCENES))
+    def test_exported_graph_float32_extremes(self, exported, kind):
+        assert_contract_outputs(exported[kind][1].render_rays(*float32_extremes()),
+                                f"onnxruntime {kind}")
+
+    @pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
+    def test_zero_length_direction_is_handled(self, students, exported, backend):
+        """Zero-length directions are rendered, not rejected: in a bounded scene the ray has zero
+        extent, so nothing lies in front of it (background, opacity 0); in NDC it is the -z ray."""
+        o = np.array([[0.1, 0.2, 3.0], [1e8, 0, 0], [0, 0, 0]], np.float32)
+        d = np.zeros_like(o)
+        for kind in SCENES:
+            if backend == "torch":
+                out = torch_outputs(students[kind, "fourier"], o, d)
+            else:
+                out = exported[kind][1].render_rays(o, d)
+            assert_contract_outputs(out, f"{backend} {kind} zero-length")
+            if kind == "bounded":
+                np.testing.assert_allclose(out["opacity"], 0.0, atol=1e-7)
+                np.testing.assert_allclose(out["rgb"], np.broadcast_to(bounded_scene().background,
+                                                                       (3, 3)))
+            else:   # the same as a ray straight down -z from the same origin (depth aside)
+                down = np.tile(np.float32([[0, 0, -1]]), (3, 1))
+                ref = torch_outputs(students[kind, "fourier"], o, down)
+                np.testing.assert_allclose(out["rgb"], ref["rgb"], atol=1e-4)
+
+
+class TestRuntimePosePath:
+    """Cameras through the runtime: finite renders, overflow refused."""
+
+    @pytest.mark.parametrize("kind", list(SCENES))
+    @PROPERTY
+    @given(code=arrays(np.int32, 13, elements=st.integers(0, 2 ** 20)))
+    def test_runtime_camera_renders_finite(self, exported, kind, code):
+        """Any valid Camera (poses and intrinsics from 1e-8 to 1e8) renders finitely end to end,
+        through runtime.cameras ray generation and NerdfModel.render_camera."""
+        cam = camera_from_codes(code)
+        u, v = np.array([0.5, cam.width - 0.5]), np.array([0.5, cam.height - 0.5])
+        o, d = rays_for_pixels(cam, u, v)
+        assert np.all(np.abs(d) < F32_MAX) and np.all(np.linalg.norm(d, axis=-1) >= 1.0 - 1e-9)
+        out = exported[kind][1].render_camera(cam)
+        assert out["rgb"].shape == (cam.height, cam.width, 3)
+        assert_contract_outputs(out, f"runtime {kind}")
+
+    @pytest.mark.parametrize("field", ["fx", "cx", "translation"])
+    def test_camera_whose_rays_overflow_float32_is_rejected(self, field):
+        """A finite pose whose rays are not finite in float32 is refused when the Camera is made."""
+        c2w = np.eye(4)
+        kw = dict(fx=100.0, fy=100.0, cx=2.0, cy=2.0, width=4, height=4)
+        if field == "fx":
+            kw.update(fx=1e-36, cx=3e3)       # (u - cx) / fx ~ 3e39
+        elif field == "cx":
+            kw["cx"] = 1e300
+        else:
+            c2w[0, 3] = 1e39
+        with pytest.raises(CameraError, match="float32"):
+            Camera(c2w, **kw)
+        Camera(np.eye(4), fx=1e-8, fy=1e-8, cx=1e8, cy=-1e8, width=4, height=4)  # 1e16: fine
+
+    def test_render_rays_rejects_non_finite_rays(self, exported):
+        model = exported["ndc"][1]
+        o = np.zeros((2, 3), np.float32)
+        with pytest.raises(ValueError, match="finite"):
+            model.render_rays(o, np.array([[0, 0, -1], [np.nan, 0, -1]], np.float32))
+        with pytest.raises(ValueError, match="finite"):
+            model.render_rays(np.array([[1e39, 0, 0]]), np.array([[0.0, 0, -1]]))  # Inf in float32
