@@ -500,6 +500,24 @@ def read_idr(path: str | Path) -> CaptureFile:
     return CaptureFile(path, IDR, views, normalisation=normalisation)
 
 
+IDR_IMAGE_DIRS = ("image", "images", "rgb")  # where IDR / NeuS captures keep their photos
+PHOTO_EXTENSIONS = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff")
+
+
+def idr_photos(folder: Path) -> list[Path]:
+    """The photos of an IDR / NeuS capture in ``folder`` (its image/, images/ or rgb/ folder,
+    sorted by name; cameras.npz does not name them). Raises PoseError naming the folder."""
+    for name in IDR_IMAGE_DIRS:
+        sub = Path(folder) / name
+        if sub.is_dir():
+            files = sorted(p for p in sub.iterdir() if p.is_file() and not p.name.startswith(".")
+                           and p.suffix.lower() in PHOTO_EXTENSIONS)
+            if files:
+                return files
+    raise fail(str(folder), f"no image folder for the IDR cameras (looked for "
+                            f"{', '.join(d + '/' for d in IDR_IMAGE_DIRS)})")
+
+
 # ----------------------------------------------------------------------------- by content
 
 

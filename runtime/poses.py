@@ -62,7 +62,6 @@ FRAME_KEY = capture_files.FRAME_KEY  # camera_path.json: which frame write_camer
 # "refuse" (the default: a one-line error naming --ignore-distortion) or "pinhole" (render its
 # pinhole part fx, fy, cx, cy, as asked).
 LENS_POLICIES = ("refuse", "pinhole")
-IMAGE_DIRS = ("image", "images", "rgb")  # where IDR / NeuS captures keep their photos
 
 
 # --------------------------------------------------------------------------- our schema
@@ -237,15 +236,10 @@ def _idr_image_size(path: Path) -> tuple[int, int]:
     folder beside it does."""
     from .images import image_size
 
-    for name in IMAGE_DIRS:
-        folder = path.parent / name
-        if folder.is_dir():
-            files = sorted(p for p in folder.iterdir() if p.suffix.lower() in
-                           (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff"))
-            if files:
-                return image_size(files[0])
-    raise fail(str(path), f"cameras.npz does not give the image size; put the capture's image "
-                          f"folder ({'/, '.join(IMAGE_DIRS)}/) beside it")
+    try:
+        return image_size(capture_files.idr_photos(path.parent)[0])
+    except PoseError as err:
+        raise fail(str(path), f"cameras.npz does not give the image size ({err})") from None
 
 
 def read_capture(path: str | os.PathLike, doc: Any = None) -> capture_files.CaptureFile:

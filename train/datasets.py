@@ -50,7 +50,7 @@ from nerdf.runtime.contract import ContractError, SceneInfo
 from nerdf.runtime.checks import PoseError
 # The capture files are read in one place, torch-free: runtime.capture_files, the readers
 # nerdf-render uses on the same files. average_pose is re-exported for callers of this module.
-from nerdf.runtime.poses import IMAGE_DIRS, average_pose
+from nerdf.runtime.poses import average_pose
 
 FORMATS = ("llff", "blender", "nerfstudio", "idr")
 # What the loader does with photos taken through a lens with distortion or a fisheye:
@@ -142,9 +142,7 @@ class Dataset:
 
         The similarity scales the rotation block too; dividing it back out keeps it orthonormal.
         """
-        out = self.world_from_file @ np.asarray(c2w_file, np.float64)
-        out[..., :3, :3] /= self.scale
-        return out
+        return _to_loaded(self.world_from_file, self.scale, np.asarray(c2w_file, np.float64))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -167,7 +165,7 @@ class _Plan:
     load_factor: int              # area-downsampling factor applied while reading
     depth_refs: list | None       # per view: Path (npy) or (Path, index) into a stacked npy
     info: dict[str, Any]
-    lenses: list | None = None    # per view: the undistort.Lens to undo on read, or None
+    lenses: list | None = None    # per view: (undistort.Lens, zoom) to undo on read, or None
 
 
 def _read_json(path: Path) -> Any:
@@ -701,7 +699,7 @@ def _lenses(views: list[CaptureView], intr: list[tuple], size: tuple[int, int], 
             raise DatasetError(f"{err} (or --ignore-distortion to train on them as they are)"
                                if "--ignore-distortion" not in str(err) else str(err)) from None
         zooms[key] = zoom
-        lenses.append(lens)
+        lenses.append((lens, zoom))
         out.append((fx * zoom, fy * zoom, cx, cy))
         report.append({"view": view.where, "camera_model": view.camera_model,
                        "fisheye": view.fisheye, "coefficients": dict(view.distortion),
@@ -796,9 +794,10 @@ def _centre_and_scale(c2w: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def _to_loaded(world_from_file: np.ndarray, scale: float, c2w: np.ndarray) -> np.ndarray:
-    """File-frame poses [N, 4, 4] in the loaded frame (rotations stay orthonormal)."""
+    """File-frame poses [..., 4, 4] in the loaded frame: the similarity scales the rotation block
+    too, and dividing it back out keeps it orthonormal."""
     out = world_from_file @ c2w
-    out[:, :3, :3] /= scale
+    out[..., :3, :3] /= scale
     return out
 
 
@@ -853,21 +852,12 @@ IDR_CAMERA_FILES = ("cameras_sphere.npz", "cameras.npz")
 IDR_SPHERE_RADIUS = 1.0
 
 
-def _idr_images(root: Path) -> list[Path]:
-    for name in IMAGE_DIRS:
-        folder = root / name
-        if folder.is_dir() and _list_images(folder):
-            return _list_images(folder)
-    raise DatasetError(f"{root}: no image folder for the IDR cameras (looked for "
-                       f"{', '.join(d + '/' for d in IMAGE_DIRS)})")
-
-
 def _plan_idr(root: Path, *, factor, background, max_views, splits, holdout, near, far,
               **_) -> _Plan:
     path = next(root / f for f in IDR_CAMERA_FILES if (root / f).is_file())
     capture = _read_capture(capture_files.read_idr, path)
     views = capture.views
-    files = _idr_images(root)
+    files = _read_capture(capture_files.idr_photos, root)
     n = len(views)
     if len(files) != n:
         raise DatasetError(f"{files[0].parent}: {len(files)} images but {path.name} has {n} "
@@ -1040,14 +1030,13 @@ def load_dataset(path: str | Path, *, factor: int | None = None,
     h, w = plan.cameras[0].height, plan.cameras[0].width
     images = np.empty((len(plan.image_paths), h, w, 3), np.float32)
     lenses = plan.lenses or [None] * len(plan.image_paths)
-    for k, (p, lens) in enumerate(zip(plan.image_paths, lenses)):
-        if lens is None:
+    for k, (p, undo) in enumerate(zip(plan.image_paths, lenses)):
+        if undo is None:
             images[k] = _read_image(p, bg, plan.source_size, plan.load_factor)
         else:  # undistort at the photo's resolution, then area-average like any other image
             from nerdf.train.undistort import undistort_image
 
-            zoom = plan.cameras[k].fx * plan.load_factor / lens.fx
-            full = undistort_image(_read_image(p, bg, plan.source_size, 1), lens, zoom)
+            full = undistort_image(_read_image(p, bg, plan.source_size, 1), *undo)
             images[k] = _area_downsample(full, plan.load_factor)
     depths = None
     if plan.depth_refs is not None:
