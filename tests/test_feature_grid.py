@@ -31,147 +31,161 @@ def grid_student(scene, seed: int = 0, **override) -> Student:
     return student
 
 
-@pytest.mark.parametrize("combine", ["product", "sum"])
-def test_grid_shapes(combine):
-    grid = TriPlaneGrid(4, 3, 5, BOX["ndc"], combine)
-    assert grid.resolutions == [4, 8, 16] and grid.out_channels == 15
-    assert [tuple(p.shape) for p in grid.planes] == [(3, 5, 4, 4), (3, 5, 8, 8), (3, 5, 16, 16)]
-    assert grid(torch.randn(11, 3)).shape == (15, 11)
+class TestCardinality:
+    """Plane shapes, feature width, params, FLOPs and parameter groups follow the config."""
+
+    @pytest.mark.parametrize("combine", ["product", "sum"])
+    def test_grid_shapes(self, combine):
+        grid = TriPlaneGrid(4, 3, 5, BOX["ndc"], combine)
+        assert grid.resolutions == [4, 8, 16] and grid.out_channels == 15
+        assert [tuple(p.shape) for p in grid.planes] == [(3, 5, 4, 4), (3, 5, 8, 8), (3, 5, 16, 16)]
+        assert grid(torch.randn(11, 3)).shape == (15, 11)
+
+    def test_student_cardinality_params_and_flops(self):
+        plain = Student(StudentConfig(**TINY), ndc_scene())
+        student = Student(StudentConfig(**TINY, **GRID), ndc_scene())
+        n, lc = TINY["n_points"], 2 * 3
+        assert student.in_dim() == plain.in_dim() + n * lc
+        assert student.mlp.inp.in_features == student.in_dim()
+        o, d = ox.parity_rays(student.scene, 9)
+        features, _, _ = student.encode(torch.from_numpy(o), torch.from_numpy(d))
+        assert features.shape == (9, student.in_dim())
+        grid_params = 3 * 3 * (4 * 4 + 8 * 8)
+        assert student.n_params() - plain.n_params() == grid_params + n * lc * TINY["width"]
+        lookups = n * 2 * (3 * 4 * 3 + 2 * 3)
+        assert student.flops_per_ray() - plain.flops_per_ray() == 2 * (n * lc * TINY["width"] + lookups)
+        out = student(torch.from_numpy(o), torch.from_numpy(d))
+        assert out["rgb"].shape == (9, 3) and torch.isfinite(out["rgb"]).all()
+
+    def test_encoding_without_points_and_parameter_groups(self):
+        student = Student(StudentConfig(**TINY, **GRID, encoding="origin,direction",
+                                        grid_lr_scale=30.0), bounded_scene())
+        assert student.in_dim() == 63 + 64 + TINY["n_points"] * 6
+        groups = student.parameter_groups()
+        assert [g["lr_scale"] for g in groups] == [1.0, 30.0]
+        assert {id(p) for p in groups[1]["params"]} == {id(p) for p in student.grid.parameters()}
+        every = [id(p) for g in groups for p in g["params"]]
+        assert sorted(every) == sorted(id(p) for p in student.parameters())  # each exactly once
+        plain = Student(StudentConfig(**TINY), bounded_scene())
+        assert [g["lr_scale"] for g in plain.parameter_groups()] == [1.0]
 
 
-def test_student_cardinality_params_and_flops():
-    plain = Student(StudentConfig(**TINY), ndc_scene())
-    student = Student(StudentConfig(**TINY, **GRID), ndc_scene())
-    n, lc = TINY["n_points"], 2 * 3
-    assert student.in_dim() == plain.in_dim() + n * lc
-    assert student.mlp.inp.in_features == student.in_dim()
-    o, d = ox.parity_rays(student.scene, 9)
-    features, _, _ = student.encode(torch.from_numpy(o), torch.from_numpy(d))
-    assert features.shape == (9, student.in_dim())
-    grid_params = 3 * 3 * (4 * 4 + 8 * 8)
-    assert student.n_params() - plain.n_params() == grid_params + n * lc * TINY["width"]
-    lookups = n * 2 * (3 * 4 * 3 + 2 * 3)
-    assert student.flops_per_ray() - plain.flops_per_ray() == 2 * (n * lc * TINY["width"] + lookups)
-    out = student(torch.from_numpy(o), torch.from_numpy(d))
-    assert out["rgb"].shape == (9, 3) and torch.isfinite(out["rgb"]).all()
+class TestGradient:
+    """Gradients reach the planes, and our backward matches torch's grid_sample backward."""
+
+    def test_gradient_reaches_the_planes_and_matches_torch_backward(self):
+        student = grid_student(ndc_scene())
+        student.train()
+        o, d = ox.parity_rays(student.scene, 64, seed=2)
+        out = student(torch.from_numpy(o), torch.from_numpy(d), jitter=True)
+        out["rgb"].sum().backward()
+        for plane in student.grid.planes:
+            assert plane.grad is not None and plane.grad.abs().sum() > 0
+        # Our backward (index_add_) against torch's grid_sample backward, inside and outside the box.
+        torch.manual_seed(0)
+        planes = torch.randn(3, 4, 5, 7, requires_grad=True)
+        grid = torch.randn(3, 1, 300, 2)
+        grid[:, :, :30] *= 40.0                       # far outside: border
+        grid[:, :, 30:40] = 1.0                       # exactly on the last texel
+        weight = torch.randn(3, 4, 300)
+        (sample_planes(planes, grid) * weight).sum().backward()
+        ours = planes.grad.clone()
+        planes.grad = None
+        ref = F.grid_sample(planes, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        (ref[:, :, 0] * weight).sum().backward()
+        torch.testing.assert_close(ours, planes.grad, atol=1e-5, rtol=1e-5)
 
 
-def test_encoding_without_points_and_parameter_groups():
-    student = Student(StudentConfig(**TINY, **GRID, encoding="origin,direction",
-                                    grid_lr_scale=30.0), bounded_scene())
-    assert student.in_dim() == 63 + 64 + TINY["n_points"] * 6
-    groups = student.parameter_groups()
-    assert [g["lr_scale"] for g in groups] == [1.0, 30.0]
-    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in student.grid.parameters()}
-    every = [id(p) for g in groups for p in g["params"]]
-    assert sorted(every) == sorted(id(p) for p in student.parameters())  # each exactly once
-    plain = Student(StudentConfig(**TINY), bounded_scene())
-    assert [g["lr_scale"] for g in plain.parameter_groups()] == [1.0]
+class TestBorder:
+    """Points outside the box take the border value and outputs stay finite."""
+
+    def test_points_outside_the_box_take_the_border_and_stay_finite(self):
+        grid = TriPlaneGrid(4, 2, 3, BOX["bounded"], "sum")
+        with torch.no_grad():
+            for plane in grid.planes:
+                plane.copy_(torch.randn_like(plane))
+        far = torch.tensor([[50.0, 0.2, -0.3], [1e6, -1e6, 1e6], [-3.0, 2.0, 7.0]])
+        edge = torch.clamp(far, -1.0, 1.0)
+        torch.testing.assert_close(grid(far), grid(edge))
+        assert torch.isfinite(grid(far)).all()
+        student = grid_student(ndc_scene())
+        o = torch.tensor([[0.0, 0.0, 0.0], [1e5, -1e5, 3.0]])
+        d = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1e-9]])   # zero-length and grazing rays
+        out = student(o, d)
+        assert all(torch.isfinite(out[k]).all() for k in ("rgb", "depth", "opacity"))
 
 
-def test_gradient_reaches_the_planes_and_matches_torch_backward():
-    student = grid_student(ndc_scene())
-    student.train()
-    o, d = ox.parity_rays(student.scene, 64, seed=2)
-    out = student(torch.from_numpy(o), torch.from_numpy(d), jitter=True)
-    out["rgb"].sum().backward()
-    for plane in student.grid.planes:
-        assert plane.grad is not None and plane.grad.abs().sum() > 0
-    # Our backward (index_add_) against torch's grid_sample backward, inside and outside the box.
-    torch.manual_seed(0)
-    planes = torch.randn(3, 4, 5, 7, requires_grad=True)
-    grid = torch.randn(3, 1, 300, 2)
-    grid[:, :, :30] *= 40.0                       # far outside: border
-    grid[:, :, 30:40] = 1.0                       # exactly on the last texel
-    weight = torch.randn(3, 4, 300)
-    (sample_planes(planes, grid) * weight).sum().backward()
-    ours = planes.grad.clone()
-    planes.grad = None
-    ref = F.grid_sample(planes, grid, mode="bilinear", padding_mode="border", align_corners=True)
-    (ref[:, :, 0] * weight).sum().backward()
-    torch.testing.assert_close(ours, planes.grad, atol=1e-5, rtol=1e-5)
+class TestExportParity:
+    """The exported ONNX graph (fp32 and int8) matches the torch student."""
+
+    @pytest.mark.parametrize("scene_fn", [ndc_scene, bounded_scene], ids=["ndc", "bounded"])
+    def test_export_parity_and_int8(self, tmp_path, scene_fn):
+        student = grid_student(scene_fn(), seed=1, grid_combine="sum", encoding="origin,direction")
+        path = tmp_path / "grid.onnx"
+        report = ox.export_student(student, path, int8=True, bench=False)
+        assert report["parity_max_abs"] <= ox.PARITY_TOL
+        assert report["ops"].get("GridSample", 0) == 2            # one node per level, in the graph
+        assert report["int8"]["rgb_max_abs"] < 0.05
+        model = NerdfModel.open(path)
+        assert model.metadata["model"]["grid"] == "planes"
+        assert model.metadata["flops_per_ray"] == student.flops_per_ray()
+        assert model.metadata["params"] == student.n_params()
+        o, d = ox.parity_rays(student.scene, 300, seed=5)
+        with torch.inference_mode():
+            ref = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"].numpy()
+        np.testing.assert_allclose(model.render_rays(o, d)["rgb"], ref, atol=1e-4, rtol=0)
 
 
-def test_points_outside_the_box_take_the_border_and_stay_finite():
-    grid = TriPlaneGrid(4, 2, 3, BOX["bounded"], "sum")
-    with torch.no_grad():
-        for plane in grid.planes:
-            plane.copy_(torch.randn_like(plane))
-    far = torch.tensor([[50.0, 0.2, -0.3], [1e6, -1e6, 1e6], [-3.0, 2.0, 7.0]])
-    edge = torch.clamp(far, -1.0, 1.0)
-    torch.testing.assert_close(grid(far), grid(edge))
-    assert torch.isfinite(grid(far)).all()
-    student = grid_student(ndc_scene())
-    o = torch.tensor([[0.0, 0.0, 0.0], [1e5, -1e5, 3.0]])
-    d = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1e-9]])   # zero-length and grazing rays
-    out = student(o, d)
-    assert all(torch.isfinite(out[k]).all() for k in ("rgb", "depth", "opacity"))
+class TestCheckpointRoundTrip:
+    """Grid students survive a checkpoint; old configs without grid keys still load."""
+
+    def test_checkpoint_round_trip(self, tmp_path):
+        student = grid_student(bounded_scene(), seed=2, grid_combine="product")
+        path = write_checkpoint(tmp_path / "grid.pt", student)
+        loaded, _ = load_student(path)
+        assert loaded.config == student.config and loaded.grid is not None
+        o, d = ox.parity_rays(student.scene, 50)
+        with torch.inference_mode():
+            a = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
+            b = loaded(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+        # A grid config whose planes are missing is refused as an invalid student, not half-loaded.
+        plain = Student(StudentConfig(**TINY), bounded_scene())
+        bad = write_checkpoint(tmp_path / "bad.pt", plain, model={"type": "student",
+                                                                 **student.config.to_dict()})
+        with pytest.raises(CheckpointError, match="valid student"):
+            load_student(bad)
+
+    def test_old_config_dicts_without_grid_keys_load_as_before(self, tmp_path):
+        plain = Student(StudentConfig(**TINY), ndc_scene())
+        old = {k: v for k, v in plain.config.to_dict().items() if not k.startswith("grid")}
+        assert StudentConfig.from_dict(old) == plain.config and plain.config.grid == "none"
+        path = write_checkpoint(tmp_path / "old.pt", plain, model={"type": "student", **old})
+        loaded, _ = load_student(path)
+        assert loaded.grid is None and loaded.in_dim() == plain.in_dim()
+        assert [g["lr_scale"] for g in loaded.parameter_groups()] == [1.0]
 
 
-@pytest.mark.parametrize("scene_fn", [ndc_scene, bounded_scene], ids=["ndc", "bounded"])
-def test_export_parity_and_int8(tmp_path, scene_fn):
-    student = grid_student(scene_fn(), seed=1, grid_combine="sum", encoding="origin,direction")
-    path = tmp_path / "grid.onnx"
-    report = ox.export_student(student, path, int8=True, bench=False)
-    assert report["parity_max_abs"] <= ox.PARITY_TOL
-    assert report["ops"].get("GridSample", 0) == 2            # one node per level, in the graph
-    assert report["int8"]["rgb_max_abs"] < 0.05
-    model = NerdfModel.open(path)
-    assert model.metadata["model"]["grid"] == "planes"
-    assert model.metadata["flops_per_ray"] == student.flops_per_ray()
-    assert model.metadata["params"] == student.n_params()
-    o, d = ox.parity_rays(student.scene, 300, seed=5)
-    with torch.inference_mode():
-        ref = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"].numpy()
-    np.testing.assert_allclose(model.render_rays(o, d)["rgb"], ref, atol=1e-4, rtol=0)
+class TestExceptions:
+    """Bad grid flags and config values are refused, naming the option."""
 
+    @pytest.mark.parametrize("flags, message", [
+        (["--grid-res", "1"], "--grid-res"),
+        (["--grid-levels", "0"], "--grid-levels"),
+        (["--grid-channels", "0"], "--grid-channels"),
+        (["--grid-lr-scale", "-2"], "--grid-lr-scale"),
+        (["--grid-res", "1024", "--grid-levels", "3"], "--grid-levels"),
+    ])
+    def test_cli_rejects_bad_grid_flags(self, tmp_path, capsys, flags, message):
+        code = train_main(["student", "--scene", "builtin:forward", "-o", str(tmp_path / "s.pt"),
+                           "--steps", "1", "--grid", "planes", *flags])
+        assert code != 0
+        assert message in capsys.readouterr().err
+        assert not (tmp_path / "s.pt").exists()
 
-def test_checkpoint_round_trip(tmp_path):
-    student = grid_student(bounded_scene(), seed=2, grid_combine="product")
-    path = write_checkpoint(tmp_path / "grid.pt", student)
-    loaded, _ = load_student(path)
-    assert loaded.config == student.config and loaded.grid is not None
-    o, d = ox.parity_rays(student.scene, 50)
-    with torch.inference_mode():
-        a = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
-        b = loaded(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
-    torch.testing.assert_close(a, b, atol=0, rtol=0)
-    # A grid config whose planes are missing is refused as an invalid student, not half-loaded.
-    plain = Student(StudentConfig(**TINY), bounded_scene())
-    bad = write_checkpoint(tmp_path / "bad.pt", plain, model={"type": "student",
-                                                             **student.config.to_dict()})
-    with pytest.raises(CheckpointError, match="valid student"):
-        load_student(bad)
-
-
-def test_old_config_dicts_without_grid_keys_load_as_before(tmp_path):
-    plain = Student(StudentConfig(**TINY), ndc_scene())
-    old = {k: v for k, v in plain.config.to_dict().items() if not k.startswith("grid")}
-    assert StudentConfig.from_dict(old) == plain.config and plain.config.grid == "none"
-    path = write_checkpoint(tmp_path / "old.pt", plain, model={"type": "student", **old})
-    loaded, _ = load_student(path)
-    assert loaded.grid is None and loaded.in_dim() == plain.in_dim()
-    assert [g["lr_scale"] for g in loaded.parameter_groups()] == [1.0]
-
-
-@pytest.mark.parametrize("flags, message", [
-    (["--grid-res", "1"], "--grid-res"),
-    (["--grid-levels", "0"], "--grid-levels"),
-    (["--grid-channels", "0"], "--grid-channels"),
-    (["--grid-lr-scale", "-2"], "--grid-lr-scale"),
-    (["--grid-res", "1024", "--grid-levels", "3"], "--grid-levels"),
-])
-def test_cli_rejects_bad_grid_flags(tmp_path, capsys, flags, message):
-    code = train_main(["student", "--scene", "builtin:forward", "-o", str(tmp_path / "s.pt"),
-                       "--steps", "1", "--grid", "planes", *flags])
-    assert code != 0
-    assert message in capsys.readouterr().err
-    assert not (tmp_path / "s.pt").exists()
-
-
-@pytest.mark.parametrize("value", ["0", "-1"])
-def test_config_rejects_bad_grid_values(value):
-    with pytest.raises(ValueError, match="grid_channels"):
-        StudentConfig(**TINY, grid="planes", grid_channels=int(value))
-    with pytest.raises(ValueError, match="student grid must be"):
-        StudentConfig(**TINY, grid="hash")
+    @pytest.mark.parametrize("value", ["0", "-1"])
+    def test_config_rejects_bad_grid_values(self, value):
+        with pytest.raises(ValueError, match="grid_channels"):
+            StudentConfig(**TINY, grid="planes", grid_channels=int(value))
+        with pytest.raises(ValueError, match="student grid must be"):
+            StudentConfig(**TINY, grid="hash")
