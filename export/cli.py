@@ -1,6 +1,7 @@
 """nerdf-export: a trained checkpoint -> one ONNX graph (plus an optional int8 copy).
 
-    nerdf-export checkpoint.pt [-o scene.onnx] [--int8] [--opset 17] [--data DATA]
+    nerdf-export checkpoint.pt [-o scene.onnx] [--int8] [--precision fp32|int8|auto]
+                 [--opset 17] [--data DATA]
                  [--max-views 4] [--no-bench] [--json] [--debug]
 
 Students (fourier or rgb head) and NeRF teachers (head "nerf") export. With --data, the held-out
@@ -32,6 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "with .onnx)")
     p.add_argument("--int8", action="store_true", help="also write a dynamically quantised int8 "
                    "copy (NAME.int8.onnx beside the output) and report its error")
+    p.add_argument("--precision", choices=["fp32", "int8", "auto"], default="fp32",
+                   help="what the output holds: fp32 (default), int8 (dynamically quantised), or "
+                        "auto: int8 only where it is faster on this CPU and loses <= 0.3 dB "
+                        "(measured here, recorded in the metadata as precision_choice)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript",
                    help="torch exporter: torchscript (default; dynamo if tracing fails) or "
@@ -123,9 +128,16 @@ def format_report(report: dict[str, Any]) -> str:
         psnr = (f", PSNR loss {q['psnr_loss_db']:.3f} dB vs images" if q.get("psnr_loss_db") is not None
                 else f", PSNR vs fp32 {q['psnr_vs_fp32_db']:.1f} dB" if q.get("psnr_vs_fp32_db") is not None
                 else "")
-        lines.append(f"  int8: {q['path']} ({q['size_mb']:.2f} MB, "
+        where = (f"{q['path']} ({q['size_mb']:.2f} MB, " if q.get("path")
+                 else "measured, not written beside (")
+        lines.append(f"  int8: {where}"
                      f"{'per-channel' if q['per_channel'] else 'per-tensor'}) rgb max abs "
                      f"{q['rgb_max_abs']:.2g}, mean {q['rgb_mean_abs']:.2g}{psnr}")
+    if "precision_choice" in report:
+        c = report["precision_choice"]
+        measured = (f", int8 {c['int8_speedup']:.2f}x fp32 on {c['cpu_model']} with "
+                    f"{c['threads']} threads" if "int8_speedup" in c else "")
+        lines.append(f"  precision: {c['chosen']} ({c['rule']}{measured})")
     if "fps" in report:
         f = report["fps"]
         parts = [f"ORT fp32 {f['fps_ort_fp32']:.2f} fps (x{f['speedup_ort_fp32_vs_torch']:.2f})"]
@@ -156,7 +168,8 @@ def _export(args: argparse.Namespace) -> int:
     export = export_student if kind == "student" else export_teacher
     try:
         report = export(module, out, opset=args.opset, int8=args.int8, held_out_rays=held_out,
-                        bench=not args.no_bench, exporter=args.exporter)
+                        bench=not args.no_bench, exporter=args.exporter,
+                        precision=args.precision)
     except OSError as err:  # full disk, size limit: the exporter's own message names a temp file
         raise OSError(f"{out}: cannot write the model ({err.strerror or err}); nothing was "
                       f"written") from None

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import io
+import json
 import logging
 import math
 import os
@@ -31,7 +32,7 @@ import torch
 from onnx import TensorProto, numpy_helper
 from torch import nn
 
-from nerdf.runtime import contract
+from nerdf.runtime import contract, cpu
 from nerdf.runtime.cameras import Camera, camera_rays, rays_for_pixels
 from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.files import temp_beside
@@ -48,6 +49,14 @@ BENCH_SIZE = (128, 96)
 # camera sees, so rays near the image border (and slightly beyond) are covered too.
 FRUSTUM_MARGIN = 0.1
 ORIGIN_JITTER = 0.05
+# --precision auto: int8 ships only when it is faster here and loses at most this much PSNR.
+PRECISION_LOSS_DB = 0.3
+# Without images to score against, int8 must match the fp32 render this closely instead: extra
+# noise of MSE e on a model of MSE m costs 10 log10(1 + e/m) dB, <= 0.3 dB when e <= 0.072 m,
+# i.e. PSNR(int8 vs fp32) >= PSNR(model) + 11.4 dB; for models up to 35 dB that is 46.4 dB.
+PRECISION_VS_FP32_DB = 46.4
+PRECISION_TIMING_RAYS = 16384
+PRECISIONS = ("fp32", "int8", "auto")
 # quantize_dynamic names the nodes it creates from these; kept so the report can tell them apart.
 _QUANT_PREFIX = "nerdf_mlp_"
 
@@ -564,7 +573,7 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
                   int8: bool = False, held_out_rays: Any = None, *, int8_path: str | Path | None = None,
                   n_parity_rays: int = PARITY_RAYS, bench: bool = True, seed: int = 0,
                   tolerance: float = PARITY_TOL, optimize: bool = True,
-                  exporter: str = "torchscript") -> dict[str, Any]:
+                  exporter: str = "torchscript", precision: str = "fp32") -> dict[str, Any]:
     """Export any module with forward(rays_o, rays_d) -> dict(rgb, depth, opacity) to ONNX.
 
     Args:
@@ -579,6 +588,9 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
         optimize: apply the exact graph rewrites of GRAPH_PASSES (recorded as "graph_passes").
         bench: measure frames per second at BENCH_SIZE (ORT fp32 / int8 vs PyTorch eager).
         exporter: which torch exporter (trace_to_onnx); the parity check is the same for both.
+        precision: what ``out_path`` holds: "fp32", "int8" (the dynamically quantised graph) or
+            "auto" (choose_precision: int8 where it is faster on this CPU and within
+            PRECISION_LOSS_DB; the measurement is kept in the metadata as "precision_choice").
     Returns:
         report dict: path, size_mb, parity (errors on random / held-out rays), int8 (errors, PSNR
         loss, path), ops (op histogram), ops_optimized, audit, flops_per_ray, params, fps.
@@ -587,6 +599,8 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
         is left behind in that case.
     """
     out_path = Path(out_path)
+    if precision not in PRECISIONS:
+        raise ExportError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     scene = _as_scene(meta["scene"])
     module = module.float().eval()
     if not out_path.parent.is_dir():
@@ -637,17 +651,36 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
         }
 
         final_int8 = None
-        if int8:
+        tmp8 = None
+        if int8 or precision != "fp32":
             final_int8 = Path(int8_path) if int8_path else int8_path_for(out_path)
             report["int8"], tmp8 = _export_int8(model, meta, module, exporter, opset, final_int8,
                                                 renders)
             tmp_files.append(tmp8)
+            if not int8:
+                final_int8 = None  # only measured for the choice, not written beside
+                report["int8"].update(path=None, size_mb=None)
 
         if bench:
             paths = {"ort_fp32": tmp}
-            if int8:
-                paths["ort_int8"] = tmp_files[-1]
+            if tmp8 is not None:
+                paths["ort_int8"] = tmp8
             report["fps"] = benchmark(paths, module, scene)
+
+        if precision != "fp32":
+            choice = (choose_precision(tmp, tmp8, report["int8"], scene) if precision == "auto"
+                      else {"chosen": "int8", "rule": "asked for (--precision int8)"})
+            report["precision_choice"] = choice
+            chosen = tmp if choice["chosen"] == "fp32" else tmp8
+            shipped = onnx.load(str(chosen))
+            _set_metadata(shipped, {**_metadata_dict(shipped), "precision_choice": choice})
+            if chosen is tmp8 and final_int8 is not None:  # --int8 too: keep the copy beside
+                _save(shipped, tmp)
+            else:
+                _save(shipped, chosen)
+                if chosen is tmp8:
+                    os.replace(tmp8, tmp)
+        report["precision"] = _metadata_dict(onnx.load(str(tmp)))["precision"]
 
         os.replace(tmp, out_path)
         report["size_mb"] = out_path.stat().st_size / 1e6
@@ -659,6 +692,51 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
     finally:
         for p in tmp_files:
             p.unlink(missing_ok=True)
+
+
+def _metadata_dict(model: onnx.ModelProto) -> dict[str, Any]:
+    """metadata_props as JSON values (what _set_metadata wrote)."""
+    return {p.key: json.loads(p.value) for p in model.metadata_props}
+
+
+def time_rays(paths: dict[str, Path], scene: SceneInfo, n_rays: int = PRECISION_TIMING_RAYS,
+              repeats: int = 5, threads: int | None = None) -> dict[str, float]:
+    """Seconds per million rays of each model file on the same camera rays, interleaved (each
+    round times every file once, so they share the machine's load), best of ``repeats``."""
+    side = int(math.ceil(math.sqrt(n_rays)))
+    o, d = camera_rays(scene_camera(scene).resized(side, side))
+    o, d = o[:n_rays], d[:n_rays]
+    threads = threads or cpu.physical_cores()
+    sessions = {name: cpu_session(p, threads) for name, p in paths.items()}
+    best = {name: math.inf for name in sessions}
+    for name, sess in sessions.items():  # warm-up: arena growth, weight packing
+        run_session(sess, o, d)
+    for _ in range(repeats):
+        for name, sess in sessions.items():
+            best[name] = min(best[name], _timed(lambda s=sess: run_session(s, o, d), 1))
+    return {name: t * 1e6 / n_rays for name, t in best.items()}
+
+
+def choose_precision(fp32_path: Path, int8_path: Path, int8_report: dict, scene: SceneInfo,
+                     threads: int | None = None) -> dict[str, Any]:
+    """The precision to ship, measured on this machine: int8 when it renders faster than fp32
+    here and costs at most PRECISION_LOSS_DB (against the held-out images when there are any,
+    otherwise PSNR(int8 vs fp32) >= PRECISION_VS_FP32_DB). Returns the record kept in the model's
+    metadata: the choice, the timings, the loss and this CPU's model and flags."""
+    threads = threads or cpu.physical_cores()
+    timing = time_rays({"fp32": fp32_path, "int8": int8_path}, scene, threads=threads)
+    speedup = timing["fp32"] / timing["int8"]
+    loss, vs_fp32 = int8_report.get("psnr_loss_db"), int8_report.get("psnr_vs_fp32_db")
+    if loss is not None:
+        accurate = loss <= PRECISION_LOSS_DB
+        rule = f"int8 if faster and PSNR loss vs images <= {PRECISION_LOSS_DB} dB"
+    else:
+        accurate = vs_fp32 is not None and vs_fp32 >= PRECISION_VS_FP32_DB
+        rule = f"int8 if faster and PSNR vs fp32 >= {PRECISION_VS_FP32_DB} dB (no images)"
+    chosen = "int8" if accurate and speedup > 1.05 else "fp32"
+    return {"chosen": chosen, "rule": rule, "int8_speedup": speedup,
+            "us_per_ray": timing, "psnr_loss_db": loss, "psnr_vs_fp32_db": vs_fp32,
+            "threads": threads, "rays": PRECISION_TIMING_RAYS, **cpu.describe()}
 
 
 def _export_int8(model: onnx.ModelProto, meta: dict, module: nn.Module, exporter: str, opset: int,

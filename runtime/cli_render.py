@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "pip install 'nerdf[video]'); -o is then optional")
     p.add_argument("--fps", type=float, default=None,
                    help=f"video frame rate (default: the pose file's fps, else {DEFAULT_FPS:g})")
-    p.add_argument("--threads", type=_positive_int, help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=_positive_int, help="onnxruntime intra-op threads (default: all physical cores)")
     p.add_argument("--chunk", type=_positive_int, default=DEFAULT_CHUNK,
                    help=f"rays per onnxruntime call (default {DEFAULT_CHUNK}; memory grows with it)")
     p.add_argument("--width", type=_positive_int, help="render width (intrinsics scale with it)")
@@ -221,6 +221,8 @@ def _render(args: argparse.Namespace) -> int:
     from .poses import load_pose_file
 
     model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads)
+    for warning in model.warnings:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr)
     if args.info:
         info = {"file": Path(args.model).name, "providers": model.providers,
                 **model.metadata_json()}

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from . import contract
+from . import contract, cpu
 from .cameras import Camera, rays_for_pixels
 from .contract import SceneInfo
 
@@ -138,6 +138,7 @@ class NerdfModel:
         self.path = path
         self.provider = provider
         self._default_camera: Camera | None = None
+        self.warnings = precision_warnings(metadata, path)
         dc = self.scene.default_camera
         if dc:
             self._default_camera = _camera_from_dict(dc, f"{path}: metadata scene.default_camera")
@@ -154,7 +155,8 @@ class NerdfModel:
             provider: "cpu", "cuda", "tensorrt", "openvino" or "auto" (best available of
                 AUTO_ORDER). A named provider must be the session's first provider afterwards,
                 otherwise ProviderError: onnxruntime would silently run on CPU instead.
-            threads: intra-op threads (None: onnxruntime's default, one per physical core).
+            threads: intra-op threads (None: every physical core this process may use,
+                cpu.physical_cores()).
         Raises:
             ModelError naming the file (and the metadata key) for anything but a nerdf model of a
             supported version; ProviderError for provider problems.
@@ -166,7 +168,7 @@ class NerdfModel:
             raise ValueError(f"threads must be a positive integer, got {threads!r}")
         if not path.is_file():
             raise ModelError(f"{path}: model file not found")
-        opts = session_options(threads)
+        opts = session_options(threads if threads is not None else cpu.physical_cores())
         try:
             session = ort.InferenceSession(str(path), opts, providers=_SESSION_PROVIDERS[name])
         except Exception as err:  # onnxruntime raises its own exception types per failure
@@ -283,6 +285,23 @@ class NerdfModel:
             opacity[i:i + len(idx)] = c_opacity
         return {"rgb": rgb.reshape(h, w, 3), "depth": depth.reshape(h, w),
                 "opacity": opacity.reshape(h, w)}
+
+
+def precision_warnings(metadata: dict[str, Any], path: Path) -> list[str]:
+    """Why this model's precision may be wrong for this CPU: an int8 graph chosen fast because
+    the exporting CPU had VNNI or AMX runs here without either (then fp32 may be as fast and is
+    more accurate)."""
+    if metadata.get("precision") != "int8":
+        return []
+    choice = metadata.get("precision_choice")
+    recorded = choice.get("cpu_flags", {}) if isinstance(choice, dict) else {}
+    missing = cpu.missing_for(recorded) if recorded else []
+    if not missing:
+        return []
+    return [f"{path.name}: int8 was chosen on a CPU with {', '.join(missing)} "
+            f"({choice.get('cpu_model', 'unknown')}); this CPU ({cpu.cpu_model()}) has none of "
+            f"them, so int8 may run no faster than fp32 here: re-export with --precision auto "
+            f"on this machine"]
 
 
 def _check_chunk(chunk: Any) -> int:

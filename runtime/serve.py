@@ -661,7 +661,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime execution provider: cpu, cuda, tensorrt, ... (default cpu)")
     p.add_argument("--threads", type=_int_at_least(1), default=None,
-                   help="onnxruntime intra-op threads per render (default: onnxruntime's choice)")
+                   help="onnxruntime intra-op threads per render (default: all physical cores)")
     p.add_argument("--max-concurrency", type=_int_at_least(1), default=2,
                    help="renders in progress at once (default 2)")
     p.add_argument("--max-body", type=_int_at_least(1), default=65536,
@@ -681,6 +681,8 @@ def _serve(args: argparse.Namespace) -> int:
     from .model import NerdfModel
 
     model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads)
+    for warning in model.warnings:
+        print(f"{PROG}: warning: {warning}", file=sys.stderr)
     limits = Limits(max_concurrency=args.max_concurrency, max_body=args.max_body,
                     max_pixels=args.max_pixels, max_side=args.max_side,
                     queue_timeout=args.queue_timeout)
