@@ -25,93 +25,99 @@ def scripted(psnrs: list[float], fps: list[float] | None = None):
     return FLOPS.__getitem__, timer, short_run, trained
 
 
-def test_max_loss_stops_when_the_gain_falls_below_the_tolerance():
-    flops, timer, run, trained = scripted([20.0, 22.0, 22.3])
-    search = ss.SizeSearch(list(reversed(LADDER)), max_loss=0.5, patience=1)  # cheapest first
-    assert search.run(flops, timer, run) == LADDER[1]
-    assert trained == LADDER  # the third was needed to see the gain stall
-    rec = search.record()
-    assert rec["chosen"] == "D4W128K8S48" and "less than --max-loss 0.5" in rec["reason"]
-    assert [t["psnr"] for t in rec["trials"]] == [20.0, 22.0, 22.3]
+class TestMaxLossRule:
+    """--max-loss keeps growing while a size pays, with patience, never taking a worse one."""
+
+    def test_max_loss_stops_when_the_gain_falls_below_the_tolerance(self):
+        flops, timer, run, trained = scripted([20.0, 22.0, 22.3])
+        search = ss.SizeSearch(list(reversed(LADDER)), max_loss=0.5, patience=1)  # cheapest first
+        assert search.run(flops, timer, run) == LADDER[1]
+        assert trained == LADDER  # the third was needed to see the gain stall
+        rec = search.record()
+        assert rec["chosen"] == "D4W128K8S48" and "less than --max-loss 0.5" in rec["reason"]
+        assert [t["psnr"] for t in rec["trials"]] == [20.0, 22.0, 22.3]
+
+    def test_max_loss_takes_the_largest_when_every_step_pays(self):
+        flops, timer, run, _ = scripted([20.0, 21.0, 22.0])
+        assert ss.SizeSearch(LADDER, max_loss=0.5).run(flops, timer, run) == LADDER[2]
+
+    def test_a_worse_larger_size_is_never_chosen(self):
+        flops, timer, run, trained = scripted([22.0, 21.0, 25.0])
+        assert ss.SizeSearch(LADDER, max_loss=0.5, patience=1).run(flops, timer, run) == LADDER[0]
+        assert trained == LADDER[:2]
+
+    def test_patience_looks_past_one_stall(self):
+        """The default patience 2 trains on after one sub-tolerance step and finds the real gain."""
+        flops, timer, run, trained = scripted([21.2, 21.25, 23.5])
+        search = ss.SizeSearch(LADDER, max_loss=0.5)
+        assert search.run(flops, timer, run) == LADDER[2] and trained == LADDER
+        # Two stalls in a row stop it, and the cheapest within max_loss of the best is kept.
+        flops, timer, run, trained = scripted([21.2, 21.25, 21.6])
+        assert ss.SizeSearch(LADDER, max_loss=0.5).run(flops, timer, run) == LADDER[0]
 
 
-def test_max_loss_takes_the_largest_when_every_step_pays():
-    flops, timer, run, _ = scripted([20.0, 21.0, 22.0])
-    assert ss.SizeSearch(LADDER, max_loss=0.5).run(flops, timer, run) == LADDER[2]
+class TestTargetRules:
+    """--target-psnr takes the cheapest size reaching it; --target-fps skips slow sizes."""
+
+    def test_target_psnr_takes_the_cheapest_size_reaching_it(self):
+        flops, timer, run, trained = scripted([20.0, 23.0, 25.0])
+        search = ss.SizeSearch(LADDER, target_psnr=22.5)
+        assert search.run(flops, timer, run) == LADDER[1] and trained == LADDER[:2]
+        flops, timer, run, _ = scripted([20.0, 21.0, 21.5])
+        search = ss.SizeSearch(LADDER, target_psnr=30.0)
+        assert search.run(flops, timer, run) == LADDER[2] and "no size reached" in search.reason
+
+    def test_target_fps_never_trains_sizes_that_are_too_slow(self):
+        flops, timer, run, trained = scripted([20.0, 22.0, 25.0], fps=[100.0, 40.0, 5.0])
+        search = ss.SizeSearch(LADDER, target_fps=30.0)
+        assert search.run(flops, timer, run) == LADDER[1]
+        assert trained == LADDER[:2]
+        assert "target-fps" in search.record()["trials"][2]["skipped"]
+
+    def test_target_fps_out_of_reach_is_a_clear_error(self):
+        flops, timer, run, _ = scripted([20.0, 22.0, 25.0], fps=[10.0, 5.0, 1.0])
+        with pytest.raises(ss.SizeSearchError, match="no size reaches --target-fps 30"):
+            ss.SizeSearch(LADDER, target_fps=30.0).run(flops, timer, run)
 
 
-def test_a_worse_larger_size_is_never_chosen():
-    flops, timer, run, trained = scripted([22.0, 21.0, 25.0])
-    assert ss.SizeSearch(LADDER, max_loss=0.5, patience=1).run(flops, timer, run) == LADDER[0]
-    assert trained == LADDER[:2]
+class TestExceptions:
+    """Bad search options and ladder texts are refused, naming the flag."""
+
+    @pytest.mark.parametrize("kwargs, words", [
+        ({"max_loss": 0.0}, "--max-loss"), ({"max_loss": float("nan")}, "--max-loss"),
+        ({"target_psnr": 20.0, "target_fps": 5.0}, "alternatives"), ({"target_fps": -1.0}, "--target-fps"),
+        ({"patience": 0}, "--patience"),
+    ])
+    def test_bad_options(self, kwargs, words):
+        with pytest.raises(ss.SizeSearchError, match=words):
+            ss.SizeSearch(LADDER, **kwargs)
+
+    @pytest.mark.parametrize("text", ["", "4x128x8", "4x128x8x0", "axbxcxd"])
+    def test_bad_ladder_text(self, text):
+        with pytest.raises(ss.SizeSearchError, match="--size-ladder"):
+            ss.parse_ladder(text)
 
 
-def test_patience_looks_past_one_stall():
-    """The default patience 2 trains on after one sub-tolerance step and finds the real gain."""
-    flops, timer, run, trained = scripted([21.2, 21.25, 23.5])
-    search = ss.SizeSearch(LADDER, max_loss=0.5)
-    assert search.run(flops, timer, run) == LADDER[2] and trained == LADDER
-    # Two stalls in a row stop it, and the cheapest within max_loss of the best is kept.
-    flops, timer, run, trained = scripted([21.2, 21.25, 21.6])
-    assert ss.SizeSearch(LADDER, max_loss=0.5).run(flops, timer, run) == LADDER[0]
+class TestCliSizeAuto:
+    """nerdf-train --size auto records its search and trains the size it chose."""
 
-
-def test_target_psnr_takes_the_cheapest_size_reaching_it():
-    flops, timer, run, trained = scripted([20.0, 23.0, 25.0])
-    search = ss.SizeSearch(LADDER, target_psnr=22.5)
-    assert search.run(flops, timer, run) == LADDER[1] and trained == LADDER[:2]
-    flops, timer, run, _ = scripted([20.0, 21.0, 21.5])
-    search = ss.SizeSearch(LADDER, target_psnr=30.0)
-    assert search.run(flops, timer, run) == LADDER[2] and "no size reached" in search.reason
-
-
-def test_target_fps_never_trains_sizes_that_are_too_slow():
-    flops, timer, run, trained = scripted([20.0, 22.0, 25.0], fps=[100.0, 40.0, 5.0])
-    search = ss.SizeSearch(LADDER, target_fps=30.0)
-    assert search.run(flops, timer, run) == LADDER[1]
-    assert trained == LADDER[:2]
-    assert "target-fps" in search.record()["trials"][2]["skipped"]
-
-
-def test_target_fps_out_of_reach_is_a_clear_error():
-    flops, timer, run, _ = scripted([20.0, 22.0, 25.0], fps=[10.0, 5.0, 1.0])
-    with pytest.raises(ss.SizeSearchError, match="no size reaches --target-fps 30"):
-        ss.SizeSearch(LADDER, target_fps=30.0).run(flops, timer, run)
-
-
-@pytest.mark.parametrize("kwargs, words", [
-    ({"max_loss": 0.0}, "--max-loss"), ({"max_loss": float("nan")}, "--max-loss"),
-    ({"target_psnr": 20.0, "target_fps": 5.0}, "alternatives"), ({"target_fps": -1.0}, "--target-fps"),
-    ({"patience": 0}, "--patience"),
-])
-def test_bad_options(kwargs, words):
-    with pytest.raises(ss.SizeSearchError, match=words):
-        ss.SizeSearch(LADDER, **kwargs)
-
-
-@pytest.mark.parametrize("text", ["", "4x128x8", "4x128x8x0", "axbxcxd"])
-def test_bad_ladder_text(text):
-    with pytest.raises(ss.SizeSearchError, match="--size-ladder"):
-        ss.parse_ladder(text)
-
-
-def test_cli_size_auto_records_the_search_and_trains_the_chosen_size(tmp_path, scene_cache):
-    out = tmp_path / "s.pt"
-    cmd = [sys.executable, "-m", "nerdf.train.cli_train", "student", "--scene", "builtin:forward",
-           "--scene-views", "8", "--scene-size", "32x24", "--cache", str(scene_cache),
-           "-o", str(out), "--steps", "30", "--batch", "128", "--eval-every", "0", "--quiet",
-           "--threads", "1", "--size", "auto", "--search-steps", "15",
-           "--size-ladder", "1x16x2x16,2x32x4x16"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    metrics = json.loads((tmp_path / "s.pt.metrics.json").read_text())
-    rec = metrics["size_search"]
-    assert rec["rule"] == "max_loss" and len(rec["trials"]) >= 1
-    assert all(t["fps"] > 0 and t["flops_per_ray"] > 0 for t in rec["trials"])
-    chosen = next(t for t in rec["trials"] if t["size"] == rec["chosen"])
-    assert metrics["config"]["student"]["width"] == chosen["width"]
-    assert metrics["config"]["student"]["n_samples"] == chosen["n_samples"]
-    assert rec["paper_default"]["flops_per_ray"] == 3022080
-    assert rec["flops_saving_vs_paper_default"] == pytest.approx(
-        rec["paper_default"]["flops_per_ray"] / rec["chosen_flops_per_ray"])
-    assert metrics["steps"] == 30
+    def test_cli_size_auto_records_the_search_and_trains_the_chosen_size(self, tmp_path, scene_cache):
+        out = tmp_path / "s.pt"
+        cmd = [sys.executable, "-m", "nerdf.train.cli_train", "student", "--scene", "builtin:forward",
+               "--scene-views", "8", "--scene-size", "32x24", "--cache", str(scene_cache),
+               "-o", str(out), "--steps", "30", "--batch", "128", "--eval-every", "0", "--quiet",
+               "--threads", "1", "--size", "auto", "--search-steps", "15",
+               "--size-ladder", "1x16x2x16,2x32x4x16"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        metrics = json.loads((tmp_path / "s.pt.metrics.json").read_text())
+        rec = metrics["size_search"]
+        assert rec["rule"] == "max_loss" and len(rec["trials"]) >= 1
+        assert all(t["fps"] > 0 and t["flops_per_ray"] > 0 for t in rec["trials"])
+        chosen = next(t for t in rec["trials"] if t["size"] == rec["chosen"])
+        assert metrics["config"]["student"]["width"] == chosen["width"]
+        assert metrics["config"]["student"]["n_samples"] == chosen["n_samples"]
+        assert rec["paper_default"]["flops_per_ray"] == 3022080
+        assert rec["flops_saving_vs_paper_default"] == pytest.approx(
+            rec["paper_default"]["flops_per_ray"] / rec["chosen_flops_per_ray"])
+        assert metrics["steps"] == 30
