@@ -52,26 +52,46 @@ def marker(tmp_path) -> Path:
     assert not path.exists(), "the pickled payload ran"
 
 
-def test_the_payload_really_runs_code_when_unpickled(tmp_path, marker):
-    """Control: without weights_only the planted file does run its command, so the refusals
-    below are refusals, not a harmless payload."""
-    evil = evil_checkpoint(tmp_path / "evil.pt", tmp_path / "control")
-    torch.load(evil, weights_only=False)
-    assert (tmp_path / "control").exists()
+class TestPayloadIsReal:
+    """Control: the planted payload does run code when unpickled unsafely."""
+
+    def test_the_payload_really_runs_code_when_unpickled(self, tmp_path, marker):
+        """Control: without weights_only the planted file does run its command, so the refusals
+        below are refusals, not a harmless payload."""
+        evil = evil_checkpoint(tmp_path / "evil.pt", tmp_path / "control")
+        torch.load(evil, weights_only=False)
+        assert (tmp_path / "control").exists()
 
 
-def test_checkpoint_loaders_refuse(tmp_path, marker):
-    from nerdf.train.checkpoint import CheckpointError, load_checkpoint
-    from nerdf.train.distill import load_student
-    from nerdf.train.teachers import load_teacher
+class TestLoadersRefusePickles:
+    """Checkpoint, pose and dataset loaders refuse the payload, naming the file."""
 
-    evil = evil_checkpoint(tmp_path / "evil.pt", marker)
-    for load in (load_checkpoint, load_student, load_teacher):
-        with pytest.raises(CheckpointError, match="evil.pt"):
-            load(evil)
-    teacher = evil_checkpoint(tmp_path / "teacher.pt", marker, kind="teacher")
-    with pytest.raises(CheckpointError, match="teacher.pt"):
-        load_teacher(teacher)
+    def test_checkpoint_loaders_refuse(self, tmp_path, marker):
+        from nerdf.train.checkpoint import CheckpointError, load_checkpoint
+        from nerdf.train.distill import load_student
+        from nerdf.train.teachers import load_teacher
+
+        evil = evil_checkpoint(tmp_path / "evil.pt", marker)
+        for load in (load_checkpoint, load_student, load_teacher):
+            with pytest.raises(CheckpointError, match="evil.pt"):
+                load(evil)
+        teacher = evil_checkpoint(tmp_path / "teacher.pt", marker, kind="teacher")
+        with pytest.raises(CheckpointError, match="teacher.pt"):
+            load_teacher(teacher)
+
+    def test_pose_and_dataset_arrays_refuse_pickles(self, tmp_path, marker):
+        """poses_bounds.npy is read with allow_pickle=False by the runtime and the dataset loader."""
+        from nerdf.runtime.poses import PoseError, load_poses
+        from nerdf.train.datasets import DatasetError, load_dataset
+
+        folder = tmp_path / "llff"
+        (folder / "images").mkdir(parents=True)
+        np.save(folder / "poses_bounds.npy", np.array([RunsCode(marker)] * 3, dtype=object),
+                allow_pickle=True)
+        with pytest.raises(PoseError, match="poses_bounds.npy"):
+            load_poses(folder / "poses_bounds.npy")
+        with pytest.raises(DatasetError, match="poses_bounds.npy"):
+            load_dataset(folder)
 
 
 def _one_error_line(captured: str, prog: str, name: str) -> None:
@@ -80,55 +100,42 @@ def _one_error_line(captured: str, prog: str, name: str) -> None:
     assert "Traceback" not in captured
 
 
-def test_nerdf_export_refuses(tmp_path, marker, capsys):
-    from nerdf.export.cli import main
+class TestCommandsRefusePickles:
+    """nerdf-export and nerdf-train refuse it: exit 2, one error line, nothing written."""
 
-    evil = evil_checkpoint(tmp_path / "evil.pt", marker)
-    assert main([str(evil), "-o", str(tmp_path / "m.onnx"), "--no-bench"]) == 2
-    _one_error_line(capsys.readouterr().err, "nerdf-export", "evil.pt")
-    assert not (tmp_path / "m.onnx").exists()
+    def test_nerdf_export_refuses(self, tmp_path, marker, capsys):
+        from nerdf.export.cli import main
 
+        evil = evil_checkpoint(tmp_path / "evil.pt", marker)
+        assert main([str(evil), "-o", str(tmp_path / "m.onnx"), "--no-bench"]) == 2
+        _one_error_line(capsys.readouterr().err, "nerdf-export", "evil.pt")
+        assert not (tmp_path / "m.onnx").exists()
 
-@pytest.mark.parametrize("how", ["student --teacher", "student --resume", "teacher --resume"])
-def test_nerdf_train_refuses(scene_cache, tmp_path, marker, capsys, how):
-    from nerdf.train import builtin
-    from nerdf.train.cli_train import main
+    @pytest.mark.parametrize("how", ["student --teacher", "student --resume", "teacher --resume"])
+    def test_nerdf_train_refuses(self, scene_cache, tmp_path, marker, capsys, how):
+        from nerdf.train import builtin
+        from nerdf.train.cli_train import main
 
-    scene = ["--cache", str(scene_cache), "--scene-views", str(TINY["n_views"]),
-             "--scene-size", f"{TINY['width']}x{TINY['height']}", "--steps", "1", "--quiet"]
-    command, option = how.split()
-    evil = evil_checkpoint(tmp_path / "evil.pt", marker,
-                           kind="teacher" if command == "teacher" or option == "--teacher"
-                           else "student")
-    if option == "--teacher":
-        data = builtin.builtin_dir(scene_cache, "forward", TINY["n_views"], TINY["width"],
-                                   TINY["height"], TINY["seed"])
-        argv = ["student", "--teacher", str(evil), "--data", str(data),
-                "-o", str(tmp_path / "s.pt"), *scene]
-    elif command == "student":
-        argv = ["student", "--scene", "builtin:forward", "-o", str(evil), "--resume", *scene]
-    else:
-        argv = ["teacher", "builtin:forward", "-o", str(evil), "--resume", *scene]
-    before = evil.read_bytes()
-    assert main(argv) == 2
-    _one_error_line(capsys.readouterr().err, "nerdf-train", "evil.pt")
-    assert evil.read_bytes() == before  # --resume did not overwrite the file it refused
-    assert not (tmp_path / "s.pt").exists()
-
-
-def test_pose_and_dataset_arrays_refuse_pickles(tmp_path, marker):
-    """poses_bounds.npy is read with allow_pickle=False by the runtime and the dataset loader."""
-    from nerdf.runtime.poses import PoseError, load_poses
-    from nerdf.train.datasets import DatasetError, load_dataset
-
-    folder = tmp_path / "llff"
-    (folder / "images").mkdir(parents=True)
-    np.save(folder / "poses_bounds.npy", np.array([RunsCode(marker)] * 3, dtype=object),
-            allow_pickle=True)
-    with pytest.raises(PoseError, match="poses_bounds.npy"):
-        load_poses(folder / "poses_bounds.npy")
-    with pytest.raises(DatasetError, match="poses_bounds.npy"):
-        load_dataset(folder)
+        scene = ["--cache", str(scene_cache), "--scene-views", str(TINY["n_views"]),
+                 "--scene-size", f"{TINY['width']}x{TINY['height']}", "--steps", "1", "--quiet"]
+        command, option = how.split()
+        evil = evil_checkpoint(tmp_path / "evil.pt", marker,
+                               kind="teacher" if command == "teacher" or option == "--teacher"
+                               else "student")
+        if option == "--teacher":
+            data = builtin.builtin_dir(scene_cache, "forward", TINY["n_views"], TINY["width"],
+                                       TINY["height"], TINY["seed"])
+            argv = ["student", "--teacher", str(evil), "--data", str(data),
+                    "-o", str(tmp_path / "s.pt"), *scene]
+        elif command == "student":
+            argv = ["student", "--scene", "builtin:forward", "-o", str(evil), "--resume", *scene]
+        else:
+            argv = ["teacher", "builtin:forward", "-o", str(evil), "--resume", *scene]
+        before = evil.read_bytes()
+        assert main(argv) == 2
+        _one_error_line(capsys.readouterr().err, "nerdf-train", "evil.pt")
+        assert evil.read_bytes() == before  # --resume did not overwrite the file it refused
+        assert not (tmp_path / "s.pt").exists()
 
 
 # --------------------------------------------------------------------------- static rule
@@ -176,21 +183,23 @@ def unsafe_loads(source: str) -> list[str]:
     return bad
 
 
-def test_the_scan_finds_unsafe_loads():
-    source = ("import torch, pickle, numpy as np\n"
-              "torch.load(p)\n"
-              "torch.load(p, weights_only=False)\n"
-              "torch.load(p, map_location='cpu', weights_only=True)\n"
-              "pickle.loads(b)\n"
-              "np.load(p, allow_pickle=True)\n"
-              "np.load(p)\n"
-              "np.load(p, allow_pickle=False)\n")
-    assert [line.split(":")[0] for line in unsafe_loads(source)] == [
-        "line 2", "line 3", "line 5", "line 6"]
+class TestStaticScan:
+    """The scan finds unsafe loads, and no source file has one."""
 
+    def test_the_scan_finds_unsafe_loads(self):
+        source = ("import torch, pickle, numpy as np\n"
+                  "torch.load(p)\n"
+                  "torch.load(p, weights_only=False)\n"
+                  "torch.load(p, map_location='cpu', weights_only=True)\n"
+                  "pickle.loads(b)\n"
+                  "np.load(p, allow_pickle=True)\n"
+                  "np.load(p)\n"
+                  "np.load(p, allow_pickle=False)\n")
+        assert [line.split(":")[0] for line in unsafe_loads(source)] == [
+            "line 2", "line 3", "line 5", "line 6"]
 
-def test_no_source_file_can_unpickle():
-    files = sorted(p for d in SOURCE_DIRS for p in (ROOT / d).rglob("*.py"))
-    assert len(files) > 20
-    found = {str(p.relative_to(ROOT)): unsafe_loads(p.read_text()) for p in files}
-    assert not {k: v for k, v in found.items() if v}
+    def test_no_source_file_can_unpickle(self):
+        files = sorted(p for d in SOURCE_DIRS for p in (ROOT / d).rglob("*.py"))
+        assert len(files) > 20
+        found = {str(p.relative_to(ROOT)): unsafe_loads(p.read_text()) for p in files}
+        assert not {k: v for k, v in found.items() if v}
