@@ -39,6 +39,7 @@ from nerdf.runtime.files import temp_beside
 from nerdf.runtime.metrics import psnr
 from nerdf.runtime.model import run_rays, session_options
 from nerdf.runtime.timing import best_of
+from nerdf.runtime.upsampling import HALO, frame_rays
 
 PARITY_TOL = 1e-4        # fp32 max |rgb_onnx - rgb_torch| allowed (DESIGN section 3)
 PARITY_RAYS = 4096
@@ -77,11 +78,28 @@ class GraphOutputs(nn.Module):
         self.module = module
 
     def forward(self, rays_o: torch.Tensor, rays_d: torch.Tensor):
+        if upsample_factor(self.module) > 1:  # a frame model: rays [h, w, 3] -> frame [fh, fw]
+            from nerdf.train.upsampler import render_frame
+            out = render_frame(self.module, rays_o, rays_d)
+            return out["rgb"], out["depth"], out["opacity"]
         out = self.module(rays_o, rays_d)
         if isinstance(out, dict):
             return out["rgb"], out["depth"], out["opacity"]
         rgb, depth, opacity = out[:3]  # modules that already return the contract's tuple
         return rgb, depth, opacity
+
+
+def upsample_factor(module: nn.Module) -> int:
+    """f of a student that renders frames from an f-times smaller ray map (1: one ray a pixel)."""
+    return int(getattr(module, "upsampler", None).factor) if getattr(module, "upsampler", None) \
+        is not None else 1
+
+
+def graph_inputs(module: nn.Module, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """What the module's graph takes for a camera: rays [H*W, 3], or for a frame model its
+    low-resolution rays [h, w, 3] (runtime.upsampling)."""
+    factor = upsample_factor(module)
+    return frame_rays(cam, factor) if factor > 1 else camera_rays(cam)
 
 
 # --------------------------------------------------------------------------- metadata
@@ -94,12 +112,17 @@ def _as_scene(scene: SceneInfo | dict) -> SceneInfo:
 def student_metadata(student: nn.Module) -> dict[str, Any]:
     """Contract metadata of a train.student.Student (head, scene, model config, FLOPs)."""
     cfg = student.config.to_dict()
-    return {
+    meta = {
         "head": cfg["head"],
         "scene": student.scene.to_dict(),
         "model": {"type": "student", **cfg},
         "flops_per_ray": int(student.flops_per_ray()),
     }
+    if upsample_factor(student) > 1:
+        meta["upsample"] = {"factor": upsample_factor(student), "halo": HALO,
+                            "channels": int(cfg["upsample_channels"])}
+        meta["flops_per_pixel"] = float(student.flops_per_pixel())
+    return meta
 
 
 def module_metadata(module: nn.Module, head: str) -> dict[str, Any]:
@@ -237,7 +260,7 @@ def parity_rays(scene: SceneInfo, n: int = PARITY_RAYS, seed: int = 0
     return o.astype(np.float32), d.astype(np.float32)
 
 
-def _views(held_out: Any) -> list[dict]:
+def _views(held_out: Any, module: nn.Module | None = None) -> list[dict]:
     """Normalise held-out input into views {name, rays_o, rays_d, shape, image}.
 
     Accepts None, a (rays_o, rays_d) pair of [M, 3] arrays/tensors, a list of Camera, or an
@@ -249,6 +272,8 @@ def _views(held_out: Any) -> list[dict]:
         o, d = (np.asarray(x.detach().cpu() if torch.is_tensor(x) else x, np.float32) for x in held_out)
         if o.ndim != 2 or o.shape[1:] != (3,) or o.shape != d.shape:
             raise ExportError(f"held-out rays must be two [M, 3] arrays, got {o.shape} and {d.shape}")
+        if module is not None and upsample_factor(module) > 1:
+            raise ExportError("a frame model (upsample > 1) is checked on cameras, not on rays")
         return [{"name": "held-out rays", "rays_o": o, "rays_d": d, "shape": (o.shape[0],),
                  "image": None}]
     cameras = getattr(held_out, "cameras", held_out)
@@ -257,7 +282,7 @@ def _views(held_out: Any) -> list[dict]:
     for i, cam in enumerate(cameras):
         if not isinstance(cam, Camera):
             raise ExportError(f"held-out view {i} is not a Camera ({type(cam).__name__})")
-        o, d = camera_rays(cam)
+        o, d = graph_inputs(module, cam) if module is not None else camera_rays(cam)
         image = None if images is None else np.asarray(images[i], np.float32)
         views.append({"name": cam.name or f"view {i}", "rays_o": o, "rays_d": d,
                       "shape": (cam.height, cam.width), "image": image})
@@ -274,7 +299,12 @@ def cpu_session(model: str | Path | bytes, threads: int | None = None) -> ort.In
 
 def run_session(sess: ort.InferenceSession, o: np.ndarray, d: np.ndarray, chunk: int = EVAL_CHUNK
                 ) -> dict[str, np.ndarray]:
-    """rgb [M,3], depth [M], opacity [M] from an ORT session, chunked (runtime.model.run_rays)."""
+    """rgb [M,3], depth [M], opacity [M] from an ORT session, chunked (runtime.model.run_rays);
+    a frame model's low-resolution rays [h, w, 3] in one call (frames [fh, fw, ...])."""
+    if o.ndim == 3:
+        values = sess.run(list(contract.OUTPUTS), {"rays_o": np.ascontiguousarray(o, np.float32),
+                                                   "rays_d": np.ascontiguousarray(d, np.float32)})
+        return dict(zip(contract.OUTPUTS, values))
     return run_rays(sess, np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32),
                     chunk)
 
@@ -282,7 +312,10 @@ def run_session(sess: ort.InferenceSession, o: np.ndarray, d: np.ndarray, chunk:
 @torch.inference_mode()
 def run_torch(module: nn.Module, o: np.ndarray, d: np.ndarray, chunk: int = EVAL_CHUNK
               ) -> dict[str, np.ndarray]:
-    """The same three outputs from PyTorch eager, float32, chunked."""
+    """The same three outputs from PyTorch eager, float32, chunked (frames in one call)."""
+    if o.ndim == 3:
+        outs = module(torch.from_numpy(np.ascontiguousarray(o)), torch.from_numpy(np.ascontiguousarray(d)))
+        return {name: v.float().numpy() for name, v in zip(contract.OUTPUTS, outs)}
     parts = collections.defaultdict(list)
     for i in range(0, o.shape[0], chunk):
         rgb, depth, opacity = module(torch.from_numpy(o[i:i + chunk]), torch.from_numpy(d[i:i + chunk]))
@@ -345,9 +378,13 @@ def optimized_histogram(model_path: str | Path) -> dict[str, int]:
 # --------------------------------------------------------------------------- export
 
 
-def _torchscript_export(wrapped: nn.Module, o: torch.Tensor, d: torch.Tensor, opset: int) -> bytes:
+def _torchscript_export(wrapped: nn.Module, o: torch.Tensor, d: torch.Tensor, opset: int,
+                        frame: bool = False) -> bytes:
     buf = io.BytesIO()
     axes = {name: {0: "N"} for name in (*contract.INPUTS, *contract.OUTPUTS)}
+    if frame:  # rays [h, w, 3] -> frames [H, W, ...]
+        axes = {**{n: {0: "h", 1: "w"} for n in contract.INPUTS},
+                **{n: {0: "H", 1: "W"} for n in contract.OUTPUTS}}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the legacy-exporter deprecation notice and tracer hints
         torch.onnx.export(wrapped, (o, d), buf, dynamo=False, opset_version=opset,
@@ -356,14 +393,19 @@ def _torchscript_export(wrapped: nn.Module, o: torch.Tensor, d: torch.Tensor, op
     return buf.getvalue()
 
 
-def _dynamo_export(wrapped: nn.Module, o: torch.Tensor, d: torch.Tensor, opset: int) -> bytes:
+def _dynamo_export(wrapped: nn.Module, o: torch.Tensor, d: torch.Tensor, opset: int,
+                   frame: bool = False) -> bytes:
     n = torch.export.Dim("N", min=1)
+    shapes = ({0: n}, {0: n})
+    if frame:
+        h, w = torch.export.Dim("h", min=2), torch.export.Dim("w", min=2)
+        shapes = ({0: h, 1: w}, {0: h, 1: w})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(wrapped, (o, d), dynamo=True, opset_version=opset,
                                     input_names=list(contract.INPUTS),
                                     output_names=list(contract.OUTPUTS),
-                                    dynamic_shapes=({0: n}, {0: n}), optimize=True, verbose=False)
+                                    dynamic_shapes=shapes, optimize=True, verbose=False)
     return program.model_proto.SerializeToString()
 
 
@@ -386,12 +428,18 @@ def trace_to_onnx(module: nn.Module, scene: SceneInfo, opset: int = 17,
     if exporter not in EXPORTERS:
         raise ExportError(f"exporter must be one of {', '.join(EXPORTERS)}, got {exporter!r}")
     wrapped = GraphOutputs(module).eval()
-    o, d = (torch.from_numpy(x) for x in parity_rays(scene, TRACE_RAYS, seed=1))
+    factor = upsample_factor(module)
+    if factor > 1:
+        cam = scene_camera(scene)
+        cam = cam.resized(9 * factor, 7 * factor)
+        o, d = (torch.from_numpy(x) for x in frame_rays(cam, factor))
+    else:
+        o, d = (torch.from_numpy(x) for x in parity_rays(scene, TRACE_RAYS, seed=1))
     errors = []
     for kind, fn in EXPORTERS[exporter]:
         try:
             with torch.no_grad():
-                model = onnx.load_from_string(fn(wrapped, o, d, opset))
+                model = onnx.load_from_string(fn(wrapped, o, d, opset, frame=factor > 1))
             onnx.checker.check_model(model, full_check=True)
             return model, _exporter_name(kind)
         except Exception as err:  # exporter internals raise many types; keep the first line
@@ -550,7 +598,7 @@ def benchmark(model_paths: dict[str, Path], module: nn.Module | None, scene: Sce
     ORT_ENABLE_ALL) and PyTorch eager, interleaved in one run so they share the machine's load.
     Best of ``repeats``."""
     cam = scene_camera(scene).resized(*size)
-    o, d = camera_rays(cam)
+    o, d = graph_inputs(module, cam) if module is not None else camera_rays(cam)
     runners = {name: (lambda s=cpu_session(p, threads): run_session(s, o, d, chunk))
                for name, p in model_paths.items()}
     if module is not None:
@@ -620,9 +668,16 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
         _save(model, tmp)
         sess = cpu_session(tmp)
 
-        o, d = parity_rays(scene, n_parity_rays, seed)
-        sets = [{"name": "random", "rays_o": o, "rays_d": d, "shape": (o.shape[0],), "image": None}]
-        sets += _views(held_out_rays)
+        if upsample_factor(module) > 1:  # frames of cameras spread like the training poses
+            f = upsample_factor(module)
+            sets = [{"name": f"random frame {i}", "image": None,
+                     **dict(zip(("rays_o", "rays_d"), frame_rays(cam.resized(12 * f, 9 * f), f)))}
+                    for i, cam in enumerate(training_like_cameras(scene, n=4, seed=seed))]
+        else:
+            o, d = parity_rays(scene, n_parity_rays, seed)
+            sets = [{"name": "random", "rays_o": o, "rays_d": d, "shape": (o.shape[0],),
+                     "image": None}]
+        sets += _views(held_out_rays, module)
         parity: dict[str, Any] = {}
         renders = []
         for view in sets:
@@ -630,10 +685,10 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
             got = run_session(sess, view["rays_o"], view["rays_d"])
             renders.append((view, ref, got))
             err = _errors(got, ref)
-            key = "random" if view["name"] == "random" else "held_out"
+            key = "random" if view["name"].startswith("random") else "held_out"
             prev = parity.get(key)
             if prev is None or err["rgb_max_abs"] > prev["rgb_max_abs"]:
-                parity[key] = {**err, "rays": int(view["rays_o"].shape[0])}
+                parity[key] = {**err, "rays": int(np.prod(view["rays_o"].shape[:-1]))}
         worst = max(p["rgb_max_abs"] for p in parity.values())
         if not worst <= tolerance:
             raise ExportError(f"{out_path}: ONNX/PyTorch rgb parity {worst:.3g} exceeds "
@@ -668,7 +723,8 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
             report["fps"] = benchmark(paths, module, scene)
 
         if precision != "fp32":
-            choice = (choose_precision(tmp, tmp8, report["int8"], scene) if precision == "auto"
+            choice = (choose_precision(tmp, tmp8, report["int8"], scene, module=module)
+                      if precision == "auto"
                       else {"chosen": "int8", "rule": "asked for (--precision int8)"})
             report["precision_choice"] = choice
             chosen = tmp if choice["chosen"] == "fp32" else tmp8
@@ -700,12 +756,19 @@ def _metadata_dict(model: onnx.ModelProto) -> dict[str, Any]:
 
 
 def time_rays(paths: dict[str, Path], scene: SceneInfo, n_rays: int = PRECISION_TIMING_RAYS,
-              repeats: int = 5, threads: int | None = None) -> dict[str, float]:
-    """Seconds per million rays of each model file on the same camera rays, interleaved (each
-    round times every file once, so they share the machine's load), best of ``repeats``."""
+              repeats: int = 5, threads: int | None = None, module: nn.Module | None = None
+              ) -> dict[str, float]:
+    """Microseconds per network evaluation of each model file on the same camera rays,
+    interleaved (each round times every file once, so they share the machine's load), best of
+    ``repeats``. A frame model (``module`` with an upsampler) runs one low-resolution frame."""
     side = int(math.ceil(math.sqrt(n_rays)))
-    o, d = camera_rays(scene_camera(scene).resized(side, side))
-    o, d = o[:n_rays], d[:n_rays]
+    factor = upsample_factor(module) if module is not None else 1
+    if factor > 1:
+        o, d = frame_rays(scene_camera(scene).resized(side * factor, side * factor), factor)
+        n_rays = side * side
+    else:
+        o, d = camera_rays(scene_camera(scene).resized(side, side))
+        o, d = o[:n_rays], d[:n_rays]
     threads = threads or cpu.physical_cores()
     sessions = {name: cpu_session(p, threads) for name, p in paths.items()}
     best = {name: math.inf for name in sessions}
@@ -718,13 +781,14 @@ def time_rays(paths: dict[str, Path], scene: SceneInfo, n_rays: int = PRECISION_
 
 
 def choose_precision(fp32_path: Path, int8_path: Path, int8_report: dict, scene: SceneInfo,
-                     threads: int | None = None) -> dict[str, Any]:
+                     threads: int | None = None, module: nn.Module | None = None) -> dict[str, Any]:
     """The precision to ship, measured on this machine: int8 when it renders faster than fp32
     here and costs at most PRECISION_LOSS_DB (against the held-out images when there are any,
     otherwise PSNR(int8 vs fp32) >= PRECISION_VS_FP32_DB). Returns the record kept in the model's
     metadata: the choice, the timings, the loss and this CPU's model and flags."""
     threads = threads or cpu.physical_cores()
-    timing = time_rays({"fp32": fp32_path, "int8": int8_path}, scene, threads=threads)
+    timing = time_rays({"fp32": fp32_path, "int8": int8_path}, scene, threads=threads,
+                       module=module)
     speedup = timing["fp32"] / timing["int8"]
     loss, vs_fp32 = int8_report.get("psnr_loss_db"), int8_report.get("psnr_vs_fp32_db")
     if loss is not None:
@@ -737,6 +801,13 @@ def choose_precision(fp32_path: Path, int8_path: Path, int8_report: dict, scene:
     return {"chosen": chosen, "rule": rule, "int8_speedup": speedup,
             "us_per_ray": timing, "psnr_loss_db": loss, "psnr_vs_fp32_db": vs_fp32,
             "threads": threads, "rays": PRECISION_TIMING_RAYS, **cpu.describe()}
+
+
+def _as_image(rgb: np.ndarray, shape: tuple) -> np.ndarray:
+    """Rendered rgb as an image of ``shape``: rays [H*W, 3] reshaped, a frame [>=H, >=W, 3] cropped."""
+    if rgb.ndim == 3:
+        return rgb[:shape[0], :shape[1]]
+    return rgb.reshape(shape)
 
 
 def _export_int8(model: onnx.ModelProto, meta: dict, module: nn.Module, exporter: str, opset: int,
@@ -780,7 +851,8 @@ def _export_int8(model: onnx.ModelProto, meta: dict, module: nn.Module, exporter
         if view["image"] is not None:
             img = view["image"]
             shape = img.shape
-            loss.append(psnr(fp32["rgb"].reshape(shape), img) - psnr(out8["rgb"].reshape(shape), img))
+            loss.append(psnr(_as_image(fp32["rgb"], shape), img)
+                        - psnr(_as_image(out8["rgb"], shape), img))
         else:
             vs_fp32.append(psnr(out8["rgb"], fp32["rgb"]))
     report = {

@@ -20,6 +20,7 @@ import onnxruntime as ort
 from . import contract, cpu
 from .cameras import Camera, rays_for_pixels
 from .contract import SceneInfo
+from .upsampling import HALO, bands, frame_rays, lowres_camera
 
 # Rays per onnxruntime call. Peak memory grows linearly with it (onnxruntime keeps ~25 KB of
 # intermediates per ray for the paper's D=8, W=384 student: the [chunk, 1135] encoding, its
@@ -216,6 +217,13 @@ class NerdfModel:
         return None if m is None else np.asarray(m, np.float64)
 
     @property
+    def upsample(self) -> int:
+        """f of a frame model (one network evaluation per f x f pixels, upsampled in the
+        graph; metadata "upsample"), 1 for a model that evaluates every ray."""
+        up = self._metadata.get("upsample")
+        return int(up["factor"]) if isinstance(up, dict) and "factor" in up else 1
+
+    @property
     def head(self) -> str:
         return self._metadata["head"]
 
@@ -249,6 +257,9 @@ class NerdfModel:
             {"rgb": [N, 3], "depth": [N], "opacity": [N]} float32.
         """
         chunk = _check_chunk(chunk)
+        if self.upsample > 1:
+            raise ValueError(f"{self.path.name} renders whole frames (upsample {self.upsample}): "
+                             f"use render_camera, not single rays")
         with np.errstate(over="ignore"):  # beyond float32: Inf, refused below with a clear error
             o = np.ascontiguousarray(rays_o, dtype=np.float32)
             d = np.ascontiguousarray(rays_d, dtype=np.float32)
@@ -269,6 +280,8 @@ class NerdfModel:
             {"rgb": [H, W, 3], "depth": [H, W], "opacity": [H, W]} float32, row-major pixels.
         """
         chunk = _check_chunk(chunk)
+        if self.upsample > 1:
+            return self._render_frame(cam, chunk)
         h, w = cam.height, cam.width
         n = h * w
         rgb = np.empty((n, 3), np.float32)
@@ -285,6 +298,26 @@ class NerdfModel:
             opacity[i:i + len(idx)] = c_opacity
         return {"rgb": rgb.reshape(h, w, 3), "depth": depth.reshape(h, w),
                 "opacity": opacity.reshape(h, w)}
+
+    def _render_frame(self, cam: Camera, chunk: int) -> dict[str, np.ndarray]:
+        """A frame model's render: low-resolution bands of about ``chunk`` rays, each with HALO
+        extra rows on both sides so that the cropped bands join into the whole-frame result."""
+        f = self.upsample
+        low = lowres_camera(cam, f)
+        halo = int((self._metadata.get("upsample") or {}).get("halo", HALO))
+        rows = max(1, chunk // max(1, low.width) - 2 * halo)
+        rgb = np.empty((low.height * f, low.width * f, 3), np.float32)
+        depth = np.empty(rgb.shape[:2], np.float32)
+        opacity = np.empty(rgb.shape[:2], np.float32)
+        for (r0, r1), (a, b) in bands(low.height, rows, halo):
+            o, d = frame_rays(cam, f, rows=(r0, r1))
+            c_rgb, c_depth, c_opacity = self._run(o, d)
+            keep, dest = slice(a * f, b * f), slice((r0 + a) * f, (r0 + b) * f)
+            rgb[dest], depth[dest], opacity[dest] = c_rgb[keep], c_depth[keep], c_opacity[keep]
+        h, w = cam.height, cam.width
+        return {"rgb": np.ascontiguousarray(rgb[:h, :w]),
+                "depth": np.ascontiguousarray(depth[:h, :w]),
+                "opacity": np.ascontiguousarray(opacity[:h, :w])}
 
 
 def precision_warnings(metadata: dict[str, Any], path: Path) -> list[str]:

@@ -163,6 +163,34 @@ def build_parser() -> argparse.ArgumentParser:
     size.add_argument("--size-ladder", default=None,
                       help="auto: candidates DxWxKxS,... (default: 2x64x4x32 .. 8x384x12x64)")
     _add_common(s)
+
+    u = sub.add_parser("upsampler", help="teach a trained student to render frames from an "
+                       "f-times smaller ray map (f^2 fewer network evaluations per frame)")
+    u.add_argument("student", help="student checkpoint (nerdf-train student)")
+    u.add_argument("--data", required=True,
+                   help="the dataset the student was trained on (training poses, held-out views)")
+    u.add_argument("-o", "--output", required=True, help="student checkpoint to write, with its "
+                   "upsampler (atomically)")
+    u.add_argument("--upsample", type=int, default=4,
+                   help="f: one network evaluation per f x f pixels (2, 3, 4, 6 or 8; default 4)")
+    u.add_argument("--channels", type=int, default=24, help="upsampler convolution width "
+                   "(default 24)")
+    u.add_argument("--frames", type=int, default=24,
+                   help="fresh training-like poses the full-resolution student renders as "
+                        "targets (default 24)")
+    u.add_argument("--steps", type=int, default=400, help="upsampler steps (default 400)")
+    u.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    u.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    u.add_argument("--quiet", action="store_true", help="no progress lines")
+    u.add_argument("--debug", action="store_true", help="show tracebacks")
+    u.add_argument("--cache", type=Path, default=None,
+                   help="where built-in scenes are generated (default $NERDF_CACHE or "
+                        "~/.cache/nerdf/scenes)")
+    u.add_argument("--scene-views", type=int, default=30, help="built-in scene views (default 30)")
+    u.add_argument("--scene-size", default="128x96", help="built-in scene WxH")
+    u.add_argument("--test-views", type=int, default=None,
+                   help="score on this many held-out views (default: all)")
+    add_loading_options(u)
     return parser
 
 
@@ -408,9 +436,48 @@ def run_teacher(args) -> int:
     return 0
 
 
+def run_upsampler(args) -> int:
+    import torch
+
+    from nerdf.train.checkpoint import build_checkpoint, check_writable, save_checkpoint, write_json
+    from nerdf.train.distill import HeldOut, load_student
+    from nerdf.train.upsampler import FACTORS, UpsamplerConfig, train_upsampler
+
+    if args.upsample not in FACTORS[1:]:
+        raise ValueError(f"--upsample must be one of {', '.join(map(str, FACTORS[1:]))}, "
+                         f"got {args.upsample}")
+    for name in ("channels", "frames", "steps"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    check_writable(args.output)
+    student, ckpt = load_student(args.student)
+    if student.upsampler is not None:
+        raise ValueError(f"{args.student}: this student already has an upsampler "
+                         f"(upsample {student.config.upsample}); give the one it was made from")
+    dataset, _ = _load_data(args.data, args)
+    train_cams, _ = dataset.subset("train")
+    test_cams, test_images = dataset.subset("test")
+    rig = "forward" if student.scene.kind == "ndc" else "orbit"
+    cfg = UpsamplerConfig(factor=args.upsample, channels=args.channels, frames=args.frames,
+                          steps=args.steps, seed=args.seed)
+    log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr))
+    metrics = train_upsampler(student, train_cams, rig, cfg, HeldOut(test_cams, test_images), log)
+    record = {**ckpt.get("metrics", {}), "upsampler": metrics}
+    save_checkpoint(args.output, build_checkpoint(
+        "student", {"type": "student", **student.config.to_dict()}, student.scene.to_dict(),
+        student.state_dict(), step=ckpt.get("step", 0), metrics=record,
+        train={"upsampler": {**cfg.__dict__, "from": str(args.student)}}))
+    write_json(Path(args.output).with_name(Path(args.output).name + ".metrics.json"), record)
+    print(json.dumps({"output": str(args.output), **metrics}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    body = run_student if args.command == "student" else run_teacher
+    body = {"student": run_student, "teacher": run_teacher,
+            "upsampler": run_upsampler}[args.command]
     return run_command("nerdf-train", lambda: body(args), debug=args.debug)
 
 

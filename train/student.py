@@ -57,6 +57,10 @@ class StudentConfig:
     grid_channels: int = 8         # C features per level
     grid_combine: str = "sum"      # "sum" or "product" (K-planes) of the three planes
     grid_lr_scale: float = 50.0    # the planes' learning rate as a multiple of the MLP's
+    # One evaluation per upsample x upsample block of pixels, upsampled in the graph
+    # (train/upsampler.py); 1: one evaluation per pixel.
+    upsample: int = 1
+    upsample_channels: int = 24
 
     def __post_init__(self) -> None:
         if self.head not in ("fourier", "rgb"):
@@ -76,6 +80,9 @@ class StudentConfig:
                 raise ValueError(f"student {key} must be >= {low}, got {getattr(self, key)}")
         if not self.grid_lr_scale > 0:
             raise ValueError(f"student grid_lr_scale must be > 0, got {self.grid_lr_scale}")
+        if int(self.upsample) < 1 or int(self.upsample_channels) < 1:
+            raise ValueError(f"student upsample and upsample_channels must be >= 1, got "
+                             f"{self.upsample} and {self.upsample_channels}")
         self.encoding = ",".join(parse_components(self.encoding))
 
     @property
@@ -124,6 +131,11 @@ class Student(nn.Module):
                                      BOX[scene.kind], config.grid_combine)
         in_dim = self.in_dim()
         self.mlp = ResidualMLP(in_dim, config.width, config.depth, config.n_outputs)
+        self.upsampler = None
+        if config.upsample > 1:
+            from nerdf.train.upsampler import Upsampler
+            self.upsampler = Upsampler(config.upsample, config.upsample_channels, scene.near,
+                                       scene.far)
         self.register_buffer("background", torch.tensor(scene.background, dtype=torch.float32),
                              persistent=False)
         s = comp.bin_centres(config.n_samples)
@@ -228,6 +240,13 @@ class Student(nn.Module):
         if c.head == "fourier":
             macs += 4 * 2 * c.n_fourier * c.n_samples
         return 2 * macs
+
+    def flops_per_pixel(self) -> float:
+        """Per frame pixel: one evaluation per upsample^2 pixels plus the upsampler's share."""
+        if self.upsampler is None:
+            return float(self.flops_per_ray())
+        f2 = self.config.upsample ** 2
+        return (self.flops_per_ray() + 2 * self.upsampler.macs_per_lowres_pixel()) / f2
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
