@@ -2,7 +2,8 @@
 
     nerdf-render POSE -m scene.onnx -o frames/ [--provider cpu|cuda|tensorrt|openvino|auto]
                  [--format png|exr] [--depth] [--threads N] [--chunk N] [--width W] [--height H]
-                 [--video out.mp4 [--fps F]] [--json] [--quiet] [--debug]
+                 [--video out.mp4 [--fps F]] [--reuse [--reuse-max-age N]] [--json] [--quiet]
+                 [--debug]
     nerdf-render --info -m scene.onnx
 
 POSE is any format runtime.poses reads (our camera JSON, Blender / nerfstudio transforms,
@@ -11,6 +12,10 @@ model's default camera, and --width/--height rescale every camera. Without --wid
 whose sizes are the capture's photos (LLFF poses_bounds.npy hwf, a transforms.json's w/h) render at
 the model's training resolution (its default camera; one stderr line says so); our camera JSON's
 width/height and a camera_path's render_width/height are render requests and are kept.
+
+--reuse renders a path by reprojecting each frame from the previous one (its depth) and
+evaluating only the pixels that cannot be trusted (runtime/reprojection.py); --json then reports
+the fraction of pixels evaluated ("reuse"). Frame models (upsample > 1) render every frame whole.
 
 --video PATH also writes the frames as an H.264 mp4 (runtime.video, PyAV: the ``video`` extra),
 at --fps when given, else the pose file's own ``fps`` (camera_path.json, our camera list), else
@@ -78,6 +83,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", default="png", choices=FORMATS, help="image format (default png)")
     p.add_argument("--depth", action="store_true",
                    help="also write colour-mapped depth PNGs (depth_00000.png ...)")
+    p.add_argument("--reuse", action="store_true",
+                   help="on a camera path, reproject the previous frame by its depth and "
+                        "evaluate only the pixels it cannot give (runtime/reprojection.py); "
+                        "about 2x the frame rate at ~42 dB from the full render")
+    p.add_argument("--reuse-max-age", type=_positive_int, default=None,
+                   help="with --reuse: frames a reused colour may be carried before it is "
+                        "evaluated again (default 4; higher is faster and blurrier)")
     p.add_argument("--video", metavar="PATH",
                    help="also write the frames as an H.264 mp4 (needs the video extra: "
                         "pip install 'nerdf[video]'); -o is then optional")
@@ -253,6 +265,13 @@ def _render(args: argparse.Namespace) -> int:
     video = _open_video(args, poses.fps)
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
+    reuse = None
+    if args.reuse_max_age is not None and not args.reuse:
+        raise ValueError("--reuse-max-age goes with --reuse")
+    if args.reuse:
+        from .reprojection import FrameReuse, ReuseSettings
+        settings = ReuseSettings(**({"max_age": args.reuse_max_age} if args.reuse_max_age else {}))
+        reuse = FrameReuse(model, settings, chunk=args.chunk)
     update, close = _progress(not args.quiet, len(cameras))
     outputs, depth_outputs = [], []
     render_s, start = 0.0, time.perf_counter()
@@ -260,7 +279,8 @@ def _render(args: argparse.Namespace) -> int:
     try:
         for k, cam in enumerate(cameras):
             t0 = time.perf_counter()
-            out = model.render_camera(cam, chunk=args.chunk)
+            out = (reuse.render(cam) if reuse is not None
+                   else model.render_camera(cam, chunk=args.chunk))
             render_s += time.perf_counter() - t0
             if video is not None:
                 video.write(out["rgb"])
@@ -306,6 +326,7 @@ def _render(args: argparse.Namespace) -> int:
         "pose_risks": risks,
         "pose_risk_3db": RISK_3DB,
         "seconds": wall,
+        "reuse": reuse.stats.to_dict() if reuse is not None else None,
     }
     if args.json:
         emit(json.dumps(summary))

@@ -1,0 +1,234 @@
+"""Reuse across the frames of a camera path: reproject the previous frame, render only what it
+cannot give (numpy; the network runs on the untrusted pixels alone).
+
+A NeRDF renders a depth with every pixel, so each pixel of the previous frame is a surface point
+X = o + t d with a colour. For the next camera:
+
+1. Splat: every previous point is projected into the new camera; a z-buffer keeps the nearest
+   per new pixel. That gives the new frame's depth where the previous frame saw the surface.
+2. Gather: each new pixel centre is lifted to that depth, projected back into the previous
+   frame and its colour, depth and opacity sampled bilinearly.
+3. Trust: a pixel is reused only when
+   - a point landed in it or a neighbour (no disocclusion),
+   - the four previous pixels it samples lie on one surface (their depths within
+     ``edge_tolerance`` of each other: no depth edge), and that surface is where it was lifted
+     to (within ``depth_tolerance``),
+   - their opacities agree within ``opacity_tolerance`` (no soft silhouette, where colour and
+     depth blend two surfaces),
+   - its colour was evaluated from a direction within ``max_angle_deg`` of the new one (a
+     view-dependent highlight moves with the eye), and
+   - it was evaluated at most ``max_age`` frames ago (bilinear sampling blurs a little each
+     time it is repeated).
+   Everything else is rendered by the network.
+4. Bound: when more than ``max_fresh`` of the pixels are untrusted, the frame is rendered whole
+   (a cut, a fast turn), as is the first frame and any change of intrinsics or size.
+
+For an unchanged camera every pixel maps onto itself: the frame is the previous one exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cameras import Camera, pixel_grid, rays_for_pixels
+
+
+@dataclass(frozen=True)
+class ReuseSettings:
+    depth_tolerance: float = 0.02   # relative depth agreement of a reused pixel's surface
+    edge_tolerance: float = 0.05    # relative depth spread of the four previous pixels sampled
+    max_angle_deg: float = 1.0      # view direction change allowed since the colour was evaluated
+    max_age: int = 4                # frames a colour may be carried before it is evaluated again
+    max_fresh: float = 0.6          # above this fraction of untrusted pixels: a full frame
+    opacity_tolerance: float = 0.05  # opacity spread of the four previous pixels sampled
+    empty: float = 0.02             # opacity below which a pixel is background (no surface)
+
+
+@dataclass
+class _Frame:
+    cam: Camera
+    rgb: np.ndarray       # [H, W, 3]
+    depth: np.ndarray     # [H, W] ray parameter t (rays_d has camera z = -1: t is camera depth)
+    opacity: np.ndarray   # [H, W]
+    eye: np.ndarray       # [H, W, 3] camera centre each colour was evaluated from
+    age: np.ndarray       # [H, W] frames since each colour was evaluated
+
+
+@dataclass
+class ReuseStats:
+    frames: int = 0
+    full_frames: int = 0
+    pixels: int = 0
+    evaluated: int = 0
+    per_frame: list = field(default_factory=list)   # fraction evaluated, per frame
+
+    @property
+    def evaluated_fraction(self) -> float:
+        return self.evaluated / self.pixels if self.pixels else 1.0
+
+    def to_dict(self) -> dict:
+        return {"frames": self.frames, "full_frames": self.full_frames,
+                "evaluated_fraction": self.evaluated_fraction,
+                "per_frame_evaluated": [round(x, 4) for x in self.per_frame]}
+
+
+def _same_intrinsics(a: Camera, b: Camera) -> bool:
+    return (a.width, a.height) == (b.width, b.height) and np.allclose(
+        (a.fx, a.fy, a.cx, a.cy), (b.fx, b.fy, b.cx, b.cy))
+
+
+def _project(cam: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points [N, 3] -> pixel u, v and camera depth z (> 0 in front) in ``cam``."""
+    w2c = np.linalg.inv(cam.c2w)
+    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = -pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = cam.fx * pc[:, 0] / z + cam.cx
+        v = -cam.fy * pc[:, 1] / z + cam.cy
+    return u, v, z
+
+
+def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray):
+    """Samples of image [H, W, C] at pixel coordinates (centres at +0.5), with the four corner
+    indices and weights, for in-bounds u, v."""
+    h, w = image.shape[:2]
+    x = np.clip(u - 0.5, 0.0, w - 1.0)
+    y = np.clip(v - 0.5, 0.0, h - 1.0)
+    x0 = np.minimum(np.floor(x).astype(np.int64), w - 2 if w > 1 else 0)
+    y0 = np.minimum(np.floor(y).astype(np.int64), h - 2 if h > 1 else 0)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    corners = [(y0, x0), (y0, x1), (y1, x0), (y1, x1)]
+    weights = [(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]
+    value = sum(wt * image[r, c] for wt, (r, c) in zip(weights, corners))
+    return value, corners
+
+
+class FrameReuse:
+    """Render the cameras of a path in order, reusing what the previous frame can give.
+
+        reuse = FrameReuse(model)
+        for cam in path:
+            out = reuse.render(cam)        # {"rgb", "depth", "opacity"} like render_camera
+        reuse.stats.evaluated_fraction
+
+    ``model`` needs render_camera(cam, chunk) and render_rays(o, d, chunk) (a NerdfModel that
+    evaluates single rays; a frame model, upsample > 1, always renders whole frames).
+    """
+
+    def __init__(self, model, settings: ReuseSettings | None = None, chunk: int = 8192) -> None:
+        self.model = model
+        self.settings = settings or ReuseSettings()
+        self.chunk = chunk
+        self.previous: _Frame | None = None
+        self.stats = ReuseStats()
+        self.per_ray = getattr(model, "upsample", 1) == 1
+
+    def _full(self, cam: Camera) -> dict[str, np.ndarray]:
+        out = self.model.render_camera(cam, chunk=self.chunk)
+        h, w = cam.height, cam.width
+        # Staggered ages: after a full frame about 1 / max_age of the pixels expire each frame,
+        # instead of all of them together max_age frames later (an even frame time).
+        age = (np.arange(h * w, dtype=np.int64) * 7919) % max(1, self.settings.max_age)
+        self.previous = _Frame(cam, out["rgb"], out["depth"], out["opacity"],
+                               np.broadcast_to(cam.c2w[:3, 3], (h, w, 3)).copy(),
+                               age.reshape(h, w).astype(np.int32))
+        self._count(cam, h * w, full=True)
+        return out
+
+    def _count(self, cam: Camera, evaluated: int, full: bool) -> None:
+        n = cam.width * cam.height
+        self.stats.frames += 1
+        self.stats.full_frames += int(full)
+        self.stats.pixels += n
+        self.stats.evaluated += evaluated
+        self.stats.per_frame.append(evaluated / n)
+
+    def render(self, cam: Camera) -> dict[str, np.ndarray]:
+        prev = self.previous
+        if prev is None or not self.per_ray or not _same_intrinsics(prev.cam, cam):
+            return self._full(cam)
+        s = self.settings
+        h, w = cam.height, cam.width
+        n = h * w
+
+        # 1. splat the previous surface points into the new camera (nearest wins)
+        u0, v0 = pixel_grid(w, h)
+        o, d = rays_for_pixels(prev.cam, u0.ravel(), v0.ravel())
+        points = o + prev.depth.reshape(-1, 1).astype(np.float64) * d
+        u, v, z = _project(cam, points)
+        ok = (z > 0) & np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        ok &= prev.opacity.ravel() > s.empty   # background has no surface to splat
+        target = np.floor(v[ok]).astype(np.int64) * w + np.floor(u[ok]).astype(np.int64)
+        zbuf = np.full(n, np.inf)
+        np.minimum.at(zbuf, target, z[ok])
+        # Fill one-pixel cracks between splats with the nearest neighbour's depth: the trust
+        # test below still rejects any that land on another surface.
+        grid = zbuf.reshape(h, w)
+        padded = np.pad(grid, 1, constant_values=np.inf)
+        near = np.min([padded[1 + dy:h + 1 + dy, 1 + dx:w + 1 + dx]
+                       for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
+        z_new = np.where(np.isfinite(grid), grid, near).ravel()
+        landed = np.isfinite(z_new)
+
+        # 2. lift each new pixel centre to that depth, gather from the previous frame
+        on, dn = rays_for_pixels(cam, u0.ravel(), v0.ravel())
+        lifted = on + np.where(landed, z_new, 0.0)[:, None] * dn      # camera z of dn is -1
+        pu, pv, pz = _project(prev.cam, lifted)
+        eps = 1e-6  # border pixel centres map onto themselves up to rounding
+        inside = landed & (pz > 0) & (pu >= 0.5 - eps) & (pu <= w - 0.5 + eps) & \
+            (pv >= 0.5 - eps) & (pv <= h - 0.5 + eps)
+        trusted = inside.copy()
+        idx = np.flatnonzero(inside)
+        rgb = np.empty((n, 3), np.float32)
+        depth = np.empty(n, np.float32)
+        opacity = np.empty(n, np.float32)
+        eye = np.empty((n, 3))
+        age = np.zeros(n, np.int32)
+        if idx.size:
+            stacked = np.concatenate([prev.rgb, prev.depth[..., None], prev.opacity[..., None],
+                                      prev.eye], axis=-1).astype(np.float64)
+            value, corners = _bilinear(stacked, pu[idx], pv[idx])
+            corner_depth = np.stack([prev.depth[r, c] for r, c in corners], 1)
+            corner_opacity = np.stack([prev.opacity[r, c] for r, c in corners], 1)
+            # the age of the nearest previous pixel (the max of four staggered ages would
+            # expire almost every pixel early)
+            near_r = np.clip(np.rint(pv[idx] - 0.5).astype(np.int64), 0, h - 1)
+            near_c = np.clip(np.rint(pu[idx] - 0.5).astype(np.int64), 0, w - 1)
+            corner_age = prev.age[near_r, near_c]
+            spread = corner_depth.max(1) / np.maximum(corner_depth.min(1), 1e-9) - 1.0
+            agree = np.abs(value[:, 3] - pz[idx]) <= s.depth_tolerance * np.maximum(pz[idx], 1e-9)
+            solid = corner_opacity.max(1) - corner_opacity.min(1) <= s.opacity_tolerance
+            # view direction from which each colour was evaluated vs now
+            x = lifted[idx]
+            a, b = x - value[:, 5:8], x - cam.c2w[:3, 3]
+            cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1),
+                                              1e-12)
+            turned = cos < np.cos(np.deg2rad(s.max_angle_deg))
+            young = corner_age + 1 <= s.max_age
+            flat = spread <= s.edge_tolerance
+            ok_idx = flat & agree & solid & ~turned & young
+            self.last_reasons = {"not_landed": int(n - landed.sum()),
+                                 "outside": int(landed.sum() - idx.size),
+                                 "depth_edge": int((~flat).sum()), "off_surface": int((~agree).sum()),
+                                 "silhouette": int((~solid).sum()), "view_turned": int(turned.sum()),
+                                 "too_old": int((~young).sum())}
+            trusted[idx] = ok_idx
+            rgb[idx], depth[idx], opacity[idx] = value[:, :3], value[:, 3], value[:, 4]
+            eye[idx], age[idx] = value[:, 5:8], corner_age + 1
+
+        # 3./4. render what cannot be trusted, or the whole frame past the bound
+        fresh = np.flatnonzero(~trusted)
+        if fresh.size > s.max_fresh * n:
+            return self._full(cam)
+        if fresh.size:
+            out = self.model.render_rays(on[fresh], dn[fresh], chunk=self.chunk)
+            rgb[fresh], depth[fresh], opacity[fresh] = out["rgb"], out["depth"], out["opacity"]
+            eye[fresh], age[fresh] = cam.c2w[:3, 3], 0
+        frame = _Frame(cam, rgb.reshape(h, w, 3), depth.reshape(h, w), opacity.reshape(h, w),
+                       eye.reshape(h, w, 3), age.reshape(h, w))
+        self.previous = frame
+        self._count(cam, int(fresh.size), full=False)
+        return {"rgb": frame.rgb, "depth": frame.depth, "opacity": frame.opacity}
