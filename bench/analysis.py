@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from nerdf.bench.methods import (NERDF_PLANES_NAME, PAPER_DEFAULT, RATIO_KEYS, RIGHT_SIZE_TOL_DB,
-                                 is_ok)
+from nerdf.bench.methods import (EDGE_LOSS_DB, EDGE_REFERENCE, NERDF_PLANES_NAME, PAPER_DEFAULT,
+                                 RATIO_KEYS, RIGHT_SIZE_TOL_DB, is_ok)
 from nerdf.bench.report import fmt
 
 
@@ -175,8 +175,35 @@ def compute_ratios(points: list[dict], stages: dict | None, precision: dict,
         if v is not None and not math.isfinite(v):
             r[k] = None
             notes[k] += " (not finite)"
+    edge, edge_notes = edge_ratios(points)
+    r.update(edge)
+    notes.update(edge_notes)
     return r, notes
 
 
 def _why(section: dict | None) -> str:
     return f": {section['status']}" if section and section.get("status") else ""
+
+
+def edge_ratios(points: list[dict]) -> tuple[dict, dict]:
+    """edge_fps: FPS of the fastest point within EDGE_LOSS_DB of the fp32 NeRDF D8-W256 (any
+    K; else the deepest and widest fp32 NeRDF of the sweep); edge_psnr_loss_db: its PSNR below
+    that reference. Teachers and other providers do not count."""
+    nerdf = [p for p in points if p["method"] == "NeRDF" and p.get("status") == "ok"
+             and p.get("psnr") is not None and p.get("fps")]
+    none = ({"edge_fps": None, "edge_psnr_loss_db": None},
+            {"edge_fps": "no fp32 NeRDF point", "edge_psnr_loss_db": "no fp32 NeRDF point"})
+    if not nerdf:
+        return none
+    exact = [p for p in nerdf if (p["depth"], p["width"]) == EDGE_REFERENCE]
+    ref = max(exact or nerdf, key=lambda p: (p["depth"] * p["width"], p["psnr"]))
+    students = [p for p in points if p.get("status") == "ok" and p.get("fps")
+                and p.get("psnr") is not None and "teacher" not in p["method"]
+                and "OpenVINO" not in p["method"]]
+    within = [p for p in students if p["psnr"] >= ref["psnr"] - EDGE_LOSS_DB]
+    best = max(within, key=lambda p: p["fps"])
+    what = f"{best['method']} {best['size']}"
+    ref_name = f"NeRDF {ref['size']}" + ("" if exact else " (no D8-W256 in this sweep)")
+    return ({"edge_fps": best["fps"], "edge_psnr_loss_db": ref["psnr"] - best["psnr"]},
+            {"edge_fps": f"{what}: fastest within {EDGE_LOSS_DB} dB of {ref_name} fp32",
+             "edge_psnr_loss_db": f"{what} below {ref_name} fp32"})

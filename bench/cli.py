@@ -66,6 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-planes", action="store_true",
                    help="skip the students on learned tri-plane features (NeRDF+planes, "
                    "NeLF+planes): the paper's encoding only")
+    p.add_argument("--upsample", default=None,
+                   help="frame models of the right-sized NeRDF to add, as upsampling factors "
+                        "(default 2,4; --quick 2; 'none' for none): nerdf-train upsampler, "
+                        "fp32 and int8")
     p.add_argument("--threads", type=int, default=None,
                    help="threads for torch and onnxruntime alike (default: torch's default)")
     p.add_argument("--frame-size", default=None, help=f"FPS frame WxH (default {DEFAULT_SIZE})")
@@ -143,7 +147,13 @@ def settings_from_args(args) -> SweepSettings:
         "bank_max_uses": args.bank_max_uses,
         "ablation_size": parse_size(args.ablation_size or ("2x16" if q else "4x128"),
                                     "--ablation-size"),
+        "upsample": tuple(_ints(args.upsample, "--upsample")) if args.upsample not in (None, "", "none")
+        else (() if args.upsample == "none" else ((2,) if q else (2, 4))),
+        "upsampler_steps": 5 if q else 300,
+        "upsampler_frames": 2 if q else 12,
     }
+    if any(f not in (2, 3, 4, 6, 8) for f in s["upsample"]):
+        raise BenchError(f"--upsample factors must be among 2,3,4,6,8, got {args.upsample!r}")
     if s["steps"] is None and s["minutes"] is None:
         s["steps"] = 25 if q else 2000
     if s["steps"] is not None and s["steps"] < 1:

@@ -17,7 +17,9 @@ PAPER_DEFAULT = (8, 384, 12)          # D, W, K of the paper's NeRDF
 RATIO_KEYS = ("onnx_vs_torch_eager", "overhead_share", "mlp_vs_gemm_ceiling",
               "nerdf_vs_teacher_speedup", "int8_speedup", "int8_psnr_loss",
               "nerdf_minus_nelf_db_at_equal_fps", "planes_minus_paper_db_at_equal_size",
-              "planes_vs_paper_fps_at_equal_size")
+              "planes_vs_paper_fps_at_equal_size", "edge_fps", "edge_psnr_loss_db")
+EDGE_LOSS_DB = 1.0                    # edge_fps: the fastest point within this of D8-W256 fp32
+EDGE_REFERENCE = (8, 256)
 POINT_KEYS = ("method", "size", "depth", "width", "K", "params", "mb", "flops_per_ray", "psnr",
               "ssim", "fps")
 
@@ -131,6 +133,9 @@ class SweepSettings:
     teacher_minutes: float | None = None
     seed: int = 0
     threads: int | None = None
+    upsample: tuple[int, ...] = (2, 4)   # frame models of the right-sized NeRDF (() for none)
+    upsampler_steps: int = 300
+    upsampler_frames: int = 12
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (tuples as lists), as bench.json records it."""

@@ -50,6 +50,7 @@ from nerdf.bench.analysis import compute_ratios, planes_vs_paper, right_sized
 from nerdf.bench.methods import (NERDF, PAPER_DEFAULT, PROG, RATIO_KEYS, RIGHT_SIZE_TOL_DB,
                                  BenchError, Method, SweepSettings, sweep_configs, sweep_methods)
 from nerdf.bench.report import fmt, json_default, write_markdown, write_plot
+from nerdf.runtime import cpu
 from nerdf.runtime.poses import write_text_atomic
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -108,12 +109,14 @@ def frame_rays(cameras: list, max_rays: int = 0) -> list[dict[str, Any]]:
     frames = []
     for cam in cameras:
         o, d = camera_rays(cam)
+        camera = cam
         total = o.shape[0]
         if max_rays and total > max_rays:
             idx = np.linspace(0, total - 1, int(max_rays)).astype(np.int64)
             o, d = o[idx], d[idx]
         frames.append({"rays_o": np.ascontiguousarray(o, np.float32),
-                       "rays_d": np.ascontiguousarray(d, np.float32), "total": int(total)})
+                       "rays_d": np.ascontiguousarray(d, np.float32), "total": int(total),
+                       "camera": camera})
     return frames
 
 
@@ -121,20 +124,30 @@ def measure_fps(models: dict[str, Any], frames: list[dict], repeats: int, chunk:
                 ) -> dict[str, dict[str, Any]]:
     """Frames per second of each NerdfModel on the same frames, interleaved so the models share the
     machine's load: per frame one warm-up chunk, then best of ``repeats``; frame time scaled from
-    the rays timed to the frame's rays; FPS = 1 / mean frame time."""
+    the rays timed to the frame's rays; FPS = 1 / mean frame time. Frame models (upsample > 1)
+    render the whole frame of the camera each time (their cost is not per ray)."""
     seconds: dict[str, list[float]] = {name: [] for name in models}
     for fr in frames:
         o, d = fr["rays_o"], fr["rays_d"]
+
+        def once(m, warm=False):
+            if getattr(m, "upsample", 1) > 1:
+                m.render_camera(fr["camera"], chunk=chunk)
+                return 1.0
+            m.render_rays(o[:chunk] if warm else o, d[:chunk] if warm else d, chunk=chunk)
+            return fr["total"] / o.shape[0]
+
         for m in models.values():
-            m.render_rays(o[:chunk], d[:chunk], chunk=chunk)
+            once(m, warm=True)
         best = {name: math.inf for name in models}
+        scale = {}
         for _ in range(repeats):
             for name, m in models.items():
                 t0 = time.perf_counter()
-                m.render_rays(o, d, chunk=chunk)
+                scale[name] = once(m)
                 best[name] = min(best[name], time.perf_counter() - t0)
         for name in models:
-            seconds[name].append(best[name] * fr["total"] / o.shape[0])
+            seconds[name].append(best[name] * scale[name])
     out = {}
     for name, ts in seconds.items():
         frame_s = float(np.mean(ts))
@@ -228,6 +241,66 @@ def bench_student(method: Method, cfg, ctx: SweepContext, settings: SweepSetting
                               ("path", "per_channel", "rgb_max_abs", "psnr_loss_db", "size_mb")}
     _measure_point(row, onnx_path, ctx, args.chunk, args.fps_rays)
     return row, student
+
+
+def bench_frame_models(student, base_row: dict, ctx: SweepContext, settings: SweepSettings,
+                       args) -> list[dict]:
+    """Frame models of one trained student (nerdf-train upsampler's training, one network
+    evaluation per f x f pixels), each exported fp32 and int8, scored and timed like the rest."""
+    import copy
+
+    from nerdf.export.onnx_export import ExportError, export_student
+    from nerdf.train.distill import HeldOut
+    from nerdf.train.upsampler import UpsamplerConfig, train_upsampler
+
+    rows = []
+    rig = "forward" if ctx.scene.kind == "ndc" else "orbit"
+    for f in settings.upsample:
+        frame_student = copy.deepcopy(student)
+        cfg = UpsamplerConfig(factor=f, frames=settings.upsampler_frames,
+                              steps=settings.upsampler_steps, seed=settings.seed)
+        metrics = train_upsampler(frame_student, ctx.train_cams, rig, cfg)
+        stem = f"{Path(base_row['onnx']).stem}_up{f}"
+        onnx_path = ctx.models / f"{stem}.onnx"
+        try:
+            export_student(frame_student, onnx_path, int8=True, bench=False,
+                           held_out_rays=HeldOut(ctx.eval_cams, ctx.eval_images))
+        except ExportError as err:
+            rows.append(_point(f"NeRDF x{f}", f"{base_row['size']} x{f}", base_row["depth"],
+                               base_row["width"], base_row["K"],
+                               status=f"export failed: {_one_line(err, 400)}"))
+            continue
+        for suffix, name in ((".onnx", f"NeRDF x{f}"), (".int8.onnx", f"NeRDF x{f} int8")):
+            row = _point(name, f"{base_row['size']} x{f}", base_row["depth"], base_row["width"],
+                         base_row["K"], params=int(frame_student.n_params()),
+                         flops_per_ray=int(round(frame_student.flops_per_pixel())),
+                         upsample=f, upsampler=metrics, encoding=base_row.get("encoding"),
+                         precision="int8" if "int8" in suffix else "fp32")
+            _measure_point(row, ctx.models / f"{stem}{suffix}", ctx, args.chunk, args.fps_rays)
+            rows.append(row)
+            log(f"   {_row_summary(row)}")
+    return rows
+
+
+def retime_interleaved(points: list[dict], ctx: SweepContext, args) -> int:
+    """Time every student point's ONNX file again in one interleaved measurement (each round
+    times every model once: all share the machine's load), replacing each row's fps. Teachers
+    keep their own timing (a NeRF teacher frame takes minutes). Returns how many were timed."""
+    from nerdf.runtime.model import NerdfModel
+
+    models = {}
+    for i, row in enumerate(points):
+        if row.get("status") == "ok" and row.get("onnx") and "teacher" not in row["method"] \
+                and "OpenVINO" not in row["method"]:
+            models[i] = NerdfModel.open(ctx.out / row["onnx"], provider="cpu", threads=ctx.threads)
+    if not models:
+        return 0
+    timing = measure_fps(models, frame_rays(ctx.fps_cams, args.fps_rays), ctx.repeats, args.chunk)
+    for i, t in timing.items():
+        points[i]["fps_separate"] = points[i]["fps"]
+        points[i]["fps"] = t.pop("fps")
+        points[i]["timing"] = {**t, "interleaved_with": len(models)}
+    return len(models)
 
 
 def nerf_teacher(ctx: SweepContext, settings: SweepSettings, args):
@@ -477,6 +550,7 @@ def run(args, settings: SweepSettings) -> int:
     ref_dwk = _reference_config(settings)
     configs = sweep_configs(settings)
     points: list[dict] = []
+    students: dict[int, Any] = {}
     reference_student, reference_row = None, None
     for i, (method, cfg) in enumerate(configs, 1):
         is_ref = method is NERDF and (cfg.depth, cfg.width, cfg.n_fourier) == ref_dwk
@@ -484,6 +558,8 @@ def run(args, settings: SweepSettings) -> int:
              f"{distill_from}, export{' (+ int8)' if is_ref else ''}, measure")
         row, student = bench_student(method, cfg, ctx, settings, args, int8=is_ref)
         row["reference"] = is_ref
+        if method is NERDF:
+            students[len(points)] = student
         points.append(row)
         log(f"   {_row_summary(row)}")
         if is_ref:
@@ -524,11 +600,21 @@ def run(args, settings: SweepSettings) -> int:
                 points.append(row)
 
     right = right_sized(points)
+    if right is not None and settings.upsample:
+        base = next(i for i, p in enumerate(points) if p is right)
+        log(f"frame models of the right-sized NeRDF {right['size']}: upsample "
+            f"{', '.join(map(str, settings.upsample))}")
+        points += bench_frame_models(students[base], right, ctx, settings, args)
+    log("timing every student again, interleaved")
+    retime_interleaved(points, ctx, args)
+    right = right_sized(points)
     ratios, notes = compute_ratios(points, stages, precision, teacher_rows[-1])
     result = {
         **_run_header(args, settings, ctx, distill_from),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                     "processor": platform.processor(), "onnxruntime": ort.__version__,
+                    "cpu_model": cpu.cpu_model(), "cpu_flags": cpu.cpu_flags(),
+                    "physical_cores": cpu.physical_cores(),
                     "torch": torch.__version__, "numpy": np.__version__,
                     "load_start": load_start, "load_end": [round(v, 2) for v in os.getloadavg()]},
         "methods": [asdict(m) for m in sweep_methods(settings)],

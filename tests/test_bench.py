@@ -40,6 +40,9 @@ class TestQuickBench:
         assert "generating" not in result.stderr  # the fixture's cached scene was used
 
         data = json.loads((out / "bench.json").read_text())
+        # The machine beside every figure: the CPU and the flags that decide int8 / bf16 speed.
+        assert data["machine"]["cpu_model"] and set(data["machine"]["cpu_flags"]) >= {
+            "amx", "avx512_vnni", "avx_vnni", "avx512_bf16"}
         points = data["points"]
         for p in points:
             for key in bench_methods.POINT_KEYS:
@@ -67,6 +70,18 @@ class TestQuickBench:
                 assert p["status"] == "ok", p["status"]
                 for key in ("psnr", "ssim", "fps", "mb", "params", "flops_per_ray"):
                     assert isinstance(p[key], (int, float)) and math.isfinite(p[key]), (p["size"], key)
+
+        # Frame models of the right-sized NeRDF (quick: x2), fp32 and int8, and every student
+        # timed again in one interleaved measurement; edge_fps names one of the points.
+        frames = [p for p in points if p["method"].startswith("NeRDF x2")]
+        assert sorted(p["method"] for p in frames) == ["NeRDF x2", "NeRDF x2 int8"]
+        assert all(p["status"] == "ok" and p["upsample"] == 2 and p["fps"] > 0 for p in frames)
+        assert frames[0]["size"] == data["right_sized"]["size"] + " x2"
+        students = [p for p in points if p["status"] == "ok" and "teacher" not in p["method"]
+                    and "OpenVINO" not in p["method"]]
+        assert len({p["timing"]["interleaved_with"] for p in students}) == 1
+        assert data["ratios"]["edge_fps"] in [p["fps"] for p in students]
+        assert data["ratios"]["edge_psnr_loss_db"] <= 1.0
 
         assert set(data["ratios"]) == set(bench_methods.RATIO_KEYS)
         for key in bench_methods.RATIO_KEYS:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 
 from nerdf.runtime import cli_render
 from nerdf.runtime.cameras import Camera, rays_for_pixels

@@ -1,0 +1,205 @@
+"""``nerdf-edge-bench``: frame rate on this CPU against quality, for the configurations an edge
+box would ship, every point timed interleaved under the same conditions.
+
+    nerdf-edge-bench -o runs/edge [--scene builtin:forward] [--frame-size 504x378]
+                     [--steps 300] [--upsample 2,4] [--threads N] [--repeats 3]
+
+Steps (each one a nerdf command, so any figure can be made again by hand):
+  1. the scene at the frame size (nerdf-train reads builtin scenes itself);
+  2. the reference: the paper's D8-W256 student, fp32, one evaluation per pixel;
+     the candidate: a smaller student (--small, default D2-W128) distilled the same way;
+  3. nerdf-train upsampler on the candidate for each factor of --upsample;
+  4. nerdf-export of every model, fp32 and int8 (dynamic quantisation);
+  5. PSNR on the held-out views, then FPS at --frame-size with --threads (default all physical
+     cores), the models interleaved, best of --repeats;
+  6. the reuse of a camera path (nerdf-render --reuse's FrameReuse) on the fastest
+     configuration: speed-up and PSNR against its full renders.
+Writes OUTDIR/edge.json: points, edge_fps (the fastest configuration within 1.0 dB of the
+reference), edge_psnr_loss_db, the reuse figures, and the machine (CPU model and flags).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nerdf.runtime import cpu
+from nerdf.runtime.cameras import Camera
+from nerdf.runtime.cli_common import parse_wxh, run_command
+from nerdf.runtime.files import write_text_atomic
+from nerdf.runtime.metrics import psnr
+from nerdf.runtime.model import NerdfModel
+from nerdf.runtime.reprojection import FrameReuse
+
+PROG = "nerdf-edge-bench"
+EDGE_LOSS_DB = 1.0
+
+
+def _run(cmd: list[str], log) -> None:
+    log("$ " + " ".join(cmd))
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{cmd[0]} failed ({done.returncode}): {done.stderr.strip()[-400:]}")
+
+
+def _held_out(spec: str, common: list[str], views: int):
+    from nerdf.train.scene_spec import BuiltinOptions, load_scene
+
+    w, h = parse_wxh(common[common.index("--scene-size") + 1], "--frame-size")
+    cache = common[common.index("--cache") + 1]
+    loaded = load_scene(spec, builtin_options=BuiltinOptions(Path(cache), 30, w, h, 0))
+    cams, images = loaded.dataset.subset("test")
+    return cams[:views], images[:views]
+
+
+def _time_interleaved(models: dict[str, NerdfModel], cam: Camera, repeats: int) -> dict:
+    for m in models.values():            # warm-up: arena growth, weight packing
+        m.render_camera(cam)
+    best = {k: math.inf for k in models}
+    for _ in range(repeats):
+        for name, m in models.items():
+            t0 = time.perf_counter()
+            m.render_camera(cam)
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return {k: 1.0 / v for k, v in best.items()}
+
+
+def _path(cam: Camera, frames: int = 24) -> list[Camera]:
+    """A slow sideways drift with a little bob: what a viewer's path between two poses does."""
+    out = []
+    for k in range(frames):
+        c2w = cam.c2w.copy()
+        c2w[:3, 3] += c2w[:3, 0] * 0.004 * k + c2w[:3, 1] * 0.002 * math.sin(k / 4)
+        out.append(Camera(c2w, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height))
+    return out
+
+
+def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    w, h = parse_wxh(args.frame_size, "--frame-size")
+    threads = args.threads or cpu.physical_cores()
+    common = ["--cache", str(out / "cache"), "--scene-size", f"{w}x{h}"]
+    sizes = {"ref": (8, 256), "small": tuple(int(x) for x in args.small.split("x"))}
+    factors = [int(f) for f in args.upsample.split(",") if f.strip()]
+    start = time.perf_counter()
+    for name, (depth, width) in sizes.items():
+        _run(["nerdf-train", "student", "--scene", args.scene, "-o", str(out / f"{name}.pt"),
+              "--depth", str(depth), "--width", str(width), "--steps", str(args.steps),
+              "--batch", "1024", "--eval-every", "0", "--quiet", "--test-views", "2",
+              "--threads", str(threads), *common], log)
+    for f in factors:
+        _run(["nerdf-train", "upsampler", str(out / "small.pt"), "--data", args.scene,
+              "-o", str(out / f"small_up{f}.pt"), "--upsample", str(f), "--frames", "12",
+              "--steps", str(args.upsampler_steps), "--quiet", "--test-views", "2",
+              "--threads", str(threads), *common], log)
+    stems = ["ref", "small"] + [f"small_up{f}" for f in factors]
+    for stem in stems:
+        _run(["nerdf-export", str(out / f"{stem}.pt"), "--int8", "--no-bench"], log)
+
+    cams, images = _held_out(args.scene, common, args.views)
+    models, points = {}, {}
+    for stem in stems:
+        for precision, suffix in (("fp32", ".onnx"), ("int8", ".int8.onnx")):
+            key = f"{stem}_{precision}"
+            m = NerdfModel.open(out / f"{stem}{suffix}", threads=threads)
+            models[key] = m
+            score = float(np.mean([psnr(m.render_camera(c)["rgb"], img)
+                                   for c, img in zip(cams, images)]))
+            points[key] = {"psnr": score, "precision": precision, "upsample": m.upsample,
+                           "model": stem, "flops_per_pixel": m.metadata.get(
+                               "flops_per_pixel", m.metadata["flops_per_ray"])}
+    frame_cam = cams[0].resized(w, h)
+    fps = _time_interleaved(models, frame_cam, args.repeats)
+    for key, value in fps.items():
+        points[key]["fps"] = value
+    ref = points["ref_fp32"]
+    within = {k: p for k, p in points.items() if p["psnr"] >= ref["psnr"] - EDGE_LOSS_DB}
+    best = max(within, key=lambda k: within[k]["fps"])
+
+    # Reuse on a path, for the fastest per-ray model (frame models render every frame whole).
+    per_ray = [k for k, p in points.items() if p["upsample"] == 1]
+    reuse_key = max(per_ray, key=lambda k: points[k]["fps"])
+    model = models[reuse_key]
+    path = _path(frame_cam)
+    t0 = time.perf_counter()
+    full = [model.render_camera(c)["rgb"] for c in path]
+    t_full = time.perf_counter() - t0
+    reuse = FrameReuse(model)
+    t0 = time.perf_counter()
+    reused = [reuse.render(c)["rgb"] for c in path]
+    t_reuse = time.perf_counter() - t0
+    vs_full = [psnr(a, b) for a, b in zip(reused, full)]
+    result = {
+        "scene": args.scene, "frame": f"{w}x{h}", "threads": threads, "steps": args.steps,
+        "points": points, "reference": "ref_fp32",
+        "ratios": {"edge_fps": points[best]["fps"], "edge_config": best,
+                   "edge_psnr_loss_db": ref["psnr"] - points[best]["psnr"],
+                   "reference_fps": ref["fps"], "edge_speedup": points[best]["fps"] / ref["fps"]},
+        "reuse": {"model": reuse_key, "frames": len(path), "speedup": t_full / t_reuse,
+                  "evaluated_fraction": reuse.stats.evaluated_fraction,
+                  "psnr_vs_full_mean": float(np.mean(vs_full[1:])),
+                  "psnr_vs_full_min": float(np.min(vs_full))},
+        "machine": {**cpu.describe(), "onnxruntime": __import__("onnxruntime").__version__},
+        "minutes": (time.perf_counter() - start) / 60,
+    }
+    write_text_atomic(out / "edge.json", json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def format_table(result: dict) -> str:
+    lines = [f"| config | upsample | precision | PSNR (dB) | FPS at {result['frame']}, "
+             f"{result['threads']} threads |", "|---|---|---|---|---|"]
+    for key, p in sorted(result["points"].items(), key=lambda kv: kv[1]["fps"]):
+        lines.append(f"| {key} | {p['upsample']} | {p['precision']} | {p['psnr']:.2f} | "
+                     f"{p['fps']:.2f} |")
+    r, u = result["ratios"], result["reuse"]
+    lines.append(f"edge_fps {r['edge_fps']:.2f} ({r['edge_config']}, "
+                 f"{r['edge_psnr_loss_db']:+.2f} dB below the reference; "
+                 f"{r['edge_speedup']:.1f}x its {r['reference_fps']:.2f} FPS)")
+    lines.append(f"reuse on a {u['frames']}-frame path ({u['model']}): {u['speedup']:.2f}x, "
+                 f"{u['evaluated_fraction']:.1%} of pixels evaluated, "
+                 f"{u['psnr_vs_full_mean']:.1f} dB mean vs the full renders")
+    m = result["machine"]
+    flags = ", ".join(k for k, v in m["cpu_flags"].items() if v) or "none"
+    lines.append(f"machine: {m['cpu_model']} ({flags}), {m['physical_cores']} cores")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("-o", "--output", required=True, help="output folder (edge.json, models)")
+    p.add_argument("--scene", default="builtin:forward", help="built-in scene (default forward)")
+    p.add_argument("--frame-size", default="504x378", help="frame WxH (default 504x378)")
+    p.add_argument("--steps", type=int, default=300, help="distillation steps per student")
+    p.add_argument("--upsampler-steps", type=int, default=300, help="upsampler steps")
+    p.add_argument("--small", default="2x128", help="candidate student DxW (default 2x128)")
+    p.add_argument("--upsample", default="2,4", help="upsampling factors of the candidate")
+    p.add_argument("--views", type=int, default=2, help="held-out views scored (default 2)")
+    p.add_argument("--threads", type=int, default=None, help="threads (default all cores)")
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats, best of (default 3)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:
+        return int(stop.code or 0)
+
+    def body() -> int:
+        print(format_table(run(args)))
+        return 0
+    return run_command(PROG, body, debug=args.debug)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
