@@ -121,3 +121,43 @@ class TestCliSizeAuto:
         assert rec["flops_saving_vs_paper_default"] == pytest.approx(
             rec["paper_default"]["flops_per_ray"] / rec["chosen_flops_per_ray"])
         assert metrics["steps"] == 30
+
+
+class TestEncodingSearch:
+    """--search-encoding: fewer path points and octaves where they cost less than --max-loss."""
+
+    def test_ladder_starts_with_the_given_encoding_and_only_gets_cheaper(self):
+        ladder = ss.encoding_ladder(8, 10)
+        assert ladder[0] == ss.Encoding(8, 10) and len(set(ladder)) == len(ladder)
+        assert all(e.n_points <= 8 and e.pe_freqs <= 10 for e in ladder)
+        assert {e.n_points for e in ladder} == {8, 4, 2} and {e.pe_freqs for e in ladder} == {10, 8, 6}
+        assert ss.encoding_ladder(2, 2) == [ss.Encoding(2, 2)]
+
+    def test_choice_is_the_cheapest_within_max_loss_of_the_own_encoding(self):
+        trials = [{"encoding": ss.Encoding(8, 10), "flops_per_ray": 100, "psnr": 30.0},
+                  {"encoding": ss.Encoding(4, 10), "flops_per_ray": 80, "psnr": 29.6},
+                  {"encoding": ss.Encoding(2, 10), "flops_per_ray": 60, "psnr": 29.4},
+                  {"encoding": ss.Encoding(8, 6), "flops_per_ray": 90, "psnr": 30.2}]
+        assert ss.choose_encoding(trials, 0.5)["encoding"] == ss.Encoding(4, 10)
+        assert ss.choose_encoding(trials, 0.1)["encoding"] == ss.Encoding(8, 6)
+        with pytest.raises(ss.SizeSearchError):
+            ss.choose_encoding([], 0.5)
+
+    def test_cli_records_the_encoding_search_and_trains_its_choice(self, tmp_path, scene_cache):
+        out = tmp_path / "s.pt"
+        cmd = [sys.executable, "-m", "nerdf.train.cli_train", "student", "--scene",
+               "builtin:forward", "--scene-views", "8", "--scene-size", "32x24", "--cache",
+               str(scene_cache), "-o", str(out), "--steps", "10", "--batch", "128",
+               "--eval-every", "0", "--quiet", "--threads", "1", "--size", "auto",
+               "--search-steps", "10", "--size-ladder", "1x16x2x16", "--search-encoding",
+               "--points", "4", "--pe-freqs", "4"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        metrics = json.loads((tmp_path / "s.pt.metrics.json").read_text())
+        rec = metrics["size_search"]["encoding_search"]
+        labels = [t["label"] for t in rec["trials"]]
+        assert labels[0] == "N4L4" and set(labels) == {"N4L4", "N4L2", "N2L4", "N2L2"}
+        chosen = next(t for t in rec["trials"] if t["label"] == rec["chosen"])
+        student = metrics["config"]["student"]
+        assert f"N{student['n_points']}L{student['pe_freqs']}" == rec["chosen"]
+        assert metrics["size_search"]["chosen_flops_per_ray"] == chosen["flops_per_ray"]

@@ -160,6 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     size.add_argument("--search-steps", type=int, default=500, help="auto: steps per short run")
     size.add_argument("--patience", type=int, default=2,
                       help="auto: stop after this many sizes in a row gain less than --max-loss")
+    size.add_argument("--search-encoding", action="store_true",
+                      help="auto: then also try fewer path points (1/2, 1/4) and octaves (-2, -4) "
+                           "at the chosen size; keep the cheapest within --max-loss")
     size.add_argument("--size-ladder", default=None,
                       help="auto: candidates DxWxKxS,... (default: 2x64x4x32 .. 8x384x12x64)")
     _add_common(s)
@@ -329,7 +332,6 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
     import tempfile
 
     from nerdf.train import size_search as ss
-    from nerdf.train.distill import DistillConfig, HeldOut, distill
     from nerdf.train.student import ENCODING_DEFAULTS, Student
 
     ladder = ss.parse_ladder(args.size_ladder) if args.size_ladder else \
@@ -357,20 +359,20 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
 
     with tempfile.TemporaryDirectory(prefix="nerdf_size_") as tmp:
         def short_run(c: ss.Candidate):
-            dcfg = DistillConfig(steps=args.search_steps, batch_rays=args.batch, lr=args.lr,
-                                 warmup_steps=max(1, min(100, args.search_steps // 10)),
-                                 vdc_weight=0.0 if args.no_vdc else args.vdc_weight,
-                                 ovs=not args.no_ovs,
-                                 bf16=False if args.fp32 else (True if args.bf16 else None),
-                                 eval_every=0, checkpoint_every=0, seed=args.seed,
-                                 score_teacher=False)   # the size search compares students only
-            metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images), scene,
-                                 config(c), dcfg, Path(tmp) / f"{c.label}.pt", log=lambda m: None)
-            return float(metrics["held_out"]["psnr"]), int(metrics["steps"]), \
-                float(metrics["wall_seconds"])
+            return _short(args, teacher, train_cams, test_cams, test_images, scene, config(c),
+                          Path(tmp) / f"{c.label}.pt")
 
         chosen = search.run(flops, time_fps, short_run, log)
+        chosen_cfg = config(chosen)
+        if args.search_encoding:
+            def short_run_cfg(cfg, label):
+                return _short(args, teacher, train_cams, test_cams, test_images, scene, cfg,
+                              Path(tmp) / f"{label}.pt")
+            chosen_cfg, record_enc = _search_encoding(chosen_cfg, search, chosen, scene,
+                                                      short_run_cfg, log)
     record = search.record()
+    if args.search_encoding:
+        record["encoding_search"] = record_enc
     # The reference is the paper's model as published: its size and its encoding (16 path points
     # with positional encoding, no planes), whatever encoding the search itself used.
     paper = ss.Candidate(*ss.PAPER_DEFAULT)
@@ -380,13 +382,60 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
     record["paper_default"] = {"size": paper.label, "encoding": "paper",
                                "flops_per_ray": paper_flops,
                                "fps": _graph_fps(paper_student.eval(), fps_cam, args.threads)}
-    record["chosen_flops_per_ray"] = flops(chosen)
-    record["chosen_fps"] = time_fps(chosen)
-    record["flops_saving_vs_paper_default"] = paper_flops / flops(chosen)
+    chosen_flops = Student(chosen_cfg, scene).flops_per_ray()
+    record["chosen_flops_per_ray"] = chosen_flops
+    record["chosen_fps"] = (time_fps(chosen) if chosen_cfg == config(chosen) else
+                            _graph_fps(Student(chosen_cfg, scene).eval(), fps_cam, args.threads))
+    record["flops_saving_vs_paper_default"] = paper_flops / chosen_flops
     record["fps_frame"] = f"{fps_cam.width}x{fps_cam.height}"
     log(f"size search: chosen {chosen.label} ({search.reason}); "
         f"{record['flops_saving_vs_paper_default']:.1f}x fewer FLOPs than {paper.label}")
-    return config(chosen), record
+    return chosen_cfg, record
+
+
+def _short(args, teacher, train_cams, test_cams, test_images, scene, cfg, path):
+    """One short distillation of the size search -> (held-out PSNR, steps, seconds)."""
+    from nerdf.train.distill import DistillConfig, HeldOut, distill
+
+    dcfg = DistillConfig(steps=args.search_steps, batch_rays=args.batch, lr=args.lr,
+                         warmup_steps=max(1, min(100, args.search_steps // 10)),
+                         vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
+                         bf16=False if args.fp32 else (True if args.bf16 else None),
+                         eval_every=0, checkpoint_every=0, seed=args.seed, score_teacher=False)
+    metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images), scene, cfg, dcfg,
+                         path, log=lambda m: None)
+    return float(metrics["held_out"]["psnr"]), int(metrics["steps"]), float(metrics["wall_seconds"])
+
+
+def _search_encoding(cfg, search, chosen, scene, short_run_cfg, log):
+    """--search-encoding: at the chosen size, fewer path points and octaves where they cost less
+    than --max-loss; returns (config, record)."""
+    import dataclasses
+
+    from nerdf.train import size_search as ss
+    from nerdf.train.student import Student
+
+    own = next(t for t in search.trials if t.candidate == chosen and t.psnr is not None)
+    trials = []
+    for enc in ss.encoding_ladder(cfg.n_points, cfg.pe_freqs):
+        c = dataclasses.replace(cfg, n_points=enc.n_points, pe_freqs=enc.pe_freqs)
+        trial = {"encoding": enc, "label": enc.label,
+                 "flops_per_ray": int(Student(c, scene).flops_per_ray()),
+                 "in_dim": int(Student(c, scene).in_dim())}
+        if not trials:   # the size's own encoding: its size-search run
+            trial.update(psnr=own.psnr, steps=own.steps, seconds=own.seconds)
+        else:
+            trial["psnr"], trial["steps"], trial["seconds"] = short_run_cfg(c, f"enc_{enc.label}")
+        log(f"encoding search: {enc.label} ({trial['in_dim']} inputs, "
+            f"{trial['flops_per_ray'] / 1e6:.2f} MFLOP/ray) {trial['psnr']:.2f} dB")
+        trials.append(trial)
+    pick = ss.choose_encoding(trials, search.max_loss)
+    enc = pick["encoding"]
+    record = {"chosen": enc.label, "rule": f"cheapest within --max-loss {search.max_loss:g} dB "
+              f"of {trials[0]['label']}", "trials": [{k: v for k, v in t.items() if k != "encoding"}
+                                                     for t in trials]}
+    log(f"encoding search: chosen {enc.label}")
+    return dataclasses.replace(cfg, n_points=enc.n_points, pe_freqs=enc.pe_freqs), record
 
 
 def _graph_fps(student, cam, threads: int | None) -> float:

@@ -182,3 +182,39 @@ class SizeSearch:
                 "target_fps": self.target_fps, "patience": self.patience,
                 "chosen": self.chosen.label if self.chosen else None, "reason": self.reason,
                 "trials": [t.to_dict() for t in self.trials]}
+
+
+# --------------------------------------------------------------------------- the encoding
+
+
+@dataclass(frozen=True)
+class Encoding:
+    """The cheap end of the first layer: N path points and L positional-encoding octaves."""
+
+    n_points: int
+    pe_freqs: int
+
+    @property
+    def label(self) -> str:
+        return f"N{self.n_points}L{self.pe_freqs}"
+
+
+def encoding_ladder(n_points: int, pe_freqs: int) -> list[Encoding]:
+    """The given encoding first, then cheaper ones: half and a quarter of the path points (at
+    least 2) crossed with 2 and 4 fewer octaves (at least 2)."""
+    points = sorted({n for n in (n_points, n_points // 2, n_points // 4) if n >= 2} | {n_points},
+                    reverse=True)
+    octaves = sorted({f for f in (pe_freqs, pe_freqs - 2, pe_freqs - 4) if f >= 2} | {pe_freqs},
+                     reverse=True)
+    base = Encoding(n_points, pe_freqs)
+    return [base] + [Encoding(n, f) for n in points for f in octaves if Encoding(n, f) != base]
+
+
+def choose_encoding(trials: list[dict], max_loss: float) -> dict:
+    """The cheapest (FLOPs per ray) trial within ``max_loss`` dB of the first (the size's own
+    encoding). Each trial: {"encoding": Encoding, "flops_per_ray", "psnr", ...}."""
+    if not trials:
+        raise SizeSearchError("encoding search: no trial")
+    base = trials[0]
+    ok = [t for t in trials if t["psnr"] is not None and t["psnr"] >= base["psnr"] - max_loss]
+    return min(ok, key=lambda t: (t["flops_per_ray"], -t["psnr"]))
