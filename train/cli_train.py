@@ -31,15 +31,16 @@ def _progress_bar(total: int | None, desc: str, enabled: bool):
     return update, bar.close
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-o", "--output", required=True, help="checkpoint to write (atomically)")
-    p.add_argument("--steps", type=int, default=None, help="step budget")
-    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    """Seed, threads and output verbosity: every subcommand's."""
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--resume", action="store_true", help="continue from --output if it exists")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+
+
+def _add_scene_options(p: argparse.ArgumentParser) -> None:
+    """How the data is read: built-in scene generation, loading, held-out views."""
     p.add_argument("--cache", type=Path, default=None,
                    help="where built-in scenes are generated (default $NERDF_CACHE or "
                         "~/.cache/nerdf/scenes)")
@@ -49,6 +50,15 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test-views", type=int, default=None,
                    help="score on this many held-out views, evenly spaced over the test split "
                         "(default: all; Blender's lego has 200)")
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-o", "--output", required=True, help="checkpoint to write (atomically)")
+    p.add_argument("--steps", type=int, default=None, help="step budget")
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    p.add_argument("--resume", action="store_true", help="continue from --output if it exists")
+    _add_run_options(p)
+    _add_scene_options(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -182,18 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fresh training-like poses the full-resolution student renders as "
                         "targets (default 24)")
     u.add_argument("--steps", type=int, default=400, help="upsampler steps (default 400)")
-    u.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    u.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    u.add_argument("--quiet", action="store_true", help="no progress lines")
-    u.add_argument("--debug", action="store_true", help="show tracebacks")
-    u.add_argument("--cache", type=Path, default=None,
-                   help="where built-in scenes are generated (default $NERDF_CACHE or "
-                        "~/.cache/nerdf/scenes)")
-    u.add_argument("--scene-views", type=int, default=30, help="built-in scene views (default 30)")
-    u.add_argument("--scene-size", default="128x96", help="built-in scene WxH")
-    u.add_argument("--test-views", type=int, default=None,
-                   help="score on this many held-out views (default: all)")
-    add_loading_options(u)
+    _add_run_options(u)
+    _add_scene_options(u)
     return parser
 
 
