@@ -81,6 +81,19 @@ def load_exportable(path: str | Path):
     raise CheckpointError(f"{path}: kind {data['kind']!r} is neither 'student' nor 'teacher'")
 
 
+def check_finite_weights(module, path) -> None:
+    """CheckpointError naming the first tensor with NaN or Inf: such a model renders garbage."""
+    import torch
+
+    from nerdf.train.checkpoint import CheckpointError
+
+    for name, tensor in module.state_dict().items():
+        if torch.is_floating_point(tensor) and not torch.isfinite(tensor).all():
+            bad = int((~torch.isfinite(tensor)).sum())
+            raise CheckpointError(f"{path}: weight {name!r} has {bad} non-finite values (NaN or "
+                                  f"Inf); refusing to export a model that renders garbage")
+
+
 def _same_scene(a, b) -> bool:
     close = lambda x, y: abs(float(x) - float(y)) <= 1e-4 * max(1.0, abs(float(x)))
     if a.kind != b.kind or not (close(a.near, b.near) and close(a.far, b.far)):
@@ -164,6 +177,7 @@ def _export(args: argparse.Namespace) -> int:
         raise ValueError(f"{out}: output would overwrite the checkpoint")
     check_writable(out)  # an unwritable folder fails before the export's minutes of work
     module, kind = load_exportable(checkpoint)
+    check_finite_weights(module, checkpoint)
     held_out = load_held_out(args.data, module.scene, args.max_views) if args.data else None
     export = export_student if kind == "student" else export_teacher
     try:

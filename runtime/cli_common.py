@@ -15,10 +15,20 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
 
 
+class CommandFailure(RuntimeError):
+    """A failure that is neither bad input nor a bug (a model that renders NaN): exit 1 with
+    its one-line message."""
+
+
 def run_command(name: str, body: Callable[[], int | None], debug: bool = False) -> int:
     """Run a command body, turning exceptions into one-line messages and exit codes."""
     try:
         return int(body() or 0)
+    except CommandFailure as err:
+        if debug:
+            traceback.print_exc()
+        print(f"{name}: error: {err}", file=sys.stderr)
+        return EXIT_INTERNAL
     except KeyboardInterrupt as err:  # Ctrl-C, or a trainer stopped by SIGTERM (which says so)
         print(f"{name}: interrupted" + (f": {err}" if str(err) else ""), file=sys.stderr)
         return 130

@@ -18,6 +18,7 @@ import numpy as np
 import onnxruntime as ort
 
 from . import contract, cpu
+from .cli_common import CommandFailure
 from .cameras import Camera, rays_for_pixels
 from .contract import SceneInfo
 from .upsampling import HALO, bands, frame_rays, lowres_camera
@@ -86,6 +87,34 @@ class ModelError(ValueError):
     """A file is not a usable nerdf model (not ONNX, not ours, wrong version); names file and key."""
 
 
+class ModelOutputError(CommandFailure):
+    """A render gave values no image can hold (NaN, Inf, colour or opacity outside [0, 1]):
+    nothing is written from it."""
+
+
+# Slack on the [0, 1] range of colour and opacity (float rounding of the compositing).
+RANGE_SLACK = 1e-3
+PROBE_SIZE = (8, 6)
+
+
+def check_outputs(out: dict[str, np.ndarray], where: str) -> None:
+    """Raise ModelOutputError naming the output and how many values are bad, when a render's
+    rgb, depth or opacity is not finite, or rgb / opacity leave [0, 1]."""
+    for name in contract.OUTPUTS:
+        value = out[name]
+        bad = ~np.isfinite(value)
+        if bad.any():
+            raise ModelOutputError(f"{where}: the model's {name} is not finite at "
+                                   f"{int(bad.sum())} of {value.size} values (NaN or Inf); "
+                                   f"the model file is broken, nothing was written")
+    for name in ("rgb", "opacity"):
+        value = out[name]
+        lo, hi = float(value.min(initial=0.0)), float(value.max(initial=0.0))
+        if lo < -RANGE_SLACK or hi > 1.0 + RANGE_SLACK:
+            raise ModelOutputError(f"{where}: the model's {name} leaves [0, 1] (range {lo:.3g} "
+                                   f"to {hi:.3g}); the model file is broken, nothing was written")
+
+
 class ProviderError(ValueError):
     """The requested execution provider is unknown, not installed, or did not become active."""
 
@@ -140,6 +169,7 @@ class NerdfModel:
         self.provider = provider
         self._default_camera: Camera | None = None
         self.warnings = precision_warnings(metadata, path)
+        self.probe_result: dict[str, Any] | None = None
         dc = self.scene.default_camera
         if dc:
             self._default_camera = _camera_from_dict(dc, f"{path}: metadata scene.default_camera")
@@ -147,8 +177,8 @@ class NerdfModel:
     # ----------------------------------------------------------------------------- opening
 
     @classmethod
-    def open(cls, path: str | os.PathLike, provider: str = "cpu", threads: int | None = None
-             ) -> "NerdfModel":
+    def open(cls, path: str | os.PathLike, provider: str = "cpu", threads: int | None = None,
+             probe: bool = True) -> "NerdfModel":
         """Open and check a model file.
 
         Args:
@@ -158,6 +188,8 @@ class NerdfModel:
                 otherwise ProviderError: onnxruntime would silently run on CPU instead.
             threads: intra-op threads (None: every physical core this process may use,
                 cpu.physical_cores()).
+            probe: render a few probe rays first and refuse a model whose outputs are not
+                finite or out of range (ModelError); the result is kept in ``probe_result``.
         Raises:
             ModelError naming the file (and the metadata key) for anything but a nerdf model of a
             supported version; ProviderError for provider problems.
@@ -189,7 +221,31 @@ class NerdfModel:
         if inputs != list(contract.INPUTS) or any(o not in outputs for o in contract.OUTPUTS):
             raise ModelError(f"{path}: graph inputs {inputs} / outputs {outputs} do not match the "
                              f"nerdf contract ({list(contract.INPUTS)} -> {list(contract.OUTPUTS)})")
-        return cls(session, metadata, path, name)
+        model = cls(session, metadata, path, name)
+        if probe:
+            model.probe_result = model.probe()
+            if not model.probe_result["ok"]:
+                raise ModelError(f"{path}: refused: {model.probe_result['problem']}")
+        return model
+
+    def probe(self) -> dict[str, Any]:
+        """Render the default camera (or a stand-in) at PROBE_SIZE and check every output:
+        -> {"ok", "pixels", "problem" (None when ok), "seconds"}."""
+        import time
+
+        cam = self._default_camera
+        if cam is None:
+            cam = Camera(np.eye(4), 6.0, 6.0, 4.0, 3.0, 8, 6)
+        cam = cam.resized(*PROBE_SIZE)
+        t0 = time.perf_counter()
+        try:
+            self.render_camera(cam)
+        except ModelOutputError as err:
+            problem = str(err).split(": ", 1)[-1].replace(", nothing was written", "")
+            return {"ok": False, "pixels": cam.width * cam.height, "problem": problem,
+                    "seconds": time.perf_counter() - t0}
+        return {"ok": True, "pixels": cam.width * cam.height, "problem": None,
+                "seconds": time.perf_counter() - t0}
 
     # ----------------------------------------------------------------------------- properties
 
@@ -270,7 +326,9 @@ class NerdfModel:
         if not (np.isfinite(o).all() and np.isfinite(d).all()):
             raise ValueError("rays_o and rays_d must be finite in float32 (got NaN, Inf or "
                              "|x| > 3.4e38)")
-        return run_rays(self.session, o, d, chunk)
+        out = run_rays(self.session, o, d, chunk)
+        check_outputs(out, self.path.name)
+        return out
 
     def render_camera(self, cam: Camera, chunk: int = DEFAULT_CHUNK) -> dict[str, np.ndarray]:
         """Render a pinhole camera; rays are generated per chunk, so memory stays bounded by
@@ -296,8 +354,10 @@ class NerdfModel:
             rgb[i:i + len(idx)] = c_rgb
             depth[i:i + len(idx)] = c_depth
             opacity[i:i + len(idx)] = c_opacity
-        return {"rgb": rgb.reshape(h, w, 3), "depth": depth.reshape(h, w),
-                "opacity": opacity.reshape(h, w)}
+        out = {"rgb": rgb.reshape(h, w, 3), "depth": depth.reshape(h, w),
+               "opacity": opacity.reshape(h, w)}
+        check_outputs(out, self.path.name)
+        return out
 
     def _render_frame(self, cam: Camera, chunk: int) -> dict[str, np.ndarray]:
         """A frame model's render: low-resolution bands of about ``chunk`` rays, each with HALO
@@ -315,9 +375,11 @@ class NerdfModel:
             keep, dest = slice(a * f, b * f), slice((r0 + a) * f, (r0 + b) * f)
             rgb[dest], depth[dest], opacity[dest] = c_rgb[keep], c_depth[keep], c_opacity[keep]
         h, w = cam.height, cam.width
-        return {"rgb": np.ascontiguousarray(rgb[:h, :w]),
-                "depth": np.ascontiguousarray(depth[:h, :w]),
-                "opacity": np.ascontiguousarray(opacity[:h, :w])}
+        out = {"rgb": np.ascontiguousarray(rgb[:h, :w]),
+               "depth": np.ascontiguousarray(depth[:h, :w]),
+               "opacity": np.ascontiguousarray(opacity[:h, :w])}
+        check_outputs(out, self.path.name)
+        return out
 
 
 def precision_warnings(metadata: dict[str, Any], path: Path) -> list[str]:

@@ -1,11 +1,12 @@
 """nerdf-serve: render a nerdf model over HTTP with bounded concurrency (torch-free).
 
     nerdf-serve MODEL [--host 127.0.0.1] [--port 8080] [--provider cpu] [--threads N]
-                [--max-concurrency 2] [--max-body 65536] [--max-pixels 2000000]
-                [--max-side 4096] [--queue-timeout 0.5] [--quiet]
+                [--max-concurrency 2] [--max-queue 8] [--max-body 65536] [--max-pixels 2000000]
+                [--max-side 4096] [--queue-timeout 0.5] [--max-connections 4096]
+                [--max-per-address 32] [--header-timeout 5] [--quiet]
 
 Endpoints
-    GET  /healthz                 200 {"status": "ok"}
+    GET  /healthz                 200 {"status": "ok", "model_probe": {...}} (the probe at open)
     GET  /info                    the model's metadata as JSON (no absolute paths) plus a
                                   "server" section (limits, providers, formats)
     POST /render?format=png|exr&pose_frame=model|capture
@@ -24,27 +25,25 @@ Endpoints
                                   runtime/pose_stats.py: risk_level).
 Every error is a JSON body {"error": "..."} that names the field or limit at fault.
 
-Why the standard library (http.server.ThreadingHTTPServer) and not an ASGI stack: the edge image
-carries numpy, onnxruntime and OpenImageIO only, and one more dependency tree (uvicorn, starlette,
-pydantic, ...) would be most of the image's Python code for no gain here. A render takes
-milliseconds to seconds inside onnxruntime, which releases the GIL, so a thread per connection
-is not the bottleneck: the render slots are. Measured on the 2-core development machine: a
-GET /healthz round trip takes ~0.7 ms (800-1000 requests/s with 1-8 clients), while a POST
-/render of even a 48x32 frame of a tiny model spends ~5 ms rendering and ~13 ms encoding the PNG
-(OpenImageIO writes through a temporary file); tests/test_serve.py prints requests/s and p50/p99
-latency of 200 renders.
+The HTTP front is runtime/http_server.py: one asyncio event loop (standard library only: the
+edge image carries numpy, onnxruntime and OpenImageIO, and an ASGI stack would be most of its
+Python code). Idle and slow connections are suspended coroutines, never threads, so they cost no
+render slot; /healthz and /info are answered on the loop while renders run in a thread pool
+(onnxruntime releases the GIL).
 
-How load is bounded
-- At most --max-concurrency renders run at once (a semaphore). A request that finds every slot
-  busy waits at most --queue-timeout seconds for one, then gets 503 with Retry-After: 1, so the
-  server never queues without bound and a client knows to back off.
-- At most MAX_CONNECTIONS connections are handled at once; past that the server answers 503
-  immediately without starting a thread.
-- Each socket read/write times out after SOCKET_TIMEOUT_S (slow or stalled clients let go).
+How load is bounded (README "Serving on a shared network", status codes there)
+- At most --max-concurrency renders run at once (a semaphore) and --max-queue more wait, each at
+  most --queue-timeout seconds; past either, 503 with Retry-After: 1 at once.
+- At most --max-per-address connections from one client address and --max-connections from all;
+  past either, a canned 503 without reading the request.
+- The request head must arrive within --header-timeout seconds of connecting, the body within
+  BODY_TIMEOUT_S, and a slow reader must take the answer within WRITE_TIMEOUT_S (408 / close).
 - Request bodies over --max-body bytes are refused (413) before they are parsed; frames wider or
-  taller than --max-side (400) or with more than --max-pixels pixels (413) before rendering.
-- Every response closes its connection (HTTP/1.1 with "Connection: close"): no thread sits idle on
-  a keep-alive socket, and shutdown only waits for requests actually in progress.
+  taller than --max-side or with more than --max-pixels pixels (413) before rendering; a
+  Content-Type other than application/json is 415.
+- Every response closes its connection ("Connection: close").
+- The model is probed at start (NerdfModel.open); every render's outputs are checked, and a bad
+  one answers 500 with the reason.
 
 Nothing in a request is ever used as a file path. The server binds 127.0.0.1 unless told
 otherwise; the container passes --host 0.0.0.0 because port publishing needs it there.
@@ -58,14 +57,10 @@ import dataclasses
 import json
 import math
 import os
-import select
 import signal
-import socket
 import sys
 import threading
 import time
-from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
@@ -73,11 +68,17 @@ from urllib.parse import parse_qsl, urlsplit
 import numpy as np
 
 from .cli_common import add_version, run_command
+from .http_server import (ConnectionLimits, EventLoopHTTPServer, HTTPError, Request, Response,
+                          json_bytes, stderr_log)
+from .model import ModelOutputError
 
 PROG = "nerdf-serve"
 FORMATS = {"png": "image/png", "exr": "image/x-exr"}
-MAX_CONNECTIONS = 64          # connections handled at once (each holds one thread)
-SOCKET_TIMEOUT_S = 10.0       # per socket operation: a stalled client is let go after this
+MAX_CONNECTIONS = 4096        # connections open at once, all client addresses together
+MAX_PER_ADDRESS = 32          # connections open at once from one client address
+HEADER_TIMEOUT_S = 5.0        # accept -> end of the request head
+BODY_TIMEOUT_S = 10.0         # end of the head -> end of the body
+WRITE_TIMEOUT_S = 30.0        # for a slow reader to take the whole answer
 DRAIN_LIMIT = 1 << 20         # an over-limit body up to this size is read and discarded so the
 #                               client sees the 413 instead of a connection reset
 QUERY_KEYS = ("format", "pose_frame")   # POST /render's query parameters
@@ -94,18 +95,11 @@ class Limits:
     max_pixels: int = 2_000_000
     max_side: int = 4096
     queue_timeout: float = 0.5
-    max_connections: int = MAX_CONNECTIONS
-    socket_timeout: float = SOCKET_TIMEOUT_S
-
-
-class HTTPError(Exception):
-    """An answer other than 200: status, a message for the JSON body, extra headers."""
-
-    def __init__(self, status: int, message: str, headers: dict[str, str] | None = None):
-        super().__init__(message)
-        self.status = int(status)
-        self.message = message
-        self.headers = headers or {}
+    max_queue: int = 8
+    connections: ConnectionLimits = ConnectionLimits(
+        max_connections=MAX_CONNECTIONS, max_per_address=MAX_PER_ADDRESS,
+        header_timeout=HEADER_TIMEOUT_S, body_timeout=BODY_TIMEOUT_S,
+        write_timeout=WRITE_TIMEOUT_S)
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -139,11 +133,6 @@ def public_json(value: Any) -> Any:
     if isinstance(value, str) and _is_abs_path(value):
         return Path(value.replace("\\", "/").removeprefix("file:")).name
     return value
-
-
-def json_bytes(obj: Any) -> bytes:
-    """Compact UTF-8 JSON with a trailing newline (curl-friendly)."""
-    return (json.dumps(obj, separators=(",", ":"), allow_nan=False) + "\n").encode("utf-8")
 
 
 def _reject_constant(name: str) -> Any:
@@ -203,10 +192,11 @@ def parse_query(query: str) -> str:
 
 
 def check_resolution(width: int, height: int, limits: Limits) -> None:
-    """HTTPError 400 when a side exceeds --max-side, 413 when the frame exceeds --max-pixels."""
+    """HTTPError 413 (too large, one code for every size limit) when a side exceeds --max-side
+    or the frame exceeds --max-pixels."""
     for field, side in (("width", width), ("height", height)):
         if side > limits.max_side:
-            raise HTTPError(400, f"request body: {field} {side} exceeds this server's limit of "
+            raise HTTPError(413, f"request body: {field} {side} exceeds this server's limit of "
                                  f"{limits.max_side} pixels per side (--max-side)")
     if width * height > limits.max_pixels:
         raise HTTPError(413, f"request body: width x height = {width}x{height} = "
@@ -287,6 +277,12 @@ class RenderService:
         with self._lock:
             self.stats[key] += 1
 
+    def health(self) -> dict[str, Any]:
+        """GET /healthz: the server answers, and what the model's probe at open found."""
+        probe = getattr(self.model, "probe_result", None)
+        return {"status": "ok" if probe is None or probe.get("ok") else "model_failed",
+                "model_probe": probe}
+
     def render(self, body: bytes, query: str) -> tuple[bytes, str, dict[str, str]]:
         """POST /render: request body and query -> (image bytes, content type, extra headers).
 
@@ -338,280 +334,105 @@ class RenderService:
         return data, FORMATS[fmt], headers
 
 
-# --------------------------------------------------------------------------- HTTP plumbing
+# --------------------------------------------------------------------------- HTTP
 
 
-class Handler(BaseHTTPRequestHandler):
-    """One connection, one request, one JSON or image answer; the connection then closes."""
+class NerdfApp:
+    """Routing and limits of nerdf-serve's three endpoints over a RenderService: /healthz and
+    /info are answered on the event loop at once; /render reads its body (within --max-body and
+    the body deadline) and renders in a bounded pool of threads."""
 
-    protocol_version = "HTTP/1.1"
-    server_version = "nerdf-serve"
-    sys_version = ""
-    error_content_type = "application/json"
-    server: "NerdfHTTPServer"
+    def __init__(self, service: RenderService) -> None:
+        import concurrent.futures
 
-    def version_string(self) -> str:
-        return self.server_version  # no Python version in the Server header
+        self.service = service
+        limits = service.limits
+        # Renders in progress plus those waiting for a slot: past this a request is refused
+        # before it takes a thread (the service's own slots bound the renders themselves).
+        self.max_pending = limits.max_concurrency + limits.max_queue
+        self._pending = 0
+        self.pool = concurrent.futures.ThreadPoolExecutor(self.max_pending,
+                                                          thread_name_prefix="render")
 
-    def setup(self) -> None:
-        self.timeout = self.server.service.limits.socket_timeout
-        self._t0 = time.perf_counter()
-        super().setup()
-        self.server.track_idle(self.connection, True)
-
-    def handle(self) -> None:
-        try:
-            super().handle()
-        except _DISCONNECTS:
-            self.close_connection = True
-            self.server.service.count("disconnects")
-            self.log_message("client disconnected: %s", self._request_label())
-
-    # ---- responses
-
-    def _request_label(self) -> str:
-        return getattr(self, "requestline", "") or "-"
-
-    def _respond(self, status: int, body: bytes, content_type: str,
-                 headers: dict[str, str] | None = None) -> None:
-        self.send_response(status)
-        self.send_header("Content-Type", content_type)
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
-        for key, value in (headers or {}).items():
-            self.send_header(key, value)
-        self.send_header("Connection", "close")
-        self.end_headers()
-        if self.command != "HEAD":
-            self.wfile.write(body)
-        extra = f" render={headers['X-Nerdf-Render-Ms']}ms" if headers and \
-            "X-Nerdf-Render-Ms" in headers else ""
-        self.log_message('"%s" %d %dB %.1fms%s', self._request_label(), status, len(body),
-                         1000.0 * (time.perf_counter() - self._t0), extra)
-
-    def _error(self, err: HTTPError) -> None:
-        self._respond(err.status, json_bytes({"error": err.message}), "application/json",
-                      err.headers)
-
-    def parse_request(self) -> bool:
-        self.server.track_idle(self.connection, False)  # a request line arrived: it is work now
-        if not super().parse_request():
-            return False
-        if self.request_version == "HTTP/0.9":  # a bare "GET /path" line: answer with a status
-            self.send_error(505, "HTTP/0.9 requests are not supported; send HTTP/1.0 or 1.1")
-            return False
-        return True
-
-    def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
-        """http.server's own errors (bad request line, 501, 414, ...) as JSON bodies, too."""
-        self.close_connection = True
-        # http.server leaves the version at HTTP/0.9 when the request line did not parse, and
-        # would then send the body without a status line; clients deserve a real response.
-        if getattr(self, "request_version", "HTTP/0.9") == "HTTP/0.9":
-            self.request_version = "HTTP/1.0"
-        try:
-            phrase = HTTPStatus(code).phrase
-        except ValueError:
-            phrase = "error"
-        if not hasattr(self, "command") or self.command is None:
-            self.command = ""
-        self._error(HTTPError(code, message or phrase))
-
-    def log_request(self, code: Any = "-", size: Any = "-") -> None:
-        pass  # _respond logs one line per request, with its timing
-
-    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (http.server's name)
-        if self.server.quiet:
-            return
-        sys.stderr.write(f"{self.address_string()} [{self.log_date_time_string()}] "
-                         f"{format % args}\n")
-
-    # ---- routing
-
-    def _route(self) -> tuple[str, str]:
+    def _route(self, method: str, target: str) -> tuple[str, str]:
         """-> (path, query); HTTPError 404 / 405 for unknown paths and wrong methods."""
-        parts = urlsplit(self.path)
+        parts = urlsplit(target)
         allowed = ENDPOINTS.get(parts.path)
         if allowed is None:
             raise HTTPError(404, f"no such endpoint {parts.path[:100]!r} (endpoints: GET /healthz, "
                                  f"GET /info, POST /render)")
-        if self.command not in allowed:
-            raise HTTPError(405, f"{self.command} is not allowed on {parts.path} "
+        if method not in allowed:
+            raise HTTPError(405, f"{method} is not allowed on {parts.path} "
                                  f"(use {' or '.join(allowed)})", {"Allow": ", ".join(allowed)})
         if parts.path != "/render" and parts.query:
             raise HTTPError(400, f"{parts.path} takes no query parameters")
         return parts.path, parts.query
 
-    def _dispatch(self) -> None:
-        service = self.server.service
+    async def __call__(self, request: Request) -> Response:
+        import asyncio
+
+        service = self.service
         service.count("requests")
+        path, query = self._route(request.method, request.target)
+        if path == "/healthz":
+            return Response(200, json_bytes(service.health()))
+        if path == "/info":
+            return Response(200, service.info_body)
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if ctype and ctype != "application/json":
+            raise HTTPError(415, f"Content-Type {ctype[:60]!r} is not accepted: POST /render "
+                                 f"takes a camera as application/json")
+        limit = service.limits.max_body
+        body = await request.read_body(limit, max(DRAIN_LIMIT, 4 * limit))
+        if self._pending >= self.max_pending:
+            service.count("busy")
+            raise HTTPError(503, f"all {service.limits.max_concurrency} render slots are busy "
+                                 f"and {service.limits.max_queue} requests wait; retry later",
+                            {"Retry-After": "1"})
+        self._pending += 1
         try:
-            path, query = self._route()
-            if path == "/healthz":
-                self._respond(200, json_bytes({"status": "ok"}), "application/json")
-            elif path == "/info":
-                self._respond(200, service.info_body, "application/json")
-            else:
-                body = self._read_body()
-                data, ctype, headers = service.render(body, query)
-                self._respond(200, data, ctype, headers)
-        except HTTPError as err:
-            self._error(err)
-        except _DISCONNECTS + (TimeoutError,):
-            raise  # handle() / http.server deal with these: nobody is left to answer
+            data, ctype, headers = await asyncio.get_running_loop().run_in_executor(
+                self.pool, service.render, body, query)
+        except HTTPError:
+            raise
+        except ModelOutputError as err:  # the model produced garbage: say so, keep serving
+            service.count("errors")
+            raise HTTPError(500, f"model failure: {err}") from None
         except Exception as err:  # a bug or a failing provider: answer 500, keep serving
             service.count("errors")
-            self.log_message("internal error on %s: %s: %s", self._request_label(),
-                             type(err).__name__, err)
-            self._error(HTTPError(500, f"internal error: {type(err).__name__}"))
-
-    def _read_body(self) -> bytes:
-        """The request body, within --max-body; 411 / 400 / 413 otherwise."""
-        if self.headers.get("Transfer-Encoding"):
-            raise HTTPError(411, "chunked request bodies are not accepted; send Content-Length")
-        length_text = self.headers.get("Content-Length")
-        if length_text is None:
-            raise HTTPError(411, "POST /render needs a Content-Length header")
-        try:
-            length = int(length_text)
-            if length < 0:
-                raise ValueError
-        except ValueError:
-            raise HTTPError(400, f"Content-Length {length_text[:30]!r} is not a byte "
-                                 f"count") from None
-        limit = self.server.service.limits.max_body
-        if length > limit:
-            if length <= max(DRAIN_LIMIT, 4 * limit):
-                self._drain(length)
-            raise HTTPError(413, f"request body is {length} bytes, more than this server's limit "
-                                 f"of {limit} bytes (--max-body)")
-        body = self.rfile.read(length)
-        if len(body) < length:
-            raise ConnectionResetError("client closed the connection inside the request body")
-        return body
-
-    def _drain(self, length: int) -> None:
-        """Read and drop an over-limit body so the client reads our 413 instead of a reset."""
-        remaining = length
-        while remaining > 0:
-            chunk = self.rfile.read(min(remaining, 65536))
-            if not chunk:
-                return
-            remaining -= len(chunk)
-
-    do_GET = do_HEAD = do_POST = _dispatch
-
-    def _not_allowed(self) -> None:
-        self.server.service.count("requests")
-        try:
-            self._route()
-            raise HTTPError(405, f"{self.command} is not allowed")
-        except HTTPError as err:
-            self._error(err)
-
-    do_PUT = do_DELETE = do_PATCH = do_OPTIONS = do_TRACE = do_CONNECT = _not_allowed
+            print(f"{PROG}: internal error on {request.method} {path}: "
+                  f"{type(err).__name__}: {err}", file=sys.stderr)
+            raise HTTPError(500, f"internal error: {type(err).__name__}") from None
+        finally:
+            self._pending -= 1
+        return Response(200, data, ctype, headers)
 
 
-class NerdfHTTPServer(ThreadingHTTPServer):
-    """A thread per connection, at most limits.max_connections of them at once.
-
-    Handler threads are not daemons and server_close() joins them: a shutdown lets the requests
-    in progress finish.
-    """
-
-    daemon_threads = False
-    block_on_close = True
-    allow_reuse_address = True
-    # listen() backlog: socketserver's default of 5 makes bursts of clients wait for SYN retries
-    # (a second or more) instead of reaching the connection cap and its fast 503.
-    request_queue_size = 128
+class NerdfServer(EventLoopHTTPServer):
+    """The event-loop server with its RenderService (``.service``) and render pool."""
 
     def __init__(self, address: tuple[str, int], service: RenderService, quiet: bool = False):
         self.service = service
         self.quiet = quiet
-        self._active = 0
-        self._active_lock = threading.Lock()
-        self._idle: set[socket.socket] = set()  # connected, request line not read yet
-        if ":" in address[0]:
-            self.address_family = socket.AF_INET6
-        super().__init__(address, Handler)
+        self.nerdf_app = NerdfApp(service)
+        super().__init__(address, self.nerdf_app, service.limits.connections,
+                         log=None if quiet else stderr_log)
 
-    def process_request(self, request: Any, client_address: Any) -> None:
-        with self._active_lock:
-            full = self._active >= self.service.limits.max_connections
-            if not full:
-                self._active += 1
-        if full:
-            self._refuse(request)
-            return
-        try:
-            super().process_request(request, client_address)
-        except Exception:
-            with self._active_lock:
-                self._active -= 1
-            raise
-
-    def track_idle(self, sock: socket.socket, idle: bool) -> None:
-        with self._active_lock:
-            (self._idle.add if idle else self._idle.discard)(sock)
-
-    def close_idle(self) -> None:
-        """Hang up on connections that have sent nothing yet (for a prompt shutdown).
-
-        A connection whose request is already waiting in its socket buffer is left alone: its
-        handler thread has not read it yet, and will serve it.
-        """
-        with self._active_lock:
-            idle = list(self._idle)
-        for sock in idle:
-            try:
-                readable, _, _ = select.select([sock], [], [], 0)
-                if not readable:
-                    sock.shutdown(socket.SHUT_RDWR)
-            except (OSError, ValueError):  # closed meanwhile
-                pass
-
-    def process_request_thread(self, request: Any, client_address: Any) -> None:
-        try:
-            super().process_request_thread(request, client_address)
-        finally:
-            with self._active_lock:
-                self._active -= 1
-                self._idle.discard(request)
-
-    def _refuse(self, request: socket.socket) -> None:
-        """Too many connections: a canned 503 without reading the request, then close."""
-        self.service.count("busy")
-        body = json_bytes({"error": "too many connections; retry later"})
-        head = (f"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
-                f"Content-Length: {len(body)}\r\nRetry-After: 1\r\nConnection: close\r\n\r\n")
-        try:
-            request.settimeout(1.0)
-            request.sendall(head.encode("ascii") + body)
-        except OSError:
-            pass
-        self.shutdown_request(request)
-
-    def handle_error(self, request: Any, client_address: Any) -> None:
-        """One line for a client that went away, a traceback only for real bugs."""
-        err = sys.exc_info()[1]
-        if isinstance(err, _DISCONNECTS + (TimeoutError,)):
-            self.service.count("disconnects")
-            return
-        if not self.quiet:
-            super().handle_error(request, client_address)
+    def server_close(self) -> None:
+        super().server_close()
+        self.nerdf_app.pool.shutdown(wait=True)
 
 
 def make_server(model: Any, host: str = "127.0.0.1", port: int = 8080,
                 limits: Limits | None = None, quiet: bool = False,
-                model_name: str = "model.onnx") -> NerdfHTTPServer:
+                model_name: str = "model.onnx") -> NerdfServer:
     """A bound (not yet serving) server for an opened model; port 0 picks a free port.
 
     Call ``serve_forever()`` to run it and ``shutdown()`` + ``server_close()`` to stop it.
     """
     service = RenderService(model, limits or Limits(), model_name)
     try:
-        return NerdfHTTPServer((host, port), service, quiet=quiet)
+        return NerdfServer((host, port), service, quiet=quiet)
     except OSError as err:
         raise OSError(f"cannot listen on {host}:{port}: {err.strerror or err}") from None
 
@@ -672,9 +493,37 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest frame width or height in pixels (default 4096)")
     p.add_argument("--queue-timeout", type=_seconds, default=0.5,
                    help="seconds a request waits for a free render slot before 503 (default 0.5)")
+    p.add_argument("--max-queue", type=_int_at_least(0), default=8,
+                   help="renders that may wait for a slot; past this 503 at once (default 8)")
+    p.add_argument("--max-connections", type=_int_at_least(1), default=MAX_CONNECTIONS,
+                   help=f"connections open at once, all clients (default {MAX_CONNECTIONS})")
+    p.add_argument("--max-per-address", type=_int_at_least(1), default=MAX_PER_ADDRESS,
+                   help=f"connections open at once from one client address (default "
+                        f"{MAX_PER_ADDRESS})")
+    p.add_argument("--header-timeout", type=_seconds, default=HEADER_TIMEOUT_S,
+                   help=f"seconds from connecting to the end of the request head, then 408 "
+                        f"(default {HEADER_TIMEOUT_S:g})")
     p.add_argument("--quiet", action="store_true", help="no per-request log lines")
     p.add_argument("--debug", action="store_true", help="tracebacks for startup errors")
     return p
+
+
+def open_file_budget(wanted: int) -> int:
+    """Raise the open-file soft limit towards ``wanted`` + a margin (within the hard limit) and
+    return how many connections it allows: each holds one descriptor, and accept() failing with
+    EMFILE would refuse clients without an answer."""
+    import resource
+
+    margin = 64   # the model, the listening socket, logs, the render threads' files
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = wanted + margin if hard == resource.RLIM_INFINITY else min(hard, wanted + margin)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+            soft = target
+        except (ValueError, OSError):
+            pass
+    return wanted if soft == resource.RLIM_INFINITY else max(1, min(wanted, soft - margin))
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -683,9 +532,18 @@ def _serve(args: argparse.Namespace) -> int:
     model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads)
     for warning in model.warnings:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
+    max_connections = open_file_budget(args.max_connections)
+    if max_connections < args.max_connections:
+        print(f"{PROG}: warning: the open-file limit allows {max_connections} connections, not "
+              f"--max-connections {args.max_connections}", file=sys.stderr)
     limits = Limits(max_concurrency=args.max_concurrency, max_body=args.max_body,
                     max_pixels=args.max_pixels, max_side=args.max_side,
-                    queue_timeout=args.queue_timeout)
+                    queue_timeout=args.queue_timeout, max_queue=args.max_queue,
+                    connections=ConnectionLimits(
+                        max_connections=max_connections,
+                        max_per_address=args.max_per_address,
+                        header_timeout=args.header_timeout, body_timeout=BODY_TIMEOUT_S,
+                        write_timeout=WRITE_TIMEOUT_S))
     server = make_server(model, args.host, args.port, limits, quiet=args.quiet,
                          model_name=args.model)
     host, port = server.server_address[:2]
@@ -710,10 +568,9 @@ def _serve(args: argparse.Namespace) -> int:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, on_signal)
     try:
-        server.serve_forever(poll_interval=0.2)
+        server.serve_forever()   # returns once idle connections are closed and requests done
     finally:
-        server.close_idle()    # connections that sent nothing yet would hold the join below
-        server.server_close()  # closes the listening socket, then joins the handler threads
+        server.server_close()
     print(f"{PROG}: stopped", file=sys.stderr, flush=True)
     return 0
 

@@ -29,6 +29,7 @@ import concurrent.futures as cf
 import http.client
 import json
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -75,7 +76,7 @@ def orbit_cameras(n: int = 12, radius: float = 4.0, height: float = 1.0) -> list
 BAD_REQUESTS = (
     Request("POST", "/render", b"{", 400),
     Request("POST", "/render", b'{"fx": -1}', 400),
-    Request("POST", "/render", b'{"width": 5000, "height": 10}', 400),
+    Request("POST", "/render", b'{"width": 5000, "height": 10}', 413),
     Request("POST", "/render", b'{"camera_to_world": [1, 2, 3]}', 400),
     Request("GET", "/nope", None, 404),
 )
@@ -210,6 +211,198 @@ def load_figures(model: Path, n_requests: int = 1000, concurrency: int = 8,
     return figures, plan, results
 
 
+# --------------------------------------------------------------------------- hostile clients
+
+
+def raise_fd_limit() -> int:
+    """Raise this process's open-file soft limit to its hard limit (thousands of sockets)."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < hard:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+    return resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+
+
+def _connect_from(address: str, port: int, timeout: float = 5.0) -> socket.socket:
+    sock = socket.socket()
+    sock.bind((address, 0))
+    sock.settimeout(timeout)
+    sock.connect(("127.0.0.1", port))
+    return sock
+
+
+class Flood:
+    """Keeps ``count`` connections open from loopback addresses other than the renderers'
+    (``per_address`` each, 127.0.0.<first>, <first + 1>, ...), reopening any the server closes;
+    ``slow`` ones send one byte of a request head every ``slow_every`` seconds (a slowloris)."""
+
+    def __init__(self, port: int, count: int, per_address: int, first: int, slow: bool = False,
+                 slow_every: float = 0.5) -> None:
+        import selectors
+
+        self.port, self.slow, self.slow_every = port, slow, slow_every
+        self.addresses = [f"127.0.0.{first + k // per_address}" for k in range(count)]
+        self.socks: list[socket.socket | None] = [None] * count
+        self.sel = selectors.DefaultSelector()
+        self.opened = self.closed_by_server = self.refused = 0
+        self.answers: dict[str, int] = {}
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _open(self, k: int) -> None:
+        import selectors
+        try:
+            sock = _connect_from(self.addresses[k], self.port)
+        except OSError:
+            self.refused += 1
+            self.socks[k] = None
+            return
+        sock.setblocking(False)
+        self.socks[k] = sock
+        self.sel.register(sock, selectors.EVENT_READ, k)
+        self.opened += 1
+
+    def start(self) -> "Flood":
+        for k in range(len(self.socks)):
+            self._open(k)
+        self.thread.start()
+        return self
+
+    def _run(self) -> None:
+        head = b"POST /render HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n"
+        sent = [0] * len(self.socks)
+        next_byte = time.monotonic()
+        while not self.stop.is_set():
+            for key, _ in self.sel.select(0.05):
+                k = key.data
+                sock = key.fileobj
+                try:
+                    reply = sock.recv(4096)
+                except OSError:
+                    reply = b""
+                if reply[:12].startswith(b"HTTP/1.1 "):
+                    code = reply[9:12].decode()
+                    self.answers[code] = self.answers.get(code, 0) + 1
+                self.sel.unregister(sock)
+                sock.close()
+                self.closed_by_server += 1
+                sent[k] = 0
+                self._open(k)   # an attacker comes straight back
+            if self.slow and time.monotonic() >= next_byte:
+                next_byte = time.monotonic() + self.slow_every
+                for k, sock in enumerate(self.socks):
+                    if sock is not None and sent[k] < len(head):
+                        try:
+                            sock.send(head[sent[k]:sent[k] + 1])
+                            sent[k] += 1
+                        except OSError:
+                            pass
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(10)
+        for sock in self.socks:
+            if sock is not None:
+                sock.close()
+
+
+def _get_health(port: int, address: str) -> tuple[int, float]:
+    t0 = time.perf_counter()
+    try:
+        with _connect_from(address, port) as sock:
+            sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+            reply = sock.recv(4096)
+        return int(reply[9:12]), time.perf_counter() - t0
+    except (OSError, ValueError):
+        return 0, time.perf_counter() - t0
+
+
+def hostile_figures(model: Path, idle: int = 2000, slow: int = 50, renderers: int = 8,
+                    renders_each: int = 25, per_address: int = 32, min_seconds: float = 12.0,
+                    server_args: tuple[str, ...] = ("--max-concurrency", "2",
+                                                    "--queue-timeout", "10", "--quiet")) -> dict:
+    """Idle floods, slow senders and one over-cap address, all while ``renderers`` clients
+    render: statuses, render and /healthz latency, refusals, server memory. Self-stopping: it
+    ends when every renderer has sent ``renders_each`` renders, repeated (at most 20 rounds)
+    until ``min_seconds`` have passed, so that the header deadline cuts the slow senders and
+    the idle flood comes back while renders run."""
+    raise_fd_limit()
+    cameras = orbit_cameras()
+    srv = ServeProcess(model, "--max-per-address", str(per_address), *server_args)
+    out: dict = {"idle": idle, "slow": slow, "renderers": renderers,
+                 "per_address_cap": per_address}
+    floods = []
+    try:
+        run_load(srv.port, request_plan(20, cameras, bad_every=0), 4)   # warm-up
+        before = proc_memory_mb(srv.proc.pid)
+        t0 = time.perf_counter()
+        per = per_address - 2          # under the cap: the floods are admitted and stay open
+        floods.append(Flood(srv.port, idle, per, first=10).start())
+        floods.append(Flood(srv.port, slow, per, first=10 + idle // per + 2, slow=True).start())
+        out["flood_open_seconds"] = round(time.perf_counter() - t0, 2)
+        # one address past the cap: exactly the excess is refused, at once
+        over = []
+        for _ in range(per_address + 10):
+            try:
+                over.append(_connect_from("127.0.0.3", srv.port))
+            except OSError:
+                break
+        time.sleep(0.5)
+        refused = 0
+        for sock in over:
+            sock.settimeout(0.05)
+            try:
+                if sock.recv(64).startswith(b"HTTP/1.1 503"):
+                    refused += 1
+            except (socket.timeout, OSError):
+                pass
+        out["over_cap_connections"], out["over_cap_refused_503"] = len(over), refused
+        health: list[tuple[int, float]] = []
+        done = threading.Event()
+
+        def prober() -> None:
+            while not done.is_set():
+                health.append(_get_health(srv.port, "127.0.0.2"))
+                time.sleep(0.05)
+
+        probe_thread = threading.Thread(target=prober, daemon=True)
+        probe_thread.start()
+        plan, results = [], []
+        t1 = time.perf_counter()
+        for _ in range(20):
+            round_plan = request_plan(renderers * renders_each, cameras, bad_every=0)
+            results += run_load(srv.port, round_plan, renderers)
+            plan += round_plan
+            if time.perf_counter() - t1 >= min_seconds:
+                break
+        wall = time.perf_counter() - t1
+        done.set()
+        probe_thread.join(10)
+        after = proc_memory_mb(srv.proc.pid)
+        for sock in over:
+            sock.close()
+        out.update(summarise(plan, results, wall, renderers))
+        h_ms = np.array([t for _, t in health]) * 1000.0
+        out.update({"healthz_requests": len(health),
+                    "healthz_failed": sum(1 for code, _ in health if code != 200),
+                    "healthz_p50_ms": round(float(np.percentile(h_ms, 50)), 1),
+                    "healthz_p99_ms": round(float(np.percentile(h_ms, 99)), 1),
+                    "healthz_max_ms": round(float(h_ms.max()), 1),
+                    "idle_reopened": floods[0].closed_by_server,
+                    "idle_answers": floods[0].answers, "slow_answers": floods[1].answers,
+                    "flood_connect_failures": floods[0].refused + floods[1].refused,
+                    "server_rss_before_mib": round(before["VmRSS"], 1),
+                    "server_rss_end_mib": round(after["VmRSS"], 1),
+                    "server_peak_rss_mib": round(after["VmHWM"], 1),
+                    "server_alive": srv.proc.poll() is None})
+    finally:
+        for flood in floods:
+            flood.close()
+        out["server_exit_code"] = srv.stop()
+    return out
+
+
 def build_tiny_model(path: Path) -> Path:
     """Export a tiny random-weight NeRDF student (bounded orbit scene, 48x32 default camera),
     the model tests/test_serve.py serves (the tests' helper: this script runs from a checkout)."""
@@ -226,9 +419,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--concurrency", type=int, default=8)
     p.add_argument("--max-concurrency", default="2", help="the server's render slots")
     p.add_argument("--queue-timeout", default="10", help="the server's wait for a slot (s)")
+    p.add_argument("--hostile", action="store_true",
+                   help="renders while --idle idle and --slow slow connections flood the server "
+                        "from other loopback addresses, and one address exceeds the cap")
+    p.add_argument("--idle", type=int, default=2000)
+    p.add_argument("--slow", type=int, default=50)
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="nerdf-load-") as tmp:
         model = args.model or build_tiny_model(Path(tmp) / "scene.onnx")
+        if args.hostile:
+            figures = hostile_figures(model, args.idle, args.slow, args.concurrency,
+                                      max(1, args.requests // args.concurrency))
+            print(json.dumps(figures))
+            ok = (figures["n_5xx"] == 0 and figures["n_failed"] == 0
+                  and figures["healthz_failed"] == 0)
+            return 0 if ok else 1
         figures, _, _ = load_figures(model, args.requests, args.concurrency,
                                      ("--max-concurrency", args.max_concurrency,
                                       "--queue-timeout", args.queue_timeout, "--quiet"))

@@ -294,7 +294,8 @@ def test_runtime_install_as_in_the_image(dockerfile, tmp_path):
         check = [str(py) if a == "python" else a.replace(":8080/", f":{port}/") for a in check]
         assert subprocess.run(check, timeout=30).returncode == 0, lines
         req = urllib.request.Request(f"http://127.0.0.1:{port}/render",
-                                     data=pose.read_bytes(), method="POST")
+                                     data=pose.read_bytes(), method="POST",
+                                     headers={"Content-Type": "application/json"})
         with urllib.request.urlopen(req, timeout=60) as resp:
             assert resp.status == 200 and resp.headers["Content-Type"] == "image/png"
             served = resp.read()

@@ -223,7 +223,10 @@ class TestEndpoints:
         status, headers, body = server.request("GET", "/healthz")
         assert status == 200
         assert headers["content-type"] == "application/json"
-        assert json.loads(body) == {"status": "ok"}
+        health = json.loads(body)
+        assert health["status"] == "ok"
+        # what the model's probe at open found (issue 16: /healthz reports it)
+        assert health["model_probe"]["ok"] is True and health["model_probe"]["problem"] is None
         status, headers, body = server.request("HEAD", "/healthz")
         assert status == 200 and body == b"" and int(headers["content-length"]) > 0
 
@@ -350,8 +353,8 @@ class TestClientErrors:
         ("POST", "/render", '{"fx": -1}', 400, ["fx"]),
         ("POST", "/render", '{"fov": 50}', 400, ["'fov'"]),
         ("POST", "/render", '{"camera_to_world": [1, 2, 3]}', 400, ["camera_to_world"]),
-        ("POST", "/render", '{"width": 5000, "height": 100}', 400, ["width", "--max-side"]),
-        ("POST", "/render", '{"width": 100, "height": 4097}', 400, ["height", "--max-side"]),
+        ("POST", "/render", '{"width": 5000, "height": 100}', 413, ["width", "--max-side"]),
+        ("POST", "/render", '{"width": 100, "height": 4097}', 413, ["height", "--max-side"]),
         ("POST", "/render", '{"width": 2000, "height": 1500}', 413, ["pixels", "--max-pixels"]),
         ("POST", "/render", '{"width": 20000}', 400, ["width"]),
         ("POST", "/render", '{"cameras": [{}, {}]}', 400, ["'cameras'"]),  # one frame per request
@@ -509,28 +512,40 @@ class TestLoadAndFailures:
             assert srv.request("GET", "/healthz")[0] == 200  # the idle one is surely accepted now
             t0 = time.perf_counter()
             assert srv.stop() == 0
-            assert time.perf_counter() - t0 < serve.SOCKET_TIMEOUT_S / 2
+            assert time.perf_counter() - t0 < serve.HEADER_TIMEOUT_S / 2
             assert idle.recv(10) == b""
 
-    def test_connection_cap(self, server):
-        """Past MAX_CONNECTIONS open connections the server answers 503 at once, then recovers."""
-        import select
+    def test_connection_cap_per_address(self, server):
+        """Past MAX_PER_ADDRESS open connections from one address the server answers 503 at once
+        to that address, keeps serving the others, then recovers."""
+        import selectors
 
         extra = 8
         held = [socket.create_connection(("127.0.0.1", server.port), timeout=10)
-                for _ in range(serve.MAX_CONNECTIONS + extra)]
+                for _ in range(serve.MAX_PER_ADDRESS + extra)]
         try:
             # Refused connections get a canned 503 right away; accepted idle ones hear nothing.
             answered: set[socket.socket] = set()
-            end = time.monotonic() + 5.0
-            while len(answered) < extra and time.monotonic() < end:
-                ready, _, _ = select.select([s for s in held if s not in answered], [], [], 0.2)
-                answered.update(ready)
-            assert len(answered) >= extra
-            assert len(held) - len(answered) <= serve.MAX_CONNECTIONS
+            with selectors.DefaultSelector() as sel:
+                for sock in held:
+                    sel.register(sock, selectors.EVENT_READ)
+                end = time.monotonic() + 5.0
+                while len(answered) < extra and time.monotonic() < end:
+                    for key, _ in sel.select(0.2):
+                        answered.add(key.fileobj)
+                        sel.unregister(key.fileobj)
+            assert len(answered) == extra
             for sock in answered:
                 reply = sock.recv(4096)
                 assert reply.startswith(b"HTTP/1.1 503") and b"Retry-After: 1" in reply, reply
+                assert b"127.0.0.1" in reply
+            # another client address is not touched by this one's flood
+            with socket.socket() as other:
+                other.bind(("127.0.0.2", 0))
+                other.settimeout(10)
+                other.connect(("127.0.0.1", server.port))
+                other.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+                assert other.recv(4096).startswith(b"HTTP/1.1 200")
         finally:
             for sock in held:
                 sock.close()
