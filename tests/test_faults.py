@@ -288,3 +288,38 @@ class TestAtomicWriters:
         assert sorted(p.name for p in tmp_path.iterdir()) == sorted(keep + ["c.pt",
                                                                             "c.pt.metrics.json"])
         assert json.loads((tmp_path / "c.pt.metrics.json").read_text()) == {"psnr": 1.0}
+
+
+class TestMakeSceneAllOrNothing:
+    """nerdf-data make-scene on a full disk: no partial scene folder, an earlier scene kept."""
+
+    def test_full_disk_leaves_no_partial_scene(self, tmp_path):
+        out = tmp_path / "scene"
+        cmd = lambda n: ["nerdf.train.cli_data", "make-scene", "-o", str(out), "--rig", "orbit",
+                         "--views", str(n), "--scene-size", "16x12", "--samples", "32"]
+        result = run(cmd(3), preexec=file_size_limit(600))   # the first PNG is over 600 bytes
+        assert result.returncode != 0 and "Traceback" not in result.stderr, result.stderr
+        assert sorted(p.name for p in tmp_path.iterdir()) == [], list(tmp_path.iterdir())
+        assert run(cmd(3)).returncode == 0
+        before = snapshot(out)
+        result = run(cmd(6), preexec=file_size_limit(600))
+        assert result.returncode != 0 and "Traceback" not in result.stderr
+        assert snapshot(out) == before                          # the earlier scene, untouched
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]
+
+    def test_both_rigs_or_neither(self, tmp_path):
+        out = tmp_path / "scenes"
+        (out / "orbit").mkdir(parents=True)
+        (out / "orbit" / "mine.txt").write_text("not a scene")   # the second rig must fail
+        result = run(["nerdf.train.cli_data", "make-scene", "-o", str(out), "--rig", "both",
+                      "--views", "3", "--scene-size", "16x12", "--samples", "32"])
+        assert result.returncode == 2 and "not a built-in scene folder" in result.stderr
+        assert not (out / "forward").exists()                   # the first rig was undone
+        assert sorted(p.name for p in out.iterdir()) == ["orbit"]
+
+    def test_refuses_a_folder_that_is_not_a_scene(self, tmp_path):
+        (tmp_path / "notes.txt").write_text("mine")
+        result = run(["nerdf.train.cli_data", "make-scene", "-o", str(tmp_path), "--rig",
+                      "forward", "--views", "2", "--scene-size", "16x12", "--samples", "16"])
+        assert result.returncode == 2 and "not a built-in scene folder" in result.stderr
+        assert (tmp_path / "notes.txt").read_text() == "mine"

@@ -51,13 +51,10 @@ def ensure_builtin_scene(rig: str, cache: Path, n_views: int = 30, width: int = 
         except json.JSONDecodeError:
             pass
     log(f"generating built-in {rig} scene ({n_views} views, {width}x{height}) in {folder}")
-    tmp = folder.with_name(folder.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    scenes.make_scene(tmp, rig=rig, n_views=n_views, width=width, height=height, seed=seed)
-    if folder.exists():
+    if folder.exists() and not marker.is_file():   # debris of an older nerdf: not a scene
         shutil.rmtree(folder)
-    tmp.rename(folder)
+    # make_scene writes beside the folder and renames over it: all or nothing
+    scenes.make_scene(folder, rig=rig, n_views=n_views, width=width, height=height, seed=seed)
     return folder
 
 

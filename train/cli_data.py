@@ -85,11 +85,18 @@ def make_scene_cmd(args) -> int:
 
     w, h = parse_wxh(args.scene_size, "--scene-size")
     rigs = ["forward", "orbit"] if args.rig == "both" else [args.rig]
-    results = []
+    results, written = [], []
     for rig in rigs:
         out = _output(args) / rig if args.rig == "both" else _output(args)
-        info = make_scene(out, rig=rig, n_views=args.views, width=w, height=h, seed=args.seed,
-                          n_samples=args.samples)
+        try:
+            info = make_scene(out, rig=rig, n_views=args.views, width=w, height=h,
+                              seed=args.seed, n_samples=args.samples)
+        except BaseException:
+            import shutil
+            for done in written:   # --rig both: both scenes or neither
+                shutil.rmtree(done, ignore_errors=True)
+            raise
+        written.append(out)
         results.append({"rig": rig, "out_dir": str(out), "n_views": info["n_views"],
                         "width": w, "height": h, "near": info["near"], "far": info["far"],
                         "seconds": round(info["seconds"], 2)})

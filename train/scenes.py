@@ -67,6 +67,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import tempfile
 import time
 from pathlib import Path
 from typing import Sequence
@@ -740,14 +741,29 @@ def make_scene(out_dir, rig: str = "forward", n_views: int = 30, width: int = 12
         raise SceneError(f"make_scene: rig must be one of {RIGS}, got {rig!r}")
     if threads is not None and (int(threads) != threads or threads < 1):
         raise SceneError(f"make_scene: threads must be a positive integer or None, got {threads!r}")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or (any(out_dir.iterdir())
+                                                      and not (out_dir / "scene.json").is_file())):
+        raise SceneError(f"{out_dir}: exists and is not a built-in scene folder; give a new or "
+                         f"empty folder (an earlier scene there is replaced)")
     previous = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(int(threads))
+    # All or nothing: the scene is written into a temporary folder beside out_dir and renamed
+    # over it only when every file is complete (a full disk or a kill leaves no partial scene).
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=out_dir.parent))
     try:
-        return _make_scene(Path(out_dir), rig, n_views, width, height, seed, n_samples,
-                           background)
+        info = _make_scene(tmp, rig, n_views, width, height, seed, n_samples, background)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     finally:
         torch.set_num_threads(previous)
+    return {**info, "out_dir": str(out_dir)}
 
 
 def _make_scene(out_dir: Path, rig: str, n_views: int, width: int, height: int, seed: int,
