@@ -41,6 +41,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript",
                    help="torch exporter: torchscript (default; dynamo if tracing fails) or "
                         "dynamo (torch.onnx.export(dynamo=True) only, ~15x slower to export)")
+    p.add_argument("--triton", metavar="REPO",
+                   help="also write a model repository for NVIDIA Triton's onnxruntime backend: "
+                        "REPO/NAME/config.pbtxt (dynamic batching on the ray dimension) and "
+                        "REPO/NAME/1/model.onnx")
+    p.add_argument("--triton-name", default=None,
+                   help="the model's name in the Triton repository (default: the output's stem)")
+    p.add_argument("--triton-kind", choices=["cpu", "gpu"], default="cpu",
+                   help="Triton instance kind (KIND_CPU or KIND_GPU; default cpu)")
     p.add_argument("--data", help="dataset folder (or builtin:forward|orbit) whose test views are "
                    "checked for parity and score the int8 copy")
     p.add_argument("--max-views", type=int, default=DEFAULT_MAX_VIEWS,
@@ -146,6 +154,9 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f"  int8: {where}"
                      f"{'per-channel' if q['per_channel'] else 'per-tensor'}) rgb max abs "
                      f"{q['rgb_max_abs']:.2g}, mean {q['rgb_mean_abs']:.2g}{psnr}")
+    if "triton" in report:
+        lines.append(f"  triton: model repository entry {report['triton']} (config.pbtxt, "
+                     f"1/model.onnx)")
     if "precision_choice" in report:
         c = report["precision_choice"]
         measured = (f", int8 {c['int8_speedup']:.2f}x fp32 on {c['cpu_model']} with "
@@ -176,6 +187,8 @@ def _export(args: argparse.Namespace) -> int:
     if out.resolve() == checkpoint.resolve():
         raise ValueError(f"{out}: output would overwrite the checkpoint")
     check_writable(out)  # an unwritable folder fails before the export's minutes of work
+    if args.triton_name and not args.triton:
+        raise ValueError("--triton-name goes with --triton REPO")
     module, kind = load_exportable(checkpoint)
     check_finite_weights(module, checkpoint)
     held_out = load_held_out(args.data, module.scene, args.max_views) if args.data else None
@@ -187,6 +200,11 @@ def _export(args: argparse.Namespace) -> int:
     except OSError as err:  # full disk, size limit: the exporter's own message names a temp file
         raise OSError(f"{out}: cannot write the model ({err.strerror or err}); nothing was "
                       f"written") from None
+    if args.triton:
+        from nerdf.export.triton import write_repository
+        folder = write_repository(out, args.triton, args.triton_name,
+                                  "KIND_GPU" if args.triton_kind == "gpu" else "KIND_CPU")
+        report["triton"] = str(folder)
     emit(json.dumps(report, indent=1) if args.json else format_report(report))
     return 0
 
