@@ -2,7 +2,7 @@
 box would ship, every point timed interleaved under the same conditions.
 
     nerdf-edge-bench -o runs/edge [--scene builtin:forward] [--frame-size 504x378]
-                     [--steps 300] [--upsample 2,4] [--threads N] [--repeats 3]
+                     [--steps 300] [--upsample 2,4,6,8] [--threads N] [--repeats 3]
 
 Steps (each one a nerdf command, so any figure can be made again by hand):
   1. the scene at the frame size (nerdf-train reads builtin scenes itself);
@@ -181,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=300, help="distillation steps per student")
     p.add_argument("--upsampler-steps", type=int, default=300, help="upsampler steps")
     p.add_argument("--small", default="2x128", help="candidate student DxW (default 2x128)")
-    p.add_argument("--upsample", default="2,4", help="upsampling factors of the candidate")
+    p.add_argument("--upsample", default="2,4,6,8", help="upsampling factors of the candidate")
     p.add_argument("--views", type=int, default=2, help="held-out views scored (default 2)")
     p.add_argument("--threads", type=int, default=None, help="threads (default all cores)")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats, best of (default 3)")

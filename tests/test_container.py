@@ -303,3 +303,19 @@ def test_runtime_install_as_in_the_image(dockerfile, tmp_path):
     finally:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0, lines
+
+
+@pytest.mark.skipif(shutil.which("podman") is None or shutil.which("buildah") is None,
+                    reason="podman and buildah are not installed (apt-get install podman buildah "
+                           "debootstrap); scripts/container_check.sh builds and runs the image "
+                           "for real where they are (BENCHMARKS.md, issue 16)")
+def test_image_builds_and_serves_for_real(tmp_path):
+    """scripts/container_check.sh: podman builds the Dockerfile, nerdf-serve runs from the
+    image's ENTRYPOINT, its HEALTHCHECK passes and /render gives nerdf-render's bytes."""
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(["bash", str(root / "scripts" / "container_check.sh"), str(tmp_path)],
+                          capture_output=True, text=True, timeout=1200, cwd=root)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    res = json.loads((tmp_path / "container_check.json").read_text())
+    assert res["healthcheck_passed"] and res["render_matches_cli_bytes"]
+    assert res["image_is_torch_free"] and res["image_mb"] > 0
