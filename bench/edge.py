@@ -12,7 +12,8 @@ Steps (each one a nerdf command, so any figure can be made again by hand):
   4. nerdf-export of every model, fp32 and int8 (dynamic quantisation);
   5. PSNR on the held-out views, then FPS at --frame-size with --threads (default all physical
      cores), the models interleaved, best of --repeats;
-  6. the reuse of a camera path (nerdf-render --reuse's FrameReuse) on the fastest
+  6. thread scaling (1 .. all physical cores) of the edge configuration and the reference;
+  7. the reuse of a camera path (nerdf-render --reuse's FrameReuse) on the fastest
      configuration: speed-up and PSNR against its full renders.
 Writes OUTDIR/edge.json: points, edge_fps (the fastest configuration within 1.0 dB of the
 reference), edge_psnr_loss_db, the reuse figures, and the machine (CPU model and flags).
@@ -124,6 +125,15 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
     within = {k: p for k, p in points.items() if p["psnr"] >= ref["psnr"] - EDGE_LOSS_DB}
     best = max(within, key=lambda k: within[k]["fps"])
 
+    # Thread scaling of the edge configuration and of the reference: 1 .. all physical cores.
+    scaling = {}
+    for key in (best, "ref_fp32"):
+        path = models[key].path
+        scaling[key] = {}
+        for t in range(1, cpu.physical_cores() + 1):
+            m = NerdfModel.open(path, threads=t)
+            scaling[key][str(t)] = _time_interleaved({key: m}, frame_cam, args.repeats)[key]
+
     # Reuse on a path, for the fastest per-ray model (frame models render every frame whole).
     per_ray = [k for k, p in points.items() if p["upsample"] == 1]
     reuse_key = max(per_ray, key=lambda k: points[k]["fps"])
@@ -143,6 +153,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
         "ratios": {"edge_fps": points[best]["fps"], "edge_config": best,
                    "edge_psnr_loss_db": ref["psnr"] - points[best]["psnr"],
                    "reference_fps": ref["fps"], "edge_speedup": points[best]["fps"] / ref["fps"]},
+        "thread_scaling_fps": scaling,
         "reuse": {"model": reuse_key, "frames": len(path), "speedup": t_full / t_reuse,
                   "evaluated_fraction": reuse.stats.evaluated_fraction,
                   "psnr_vs_full_mean": float(np.mean(vs_full[1:])),
@@ -167,6 +178,8 @@ def format_table(result: dict) -> str:
     lines.append(f"reuse on a {u['frames']}-frame path ({u['model']}): {u['speedup']:.2f}x, "
                  f"{u['evaluated_fraction']:.1%} of pixels evaluated, "
                  f"{u['psnr_vs_full_mean']:.1f} dB mean vs the full renders")
+    for key, row in result["thread_scaling_fps"].items():
+        lines.append(f"threads -> FPS ({key}): " + ", ".join(f"{t}: {v:.2f}" for t, v in row.items()))
     m = result["machine"]
     flags = ", ".join(k for k, v in m["cpu_flags"].items() if v) or "none"
     lines.append(f"machine: {m['cpu_model']} ({flags}), {m['physical_cores']} cores")

@@ -1,6 +1,6 @@
 """nerdf-export: a trained checkpoint -> one ONNX graph (plus an optional int8 copy).
 
-    nerdf-export checkpoint.pt [-o scene.onnx] [--int8] [--precision fp32|int8|auto]
+    nerdf-export checkpoint.pt [-o scene.onnx] [--int8] [--precision fp32|int8|auto|fp16]
                  [--opset 17] [--data DATA]
                  [--max-views 4] [--no-bench] [--json] [--debug]
 
@@ -33,10 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "with .onnx)")
     p.add_argument("--int8", action="store_true", help="also write a dynamically quantised int8 "
                    "copy (NAME.int8.onnx beside the output) and report its error")
-    p.add_argument("--precision", choices=["fp32", "int8", "auto"], default="fp32",
-                   help="what the output holds: fp32 (default), int8 (dynamically quantised), or "
+    p.add_argument("--precision", choices=["fp32", "int8", "auto", "fp16"], default="fp32",
+                   help="what the output holds: fp32 (default), int8 (dynamically quantised), "
                         "auto: int8 only where it is faster on this CPU and loses <= 0.3 dB "
-                        "(measured here, recorded in the metadata as precision_choice)")
+                        "(measured here, recorded in the metadata as precision_choice), or fp16 "
+                        "for GPU providers (parity <= 1e-3)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript",
                    help="torch exporter: torchscript (default; dynamo if tracing fails) or "

@@ -57,7 +57,10 @@ PRECISION_LOSS_DB = 0.3
 # i.e. PSNR(int8 vs fp32) >= PSNR(model) + 11.4 dB; for models up to 35 dB that is 46.4 dB.
 PRECISION_VS_FP32_DB = 46.4
 PRECISION_TIMING_RAYS = 16384
-PRECISIONS = ("fp32", "int8", "auto")
+PRECISIONS = ("fp32", "int8", "auto", "fp16")
+# fp16 (weights and arithmetic; inputs and outputs stay float32): for GPU providers, where it
+# halves memory traffic. Its parity bound against PyTorch float32 (issue 15).
+PARITY_TOL_FP16 = 1e-3
 # quantize_dynamic names the nodes it creates from these; kept so the report can tell them apart.
 _QUANT_PREFIX = "nerdf_mlp_"
 
@@ -636,9 +639,10 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
         optimize: apply the exact graph rewrites of GRAPH_PASSES (recorded as "graph_passes").
         bench: measure frames per second at BENCH_SIZE (ORT fp32 / int8 vs PyTorch eager).
         exporter: which torch exporter (trace_to_onnx); the parity check is the same for both.
-        precision: what ``out_path`` holds: "fp32", "int8" (the dynamically quantised graph) or
+        precision: what ``out_path`` holds: "fp32", "int8" (the dynamically quantised graph),
             "auto" (choose_precision: int8 where it is faster on this CPU and within
-            PRECISION_LOSS_DB; the measurement is kept in the metadata as "precision_choice").
+            PRECISION_LOSS_DB; the measurement is kept in the metadata as "precision_choice"),
+            or "fp16" (for GPU providers; parity within PARITY_TOL_FP16).
     Returns:
         report dict: path, size_mb, parity (errors on random / held-out rays), int8 (errors, PSNR
         loss, path), ops (op histogram), ops_optimized, audit, flops_per_ray, params, fps.
@@ -707,7 +711,7 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
 
         final_int8 = None
         tmp8 = None
-        if int8 or precision != "fp32":
+        if int8 or precision in ("int8", "auto"):
             final_int8 = Path(int8_path) if int8_path else int8_path_for(out_path)
             report["int8"], tmp8 = _export_int8(model, meta, module, exporter, opset, final_int8,
                                                 renders)
@@ -722,7 +726,9 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
                 paths["ort_int8"] = tmp8
             report["fps"] = benchmark(paths, module, scene)
 
-        if precision != "fp32":
+        if precision == "fp16":
+            report["fp16"] = _convert_fp16(model, meta, module, exporter, opset, tmp, renders)
+        elif precision != "fp32":
             choice = (choose_precision(tmp, tmp8, report["int8"], scene, module=module)
                       if precision == "auto"
                       else {"chosen": "int8", "rule": "asked for (--precision int8)"})
@@ -801,6 +807,29 @@ def choose_precision(fp32_path: Path, int8_path: Path, int8_report: dict, scene:
     return {"chosen": chosen, "rule": rule, "int8_speedup": speedup,
             "us_per_ray": timing, "psnr_loss_db": loss, "psnr_vs_fp32_db": vs_fp32,
             "threads": threads, "rays": PRECISION_TIMING_RAYS, **cpu.describe()}
+
+
+def _convert_fp16(model: onnx.ModelProto, meta: dict, module: nn.Module, exporter: str,
+                  opset: int, path: Path, renders: list) -> dict:
+    """Rewrite ``path`` as the fp16 graph (float32 inputs and outputs) once it matches PyTorch
+    float32 within PARITY_TOL_FP16 on the parity rays and views; ExportError otherwise."""
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    half = convert_float_to_float16(model, keep_io_types=True, disable_shape_infer=False)
+    half = onnx.load_from_string(half.SerializeToString())
+    del half.metadata_props[:]
+    _save(half, path)
+    sess = cpu_session(path)
+    worst = 0.0
+    for view, ref, _ in renders:
+        err = _errors(run_session(sess, view["rays_o"], view["rays_d"]), ref)
+        worst = max(worst, err["rgb_max_abs"])
+    if not worst <= PARITY_TOL_FP16:
+        raise ExportError(f"{path}: the fp16 graph's rgb differs from PyTorch by {worst:.3g} "
+                          f"(> {PARITY_TOL_FP16:g}); nothing written")
+    _set_metadata(half, _full_metadata(meta, module, exporter, opset, "fp16", worst))
+    _save(half, path)
+    return {"parity_max_abs": worst, "parity_tolerance": PARITY_TOL_FP16}
 
 
 def _as_image(rgb: np.ndarray, shape: tuple) -> np.ndarray:

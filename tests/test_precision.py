@@ -117,6 +117,16 @@ class TestPrecisionChoice:
         assert "precision: " in out and cpu.cpu_model() in out
         assert (tmp_path / "s.onnx").is_file()
 
+    def test_fp16_for_gpu_providers_meets_its_parity_bound(self, tmp_path):
+        report = export_student(_student(), tmp_path / "h.onnx", bench=False, precision="fp16")
+        assert report["fp16"]["parity_max_abs"] <= 1e-3 and report["precision"] == "fp16"
+        model = onnx.load(str(tmp_path / "h.onnx"))
+        assert any(init.data_type == onnx.TensorProto.FLOAT16 for init in model.graph.initializer)
+        assert _metadata(tmp_path / "h.onnx")["precision"] == "fp16"
+        m = NerdfModel.open(tmp_path / "h.onnx")          # float32 in and out, as the contract says
+        out = m.render_camera(m.default_camera.resized(16, 12))
+        assert out["rgb"].dtype == np.float32 and np.isfinite(out["rgb"]).all()
+
     @pytest.mark.parametrize("bad", ["fp8", ""])
     def test_cli_refuses_an_unknown_precision(self, tmp_path, capsys, bad):
         assert export_cli.main([str(tmp_path / "s.pt"), "--precision", bad]) == 2
