@@ -9,7 +9,7 @@ Endpoints
     GET  /healthz                 200 {"status": "ok", "model_probe": {...}} (the probe at open)
     GET  /info                    the model's metadata as JSON (no absolute paths) plus a
                                   "server" section (limits, providers, formats)
-    POST /render?format=png|exr&pose_frame=model|capture
+    POST /render?format=png|exr&pose_frame=model|capture&session=ID
                                   body: one camera in our JSON schema (docs/camera_json.md);
                                   missing fields come from the model's default camera. Its pose
                                   is in the model's frame (pose_frame=model, the default; auto
@@ -23,6 +23,11 @@ Endpoints
                                   training-pose statistics) X-Nerdf-Pose-Risk and
                                   X-Nerdf-Pose-Risk-Level (inside / outside / far:
                                   runtime/pose_stats.py: risk_level).
+                                  session=ID: the frames of one client's camera path; each
+                                  is reprojected from the session's previous frame and only
+                                  the pixels that cannot be trusted are rendered
+                                  (runtime/reprojection.py; X-Nerdf-Evaluated-Fraction says
+                                  how many). MAX_SESSIONS are kept, least recent dropped.
 Every error is a JSON body {"error": "..."} that names the field or limit at fault.
 
 The HTTP front is runtime/http_server.py: one asyncio event loop (standard library only: the
@@ -81,7 +86,8 @@ BODY_TIMEOUT_S = 10.0         # end of the head -> end of the body
 WRITE_TIMEOUT_S = 30.0        # for a slow reader to take the whole answer
 DRAIN_LIMIT = 1 << 20         # an over-limit body up to this size is read and discarded so the
 #                               client sees the 413 instead of a connection reset
-QUERY_KEYS = ("format", "pose_frame")   # POST /render's query parameters
+QUERY_KEYS = ("format", "pose_frame", "session")   # POST /render's query parameters
+MAX_SESSIONS = 8              # render sessions (reuse along a path) kept, least recent dropped
 ENDPOINTS = {"/healthz": ("GET", "HEAD"), "/info": ("GET", "HEAD"), "/render": ("POST",)}
 _DISCONNECTS = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError)
 
@@ -156,14 +162,15 @@ def parse_json_body(body: bytes) -> Any:
         raise HTTPError(400, "request body is not valid JSON: nested too deeply") from None
 
 
-def parse_render_query(query: str) -> tuple[str, str]:
-    """The query string of POST /render -> (image format, pose frame); "png" and "model" by
-    default ("auto" is "model": the body is our camera JSON). HTTPError 400 otherwise."""
+def parse_render_query(query: str) -> tuple[str, str, str | None]:
+    """The query string of POST /render -> (image format, pose frame, session); "png", "model"
+    and no session by default ("auto" is "model": the body is our camera JSON). A session is
+    1-64 letters, digits, '-' or '_'. HTTPError 400 otherwise."""
     try:
         pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
     except ValueError:
         raise HTTPError(400, f"query string {query[:100]!r} is malformed") from None
-    fmt, frame = "png", "model"
+    fmt, frame, session = "png", "model", None
     seen = set()
     for key, value in pairs:
         if key not in QUERY_KEYS:
@@ -177,13 +184,19 @@ def parse_render_query(query: str) -> tuple[str, str]:
             if fmt not in FORMATS:
                 raise HTTPError(400, f"format {value[:20]!r} is not supported "
                                      f"(expected one of: {', '.join(FORMATS)})")
+        elif key == "session":
+            if not (1 <= len(value) <= 64 and value.replace("-", "").replace("_", "").isalnum()
+                    and value.isascii()):
+                raise HTTPError(400, f"session {value[:20]!r}: use 1-64 letters, digits, '-' "
+                                     f"or '_'")
+            session = value
         else:
             frame = value.lower()
             if frame not in ("auto", "model", "capture"):
                 raise HTTPError(400, f"pose_frame {value[:20]!r} is not supported "
                                      f"(expected one of: auto, model, capture)")
             frame = "model" if frame == "auto" else frame
-    return fmt, frame
+    return fmt, frame, session
 
 
 def parse_query(query: str) -> str:
@@ -234,6 +247,7 @@ class RenderService:
         self._slots = threading.BoundedSemaphore(limits.max_concurrency)
         self._lock = threading.Lock()
         self.stats = {"requests": 0, "renders": 0, "busy": 0, "disconnects": 0, "errors": 0}
+        self._sessions: dict[str, tuple[Any, threading.Lock]] = {}
         scene = model.scene
         # The scene's own dict (as nerdf-render passes it), so both fill in missing fields alike.
         default = _scene_field(scene, "default_camera")
@@ -277,6 +291,24 @@ class RenderService:
         with self._lock:
             self.stats[key] += 1
 
+    def _render_in_session(self, session: str, cam) -> tuple[dict, float]:
+        """A frame of a client's path (POST /render?session=ID): reprojected from the session's
+        previous frame where that can be trusted (runtime/reprojection.py). At most
+        MAX_SESSIONS sessions are kept; the least recently used one is dropped."""
+        from .reprojection import FrameReuse
+
+        with self._lock:
+            entry = self._sessions.pop(session, None)
+            if entry is None:
+                entry = (FrameReuse(self.model), threading.Lock())
+            self._sessions[session] = entry          # most recent last
+            while len(self._sessions) > MAX_SESSIONS:
+                self._sessions.pop(next(iter(self._sessions)))
+        reuse, lock = entry
+        with lock:                                   # one frame of a session at a time
+            out = reuse.render(cam)
+            return out, reuse.stats.per_frame[-1]
+
     def health(self) -> dict[str, Any]:
         """GET /healthz: the server answers, and what the model's probe at open found."""
         probe = getattr(self.model, "probe_result", None)
@@ -288,7 +320,7 @@ class RenderService:
 
         Raises HTTPError for every client mistake and for "all render slots are busy" (503).
         """
-        fmt, frame = parse_render_query(query)
+        fmt, frame, session = parse_render_query(query)
         if frame == "capture" and self.world_from_file is None:
             raise HTTPError(400, "pose_frame=capture needs the model's scene.world_from_file, "
                                  "which this model does not carry; send the pose in the model's "
@@ -319,7 +351,11 @@ class RenderService:
                                  f"retry later", {"Retry-After": "1"})
         try:
             t0 = time.perf_counter()
-            out = self.model.render_camera(cam)
+            if session is None:
+                out = self.model.render_camera(cam)
+            else:
+                out, evaluated = self._render_in_session(session, cam)
+                headers["X-Nerdf-Evaluated-Fraction"] = f"{evaluated:.4f}"
             render_ms = 1000.0 * (time.perf_counter() - t0)
             # Encoding stays inside the slot: it is CPU work proportional to the frame, too.
             if fmt == "png":

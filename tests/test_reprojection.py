@@ -160,3 +160,52 @@ class TestRenderCommand:
         code = cli_render.main([str(pose), "-m", str(model), "-o", str(tmp_path / "o"),
                                 "--reuse-max-age", "3"])
         assert code == 2 and "--reuse" in capsys.readouterr().err
+
+
+class TestServeSessions:
+    """POST /render?session=ID: a client's path reprojected frame to frame on the server."""
+
+    def test_session_frames_reuse_and_match_the_full_render(self, tmp_path):
+        import http.client
+        import threading
+
+        from helpers.tiny_model import export_tiny_model
+        from nerdf.runtime import serve
+        from nerdf.runtime.model import NerdfModel
+
+        model = NerdfModel.open(export_tiny_model(tmp_path / "m.onnx", width=64, height=48))
+        srv = serve.make_server(model, "127.0.0.1", 0, quiet=True)
+        threading.Thread(target=srv.serve_forever, daemon=True).start()
+        port = srv.server_address[1]
+
+        def post(path, body):
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+            conn.request("POST", path, body=json.dumps(body),
+                         headers={"Content-Type": "application/json"})
+            resp = conn.getresponse()
+            out = (resp.status, dict(resp.getheaders()), resp.read())
+            conn.close()
+            return out
+        try:
+            base = model.default_camera
+            fractions = []
+            for k in range(3):
+                c2w = base.c2w.copy()
+                c2w[:3, 3] += np.array([0.002 * k, 0.0, 0.0])
+                body = {"camera_to_world": c2w.tolist(), "width": 64, "height": 48}
+                status, headers, data = post("/render?format=exr&session=walk-1", body)
+                assert status == 200
+                fractions.append(float(headers["X-Nerdf-Evaluated-Fraction"]))
+                status, _, full = post("/render?format=exr", body)
+                assert status == 200
+                from nerdf.runtime.images import read_image
+                (tmp_path / "a.exr").write_bytes(data)
+                (tmp_path / "b.exr").write_bytes(full)
+                reused = read_image(tmp_path / "a.exr")[..., :3]
+                assert psnr(reused, read_image(tmp_path / "b.exr")[..., :3]) > 30.0
+            assert fractions[0] == 1.0 and min(fractions[1:]) < 1.0
+            status, _, data = post("/render?session=../x", {})
+            assert status == 400 and b"session" in data
+        finally:
+            srv.shutdown()
+            srv.server_close()
