@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 from pathlib import Path
 
 import onnx
 
 from nerdf.runtime import contract
+from nerdf.runtime.files import build_folder
 
 MAX_BATCH = 65536
 PREFERRED = (8192, 16384, 32768)
@@ -85,17 +85,10 @@ def write_repository(onnx_path: str | Path, repo: str | Path, name: str | None =
     if not name.replace("_", "").replace("-", "").isalnum():
         raise TritonError(f"Triton model name {name!r}: use letters, digits, '-' and '_'")
     check_graph(onnx.load(str(onnx_path), load_external_data=False), str(onnx_path))
-    repo.mkdir(parents=True, exist_ok=True)
-    final = repo / name
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=repo))
-    try:
+    def fill(tmp: Path) -> None:
         (tmp / "1").mkdir()
         shutil.copyfile(onnx_path, tmp / "1" / "model.onnx")
         (tmp / "config.pbtxt").write_text(config_text(name, kind))
-        if final.exists():
-            shutil.rmtree(final)
-        tmp.rename(final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return final
+
+    build_folder(repo / name, fill)
+    return repo / name

@@ -8,9 +8,10 @@ cannot cross file systems), flushed to disk, then renamed over the target.
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 
 class FolderNotWritable(OSError):
@@ -74,3 +75,22 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     except OSError as err:
         raise OSError(f"{path}: cannot write ({err.strerror or err}); the previous file, if "
                       f"any, is unchanged") from None
+
+
+def build_folder(final: str | os.PathLike, build: Callable[[Path], Any]) -> Any:
+    """All-or-nothing folder: ``build(tmp)`` fills a temporary folder beside ``final``, which
+    then replaces ``final`` (an earlier folder there is removed); on any failure (a full disk,
+    an interrupt) the temporary folder is removed and ``final`` is left as it was. Returns what
+    ``build`` returns."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
+    try:
+        result = build(tmp)
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.rename(final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return result

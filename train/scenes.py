@@ -67,7 +67,6 @@ from __future__ import annotations
 import json
 import math
 import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Sequence
@@ -77,6 +76,7 @@ import torch
 from torch import Tensor
 
 from nerdf.runtime.cameras import Camera, camera_rays
+from nerdf.runtime.files import build_folder
 
 PART_NAMES = ("floor", "sphere", "box", "rod", "ellipsoid")
 MASK_NAMES = ("thin", "texture", "transparent", "edge")
@@ -751,16 +751,9 @@ def make_scene(out_dir, rig: str = "forward", n_views: int = 30, width: int = 12
         torch.set_num_threads(int(threads))
     # All or nothing: the scene is written into a temporary folder beside out_dir and renamed
     # over it only when every file is complete (a full disk or a kill leaves no partial scene).
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=out_dir.parent))
     try:
-        info = _make_scene(tmp, rig, n_views, width, height, seed, n_samples, background)
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        info = build_folder(out_dir, lambda tmp: _make_scene(tmp, rig, n_views, width, height,
+                                                             seed, n_samples, background))
     finally:
         torch.set_num_threads(previous)
     return {**info, "out_dir": str(out_dir)}
