@@ -10,18 +10,26 @@ X = o + t d with a colour. For the next camera:
    frame and its colour, depth and opacity sampled bilinearly.
 3. Trust: a pixel is reused only when
    - a point landed in it or a neighbour (no disocclusion),
-   - the four previous pixels it samples lie on one surface (their depths within
-     ``edge_tolerance`` of each other: no depth edge), and that surface is where it was lifted
-     to (within ``depth_tolerance``),
-   - their opacities agree within ``opacity_tolerance`` (no soft silhouette, where colour and
-     depth blend two surfaces),
+   - the four previous pixels it samples lie on one surface, and that surface is where it was
+     lifted to. Both are judged in pixels, not in depth: a depth difference moves the sampled
+     position by (its parallax) x (the relative difference), where the parallax, the pixels one
+     unit of relative depth moves a point between the two cameras, is measured per pixel. So a
+     small camera step tolerates large depth differences (a static camera all of them), and a
+     long one tolerates few. The spread of the four depths and the lifted depth's mismatch must
+     each move the sample by at most ``pixel_tolerance``,
+   - their opacities agree within ``opacity_tolerance`` and reach ``opaque``: the geometry is
+     the depth of the visible mass (``surface_depth``: the background's share, which the model
+     places at the far bound, taken out), and a pixel that is mostly background, or a soft
+     silhouette that blends two surfaces, has no single depth to reproject,
    - its colour was evaluated from a direction within ``max_angle_deg`` of the new one (a
      view-dependent highlight moves with the eye), and
    - it was evaluated at most ``max_age`` frames ago (bilinear sampling blurs a little each
      time it is repeated).
    Everything else is rendered by the network.
 4. Bound: when more than ``max_fresh`` of the pixels are untrusted, the frame is rendered whole
-   (a cut, a fast turn), as is the first frame and any change of intrinsics or size.
+   (a cut, a fast turn), as is the first frame and any change of intrinsics or size. A path
+   that keeps failing (steps too long for reuse) stops paying for the attempt: after a failed
+   frame the next 1, 2, 4, ... up to ``max_backoff`` frames are rendered whole without one.
 
 For an unchanged camera every pixel maps onto itself: the frame is the previous one exactly.
 """
@@ -37,12 +45,13 @@ from .cameras import Camera, pixel_grid, rays_for_pixels
 
 @dataclass(frozen=True)
 class ReuseSettings:
-    depth_tolerance: float = 0.02   # relative depth agreement of a reused pixel's surface
-    edge_tolerance: float = 0.05    # relative depth spread of the four previous pixels sampled
+    pixel_tolerance: float = 0.25   # pixels a depth edge or mismatch may move a reused sample
     max_angle_deg: float = 1.0      # view direction change allowed since the colour was evaluated
     max_age: int = 4                # frames a colour may be carried before it is evaluated again
     max_fresh: float = 0.6          # above this fraction of untrusted pixels: a full frame
     opacity_tolerance: float = 0.05  # opacity spread of the four previous pixels sampled
+    opaque: float = 0.5             # opacity a reused pixel's four previous pixels must reach
+    max_backoff: int = 8            # frames rendered whole without an attempt after failures
     empty: float = 0.02             # opacity below which a pixel is background (no surface)
 
 
@@ -106,6 +115,18 @@ def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray):
     return value, corners
 
 
+def surface_depth(depth: np.ndarray, opacity: np.ndarray, far: float | None) -> np.ndarray:
+    """The depth of a pixel's visible mass: the model's depth is the expectation over the ray
+    with the background's share (1 - opacity) placed at the scene's far bound
+    (train/rayspace.py: t_background), so (depth - (1 - opacity) far) / opacity removes it.
+    A pixel that is mostly background keeps its depth (it is reused only among its like)."""
+    if far is None:
+        return depth
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mass = (depth - (1.0 - opacity) * far) / opacity
+    return np.where(opacity > 0.05, np.clip(mass, 1e-6, None), depth).astype(np.float32)
+
+
 class FrameReuse:
     """Render the cameras of a path in order, reusing what the previous frame can give.
 
@@ -124,7 +145,11 @@ class FrameReuse:
         self.chunk = chunk
         self.previous: _Frame | None = None
         self.stats = ReuseStats()
+        self._backoff = 0    # frames to skip after the next failure
+        self._skip = 0       # frames still to render whole without trying
         self.per_ray = getattr(model, "upsample", 1) == 1
+        scene = getattr(model, "scene", None)
+        self.far = float(scene.far) if scene is not None and hasattr(scene, "far") else None
 
     def _full(self, cam: Camera) -> dict[str, np.ndarray]:
         out = self.model.render_camera(cam, chunk=self.chunk)
@@ -150,6 +175,9 @@ class FrameReuse:
         prev = self.previous
         if prev is None or not self.per_ray or not _same_intrinsics(prev.cam, cam):
             return self._full(cam)
+        if self._skip > 0:
+            self._skip -= 1
+            return self._full(cam)
         s = self.settings
         h, w = cam.height, cam.width
         n = h * w
@@ -157,7 +185,8 @@ class FrameReuse:
         # 1. splat the previous surface points into the new camera (nearest wins)
         u0, v0 = pixel_grid(w, h)
         o, d = rays_for_pixels(prev.cam, u0.ravel(), v0.ravel())
-        points = o + prev.depth.reshape(-1, 1).astype(np.float64) * d
+        prev_surface = surface_depth(prev.depth, prev.opacity, self.far)
+        points = o + prev_surface.reshape(-1, 1).astype(np.float64) * d
         u, v, z = _project(cam, points)
         ok = (z > 0) & np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         ok &= prev.opacity.ravel() > s.empty   # background has no surface to splat
@@ -188,10 +217,10 @@ class FrameReuse:
         eye = np.empty((n, 3))
         age = np.zeros(n, np.int32)
         if idx.size:
-            stacked = np.concatenate([prev.rgb, prev.depth[..., None], prev.opacity[..., None],
+            stacked = np.concatenate([prev.rgb, prev_surface[..., None], prev.opacity[..., None],
                                       prev.eye], axis=-1).astype(np.float64)
             value, corners = _bilinear(stacked, pu[idx], pv[idx])
-            corner_depth = np.stack([prev.depth[r, c] for r, c in corners], 1)
+            corner_depth = np.stack([prev_surface[r, c] for r, c in corners], 1)
             corner_opacity = np.stack([prev.opacity[r, c] for r, c in corners], 1)
             # the age of the nearest previous pixel (the max of four staggered ages would
             # expire almost every pixel early)
@@ -199,8 +228,14 @@ class FrameReuse:
             near_c = np.clip(np.rint(pu[idx] - 0.5).astype(np.int64), 0, w - 1)
             corner_age = prev.age[near_r, near_c]
             spread = corner_depth.max(1) / np.maximum(corner_depth.min(1), 1e-9) - 1.0
-            agree = np.abs(value[:, 3] - pz[idx]) <= s.depth_tolerance * np.maximum(pz[idx], 1e-9)
-            solid = corner_opacity.max(1) - corner_opacity.min(1) <= s.opacity_tolerance
+            # parallax: pixels in the previous frame per unit of relative depth at this pixel
+            eps = 1e-3
+            qu, qv, _ = _project(prev.cam, on[idx] + (z_new[idx] * (1 + eps))[:, None] * dn[idx])
+            parallax = np.hypot(qu - pu[idx], qv - pv[idx]) / eps
+            mismatch = np.abs(value[:, 3] - pz[idx]) / np.maximum(pz[idx], 1e-9)
+            agree = parallax * mismatch <= s.pixel_tolerance
+            solid = (corner_opacity.min(1) >= s.opaque) & \
+                (corner_opacity.max(1) - corner_opacity.min(1) <= s.opacity_tolerance)
             # view direction from which each colour was evaluated vs now
             x = lifted[idx]
             a, b = x - value[:, 5:8], x - cam.c2w[:3, 3]
@@ -208,7 +243,7 @@ class FrameReuse:
                                               1e-12)
             turned = cos < np.cos(np.deg2rad(s.max_angle_deg))
             young = corner_age + 1 <= s.max_age
-            flat = spread <= s.edge_tolerance
+            flat = parallax * spread <= s.pixel_tolerance
             ok_idx = flat & agree & solid & ~turned & young
             self.last_reasons = {"not_landed": int(n - landed.sum()),
                                  "outside": int(landed.sum() - idx.size),
@@ -216,13 +251,20 @@ class FrameReuse:
                                  "silhouette": int((~solid).sum()), "view_turned": int(turned.sum()),
                                  "too_old": int((~young).sum())}
             trusted[idx] = ok_idx
-            rgb[idx], depth[idx], opacity[idx] = value[:, :3], value[:, 3], value[:, 4]
+            # the model's depth of the new ray: the surface where it was lifted, plus the
+            # background's share at the far bound (as the model composites it)
+            new_depth = z_new[idx] if self.far is None else \
+                value[:, 4] * z_new[idx] + (1.0 - value[:, 4]) * self.far
+            rgb[idx], depth[idx], opacity[idx] = value[:, :3], new_depth, value[:, 4]
             eye[idx], age[idx] = value[:, 5:8], corner_age + 1
 
         # 3./4. render what cannot be trusted, or the whole frame past the bound
         fresh = np.flatnonzero(~trusted)
         if fresh.size > s.max_fresh * n:
+            self._backoff = min(s.max_backoff, max(1, 2 * self._backoff))
+            self._skip = self._backoff
             return self._full(cam)
+        self._backoff = 0
         if fresh.size:
             out = self.model.render_rays(on[fresh], dn[fresh], chunk=self.chunk)
             rgb[fresh], depth[fresh], opacity[fresh] = out["rgb"], out["depth"], out["opacity"]
