@@ -131,3 +131,20 @@ class TestPrecisionChoice:
     def test_cli_refuses_an_unknown_precision(self, tmp_path, capsys, bad):
         assert export_cli.main([str(tmp_path / "s.pt"), "--precision", bad]) == 2
         assert "--precision" in capsys.readouterr().err
+
+
+class TestInt8Variants:
+    """python -m nerdf.bench.int8_variants: every variant runs and is compared with fp32."""
+
+    def test_variants_report_speed_and_error(self, tmp_path, capsys):
+        from nerdf.bench import int8_variants
+
+        export_student(_student(), tmp_path / "m.onnx", bench=False)
+        assert int8_variants.main([str(tmp_path / "m.onnx"), "--rays", "512", "--threads", "1",
+                                   "--repeats", "1"]) == 0
+        result = json.loads(capsys.readouterr().out)
+        row = result["threads"]["1"]
+        assert set(row) == {"fp32", "s8_7bit", "s8_full", "s8_full_per_channel", "u8"}
+        assert row["fp32"]["rgb_mean_abs"] == 0.0 and row["fp32"]["speedup"] == 1.0
+        assert all(0 < v["speedup"] and v["rgb_mean_abs"] < 0.05 for v in row.values())
+        assert result["cpu_flags"] == cpu.cpu_flags()
