@@ -31,12 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+from nerdf.bench.sweep import frame_rays, measure_fps
 from nerdf.runtime import cpu
 from nerdf.runtime.cameras import Camera
 from nerdf.runtime.cli_common import parse_wxh, run_command
 from nerdf.runtime.files import write_text_atomic
 from nerdf.runtime.metrics import psnr
-from nerdf.runtime.model import NerdfModel
+from nerdf.runtime.model import DEFAULT_CHUNK, NerdfModel
 from nerdf.runtime.reprojection import FrameReuse
 
 PROG = "nerdf-edge-bench"
@@ -50,26 +51,19 @@ def _run(cmd: list[str], log) -> None:
         raise RuntimeError(f"{cmd[0]} failed ({done.returncode}): {done.stderr.strip()[-400:]}")
 
 
-def _held_out(spec: str, common: list[str], views: int):
+def _held_out(spec: str, cache: Path, size: tuple[int, int], views: int):
+    """The held-out cameras and images of the built-in scene the students were trained on."""
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
-    w, h = parse_wxh(common[common.index("--scene-size") + 1], "--frame-size")
-    cache = common[common.index("--cache") + 1]
-    loaded = load_scene(spec, builtin_options=BuiltinOptions(Path(cache), 30, w, h, 0))
+    loaded = load_scene(spec, builtin_options=BuiltinOptions(cache, 30, size[0], size[1], 0))
     cams, images = loaded.dataset.subset("test")
     return cams[:views], images[:views]
 
 
-def _time_interleaved(models: dict[str, NerdfModel], cam: Camera, repeats: int) -> dict:
-    for m in models.values():            # warm-up: arena growth, weight packing
-        m.render_camera(cam)
-    best = {k: math.inf for k in models}
-    for _ in range(repeats):
-        for name, m in models.items():
-            t0 = time.perf_counter()
-            m.render_camera(cam)
-            best[name] = min(best[name], time.perf_counter() - t0)
-    return {k: 1.0 / v for k, v in best.items()}
+def _fps(models: dict[str, NerdfModel], cam: Camera, repeats: int) -> dict[str, float]:
+    """FPS of whole frames of ``cam``, the models interleaved (bench.sweep.measure_fps)."""
+    timing = measure_fps(models, frame_rays([cam]), repeats, DEFAULT_CHUNK)
+    return {name: t["fps"] for name, t in timing.items()}
 
 
 def _path(cam: Camera, frames: int = 24) -> list[Camera]:
@@ -105,7 +99,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
     for stem in stems:
         _run(["nerdf-export", str(out / f"{stem}.pt"), "--int8", "--no-bench"], log)
 
-    cams, images = _held_out(args.scene, common, args.views)
+    cams, images = _held_out(args.scene, out / "cache", (w, h), args.views)
     models, points = {}, {}
     for stem in stems:
         for precision, suffix in (("fp32", ".onnx"), ("int8", ".int8.onnx")):
@@ -118,7 +112,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
                            "model": stem, "flops_per_pixel": m.metadata.get(
                                "flops_per_pixel", m.metadata["flops_per_ray"])}
     frame_cam = cams[0].resized(w, h)
-    fps = _time_interleaved(models, frame_cam, args.repeats)
+    fps = _fps(models, frame_cam, args.repeats)
     for key, value in fps.items():
         points[key]["fps"] = value
     ref = points["ref_fp32"]
@@ -132,7 +126,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
         scaling[key] = {}
         for t in range(1, cpu.physical_cores() + 1):
             m = NerdfModel.open(path, threads=t)
-            scaling[key][str(t)] = _time_interleaved({key: m}, frame_cam, args.repeats)[key]
+            scaling[key][str(t)] = _fps({key: m}, frame_cam, args.repeats)[key]
 
     # Reuse on a path, for the fastest per-ray model (frame models render every frame whole).
     per_ray = [k for k, p in points.items() if p["upsample"] == 1]

@@ -10,13 +10,14 @@ frame; rgb is compared with the CPU provider's fp32 output.
 """
 import json
 import os
-import platform
 import sys
 import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 import onnxruntime as ort
+
+from nerdf.runtime import cpu
 
 FP32 = os.environ.get("NERDF_FP32", "scene.onnx")
 INT8 = os.environ.get("NERDF_INT8", "scene.int8.onnx")
@@ -74,21 +75,12 @@ def frame(sess, o, d):
     return {k: np.concatenate(v, 0) for k, v in outs.items() if v}
 
 
-def cpuflags():
-    with open("/proc/cpuinfo") as f:
-        for line in f:
-            if line.startswith("flags"):
-                fl = line.split(":", 1)[1].split()
-                return sorted(x for x in fl if any(k in x for k in ("avx512", "vnni", "amx", "bf16")))
-    return []
-
-
 def main():
     out_path = sys.argv[1] if len(sys.argv) > 1 else "openvino_check.json"
     o, d = rays()
     res = {"onnxruntime_version": ort.__version__, "available_providers": ort.get_available_providers(),
-           "n_rays": int(o.shape[0]), "chunk": CHUNK, "reps": REPS, "cpu_flags": cpuflags(),
-           "cpu_model": platform.processor() or "", "variants": {}}
+           "n_rays": int(o.shape[0]), "chunk": CHUNK, "reps": REPS, "cpu_flags": cpu.cpu_flags(),
+           "cpu_model": cpu.cpu_model(), "variants": {}}
     try:
         res["loadavg_start"] = os.getloadavg()
     except OSError:

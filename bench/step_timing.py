@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -50,6 +49,7 @@ from pathlib import Path
 
 import torch
 
+from nerdf.runtime import cpu
 from nerdf.train import compositing as comp
 from nerdf.train.device import bf16_is_fast
 from nerdf.train.distill import vdc_loss
@@ -70,29 +70,10 @@ STUDENT_STAGES = STAGES[2:]
 PROPOSED = {"adam": "fused", "clip": {}}
 
 
-def all_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
-
-
 def cpu_info() -> dict:
-    """CPU model and the flags that decide the GEMM precision (from /proc/cpuinfo)."""
-    model, flags = platform.processor() or "unknown", set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and model in ("unknown", "", platform.processor()):
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
-    except OSError:
-        pass
-    wanted = ("amx_tile", "amx_bf16", "amx_int8", "avx512f", "avx512_vnni", "avx512_bf16",
-              "avx_vnni", "fma")
-    return {"model": model, "logical_cpus": os.cpu_count(), "usable_cpus": all_cores(),
-            "flags": {f: f in flags for f in wanted},
+    """The CPU (runtime/cpu.py: model, the flags that decide the GEMM precision) and torch's view
+    of it."""
+    return {**cpu.describe(), "logical_cpus": os.cpu_count(),
             "torch_amx": bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()),
             "torch": torch.__version__, "mkldnn": torch.backends.mkldnn.is_available()}
 
@@ -348,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
         extra[key] = kind(value)
     args.set = extra
 
-    threads_list = parse_list(args.threads, int) if args.threads else [all_cores()]
+    threads_list = parse_list(args.threads, int) if args.threads else [cpu.usable_cpus()]
     bf16_list = []
     for prec in parse_list(args.precision, str):
         if prec not in ("fp32", "bf16", "auto"):

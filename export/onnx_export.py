@@ -726,6 +726,7 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
                 paths["ort_int8"] = tmp8
             report["fps"] = benchmark(paths, module, scene)
 
+        report["precision"] = precision if precision in ("fp32", "fp16") else None
         if precision == "fp16":
             report["fp16"] = _convert_fp16(model, meta, module, exporter, opset, tmp, renders)
         elif precision != "fp32":
@@ -733,16 +734,12 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
                       if precision == "auto"
                       else {"chosen": "int8", "rule": "asked for (--precision int8)"})
             report["precision_choice"] = choice
-            chosen = tmp if choice["chosen"] == "fp32" else tmp8
-            shipped = onnx.load(str(chosen))
+            report["precision"] = choice["chosen"]
+            # What ships is always written at tmp (renamed to out_path below), with the choice
+            # in its metadata; an int8 copy asked for with --int8 stays beside as it is.
+            shipped = onnx.load(str(tmp8 if choice["chosen"] == "int8" else tmp))
             _set_metadata(shipped, {**_metadata_dict(shipped), "precision_choice": choice})
-            if chosen is tmp8 and final_int8 is not None:  # --int8 too: keep the copy beside
-                _save(shipped, tmp)
-            else:
-                _save(shipped, chosen)
-                if chosen is tmp8:
-                    os.replace(tmp8, tmp)
-        report["precision"] = _metadata_dict(onnx.load(str(tmp)))["precision"]
+            _save(shipped, tmp)
 
         os.replace(tmp, out_path)
         report["size_mb"] = out_path.stat().st_size / 1e6
@@ -782,7 +779,8 @@ def time_rays(paths: dict[str, Path], scene: SceneInfo, n_rays: int = PRECISION_
         run_session(sess, o, d)
     for _ in range(repeats):
         for name, sess in sessions.items():
-            best[name] = min(best[name], _timed(lambda s=sess: run_session(s, o, d), 1))
+            best[name] = min(best[name], best_of(lambda s=sess: run_session(s, o, d), 1,
+                                                 warmup=0))
     return {name: t * 1e6 / n_rays for name, t in best.items()}
 
 

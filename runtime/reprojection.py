@@ -63,6 +63,7 @@ class _Frame:
     opacity: np.ndarray   # [H, W]
     eye: np.ndarray       # [H, W, 3] camera centre each colour was evaluated from
     age: np.ndarray       # [H, W] frames since each colour was evaluated
+    rays: tuple[np.ndarray, np.ndarray] | None = None   # its pixel rays, when already made
 
 
 @dataclass
@@ -184,7 +185,8 @@ class FrameReuse:
 
         # 1. splat the previous surface points into the new camera (nearest wins)
         u0, v0 = pixel_grid(w, h)
-        o, d = rays_for_pixels(prev.cam, u0.ravel(), v0.ravel())
+        o, d = prev.rays if prev.rays is not None else rays_for_pixels(prev.cam, u0.ravel(),
+                                                                         v0.ravel())
         prev_surface = surface_depth(prev.depth, prev.opacity, self.far)
         points = o + prev_surface.reshape(-1, 1).astype(np.float64) * d
         u, v, z = _project(cam, points)
@@ -270,7 +272,7 @@ class FrameReuse:
             rgb[fresh], depth[fresh], opacity[fresh] = out["rgb"], out["depth"], out["opacity"]
             eye[fresh], age[fresh] = cam.c2w[:3, 3], 0
         frame = _Frame(cam, rgb.reshape(h, w, 3), depth.reshape(h, w), opacity.reshape(h, w),
-                       eye.reshape(h, w, 3), age.reshape(h, w))
+                       eye.reshape(h, w, 3), age.reshape(h, w), rays=(on, dn))
         self.previous = frame
         self._count(cam, int(fresh.size), full=False)
         return {"rgb": frame.rgb, "depth": frame.depth, "opacity": frame.opacity}

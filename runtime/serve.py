@@ -575,11 +575,10 @@ def _serve(args: argparse.Namespace) -> int:
     limits = Limits(max_concurrency=args.max_concurrency, max_body=args.max_body,
                     max_pixels=args.max_pixels, max_side=args.max_side,
                     queue_timeout=args.queue_timeout, max_queue=args.max_queue,
-                    connections=ConnectionLimits(
-                        max_connections=max_connections,
+                    connections=dataclasses.replace(
+                        Limits.connections, max_connections=max_connections,
                         max_per_address=args.max_per_address,
-                        header_timeout=args.header_timeout, body_timeout=BODY_TIMEOUT_S,
-                        write_timeout=WRITE_TIMEOUT_S))
+                        header_timeout=args.header_timeout))
     server = make_server(model, args.host, args.port, limits, quiet=args.quiet,
                          model_name=args.model)
     host, port = server.server_address[:2]

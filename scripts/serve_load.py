@@ -214,16 +214,6 @@ def load_figures(model: Path, n_requests: int = 1000, concurrency: int = 8,
 # --------------------------------------------------------------------------- hostile clients
 
 
-def raise_fd_limit() -> int:
-    """Raise this process's open-file soft limit to its hard limit (thousands of sockets)."""
-    import resource
-
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    if soft < hard:
-        resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
-    return resource.getrlimit(resource.RLIMIT_NOFILE)[0]
-
-
 def _connect_from(address: str, port: int, timeout: float = 5.0) -> socket.socket:
     sock = socket.socket()
     sock.bind((address, 0))
@@ -327,7 +317,8 @@ def hostile_figures(model: Path, idle: int = 2000, slow: int = 50, renderers: in
     ends when every renderer has sent ``renders_each`` renders, repeated (at most 20 rounds)
     until ``min_seconds`` have passed, so that the header deadline cuts the slow senders and
     the idle flood comes back while renders run."""
-    raise_fd_limit()
+    from nerdf.runtime.serve import open_file_budget
+    open_file_budget(2 * (idle + slow) + 1024)   # this client's sockets, too, need descriptors
     cameras = orbit_cameras()
     srv = ServeProcess(model, "--max-per-address", str(per_address), *server_args)
     out: dict = {"idle": idle, "slow": slow, "renderers": renderers,

@@ -31,9 +31,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from nerdf.runtime.cameras import Camera, camera_rays
+from nerdf.runtime.cameras import Camera
 from nerdf.runtime.metrics import psnr
-from nerdf.runtime.upsampling import HALO, frame_rays
+from nerdf.runtime.upsampling import HALO, frame_rays, lowres_camera
+from nerdf.train.evaluation import render_camera
 
 FACTORS = (1, 2, 3, 4, 6, 8)
 
@@ -84,25 +85,17 @@ def render_frame(student: nn.Module, rays_o: Tensor, rays_d: Tensor) -> dict[str
     return {"rgb": rgb[0].permute(1, 2, 0), "depth": depth[0, 0], "opacity": opacity[0, 0]}
 
 
-@torch.inference_mode()
-def _render_full(student: nn.Module, cam: Camera, chunk: int = 16384) -> Tensor:
-    o, d = camera_rays(cam)
-    parts = [student(torch.from_numpy(o[i:i + chunk]), torch.from_numpy(d[i:i + chunk]))["rgb"]
-             for i in range(0, o.shape[0], chunk)]
-    return torch.cat(parts).reshape(cam.height, cam.width, 3)
+def _render_full(student: nn.Module, cam: Camera) -> Tensor:
+    """The full-resolution student's rgb [H, W, 3] of ``cam``."""
+    return torch.from_numpy(render_camera(student, cam, chunk=16384)["rgb"])
 
 
-@torch.inference_mode()
-def _render_low(student: nn.Module, cam: Camera, factor: int, chunk: int = 16384) -> Tensor:
-    """The student's low-resolution maps of ``cam``: [5, h, w] = rgb, depth, opacity."""
-    o, d = frame_rays(cam, factor)
-    h, w = o.shape[:2]
-    o, d = torch.from_numpy(o.reshape(-1, 3)), torch.from_numpy(d.reshape(-1, 3))
-    parts = [student(o[i:i + chunk], d[i:i + chunk]) for i in range(0, o.shape[0], chunk)]
-    rgb = torch.cat([p["rgb"] for p in parts]).reshape(h, w, 3).permute(2, 0, 1)
-    depth = torch.cat([p["depth"] for p in parts]).reshape(1, h, w)
-    opacity = torch.cat([p["opacity"] for p in parts]).reshape(1, h, w)
-    return torch.cat([rgb, depth, opacity]).float()
+def _render_low(student: nn.Module, cam: Camera, factor: int) -> Tensor:
+    """The student's low-resolution maps of ``cam``, [5, h, w] = rgb, depth, opacity: a render
+    of the camera whose pixel centres are ``cam``'s f x f block centres (runtime/upsampling)."""
+    out = render_camera(student, lowres_camera(cam, factor), chunk=16384)
+    return torch.from_numpy(np.concatenate([out["rgb"].transpose(2, 0, 1), out["depth"][None],
+                                            out["opacity"][None]])).float()
 
 
 @dataclass
