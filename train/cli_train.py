@@ -107,18 +107,25 @@ def build_parser() -> argparse.ArgumentParser:
                         "points' encoding; all three without)")
     grid = s.add_argument_group("feature grid (learned planes at the path points, "
                                 "train/feature_grid.py)")
-    grid.add_argument("--grid", choices=["none", "planes"], default="planes",
+    grid.add_argument("--grid", choices=["none", "planes", "vm"], default="planes",
                       help="planes (default): multi-resolution tri-plane features of the N path "
                            "points (measured at equal time on the main job: +4.6 dB over the "
-                           "paper's encoding, BENCHMARKS.md); none: the paper's encoding only")
+                           "paper's encoding, BENCHMARKS.md); vm: the grid teacher's own "
+                           "factorised field copied into the student and fine-tuned "
+                           "(train/teacher_features.py); none: the paper's encoding only")
+    grid.add_argument("--vm-scale", type=float, default=1.0,
+                      help="--grid vm: the copied grid's resolution as a fraction of the "
+                           "teacher's (default 1: the teacher's own)")
     grid.add_argument("--grid-res", type=int, default=64, help="coarsest plane resolution")
     grid.add_argument("--grid-levels", type=int, default=2,
                       help="plane levels, resolution doubling per level")
     grid.add_argument("--grid-channels", type=int, default=8, help="features per level")
     grid.add_argument("--grid-combine", choices=["sum", "product"], default="sum",
                       help="how a level's three planes combine per point")
-    grid.add_argument("--grid-lr-scale", type=float, default=50.0,
-                      help="the planes' learning rate as a multiple of --lr")
+    grid.add_argument("--grid-lr-scale", type=float, default=None,
+                      help="the grid's learning rate as a multiple of --lr (default 50 for "
+                           "planes, which start random; %s for vm, a fine-tune of trained "
+                           "tables)" % VM_LR_SCALE)
     s.add_argument("--batch", type=int, default=2048, help="rays per step (default 2048)")
     s.add_argument("--lr", type=float, default=5e-4, help="learning rate (default 5e-4)")
     s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
@@ -214,6 +221,9 @@ def _load_data(spec: str, args):
 
 
 # Beyond these the planes' memory (3 x C x r^2 floats per level) outgrows a CPU student.
+# --grid vm starts from trained tables: a fine-tune's rate (5e-3 at the default --lr, the grid
+# teacher's own rate near the end of its run), not the 50x a random planes grid needs.
+VM_LR_SCALE = 10.0
 MAX_GRID_RES = 2048
 MAX_GRID_LEVELS = 8
 
@@ -256,8 +266,11 @@ def run_student(args) -> int:
     from nerdf.train.distill import DistillConfig, HeldOut, distill
     from nerdf.train.distributed import init_distributed, shutdown
     from nerdf.train.student import ENCODING_DEFAULTS, StudentConfig
+    from nerdf.train.teacher_features import vm_config_from_teacher
     from nerdf.train.teachers import load_teacher
 
+    if args.grid_lr_scale is None:
+        args.grid_lr_scale = VM_LR_SCALE if args.grid == "vm" else 50.0
     _check_grid_flags(args)
     _check_bank_flags(args)
     if args.threads:
@@ -275,6 +288,7 @@ def run_student(args) -> int:
     if dataset.depths is not None:
         depths = dataset.depths[dataset.split["test"]]
     defaults = ENCODING_DEFAULTS[args.grid]
+    vm = vm_config_from_teacher(teacher, args.vm_scale) if args.grid == "vm" else None
     if args.n_points is None:
         args.n_points = defaults["n_points"]
     if args.encoding is None:
@@ -285,7 +299,7 @@ def run_student(args) -> int:
                                 sh_degrees=args.sh_degrees, density_activation=args.density,
                                 encoding=args.encoding, grid=args.grid, grid_res=args.grid_res,
                                 grid_levels=args.grid_levels, grid_channels=args.grid_channels,
-                                grid_combine=args.grid_combine, grid_lr_scale=args.grid_lr_scale)
+                                grid_combine=args.grid_combine, grid_lr_scale=args.grid_lr_scale, vm=vm)
     if args.poses_per_batch < 1:
         raise ValueError(f"--poses-per-batch must be >= 1, got {args.poses_per_batch}")
     steps = args.steps if args.steps or args.minutes else 20000

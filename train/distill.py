@@ -42,6 +42,7 @@ from nerdf.train.device import mixed_precision, pick_device
 from nerdf.train.distributed import Dist, broadcast_flag
 from nerdf.train.evaluation import evaluate_views
 from nerdf.train.student import Student, StudentConfig
+from nerdf.train.teacher_features import init_from_teacher
 from nerdf.train.teacher_stream import teacher_device
 
 
@@ -180,6 +181,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     device = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
     student = Student(student_config, scene).to(device)
+    if student_config.grid == "vm" and not (resume and out_path.exists()):
+        init_from_teacher(student.grid, teacher)   # start from what the teacher knows
     if device.type != "cpu" and isinstance(teacher, torch.nn.Module):
         teacher.to(device)   # a trained teacher renders on the GPU too (the bank stays in RAM)
     # Parameter groups may scale the schedule's rate (a feature grid learns at a higher one).

@@ -148,18 +148,31 @@ def _bilinear(table: Tensor, width: int, height: int, x: Tensor, y: Tensor) -> T
     y0, y1, fy = _linear_corners(y, height)
     ind = torch.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1], 1)
     w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
-    return _Interpolate.apply(table, ind, w)
+    return _weighted_rows(table, ind, w)
 
 
 def _linear(table: Tensor, n: int, z: Tensor) -> Tensor:
     z0, z1, fz = _linear_corners(z, n)
-    return _Interpolate.apply(table, torch.stack([z0, z1], 1), torch.stack([1 - fz, fz], 1))
+    return _weighted_rows(table, torch.stack([z0, z1], 1), torch.stack([1 - fz, fz], 1))
 
 
-class _VMGrid(nn.Module):
+def _weighted_rows(table: Tensor, ind: Tensor, w: Tensor) -> Tensor:
+    """sum_k w[n, k] table[ind[n, k]]: [rows, C], [N, k] long, [N, k] -> [N, C].
+
+    In training and rendering, one ``F.embedding_bag`` (``_Interpolate``); inside an ONNX export,
+    a Gather and a weighted sum (embedding_bag would export as a Loop), the same numbers.
+    """
+    if torch.onnx.is_in_onnx_export():
+        return (table[ind] * w[..., None]).sum(1)
+    return _Interpolate.apply(table, ind, w)
+
+
+class VMGrid(nn.Module):
     """Three plane/line pairs with C_k components each; features [N, sum C_k] of points in [-1,1]^3.
 
     Planes are channels-last parameters [H, W, C] (H along the plane's second axis), lines [n, C].
+    Used by the grid teacher and, copied from it, by the student's teacher-feature grid
+    (train/teacher_features.py).
     """
 
     def __init__(self, res: list[int], comps: list[int], std: float, generator=None) -> None:
@@ -238,8 +251,8 @@ class GridTeacher(nn.Module):
         self.rayspace = RaySpace(scene)
         gen = torch.Generator().manual_seed(int(seed))
         res = [int(r) for r in cfg["res"]]
-        self.density = _VMGrid(res, cfg["n_density"], cfg["init_std"], gen)
-        self.app = _VMGrid(res, cfg["n_app"], cfg["init_std"], gen)
+        self.density = VMGrid(res, cfg["n_density"], cfg["init_std"], gen)
+        self.app = VMGrid(res, cfg["n_app"], cfg["init_std"], gen)
         n_app = sum(cfg["n_app"])
         self.basis = nn.Linear(n_app, cfg["app_dim"], bias=False)
         if cfg["head"] == "mlp":

@@ -22,8 +22,9 @@ from nerdf.train import compositing as comp
 from nerdf.train.encoding import COMPONENTS, encode_rays, encoding_dim, parse_components, stratified_s
 from nerdf.train.feature_grid import BOX, COMBINES, TriPlaneGrid
 from nerdf.train.rayspace import RaySpace
+from nerdf.train.teacher_features import TeacherFieldGrid, check_vm_config
 
-GRIDS = ("none", "planes")
+GRIDS = ("none", "planes", "vm")
 
 
 # The path points and encoded components that go with each kind of student, written once: the
@@ -32,6 +33,7 @@ GRIDS = ("none", "planes")
 ENCODING_DEFAULTS = {
     "none": {"n_points": 16, "encoding": "origin,direction,points"},
     "planes": {"n_points": 8, "encoding": "origin,direction"},
+    "vm": {"n_points": 16, "encoding": "origin,direction"},
 }
 
 
@@ -57,6 +59,9 @@ class StudentConfig:
     grid_channels: int = 8         # C features per level
     grid_combine: str = "sum"      # "sum" or "product" (K-planes) of the three planes
     grid_lr_scale: float = 50.0    # the planes' learning rate as a multiple of the MLP's
+    # grid="vm": the teacher's own factorised grid (train/teacher_features.py), its plain-dict
+    # config (resolution, components, box, density activation) copied from the teacher.
+    vm: dict | None = None
     # One evaluation per upsample x upsample block of pixels, upsampled in the graph
     # (train/upsampler.py); 1: one evaluation per pixel.
     upsample: int = 1
@@ -78,6 +83,8 @@ class StudentConfig:
         for key, low in (("grid_res", 2), ("grid_levels", 1), ("grid_channels", 1)):
             if int(getattr(self, key)) < low:
                 raise ValueError(f"student {key} must be >= {low}, got {getattr(self, key)}")
+        if self.grid == "vm":
+            check_vm_config(self.vm)
         if not self.grid_lr_scale > 0:
             raise ValueError(f"student grid_lr_scale must be > 0, got {self.grid_lr_scale}")
         if int(self.upsample) < 1 or int(self.upsample_channels) < 1:
@@ -129,6 +136,8 @@ class Student(nn.Module):
         if config.grid == "planes":
             self.grid = TriPlaneGrid(config.grid_res, config.grid_levels, config.grid_channels,
                                      BOX[scene.kind], config.grid_combine)
+        elif config.grid == "vm":
+            self.grid = TeacherFieldGrid(config.vm)
         in_dim = self.in_dim()
         self.mlp = ResidualMLP(in_dim, config.width, config.depth, config.n_outputs)
         self.upsampler = None
@@ -221,7 +230,8 @@ class Student(nn.Module):
 
         The feature planes get their own group at ``grid_lr_scale`` x the MLP's rate: each texel
         only sees the gradient of the few points that land near it, so at the MLP's rate the
-        planes would barely move in a short budget (K-planes / instant-ngp use ~1e-2).
+        planes would barely move in a short budget (K-planes / instant-ngp use ~1e-2). A vm grid
+        copied from the teacher is already trained: its scale is a fine-tune's (see cli_train).
         """
         if self.grid is None:
             return [{"params": list(self.parameters()), "lr_scale": 1.0}]

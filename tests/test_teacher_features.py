@@ -1,0 +1,231 @@
+"""The student grid copied from the grid teacher (train/teacher_features.py, ``--grid vm``):
+shapes, the copy (the student's features are the teacher's density and appearance), gradients,
+refusals, ONNX parity, the checkpoint round trip and the command line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch.nn import functional as F
+
+from nerdf.export import onnx_export as ox
+from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
+from nerdf.train.cli_train import main as train_main
+from nerdf.train.distill import load_student
+from nerdf.train.grid_teacher import GridTeacher
+from nerdf.train.student import Student, StudentConfig
+from nerdf.train.teacher_features import (TeacherFieldGrid, init_from_teacher,
+                                          vm_config_from_teacher)
+
+from conftest import TINY as SCENE_TINY
+from test_export import TINY, ndc_scene
+
+TINY_GRID = {"res_init": [12, 10, 8], "res_final": [12, 10, 8], "n_density": [4, 2, 2],
+             "n_app": [6, 3, 3], "app_dim": 9, "mlp_width": 16, "n_samples": 32,
+             "occ_res": [8, 8, 8]}
+
+
+def textured_teacher(scene, seed: int = 0) -> GridTeacher:
+    """A tiny grid teacher with tables far from their init (as a trained one is)."""
+    teacher = GridTeacher(TINY_GRID, scene, seed=seed)
+    gen = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for p in teacher.grid_parameters():
+            p.add_(torch.randn(p.shape, generator=gen))
+    return teacher.eval()
+
+
+def vm_student(scene, teacher, seed: int = 0, res_scale: float = 1.0, **override) -> Student:
+    torch.manual_seed(seed)
+    cfg = StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
+                           "vm": vm_config_from_teacher(teacher, res_scale), **override})
+    student = Student(cfg, scene)
+    init_from_teacher(student.grid, teacher)
+    with torch.no_grad():
+        student.mlp.out.weight.mul_(8.0)   # outputs that vary (random init is nearly flat)
+    return student.eval()
+
+
+def teacher_features(teacher: GridTeacher, x_model: torch.Tensor) -> torch.Tensor:
+    """What the copy must give: log(1 + sigma) and the basis' appearance features, [1 + A, P]."""
+    xn = teacher.normalise(x_model).clamp(-1, 1)
+    sigma = teacher._sigma(xn)
+    app = teacher.basis(teacher.app(xn))
+    return torch.cat([torch.log1p(sigma)[:, None], app], -1).t()
+
+
+class TestCardinality:
+    """The copied grid's shapes, the student's input width and its cost follow the teacher."""
+
+    def test_shapes_and_student_width(self):
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        student = vm_student(scene, teacher)
+        assert student.grid.out_channels == 1 + TINY_GRID["app_dim"]
+        plain = Student(StudentConfig(**{**TINY, "encoding": "origin,direction"}), scene)
+        n, f = TINY["n_points"], 1 + TINY_GRID["app_dim"]
+        assert student.in_dim() == plain.in_dim() + n * f
+        assert student.grid(torch.randn(7, 3)).shape == (f, 7)
+        per_point = 7 * (8 + 12) + 12 * TINY_GRID["app_dim"]   # taps x components + basis
+        assert student.grid.macs_per_point() == per_point
+        assert student.flops_per_ray() - plain.flops_per_ray() == 2 * n * (f * TINY["width"]
+                                                                            + per_point)
+        tables = sum(p.numel() for p in teacher.grid_parameters())
+        assert student.grid.table_bytes() == 4 * tables
+        assert student.grid.table_bytes(2) == 2 * tables
+
+    def test_res_scale_halves_the_tables(self):
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        half = vm_config_from_teacher(teacher, 0.5)
+        assert half["res"] == [6, 5, 4]
+        student = vm_student(scene, teacher, res_scale=0.5)
+        assert tuple(student.grid.density.planes[0].shape) == (5, 6, 4)   # [ry, rx, C]
+
+
+class TestCopy:
+    """The student starts from exactly what the teacher knows."""
+
+    def test_features_equal_the_teachers(self):
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        student = vm_student(scene, teacher)
+        x = (torch.rand(500, 3) * 2 - 1) * torch.tensor(teacher.config["box"])
+        with torch.no_grad():
+            mine, theirs = student.grid(x), teacher_features(teacher, x)
+        assert torch.allclose(mine, theirs, atol=1e-5)
+
+    def test_resampled_copy_keeps_the_field_close(self):
+        # Half resolution of a smooth field: the features move little against their spread.
+        scene = ndc_scene()
+        teacher = GridTeacher(TINY_GRID, scene, seed=0).eval()
+        with torch.no_grad():
+            for p in teacher.grid_parameters():   # a smooth ramp along every axis
+                p.copy_(torch.linspace(-1, 1, p.shape[0])[(...,) + (None,) * (p.dim() - 1)]
+                        .expand_as(p))
+        student = vm_student(scene, teacher, res_scale=0.5)
+        x = (torch.rand(500, 3) * 2 - 1) * torch.tensor(teacher.config["box"])
+        with torch.no_grad():
+            err = (student.grid(x) - teacher_features(teacher, x)).abs().max()
+            spread = teacher_features(teacher, x).std()
+        assert err < 0.05 * spread
+
+    def test_gradients_reach_every_table_and_the_mlp(self):
+        scene = ndc_scene()
+        student = vm_student(scene, textured_teacher(scene)).train()
+        o, d = ox.parity_rays(scene, 64)
+        out = student(torch.from_numpy(o), torch.from_numpy(d), jitter=True)
+        out["rgb"].sum().backward()
+        for name, p in student.named_parameters():
+            assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert student.grid.app.planes[0].grad.abs().sum() > 0
+        assert student.grid.density.lines[0].grad.abs().sum() > 0
+
+    def test_gradient_of_the_lookup_matches_autograd_of_gather(self):
+        # The training lookup (embedding_bag with its own backward) against plain indexing.
+        scene = ndc_scene()
+        grid = vm_student(scene, textured_teacher(scene)).grid
+        x = (torch.rand(200, 3) * 2 - 1) * torch.tensor([1.6, 1.6, 1.0])
+        weight = torch.randn(1 + TINY_GRID["app_dim"], 200)
+        (grid(x) * weight).sum().backward()
+        ours = [p.grad.clone() for p in grid.parameters()]
+        grid.zero_grad()
+
+        def gather_rows(table, ind, w):
+            return (table[ind] * w[..., None]).sum(1)
+
+        from nerdf.train import grid_teacher
+        original = grid_teacher._weighted_rows
+        grid_teacher._weighted_rows = gather_rows
+        try:
+            (grid(x) * weight).sum().backward()
+        finally:
+            grid_teacher._weighted_rows = original
+        for a, p in zip(ours, grid.parameters()):
+            assert torch.allclose(a, p.grad, atol=1e-4)
+
+
+class TestExceptions:
+    """What cannot be copied is refused with a message naming the cause."""
+
+    def test_non_grid_teacher_refused(self, tiny_forward):
+        _, analytic = tiny_forward
+        with pytest.raises(ValueError, match="grid teacher"):
+            vm_config_from_teacher(analytic)
+
+    def test_config_without_vm_refused(self):
+        with pytest.raises(ValueError, match="vm config"):
+            StudentConfig(**TINY, grid="vm")
+        with pytest.raises(ValueError, match="missing"):
+            StudentConfig(**TINY, grid="vm", vm={"res": [4, 4, 4]})
+
+    @pytest.mark.parametrize("scale", [0.0, 1.5, -1])
+    def test_bad_scale_refused(self, scale):
+        with pytest.raises(ValueError, match="--vm-scale"):
+            vm_config_from_teacher(textured_teacher(ndc_scene()), scale)
+
+
+class TestRoundTrip:
+    """Export parity and the checkpoint: the copied grid travels in one graph."""
+
+    @pytest.mark.parametrize("head", ["fourier", "rgb"])
+    def test_export_parity(self, tmp_path, head):
+        scene = ndc_scene()
+        student = vm_student(scene, textured_teacher(scene), head=head)
+        report = ox.export_student(student, tmp_path / "scene.onnx", bench=False)
+        assert report["parity_max_abs"] <= ox.PARITY_TOL
+        ops = ox.op_histogram(__import__("onnx").load(str(tmp_path / "scene.onnx")))
+        assert ops.get("Gather", 0) > 0 and "Loop" not in ops
+
+    def test_checkpoint_round_trip(self, tmp_path):
+        from test_export import write_checkpoint
+        scene = ndc_scene()
+        student = vm_student(scene, textured_teacher(scene))
+        path = write_checkpoint(tmp_path / "s.pt", student)
+        again, _ = load_student(path)
+        o, d = ox.parity_rays(scene, 32)
+        with torch.no_grad():
+            a = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
+            b = again(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
+        assert torch.equal(a, b)
+        assert again.config.vm == student.config.vm
+
+
+class TestCommandLine:
+    """nerdf-train student --grid vm copies a teacher checkpoint; nerdf-export ships it."""
+
+    def test_train_and_export(self, tmp_path, tiny_forward, scene_cache, capsys):
+        dataset, _ = tiny_forward
+        teacher = textured_teacher(dataset.scene)
+        save_checkpoint(tmp_path / "t.pt", build_checkpoint(
+            "teacher", dict(teacher.config), dataset.scene.to_dict(), teacher.state_dict()))
+        size = f"{SCENE_TINY['width']}x{SCENE_TINY['height']}"
+        code = train_main(["student", "--teacher", str(tmp_path / "t.pt"), "--data",
+                           "builtin:forward", "--cache", str(scene_cache), "--scene-views",
+                           str(SCENE_TINY["n_views"]), "--scene-size", size, "--grid", "vm",
+                           "--depth", "2", "--width", "32", "--K", "4", "--samples", "16",
+                           "--steps", "3", "--batch", "64", "--quiet", "--eval-every", "0",
+                           "-o", str(tmp_path / "s.pt")])
+        assert code == 0, capsys.readouterr().err
+        student, ckpt = load_student(tmp_path / "s.pt")
+        assert student.config.grid == "vm" and student.config.vm["res"] == TINY_GRID["res_final"]
+        assert student.config.grid_lr_scale == 10.0   # the fine-tune rate, not planes' 50
+        # Three steps of fine-tuning keep the tables near the teacher's.
+        x = (torch.rand(300, 3) * 2 - 1) * torch.tensor(teacher.config["box"])
+        with torch.no_grad():
+            drift = (student.grid(x) - teacher_features(teacher, x)).abs().mean()
+            spread = teacher_features(teacher, x).abs().mean()
+        assert drift < 0.2 * spread
+        from nerdf.export.cli import main as export_main
+        assert export_main([str(tmp_path / "s.pt"), "-o", str(tmp_path / "s.onnx")]) == 0
+        assert (tmp_path / "s.onnx").exists()
+
+    def test_analytic_teacher_refused(self, tmp_path, capsys):
+        code = train_main(["student", "--scene", "builtin:forward", "--grid", "vm", "--steps", "1",
+                           "-o", str(tmp_path / "s.pt")])
+        assert code == 2
+        assert "grid teacher" in capsys.readouterr().err
+        assert not (tmp_path / "s.pt").exists()

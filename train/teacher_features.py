@@ -1,0 +1,139 @@
+"""The teacher's own factorised field as the student's path-point features (``--grid vm``).
+
+A planes student (train/feature_grid.py) starts from random texels and must re-learn, at a third
+of the resolution and through a sum of planes, what the grid teacher (train/grid_teacher.py)
+already holds as products of planes and lines. This grid is a copy of the teacher's: the same VM
+factorisation, resolution and components, with its density and appearance tables and its
+appearance basis loaded from the teacher checkpoint (``init_from_teacher``), then fine-tuned with
+the student. For each path point p(s_n) (model space, the box of the teacher) it gives
+
+    f_0(p) = log(1 + sigma_T(p))          the teacher's density, compressed (sigma_T >= 0)
+    f_1..A(p) = B a(p)                     the teacher's appearance features (A = app_dim)
+
+so the student's MLP only has to learn how features along a ray integrate into colour, depth and
+the Fourier series, not where the texture is. It stays one MLP evaluation per ray; the lookups
+are 4 (plane) + 2 (line) taps per component and point, exported as Gather and weighted sums (see
+grid_teacher._weighted_rows), and the tables travel in the graph as initializers.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from nerdf.train.grid_teacher import VMGrid
+
+# What a vm grid's config holds (a plain dict in the student's config and checkpoint).
+VM_KEYS = ("res", "n_density", "n_app", "app_dim", "box", "density_shift", "density_scale")
+
+
+def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0) -> dict[str, Any]:
+    """The vm grid config that copies ``teacher`` (a GridTeacher) at res_scale x its resolution.
+
+    Raises ValueError when the teacher is not a factorised grid (an analytic field or a NeRF MLP
+    has no tables to copy).
+    """
+    cfg = getattr(teacher, "config", None)
+    if not isinstance(cfg, dict) or cfg.get("type") != "grid":
+        raise ValueError("--grid vm copies the teacher's factorised grid: it needs a grid teacher "
+                         "checkpoint (nerdf-train teacher --model grid)")
+    if not 0.0 < res_scale <= 1.0:
+        raise ValueError(f"--vm-scale must be in (0, 1], got {res_scale}")
+    res = [max(2, int(round(r * res_scale))) for r in cfg["res"]]
+    return {"res": res, "n_density": [int(c) for c in cfg["n_density"]],
+            "n_app": [int(c) for c in cfg["n_app"]], "app_dim": int(cfg["app_dim"]),
+            "box": [float(b) for b in cfg["box"]], "density_shift": float(cfg["density_shift"]),
+            "density_scale": float(cfg["density_scale"])}
+
+
+def check_vm_config(vm: Any) -> None:
+    """ValueError naming the field when ``vm`` is not a complete vm grid config."""
+    if not isinstance(vm, dict):
+        raise ValueError("student grid 'vm' needs its vm config (a dict), got "
+                         f"{type(vm).__name__}")
+    missing = [k for k in VM_KEYS if k not in vm]
+    if missing:
+        raise ValueError(f"student vm config is missing {missing}")
+    for key in ("res", "n_density", "n_app", "box"):
+        value = vm[key]
+        if not isinstance(value, (list, tuple)) or len(value) != 3 or min(value) <= 0:
+            raise ValueError(f"student vm {key} must be 3 positive numbers, got {value!r}")
+    if min(vm["res"]) < 2 or int(vm["app_dim"]) < 1:
+        raise ValueError("student vm res must be >= 2 and app_dim >= 1")
+
+
+class TeacherFieldGrid(nn.Module):
+    """The teacher's VM density and appearance grids; forward(points [P, 3]) -> [1 + A, P].
+
+    Args:
+        vm: plain dict with VM_KEYS (``vm_config_from_teacher``). Tables start random here;
+            ``init_from_teacher`` loads the teacher's.
+    """
+
+    def __init__(self, vm: dict[str, Any]) -> None:
+        super().__init__()
+        check_vm_config(vm)
+        res = [int(r) for r in vm["res"]]
+        self.density = VMGrid(res, vm["n_density"], 0.1)
+        self.app = VMGrid(res, vm["n_app"], 0.1)
+        self.basis = nn.Linear(sum(int(c) for c in vm["n_app"]), int(vm["app_dim"]), bias=False)
+        self.inv_box = tuple(1.0 / float(b) for b in vm["box"])   # Python floats: graph constants
+        self.shift = float(vm["density_shift"])
+        self.scale = float(vm["density_scale"])
+        self.app_dim = int(vm["app_dim"])
+        self.n_components = sum(vm["n_density"]) + sum(vm["n_app"])
+
+    @property
+    def out_channels(self) -> int:
+        """Features per point: log(1 + sigma) and the A appearance features."""
+        return 1 + self.app_dim
+
+    def forward(self, points: Tensor) -> Tensor:
+        """Channel-major features of model-space points.
+
+        Args:
+            points: [P, 3] model-space points; outside the box they take the box's border value.
+        Returns:
+            [1 + A, P]: row 0 is log(1 + sigma_T), rows 1..A the appearance features.
+        """
+        u = torch.stack([points[:, i] * self.inv_box[i] for i in range(3)], dim=-1)
+        u = torch.clamp(u, -1.0, 1.0)
+        raw = self.density(u, sum_all=True)                                   # [P]
+        sigma = F.softplus(raw + self.shift) * self.scale
+        app = self.basis(self.app(u))                                         # [P, A]
+        return torch.cat([torch.log1p(sigma)[:, None], app], dim=-1).t()
+
+    def macs_per_point(self) -> int:
+        """Per point and component: 4 plane taps, 2 line taps and the plane-line product; the
+        appearance basis (sum n_app x A); the density sum and activation are ignored."""
+        n_app = sum(p.shape[-1] for p in self.app.planes)
+        return 7 * self.n_components + n_app * self.app_dim
+
+    def table_bytes(self, bytes_per_value: int = 4) -> int:
+        """Bytes of the density and appearance tables (what the graph carries)."""
+        return bytes_per_value * sum(p.numel() for p in
+                                     list(self.density.parameters()) + list(self.app.parameters()))
+
+
+@torch.no_grad()
+def init_from_teacher(grid: TeacherFieldGrid, teacher: Any) -> None:
+    """Load a GridTeacher's density and appearance tables (resampled to the grid's resolution,
+    corners aligned, as the teacher's own upsampling does) and its appearance basis."""
+    vm_config_from_teacher(teacher)   # a clear error for a teacher without tables
+    target = [int(p) for p in (grid.density.lines[2].shape[0], grid.density.lines[1].shape[0],
+                               grid.density.lines[0].shape[0])]
+    for name in ("density", "app"):
+        source = copy.deepcopy(getattr(teacher, name)).cpu()
+        if [int(r) for r in teacher.config["res"]] != target:
+            source.resized(target)
+        mine = getattr(grid, name)
+        for mine_p, theirs in zip(list(mine.parameters()), list(source.parameters())):
+            if mine_p.shape != theirs.shape:
+                raise ValueError(f"vm grid {name}: teacher table {tuple(theirs.shape)} does not "
+                                 f"fit the student's {tuple(mine_p.shape)}")
+            mine_p.copy_(theirs)
+    grid.basis.weight.copy_(teacher.basis.weight)
