@@ -213,6 +213,11 @@ class TestCommandLine:
         student, ckpt = load_student(tmp_path / "s.pt")
         assert student.config.grid == "vm" and student.config.vm["res"] == TINY_GRID["res_final"]
         assert student.config.grid_lr_scale == 10.0   # the fine-tune rate, not planes' 50
+        metrics = json.loads((tmp_path / "s.pt.metrics.json").read_text())
+        held = metrics["held_out"]   # the student's geometry against its teacher's, per view too
+        assert np.isfinite(held["disparity_error_vs_teacher"])
+        assert np.isfinite(held["depth_abs_rel_vs_teacher"])
+        assert "disparity_error_vs_teacher" in metrics["per_view"][0]
         # Three steps of fine-tuning keep the tables near the teacher's.
         x = (torch.rand(300, 3) * 2 - 1) * torch.tensor(teacher.config["box"])
         with torch.no_grad():
@@ -229,3 +234,21 @@ class TestCommandLine:
         assert code == 2
         assert "grid teacher" in capsys.readouterr().err
         assert not (tmp_path / "s.pt").exists()
+
+
+class TestDepthAgainstTeacher:
+    """train.evaluation.depth_errors: the depth measure on captures without ground truth."""
+
+    def test_identical_maps_score_zero_and_known_offsets(self):
+        from nerdf.train.evaluation import depth_errors
+        ref = np.full((4, 5), 2.0, np.float32)
+        assert depth_errors(ref, ref, near=1.0) == {"abs_rel": 0.0, "disparity_mae": 0.0}
+        err = depth_errors(np.full_like(ref, 4.0), ref, near=1.0)
+        assert err["abs_rel"] == pytest.approx(1.0) and err["disparity_mae"] == pytest.approx(0.25)
+
+    def test_invalid_reference_pixels_skipped(self):
+        from nerdf.train.evaluation import depth_errors
+        ref = np.array([[2.0, np.inf, 0.0, np.nan]], np.float32)
+        err = depth_errors(np.full_like(ref, 2.0), ref, near=1.0)
+        assert err == {"abs_rel": 0.0, "disparity_mae": 0.0}
+        assert np.isnan(depth_errors(ref[:, 1:], ref[:, 1:], 1.0)["abs_rel"])

@@ -79,7 +79,7 @@ def teacher_held_out(teacher, held_out: HeldOut) -> dict:
     device = teacher_device(teacher)
     try:
         return evaluate_views(lambda o, d: teacher.render(o.to(device), d.to(device)),
-                              held_out.cameras, held_out.images)
+                              held_out.cameras, held_out.images, keep_depths=True)
     except (AttributeError, TypeError):  # a teacher that cannot render whole views
         return {}
 
@@ -239,12 +239,15 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         over = (total is not None and step >= total) or (budget_s is not None and elapsed() >= budget_s)
         return broadcast_flag(dist, over)
 
-    def score(n_views: int | None) -> dict:
+    def score(n_views: int | None, teacher_depths: list | None = None) -> dict:
         student.eval()
         views = len(held_out.cameras) if n_views is None else min(n_views, len(held_out.cameras))
-        depths = held_out.depths[:views] if held_out.depths is not None and student_config.head == "fourier" else None
+        fourier = student_config.head == "fourier"   # NeLF renders no depth
+        depths = held_out.depths[:views] if held_out.depths is not None and fourier else None
         result = evaluate_views(lambda o, d: student(o.to(device), d.to(device)), held_out.cameras[:views],
-                                held_out.images[:views], depths)
+                                held_out.images[:views], depths,
+                                reference_depths=teacher_depths if fourier else None,
+                                near=float(scene.near))
         student.train()
         return result
 
@@ -314,13 +317,15 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         finally:
             source.stop()
     train_seconds = elapsed()
-    final = score(None) if dist.is_main else {}
     if teacher_psnr is not None:
         teacher_score = {"psnr": float(teacher_psnr)}
     elif dist.is_main and cfg.score_teacher:
         teacher_score = teacher_held_out(teacher, held_out)
     else:
         teacher_score = {}
+    # The teacher's depth maps: how close the student's rendered geometry is to what it learns
+    # from (real captures have no ground-truth depth).
+    final = score(None, teacher_score.pop("depth_maps", None)) if dist.is_main else {}
     gap = (final["psnr"] - teacher_score["psnr"]) if teacher_score.get("psnr") is not None else None
     metrics = {
         "kind": "student", "head": student_config.head, "steps": step,

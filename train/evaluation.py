@@ -44,15 +44,39 @@ def ssim(pred: np.ndarray, target: np.ndarray) -> float:
     return float(value.mean())
 
 
+def depth_errors(depth: np.ndarray, reference: np.ndarray, near: float) -> dict[str, float]:
+    """Depth [H, W] (world t) against a reference depth map of the same view.
+
+    Returns {"abs_rel": mean |t - t_ref| / t_ref, "disparity_mae": mean |near / t - near / t_ref|};
+    the disparity error weighs near surfaces most and stays bounded where a forward-facing
+    capture's background recedes to infinity (NDC s = 1 - near / z). Pixels whose reference is
+    not a positive finite depth are skipped.
+    """
+    valid = np.isfinite(reference) & (reference > 0) & np.isfinite(depth) & (depth > 0)
+    if not valid.any():
+        return {"abs_rel": float("nan"), "disparity_mae": float("nan")}
+    t, ref = depth[valid], reference[valid]
+    return {"abs_rel": float(np.mean(np.abs(t - ref) / ref)),
+            "disparity_mae": float(np.mean(np.abs(near / t - near / ref)))}
+
+
 def evaluate_views(render: RenderFn, cameras: list[Camera], images: np.ndarray,
-                   depths: np.ndarray | None = None, chunk: int = 8192) -> dict:
+                   depths: np.ndarray | None = None, chunk: int = 8192,
+                   reference_depths: list[np.ndarray] | None = None, near: float = 1.0,
+                   keep_depths: bool = False) -> dict:
     """Score renders of held-out cameras against their images (and depths when given).
 
+    Args:
+        depths: ground-truth depth maps [n, H, W] (built-in scenes) -> "depth_abs_rel".
+        reference_depths: another renderer's depth maps of the same views (the teacher's, on a
+            real capture without ground truth) -> "depth_abs_rel_vs_teacher" and
+            "disparity_error_vs_teacher" (``depth_errors`` with ``near``).
+        keep_depths: also return this renderer's depth maps under "depth_maps" (not per view).
     Returns:
-        {"psnr", "ssim", "depth_abs_rel" (if depths), "per_view": [...], "n_views"}; PSNR is the
+        {"psnr", "ssim", the depth errors asked for, "per_view": [...], "n_views"}; PSNR is the
         mean of per-view PSNRs, as NeRF papers report it.
     """
-    per_view = []
+    per_view, depth_maps = [], []
     for i, cam in enumerate(cameras):
         out = render_camera(render, cam, chunk)
         row = {"psnr": psnr(out["rgb"], images[i]), "ssim": ssim(out["rgb"], images[i])}
@@ -60,6 +84,15 @@ def evaluate_views(render: RenderFn, cameras: list[Camera], images: np.ndarray,
             gt = depths[i]
             valid = np.isfinite(gt) & (gt > 0)
             row["depth_abs_rel"] = float(np.mean(np.abs(out["depth"][valid] - gt[valid]) / gt[valid]))
+        if reference_depths is not None:
+            err = depth_errors(out["depth"], reference_depths[i], near)
+            row["depth_abs_rel_vs_teacher"] = err["abs_rel"]
+            row["disparity_error_vs_teacher"] = err["disparity_mae"]
+        if keep_depths:
+            depth_maps.append(out["depth"])
         per_view.append(row)
     summary = {k: float(np.mean([r[k] for r in per_view])) for k in per_view[0]}
-    return {**summary, "n_views": len(per_view), "per_view": per_view}
+    result = {**summary, "n_views": len(per_view), "per_view": per_view}
+    if keep_depths:
+        result["depth_maps"] = depth_maps
+    return result
