@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "auto: int8 only where it is faster on this CPU and loses <= 0.3 dB "
                         "(measured here, recorded in the metadata as precision_choice), or fp16 "
                         "for GPU providers (parity <= 1e-3)")
+    p.add_argument("--tables", choices=["fp32", "fp16", "int8", "auto"], default="fp32",
+                   help="how a --grid vm student's feature tables are stored in the graph: fp32 "
+                        "(default), fp16, int8 (one scale per column), or auto: the most compact "
+                        "that loses <= 0.1 dB (against --data's images, else vs fp32 renders)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript",
                    help="torch exporter: torchscript (default; dynamo if tracing fails) or "
@@ -155,6 +159,14 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f"  int8: {where}"
                      f"{'per-channel' if q['per_channel'] else 'per-tensor'}) rgb max abs "
                      f"{q['rgb_max_abs']:.2g}, mean {q['rgb_mean_abs']:.2g}{psnr}")
+    if "tables" in report:
+        t = report["tables"]
+        tried = "; ".join(
+            f"{fmt} {v['bytes_after'] / 1e6:.1f} MB, "
+            + (f"loss {v['psnr_loss_db']:.3f} dB" if v["psnr_loss_db"] is not None
+               else f"{v['psnr_vs_fp32_db']:.1f} dB vs fp32")
+            for fmt, v in t["tried"].items())
+        lines.append(f"  tables: {t['format']} ({t['rule']}; {tried})")
     if "triton" in report:
         lines.append(f"  triton: model repository entry {report['triton']} (config.pbtxt, "
                      f"1/model.onnx)")
@@ -197,7 +209,7 @@ def _export(args: argparse.Namespace) -> int:
     try:
         report = export(module, out, opset=args.opset, int8=args.int8, held_out_rays=held_out,
                         bench=not args.no_bench, exporter=args.exporter,
-                        precision=args.precision)
+                        precision=args.precision, tables=args.tables)
     except OSError as err:  # full disk, size limit: the exporter's own message names a temp file
         raise OSError(f"{out}: cannot write the model ({err.strerror or err}); nothing was "
                       f"written") from None

@@ -41,6 +41,9 @@ from nerdf.runtime.model import run_rays, session_options
 from nerdf.runtime.timing import best_of
 from nerdf.runtime.upsampling import HALO, frame_rays
 
+from nerdf.export.tables import (TABLE_FORMATS, TABLE_LOSS_DB, TABLE_VS_FP32_DB, compress_tables,
+                                 table_initializers)
+
 PARITY_TOL = 1e-4        # fp32 max |rgb_onnx - rgb_torch| allowed (DESIGN section 3)
 PARITY_RAYS = 4096
 TRACE_RAYS = 64
@@ -624,7 +627,8 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
                   int8: bool = False, held_out_rays: Any = None, *, int8_path: str | Path | None = None,
                   n_parity_rays: int = PARITY_RAYS, bench: bool = True, seed: int = 0,
                   tolerance: float = PARITY_TOL, optimize: bool = True,
-                  exporter: str = "torchscript", precision: str = "fp32") -> dict[str, Any]:
+                  exporter: str = "torchscript", precision: str = "fp32",
+                  tables: str = "fp32") -> dict[str, Any]:
     """Export any module with forward(rays_o, rays_d) -> dict(rgb, depth, opacity) to ONNX.
 
     Args:
@@ -643,6 +647,9 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
             "auto" (choose_precision: int8 where it is faster on this CPU and within
             PRECISION_LOSS_DB; the measurement is kept in the metadata as "precision_choice"),
             or "fp16" (for GPU providers; parity within PARITY_TOL_FP16).
+        tables: how feature tables (Gather sources, a ``--grid vm`` student's) are stored:
+            "fp32", "fp16", "int8" (export/tables.py), or "auto": the most compact whose PSNR
+            loss is at most TABLE_LOSS_DB (``choose_tables``; recorded as "tables").
     Returns:
         report dict: path, size_mb, parity (errors on random / held-out rays), int8 (errors, PSNR
         loss, path), ops (op histogram), ops_optimized, audit, flops_per_ray, params, fps.
@@ -653,6 +660,11 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
     out_path = Path(out_path)
     if precision not in PRECISIONS:
         raise ExportError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if tables not in TABLE_FORMATS:
+        raise ExportError(f"tables must be one of {', '.join(TABLE_FORMATS)}, got {tables!r}")
+    if tables != "fp32" and precision == "fp16":
+        raise ExportError("--tables applies to fp32 and int8 graphs; an fp16 graph stores its "
+                          "tables in fp16 already")
     scene = _as_scene(meta["scene"])
     module = module.float().eval()
     if not out_path.parent.is_dir():
@@ -698,8 +710,13 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
             raise ExportError(f"{out_path}: ONNX/PyTorch rgb parity {worst:.3g} exceeds "
                               f"{tolerance:g} ({parity}); nothing written")
 
-        # The final file carries its own measured parity.
+        # The final file carries its own measured parity (of the fp32 graph, before any
+        # compact tables: their cost is measured as a PSNR loss instead).
         _set_metadata(model, _full_metadata(meta, module, exporter, opset, "fp32", worst))
+        table_report = None
+        if tables != "fp32" and table_initializers(model):
+            model, table_report = choose_tables(model, tables, renders, tmp)
+            _set_metadata(model, {**_metadata_dict(model), "tables": table_report})
         _save(model, tmp)
         report: dict[str, Any] = {
             "path": str(out_path), "exporter": exporter, "opset": opset,
@@ -708,6 +725,8 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
             "parity_tolerance": tolerance, "ops": op_histogram(model), "audit": graph_audit(model),
             "ops_optimized": optimized_histogram(tmp),
         }
+        if table_report is not None:
+            report["tables"] = table_report
 
         final_int8 = None
         tmp8 = None
@@ -751,6 +770,50 @@ def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path,
     finally:
         for p in tmp_files:
             p.unlink(missing_ok=True)
+
+
+def _psnr_loss(renders: list, outs: list[dict]) -> tuple[float | None, float | None]:
+    """(mean PSNR loss against the images of the views that have one, mean PSNR against the
+    fp32 renders of those that do not) of ``outs``, one per ``renders`` entry; None if none."""
+    loss, vs_fp32 = [], []
+    for (view, _, fp32), out in zip(renders, outs):
+        if view["image"] is not None:
+            img = view["image"]
+            loss.append(psnr(_as_image(fp32["rgb"], img.shape), img)
+                        - psnr(_as_image(out["rgb"], img.shape), img))
+        else:
+            vs_fp32.append(psnr(out["rgb"], fp32["rgb"]))
+    return (float(np.mean(loss)) if loss else None,
+            float(np.mean(vs_fp32)) if vs_fp32 else None)
+
+
+def choose_tables(model: onnx.ModelProto, tables: str, renders: list, tmp: Path
+                  ) -> tuple[onnx.ModelProto, dict]:
+    """Store the feature tables of ``model`` as asked ("fp16" / "int8"), or for "auto" as the most
+    compact format that costs at most TABLE_LOSS_DB: against the held-out images where the views
+    have them, else by matching the fp32 renders to TABLE_VS_FP32_DB. Each candidate is scored on
+    the parity views through a real onnxruntime session. Returns (model to ship, report)."""
+    candidates = ("int8", "fp16") if tables == "auto" else (tables,)
+    tried = {}
+    for fmt in candidates:
+        small, sizes = compress_tables(model, fmt)
+        probe = tmp.with_name(tmp.name + f".{fmt}")
+        try:
+            _save(small, probe)
+            sess = cpu_session(probe)
+            outs = [run_session(sess, v["rays_o"], v["rays_d"]) for v, _, _ in renders]
+        finally:
+            probe.unlink(missing_ok=True)
+        loss, vs_fp32 = _psnr_loss(renders, outs)
+        ok = (loss <= TABLE_LOSS_DB) if loss is not None else (vs_fp32 >= TABLE_VS_FP32_DB)
+        tried[fmt] = {"psnr_loss_db": loss, "psnr_vs_fp32_db": vs_fp32, "within": bool(ok),
+                      **sizes}
+        if tables != "auto" or ok:
+            rule = ("asked for (--tables)" if tables != "auto" else
+                    f"most compact within {TABLE_LOSS_DB} dB")
+            return small, {"format": fmt, "rule": rule, "tried": tried}
+    return model, {"format": "fp32", "rule": f"no compact format within {TABLE_LOSS_DB} dB",
+                   "tried": tried}
 
 
 def _metadata_dict(model: onnx.ModelProto) -> dict[str, Any]:
@@ -873,22 +936,13 @@ def _export_int8(model: onnx.ModelProto, meta: dict, module: nn.Module, exporter
         tmp8.unlink(missing_ok=True)
         raise ExportError(f"{final}: the int8 model gives non-finite outputs")
 
-    loss, vs_fp32 = [], []
-    for (view, _, fp32), out8 in zip(renders, best["outs"]):
-        if view["image"] is not None:
-            img = view["image"]
-            shape = img.shape
-            loss.append(psnr(_as_image(fp32["rgb"], shape), img)
-                        - psnr(_as_image(out8["rgb"], shape), img))
-        else:
-            vs_fp32.append(psnr(out8["rgb"], fp32["rgb"]))
+    loss, vs_fp32 = _psnr_loss(renders, best["outs"])
     report = {
         "path": str(final), "per_channel": best_pc,
         "rgb_max_abs": worst, "rgb_mean_abs": best["mean"],
         "per_tensor_mean_abs": candidates[False]["mean"],
         "per_channel_mean_abs": candidates[True]["mean"],
-        "psnr_loss_db": float(np.mean(loss)) if loss else None,
-        "psnr_vs_fp32_db": float(np.mean(vs_fp32)) if vs_fp32 else None,
+        "psnr_loss_db": loss, "psnr_vs_fp32_db": vs_fp32,
     }
     int8_model = onnx.load(str(tmp8))
     _set_metadata(int8_model, {**_full_metadata(meta, module, exporter, opset, "int8", worst),
