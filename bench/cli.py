@@ -46,10 +46,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", help="builtin:forward or builtin:orbit (distilled from the exact "
                    "analytic field)")
     p.add_argument("-o", "--output", type=Path, required=True, help="output folder")
-    p.add_argument("--suite", choices=("speed", "stability"), default="speed",
+    p.add_argument("--suite", choices=("speed", "stability", "training"), default="speed",
                    help="speed: PSNR against FPS of every method (default); stability: where "
                    "view synthesis breaks (bench/stability.py; DATA is then a real capture "
-                   "scored alongside the built-in cases)")
+                   "scored alongside the built-in cases); training: held-out PSNR against "
+                   "CPU-minutes for teacher, NeRDF and NeLF (bench/training_chart.py)")
+    train = p.add_argument_group("--suite training")
+    train.add_argument("--student-size", default=None,
+                       help="DxW of both students (default 8x384, --quick 2x32)")
+    train.add_argument("--student-grid", choices=("none", "planes", "vm"), default=None,
+                       help="the students' features (default vm with a grid teacher, else planes)")
     stab = p.add_argument_group("--suite stability")
     stab.add_argument("--seeds", type=int, default=None, help="seeds per case (default 3)")
     stab.add_argument("--sparse", default=None, help="training-view counts of the sparse cases "
@@ -182,6 +188,10 @@ def run(args) -> int:
         from nerdf.bench.stability import run_stability
 
         return run_stability(args, log)
+    if args.suite == "training":
+        from nerdf.bench.training_chart import run_training
+
+        return run_training(args, log)
     return sweep.run(args, settings_from_args(args))
 
 

@@ -193,7 +193,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     pixels = PixelBatches(train_cameras, train_images, cfg.seed, dist.rank) if cfg.finetune > 0 else None
     finetune_steps = 0
     jitter = torch.Generator(device=device).manual_seed(cfg.seed * 1000 + dist.rank + 7)
-    step, elapsed_before, history = 0, 0.0, []
+    step, elapsed_before, cpu_before, history = 0, 0.0, 0.0, []
 
     if resume and out_path.exists():
         ckpt = load_checkpoint(out_path, kind="student")
@@ -205,6 +205,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         # "train_state": the key of checkpoints written before build_checkpoint
         run_state = ckpt.get("train") or ckpt["train_state"]
         step, elapsed_before = int(ckpt["step"]), float(run_state["elapsed"])
+        cpu_before = float(run_state.get("cpu_elapsed", 0.0))
         history = list(ckpt["metrics"].get("history", []))
         source.load_state(ckpt["rng"]["source"], log)
         jitter.set_state(ckpt["rng"]["jitter"])
@@ -222,14 +223,16 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             "student", {"type": "student", **student_config.to_dict()}, scene.to_dict(),
             student.state_dict(), optimizer=optimiser.state_dict(), step=step,
             metrics={**metrics, "history": history},
-            train={"elapsed": elapsed(), "config": cfg.to_dict()},
+            train={"elapsed": elapsed(), "cpu_elapsed": cpu_elapsed(), "config": cfg.to_dict()},
             rng={"source": source.state(), "jitter": jitter.get_state(),
                  "torch": torch.get_rng_state(),
                  "pixels": pixels.generator.get_state() if pixels is not None else None}))
 
     use_bf16 = mixed_precision(device, cfg.bf16)  # in the metrics file
-    start = time.monotonic()
+    start, cpu_start = time.monotonic(), time.process_time()
     elapsed = lambda: elapsed_before + time.monotonic() - start
+    # CPU time of the whole process (the teacher thread included): the training chart's clock.
+    cpu_elapsed = lambda: cpu_before + time.process_time() - cpu_start
     budget_s = cfg.minutes * 60.0 if cfg.minutes else None
     total = cfg.steps
     last_loss, step_times = float("nan"), []
@@ -307,7 +310,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
                                            "it/s": f"{rate:.1f}"})
                 if cfg.eval_every and step % cfg.eval_every == 0 and dist.is_main:
                     ev = score(cfg.eval_views)
-                    history.append({"step": step, "seconds": round(elapsed(), 1), "psnr": ev["psnr"]})
+                    history.append({"step": step, "seconds": round(elapsed(), 1),
+                                    "cpu_seconds": round(cpu_elapsed(), 1), "psnr": ev["psnr"]})
                 if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
                     checkpoint({"loss": last_loss})
             if stop_requested():
@@ -316,7 +320,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
                                           f"that step (continue with --resume)")
         finally:
             source.stop()
-    train_seconds = elapsed()
+    train_seconds, train_cpu_seconds = elapsed(), cpu_elapsed()
     if teacher_psnr is not None:
         teacher_score = {"psnr": float(teacher_psnr)}
     elif dist.is_main and cfg.score_teacher:
@@ -329,7 +333,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     gap = (final["psnr"] - teacher_score["psnr"]) if teacher_score.get("psnr") is not None else None
     metrics = {
         "kind": "student", "head": student_config.head, "steps": step,
-        "wall_seconds": round(train_seconds, 2), "precision": "bf16" if use_bf16 else "fp32",
+        "wall_seconds": round(train_seconds, 2), "cpu_seconds": round(train_cpu_seconds, 2),
+        "precision": "bf16" if use_bf16 else "fp32",
         "device": str(device),
         "step_ms_median": round(1000 * float(np.median(step_times)), 2) if step_times else None,
         "final_loss": last_loss, "grad_norm_max": grad_max, "clipped_steps": clipped,
