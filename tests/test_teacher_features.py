@@ -124,6 +124,23 @@ class TestCopy:
         assert student.grid.app.planes[0].grad.abs().sum() > 0
         assert student.grid.density.lines[0].grad.abs().sum() > 0
 
+    def test_frozen_grid_keeps_the_teachers_tables(self):
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        student = vm_student(scene, teacher, grid_lr_scale=0.0).train()
+        groups = student.parameter_groups()
+        assert len(groups) == 1   # the MLP only
+        grid_ids = {id(p) for p in student.grid.parameters()}
+        assert not grid_ids & {id(p) for p in groups[0]["params"]}
+        opt = torch.optim.Adam(groups, lr=1e-2)
+        o, d = ox.parity_rays(scene, 64)
+        student(torch.from_numpy(o), torch.from_numpy(d))["rgb"].sum().backward()
+        opt.step()
+        assert all(p.grad is None for p in student.grid.parameters())
+        x = (torch.rand(100, 3) * 2 - 1) * torch.tensor(teacher.config["box"])
+        with torch.no_grad():
+            assert torch.allclose(student.grid(x), teacher_features(teacher, x), atol=1e-5)
+
     def test_gradient_of_the_lookup_matches_autograd_of_gather(self):
         # The training lookup (embedding_bag with its own backward) against plain indexing.
         scene = ndc_scene()

@@ -125,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     grid.add_argument("--grid-lr-scale", type=float, default=None,
                       help="the grid's learning rate as a multiple of --lr (default 50 for "
                            "planes, which start random; %s for vm, a fine-tune of trained "
-                           "tables)" % VM_LR_SCALE)
+                           "tables; 0 freezes the grid)" % VM_LR_SCALE)
     s.add_argument("--batch", type=int, default=2048, help="rays per step (default 2048)")
     s.add_argument("--lr", type=float, default=5e-4, help="learning rate (default 5e-4)")
     s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
@@ -256,8 +256,9 @@ def _check_grid_flags(args) -> None:
                          f"a finest level above {MAX_GRID_RES}")
     if args.grid_channels < 1:
         raise ValueError(f"--grid-channels must be >= 1, got {args.grid_channels}")
-    if not (args.grid_lr_scale > 0 and args.grid_lr_scale < float("inf")):
-        raise ValueError(f"--grid-lr-scale must be a positive number, got {args.grid_lr_scale}")
+    if not (args.grid_lr_scale >= 0 and args.grid_lr_scale < float("inf")):
+        raise ValueError(f"--grid-lr-scale must be a number >= 0 (0 freezes the grid), got "
+                         f"{args.grid_lr_scale}")
 
 
 def run_student(args) -> int:

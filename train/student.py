@@ -85,8 +85,9 @@ class StudentConfig:
                 raise ValueError(f"student {key} must be >= {low}, got {getattr(self, key)}")
         if self.grid == "vm":
             check_vm_config(self.vm)
-        if not self.grid_lr_scale > 0:
-            raise ValueError(f"student grid_lr_scale must be > 0, got {self.grid_lr_scale}")
+        if not self.grid_lr_scale >= 0:
+            raise ValueError(f"student grid_lr_scale must be >= 0 (0: a frozen grid), got "
+                             f"{self.grid_lr_scale}")
         if int(self.upsample) < 1 or int(self.upsample_channels) < 1:
             raise ValueError(f"student upsample and upsample_channels must be >= 1, got "
                              f"{self.upsample} and {self.upsample_channels}")
@@ -231,12 +232,18 @@ class Student(nn.Module):
         The feature planes get their own group at ``grid_lr_scale`` x the MLP's rate: each texel
         only sees the gradient of the few points that land near it, so at the MLP's rate the
         planes would barely move in a short budget (K-planes / instant-ngp use ~1e-2). A vm grid
-        copied from the teacher is already trained: its scale is a fine-tune's (see cli_train).
+        copied from the teacher is already trained: its scale is a fine-tune's (see cli_train);
+        scale 0 freezes the grid.
         """
         if self.grid is None:
             return [{"params": list(self.parameters()), "lr_scale": 1.0}]
         grid_ids = {id(p) for p in self.grid.parameters()}
         rest = [p for p in self.parameters() if id(p) not in grid_ids]
+        if self.config.grid_lr_scale == 0:
+            # A frozen grid (a vm copy of the teacher used as it is): no gradient is computed
+            # for its tables at all (measured 1.4x faster steps, D8 W384, 16 points).
+            self.grid.requires_grad_(False)
+            return [{"params": rest, "lr_scale": 1.0}]
         return [{"params": rest, "lr_scale": 1.0},
                 {"params": list(self.grid.parameters()), "lr_scale": float(self.config.grid_lr_scale)}]
 
