@@ -468,3 +468,24 @@ class TestSamplePdf:
         spike = sample_pdf(edges[10:11], weights[10:11], comp.bin_centres(n, dtype=torch.float64)[None])
         inside = (spike >= edges[10, 7]) & (spike <= edges[10, 8])
         assert inside.float().mean() > 0.95
+
+
+class TestTotalVariationGradient:
+    """The TV prior's closed-form gradient (VMGrid.add_tv_grad) equals autograd of tv()."""
+
+    def test_matches_autograd(self):
+        from nerdf.train.grid_teacher import VMGrid
+
+        grid = VMGrid([9, 7, 5], [3, 2, 4], 1.0, torch.Generator().manual_seed(0))
+        (0.37 * grid.tv()).backward()
+        expected = [p.grad.clone() for p in grid.planes]
+        for p in grid.parameters():
+            p.grad = None
+        grid.add_tv_grad(0.37)
+        for want, p in zip(expected, grid.planes):
+            assert torch.allclose(p.grad, want, atol=1e-6, rtol=1e-5)
+        # It adds to what backward left (the colour loss's gradient), it does not replace it.
+        before = [p.grad.clone() for p in grid.planes]
+        grid.add_tv_grad(0.37)
+        for b, want, p in zip(before, expected, grid.planes):
+            assert torch.allclose(p.grad, b + want, atol=1e-6, rtol=1e-5)

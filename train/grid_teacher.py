@@ -215,6 +215,26 @@ class VMGrid(nn.Module):
             total = total + (p[1:] - p[:-1]).pow(2).mean() + (p[:, 1:] - p[:, :-1]).pow(2).mean()
         return total / len(self.planes)
 
+    @torch.no_grad()
+    def add_tv_grad(self, weight: float) -> None:
+        """Add weight * d tv() / d plane to each plane's .grad, in closed form.
+
+        For D = p[1:] - p[:-1] (n values), d mean(D^2) / dp is +2D/n on p[1:] and -2D/n on
+        p[:-1] (the same along the other axis). Written in place, this is a few passes over each
+        plane instead of autograd's graph of plane-sized temporaries: on horns' final 448^2 grids
+        (16 M numbers) the prior took a third of the teacher's step through autograd.
+        """
+        scale = 2.0 * float(weight) / len(self.planes)
+        for p in self.planes:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+            for axis in (0, 1):
+                n = p.shape[axis]
+                diff = p.narrow(axis, 1, n - 1) - p.narrow(axis, 0, n - 1)
+                diff.mul_(scale / diff.numel())
+                p.grad.narrow(axis, 1, n - 1).add_(diff)
+                p.grad.narrow(axis, 0, n - 1).sub_(diff)
+
 
 def distortion_loss(weights: Tensor, s: Tensor) -> Tensor:
     """Mean over rays of the weight-distortion prior (mip-NeRF 360) on the intervals of s:
@@ -403,6 +423,14 @@ class GridTeacher(nn.Module):
 
     def tv_loss(self) -> tuple[Tensor, Tensor]:
         return self.density.tv(), self.app.tv()
+
+    def add_tv_grad(self, density_weight: float, app_weight: float) -> None:
+        """The TV prior's gradient added after backward (VMGrid.add_tv_grad): what
+        ``density_weight * tv_d + app_weight * tv_a`` in the loss would give, cheaper."""
+        if density_weight:
+            self.density.add_tv_grad(density_weight)
+        if app_weight:
+            self.app.add_tv_grad(app_weight)
 
     @torch.no_grad()
     def upsample(self, res: list[int]) -> None:

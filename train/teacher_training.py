@@ -348,10 +348,9 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         loss = mse
         if "rgb_coarse" in out:
             loss = loss + torch.mean((out["rgb_coarse"] - target) ** 2)
-        if model_type == "grid" and (opts["tv_density"] or opts["tv_app"]) \
-                and state["step"] % opts["tv_every"] == 0:
-            tv_d, tv_a = model.tv_loss()
-            loss = loss + opts["tv_every"] * (opts["tv_density"] * tv_d + opts["tv_app"] * tv_a)
+        # The TV prior enters as its closed-form gradient after backward (not through the loss).
+        tv_step = model_type == "grid" and bool(opts["tv_density"] or opts["tv_app"]) \
+            and state["step"] % opts["tv_every"] == 0
         if model_type == "grid" and opts["distortion"]:
             from nerdf.train.grid_teacher import distortion_loss
             loss = loss + opts["distortion"] * distortion_loss(out["weights"], out["s"])
@@ -362,6 +361,9 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
                 f"good checkpoint (if any) is kept at {out_path}")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if tv_step:
+            model.add_tv_grad(opts["tv_every"] * opts["tv_density"],
+                              opts["tv_every"] * opts["tv_app"])
         _all_reduce_grads(model, world)
         optimizer.step()
         state["step"] += 1
