@@ -65,7 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     stab.add_argument("--real", action="append", default=None, metavar="DATA",
                       help="a real capture to score too (repeatable), e.g. llff_beer_360")
     stab.add_argument("--resume", action="store_true", help="keep the finished runs of an "
-                      "interrupted suite in OUTDIR (runs.jsonl; same options only)")
+                      "interrupted suite in OUTDIR (runs.jsonl; same options only); with "
+                      "--suite training, finished students in OUTDIR (nerdf.pt, nelf.pt of the "
+                      "same size and grid) are kept, e.g. two run side by side with nerdf-train")
     p.add_argument("--quick", action="store_true",
                    help="tiny sweep and budgets (the test suite's mode): two sizes per method, "
                    f"few steps, a {QUICK_SIZE} frame, small planes")

@@ -42,6 +42,18 @@ def _student_curve(metrics: dict, offset_minutes: float) -> list[dict]:
              "step": int(h["step"]), "psnr": float(h["psnr"])} for h in metrics["history"]]
 
 
+def _finished(path: Path, cfg) -> dict | None:
+    """The metrics of a finished student at ``path`` whose head, size and grid match ``cfg``
+    (``--resume``), else None. Other settings (budget, lr, K) are the run's own and recorded."""
+    side = path.with_name(path.name + ".metrics.json")
+    if not side.exists():
+        return None
+    metrics = json.loads(side.read_text())
+    done = metrics.get("config", {}).get("student", {})
+    same = all(done.get(k) == getattr(cfg, k) for k in ("head", "depth", "width", "grid"))
+    return metrics if same and metrics.get("history") else None
+
+
 def run_training(args, log: Callable[[str], None]) -> int:
     """Train (or load) the teacher, distil NeRDF and NeLF, and write the chart and its figures."""
     import torch
@@ -117,10 +129,15 @@ def run_training(args, log: Callable[[str], None]) -> int:
                              (256 if quick else 2048), eval_every=eval_every,
                              eval_views=args.eval_views or 2, checkpoint_every=0, seed=args.seed,
                              bank_max_uses=args.bank_max_uses)
-        log(f"{name}: D{depth} W{width} grid={grid}, "
-            f"{f'{args.minutes} min' if args.minutes else f'{steps} steps'}")
-        metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images), dataset.scene,
-                             cfg, dcfg, out / f"{name.lower()}.pt", log=log)
+        path = out / f"{name.lower()}.pt"
+        metrics = _finished(path, cfg) if args.resume else None
+        if metrics is not None:
+            log(f"{name}: keeping the finished run {path}")
+        else:
+            log(f"{name}: D{depth} W{width} grid={grid}, "
+                f"{f'{args.minutes} min' if args.minutes else f'{steps} steps'}")
+            metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images),
+                                 dataset.scene, cfg, dcfg, path, log=log)
         held = metrics["held_out"]
         series[name] = {"curve": _student_curve(metrics, teacher_cpu_min),
                         "final_psnr": held["psnr"], "ssim": held["ssim"],

@@ -40,6 +40,19 @@ class TestTrainingChart:
         table = (out / "training.md").read_text()
         assert "| NeRDF |" in table and "| NeLF |" in table
 
+    def test_resume_keeps_finished_students(self, tmp_path, scene_cache, capsys):
+        out = tmp_path / "chart"
+        args = ["--scene", "builtin:forward", "--suite", "training", "--quick", "--cache",
+                str(scene_cache), "-o", str(out), "--threads", "1"]
+        assert bench_main(args) == 0, capsys.readouterr().err
+        before = json.loads((out / "training.json").read_text())["series"]
+        stamp = (out / "nerdf.pt").stat().st_mtime_ns
+        assert bench_main(args + ["--resume", "--teacher", str(out / "teacher.pt")]) == 0
+        after = json.loads((out / "training.json").read_text())["series"]
+        assert (out / "nerdf.pt").stat().st_mtime_ns == stamp   # not trained again
+        assert after["NeRDF"] == before["NeRDF"] and after["NeLF"] == before["NeLF"]
+        assert after["teacher"]["curve"] == before["teacher"]["curve"]   # its recorded curve
+
     def test_needs_exactly_one_source(self, tmp_path, capsys):
         code = bench_main(["--suite", "training", "-o", str(tmp_path / "x")])
         assert code == 2
