@@ -235,6 +235,9 @@ class TestCommandLine:
         assert np.isfinite(held["disparity_error_vs_teacher"])
         assert np.isfinite(held["depth_abs_rel_vs_teacher"])
         assert "disparity_error_vs_teacher" in metrics["per_view"][0]
+        for who in ("student", "teacher"):   # how each spends its weights along rays
+            stats = metrics["weights"][who]
+            assert 0 <= stats["opacity"] <= 1 + 1e-5 and 1 <= stats["effective_samples"] <= 64
         # Three steps of fine-tuning keep the tables near the teacher's.
         x = (torch.rand(300, 3) * 2 - 1) * torch.tensor(teacher.config["box"])
         with torch.no_grad():
@@ -269,3 +272,19 @@ class TestDepthAgainstTeacher:
         err = depth_errors(np.full_like(ref, 2.0), ref, near=1.0)
         assert err == {"abs_rel": 0.0, "disparity_mae": 0.0}
         assert np.isnan(depth_errors(ref[:, 1:], ref[:, 1:], 1.0)["abs_rel"])
+
+
+class TestWeightStatistics:
+    """train.evaluation.weight_statistics: surfaces against fog."""
+
+    def test_one_hot_uniform_and_empty(self):
+        from nerdf.train.evaluation import weight_statistics
+        one_hot = torch.zeros(5, 16)
+        one_hot[:, 3] = 0.9
+        stats = weight_statistics(one_hot)
+        assert stats["opacity"] == pytest.approx(0.9) and stats["peak"] == pytest.approx(1.0)
+        assert stats["effective_samples"] == pytest.approx(1.0)
+        fog = torch.full((5, 16), 1.0 / 16)
+        assert weight_statistics(fog)["effective_samples"] == pytest.approx(16.0, rel=1e-4)
+        assert weight_statistics(fog)["peak"] == pytest.approx(1.0 / 16)
+        assert np.isnan(weight_statistics(torch.zeros(3, 8))["peak"])

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch.nn.parallel import DistributedDataParallel
 
+from nerdf.runtime.cameras import camera_rays
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.batches import BankedBatches, PixelBatches
@@ -40,10 +41,11 @@ from nerdf.train.checkpoint import (CheckpointError, build_checkpoint, check_wri
                                     save_checkpoint, write_json)
 from nerdf.train.device import mixed_precision, pick_device
 from nerdf.train.distributed import Dist, broadcast_flag
-from nerdf.train.evaluation import evaluate_views
+from nerdf.train.evaluation import evaluate_views, weight_statistics
 from nerdf.train.student import Student, StudentConfig
 from nerdf.train.teacher_features import init_from_teacher
 from nerdf.train.teacher_stream import teacher_device
+from nerdf.train.teachers import interval_lengths
 
 
 class TrainingError(RuntimeError):
@@ -330,6 +332,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     # The teacher's depth maps: how close the student's rendered geometry is to what it learns
     # from (real captures have no ground-truth depth).
     final = score(None, teacher_score.pop("depth_maps", None)) if dist.is_main else {}
+    weights = (head_weights(student, teacher, held_out.cameras[0], device)
+               if dist.is_main and student_config.head == "fourier" and held_out.cameras else None)
     gap = (final["psnr"] - teacher_score["psnr"]) if teacher_score.get("psnr") is not None else None
     metrics = {
         "kind": "student", "head": student_config.head, "steps": step,
@@ -346,6 +350,9 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         "student_minus_teacher_db": round(gap, 3) if gap is not None else None,
         "ray_bank": source.stats(train_seconds),
         "finetune_steps": finetune_steps,
+        # Is the distribution used? The student's weights along held-out rays beside the
+        # teacher's (evaluation.weight_statistics); None for NeLF, which has no weights.
+        "weights": weights,
         "params": student.n_params(), "flops_per_ray": student.flops_per_ray(),
         "config": {"student": student_config.to_dict(), "train": cfg.to_dict()},
         "history": history, **(extra_metrics or {}),
@@ -354,6 +361,25 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     if dist.is_main:
         write_json(out_path.with_name(out_path.name + ".metrics.json"), metrics)
     return metrics, student.cpu()   # callers export or score it on the CPU
+
+
+@torch.no_grad()
+def head_weights(student: Student, teacher, cam, device, max_rays: int = 8192) -> dict:
+    """weight_statistics of the student's and the teacher's weights on (a lattice of) one
+    held-out camera's rays; the teacher's part is left out if it cannot render rays."""
+    o, d = camera_rays(cam)
+    step = max(1, o.shape[0] // max_rays)
+    o, d = torch.from_numpy(o[::step]), torch.from_numpy(d[::step])
+    student.eval()
+    out = {"student": weight_statistics(student(o.to(device), d.to(device))["weights"])}
+    student.train()
+    try:
+        ref = teacher.render(o.to(teacher_device(teacher)), d.to(teacher_device(teacher)))
+        out["teacher"] = weight_statistics(comp.compositing_weights(ref.sigma_s,
+                                                                    interval_lengths(ref.s)))
+    except (AttributeError, TypeError):
+        pass
+    return out
 
 
 def load_student(path: str | Path) -> tuple[Student, dict]:

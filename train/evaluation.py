@@ -96,3 +96,23 @@ def evaluate_views(render: RenderFn, cameras: list[Camera], images: np.ndarray,
     if keep_depths:
         result["depth_maps"] = depth_maps
     return result
+
+
+def weight_statistics(weights: torch.Tensor) -> dict[str, float]:
+    """How a renderer spends its compositing weights along rays, weights [R, M] (>= 0).
+
+    Returns means over rays of: "opacity" (sum of weights), "peak" (the largest weight's share
+    of the ray's opacity; 1: all colour from one sample, a surface) and "effective_samples"
+    (exp of the entropy of the normalised weights; 1 for a one-hot ray, M for a uniform fog).
+    A distribution head that learned geometry looks like its teacher here; one that renders a
+    fog of colour along every ray is a light field with extra steps.
+    """
+    w = weights.float().clamp_min(0.0)
+    opacity = w.sum(-1)
+    p = w / opacity.clamp_min(1e-10)[:, None]
+    entropy = -(p * torch.log(p.clamp_min(1e-12))).sum(-1)
+    solid = opacity > 1e-3
+    return {"opacity": float(opacity.mean()),
+            "peak": float(p.max(-1).values[solid].mean()) if solid.any() else float("nan"),
+            "effective_samples": float(torch.exp(entropy[solid]).mean()) if solid.any()
+            else float("nan")}
