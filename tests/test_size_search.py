@@ -161,3 +161,6 @@ class TestEncodingSearch:
         student = metrics["config"]["student"]
         assert f"N{student['n_points']}L{student['pe_freqs']}" == rec["chosen"]
         assert metrics["size_search"]["chosen_flops_per_ray"] == chosen["flops_per_ray"]
+        # The bytes that ship are counted beside the FLOPs: weights and the grid's planes.
+        assert metrics["size_search"]["chosen_model_bytes"] == 4 * metrics["params"]
+        assert all(t["model_bytes"] > 0 for t in metrics["size_search"]["trials"])

@@ -377,7 +377,8 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
             return _short(args, teacher, train_cams, test_cams, test_images, scene, config(c),
                           Path(tmp) / f"{c.label}.pt")
 
-        chosen = search.run(flops, time_fps, short_run, log)
+        chosen = search.run(flops, time_fps, short_run, log,
+                            model_bytes=lambda c: 4 * Student(config(c), scene).n_params())
         chosen_cfg = config(chosen)
         if args.search_encoding:
             def short_run_cfg(cfg, label):
@@ -399,6 +400,7 @@ def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_
                                "fps": _graph_fps(paper_student.eval(), fps_cam, args.threads)}
     chosen_flops = Student(chosen_cfg, scene).flops_per_ray()
     record["chosen_flops_per_ray"] = chosen_flops
+    record["chosen_model_bytes"] = 4 * Student(chosen_cfg, scene).n_params()
     record["chosen_fps"] = (time_fps(chosen) if chosen_cfg == config(chosen) else
                             _graph_fps(Student(chosen_cfg, scene).eval(), fps_cam, args.threads))
     record["flops_saving_vs_paper_default"] = paper_flops / chosen_flops

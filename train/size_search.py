@@ -75,6 +75,7 @@ class Trial:
     candidate: Candidate
     flops_per_ray: int
     fps: float | None = None
+    model_bytes: int | None = None      # weights and feature tables (float32), what ships
     psnr: float | None = None
     steps: int = 0
     seconds: float = 0.0
@@ -113,13 +114,16 @@ class SizeSearch:
 
     def run(self, flops: Callable[[Candidate], int], time_fps: Callable[[Candidate], float] | None,
             short_run: Callable[[Candidate], tuple[float, int, float]],
-            log: Callable[[str], None] = lambda m: None) -> Candidate:
+            log: Callable[[str], None] = lambda m: None,
+            model_bytes: Callable[[Candidate], int] | None = None) -> Candidate:
         """Try the ladder cheapest first.
 
         Args:
             flops: FLOPs per ray of a candidate.
             time_fps: frames per second of a candidate (untrained weights suffice), or None.
             short_run: distil a candidate briefly -> (held-out PSNR, steps, seconds).
+            model_bytes: bytes of a candidate's weights with its feature grid (recorded, so
+                that a grid's size is counted beside the MLP's FLOPs), or None.
         Returns:
             the chosen candidate (also in ``self.chosen``).
         """
@@ -128,6 +132,8 @@ class SizeSearch:
         stalls = 0
         for cand in ladder:
             trial = Trial(cand, int(flops(cand)))
+            if model_bytes is not None:
+                trial.model_bytes = int(model_bytes(cand))
             self.trials.append(trial)
             if time_fps is not None:
                 trial.fps = float(time_fps(cand))
