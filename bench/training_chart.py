@@ -63,7 +63,7 @@ def run_training(args, log: Callable[[str], None]) -> int:
     from nerdf.train.distill import DistillConfig, HeldOut, distill
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
     from nerdf.train.student import ENCODING_DEFAULTS, StudentConfig
-    from nerdf.train.teacher_features import vm_config_from_teacher
+    from nerdf.train.teacher_features import resolved_scale, vm_config_from_teacher
     from nerdf.train.teacher_training import train_teacher
     from nerdf.train.teachers import load_teacher
 
@@ -116,7 +116,9 @@ def run_training(args, log: Callable[[str], None]) -> int:
                             or teacher_metrics.get("train_seconds") or 0.0) / 60.0
     grid = args.student_grid or ("vm" if getattr(teacher, "config", {}).get("type") == "grid"
                                  else "planes")
-    vm = vm_config_from_teacher(teacher) if grid == "vm" else None
+    vm = (vm_config_from_teacher(teacher, resolved_scale(teacher.config, dataset.scene.kind,
+                                                         dataset.width, dataset.height))
+          if grid == "vm" else None)
     series: dict[str, Any] = {"teacher": {"curve": _teacher_curve(teacher_metrics),
                                           "final_psnr": teacher_metrics.get("psnr_test"),
                                           "cpu_minutes": round(teacher_cpu_min, 2)}}

@@ -77,6 +77,14 @@ class TestCardinality:
         assert student.grid.table_bytes() == 4 * tables
         assert student.grid.table_bytes(2) == 2 * tables
 
+    def test_resolution_the_capture_resolves(self):
+        from nerdf.train.teacher_features import resolved_scale
+        cfg = {"res": [448, 448, 224], "box": [1.6, 1.6, 1.0]}
+        assert resolved_scale(cfg, "ndc", 504, 378) == 1.0            # horns: finer than the grid
+        assert resolved_scale(cfg, "ndc", 128, 96) == pytest.approx(1.6 * 96 / 448)
+        assert resolved_scale({"res": [256] * 3, "box": [1.0] * 3}, "bounded", 100, 80) == \
+            pytest.approx(100 / 256)
+
     def test_res_scale_halves_the_tables(self):
         scene = ndc_scene()
         teacher = textured_teacher(scene)
@@ -247,6 +255,21 @@ class TestCommandLine:
         from nerdf.export.cli import main as export_main
         assert export_main([str(tmp_path / "s.pt"), "-o", str(tmp_path / "s.onnx")]) == 0
         assert (tmp_path / "s.onnx").exists()
+
+    def test_bad_vm_scale_refused(self, tmp_path, tiny_forward, scene_cache, capsys):
+        dataset, _ = tiny_forward
+        teacher = textured_teacher(dataset.scene)
+        save_checkpoint(tmp_path / "t.pt", build_checkpoint(
+            "teacher", dict(teacher.config), dataset.scene.to_dict(), teacher.state_dict()))
+        size = f"{SCENE_TINY['width']}x{SCENE_TINY['height']}"
+        for bad in ("big", "0", "2"):
+            code = train_main(["student", "--teacher", str(tmp_path / "t.pt"), "--data",
+                               "builtin:forward", "--cache", str(scene_cache), "--scene-views",
+                               str(SCENE_TINY["n_views"]), "--scene-size", size, "--grid", "vm",
+                               "--vm-scale", bad, "--steps", "1", "-o", str(tmp_path / "s.pt")])
+            assert code == 2
+            assert "--vm-scale" in capsys.readouterr().err
+        assert not (tmp_path / "s.pt").exists()
 
     def test_analytic_teacher_refused(self, tmp_path, capsys):
         code = train_main(["student", "--scene", "builtin:forward", "--grid", "vm", "--steps", "1",

@@ -113,9 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "paper's encoding, BENCHMARKS.md); vm: the grid teacher's own "
                            "factorised field copied into the student and fine-tuned "
                            "(train/teacher_features.py); none: the paper's encoding only")
-    grid.add_argument("--vm-scale", type=float, default=1.0,
+    grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
-                           "teacher's (default 1: the teacher's own)")
+                           "teacher's, or auto (default): the teacher's own, cut to about one "
+                           "texel per pixel of the capture's images where it is finer")
     grid.add_argument("--grid-res", type=int, default=64, help="coarsest plane resolution")
     grid.add_argument("--grid-levels", type=int, default=2,
                       help="plane levels, resolution doubling per level")
@@ -289,7 +290,9 @@ def run_student(args) -> int:
     if dataset.depths is not None:
         depths = dataset.depths[dataset.split["test"]]
     defaults = ENCODING_DEFAULTS[args.grid]
-    vm = vm_config_from_teacher(teacher, args.vm_scale) if args.grid == "vm" else None
+    vm = None
+    if args.grid == "vm":
+        vm = vm_config_from_teacher(teacher, _vm_scale(args.vm_scale, teacher, dataset))
     if args.n_points is None:
         args.n_points = defaults["n_points"]
     if args.encoding is None:
@@ -339,6 +342,19 @@ def run_student(args) -> int:
                   f"student_minus_teacher_db {metrics['student_minus_teacher_db']:+.2f}",
                   file=sys.stderr)
     return 0
+
+
+def _vm_scale(text: str, teacher, dataset) -> float:
+    """--vm-scale: "auto" (resolved_scale of the capture's images) or a fraction in (0, 1]."""
+    from nerdf.train.teacher_features import resolved_scale, vm_config_from_teacher
+
+    if str(text).strip().lower() == "auto":
+        vm_config_from_teacher(teacher)   # a clear error first for a teacher without tables
+        return resolved_scale(teacher.config, dataset.scene.kind, dataset.width, dataset.height)
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"--vm-scale must be auto or a number in (0, 1], got {text!r}") from None
 
 
 def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_cfg):

@@ -31,8 +31,23 @@ from nerdf.train.grid_teacher import VMGrid
 VM_KEYS = ("res", "n_density", "n_app", "app_dim", "box", "density_shift", "density_scale")
 
 
+def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
+                   height: int) -> float:
+    """The largest fraction (<= 1) of the teacher's grid resolution that the capture's images
+    can resolve: about one texel per pixel across the box. NDC maps the image to [-1, 1], so a
+    box of half extent b spans b * W texels' worth of pixels in x (b * H in y); a bounded scene's
+    box [-1, 1] spans about the larger image side. The same fraction applies to every axis."""
+    res, box = teacher_config["res"], teacher_config["box"]
+    if scene_kind == "ndc":
+        need = (box[0] * width, box[1] * height)
+    else:
+        need = (max(width, height), max(width, height))
+    return float(min(1.0, need[0] / res[0], need[1] / res[1]))
+
+
 def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0) -> dict[str, Any]:
-    """The vm grid config that copies ``teacher`` (a GridTeacher) at res_scale x its resolution.
+    """The vm grid config that copies ``teacher`` (a GridTeacher) at res_scale x its resolution
+    (``resolved_scale`` gives the fraction a capture's images need).
 
     Raises ValueError when the teacher is not a factorised grid (an analytic field or a NeRF MLP
     has no tables to copy).
