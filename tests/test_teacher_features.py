@@ -173,6 +173,52 @@ class TestCopy:
             assert torch.allclose(a, p.grad, atol=1e-4)
 
 
+class TestComposited:
+    """vm features "composited": the path points composited along the ray as the teacher does."""
+
+    def test_ray_features_are_the_teachers_composite(self):
+        from nerdf.train import compositing as comp
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        vm = vm_config_from_teacher(teacher, features="composited")
+        student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
+                                           "vm": vm}), scene)
+        init_from_teacher(student.grid, teacher)
+        n = TINY["n_points"]
+        assert student.grid.ray_channels(n) == TINY_GRID["app_dim"] + 2 + n
+        o, d = ox.parity_rays(scene, 40)
+        o, d = torch.from_numpy(o), torch.from_numpy(d)
+        with torch.no_grad():
+            feats, o_s, d_s = student.encode(o, d)
+            assert feats.shape == (40, student.in_dim())
+            s_pts = (torch.arange(n) + 0.5) / n
+            pts = o_s[None] + s_pts[:, None, None] * d_s[None]                 # [N, R, 3]
+            want = teacher_features(teacher, pts.reshape(-1, 3)).reshape(-1, n, 40)  # [1+A,N,R]
+            sigma = torch.expm1(want[0]).t()                                   # [R, N]
+            w = comp.compositing_weights(sigma, d_s.norm(dim=-1, keepdim=True) / n)
+            colour = (w[..., None] * want[1:].permute(2, 1, 0)).sum(1)
+            got = feats[:, -(TINY_GRID["app_dim"] + 2 + n):]
+            assert torch.allclose(got[:, :TINY_GRID["app_dim"]], colour, atol=1e-4)
+            assert torch.allclose(got[:, TINY_GRID["app_dim"]], w.sum(-1), atol=1e-5)
+            assert torch.allclose(got[:, -n:], want[0].t(), atol=1e-5)
+
+    def test_export_parity(self, tmp_path):
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        torch.manual_seed(0)
+        student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
+                                           "vm": vm_config_from_teacher(teacher,
+                                                                        features="composited")}),
+                          scene)
+        init_from_teacher(student.grid, teacher)
+        report = ox.export_student(student.eval(), tmp_path / "c.onnx", bench=False)
+        assert report["parity_max_abs"] <= ox.PARITY_TOL
+
+    def test_unknown_features_refused(self):
+        with pytest.raises(ValueError, match="--vm-features"):
+            vm_config_from_teacher(textured_teacher(ndc_scene()), features="hash")
+
+
 class TestExceptions:
     """What cannot be copied is refused with a message naming the cause."""
 

@@ -113,6 +113,11 @@ def build_parser() -> argparse.ArgumentParser:
                            "paper's encoding, BENCHMARKS.md); vm: the grid teacher's own "
                            "factorised field copied into the student and fine-tuned "
                            "(train/teacher_features.py); none: the paper's encoding only")
+    grid.add_argument("--vm-features", choices=["points", "composited"], default="points",
+                      help="--grid vm: what the MLP sees: the teacher's density and appearance "
+                           "at each path point (default), or those points composited along the "
+                           "ray as the teacher renders (its colour feature, opacity, depth) with "
+                           "each point's density")
     grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
                            "teacher's, or auto (default): the teacher's own, cut to about one "
@@ -292,7 +297,8 @@ def run_student(args) -> int:
     defaults = ENCODING_DEFAULTS[args.grid]
     vm = None
     if args.grid == "vm":
-        vm = vm_config_from_teacher(teacher, _vm_scale(args.vm_scale, teacher, dataset))
+        vm = vm_config_from_teacher(teacher, _vm_scale(args.vm_scale, teacher, dataset),
+                                    args.vm_features)
     if args.n_points is None:
         args.n_points = defaults["n_points"]
     if args.encoding is None:

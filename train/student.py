@@ -173,6 +173,10 @@ class Student(nn.Module):
         with torch.autocast(rays_o.device.type, enabled=False):
             n_rays = o_s.shape[0]
             points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
+            if getattr(self.grid, "composite", False):   # vm grid, features composited per ray
+                d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
+                ray = self.grid.ray_features(points, s_points, d_norm)          # [R, F]
+                return torch.cat([features.float(), ray], dim=-1), o_s, d_s
             grid = self.grid(points.reshape(-1, 3))                             # [LC, N*R]
             # [LC, N, R] -> [N, LC, R] -> [N*LC, R]: channel-major like encode_rays' blocks,
             # so one concatenation of long rows and a transposed view feed the first layer.
@@ -186,7 +190,8 @@ class Student(nn.Module):
         c = self.config
         dim = encoding_dim(c.pe_freqs, c.sh_degrees, c.n_points, c.components)
         if self.grid is not None:
-            dim += c.n_points * self.grid.out_channels
+            dim += (self.grid.ray_channels(c.n_points) if hasattr(self.grid, "ray_channels")
+                    else c.n_points * self.grid.out_channels)
         return dim
 
     def forward(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,

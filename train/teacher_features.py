@@ -25,10 +25,13 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from nerdf.train import compositing as comp
 from nerdf.train.grid_teacher import VMGrid
 
-# What a vm grid's config holds (a plain dict in the student's config and checkpoint).
+# What a vm grid's config holds (a plain dict in the student's config and checkpoint); an
+# optional "features" key says what the MLP sees (VM_FEATURES, default "points").
 VM_KEYS = ("res", "n_density", "n_app", "app_dim", "box", "density_shift", "density_scale")
+VM_FEATURES = ("points", "composited")
 
 
 def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
@@ -45,7 +48,8 @@ def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
     return float(min(1.0, need[0] / res[0], need[1] / res[1]))
 
 
-def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0) -> dict[str, Any]:
+def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
+                           features: str = "points") -> dict[str, Any]:
     """The vm grid config that copies ``teacher`` (a GridTeacher) at res_scale x its resolution
     (``resolved_scale`` gives the fraction a capture's images need).
 
@@ -58,8 +62,11 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0) -> dict[str, An
                          "checkpoint (nerdf-train teacher --model grid)")
     if not 0.0 < res_scale <= 1.0:
         raise ValueError(f"--vm-scale must be in (0, 1], got {res_scale}")
+    if features not in VM_FEATURES:
+        raise ValueError(f"--vm-features must be one of {', '.join(VM_FEATURES)}, got "
+                         f"{features!r}")
     res = [max(2, int(round(r * res_scale))) for r in cfg["res"]]
-    return {"res": res, "n_density": [int(c) for c in cfg["n_density"]],
+    return {"res": res, "features": features, "n_density": [int(c) for c in cfg["n_density"]],
             "n_app": [int(c) for c in cfg["n_app"]], "app_dim": int(cfg["app_dim"]),
             "box": [float(b) for b in cfg["box"]], "density_shift": float(cfg["density_shift"]),
             "density_scale": float(cfg["density_scale"])}
@@ -79,6 +86,9 @@ def check_vm_config(vm: Any) -> None:
             raise ValueError(f"student vm {key} must be 3 positive numbers, got {value!r}")
     if min(vm["res"]) < 2 or int(vm["app_dim"]) < 1:
         raise ValueError("student vm res must be >= 2 and app_dim >= 1")
+    if vm.get("features", "points") not in VM_FEATURES:
+        raise ValueError(f"student vm features must be one of {VM_FEATURES}, got "
+                         f"{vm.get('features')!r}")
 
 
 class TeacherFieldGrid(nn.Module):
@@ -101,11 +111,27 @@ class TeacherFieldGrid(nn.Module):
         self.scale = float(vm["density_scale"])
         self.app_dim = int(vm["app_dim"])
         self.n_components = sum(vm["n_density"]) + sum(vm["n_app"])
+        self.composite = vm.get("features", "points") == "composited"
 
     @property
     def out_channels(self) -> int:
         """Features per point: log(1 + sigma) and the A appearance features."""
         return 1 + self.app_dim
+
+    def ray_channels(self, n_points: int) -> int:
+        """Features per ray: N points x (1 + A), or composited A + 2 + N (see ray_features)."""
+        if self.composite:
+            return self.app_dim + 2 + n_points
+        return n_points * self.out_channels
+
+    def fields(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """The teacher's density sigma [P] (per model-space unit length) and appearance
+        features [P, A] at model-space points [P, 3] (outside the box: the border's)."""
+        u = torch.stack([points[:, i] * self.inv_box[i] for i in range(3)], dim=-1)
+        u = torch.clamp(u, -1.0, 1.0)
+        raw = self.density(u, sum_all=True)                                   # [P]
+        sigma = F.softplus(raw + self.shift) * self.scale
+        return sigma, self.basis(self.app(u))                                 # [P], [P, A]
 
     def forward(self, points: Tensor) -> Tensor:
         """Channel-major features of model-space points.
@@ -115,12 +141,34 @@ class TeacherFieldGrid(nn.Module):
         Returns:
             [1 + A, P]: row 0 is log(1 + sigma_T), rows 1..A the appearance features.
         """
-        u = torch.stack([points[:, i] * self.inv_box[i] for i in range(3)], dim=-1)
-        u = torch.clamp(u, -1.0, 1.0)
-        raw = self.density(u, sum_all=True)                                   # [P]
-        sigma = F.softplus(raw + self.shift) * self.scale
-        app = self.basis(self.app(u))                                         # [P, A]
+        sigma, app = self.fields(points)
         return torch.cat([torch.log1p(sigma)[:, None], app], dim=-1).t()
+
+    def ray_features(self, points: Tensor, s_points: Tensor, d_norm: Tensor) -> Tensor:
+        """``features: composited``: the path points composited as the teacher renders, [R, F].
+
+        With alpha_n = 1 - exp(-sigma_n |d_s| / N) at the N path points (bins of width 1/N in s)
+        and w_n = T_n alpha_n,
+
+            F = [sum_n w_n a_n (A), sum_n w_n (opacity), sum_n w_n s_n (depth in s),
+                 log(1 + sigma_n) for each n (N)],
+
+        so the MLP starts from the teacher's own colour feature of the ray and its geometry, and
+        learns what N coarse samples miss (thin surfaces between them, view effects).
+
+        Args:
+            points: [N, R, 3] model-space path points; s_points: [R, N] their s; d_norm: [R, 1]
+                |d_s| (model-space length per unit s).
+        """
+        n, r = points.shape[0], points.shape[1]
+        sigma, app = self.fields(points.reshape(-1, 3))
+        sigma = sigma.reshape(n, r).t()                                       # [R, N]
+        weights = comp.compositing_weights(sigma, d_norm / n)                 # [R, N]
+        app = app.reshape(n, r, self.app_dim).transpose(0, 1)                 # [R, N, A]
+        colour = (weights[..., None] * app).sum(1)                            # [R, A]
+        opacity = weights.sum(-1, keepdim=True)
+        depth = (weights * s_points).sum(-1, keepdim=True)
+        return torch.cat([colour, opacity, depth, torch.log1p(sigma)], dim=-1)
 
     def macs_per_point(self) -> int:
         """Per point and component: 4 plane taps, 2 line taps and the plane-line product; the
