@@ -202,13 +202,37 @@ class TestComposited:
             assert torch.allclose(got[:, TINY_GRID["app_dim"]], w.sum(-1), atol=1e-5)
             assert torch.allclose(got[:, -n:], want[0].t(), atol=1e-5)
 
-    def test_export_parity(self, tmp_path):
+    def test_surface_reads_appearance_at_the_expected_surface(self):
+        from nerdf.train import compositing as comp
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
+                                           "vm": vm_config_from_teacher(teacher,
+                                                                        features="surface")}),
+                          scene)
+        init_from_teacher(student.grid, teacher)
+        n, a = TINY["n_points"], TINY_GRID["app_dim"]
+        o, d = ox.parity_rays(scene, 30)
+        with torch.no_grad():
+            feats, o_s, d_s = student.encode(torch.from_numpy(o), torch.from_numpy(d))
+            s_pts = ((torch.arange(n) + 0.5) / n).expand(30, n)
+            pts = o_s[None] + s_pts.t()[:, :, None] * d_s[None]
+            sigma = torch.expm1(teacher_features(teacher, pts.reshape(-1, 3))[0]).reshape(n, 30).t()
+            w = comp.compositing_weights(sigma, d_s.norm(dim=-1, keepdim=True) / n)
+            s_star = ((w * s_pts).sum(-1) / (w.sum(-1) + 1e-6)).clamp(0, 1)
+            app = teacher_features(teacher, o_s + s_star[:, None] * d_s)[1:].t()
+            got = feats[:, -(a + 2 + n):]
+            assert torch.allclose(got[:, :a], app, atol=1e-4)
+            assert torch.allclose(got[:, a + 1], s_star, atol=1e-5)
+
+    @pytest.mark.parametrize("features", ["composited", "surface"])
+    def test_export_parity(self, tmp_path, features):
         scene = ndc_scene()
         teacher = textured_teacher(scene)
         torch.manual_seed(0)
         student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
                                            "vm": vm_config_from_teacher(teacher,
-                                                                        features="composited")}),
+                                                                        features=features)}),
                           scene)
         init_from_teacher(student.grid, teacher)
         report = ox.export_student(student.eval(), tmp_path / "c.onnx", bench=False)

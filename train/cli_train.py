@@ -113,11 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
                            "paper's encoding, BENCHMARKS.md); vm: the grid teacher's own "
                            "factorised field copied into the student and fine-tuned "
                            "(train/teacher_features.py); none: the paper's encoding only")
-    grid.add_argument("--vm-features", choices=["points", "composited"], default="points",
+    grid.add_argument("--vm-features", choices=["points", "composited", "surface"],
+                      default="points",
                       help="--grid vm: what the MLP sees: the teacher's density and appearance "
-                           "at each path point (default), or those points composited along the "
-                           "ray as the teacher renders (its colour feature, opacity, depth) with "
-                           "each point's density")
+                           "at each path point (default); composited: those points composited "
+                           "along the ray as the teacher renders (its colour feature, opacity, "
+                           "depth) with each point's density; surface: density at each point, "
+                           "appearance once a ray at the expected surface")
     grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
                            "teacher's, or auto (default): the teacher's own, cut to about one "

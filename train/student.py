@@ -173,9 +173,8 @@ class Student(nn.Module):
         with torch.autocast(rays_o.device.type, enabled=False):
             n_rays = o_s.shape[0]
             points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
-            if getattr(self.grid, "composite", False):   # vm grid, features composited per ray
-                d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
-                ray = self.grid.ray_features(points, s_points, d_norm)          # [R, F]
+            if getattr(self.grid, "composite", False):   # vm grid, one feature row a ray
+                ray = self.grid.ray_features(o_s, d_s, s_points)                # [R, F]
                 return torch.cat([features.float(), ray], dim=-1), o_s, d_s
             grid = self.grid(points.reshape(-1, 3))                             # [LC, N*R]
             # [LC, N, R] -> [N, LC, R] -> [N*LC, R]: channel-major like encode_rays' blocks,

@@ -31,7 +31,7 @@ from nerdf.train.grid_teacher import VMGrid
 # What a vm grid's config holds (a plain dict in the student's config and checkpoint); an
 # optional "features" key says what the MLP sees (VM_FEATURES, default "points").
 VM_KEYS = ("res", "n_density", "n_app", "app_dim", "box", "density_shift", "density_scale")
-VM_FEATURES = ("points", "composited")
+VM_FEATURES = ("points", "composited", "surface")
 
 
 def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
@@ -111,7 +111,8 @@ class TeacherFieldGrid(nn.Module):
         self.scale = float(vm["density_scale"])
         self.app_dim = int(vm["app_dim"])
         self.n_components = sum(vm["n_density"]) + sum(vm["n_app"])
-        self.composite = vm.get("features", "points") == "composited"
+        self.features = vm.get("features", "points")
+        self.composite = self.features in ("composited", "surface")   # one feature row a ray
 
     @property
     def out_channels(self) -> int:
@@ -124,14 +125,23 @@ class TeacherFieldGrid(nn.Module):
             return self.app_dim + 2 + n_points
         return n_points * self.out_channels
 
-    def fields(self, points: Tensor) -> tuple[Tensor, Tensor]:
-        """The teacher's density sigma [P] (per model-space unit length) and appearance
-        features [P, A] at model-space points [P, 3] (outside the box: the border's)."""
+    def _grid_coords(self, points: Tensor) -> Tensor:
         u = torch.stack([points[:, i] * self.inv_box[i] for i in range(3)], dim=-1)
-        u = torch.clamp(u, -1.0, 1.0)
-        raw = self.density(u, sum_all=True)                                   # [P]
-        sigma = F.softplus(raw + self.shift) * self.scale
-        return sigma, self.basis(self.app(u))                                 # [P], [P, A]
+        return torch.clamp(u, -1.0, 1.0)
+
+    def sigma_at(self, points: Tensor) -> Tensor:
+        """The teacher's density [P] (per model-space unit length) at model-space points [P, 3]
+        (outside the box: the border's)."""
+        raw = self.density(self._grid_coords(points), sum_all=True)
+        return F.softplus(raw + self.shift) * self.scale
+
+    def app_at(self, points: Tensor) -> Tensor:
+        """The teacher's appearance features [P, A] at model-space points [P, 3]."""
+        return self.basis(self.app(self._grid_coords(points)))
+
+    def fields(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """(sigma_at, app_at) of the same points."""
+        return self.sigma_at(points), self.app_at(points)
 
     def forward(self, points: Tensor) -> Tensor:
         """Channel-major features of model-space points.
@@ -144,7 +154,7 @@ class TeacherFieldGrid(nn.Module):
         sigma, app = self.fields(points)
         return torch.cat([torch.log1p(sigma)[:, None], app], dim=-1).t()
 
-    def ray_features(self, points: Tensor, s_points: Tensor, d_norm: Tensor) -> Tensor:
+    def ray_features(self, o_s: Tensor, d_s: Tensor, s_points: Tensor) -> Tensor:
         """``features: composited``: the path points composited as the teacher renders, [R, F].
 
         With alpha_n = 1 - exp(-sigma_n |d_s| / N) at the N path points (bins of width 1/N in s)
@@ -157,10 +167,13 @@ class TeacherFieldGrid(nn.Module):
         learns what N coarse samples miss (thin surfaces between them, view effects).
 
         Args:
-            points: [N, R, 3] model-space path points; s_points: [R, N] their s; d_norm: [R, 1]
-                |d_s| (model-space length per unit s).
+            o_s, d_s: [R, 3] model-space rays; s_points: [R, N] the path points' s.
         """
+        points = o_s[None] + s_points.t()[:, :, None] * d_s[None]              # [N, R, 3]
+        d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))                 # |d_s| [R, 1]
         n, r = points.shape[0], points.shape[1]
+        if self.features == "surface":
+            return self._surface_features(points, o_s, d_s, s_points, d_norm)
         sigma, app = self.fields(points.reshape(-1, 3))
         sigma = sigma.reshape(n, r).t()                                       # [R, N]
         weights = comp.compositing_weights(sigma, d_norm / n)                 # [R, N]
@@ -169,6 +182,24 @@ class TeacherFieldGrid(nn.Module):
         opacity = weights.sum(-1, keepdim=True)
         depth = (weights * s_points).sum(-1, keepdim=True)
         return torch.cat([colour, opacity, depth, torch.log1p(sigma)], dim=-1)
+
+    def _surface_features(self, points: Tensor, o_s: Tensor, d_s: Tensor, s_points: Tensor,
+                          d_norm: Tensor) -> Tensor:
+        """``features: surface``: density at the N path points, appearance read once a ray, at
+        the ray's expected surface s* = sum_n w_n s_n / sum_n w_n:
+
+            F = [a(p(s*)) (A), sum_n w_n (opacity), s*, log(1 + sigma_n) for each n (N)].
+
+        The density tables are cheap (24 components), so N can be large (fine surfaces are not
+        missed between points) while the 72-component appearance is looked up once a ray.
+        """
+        n, r = points.shape[0], points.shape[1]
+        sigma = self.sigma_at(points.reshape(-1, 3)).reshape(n, r).t()        # [R, N]
+        weights = comp.compositing_weights(sigma, d_norm / n)
+        opacity = weights.sum(-1, keepdim=True)
+        s_star = (weights * s_points).sum(-1, keepdim=True) / (opacity + 1e-6)
+        surface = o_s + torch.clamp(s_star, 0.0, 1.0) * d_s                    # [R, 3]
+        return torch.cat([self.app_at(surface), opacity, s_star, torch.log1p(sigma)], dim=-1)
 
     def macs_per_point(self) -> int:
         """Per point and component: 4 plane taps, 2 line taps and the plane-line product; the
