@@ -107,12 +107,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "points' encoding; all three without)")
     grid = s.add_argument_group("feature grid (learned planes at the path points, "
                                 "train/feature_grid.py)")
-    grid.add_argument("--grid", choices=["none", "planes", "vm"], default="planes",
-                      help="planes (default): multi-resolution tri-plane features of the N path "
-                           "points (measured at equal time on the main job: +4.6 dB over the "
-                           "paper's encoding, BENCHMARKS.md); vm: the grid teacher's own "
-                           "factorised field copied into the student and fine-tuned "
-                           "(train/teacher_features.py); none: the paper's encoding only")
+    grid.add_argument("--grid", choices=["auto", "none", "planes", "vm"], default="auto",
+                      help="auto (default): vm with a grid teacher, planes otherwise; vm: the "
+                           "grid teacher's own factorised field copied into the student and "
+                           "fine-tuned (train/teacher_features.py; +0.6 dB over planes at equal "
+                           "time on horns, BENCHMARKS.md issue 21); planes: multi-resolution "
+                           "tri-plane features of the N path points learned from scratch (+4.6 "
+                           "dB over the paper's encoding on the main job); none: the paper's "
+                           "encoding only")
     grid.add_argument("--vm-features", choices=["points", "composited", "surface"],
                       default="points",
                       help="--grid vm: what the MLP sees: the teacher's density and appearance "
@@ -264,7 +266,7 @@ def _check_grid_flags(args) -> None:
                          f"a finest level above {MAX_GRID_RES}")
     if args.grid_channels < 1:
         raise ValueError(f"--grid-channels must be >= 1, got {args.grid_channels}")
-    if not (args.grid_lr_scale >= 0 and args.grid_lr_scale < float("inf")):
+    if args.grid_lr_scale is not None and not (0 <= args.grid_lr_scale < float("inf")):
         raise ValueError(f"--grid-lr-scale must be a number >= 0 (0 freezes the grid), got "
                          f"{args.grid_lr_scale}")
 
@@ -278,8 +280,6 @@ def run_student(args) -> int:
     from nerdf.train.teacher_features import vm_config_from_teacher
     from nerdf.train.teachers import load_teacher
 
-    if args.grid_lr_scale is None:
-        args.grid_lr_scale = VM_LR_SCALE if args.grid == "vm" else 50.0
     _check_grid_flags(args)
     _check_bank_flags(args)
     if args.threads:
@@ -296,6 +296,10 @@ def run_student(args) -> int:
     depths = None
     if dataset.depths is not None:
         depths = dataset.depths[dataset.split["test"]]
+    if args.grid == "auto":   # the teacher's own tables where it has them
+        args.grid = "vm" if getattr(teacher, "config", {}).get("type") == "grid" else "planes"
+    if args.grid_lr_scale is None:
+        args.grid_lr_scale = VM_LR_SCALE if args.grid == "vm" else 50.0
     defaults = ENCODING_DEFAULTS[args.grid]
     vm = None
     if args.grid == "vm":
