@@ -146,6 +146,8 @@ class Student(nn.Module):
             from nerdf.train.upsampler import Upsampler
             self.upsampler = Upsampler(config.upsample, config.upsample_channels, scene.near,
                                        scene.far)
+        if getattr(self.grid, "head", None) is not None:
+            self._start_from_prior()
         self.register_buffer("background", torch.tensor(scene.background, dtype=torch.float32),
                              persistent=False)
         s = comp.bin_centres(config.n_samples)
@@ -155,12 +157,20 @@ class Student(nn.Module):
 
     def encode(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
                generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """(features [R, F], o_s, d_s); see ``encode_with_prior``."""
+        features, o_s, d_s, _ = self.encode_with_prior(rays_o, rays_d, jitter, generator)
+        return features, o_s, d_s
+
+    def encode_with_prior(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
+                          generator: torch.Generator | None = None
+                          ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
         """Returns (features [R, F], o_s, d_s), F = in_dim().
 
         Features: the paper's encoding (encoding.encode_rays, its configured components), then,
         with a grid, the N path points' plane features as [R, N * L * C] (point-major: column
         n * L * C + j is feature j of p(s_n)). The grid sees the same (jittered) s_n as the
-        encoding.
+        encoding. The fourth value is the colour prior [R, 3] of a vm grid with
+        ``features: surface`` (the teacher's colour logits at the expected surface), else None.
         """
         o_s, d_s = self.rayspace(rays_o, rays_d)
         s_points = stratified_s(rays_o.shape[0], self.config.n_points, jitter, generator,
@@ -168,21 +178,22 @@ class Student(nn.Module):
         features = encode_rays(o_s, d_s, s_points, self.config.pe_freqs, self.config.sh_degrees,
                                self.config.components)
         if self.grid is None:
-            return features, o_s, d_s
+            return features, o_s, d_s, None
         # Lookups and planes in float32 whatever the autocast: the MLP casts its input itself.
         with torch.autocast(rays_o.device.type, enabled=False):
             n_rays = o_s.shape[0]
             points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
             if getattr(self.grid, "composite", False):   # vm grid, one feature row a ray
-                ray = self.grid.ray_features(o_s, d_s, s_points)                # [R, F]
-                return torch.cat([features.float(), ray], dim=-1), o_s, d_s
+                dirs = rays_d / torch.clamp(rays_d.norm(dim=-1, keepdim=True), min=1e-12)
+                ray, prior = self.grid.ray_features(o_s, d_s, s_points, dirs)    # [R, F]
+                return torch.cat([features.float(), ray], dim=-1), o_s, d_s, prior
             grid = self.grid(points.reshape(-1, 3))                             # [LC, N*R]
             # [LC, N, R] -> [N, LC, R] -> [N*LC, R]: channel-major like encode_rays' blocks,
             # so one concatenation of long rows and a transposed view feed the first layer.
             grid = grid.reshape(-1, self.config.n_points, n_rays).transpose(0, 1)
             grid = grid.reshape(-1, n_rays)
             features = torch.cat([features.t().float(), grid], dim=0).t()
-        return features, o_s, d_s
+        return features, o_s, d_s, None
 
     def in_dim(self) -> int:
         """Width of the MLP input: the paper's encoding plus N * L * C grid features."""
@@ -195,8 +206,12 @@ class Student(nn.Module):
 
     def forward(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
                 generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        features, o_s, d_s = self.encode(rays_o, rays_d, jitter, generator)
-        raw = self.mlp(features)
+        features, o_s, d_s, prior = self.encode_with_prior(rays_o, rays_d, jitter, generator)
+        raw = self.mlp(features).float()
+        if prior is not None:
+            # The teacher's colour of the ray's surface is where the colour starts: added to the
+            # colour logits (NeLF) or to the constant term of each colour series (NeRDF).
+            raw = raw + self._prior_offset(prior.float())
         if self.config.head == "rgb":
             rgb = torch.sigmoid(raw.float())
             ones = torch.ones_like(rgb[:, 0])
@@ -207,6 +222,28 @@ class Student(nn.Module):
             out = self.render_coefficients(coeffs, rays_o, rays_d, d_s)
         out["coeffs"] = coeffs
         return out
+
+    @torch.no_grad()
+    def _start_from_prior(self) -> None:
+        """With a colour prior the student's first render is the teacher's colour: the output
+        layer starts small (the MLP adds corrections) and, for NeRDF, with a constant density
+        high enough that a ray is opaque (softplus(3) ~ 3 per unit s; NDC rays span |d_s| ~ 2),
+        so the colour is not diluted by the background before the geometry is learned."""
+        self.mlp.out.weight.mul_(0.01)
+        self.mlp.out.bias.zero_()
+        if self.config.head == "fourier":
+            self.mlp.out.bias[0] = 3.0
+
+    def _prior_offset(self, prior: Tensor) -> Tensor:
+        """[R, 3] colour logits -> [R, n_outputs] added to the MLP's raw output."""
+        if self.config.head == "rgb":
+            return prior
+        two_k = 2 * self.config.n_fourier
+        zeros = torch.zeros_like(prior[:, :1]).expand(-1, two_k - 1)
+        parts = [torch.zeros_like(prior[:, :1]).expand(-1, two_k)]       # density: no prior
+        for c in range(3):   # basis 0 is cos(0) = 1: the series' constant term
+            parts += [prior[:, c:c + 1], zeros]
+        return torch.cat(parts, dim=-1)
 
     def render_coefficients(self, coeffs: Tensor, rays_o: Tensor, rays_d: Tensor, d_s: Tensor
                             ) -> dict[str, Tensor]:

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from nerdf.train import compositing as comp
+from nerdf.train.encoding import positional_encoding
 from nerdf.train.grid_teacher import VMGrid
 
 # What a vm grid's config holds (a plain dict in the student's config and checkpoint); an
@@ -66,7 +67,12 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
         raise ValueError(f"--vm-features must be one of {', '.join(VM_FEATURES)}, got "
                          f"{features!r}")
     res = [max(2, int(round(r * res_scale))) for r in cfg["res"]]
-    return {"res": res, "features": features, "n_density": [int(c) for c in cfg["n_density"]],
+    if features == "surface" and cfg.get("head") != "mlp":
+        raise ValueError("--vm-features surface colours the surface with the teacher's colour "
+                         f"head, which must be the MLP head (the teacher's is {cfg.get('head')!r})")
+    head = {"mlp_width": int(cfg["mlp_width"]), "view_pe": int(cfg["view_pe"]),
+            "feat_pe": int(cfg["feat_pe"])} if features == "surface" else None
+    return {"res": res, "features": features, "colour_head": head, "n_density": [int(c) for c in cfg["n_density"]],
             "n_app": [int(c) for c in cfg["n_app"]], "app_dim": int(cfg["app_dim"]),
             "box": [float(b) for b in cfg["box"]], "density_shift": float(cfg["density_shift"]),
             "density_scale": float(cfg["density_scale"])}
@@ -113,6 +119,16 @@ class TeacherFieldGrid(nn.Module):
         self.n_components = sum(vm["n_density"]) + sum(vm["n_app"])
         self.features = vm.get("features", "points")
         self.composite = self.features in ("composited", "surface")   # one feature row a ray
+        # surface: the teacher's colour head (a copy, fine-tuned) colours the expected surface;
+        # its logits are the prior the student's colour starts from (Student.forward).
+        self.head = None
+        head = vm.get("colour_head")
+        if self.features == "surface" and head:
+            self.view_pe, self.feat_pe = int(head["view_pe"]), int(head["feat_pe"])
+            in_dim = self.app_dim * (1 + 2 * self.feat_pe) + 3 * (1 + 2 * self.view_pe)
+            w = int(head["mlp_width"])
+            self.head = nn.Sequential(nn.Linear(in_dim, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU(),
+                                      nn.Linear(w, 3))
 
     @property
     def out_channels(self) -> int:
@@ -154,7 +170,15 @@ class TeacherFieldGrid(nn.Module):
         sigma, app = self.fields(points)
         return torch.cat([torch.log1p(sigma)[:, None], app], dim=-1).t()
 
-    def ray_features(self, o_s: Tensor, d_s: Tensor, s_points: Tensor) -> Tensor:
+    def colour_logits(self, app: Tensor, dirs: Tensor) -> Tensor:
+        """The teacher's colour head before its sigmoid: app [R, A], unit world directions
+        [R, 3] -> [R, 3]."""
+        parts = [positional_encoding(app, self.feat_pe) if self.feat_pe else app,
+                 positional_encoding(dirs, self.view_pe)]
+        return self.head(torch.cat(parts, dim=-1))
+
+    def ray_features(self, o_s: Tensor, d_s: Tensor, s_points: Tensor,
+                     dirs: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """``features: composited``: the path points composited as the teacher renders, [R, F].
 
         With alpha_n = 1 - exp(-sigma_n |d_s| / N) at the N path points (bins of width 1/N in s)
@@ -168,12 +192,15 @@ class TeacherFieldGrid(nn.Module):
 
         Args:
             o_s, d_s: [R, 3] model-space rays; s_points: [R, N] the path points' s.
+            dirs: [R, 3] unit world directions (the colour head's view input; surface only).
+        Returns:
+            (features [R, F], colour prior logits [R, 3] or None).
         """
         points = o_s[None] + s_points.t()[:, :, None] * d_s[None]              # [N, R, 3]
         d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))                 # |d_s| [R, 1]
         n, r = points.shape[0], points.shape[1]
         if self.features == "surface":
-            return self._surface_features(points, o_s, d_s, s_points, d_norm)
+            return self._surface_features(points, o_s, d_s, s_points, d_norm, dirs)
         sigma, app = self.fields(points.reshape(-1, 3))
         sigma = sigma.reshape(n, r).t()                                       # [R, N]
         weights = comp.compositing_weights(sigma, d_norm / n)                 # [R, N]
@@ -181,10 +208,10 @@ class TeacherFieldGrid(nn.Module):
         colour = (weights[..., None] * app).sum(1)                            # [R, A]
         opacity = weights.sum(-1, keepdim=True)
         depth = (weights * s_points).sum(-1, keepdim=True)
-        return torch.cat([colour, opacity, depth, torch.log1p(sigma)], dim=-1)
+        return torch.cat([colour, opacity, depth, torch.log1p(sigma)], dim=-1), None
 
     def _surface_features(self, points: Tensor, o_s: Tensor, d_s: Tensor, s_points: Tensor,
-                          d_norm: Tensor) -> Tensor:
+                          d_norm: Tensor, dirs: Tensor | None) -> tuple[Tensor, Tensor | None]:
         """``features: surface``: density at the N path points, appearance read once a ray, at
         the ray's expected surface s* = sum_n w_n s_n / sum_n w_n:
 
@@ -199,7 +226,10 @@ class TeacherFieldGrid(nn.Module):
         opacity = weights.sum(-1, keepdim=True)
         s_star = (weights * s_points).sum(-1, keepdim=True) / (opacity + 1e-6)
         surface = o_s + torch.clamp(s_star, 0.0, 1.0) * d_s                    # [R, 3]
-        return torch.cat([self.app_at(surface), opacity, s_star, torch.log1p(sigma)], dim=-1)
+        app = self.app_at(surface)
+        prior = self.colour_logits(app, dirs) if self.head is not None and dirs is not None \
+            else None
+        return torch.cat([app, opacity, s_star, torch.log1p(sigma)], dim=-1), prior
 
     def macs_per_point(self) -> int:
         """Per point and component: 4 plane taps, 2 line taps and the plane-line product; the
@@ -231,3 +261,5 @@ def init_from_teacher(grid: TeacherFieldGrid, teacher: Any) -> None:
                                  f"fit the student's {tuple(mine_p.shape)}")
             mine_p.copy_(theirs)
     grid.basis.weight.copy_(teacher.basis.weight)
+    if grid.head is not None:
+        grid.head.load_state_dict(teacher.head.state_dict())
