@@ -225,6 +225,36 @@ class TestComposited:
             assert torch.allclose(got[:, :a], app, atol=1e-4)
             assert torch.allclose(got[:, a + 1], s_star, atol=1e-5)
 
+    @pytest.mark.parametrize("head", ["rgb", "fourier"])
+    def test_untrained_surface_student_renders_the_teachers_colour(self, head):
+        # The colour prior: before any step, the student's colour is the teacher's colour head
+        # at the expected surface (NeLF directly; NeRDF through opaque constant series).
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        torch.manual_seed(0)
+        student = Student(StudentConfig(**{**TINY, "head": head, "grid": "vm",
+                                           "encoding": "origin,direction",
+                                           "vm": vm_config_from_teacher(teacher,
+                                                                        features="surface")}),
+                          scene)
+        init_from_teacher(student.grid, teacher)
+        student.eval()
+        o, d = (torch.from_numpy(a) for a in ox.parity_rays(scene, 50))
+        with torch.no_grad():
+            _, _, _, prior = student.encode_with_prior(o, d)
+            want = torch.sigmoid(prior)
+            out = student(o, d)
+        assert prior.shape == (50, 3) and want.std() > 0.01
+        tol = 0.02 if head == "rgb" else 0.05   # NeRDF: opacity ~0.99 over a black background
+        assert (out["rgb"] - want).abs().max() < tol
+        if head == "fourier":
+            assert out["opacity"].min() > 0.95
+
+    def test_surface_needs_an_mlp_colour_head(self):
+        teacher = GridTeacher({**TINY_GRID, "head": "sh", "app_dim": 27}, ndc_scene())
+        with pytest.raises(ValueError, match="colour head"):
+            vm_config_from_teacher(teacher, features="surface")
+
     @pytest.mark.parametrize("features", ["composited", "surface"])
     def test_export_parity(self, tmp_path, features):
         scene = ndc_scene()
