@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "CPU-minutes for teacher, NeRDF and NeLF (bench/training_chart.py)")
     train = p.add_argument_group("--suite training")
     train.add_argument("--student-size", default=None,
-                       help="DxW of both students (default 8x384, --quick 2x32)")
+                       help="DxW of both students (default 4x256, --quick 2x32)")
     train.add_argument("--student-grid", choices=("none", "planes", "vm"), default=None,
                        help="the students' features (default vm with a grid teacher, else planes)")
     stab = p.add_argument_group("--suite stability")

@@ -73,7 +73,7 @@ def run_training(args, log: Callable[[str], None]) -> int:
     if bool(args.data) == bool(args.scene):
         raise BenchError("give a dataset folder or --scene builtin:forward|orbit (exactly one)")
     quick = args.quick
-    depth, width = parse_size(args.student_size or ("2x32" if quick else "8x384"),
+    depth, width = parse_size(args.student_size or ("2x32" if quick else "4x256"),
                               "--student-size")
     steps = args.steps if args.steps is not None else (None if args.minutes else
                                                        (30 if quick else 4000))

@@ -41,7 +41,7 @@ def textured_teacher(scene, seed: int = 0) -> GridTeacher:
 def vm_student(scene, teacher, seed: int = 0, res_scale: float = 1.0, **override) -> Student:
     torch.manual_seed(seed)
     cfg = StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
-                           "vm": vm_config_from_teacher(teacher, res_scale), **override})
+                           "vm": vm_config_from_teacher(teacher, res_scale, "points"), **override})
     student = Student(cfg, scene)
     init_from_teacher(student.grid, teacher)
     with torch.no_grad():

@@ -91,8 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--width", type=int, default=384, help="MLP width (default 384, the paper)")
     s.add_argument("--K", dest="n_fourier", type=int, default=12, help="Fourier frequencies")
     s.add_argument("--points", dest="n_points", type=int, default=None,
-                   help="path points per ray (default: 8 with --grid planes, 16 without, as the "
-                        "paper)")
+                   help="path points per ray (default: 64 with --grid vm, 8 with --grid planes, "
+                        "16 without, as the paper)")
     s.add_argument("--samples", dest="n_samples", type=int, default=64,
                    help="quadrature samples per ray of the Fourier rendering (default 64)")
     s.add_argument("--pe-freqs", type=int, default=10,
@@ -115,13 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
                            "tri-plane features of the N path points learned from scratch (+4.6 "
                            "dB over the paper's encoding on the main job); none: the paper's "
                            "encoding only")
-    grid.add_argument("--vm-features", choices=["points", "composited", "surface"],
-                      default="points",
-                      help="--grid vm: what the MLP sees: the teacher's density and appearance "
-                           "at each path point (default); composited: those points composited "
-                           "along the ray as the teacher renders (its colour feature, opacity, "
-                           "depth) with each point's density; surface: density at each point, "
-                           "appearance once a ray at the expected surface")
+    grid.add_argument("--vm-features", choices=["surface", "points", "composited"],
+                      default="surface",
+                      help="--grid vm: what the MLP sees. surface (default): density at each "
+                           "path point, the appearance once a ray at the expected surface, and "
+                           "the teacher's colour head there as the prior the colour starts from; "
+                           "points: the teacher's density and appearance at each point; "
+                           "composited: the points composited along the ray as the teacher "
+                           "renders (its colour feature, opacity, depth)")
     grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
                            "teacher's, or auto (default): the teacher's own, cut to about one "

@@ -33,7 +33,9 @@ GRIDS = ("none", "planes", "vm")
 ENCODING_DEFAULTS = {
     "none": {"n_points": 16, "encoding": "origin,direction,points"},
     "planes": {"n_points": 8, "encoding": "origin,direction"},
-    "vm": {"n_points": 16, "encoding": "origin,direction"},
+    # vm (surface features): 64 points find thin surfaces (16 missed them: 15.4 vs 21.0 dB
+    # untrained on horns); only the 24-component density tables are read at every point.
+    "vm": {"n_points": 64, "encoding": "origin,direction"},
 }
 
 

@@ -33,6 +33,9 @@ from nerdf.train.grid_teacher import VMGrid
 # optional "features" key says what the MLP sees (VM_FEATURES, default "points").
 VM_KEYS = ("res", "n_density", "n_app", "app_dim", "box", "density_shift", "density_scale")
 VM_FEATURES = ("points", "composited", "surface")
+# Measured on horns at equal time (BENCHMARKS.md issue 21): surface with 64 points started at
+# 21.0 dB untrained and reached 23.7 dB in 6 minutes; points reached 20.8 dB in 15.
+DEFAULT_VM_FEATURES = "surface"
 
 
 def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
@@ -50,7 +53,7 @@ def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
 
 
 def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
-                           features: str = "points") -> dict[str, Any]:
+                           features: str = DEFAULT_VM_FEATURES) -> dict[str, Any]:
     """The vm grid config that copies ``teacher`` (a GridTeacher) at res_scale x its resolution
     (``resolved_scale`` gives the fraction a capture's images need).
 
