@@ -125,7 +125,7 @@ def run_training(args, log: Callable[[str], None]) -> int:
     eval_every = max(1, (steps or 2000) // POINTS)
     for head, name in HEADS:
         cfg = StudentConfig(head=head, depth=depth, width=width, grid=grid, vm=vm,
-                            grid_lr_scale=10.0 if grid == "vm" else 50.0,
+                            grid_lr_scale=0.0 if grid == "vm" else 50.0,
                             **ENCODING_DEFAULTS[grid])
         dcfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch or
                              (256 if quick else 2048), eval_every=eval_every,

@@ -337,7 +337,7 @@ class TestCommandLine:
         assert code == 0, capsys.readouterr().err
         student, ckpt = load_student(tmp_path / "s.pt")
         assert student.config.grid == "vm" and student.config.vm["res"] == TINY_GRID["res_final"]
-        assert student.config.grid_lr_scale == 10.0   # the fine-tune rate, not planes' 50
+        assert student.config.grid_lr_scale == 0.0   # the teacher's tables as they are
         metrics = json.loads((tmp_path / "s.pt.metrics.json").read_text())
         held = metrics["held_out"]   # the student's geometry against its teacher's, per view too
         assert np.isfinite(held["disparity_error_vs_teacher"])
@@ -346,12 +346,11 @@ class TestCommandLine:
         for who in ("student", "teacher"):   # how each spends its weights along rays
             stats = metrics["weights"][who]
             assert 0 <= stats["opacity"] <= 1 + 1e-5 and 1 <= stats["effective_samples"] <= 64
-        # Three steps of fine-tuning keep the tables near the teacher's.
+        # Frozen by default: the tables are the teacher's after training.
         x = (torch.rand(300, 3) * 2 - 1) * torch.tensor(teacher.config["box"])
         with torch.no_grad():
-            drift = (student.grid(x) - teacher_features(teacher, x)).abs().mean()
-            spread = teacher_features(teacher, x).abs().mean()
-        assert drift < 0.2 * spread
+            drift = (student.grid(x) - teacher_features(teacher, x)).abs().max()
+        assert drift < 1e-5
         from nerdf.export.cli import main as export_main
         assert export_main([str(tmp_path / "s.pt"), "-o", str(tmp_path / "s.onnx")]) == 0
         assert (tmp_path / "s.onnx").exists()

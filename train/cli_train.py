@@ -135,8 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="how a level's three planes combine per point")
     grid.add_argument("--grid-lr-scale", type=float, default=None,
                       help="the grid's learning rate as a multiple of --lr (default 50 for "
-                           "planes, which start random; %s for vm, a fine-tune of trained "
-                           "tables; 0 freezes the grid)" % VM_LR_SCALE)
+                           "planes, which start random; 0 for vm: the teacher's tables used as "
+                           "they are, measured best; > 0 fine-tunes them)")
     s.add_argument("--batch", type=int, default=2048, help="rays per step (default 2048)")
     s.add_argument("--lr", type=float, default=5e-4, help="learning rate (default 5e-4)")
     s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
@@ -232,9 +232,10 @@ def _load_data(spec: str, args):
 
 
 # Beyond these the planes' memory (3 x C x r^2 floats per level) outgrows a CPU student.
-# --grid vm starts from trained tables: a fine-tune's rate (5e-3 at the default --lr, the grid
-# teacher's own rate near the end of its run), not the 50x a random planes grid needs.
-VM_LR_SCALE = 10.0
+# --grid vm starts from trained tables, and on horns they are best left as they are: frozen
+# 23.90 dB in 8 minutes (2x the steps), fine-tuned at 1x 23.84, at 10x 23.67 after 6 minutes
+# and 23.21 after 30 (the tables drift from the teacher's). BENCHMARKS.md issue 21.
+VM_LR_SCALE = 0.0
 MAX_GRID_RES = 2048
 MAX_GRID_LEVELS = 8
 
