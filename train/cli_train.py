@@ -110,8 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     grid.add_argument("--grid", choices=["auto", "none", "planes", "vm"], default="auto",
                       help="auto (default): vm with a grid teacher, planes otherwise; vm: the "
                            "grid teacher's own factorised field copied into the student and "
-                           "fine-tuned (train/teacher_features.py; +0.6 dB over planes at equal "
-                           "time on horns, BENCHMARKS.md issue 21); planes: multi-resolution "
+                           "used as the features (train/teacher_features.py; on horns 23.90 dB "
+                           "in 8 min against the planes' 20.25 in 15, BENCHMARKS.md issue 21); "
+                           "planes: multi-resolution "
                            "tri-plane features of the N path points learned from scratch (+4.6 "
                            "dB over the paper's encoding on the main job); none: the paper's "
                            "encoding only")
