@@ -63,9 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=256, help="student width (paper default 384)")
     p.add_argument("--K", dest="n_fourier", type=int, default=12,
                    help="Fourier terms per ray (default 12)")
-    p.add_argument("--grid", choices=["planes", "none"], default="planes",
+    p.add_argument("--grid", choices=["planes", "vm", "none"], default="planes",
                    help="planes: learned tri-plane features at 8 path points (the default, +4.6 dB "
-                        "at equal time); none: the paper's encoding (16 points)")
+                        "at equal time); vm: the grid teacher's own tables copied (surface "
+                        "features, frozen; train/teacher_features.py); none: the paper's "
+                        "encoding (16 points)")
     p.add_argument("--path-frames", type=int, default=30,
                    help="frames of the camera path video (default 30)")
     p.add_argument("--bank-max-uses", type=int, default=4,
@@ -93,6 +95,7 @@ def run(args) -> int:
     from nerdf.train.distill import DistillConfig, HeldOut, distill, load_student
     from nerdf.train.evaluation import psnr
     from nerdf.train.student import ENCODING_DEFAULTS, StudentConfig
+    from nerdf.train.teacher_features import resolved_scale, vm_config_from_teacher
     from nerdf.train.teacher_training import train_teacher
     from nerdf.train.teachers import load_teacher
 
@@ -132,8 +135,14 @@ def run(args) -> int:
     cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
                         checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses,
                         finetune=args.finetune, mining=args.mining, lr=args.lr)
+    vm = None
+    if args.grid == "vm":   # the teacher's tables at the resolution the scene's images resolve
+        vm = vm_config_from_teacher(teacher, resolved_scale(teacher.config, dataset.scene.kind,
+                                                            w, h))
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,
-                                grid=args.grid, **ENCODING_DEFAULTS[args.grid])
+                                grid=args.grid, vm=vm,
+                                grid_lr_scale=0.0 if args.grid == "vm" else 50.0,
+                                **ENCODING_DEFAULTS[args.grid])
     last = [0.0]
 
     def progress(step, total, info):

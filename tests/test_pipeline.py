@@ -45,6 +45,24 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
 
 
 @pytest.mark.slow
+def test_pipeline_with_the_teachers_tables(tmp_path):
+    # --grid vm: the student copies the teacher the main job just trained, and exports.
+    out = tmp_path / "vm"
+    result = subprocess.run(
+        [sys.executable, "-m", "nerdf.bench.main_job", "--out", str(out), "--views", "10",
+         "--scene-size", "32x24", "--teacher-minutes", "0.15", "--student-minutes", "0.15",
+         "--depth", "2", "--width", "32", "--path-frames", "2", "--threads", "1", "--grid", "vm"],
+        capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["parity_max_abs"] <= 1e-4
+    assert abs(summary["student_psnr_torch"] - summary["student_psnr_onnx"]) < 0.05
+    ckpt = json.loads((out / "student.pt.metrics.json").read_text())["config"]["student"]
+    assert ckpt["grid"] == "vm" and ckpt["vm"]["features"] == "surface"
+    assert ckpt["grid_lr_scale"] == 0.0
+
+
+@pytest.mark.slow
 def test_pipeline_on_a_folder_of_photos(tmp_path):
     """Photos without poses -> structure from motion -> teacher -> student -> ONNX -> frames and
     an mp4, with the built-in job's summary.json plus where the data came from."""
