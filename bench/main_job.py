@@ -66,8 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", choices=["planes", "vm", "none"], default="planes",
                    help="planes: learned tri-plane features at 8 path points (the default, +4.6 dB "
                         "at equal time); vm: the grid teacher's own tables copied (surface "
-                        "features, frozen; train/teacher_features.py); none: the paper's "
-                        "encoding (16 points)")
+                        "features, frozen; train/teacher_features.py; 0.59 dB under its teacher "
+                        "against planes' 3.42 on an AVX2 CPU, but its graph is slow: 0.76 FPS at "
+                        "128x96 on 1 thread, BENCHMARKS.md issue 21); none: the paper's encoding "
+                        "(16 points)")
     p.add_argument("--path-frames", type=int, default=30,
                    help="frames of the camera path video (default 30)")
     p.add_argument("--bank-max-uses", type=int, default=4,
