@@ -96,8 +96,8 @@ def run(args) -> int:
     from nerdf.runtime.poses import capture_path, write_camera_path
     from nerdf.train.distill import DistillConfig, HeldOut, distill, load_student
     from nerdf.train.evaluation import psnr
-    from nerdf.train.student import ENCODING_DEFAULTS, StudentConfig
-    from nerdf.train.teacher_features import resolved_scale, vm_config_from_teacher
+    from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
+    from nerdf.train.teacher_features import vm_config_for_capture
     from nerdf.train.teacher_training import train_teacher
     from nerdf.train.teachers import load_teacher
 
@@ -137,13 +137,10 @@ def run(args) -> int:
     cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
                         checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses,
                         finetune=args.finetune, mining=args.mining, lr=args.lr)
-    vm = None
-    if args.grid == "vm":   # the teacher's tables at the resolution the scene's images resolve
-        vm = vm_config_from_teacher(teacher, resolved_scale(teacher.config, dataset.scene.kind,
-                                                            w, h))
+    vm = (vm_config_for_capture(teacher, dataset.scene.kind, w, h) if args.grid == "vm"
+          else None)   # the teacher's tables at the resolution the scene's images resolve
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,
-                                grid=args.grid, vm=vm,
-                                grid_lr_scale=0.0 if args.grid == "vm" else 50.0,
+                                grid=args.grid, vm=vm, grid_lr_scale=GRID_LR_SCALES[args.grid],
                                 **ENCODING_DEFAULTS[args.grid])
     last = [0.0]
 

@@ -62,8 +62,8 @@ def run_training(args, log: Callable[[str], None]) -> int:
     from nerdf.train.checkpoint import load_checkpoint
     from nerdf.train.distill import DistillConfig, HeldOut, distill
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
-    from nerdf.train.student import ENCODING_DEFAULTS, StudentConfig
-    from nerdf.train.teacher_features import resolved_scale, vm_config_from_teacher
+    from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
+    from nerdf.train.teacher_features import vm_config_for_capture
     from nerdf.train.teacher_training import train_teacher
     from nerdf.train.teachers import load_teacher
 
@@ -116,8 +116,7 @@ def run_training(args, log: Callable[[str], None]) -> int:
                             or teacher_metrics.get("train_seconds") or 0.0) / 60.0
     grid = args.student_grid or ("vm" if getattr(teacher, "config", {}).get("type") == "grid"
                                  else "planes")
-    vm = (vm_config_from_teacher(teacher, resolved_scale(teacher.config, dataset.scene.kind,
-                                                         dataset.width, dataset.height))
+    vm = (vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height)
           if grid == "vm" else None)
     series: dict[str, Any] = {"teacher": {"curve": _teacher_curve(teacher_metrics),
                                           "final_psnr": teacher_metrics.get("psnr_test"),
@@ -125,7 +124,7 @@ def run_training(args, log: Callable[[str], None]) -> int:
     eval_every = max(1, (steps or 2000) // POINTS)
     for head, name in HEADS:
         cfg = StudentConfig(head=head, depth=depth, width=width, grid=grid, vm=vm,
-                            grid_lr_scale=0.0 if grid == "vm" else 50.0,
+                            grid_lr_scale=GRID_LR_SCALES[grid],
                             **ENCODING_DEFAULTS[grid])
         dcfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch or
                              (256 if quick else 2048), eval_every=eval_every,

@@ -319,21 +319,28 @@ class TestRoundTrip:
         assert again.config.vm == student.config.vm
 
 
+def _student_on_tiny_forward(tmp_path, tiny_forward, scene_cache, *flags) -> tuple:
+    """(exit code, teacher): nerdf-train student --grid vm from a saved textured grid teacher of
+    the tiny built-in forward scene, with ``flags`` added."""
+    dataset, _ = tiny_forward
+    teacher = textured_teacher(dataset.scene)
+    save_checkpoint(tmp_path / "t.pt", build_checkpoint(
+        "teacher", dict(teacher.config), dataset.scene.to_dict(), teacher.state_dict()))
+    size = f"{SCENE_TINY['width']}x{SCENE_TINY['height']}"
+    code = train_main(["student", "--teacher", str(tmp_path / "t.pt"), "--data",
+                       "builtin:forward", "--cache", str(scene_cache), "--scene-views",
+                       str(SCENE_TINY["n_views"]), "--scene-size", size, "--grid", "vm",
+                       *flags, "-o", str(tmp_path / "s.pt")])
+    return code, teacher
+
+
 class TestCommandLine:
     """nerdf-train student --grid vm copies a teacher checkpoint; nerdf-export ships it."""
 
     def test_train_and_export(self, tmp_path, tiny_forward, scene_cache, capsys):
-        dataset, _ = tiny_forward
-        teacher = textured_teacher(dataset.scene)
-        save_checkpoint(tmp_path / "t.pt", build_checkpoint(
-            "teacher", dict(teacher.config), dataset.scene.to_dict(), teacher.state_dict()))
-        size = f"{SCENE_TINY['width']}x{SCENE_TINY['height']}"
-        code = train_main(["student", "--teacher", str(tmp_path / "t.pt"), "--data",
-                           "builtin:forward", "--cache", str(scene_cache), "--scene-views",
-                           str(SCENE_TINY["n_views"]), "--scene-size", size, "--grid", "vm",
-                           "--depth", "2", "--width", "32", "--K", "4", "--samples", "16",
-                           "--steps", "3", "--batch", "64", "--quiet", "--eval-every", "0",
-                           "-o", str(tmp_path / "s.pt")])
+        code, teacher = _student_on_tiny_forward(
+            tmp_path, tiny_forward, scene_cache, "--depth", "2", "--width", "32", "--K", "4",
+            "--samples", "16", "--steps", "3", "--batch", "64", "--quiet", "--eval-every", "0")
         assert code == 0, capsys.readouterr().err
         student, ckpt = load_student(tmp_path / "s.pt")
         assert student.config.grid == "vm" and student.config.vm["res"] == TINY_GRID["res_final"]
@@ -356,16 +363,9 @@ class TestCommandLine:
         assert (tmp_path / "s.onnx").exists()
 
     def test_bad_vm_scale_refused(self, tmp_path, tiny_forward, scene_cache, capsys):
-        dataset, _ = tiny_forward
-        teacher = textured_teacher(dataset.scene)
-        save_checkpoint(tmp_path / "t.pt", build_checkpoint(
-            "teacher", dict(teacher.config), dataset.scene.to_dict(), teacher.state_dict()))
-        size = f"{SCENE_TINY['width']}x{SCENE_TINY['height']}"
         for bad in ("big", "0", "2"):
-            code = train_main(["student", "--teacher", str(tmp_path / "t.pt"), "--data",
-                               "builtin:forward", "--cache", str(scene_cache), "--scene-views",
-                               str(SCENE_TINY["n_views"]), "--scene-size", size, "--grid", "vm",
-                               "--vm-scale", bad, "--steps", "1", "-o", str(tmp_path / "s.pt")])
+            code, _ = _student_on_tiny_forward(tmp_path, tiny_forward, scene_cache,
+                                               "--vm-scale", bad, "--steps", "1")
             assert code == 2
             assert "--vm-scale" in capsys.readouterr().err
         assert not (tmp_path / "s.pt").exists()

@@ -233,10 +233,6 @@ def _load_data(spec: str, args):
 
 
 # Beyond these the planes' memory (3 x C x r^2 floats per level) outgrows a CPU student.
-# --grid vm starts from trained tables, and on horns they are best left as they are: frozen
-# 23.90 dB in 8 minutes (2x the steps), fine-tuned at 1x 23.84, at 10x 23.67 after 6 minutes
-# and 23.21 after 30 (the tables drift from the teacher's). BENCHMARKS.md issue 21.
-VM_LR_SCALE = 0.0
 MAX_GRID_RES = 2048
 MAX_GRID_LEVELS = 8
 
@@ -279,8 +275,8 @@ def run_student(args) -> int:
 
     from nerdf.train.distill import DistillConfig, HeldOut, distill
     from nerdf.train.distributed import init_distributed, shutdown
-    from nerdf.train.student import ENCODING_DEFAULTS, StudentConfig
-    from nerdf.train.teacher_features import vm_config_from_teacher
+    from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
+    from nerdf.train.teacher_features import vm_config_for_capture
     from nerdf.train.teachers import load_teacher
 
     _check_grid_flags(args)
@@ -302,12 +298,12 @@ def run_student(args) -> int:
     if args.grid == "auto":   # the teacher's own tables where it has them
         args.grid = "vm" if getattr(teacher, "config", {}).get("type") == "grid" else "planes"
     if args.grid_lr_scale is None:
-        args.grid_lr_scale = VM_LR_SCALE if args.grid == "vm" else 50.0
+        args.grid_lr_scale = GRID_LR_SCALES[args.grid]
     defaults = ENCODING_DEFAULTS[args.grid]
     vm = None
     if args.grid == "vm":
-        vm = vm_config_from_teacher(teacher, _vm_scale(args.vm_scale, teacher, dataset),
-                                    args.vm_features)
+        vm = vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height,
+                                   _vm_scale(args.vm_scale), args.vm_features)
     if args.n_points is None:
         args.n_points = defaults["n_points"]
     if args.encoding is None:
@@ -359,13 +355,10 @@ def run_student(args) -> int:
     return 0
 
 
-def _vm_scale(text: str, teacher, dataset) -> float:
-    """--vm-scale: "auto" (resolved_scale of the capture's images) or a fraction in (0, 1]."""
-    from nerdf.train.teacher_features import resolved_scale, vm_config_from_teacher
-
+def _vm_scale(text: str) -> float | str:
+    """--vm-scale: "auto" (the capture's images decide) or a fraction in (0, 1]."""
     if str(text).strip().lower() == "auto":
-        vm_config_from_teacher(teacher)   # a clear error first for a teacher without tables
-        return resolved_scale(teacher.config, dataset.scene.kind, dataset.width, dataset.height)
+        return "auto"
     try:
         return float(text)
     except ValueError:

@@ -39,6 +39,13 @@ ENCODING_DEFAULTS = {
 }
 
 
+# The grid's learning rate as a multiple of the MLP's, per kind of grid: planes start random and
+# need a high rate; a vm copy of the teacher is best left as it is (frozen 23.90 dB in 8 min on
+# horns, fine-tuned at 1x 23.84, at 10x 23.21 after 30 min: the tables drift; BENCHMARKS.md
+# issue 21). "none" has no grid; its value is never used.
+GRID_LR_SCALES = {"none": 50.0, "planes": 50.0, "vm": 0.0}
+
+
 @dataclass
 class StudentConfig:
     """Plain-typed student configuration, stored in checkpoints as a dict."""
@@ -141,6 +148,10 @@ class Student(nn.Module):
                                      BOX[scene.kind], config.grid_combine)
         elif config.grid == "vm":
             self.grid = TeacherFieldGrid(config.vm)
+        if self.grid is not None and config.grid_lr_scale == 0:
+            # A frozen grid (a vm copy of the teacher used as it is): no gradient is computed
+            # for its tables at all (measured 1.4x faster steps, D8 W384, 16 points).
+            self.grid.requires_grad_(False)
         in_dim = self.in_dim()
         self.mlp = ResidualMLP(in_dim, config.width, config.depth, config.n_outputs)
         self.upsampler = None
@@ -183,12 +194,12 @@ class Student(nn.Module):
             return features, o_s, d_s, None
         # Lookups and planes in float32 whatever the autocast: the MLP casts its input itself.
         with torch.autocast(rays_o.device.type, enabled=False):
-            n_rays = o_s.shape[0]
-            points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
             if getattr(self.grid, "composite", False):   # vm grid, one feature row a ray
                 dirs = rays_d / torch.clamp(rays_d.norm(dim=-1, keepdim=True), min=1e-12)
                 ray, prior = self.grid.ray_features(o_s, d_s, s_points, dirs)    # [R, F]
                 return torch.cat([features.float(), ray], dim=-1), o_s, d_s, prior
+            n_rays = o_s.shape[0]
+            points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
             grid = self.grid(points.reshape(-1, 3))                             # [LC, N*R]
             # [LC, N, R] -> [N, LC, R] -> [N*LC, R]: channel-major like encode_rays' blocks,
             # so one concatenation of long rows and a transposed view feed the first layer.
@@ -275,17 +286,13 @@ class Student(nn.Module):
         The feature planes get their own group at ``grid_lr_scale`` x the MLP's rate: each texel
         only sees the gradient of the few points that land near it, so at the MLP's rate the
         planes would barely move in a short budget (K-planes / instant-ngp use ~1e-2). A vm grid
-        copied from the teacher is already trained: its scale is a fine-tune's (see cli_train);
-        scale 0 freezes the grid.
+        copied from the teacher is already trained: scale 0 (GRID_LR_SCALES) keeps it frozen.
         """
         if self.grid is None:
             return [{"params": list(self.parameters()), "lr_scale": 1.0}]
         grid_ids = {id(p) for p in self.grid.parameters()}
         rest = [p for p in self.parameters() if id(p) not in grid_ids]
-        if self.config.grid_lr_scale == 0:
-            # A frozen grid (a vm copy of the teacher used as it is): no gradient is computed
-            # for its tables at all (measured 1.4x faster steps, D8 W384, 16 points).
-            self.grid.requires_grad_(False)
+        if self.config.grid_lr_scale == 0:   # frozen at construction
             return [{"params": rest, "lr_scale": 1.0}]
         return [{"params": rest, "lr_scale": 1.0},
                 {"params": list(self.grid.parameters()), "lr_scale": float(self.config.grid_lr_scale)}]

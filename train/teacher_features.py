@@ -4,8 +4,8 @@ A planes student (train/feature_grid.py) starts from random texels and must re-l
 of the resolution and through a sum of planes, what the grid teacher (train/grid_teacher.py)
 already holds as products of planes and lines. This grid is a copy of the teacher's: the same VM
 factorisation, resolution and components, with its density and appearance tables and its
-appearance basis loaded from the teacher checkpoint (``init_from_teacher``), then fine-tuned with
-the student. For each path point p(s_n) (model space, the box of the teacher) it gives
+appearance basis loaded from the teacher checkpoint (``init_from_teacher``), used as they are by
+default (frozen; ``--grid-lr-scale`` > 0 fine-tunes them with the student). For each path point p(s_n) (model space, the box of the teacher) it gives
 
     f_0(p) = log(1 + sigma_T(p))          the teacher's density, compressed (sigma_T >= 0)
     f_1..A(p) = B a(p)                     the teacher's appearance features (A = app_dim)
@@ -79,6 +79,17 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
             "n_app": [int(c) for c in cfg["n_app"]], "app_dim": int(cfg["app_dim"]),
             "box": [float(b) for b in cfg["box"]], "density_shift": float(cfg["density_shift"]),
             "density_scale": float(cfg["density_scale"])}
+
+
+def vm_config_for_capture(teacher: Any, scene_kind: str, width: int, height: int,
+                          res_scale: float | str = "auto",
+                          features: str = DEFAULT_VM_FEATURES) -> dict[str, Any]:
+    """``vm_config_from_teacher`` at ``res_scale``, or for "auto" at the fraction of the
+    teacher's resolution that the capture's images (width x height) resolve."""
+    if res_scale == "auto":
+        vm_config_from_teacher(teacher)   # a clear error first for a teacher without tables
+        res_scale = resolved_scale(teacher.config, scene_kind, width, height)
+    return vm_config_from_teacher(teacher, float(res_scale), features)
 
 
 def check_vm_config(vm: Any) -> None:
