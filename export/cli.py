@@ -42,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how a --grid vm student's feature tables are stored in the graph: fp32 "
                         "(default), fp16, int8 (one scale per column), or auto: the most compact "
                         "that loses <= 0.1 dB (against --data's images, else vs fp32 renders)")
+    p.add_argument("--plane-lookup", choices=["gather", "gridsample"], default="gather",
+                   help="how a --grid planes student reads its planes in the graph: gather "
+                        "(default: four Gathers and a weighted sum, faster on onnxruntime's CPU "
+                        "provider) or the GridSample node; the same numbers either way")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript",
                    help="torch exporter: torchscript (default; dynamo if tracing fails) or "
@@ -204,6 +208,8 @@ def _export(args: argparse.Namespace) -> int:
         raise ValueError("--triton-name goes with --triton REPO")
     module, kind = load_exportable(checkpoint)
     check_finite_weights(module, checkpoint)
+    if hasattr(getattr(module, "grid", None), "export_gridsample"):
+        module.grid.export_gridsample = args.plane_lookup == "gridsample"
     held_out = load_held_out(args.data, module.scene, args.max_views) if args.data else None
     export = export_student if kind == "student" else export_teacher
     try:

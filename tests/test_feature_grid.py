@@ -13,7 +13,7 @@ from nerdf.runtime.model import NerdfModel
 from nerdf.train.checkpoint import CheckpointError
 from nerdf.train.cli_train import main as train_main
 from nerdf.train.distill import load_student
-from nerdf.train.feature_grid import BOX, TriPlaneGrid, sample_planes
+from nerdf.train.feature_grid import BOX, TriPlaneGrid, gather_planes, sample_planes
 from nerdf.train.student import Student, StudentConfig
 
 from test_export import TINY, bounded_scene, ndc_scene, write_checkpoint
@@ -115,16 +115,35 @@ class TestBorder:
         assert all(torch.isfinite(out[k]).all() for k in ("rgb", "depth", "opacity"))
 
 
+class TestGatherLookup:
+    """gather_planes (the exported lookup) is grid_sample's border + align_corners lookup."""
+
+    def test_equals_grid_sample_inside_outside_and_on_the_last_texel(self):
+        gen = torch.Generator().manual_seed(3)
+        planes = torch.randn(3, 5, 7, 6, generator=gen)            # [B, C, h, w], h != w
+        inside = 2 * torch.rand(3, 1, 200, 2, generator=gen) - 1
+        edges = torch.tensor([[1.0, 1.0], [-1.0, -1.0], [1.0, -1.0], [3.0, -7.0], [1e6, 0.5]])
+        grid = torch.cat([inside, edges.expand(3, 1, -1, -1)], dim=2)
+        want = F.grid_sample(planes, torch.clamp(grid, -1, 1), mode="bilinear",
+                             padding_mode="border", align_corners=True)[:, :, 0]
+        got = gather_planes(planes, grid)
+        assert got.shape == (3, 5, 205)
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+
 class TestExportParity:
     """The exported ONNX graph (fp32 and int8) matches the torch student."""
 
+    @pytest.mark.parametrize("lookup", ["gather", "gridsample"])
     @pytest.mark.parametrize("scene_fn", [ndc_scene, bounded_scene], ids=["ndc", "bounded"])
-    def test_export_parity_and_int8(self, tmp_path, scene_fn):
+    def test_export_parity_and_int8(self, tmp_path, scene_fn, lookup):
         student = grid_student(scene_fn(), seed=1, grid_combine="sum", encoding="origin,direction")
+        student.grid.export_gridsample = lookup == "gridsample"
         path = tmp_path / "grid.onnx"
         report = ox.export_student(student, path, int8=True, bench=False)
         assert report["parity_max_abs"] <= ox.PARITY_TOL
-        assert report["ops"].get("GridSample", 0) == 2            # one node per level, in the graph
+        # One GridSample node per level, or none: the taps are Gathers.
+        assert report["ops"].get("GridSample", 0) == (2 if lookup == "gridsample" else 0)
         assert report["int8"]["rgb_max_abs"] < 0.05
         model = NerdfModel.open(path)
         assert model.metadata["model"]["grid"] == "planes"

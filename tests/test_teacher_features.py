@@ -17,8 +17,8 @@ from nerdf.train.cli_train import main as train_main
 from nerdf.train.distill import load_student
 from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.student import Student, StudentConfig
-from nerdf.train.teacher_features import (TeacherFieldGrid, init_from_teacher,
-                                          vm_config_from_teacher)
+from nerdf.train.teacher_features import (TeacherFieldGrid, check_vm_config,
+                                          init_from_teacher, vm_config_from_teacher)
 
 from conftest import TINY as SCENE_TINY
 from test_export import TINY, ndc_scene
@@ -163,12 +163,12 @@ class TestCopy:
             return (table[ind] * w[..., None]).sum(1)
 
         from nerdf.train import grid_teacher
-        original = grid_teacher._weighted_rows
-        grid_teacher._weighted_rows = gather_rows
+        original = grid_teacher.weighted_rows
+        grid_teacher.weighted_rows = gather_rows
         try:
             (grid(x) * weight).sum().backward()
         finally:
-            grid_teacher._weighted_rows = original
+            grid_teacher.weighted_rows = original
         for a, p in zip(ours, grid.parameters()):
             assert torch.allclose(a, p.grad, atol=1e-4)
 
@@ -207,8 +207,8 @@ class TestComposited:
         scene = ndc_scene()
         teacher = textured_teacher(scene)
         student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
-                                           "vm": vm_config_from_teacher(teacher,
-                                                                        features="surface")}),
+                                           "vm": vm_config_from_teacher(
+                                               teacher, features="surface", surface_points=1)}),
                           scene)
         init_from_teacher(student.grid, teacher)
         n, a = TINY["n_points"], TINY_GRID["app_dim"]
@@ -224,6 +224,42 @@ class TestComposited:
             got = feats[:, -(a + 2 + n):]
             assert torch.allclose(got[:, :a], app, atol=1e-4)
             assert torch.allclose(got[:, a + 1], s_star, atol=1e-5)
+
+    def test_all_points_coloured_is_the_teachers_composite(self):
+        # k = N: the prior is the teacher's own render at the N path points (every point's
+        # colour-head output composited with the density's weights over the background);
+        # the features' appearance is the weight-averaged appearance.
+        from nerdf.train import compositing as comp
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        n, a = TINY["n_points"], TINY_GRID["app_dim"]
+        student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
+                                           "vm": vm_config_from_teacher(
+                                               teacher, features="surface", surface_points=n)}),
+                          scene)
+        init_from_teacher(student.grid, teacher)
+        o, d = (torch.from_numpy(x) for x in ox.parity_rays(scene, 40))
+        with torch.no_grad():
+            feats, o_s, d_s, prior = student.encode_with_prior(o, d)
+            s_pts = ((torch.arange(n) + 0.5) / n).expand(40, n)
+            pts = (o_s[None] + s_pts.t()[:, :, None] * d_s[None]).transpose(0, 1)   # [R, N, 3]
+            grid = student.grid
+            sigma = grid.sigma_at(pts.reshape(-1, 3)).reshape(40, n)
+            w = comp.compositing_weights(sigma, d_s.norm(dim=-1, keepdim=True) / n)
+            app = grid.app_at(pts.reshape(-1, 3))
+            dirs = (d / d.norm(dim=-1, keepdim=True))[:, None].expand(-1, n, -1).reshape(-1, 3)
+            colour = torch.sigmoid(grid.colour_logits(app, dirs)).reshape(40, n, 3)
+            opacity = w.sum(-1, keepdim=True)
+            want = (w[..., None] * colour).sum(1) + (1 - opacity) * student.background
+            mean_app = (w[..., None] * app.reshape(40, n, a)).sum(1) / (opacity + 1e-6)
+        assert opacity.min() > 0.05 and want.std() > 0.01   # the rays do see the field
+        assert torch.allclose(torch.sigmoid(prior), want, atol=1e-4)
+        assert torch.allclose(feats[:, -(a + 2 + n):][:, :a], mean_app, atol=1e-4)
+
+    def test_surface_points_below_one_refused(self):
+        with pytest.raises(ValueError, match="--vm-surface-points"):
+            vm_config_from_teacher(textured_teacher(ndc_scene()), features="surface",
+                                   surface_points=0)
 
     @pytest.mark.parametrize("head", ["rgb", "fourier"])
     def test_untrained_surface_student_renders_the_teachers_colour(self, head):
@@ -255,14 +291,14 @@ class TestComposited:
         with pytest.raises(ValueError, match="colour head"):
             vm_config_from_teacher(teacher, features="surface")
 
-    @pytest.mark.parametrize("features", ["composited", "surface"])
-    def test_export_parity(self, tmp_path, features):
+    @pytest.mark.parametrize("features,k", [("composited", 1), ("surface", 1), ("surface", 3)])
+    def test_export_parity(self, tmp_path, features, k):
         scene = ndc_scene()
         teacher = textured_teacher(scene)
         torch.manual_seed(0)
         student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
-                                           "vm": vm_config_from_teacher(teacher,
-                                                                        features=features)}),
+                                           "vm": vm_config_from_teacher(
+                                               teacher, features=features, surface_points=k)}),
                           scene)
         init_from_teacher(student.grid, teacher)
         report = ox.export_student(student.eval(), tmp_path / "c.onnx", bench=False)
@@ -271,6 +307,57 @@ class TestComposited:
     def test_unknown_features_refused(self):
         with pytest.raises(ValueError, match="--vm-features"):
             vm_config_from_teacher(textured_teacher(ndc_scene()), features="hash")
+
+
+class TestDensityVolume:
+    """The density baked on a dense lattice (--vm-density-volume)."""
+
+    def test_lattice_at_the_teachers_resolution_is_the_teachers_density(self):
+        # Trilinear interpolation of a plane x line product at the VM's own nodes is the VM's
+        # bilinear x linear interpolation: the same density to float rounding.
+        teacher = textured_teacher(ndc_scene())
+        grid = TeacherFieldGrid(vm_config_from_teacher(teacher, features="points",
+                                                       density_volume=1.0))
+        init_from_teacher(grid, teacher)
+        assert grid.density.res == TINY_GRID["res_final"]
+        x = (2 * torch.rand(500, 3, generator=torch.Generator().manual_seed(4)) - 1) \
+            * torch.tensor(teacher.config["box"])
+        with torch.no_grad():
+            want = torch.expm1(teacher_features(teacher, x)[0])
+            got = grid.sigma_at(x)
+        assert want.std() > 0.1
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+
+    def test_coarser_lattice_is_close_and_smaller(self):
+        teacher = textured_teacher(ndc_scene())
+        full = TeacherFieldGrid(vm_config_from_teacher(teacher, features="points",
+                                                       density_volume=1.0))
+        half = TeacherFieldGrid(vm_config_from_teacher(teacher, features="points",
+                                                       density_volume=0.5))
+        assert half.density.res == [6, 5, 4]
+        assert half.table_bytes() < full.table_bytes()
+
+    def test_export_parity(self, tmp_path):
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        torch.manual_seed(0)
+        vm = vm_config_from_teacher(teacher, features="surface", surface_points=2,
+                                    density_volume=1.0)
+        student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
+                                           "vm": vm}), scene)
+        init_from_teacher(student.grid, teacher)
+        report = ox.export_student(student.eval(), tmp_path / "v.onnx", bench=False)
+        assert report["parity_max_abs"] <= ox.PARITY_TOL
+
+    @pytest.mark.parametrize("volume", [[4, 4], [1, 4, 4], [4.5, 4, 4], "big"])
+    def test_bad_lattice_refused(self, volume):
+        vm = vm_config_from_teacher(textured_teacher(ndc_scene()), features="points")
+        with pytest.raises(ValueError, match="density_volume"):
+            check_vm_config({**vm, "density_volume": volume})
+
+    def test_bad_fraction_refused(self):
+        with pytest.raises(ValueError, match="--vm-density-volume"):
+            vm_config_from_teacher(textured_teacher(ndc_scene()), density_volume=1.5)
 
 
 class TestExceptions:

@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--width", type=int, default=384, help="MLP width (default 384, the paper)")
     s.add_argument("--K", dest="n_fourier", type=int, default=12, help="Fourier frequencies")
     s.add_argument("--points", dest="n_points", type=int, default=None,
-                   help="path points per ray (default: 64 with --grid vm, 8 with --grid planes, "
+                   help="path points per ray (default: 128 with --grid vm, 8 with --grid planes, "
                         "16 without, as the paper)")
     s.add_argument("--samples", dest="n_samples", type=int, default=64,
                    help="quadrature samples per ray of the Fourier rendering (default 64)")
@@ -110,8 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     grid.add_argument("--grid", choices=["auto", "none", "planes", "vm"], default="auto",
                       help="auto (default): vm with a grid teacher, planes otherwise; vm: the "
                            "grid teacher's own factorised field copied into the student and "
-                           "used as the features (train/teacher_features.py; on horns 23.90 dB "
-                           "in 8 min against the planes' 20.25 in 15, BENCHMARKS.md issue 21); "
+                           "used as the features (train/teacher_features.py; on horns 25.90 dB "
+                           "in 8 min, 0.13 under the teacher, against the planes' 20.25 in 15, "
+                           "BENCHMARKS.md issue 21); "
                            "planes: multi-resolution "
                            "tri-plane features of the N path points learned from scratch (+4.6 "
                            "dB over the paper's encoding on the main job); none: the paper's "
@@ -119,11 +120,20 @@ def build_parser() -> argparse.ArgumentParser:
     grid.add_argument("--vm-features", choices=["surface", "points", "composited"],
                       default="surface",
                       help="--grid vm: what the MLP sees. surface (default): density at each "
-                           "path point, the appearance once a ray at the expected surface, and "
+                           "path point, the appearance at the points of largest weight, and "
                            "the teacher's colour head there as the prior the colour starts from; "
                            "points: the teacher's density and appearance at each point; "
                            "composited: the points composited along the ray as the teacher "
                            "renders (its colour feature, opacity, depth)")
+    grid.add_argument("--vm-surface-points", type=int, default=None,
+                      help="--grid vm surface: path points coloured a ray, largest weights "
+                           "first (default teacher_features.DEFAULT_SURFACE_POINTS, 4; 1: one "
+                           "lookup at the expected surface)")
+    grid.add_argument("--vm-density-volume", type=float, default=None, metavar="FRACTION",
+                      help="--grid vm: bake the teacher's density on a dense lattice at this "
+                           "fraction of its resolution (8 reads a point instead of 6 a "
+                           "component: a faster graph; 1.0 is exact, 0.5 cost 0.56 dB untrained "
+                           "on horns); default: the density tables as they are")
     grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
                            "teacher's, or auto (default): the teacher's own, cut to about one "
@@ -276,7 +286,7 @@ def run_student(args) -> int:
     from nerdf.train.distill import DistillConfig, HeldOut, distill
     from nerdf.train.distributed import init_distributed, shutdown
     from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
-    from nerdf.train.teacher_features import vm_config_for_capture
+    from nerdf.train.teacher_features import DEFAULT_SURFACE_POINTS, vm_config_for_capture
     from nerdf.train.teachers import load_teacher
 
     _check_grid_flags(args)
@@ -303,7 +313,9 @@ def run_student(args) -> int:
     vm = None
     if args.grid == "vm":
         vm = vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height,
-                                   _vm_scale(args.vm_scale), args.vm_features)
+                                   _vm_scale(args.vm_scale), args.vm_features,
+                                   DEFAULT_SURFACE_POINTS if args.vm_surface_points is None
+                                   else args.vm_surface_points, args.vm_density_volume)
     if args.n_points is None:
         args.n_points = defaults["n_points"]
     if args.encoding is None:

@@ -42,15 +42,18 @@ BOX = {"ndc": (1.6, 1.6, 1.0), "bounded": (1.0, 1.0, 1.0)}
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 
 
-def sample_planes(planes: Tensor, grid: Tensor) -> Tensor:
+def sample_planes(planes: Tensor, grid: Tensor, gridsample: bool = False) -> Tensor:
     """Bilinear, corners-aligned, border-padded lookup: planes [B, C, r, r], grid [B, 1, P, 2]
     (x along width, y along height, in [-1, 1]) -> [B, C, P].
 
-    Forward is ``F.grid_sample`` in every case, so training computes exactly what the exported
-    GridSample node computes. With a gradient wanted, the backward is ours (_PlaneSample):
+    Forward is ``F.grid_sample`` in training and evaluation. Inside an ONNX export it is
+    ``gather_planes``, the same numbers as Gathers (faster in onnxruntime's CPU provider), unless
+    ``gridsample`` asks for the GridSample node. With a gradient wanted, the backward is ours (_PlaneSample):
     torch's CPU grid_sample backward took 29 ms of a 35 ms forward + backward for 32k points on
     two levels of C = 8 (one thread), most of the grid student's step.
     """
+    if torch.onnx.is_in_onnx_export() and not gridsample:
+        return gather_planes(planes, grid)
     if torch.is_grad_enabled() and planes.requires_grad:
         return _PlaneSample.apply(planes, grid.detach())
     return F.grid_sample(planes, grid, mode="bilinear", padding_mode="border",
@@ -65,6 +68,26 @@ def _taps(coord: Tensor, n: int) -> tuple[Tensor, Tensor]:
     pos = torch.clamp((coord + 1.0) * (0.5 * (n - 1)), 0.0, n - 1.0)
     lower = torch.clamp(pos.floor(), max=n - 2)
     return lower.long(), pos - lower
+
+
+def gather_planes(planes: Tensor, grid: Tensor) -> Tensor:
+    """``sample_planes`` as four Gathers of texel rows and a weighted sum, [B, C, P].
+
+    The planes are read as channels-last rows [B h w, C] (a constant transpose of the
+    parameter), one Gather of [4, B, P] corner indices gives [4, B, P, C], and the weights run
+    along P after a transpose to [4, B, C, P]: in onnxruntime an [N, C] * [N, 1] broadcast is
+    several times slower per element (measured on the vm grid, grid_teacher.VMGrid). Taps are
+    ``_taps``', grid_sample's border + align_corners ones, so the numbers are GridSample's to
+    float rounding.
+    """
+    b, c, h, w = planes.shape
+    x0, fx = _taps(grid[:, 0, :, 0], w)                                     # [B, P]
+    y0, fy = _taps(grid[:, 0, :, 1], h)
+    rows = planes.permute(0, 2, 3, 1).reshape(b * h * w, c)
+    corner = (torch.arange(b, device=grid.device) * (h * w))[:, None] + y0 * w + x0
+    index = torch.stack([corner, corner + 1, corner + w, corner + w + 1], dim=0)  # [4, B, P]
+    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=0)
+    return (rows[index].permute(0, 1, 3, 2) * weight[:, :, None]).sum(0)
 
 
 class _PlaneSample(torch.autograd.Function):
@@ -117,6 +140,9 @@ class TriPlaneGrid(nn.Module):
             raise ValueError(f"grid combine must be one of {COMBINES}, got {combine!r}")
         self.combine = combine
         self.channels = int(channels)
+        # How an ONNX export reads the planes: Gathers (default, faster on onnxruntime's CPU
+        # provider) or the GridSample node (nerdf-export --plane-lookup gridsample).
+        self.export_gridsample = False
         self.resolutions = [int(resolution) * 2 ** level for level in range(levels)]
         self.inv_box = tuple(1.0 / float(b) for b in box)  # Python floats: graph constants
         # Product: values near 1 so that the product of three starts near 1 (no plane's gradient
@@ -149,7 +175,7 @@ class TriPlaneGrid(nn.Module):
         grid = grid[:, None]                                                           # [3,1,P,2]
         out = []
         for plane in self.planes:
-            f = sample_planes(plane, grid)                                             # [3, C, P]
+            f = sample_planes(plane, grid, self.export_gridsample)                     # [3, C, P]
             out.append(f[0] * f[1] * f[2] if self.combine == "product" else f[0] + f[1] + f[2])
         return torch.cat(out, dim=0)
 

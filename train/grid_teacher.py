@@ -135,7 +135,7 @@ class _Interpolate(torch.autograd.Function):
         return out, None, None
 
 
-def _linear_corners(x: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
+def linear_corners(x: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
     """Grid coordinate x in [-1, 1] over n nodes (corners aligned) -> (i0 [N], i0 + 1, frac [N])."""
     u = (x + 1.0) * (0.5 * (n - 1))
     i0 = torch.clamp(u.floor(), 0, n - 2)
@@ -144,26 +144,32 @@ def _linear_corners(x: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
 
 def _bilinear(table: Tensor, width: int, height: int, x: Tensor, y: Tensor) -> Tensor:
     """Bilinear lookup in a [height * width, C] row-major table at x (along width), y in [-1, 1]."""
-    x0, x1, fx = _linear_corners(x, width)
-    y0, y1, fy = _linear_corners(y, height)
+    x0, x1, fx = linear_corners(x, width)
+    y0, y1, fy = linear_corners(y, height)
     ind = torch.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1], 1)
     w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
-    return _weighted_rows(table, ind, w)
+    return weighted_rows(table, ind, w)
 
 
 def _linear(table: Tensor, n: int, z: Tensor) -> Tensor:
-    z0, z1, fz = _linear_corners(z, n)
-    return _weighted_rows(table, torch.stack([z0, z1], 1), torch.stack([1 - fz, fz], 1))
+    z0, z1, fz = linear_corners(z, n)
+    return weighted_rows(table, torch.stack([z0, z1], 1), torch.stack([1 - fz, fz], 1))
 
 
-def _weighted_rows(table: Tensor, ind: Tensor, w: Tensor) -> Tensor:
+def weighted_rows(table: Tensor, ind: Tensor, w: Tensor) -> Tensor:
     """sum_k w[n, k] table[ind[n, k]]: [rows, C], [N, k] long, [N, k] -> [N, C].
 
-    In training and rendering, one ``F.embedding_bag`` (``_Interpolate``); inside an ONNX export,
-    a Gather and a weighted sum (embedding_bag would export as a Loop), the same numbers.
+    In training and rendering, one ``F.embedding_bag`` (``_Interpolate``); inside an ONNX export
+    (embedding_bag would export as a Loop), one Gather of [N, C] rows per corner and a running
+    weighted sum, the same numbers. Unrolled on purpose: the one-Gather form
+    ``(table[ind] * w[..., None]).sum(1)`` made onnxruntime broadcast over [N, k, C] and reduce
+    over the middle axis, 75% of a vm student's frame (measured, horns 128x96, 1 thread).
     """
     if torch.onnx.is_in_onnx_export():
-        return (table[ind] * w[..., None]).sum(1)
+        out = table[ind[:, 0]] * w[:, 0:1]
+        for k in range(1, ind.shape[1]):
+            out = out + table[ind[:, k]] * w[:, k:k + 1]
+        return out
     return _Interpolate.apply(table, ind, w)
 
 
@@ -187,6 +193,8 @@ class VMGrid(nn.Module):
 
     def forward(self, x: Tensor, sum_all: bool = False) -> Tensor:
         """x [N, 3] in [-1, 1] -> [N, sum C] features (or [N] their sum when sum_all)."""
+        if torch.onnx.is_in_onnx_export():
+            return self._forward_channels_first(x, sum_all)
         out = []
         for k, ((a, b), c_axis) in enumerate(PAIRS):
             plane, line = self.planes[k], self.lines[k]
@@ -196,6 +204,28 @@ class VMGrid(nn.Module):
         if sum_all:
             return sum(o.sum(-1) for o in out)
         return torch.cat(out, dim=-1)
+
+    def _forward_channels_first(self, x: Tensor, sum_all: bool) -> Tensor:
+        """``forward`` as the exported graph computes it, the same numbers. The corners are one
+        Gather of rows each table ([k, N] indices -> [k, N, C]), turned channels-first
+        ([k, C, N]) so that the weights [k, 1, N] and the plane-line product run along N: in
+        onnxruntime an [N, C] * [N, 1] broadcast was 3-5x slower per element, and a Gather along
+        a table's second axis 10x slower (measured, a vm student's frame at 128x96, 1 thread)."""
+        out = []
+        for k, ((a, b), c_axis) in enumerate(PAIRS):
+            plane, line = self.planes[k], self.lines[k]
+            h, w, c = plane.shape
+            x0, x1, fx = linear_corners(x[:, a], w)
+            y0, y1, fy = linear_corners(x[:, b], h)
+            ind = torch.stack([y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1], 0)
+            wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 0)
+            p = (plane.reshape(h * w, c)[ind].transpose(1, 2) * wts[:, None]).sum(0)   # [C, N]
+            z0, z1, fz = linear_corners(x[:, c_axis], line.shape[0])
+            rows = line[torch.stack([z0, z1], 0)].transpose(1, 2)                  # [2, C, N]
+            out.append(p * (rows * torch.stack([1 - fz, fz], 0)[:, None]).sum(0))  # [C_k, N]
+        if sum_all:
+            return sum(o.sum(0) for o in out)
+        return torch.cat(out, dim=0).t()
 
     @torch.no_grad()
     def resized(self, res: list[int]) -> None:

@@ -33,9 +33,10 @@ GRIDS = ("none", "planes", "vm")
 ENCODING_DEFAULTS = {
     "none": {"n_points": 16, "encoding": "origin,direction,points"},
     "planes": {"n_points": 8, "encoding": "origin,direction"},
-    # vm (surface features): 64 points find thin surfaces (16 missed them: 15.4 vs 21.0 dB
-    # untrained on horns); only the 24-component density tables are read at every point.
-    "vm": {"n_points": 64, "encoding": "origin,direction"},
+    # vm (surface features): many points find thin surfaces (untrained on horns, the teacher's
+    # colour at 4 points: 22.6 dB with 32 points, 25.1 with 64, 25.9 with 128, the teacher 26.1);
+    # only the 24-component density tables are read at every point.
+    "vm": {"n_points": 128, "encoding": "origin,direction"},
 }
 
 
@@ -196,7 +197,8 @@ class Student(nn.Module):
         with torch.autocast(rays_o.device.type, enabled=False):
             if getattr(self.grid, "composite", False):   # vm grid, one feature row a ray
                 dirs = rays_d / torch.clamp(rays_d.norm(dim=-1, keepdim=True), min=1e-12)
-                ray, prior = self.grid.ray_features(o_s, d_s, s_points, dirs)    # [R, F]
+                ray, prior = self.grid.ray_features(o_s, d_s, s_points, dirs,
+                                                    self.background)          # [R, F]
                 return torch.cat([features.float(), ray], dim=-1), o_s, d_s, prior
             n_rays = o_s.shape[0]
             points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]

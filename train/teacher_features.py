@@ -13,7 +13,7 @@ default (frozen; ``--grid-lr-scale`` > 0 fine-tunes them with the student). For 
 so the student's MLP only has to learn how features along a ray integrate into colour, depth and
 the Fourier series, not where the texture is. It stays one MLP evaluation per ray; the lookups
 are 4 (plane) + 2 (line) taps per component and point, exported as Gather and weighted sums (see
-grid_teacher._weighted_rows), and the tables travel in the graph as initializers.
+grid_teacher.weighted_rows), and the tables travel in the graph as initializers.
 """
 
 from __future__ import annotations
@@ -27,15 +27,19 @@ from torch.nn import functional as F
 
 from nerdf.train import compositing as comp
 from nerdf.train.encoding import positional_encoding
-from nerdf.train.grid_teacher import VMGrid
+from nerdf.train.grid_teacher import VMGrid, linear_corners, weighted_rows
 
 # What a vm grid's config holds (a plain dict in the student's config and checkpoint); an
 # optional "features" key says what the MLP sees (VM_FEATURES, default "points").
 VM_KEYS = ("res", "n_density", "n_app", "app_dim", "box", "density_shift", "density_scale")
+# An optional "density_volume" key ([X, Y, Z] or absent) bakes the density into a DensityVolume.
 VM_FEATURES = ("points", "composited", "surface")
 # Measured on horns at equal time (BENCHMARKS.md issue 21): surface with 64 points started at
 # 21.0 dB untrained and reached 23.7 dB in 6 minutes; points reached 20.8 dB in 15.
 DEFAULT_VM_FEATURES = "surface"
+# surface: the path points coloured a ray (largest weights first). Measured on horns, untrained,
+# 128 points: 1 -> 24.4, 2 -> 25.4, 4 -> 25.9 dB, 8 -> 26.1 (the teacher 26.1; BENCHMARKS.md).
+DEFAULT_SURFACE_POINTS = 4
 
 
 def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
@@ -53,7 +57,9 @@ def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
 
 
 def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
-                           features: str = DEFAULT_VM_FEATURES) -> dict[str, Any]:
+                           features: str = DEFAULT_VM_FEATURES,
+                           surface_points: int = DEFAULT_SURFACE_POINTS,
+                           density_volume: float | None = None) -> dict[str, Any]:
     """The vm grid config that copies ``teacher`` (a GridTeacher) at res_scale x its resolution
     (``resolved_scale`` gives the fraction a capture's images need).
 
@@ -69,13 +75,21 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
     if features not in VM_FEATURES:
         raise ValueError(f"--vm-features must be one of {', '.join(VM_FEATURES)}, got "
                          f"{features!r}")
+    if density_volume is not None and not 0.0 < float(density_volume) <= 1.0:
+        raise ValueError(f"--vm-density-volume must be in (0, 1] or off, got {density_volume}")
+    if int(surface_points) < 1:
+        raise ValueError(f"--vm-surface-points must be >= 1, got {surface_points}")
     res = [max(2, int(round(r * res_scale))) for r in cfg["res"]]
     if features == "surface" and cfg.get("head") != "mlp":
         raise ValueError("--vm-features surface colours the surface with the teacher's colour "
                          f"head, which must be the MLP head (the teacher's is {cfg.get('head')!r})")
     head = {"mlp_width": int(cfg["mlp_width"]), "view_pe": int(cfg["view_pe"]),
             "feat_pe": int(cfg["feat_pe"])} if features == "surface" else None
-    return {"res": res, "features": features, "colour_head": head, "n_density": [int(c) for c in cfg["n_density"]],
+    return {"res": res, "features": features, "colour_head": head,
+            "surface_points": int(surface_points),
+            "density_volume": None if density_volume is None else
+            [max(2, int(round(r * float(density_volume)))) for r in cfg["res"]],
+            "n_density": [int(c) for c in cfg["n_density"]],
             "n_app": [int(c) for c in cfg["n_app"]], "app_dim": int(cfg["app_dim"]),
             "box": [float(b) for b in cfg["box"]], "density_shift": float(cfg["density_shift"]),
             "density_scale": float(cfg["density_scale"])}
@@ -83,13 +97,16 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
 
 def vm_config_for_capture(teacher: Any, scene_kind: str, width: int, height: int,
                           res_scale: float | str = "auto",
-                          features: str = DEFAULT_VM_FEATURES) -> dict[str, Any]:
+                          features: str = DEFAULT_VM_FEATURES,
+                          surface_points: int = DEFAULT_SURFACE_POINTS,
+                          density_volume: float | None = None) -> dict[str, Any]:
     """``vm_config_from_teacher`` at ``res_scale``, or for "auto" at the fraction of the
     teacher's resolution that the capture's images (width x height) resolve."""
     if res_scale == "auto":
         vm_config_from_teacher(teacher)   # a clear error first for a teacher without tables
         res_scale = resolved_scale(teacher.config, scene_kind, width, height)
-    return vm_config_from_teacher(teacher, float(res_scale), features)
+    return vm_config_from_teacher(teacher, float(res_scale), features, surface_points,
+                                  density_volume)
 
 
 def check_vm_config(vm: Any) -> None:
@@ -106,9 +123,69 @@ def check_vm_config(vm: Any) -> None:
             raise ValueError(f"student vm {key} must be 3 positive numbers, got {value!r}")
     if min(vm["res"]) < 2 or int(vm["app_dim"]) < 1:
         raise ValueError("student vm res must be >= 2 and app_dim >= 1")
+    volume = vm.get("density_volume")
+    if volume is not None and (not isinstance(volume, (list, tuple)) or len(volume) != 3
+                               or any(isinstance(v, bool) or not isinstance(v, int) or v < 2
+                                      for v in volume)):
+        raise ValueError(f"student vm density_volume must be 3 integers >= 2 (nodes per axis) "
+                         f"or absent, got {volume!r}")
+    points = vm.get("surface_points", 1)
+    if isinstance(points, bool) or not isinstance(points, int) or points < 1:
+        raise ValueError(f"student vm surface_points must be an integer >= 1, got {points!r}")
     if vm.get("features", "points") not in VM_FEATURES:
         raise ValueError(f"student vm features must be one of {VM_FEATURES}, got "
                          f"{vm.get('features')!r}")
+
+
+class DensityVolume(nn.Module):
+    """The teacher's raw density (before its shift and softplus) on a dense lattice of nodes,
+    corners aligned; forward(u [P, 3] in [-1, 1]) -> [P] by trilinear interpolation.
+
+    Why: a VM lookup reads 4 + 2 taps of every one of the 24 density components; the lattice
+    reads 8 single values. The trilinear interpolant of a plane x line product at the VM's own
+    nodes is exactly the VM's bilinear x linear one, so a lattice at the teacher's resolution
+    is the teacher's density to float rounding; a coarser one trades detail for bytes.
+
+    Args:
+        res: [X, Y, Z] nodes per axis (>= 2 each). Values start at zero; ``bake`` fills them.
+    """
+
+    def __init__(self, res: list[int]) -> None:
+        super().__init__()
+        self.res = [int(r) for r in res]
+        x, y, z = self.res
+        self.values = nn.Parameter(torch.zeros(z * y * x, 1))   # rows: (k * Y + j) * X + i
+
+    def forward(self, u: Tensor) -> Tensor:
+        x, y, _ = self.res
+        (i0, i1, fx), (j0, j1, fy), (k0, k1, fz) = (linear_corners(u[:, a], n)
+                                                      for a, n in enumerate(self.res))
+        rows, weights = [], []
+        for k, wz in ((k0, 1 - fz), (k1, fz)):
+            for j, wy in ((j0, 1 - fy), (j1, fy)):
+                for i, wx in ((i0, 1 - fx), (i1, fx)):
+                    rows.append((k * y + j) * x + i)
+                    weights.append(wz * wy * wx)
+        if torch.onnx.is_in_onnx_export():
+            # Eight 1-D Gathers and a running sum: stacking the corners into [P, 8] and slicing
+            # them again cost onnxruntime more than the reads (Concat + Split, 40% of a frame).
+            flat = self.values[:, 0]
+            out = flat[rows[0]] * weights[0]
+            for r, w in zip(rows[1:], weights[1:]):
+                out = out + flat[r] * w
+            return out
+        return weighted_rows(self.values, torch.stack(rows, 1), torch.stack(weights, 1))[:, 0]
+
+    @torch.no_grad()
+    def bake(self, density: VMGrid, chunk: int = 1 << 18) -> None:
+        """values[node] = the VM density's raw sum at the node's coordinates in [-1, 1]^3."""
+        x, y, z = self.res
+        axes = [torch.linspace(-1.0, 1.0, n) for n in (z, y, x)]
+        zz, yy, xx = torch.meshgrid(*axes, indexing="ij")
+        nodes = torch.stack([xx.reshape(-1), yy.reshape(-1), zz.reshape(-1)], dim=-1)
+        for start in range(0, nodes.shape[0], chunk):
+            part = nodes[start:start + chunk]
+            self.values[start:start + part.shape[0], 0] = density(part, sum_all=True)
 
 
 class TeacherFieldGrid(nn.Module):
@@ -123,19 +200,25 @@ class TeacherFieldGrid(nn.Module):
         super().__init__()
         check_vm_config(vm)
         res = [int(r) for r in vm["res"]]
-        self.density = VMGrid(res, vm["n_density"], 0.1)
+        # The density as the teacher's VM tables, or baked on a dense lattice (DensityVolume:
+        # 8 reads a point instead of 6 a component, the frame rate of a vm graph).
+        volume = vm.get("density_volume")
+        self.density = DensityVolume(volume) if volume else VMGrid(res, vm["n_density"], 0.1)
         self.app = VMGrid(res, vm["n_app"], 0.1)
         self.basis = nn.Linear(sum(int(c) for c in vm["n_app"]), int(vm["app_dim"]), bias=False)
         self.inv_box = tuple(1.0 / float(b) for b in vm["box"])   # Python floats: graph constants
         self.shift = float(vm["density_shift"])
         self.scale = float(vm["density_scale"])
         self.app_dim = int(vm["app_dim"])
-        self.n_components = sum(vm["n_density"]) + sum(vm["n_app"])
+        self.n_components = (0 if volume else sum(vm["n_density"])) + sum(vm["n_app"])
         self.features = vm.get("features", "points")
         self.composite = self.features in ("composited", "surface")   # one feature row a ray
         # surface: the teacher's colour head (a copy, fine-tuned) colours the expected surface;
         # its logits are the prior the student's colour starts from (Student.forward).
         self.head = None
+        # surface: how many path points (largest weights first) are coloured a ray; 1, the
+        # first version's single lookup at the expected surface, for checkpoints without it.
+        self.surface_points = int(vm.get("surface_points", 1))
         head = vm.get("colour_head")
         if self.features == "surface" and head:
             self.view_pe, self.feat_pe = int(head["view_pe"]), int(head["feat_pe"])
@@ -162,7 +245,9 @@ class TeacherFieldGrid(nn.Module):
     def sigma_at(self, points: Tensor) -> Tensor:
         """The teacher's density [P] (per model-space unit length) at model-space points [P, 3]
         (outside the box: the border's)."""
-        raw = self.density(self._grid_coords(points), sum_all=True)
+        u = self._grid_coords(points)
+        raw = self.density(u) if isinstance(self.density, DensityVolume) else \
+            self.density(u, sum_all=True)
         return F.softplus(raw + self.shift) * self.scale
 
     def app_at(self, points: Tensor) -> Tensor:
@@ -192,7 +277,8 @@ class TeacherFieldGrid(nn.Module):
         return self.head(torch.cat(parts, dim=-1))
 
     def ray_features(self, o_s: Tensor, d_s: Tensor, s_points: Tensor,
-                     dirs: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+                     dirs: Tensor | None = None, background: Tensor | None = None
+                     ) -> tuple[Tensor, Tensor | None]:
         """``features: composited``: the path points composited as the teacher renders, [R, F].
 
         With alpha_n = 1 - exp(-sigma_n |d_s| / N) at the N path points (bins of width 1/N in s)
@@ -207,6 +293,7 @@ class TeacherFieldGrid(nn.Module):
         Args:
             o_s, d_s: [R, 3] model-space rays; s_points: [R, N] the path points' s.
             dirs: [R, 3] unit world directions (the colour head's view input; surface only).
+            background: [3] the scene's background colour (surface with k > 1; default black).
         Returns:
             (features [R, F], colour prior logits [R, 3] or None).
         """
@@ -214,7 +301,7 @@ class TeacherFieldGrid(nn.Module):
         d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))                 # |d_s| [R, 1]
         n, r = points.shape[0], points.shape[1]
         if self.features == "surface":
-            return self._surface_features(points, o_s, d_s, s_points, d_norm, dirs)
+            return self._surface_features(points, o_s, d_s, s_points, d_norm, dirs, background)
         sigma, app = self.fields(points.reshape(-1, 3))
         sigma = sigma.reshape(n, r).t()                                       # [R, N]
         weights = comp.compositing_weights(sigma, d_norm / n)                 # [R, N]
@@ -225,31 +312,74 @@ class TeacherFieldGrid(nn.Module):
         return torch.cat([colour, opacity, depth, torch.log1p(sigma)], dim=-1), None
 
     def _surface_features(self, points: Tensor, o_s: Tensor, d_s: Tensor, s_points: Tensor,
-                          d_norm: Tensor, dirs: Tensor | None) -> tuple[Tensor, Tensor | None]:
-        """``features: surface``: density at the N path points, appearance read once a ray, at
-        the ray's expected surface s* = sum_n w_n s_n / sum_n w_n:
+                          d_norm: Tensor, dirs: Tensor | None, background: Tensor | None
+                          ) -> tuple[Tensor, Tensor | None]:
+        """``features: surface``: density at the N path points, appearance read only where the
+        ray's light comes from. With k = ``surface_points``:
 
-            F = [a(p(s*)) (A), sum_n w_n (opacity), s*, log(1 + sigma_n) for each n (N)].
+            k = 1: a single lookup at the expected surface s* = sum_n w_n s_n / sum_n w_n;
+            k > 1: lookups at the k path points of largest weight w_n, coloured by the teacher's
+                   head and composited with those weights (the teacher's render with the ray's
+                   other N - k points left out; see _top_k_colour);
+            F = [a (A, weight-averaged over the k points), sum_n w_n (opacity), s*,
+                 log(1 + sigma_n) for each n (N)].
 
         The density tables are cheap (24 components), so N can be large (fine surfaces are not
-        missed between points) while the 72-component appearance is looked up once a ray.
+        missed between points) while the 72-component appearance is looked up k times a ray.
+        Measured on horns (two held-out views, untrained): k = 1 at N = 64 is 23.7 dB against
+        the photographs; k = 4 at N = 128 25.9 dB, the teacher 26.1 (BENCHMARKS.md issue 21).
         """
         n, r = points.shape[0], points.shape[1]
         sigma = self.sigma_at(points.reshape(-1, 3)).reshape(n, r).t()        # [R, N]
         weights = comp.compositing_weights(sigma, d_norm / n)
         opacity = weights.sum(-1, keepdim=True)
         s_star = (weights * s_points).sum(-1, keepdim=True) / (opacity + 1e-6)
+        geometry = [opacity, s_star, torch.log1p(sigma)]
+        if self.surface_points > 1:
+            app, prior = self._top_k_colour(o_s, d_s, s_points, weights, opacity, dirs,
+                                            background)
+            return torch.cat([app] + geometry, dim=-1), prior
         surface = o_s + torch.clamp(s_star, 0.0, 1.0) * d_s                    # [R, 3]
         app = self.app_at(surface)
         prior = self.colour_logits(app, dirs) if self.head is not None and dirs is not None \
             else None
-        return torch.cat([app, opacity, s_star, torch.log1p(sigma)], dim=-1), prior
+        return torch.cat([app] + geometry, dim=-1), prior
+
+    def _top_k_colour(self, o_s: Tensor, d_s: Tensor, s_points: Tensor, weights: Tensor,
+                      opacity: Tensor, dirs: Tensor | None, background: Tensor | None
+                      ) -> tuple[Tensor, Tensor | None]:
+        """Appearance and colour at the k path points of largest weight.
+
+            c = opacity * sum_k w_k c_k / sum_k w_k + (1 - opacity) * background
+                (c = sum_k w_k c_k / sum_k w_k without a background),
+            prior = logit(c) (clamped to [1e-4, 1 - 1e-4]),
+        with c_k = sigmoid(head(a(p(s_k)), view)); the features' appearance is
+        sum_k w_k a_k / sum_k w_k. Returns (appearance [R, A], prior [R, 3] or None).
+        """
+        k = min(self.surface_points, s_points.shape[1])
+        top_w, top_i = torch.topk(weights, k, dim=-1)                          # [R, k]
+        top_s = torch.gather(s_points.expand(weights.shape[0], -1), 1, top_i)
+        share = top_w / (top_w.sum(-1, keepdim=True) + 1e-6)                   # [R, k]
+        points = o_s[:, None] + top_s[..., None] * d_s[:, None]               # [R, k, 3]
+        app = self.app_at(points.reshape(-1, 3)).reshape(-1, k, self.app_dim)  # [R, k, A]
+        mean_app = (share[..., None] * app).sum(1)
+        if self.head is None or dirs is None:
+            return mean_app, None
+        view = dirs[:, None].expand(-1, k, -1).reshape(-1, 3)
+        colour = torch.sigmoid(self.colour_logits(app.reshape(-1, self.app_dim), view))
+        colour = (share[..., None] * colour.reshape(-1, k, 3)).sum(1)          # [R, 3]
+        if background is not None:
+            colour = colour * opacity + (1.0 - opacity) * background
+        colour = torch.clamp(colour, 1e-4, 1.0 - 1e-4)
+        return mean_app, torch.log(colour) - torch.log1p(-colour)
 
     def macs_per_point(self) -> int:
         """Per point and component: 4 plane taps, 2 line taps and the plane-line product; the
-        appearance basis (sum n_app x A); the density sum and activation are ignored."""
+        appearance basis (sum n_app x A); a density volume's 8 taps; the density sum and
+        activation are ignored."""
         n_app = sum(p.shape[-1] for p in self.app.planes)
-        return 7 * self.n_components + n_app * self.app_dim
+        volume = 8 if isinstance(self.density, DensityVolume) else 0
+        return 7 * self.n_components + n_app * self.app_dim + volume
 
     def table_bytes(self, bytes_per_value: int = 4) -> int:
         """Bytes of the density and appearance tables (what the graph carries)."""
@@ -260,11 +390,16 @@ class TeacherFieldGrid(nn.Module):
 @torch.no_grad()
 def init_from_teacher(grid: TeacherFieldGrid, teacher: Any) -> None:
     """Load a GridTeacher's density and appearance tables (resampled to the grid's resolution,
-    corners aligned, as the teacher's own upsampling does) and its appearance basis."""
+    corners aligned, as the teacher's own upsampling does) and its appearance basis; a density
+    volume is baked from the teacher's density tables at their own resolution."""
     vm_config_from_teacher(teacher)   # a clear error for a teacher without tables
-    target = [int(p) for p in (grid.density.lines[2].shape[0], grid.density.lines[1].shape[0],
-                               grid.density.lines[0].shape[0])]
-    for name in ("density", "app"):
+    target = [int(p) for p in (grid.app.lines[2].shape[0], grid.app.lines[1].shape[0],
+                               grid.app.lines[0].shape[0])]
+    names = ("density", "app")
+    if isinstance(grid.density, DensityVolume):   # the teacher's own tables at its nodes
+        grid.density.bake(copy.deepcopy(teacher.density).cpu())
+        names = ("app",)
+    for name in names:
         source = copy.deepcopy(getattr(teacher, name)).cpu()
         if [int(r) for r in teacher.config["res"]] != target:
             source.resized(target)
