@@ -1,19 +1,25 @@
 """``nerdf-edge-bench``: frame rate on this CPU against quality, for the configurations an edge
 box would ship, every point timed interleaved under the same conditions.
 
-    nerdf-edge-bench -o runs/edge [--scene builtin:forward] [--frame-size 504x378]
-                     [--steps 300] [--upsample 2,4,6,8] [--threads N] [--repeats 3]
+    nerdf-edge-bench DATA --teacher T -o OUT [--minutes 10] [--frame-size WxH] ...
+    nerdf-edge-bench -o OUT [--scene builtin:forward] [--frame-size 504x378] [--steps 300] ...
+
+DATA is a capture (the same vocabulary as nerdf-bench and nerdf-train: LLFF / Blender /
+nerdfstudio folder) and T its teacher (nerdf-train teacher DATA); without DATA the built-in
+scene's analytic field is the teacher.
 
 Steps (each one a nerdf command, so any figure can be made again by hand):
-  1. the scene at the frame size (nerdf-train reads builtin scenes itself);
-  2. the reference: the paper's D8-W256 student, fp32, one evaluation per pixel;
-     the candidate: a smaller student (--small, default D2-W128) distilled the same way;
-  3. nerdf-train upsampler on the candidate for each factor of --upsample;
-  4. nerdf-export of every model, fp32 and int8 (dynamic quantisation);
-  5. PSNR on the held-out views, then FPS at --frame-size with --threads (default all physical
-     cores), the models interleaved, best of --repeats;
-  6. thread scaling (1 .. all physical cores) of the edge configuration and the reference;
-  7. the reuse of a camera path (nerdf-render --reuse's FrameReuse) on the fastest
+  1. the reference: the full-resolution student of the budget (--reference; default D4-W256 on a
+     capture, the paper's D8-W256 on the built-in scene), fp32, one evaluation per pixel;
+     the candidate: a smaller student (--small, default D2-W128) distilled the same way, for the
+     same budget (--minutes each, or --steps);
+  2. nerdf-train upsampler on the candidate for each factor of --upsample;
+  3. nerdf-export of every model, fp32 and int8 (dynamic quantisation);
+  4. PSNR on the held-out views, then FPS at --frame-size (default: the capture's own size,
+     504x378 for the built-in scene) with --threads (default all physical cores), the models
+     interleaved, best of --repeats;
+  5. thread scaling (1 .. all physical cores) of the edge configuration and the reference;
+  6. the reuse of a camera path (nerdf-render --reuse's FrameReuse) on the fastest
      configuration: speed-up and PSNR against its full renders.
 Writes OUTDIR/edge.json: points, edge_fps (the fastest configuration within 1.0 dB of the
 reference), edge_psnr_loss_db, the reuse figures, and the machine (CPU model and flags).
@@ -52,12 +58,54 @@ def _run(cmd: list[str], log) -> None:
 
 
 def _held_out(spec: str, cache: Path, size: tuple[int, int], views: int):
-    """The held-out cameras and images of the built-in scene the students were trained on."""
+    """The held-out cameras and images of the scene the students were trained on: ``views`` of
+    them, evenly spaced over the test split (as nerdf-train --test-views keeps them)."""
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
-    loaded = load_scene(spec, builtin_options=BuiltinOptions(cache, 30, size[0], size[1], 0))
-    cams, images = loaded.dataset.subset("test")
-    return cams[:views], images[:views]
+    loaded = load_scene(spec, test_views=views, log=lambda m: None,
+                        builtin_options=BuiltinOptions(cache, 30, size[0], size[1], 0))
+    return loaded.dataset.subset("test")
+
+
+def _sources(args, out: Path, size: tuple[int, int]) -> tuple[str, list[str], list[str]]:
+    """(scene spec, the student's teacher flags, the upsampler's data flags) for a capture with
+    its teacher or a built-in scene with its analytic field."""
+    common = ["--cache", str(out / "cache"), "--scene-size", f"{size[0]}x{size[1]}"]
+    if args.data:
+        if not args.teacher:
+            raise ValueError(f"{args.data}: a capture needs its teacher: --teacher T (a "
+                             f"checkpoint from nerdf-train teacher {args.data})")
+        if not Path(args.teacher).is_file():
+            raise FileNotFoundError(f"--teacher {args.teacher}: no such file")
+        return args.data, ["--teacher", args.teacher, "--data", args.data, *common], \
+            ["--data", args.data, *common]
+    if args.teacher:
+        raise ValueError("--teacher goes with a capture: nerdf-edge-bench DATA --teacher T")
+    return args.scene, ["--scene", args.scene, *common], ["--data", args.scene, *common]
+
+
+def _frame_size(args) -> tuple[int, int]:
+    """--frame-size, else the capture's own image size, else 504x378."""
+    if args.frame_size:
+        return parse_wxh(args.frame_size, "--frame-size")
+    from nerdf.train import builtin
+
+    if args.data and not builtin.is_builtin(args.data):
+        from nerdf.train.datasets import summary
+
+        info = summary(args.data)
+        return int(info["width"]), int(info["height"])
+    return 504, 378
+
+
+def _size(text: str, flag: str) -> tuple[int, int]:
+    try:
+        depth, width = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"{flag} must be DxW (e.g. 2x128), got {text!r}") from None
+    if depth < 1 or width < 1:
+        raise ValueError(f"{flag} must be DxW with both >= 1, got {text!r}")
+    return depth, width
 
 
 def _fps(models: dict[str, NerdfModel], cam: Camera, repeats: int) -> dict[str, float]:
@@ -78,28 +126,33 @@ def _path(cam: Camera, frames: int = 24) -> list[Camera]:
 
 def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
     out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
-    w, h = parse_wxh(args.frame_size, "--frame-size")
+    w, h = _frame_size(args)
+    spec, teacher_flags, data_flags = _sources(args, out, (w, h))
     threads = args.threads or cpu.physical_cores()
-    common = ["--cache", str(out / "cache"), "--scene-size", f"{w}x{h}"]
-    sizes = {"ref": (8, 256), "small": tuple(int(x) for x in args.small.split("x"))}
+    reference = args.reference or ("4x256" if args.data else "8x256")
+    sizes = {"ref": _size(reference, "--reference"), "small": _size(args.small, "--small")}
     factors = [int(f) for f in args.upsample.split(",") if f.strip()]
+    if args.minutes is not None and not args.minutes > 0:
+        raise ValueError(f"--minutes must be > 0, got {args.minutes}")
+    budget = ["--minutes", str(args.minutes)] if args.minutes else ["--steps", str(args.steps)]
+    grid = ["--grid", args.grid] if args.grid else []
+    out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     for name, (depth, width) in sizes.items():
-        _run(["nerdf-train", "student", "--scene", args.scene, "-o", str(out / f"{name}.pt"),
-              "--depth", str(depth), "--width", str(width), "--steps", str(args.steps),
+        _run(["nerdf-train", "student", *teacher_flags, "-o", str(out / f"{name}.pt"),
+              "--depth", str(depth), "--width", str(width), *budget, *grid,
               "--batch", "1024", "--eval-every", "0", "--quiet", "--test-views", "2",
-              "--threads", str(threads), *common], log)
+              "--threads", str(threads)], log)
     for f in factors:
-        _run(["nerdf-train", "upsampler", str(out / "small.pt"), "--data", args.scene,
+        _run(["nerdf-train", "upsampler", str(out / "small.pt"), *data_flags,
               "-o", str(out / f"small_up{f}.pt"), "--upsample", str(f), "--frames", "12",
               "--steps", str(args.upsampler_steps), "--quiet", "--test-views", "2",
-              "--threads", str(threads), *common], log)
+              "--threads", str(threads)], log)
     stems = ["ref", "small"] + [f"small_up{f}" for f in factors]
     for stem in stems:
         _run(["nerdf-export", str(out / f"{stem}.pt"), "--int8", "--no-bench"], log)
 
-    cams, images = _held_out(args.scene, out / "cache", (w, h), args.views)
+    cams, images = _held_out(spec, out / "cache", (w, h), args.views)
     models, points = {}, {}
     for stem in stems:
         for precision, suffix in (("fp32", ".onnx"), ("int8", ".int8.onnx")):
@@ -142,7 +195,9 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
     t_reuse = time.perf_counter() - t0
     vs_full = [psnr(a, b) for a, b in zip(reused, full)]
     result = {
-        "scene": args.scene, "frame": f"{w}x{h}", "threads": threads, "steps": args.steps,
+        "scene": spec, "teacher": args.teacher or spec, "frame": f"{w}x{h}",
+        "threads": threads, "budget": {"minutes": args.minutes} if args.minutes else
+        {"steps": args.steps}, "sizes": {"reference": reference, "small": args.small},
         "points": points, "reference": "ref_fp32",
         "ratios": {"edge_fps": points[best]["fps"], "edge_config": best,
                    "edge_psnr_loss_db": ref["psnr"] - points[best]["psnr"],
@@ -182,10 +237,23 @@ def format_table(result: dict) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("data", nargs="?", default=None,
+                   help="capture folder (LLFF / Blender / nerfstudio) with --teacher; without "
+                        "it, --scene's built-in scene")
+    p.add_argument("--teacher", default=None,
+                   help="the capture's teacher checkpoint (nerdf-train teacher DATA)")
     p.add_argument("-o", "--output", required=True, help="output folder (edge.json, models)")
     p.add_argument("--scene", default="builtin:forward", help="built-in scene (default forward)")
-    p.add_argument("--frame-size", default="504x378", help="frame WxH (default 504x378)")
+    p.add_argument("--frame-size", default=None,
+                   help="frame WxH (default: the capture's own size; 504x378 built-in)")
     p.add_argument("--steps", type=int, default=300, help="distillation steps per student")
+    p.add_argument("--minutes", type=float, default=None,
+                   help="distillation minutes per student instead of --steps (equal time)")
+    p.add_argument("--reference", default=None,
+                   help="full-resolution reference student DxW (default 4x256 on a capture, "
+                        "8x256 built-in)")
+    p.add_argument("--grid", default=None, choices=["auto", "none", "planes", "vm"],
+                   help="the students' feature grid (default: nerdf-train's, auto)")
     p.add_argument("--upsampler-steps", type=int, default=300, help="upsampler steps")
     p.add_argument("--small", default="2x128", help="candidate student DxW (default 2x128)")
     p.add_argument("--upsample", default="2,4,6,8", help="upsampling factors of the candidate")

@@ -79,6 +79,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="final fraction of the student's budget on the real training pixels")
     p.add_argument("--mining", type=float, default=0.0,
                    help="fraction of each batch drawn by the student's error (hard-ray mining)")
+    p.add_argument("--target-fps", type=float, default=10.0,
+                   help="ship the most accurate of the full-resolution student and its frame "
+                        "models (--frame-factors) that renders this many frames a second at "
+                        "--target-size on this CPU; the fastest when none does (default 10)")
+    p.add_argument("--target-size", default="504x378",
+                   help="frame WxH the --target-fps is measured at (default 504x378)")
+    p.add_argument("--frame-factors", default="2,4",
+                   help="frame-model candidates: one evaluation per f x f pixels for each f "
+                        "(default 2,4; none: ship the full-resolution student)")
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime provider for the renders (default cpu)")
     p.add_argument("--threads", type=int, default=None,
@@ -90,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args) -> int:
     import torch
 
+    from nerdf.bench.frontier import choose_shipped
     from nerdf.export.onnx_export import export_student
     from nerdf.runtime.images import write_png
     from nerdf.runtime.model import NerdfModel
@@ -102,6 +112,11 @@ def run(args) -> int:
     from nerdf.train.teachers import load_teacher
 
     start = time.monotonic()
+    # What to ship is checked before minutes of training, not after.
+    factors = _frame_factors(args.frame_factors)
+    target_size = parse_wxh(args.target_size, "--target-size")
+    if not args.target_fps > 0:
+        raise ValueError(f"--target-fps must be > 0, got {args.target_fps}")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = args.out
@@ -164,6 +179,20 @@ def run(args) -> int:
     stage("export", t0)
 
     t0 = time.monotonic()
+    _log(f"   choosing what to ship: the full-resolution student"
+         f"{''.join(f', x{f}' for f in factors)} at {args.target_fps:g} FPS, "
+         f"{target_size[0]}x{target_size[1]}")
+    shipping = choose_shipped(student_path, onnx_path, train_cams,
+                              HeldOut(test_cams, test_images),
+                              "forward" if dataset.scene.kind == "ndc" else "orbit", out,
+                              args.target_fps, target_size, args.threads, factors,
+                              seed=args.seed, log=_log)
+    chosen = shipping["candidates"][shipping["shipped"]]
+    _log(f"   shipping {shipping['shipped']}: {chosen['psnr']:.2f} dB, {chosen['fps']:.1f} FPS "
+         f"({shipping['rule']})")
+    stage("ship", t0)
+
+    t0 = time.monotonic()
     _log("5/5 rendering held-out views and a camera path through onnxruntime")
     model = NerdfModel.open(onnx_path, provider=args.provider, threads=args.threads)
     frames_dir = out / "frames"
@@ -213,6 +242,9 @@ def run(args) -> int:
         "student_ssim_torch": student_metrics["held_out"].get("ssim"),
         "student_depth_abs_rel": student_metrics["held_out"].get("depth_abs_rel"),
         "parity_max_abs": report["parity_max_abs"],
+        # What scene.onnx is: the choice among the full-resolution student (whose PSNR is
+        # student_psnr_torch) and its frame models, with every candidate's PSNR and FPS.
+        "shipped": shipping,
         "fps_onnx": float(len(frame_times) / sum(frame_times)),
         "frame_size": [w, h],
         "provider": model.providers[0] if model.providers else args.provider,
@@ -232,6 +264,22 @@ def run(args) -> int:
          f"{summary['teacher_psnr_held_out']:.2f} dB on the held-out views: "
          f"student_minus_teacher_db {summary['student_minus_teacher_db']:+.2f}")
     return 0
+
+
+def _frame_factors(text: str) -> list[int]:
+    """--frame-factors: "2,4" -> [2, 4]; "none" or "" -> []."""
+    from nerdf.train.upsampler import FACTORS
+
+    if text.strip().lower() in ("", "none"):
+        return []
+    try:
+        factors = sorted({int(f) for f in text.split(",") if f.strip()})
+    except ValueError:
+        raise ValueError(f"--frame-factors must be factors like 2,4 or none, got {text!r}") from None
+    bad = [f for f in factors if f not in FACTORS[1:]]
+    if bad:
+        raise ValueError(f"--frame-factors: {bad} not among {', '.join(map(str, FACTORS[1:]))}")
+    return factors
 
 
 def _teacher_config(dataset, source: dict) -> dict | None:

@@ -327,3 +327,38 @@ class TestQuickAblations:
         for title in ("Table 5", "Table 6", "Table 7"):
             assert title in md
         assert md.count("| variant | PSNR dB | Δ dB | SSIM | depth abs rel |") == 3
+
+
+class TestShippingChoice:
+    """bench.frontier.pick: what nerdf-pipeline ships among its candidates."""
+
+    POINTS = {"full": {"psnr": 30.0, "fps": 2.0}, "x2": {"psnr": 29.5, "fps": 8.0},
+              "x4": {"psnr": 28.0, "fps": 25.0}}
+
+    def test_most_accurate_at_the_target(self):
+        from nerdf.bench.frontier import pick
+        assert pick(self.POINTS, 5.0)[0] == "x2"
+        assert pick(self.POINTS, 1.0)[0] == "full"
+        assert pick(self.POINTS, 25.0)[0] == "x4"
+
+    def test_fastest_when_none_reaches_it(self):
+        from nerdf.bench.frontier import pick
+        name, rule = pick(self.POINTS, 100.0)
+        assert name == "x4" and "none reaches" in rule
+
+    def test_choice_is_never_dominated(self):
+        from nerdf.bench.frontier import pick
+        gen = np.random.default_rng(0)
+        for _ in range(50):
+            points = {str(i): {"psnr": float(gen.uniform(20, 30)), "fps": float(gen.uniform(1, 30))}
+                      for i in range(6)}
+            target = float(gen.uniform(0, 35))
+            best = points[pick(points, target)[0]]
+            if any(p["fps"] >= target for p in points.values()):
+                assert not any(p["psnr"] > best["psnr"] and p["fps"] >= best["fps"]
+                               for p in points.values())
+
+    def test_no_candidates_refused(self):
+        from nerdf.bench.frontier import pick
+        with pytest.raises(ValueError):
+            pick({}, 10.0)

@@ -18,7 +18,8 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
         [sys.executable, "-m", "nerdf.bench.main_job", "--out", str(out), "--views", "10",
          "--scene-size", "48x36", "--teacher-minutes", "0.2", "--student-minutes", "0.2",
          "--depth", "2", "--width", "64", "--path-frames", "3", "--threads", "1",
-         "--bank-max-uses", "4"],
+         "--bank-max-uses", "4", "--frame-factors", "2", "--target-size", "48x36",
+         "--target-fps", "1e9"],
         capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
@@ -28,8 +29,21 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
     assert summary["frame_size"] == [48, 36]
     assert summary["provider"] == "CPUExecutionProvider"
     assert all(math.isfinite(summary[k]) for k in ("teacher_psnr", "student_psnr_onnx", "fps_onnx"))
-    # torch and onnxruntime renders of the same student agree closely
-    assert abs(summary["student_psnr_torch"] - summary["student_psnr_onnx"]) < 0.05
+    # What ships: no candidate reaches 1e9 FPS, so the fastest of the full-resolution student
+    # and its x2 frame model; scene.onnx is that graph, the full one stays beside it.
+    shipping = summary["shipped"]
+    cands = shipping["candidates"]
+    assert set(cands) == {"full", "x2"} and shipping["target_size"] == [48, 36]
+    assert all(c["fps"] > 0 and math.isfinite(c["psnr"]) for c in cands.values())
+    assert shipping["shipped"] == max(cands, key=lambda k: cands[k]["fps"])
+    assert "none reaches" in shipping["rule"]
+    from nerdf.runtime.model import NerdfModel
+    assert NerdfModel.open(out / "scene.onnx").upsample == cands[shipping["shipped"]]["upsample"]
+    assert NerdfModel.open(out / "scene_full.onnx").upsample == 1
+    # torch and onnxruntime renders of the same full-resolution student agree closely (the
+    # shipping score reads the same held-out views, this scene has fewer than four)
+    assert shipping["score_views"] == len(list((out / "frames" / "test").glob("*.png")))
+    assert abs(summary["student_psnr_torch"] - cands["full"]["psnr"]) < 0.05
     assert len(list((out / "frames" / "path").glob("frame_*.png"))) == 3
     assert (out / "scene.onnx").is_file() and (out / "camera_path.json").is_file()
     assert "1/5" in result.stderr and "5/5" in result.stderr  # progress is shown
@@ -92,6 +106,19 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
     assert summary["outputs"]["video"] == "camera_path.mp4" and (out / "camera_path.mp4").is_file()
     assert len(list((out / "frames" / "test").glob("view_*.png"))) == 2
     assert (out / "sfm" / "poses_bounds.npy").is_file()
+
+
+@pytest.mark.parametrize("flags,message", [(["--frame-factors", "5"], "--frame-factors"),
+                                           (["--frame-factors", "two"], "--frame-factors"),
+                                           (["--target-size", "big"], "--target-size"),
+                                           (["--target-fps", "0"], "--target-fps")])
+def test_pipeline_bad_shipping_flags_refused_before_training(tmp_path, flags, message):
+    result = subprocess.run([sys.executable, "-m", "nerdf.bench.main_job", "-o",
+                             str(tmp_path / "run"), *flags], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert message in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "run" / "teacher.pt").exists()
 
 
 def test_pipeline_bad_data_is_one_line(tmp_path):

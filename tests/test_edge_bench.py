@@ -1,0 +1,72 @@
+"""nerdf-edge-bench on a capture with its teacher (the DATA --teacher vocabulary) and its bad
+input: real commands, real onnxruntime sessions, a tiny scene and a few steps."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from nerdf.bench.edge import main as edge_main
+from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
+
+from conftest import TINY as SCENE_TINY
+from test_teacher_features import textured_teacher
+
+
+@pytest.fixture()
+def grid_teacher_file(tmp_path, tiny_forward):
+    dataset, _ = tiny_forward
+    teacher = textured_teacher(dataset.scene)
+    path = tmp_path / "teacher.pt"
+    save_checkpoint(path, build_checkpoint("teacher", dict(teacher.config),
+                                           dataset.scene.to_dict(), teacher.state_dict()))
+    return path
+
+
+class TestCapture:
+    def test_capture_with_its_teacher(self, tmp_path, grid_teacher_file, capsys):
+        size = f"{SCENE_TINY['width']}x{SCENE_TINY['height']}"
+        out = tmp_path / "edge"
+        code = edge_main(["builtin:forward", "--teacher", str(grid_teacher_file), "-o", str(out),
+                          "--frame-size", size, "--steps", "4", "--upsampler-steps", "2",
+                          "--reference", "1x32", "--small", "1x16", "--upsample", "2",
+                          "--grid", "planes", "--views", "1", "--repeats", "1",
+                          "--threads", "1"])
+        assert code == 0, capsys.readouterr().err
+        data = json.loads((out / "edge.json").read_text())
+        assert data["teacher"] == str(grid_teacher_file) and data["frame"] == size
+        assert set(data["points"]) == {f"{m}_{p}" for m in ("ref", "small", "small_up2")
+                                       for p in ("fp32", "int8")}
+        for key, point in data["points"].items():
+            assert point["fps"] > 0 and point["psnr"] > 5, key
+        assert data["points"]["small_up2_fp32"]["upsample"] == 2
+        r = data["ratios"]
+        assert r["edge_config"] in data["points"]
+        assert r["edge_fps"] == data["points"][r["edge_config"]]["fps"]
+        assert r["edge_psnr_loss_db"] == pytest.approx(
+            data["points"]["ref_fp32"]["psnr"] - data["points"][r["edge_config"]]["psnr"])
+        assert r["edge_psnr_loss_db"] <= 1.0
+        assert data["machine"]["cpu_model"] and "cpu_flags" in data["machine"]
+        assert "edge_fps" in capsys.readouterr().out
+
+
+class TestExceptions:
+    def test_capture_without_teacher_refused(self, tmp_path, capsys):
+        code = edge_main(["builtin:forward", "-o", str(tmp_path / "e")])
+        assert code != 0
+        assert "--teacher" in capsys.readouterr().err
+        assert not (tmp_path / "e").exists()
+
+    def test_missing_teacher_file_refused(self, tmp_path, capsys):
+        code = edge_main(["builtin:forward", "--teacher", str(tmp_path / "no.pt"), "-o",
+                          str(tmp_path / "e")])
+        assert code != 0
+        assert "no.pt" in capsys.readouterr().err
+
+    @pytest.mark.parametrize("flag,value", [("--small", "2by128"), ("--reference", "0x64"),
+                                            ("--minutes", "-1")])
+    def test_bad_sizes_and_budget_refused(self, tmp_path, capsys, flag, value):
+        code = edge_main(["-o", str(tmp_path / "e"), flag, value])
+        assert code != 0
+        assert flag in capsys.readouterr().err
