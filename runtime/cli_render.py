@@ -68,7 +68,7 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .model import DEFAULT_CHUNK, PROVIDER_CHOICES
+    from .model import DEFAULT_CHUNK, PARALLEL_CHOICES, PROVIDER_CHOICES
 
     p = argparse.ArgumentParser(prog=PROG, description="Render the cameras of a pose file with a "
                                 "nerdf model (ONNX), or print the model's metadata with --info.")
@@ -95,7 +95,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "pip install 'nerdf[video]'); -o is then optional")
     p.add_argument("--fps", type=float, default=None,
                    help=f"video frame rate (default: the pose file's fps, else {DEFAULT_FPS:g})")
-    p.add_argument("--threads", type=_positive_int, help="onnxruntime intra-op threads (default: all physical cores)")
+    p.add_argument("--threads", type=_positive_int, help="threads (default: all physical cores)")
+    p.add_argument("--parallel", choices=PARALLEL_CHOICES, default="auto",
+                   help="how the CPU threads are used: chunks (several one-thread calls on "
+                        "parts of a frame at once), ops (onnxruntime splits each operator) or "
+                        "auto (default: chunks with several threads)")
     p.add_argument("--chunk", type=_positive_int, default=DEFAULT_CHUNK,
                    help=f"rays per onnxruntime call (default {DEFAULT_CHUNK}; memory grows with it)")
     p.add_argument("--width", type=_positive_int, help="render width (intrinsics scale with it)")
@@ -232,7 +236,8 @@ def _render(args: argparse.Namespace) -> int:
     from .model import NerdfModel
     from .poses import load_pose_file
 
-    model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads)
+    model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads,
+                            parallel=args.parallel)
     for warning in model.warnings:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     if args.info:

@@ -11,6 +11,8 @@ CPU when a GPU was asked for), generates pinhole rays chunk by chunk and runs th
 from __future__ import annotations
 
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +51,14 @@ _SESSION_PROVIDERS = {
 # engine when the session starts (minutes for a new model), which nobody should get unasked.
 AUTO_ORDER = ("cuda", "openvino", "cpu")
 PROVIDER_CHOICES = (*PROVIDERS, "auto")
+
+# How a CPU session uses several threads. "ops": onnxruntime splits each operator across its
+# intra-op threads (one call at a time); "chunks": one intra-op thread, and that many calls at
+# once on different chunks of the frame (onnxruntime's run releases the GIL). A small model's
+# operators are too short to split well: the x8 frame model ran 11.98 FPS on 1 thread and 10.42
+# on 2 with "ops" (AMD EPYC, BENCHMARKS.md issue 24). "auto" is "chunks" for CPU sessions with
+# more than one thread, "ops" otherwise.
+PARALLEL_CHOICES = ("auto", "ops", "chunks")
 
 
 
@@ -162,8 +172,12 @@ class NerdfModel:
     """An opened nerdf ONNX model. Use ``NerdfModel.open``; thread-safe for concurrent renders."""
 
     def __init__(self, session: ort.InferenceSession, metadata: dict[str, Any], path: Path,
-                 provider: str) -> None:
+                 provider: str, workers: int = 1) -> None:
         self.session = session
+        # Calls run at once on different chunks ("chunks" parallelism); 1: one call at a time.
+        self.workers = max(1, int(workers))
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
         self._metadata = metadata
         self.path = path
         self.provider = provider
@@ -178,7 +192,7 @@ class NerdfModel:
 
     @classmethod
     def open(cls, path: str | os.PathLike, provider: str = "cpu", threads: int | None = None,
-             probe: bool = True) -> "NerdfModel":
+             probe: bool = True, parallel: str = "auto") -> "NerdfModel":
         """Open and check a model file.
 
         Args:
@@ -186,8 +200,11 @@ class NerdfModel:
             provider: "cpu", "cuda", "tensorrt", "openvino" or "auto" (best available of
                 AUTO_ORDER). A named provider must be the session's first provider afterwards,
                 otherwise ProviderError: onnxruntime would silently run on CPU instead.
-            threads: intra-op threads (None: every physical core this process may use,
+            threads: threads (None: every physical core this process may use,
                 cpu.physical_cores()).
+            parallel: how a CPU session uses them (PARALLEL_CHOICES): "ops", onnxruntime's
+                intra-op threads; "chunks", that many one-thread calls at once on different
+                chunks of a frame; "auto" (default): "chunks" on CPU with several threads.
             probe: render a few probe rays first and refuse a model whose outputs are not
                 finite or out of range (ModelError); the result is kept in ``probe_result``.
         Raises:
@@ -199,9 +216,14 @@ class NerdfModel:
         if threads is not None and (isinstance(threads, bool) or int(threads) != threads
                                     or int(threads) < 1):
             raise ValueError(f"threads must be a positive integer, got {threads!r}")
+        if parallel not in PARALLEL_CHOICES:
+            raise ValueError(f"parallel must be one of {', '.join(PARALLEL_CHOICES)}, got "
+                             f"{parallel!r}")
         if not path.is_file():
             raise ModelError(f"{path}: model file not found")
-        opts = session_options(threads if threads is not None else cpu.physical_cores())
+        n_threads = int(threads) if threads is not None else cpu.physical_cores()
+        chunks = name == "cpu" and n_threads > 1 and parallel in ("auto", "chunks")
+        opts = session_options(1 if chunks else n_threads)
         try:
             session = ort.InferenceSession(str(path), opts, providers=_SESSION_PROVIDERS[name])
         except Exception as err:  # onnxruntime raises its own exception types per failure
@@ -221,7 +243,7 @@ class NerdfModel:
         if inputs != list(contract.INPUTS) or any(o not in outputs for o in contract.OUTPUTS):
             raise ModelError(f"{path}: graph inputs {inputs} / outputs {outputs} do not match the "
                              f"nerdf contract ({list(contract.INPUTS)} -> {list(contract.OUTPUTS)})")
-        model = cls(session, metadata, path, name)
+        model = cls(session, metadata, path, name, workers=n_threads if chunks else 1)
         if probe:
             model.probe_result = model.probe()
             if not model.probe_result["ok"]:
@@ -301,6 +323,22 @@ class NerdfModel:
     def _run(self, o: np.ndarray, d: np.ndarray) -> list[np.ndarray]:
         return self.session.run(list(contract.OUTPUTS), {"rays_o": o, "rays_d": d})
 
+    def _each(self, fn, items: list) -> None:
+        """fn(item) for every item: in order on this thread, or ``workers`` at a time."""
+        if self.workers == 1 or len(items) < 2:
+            for item in items:
+                fn(item)
+            return
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="nerdf-chunk")
+        for _ in self._pool.map(fn, items):   # re-raises a worker's exception here
+            pass
+
+    def _chunk(self, n: int, chunk: int) -> int:
+        """Rays per call: ``chunk``, or less so that every worker gets a share of n rays."""
+        return max(1, min(chunk, -(-n // self.workers)))
+
     def render_rays(self, rays_o: np.ndarray, rays_d: np.ndarray, chunk: int = DEFAULT_CHUNK
                     ) -> dict[str, np.ndarray]:
         """Render world rays.
@@ -326,7 +364,19 @@ class NerdfModel:
         if not (np.isfinite(o).all() and np.isfinite(d).all()):
             raise ValueError("rays_o and rays_d must be finite in float32 (got NaN, Inf or "
                              "|x| > 3.4e38)")
-        out = run_rays(self.session, o, d, chunk)
+        if self.workers == 1:
+            out = run_rays(self.session, o, d, chunk)
+        else:
+            n = o.shape[0]
+            out = {"rgb": np.empty((n, 3), np.float32), "depth": np.empty(n, np.float32),
+                   "opacity": np.empty(n, np.float32)}
+            step = self._chunk(n, chunk)
+
+            def one(i: int) -> None:
+                part = run_rays(self.session, o[i:i + step], d[i:i + step], step)
+                for key, value in part.items():
+                    out[key][i:i + step] = value
+            self._each(one, list(range(0, n, step)))
         check_outputs(out, self.path.name)
         return out
 
@@ -345,8 +395,10 @@ class NerdfModel:
         rgb = np.empty((n, 3), np.float32)
         depth = np.empty(n, np.float32)
         opacity = np.empty(n, np.float32)
-        for i in range(0, n, chunk):
-            idx = np.arange(i, min(i + chunk, n))
+        step = self._chunk(n, chunk)
+
+        def one(i: int) -> None:
+            idx = np.arange(i, min(i + step, n))
             u = (idx % w) + 0.5
             v = (idx // w) + 0.5
             o, d = rays_for_pixels(cam, u, v)
@@ -354,6 +406,7 @@ class NerdfModel:
             rgb[i:i + len(idx)] = c_rgb
             depth[i:i + len(idx)] = c_depth
             opacity[i:i + len(idx)] = c_opacity
+        self._each(one, list(range(0, n, step)))
         out = {"rgb": rgb.reshape(h, w, 3), "depth": depth.reshape(h, w),
                "opacity": opacity.reshape(h, w)}
         check_outputs(out, self.path.name)
@@ -366,14 +419,19 @@ class NerdfModel:
         low = lowres_camera(cam, f)
         halo = int((self._metadata.get("upsample") or {}).get("halo", HALO))
         rows = max(1, chunk // max(1, low.width) - 2 * halo)
+        if self.workers > 1:   # a band for each worker at least (each band recomputes its halo)
+            rows = min(rows, max(1, -(-low.height // self.workers)))
         rgb = np.empty((low.height * f, low.width * f, 3), np.float32)
         depth = np.empty(rgb.shape[:2], np.float32)
         opacity = np.empty(rgb.shape[:2], np.float32)
-        for (r0, r1), (a, b) in bands(low.height, rows, halo):
+
+        def one(band) -> None:
+            (r0, r1), (a, b) = band
             o, d = frame_rays(cam, f, rows=(r0, r1))
             c_rgb, c_depth, c_opacity = self._run(o, d)
             keep, dest = slice(a * f, b * f), slice((r0 + a) * f, (r0 + b) * f)
             rgb[dest], depth[dest], opacity[dest] = c_rgb[keep], c_depth[keep], c_opacity[keep]
+        self._each(one, bands(low.height, rows, halo))
         h, w = cam.height, cam.width
         out = {"rgb": np.ascontiguousarray(rgb[:h, :w]),
                "depth": np.ascontiguousarray(depth[:h, :w]),

@@ -75,7 +75,7 @@ import numpy as np
 from .cli_common import add_version, run_command
 from .http_server import (ConnectionLimits, EventLoopHTTPServer, HTTPError, Request, Response,
                           json_bytes, stderr_log)
-from .model import ModelOutputError
+from .model import PARALLEL_CHOICES, ModelOutputError
 
 PROG = "nerdf-serve"
 FORMATS = {"png": "image/png", "exr": "image/x-exr"}
@@ -518,7 +518,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime execution provider: cpu, cuda, tensorrt, ... (default cpu)")
     p.add_argument("--threads", type=_int_at_least(1), default=None,
-                   help="onnxruntime intra-op threads per render (default: all physical cores)")
+                   help="threads per render (default: all physical cores)")
+    p.add_argument("--parallel", choices=PARALLEL_CHOICES, default="auto",
+                   help="how the CPU threads are used: chunks (several one-thread calls on "
+                        "parts of a frame at once), ops (onnxruntime splits each operator) or "
+                        "auto (default: chunks with several threads)")
     p.add_argument("--max-concurrency", type=_int_at_least(1), default=2,
                    help="renders in progress at once (default 2)")
     p.add_argument("--max-body", type=_int_at_least(1), default=65536,
@@ -565,7 +569,8 @@ def open_file_budget(wanted: int) -> int:
 def _serve(args: argparse.Namespace) -> int:
     from .model import NerdfModel
 
-    model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads)
+    model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads,
+                            parallel=args.parallel)
     for warning in model.warnings:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
     max_connections = open_file_budget(args.max_connections)
