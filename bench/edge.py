@@ -18,7 +18,9 @@ Steps (each one a nerdf command, so any figure can be made again by hand):
   4. PSNR on the held-out views, then FPS at --frame-size (default: the capture's own size,
      504x378 for the built-in scene) with --threads (default all physical cores), the models
      interleaved, best of --repeats;
-  5. thread scaling (1 .. all physical cores) of the edge configuration and the reference;
+  5. thread scaling (1 .. all physical cores) of the edge configuration and the reference,
+     threads used on chunks of the frame (the runtime's default) and, as "T ops", splitting
+     each operator (onnxruntime's intra-op threads);
   6. the reuse of a camera path (nerdf-render --reuse's FrameReuse) on the fastest
      configuration: speed-up and PSNR against its full renders.
 Writes OUTDIR/edge.json: points, edge_fps (the fastest configuration within 1.0 dB of the
@@ -30,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import subprocess
 import sys
 import time
@@ -40,7 +43,7 @@ import numpy as np
 from nerdf.bench.sweep import frame_rays, measure_fps
 from nerdf.runtime import cpu
 from nerdf.runtime.cameras import Camera
-from nerdf.runtime.cli_common import parse_wxh, run_command
+from nerdf.runtime.cli_common import add_version, parse_wxh, run_command
 from nerdf.runtime.files import write_text_atomic
 from nerdf.runtime.metrics import psnr
 from nerdf.runtime.model import DEFAULT_CHUNK, NerdfModel
@@ -50,9 +53,15 @@ PROG = "nerdf-edge-bench"
 EDGE_LOSS_DB = 1.0
 
 
+# The commands each step runs, as modules of this interpreter: the same code as the console
+# scripts, without depending on them being on PATH (an unactivated venv's bin/ is not).
+_MODULES = {"nerdf-train": "nerdf.train.cli_train", "nerdf-export": "nerdf.export.cli"}
+
+
 def _run(cmd: list[str], log) -> None:
     log("$ " + " ".join(cmd))
-    done = subprocess.run(cmd, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", _MODULES[cmd[0]], *cmd[1:]],
+                          capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"{cmd[0]} failed ({done.returncode}): {done.stderr.strip()[-400:]}")
 
@@ -136,6 +145,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
         raise ValueError(f"--minutes must be > 0, got {args.minutes}")
     budget = ["--minutes", str(args.minutes)] if args.minutes else ["--steps", str(args.steps)]
     grid = ["--grid", args.grid] if args.grid else []
+    grid += shlex.split(args.student_args or "")
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     for name, (depth, width) in sizes.items():
@@ -180,6 +190,9 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
         for t in range(1, cpu.physical_cores() + 1):
             m = NerdfModel.open(path, threads=t)
             scaling[key][str(t)] = _fps({key: m}, frame_cam, args.repeats)[key]
+            if t > 1:   # the same threads splitting each operator instead of chunks of frame
+                m = NerdfModel.open(path, threads=t, parallel="ops")
+                scaling[key][f"{t} ops"] = _fps({key: m}, frame_cam, args.repeats)[key]
 
     # Reuse on a path, for the fastest per-ray model (frame models render every frame whole).
     per_ray = [k for k, p in points.items() if p["upsample"] == 1]
@@ -236,7 +249,9 @@ def format_table(result: dict) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=PROG, description=" ".join(
+        __doc__.split("\n\n")[0].replace("``", "").split()))
+    add_version(p)
     p.add_argument("data", nargs="?", default=None,
                    help="capture folder (LLFF / Blender / nerfstudio) with --teacher; without "
                         "it, --scene's built-in scene")
@@ -254,6 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "8x256 built-in)")
     p.add_argument("--grid", default=None, choices=["auto", "none", "planes", "vm"],
                    help="the students' feature grid (default: nerdf-train's, auto)")
+    p.add_argument("--student-args", default=None,
+                   help="more nerdf-train student flags for both students, one string (e.g. "
+                        "\"--points 64 --vm-surface-points 2\")")
     p.add_argument("--upsampler-steps", type=int, default=300, help="upsampler steps")
     p.add_argument("--small", default="2x128", help="candidate student DxW (default 2x128)")
     p.add_argument("--upsample", default="2,4,6,8", help="upsampling factors of the candidate")

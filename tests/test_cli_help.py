@@ -10,7 +10,7 @@ from nerdf.runtime import cli_render, serve
 
 pytest.importorskip("torch")
 
-from nerdf.bench import cli as bench_cli, main_job as pipeline  # noqa: E402
+from nerdf.bench import cli as bench_cli, edge as edge_bench, main_job as pipeline  # noqa: E402
 from nerdf.export import cli as export_cli  # noqa: E402
 from nerdf.train import cli_data, cli_train  # noqa: E402
 
@@ -18,7 +18,7 @@ PARSERS = {
     "nerdf-data": cli_data.build_parser, "nerdf-train": cli_train.build_parser,
     "nerdf-export": export_cli.build_parser, "nerdf-render": cli_render.build_parser,
     "nerdf-serve": serve.build_parser, "nerdf-pipeline": pipeline.build_parser,
-    "nerdf-bench": bench_cli.build_parser,
+    "nerdf-bench": bench_cli.build_parser, "nerdf-edge-bench": edge_bench.build_parser,
 }
 FULLY_DOCUMENTED = tuple(PARSERS)
 

@@ -4,6 +4,7 @@ the main job takes -o/--output like every other command."""
 import pytest
 
 from nerdf.bench.cli import main as bench_main
+from nerdf.bench.edge import main as edge_main
 from nerdf.export.cli import main as export_main
 from nerdf.bench.main_job import build_parser as pipeline_parser
 from nerdf.bench.main_job import main as pipeline_main
@@ -16,7 +17,8 @@ from nerdf.train.cli_train import main as train_main
 
 COMMANDS = {"nerdf-data": data_main, "nerdf-train": train_main, "nerdf-export": export_main,
             "nerdf-render": render_main, "nerdf-serve": serve_main,
-            "nerdf-pipeline": pipeline_main, "nerdf-bench": bench_main}
+            "nerdf-pipeline": pipeline_main, "nerdf-bench": bench_main,
+            "nerdf-edge-bench": edge_main}
 
 
 @pytest.mark.parametrize("name", sorted(COMMANDS))

@@ -48,6 +48,10 @@ class TestCapture:
             data["points"]["ref_fp32"]["psnr"] - data["points"][r["edge_config"]]["psnr"])
         assert r["edge_psnr_loss_db"] <= 1.0
         assert data["machine"]["cpu_model"] and "cpu_flags" in data["machine"]
+        cores = data["machine"]["physical_cores"]
+        for row in data["thread_scaling_fps"].values():   # chunks at each count, ops beside
+            want = {str(t) for t in range(1, cores + 1)} | {f"{t} ops" for t in range(2, cores + 1)}
+            assert set(row) == want and all(v > 0 for v in row.values())
         assert "edge_fps" in capsys.readouterr().out
 
 
