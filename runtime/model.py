@@ -54,10 +54,12 @@ PROVIDER_CHOICES = (*PROVIDERS, "auto")
 
 # How a CPU session uses several threads. "ops": onnxruntime splits each operator across its
 # intra-op threads (one call at a time); "chunks": one intra-op thread, and that many calls at
-# once on different chunks of the frame (onnxruntime's run releases the GIL). A small model's
-# operators are too short to split well: the x8 frame model ran 11.98 FPS on 1 thread and 10.42
-# on 2 with "ops" (AMD EPYC, BENCHMARKS.md issue 24). "auto" is "chunks" for CPU sessions with
-# more than one thread, "ops" otherwise.
+# once on different chunks of the frame (onnxruntime's run releases the GIL). Measured on a
+# 2-core AMD EPYC (BENCHMARKS.md issue 24): on an idle machine the two tie for per-ray models;
+# with another job on one core, "ops" fell below one thread (0.45 -> 0.33 FPS, a small per-ray
+# student at 504x378) and "chunks" did not (0.50). A frame model's bands each recompute a halo,
+# so "chunks" costs it a third more work (16.6 FPS against 19.1 with "ops", x8). "auto": "chunks"
+# for per-ray models on CPU with several threads, "ops" for frame models and GPU providers.
 PARALLEL_CHOICES = ("auto", "ops", "chunks")
 
 
@@ -243,6 +245,10 @@ class NerdfModel:
         if inputs != list(contract.INPUTS) or any(o not in outputs for o in contract.OUTPUTS):
             raise ModelError(f"{path}: graph inputs {inputs} / outputs {outputs} do not match the "
                              f"nerdf contract ({list(contract.INPUTS)} -> {list(contract.OUTPUTS)})")
+        if chunks and parallel == "auto" and _upsample_factor(metadata) > 1:
+            chunks = False   # a frame model: onnxruntime's own threads (see PARALLEL_CHOICES)
+            session = ort.InferenceSession(str(path), session_options(n_threads),
+                                           providers=_SESSION_PROVIDERS[name])
         model = cls(session, metadata, path, name, workers=n_threads if chunks else 1)
         if probe:
             model.probe_result = model.probe()
@@ -298,8 +304,7 @@ class NerdfModel:
     def upsample(self) -> int:
         """f of a frame model (one network evaluation per f x f pixels, upsampled in the
         graph; metadata "upsample"), 1 for a model that evaluates every ray."""
-        up = self._metadata.get("upsample")
-        return int(up["factor"]) if isinstance(up, dict) and "factor" in up else 1
+        return _upsample_factor(self._metadata)
 
     @property
     def head(self) -> str:
@@ -438,6 +443,11 @@ class NerdfModel:
                "opacity": np.ascontiguousarray(opacity[:h, :w])}
         check_outputs(out, self.path.name)
         return out
+
+
+def _upsample_factor(metadata: dict[str, Any]) -> int:
+    up = metadata.get("upsample")
+    return int(up["factor"]) if isinstance(up, dict) and "factor" in up else 1
 
 
 def precision_warnings(metadata: dict[str, Any], path: Path) -> list[str]:

@@ -74,10 +74,13 @@ class TestEquality:
 
 
 class TestChoice:
-    def test_auto_is_chunks_with_several_cpu_threads(self, graphs):
+    def test_auto_is_chunks_for_per_ray_models_with_several_cpu_threads(self, graphs):
         assert NerdfModel.open(graphs[0], threads=2).workers == 2
         assert NerdfModel.open(graphs[0], threads=1).workers == 1
         assert NerdfModel.open(graphs[0], threads=2, parallel="ops").workers == 1
+        # a frame model's bands recompute their halo: onnxruntime's own threads instead
+        assert NerdfModel.open(graphs[1], threads=2).workers == 1
+        assert NerdfModel.open(graphs[1], threads=2, parallel="chunks").workers == 2
 
     def test_unknown_parallel_refused(self, graphs):
         with pytest.raises(ValueError, match="parallel"):
