@@ -4,10 +4,11 @@
                  evaluation per f x f pixels, train/upsampler.py) for each factor f
     for each:    export (parity-checked), PSNR on held-out views through onnxruntime, FPS at
                  the target frame size on this CPU, all timed interleaved (bench.sweep)
-    shipped    = the highest PSNR among those at >= target FPS; the fastest when none is.
+    shipped    = among those at most max_loss_db under the full-resolution student, the highest
+                 PSNR at >= target FPS; the fastest of them when none reaches it.
 
 The choice is on the PSNR/FPS frontier by construction: a candidate both faster and more
-accurate than it would also reach the target and would have been chosen instead.
+accurate than it would also be allowed and reach the target, and would have been chosen.
 """
 
 from __future__ import annotations
@@ -22,24 +23,30 @@ import numpy as np
 DEFAULT_FACTORS = (2, 4)
 
 
-def pick(points: dict[str, dict[str, float]], target_fps: float) -> tuple[str, str]:
+def pick(points: dict[str, dict[str, float]], target_fps: float,
+         max_loss_db: float = math.inf, reference: str = "full") -> tuple[str, str]:
     """(name, rule) of the point to ship among {name: {"psnr", "fps"}}.
 
-    The most accurate point at or above ``target_fps``; when none reaches it, the fastest.
+    Among the points at most ``max_loss_db`` below ``reference`` (when it is among them): the
+    most accurate at or above ``target_fps``; when none reaches it, the fastest.
     """
     if not points:
         raise ValueError("no candidate to choose from")
-    fast = {k: p for k, p in points.items() if p["fps"] >= target_fps}
+    floor = points[reference]["psnr"] - max_loss_db if reference in points else -math.inf
+    allowed = {k: p for k, p in points.items() if p["psnr"] >= floor or k == reference}
+    fast = {k: p for k, p in allowed.items() if p["fps"] >= target_fps}
+    within = "" if math.isinf(max_loss_db) else f" within {max_loss_db:g} dB of {reference}"
     if fast:
         return max(fast, key=lambda k: (fast[k]["psnr"], fast[k]["fps"])), \
-            f"the most accurate at >= {target_fps:g} FPS"
-    return max(points, key=lambda k: points[k]["fps"]), \
-        f"none reaches {target_fps:g} FPS: the fastest"
+            f"the most accurate at >= {target_fps:g} FPS{within}"
+    return max(allowed, key=lambda k: allowed[k]["fps"]), \
+        f"none reaches {target_fps:g} FPS{within}: the fastest"
 
 
 def choose_shipped(student_path: Path, full_onnx: Path, train_cameras: list, held_out,
                    rig: str, out: Path, target_fps: float, target_size: tuple[int, int],
-                   threads: int | None, factors=DEFAULT_FACTORS, upsampler_steps: int = 300,
+                   threads: int | None, factors=DEFAULT_FACTORS, max_loss_db: float = 1.0,
+                   upsampler_steps: int = 300,
                    score_views: int = 4, repeats: int = 3, seed: int = 0,
                    log: Callable[[str], None] = lambda m: None) -> dict[str, Any]:
     """Make the frame-model candidates, measure them beside ``full_onnx`` and copy the chosen
@@ -91,9 +98,10 @@ def choose_shipped(student_path: Path, full_onnx: Path, train_cameras: list, hel
     timing = measure_fps(models, frame_rays([frame_cam]), repeats, DEFAULT_CHUNK)
     for name, t in timing.items():
         points[name]["fps"] = float(t["fps"])
-    shipped, rule = pick(points, target_fps)
+    shipped, rule = pick(points, target_fps, max_loss_db)
     if shipped != "full":
         shutil.copyfile(files[shipped], full_onnx)
-    return {"target_fps": float(target_fps), "target_size": list(target_size), "rule": rule,
+    return {"target_fps": float(target_fps), "target_size": list(target_size),
+            "max_loss_db": float(max_loss_db), "rule": rule,
             "shipped": shipped, "threads": threads, "score_views": len(cams),
             "candidates": points}

@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "--target-size on this CPU; the fastest when none does (default 10)")
     p.add_argument("--target-size", default="504x378",
                    help="frame WxH the --target-fps is measured at (default 504x378)")
+    p.add_argument("--max-ship-loss", type=float, default=1.0,
+                   help="never ship a frame model more than this many dB under the "
+                        "full-resolution student on the held-out views (default 1.0)")
     p.add_argument("--frame-factors", default="2,4",
                    help="frame-model candidates: one evaluation per f x f pixels for each f "
                         "(default 2,4; none: ship the full-resolution student)")
@@ -117,6 +120,8 @@ def run(args) -> int:
     target_size = parse_wxh(args.target_size, "--target-size")
     if not args.target_fps > 0:
         raise ValueError(f"--target-fps must be > 0, got {args.target_fps}")
+    if not args.max_ship_loss >= 0:
+        raise ValueError(f"--max-ship-loss must be >= 0, got {args.max_ship_loss}")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = args.out
@@ -186,7 +191,7 @@ def run(args) -> int:
                               HeldOut(test_cams, test_images),
                               "forward" if dataset.scene.kind == "ndc" else "orbit", out,
                               args.target_fps, target_size, args.threads, factors,
-                              seed=args.seed, log=_log)
+                              max_loss_db=args.max_ship_loss, seed=args.seed, log=_log)
     chosen = shipping["candidates"][shipping["shipped"]]
     _log(f"   shipping {shipping['shipped']}: {chosen['psnr']:.2f} dB, {chosen['fps']:.1f} FPS "
          f"({shipping['rule']})")

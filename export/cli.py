@@ -39,8 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(measured here, recorded in the metadata as precision_choice), or fp16 "
                         "for GPU providers (parity <= 1e-3)")
     p.add_argument("--tables", choices=["fp32", "fp16", "int8", "auto"], default="fp32",
-                   help="how a --grid vm student's feature tables are stored in the graph: fp32 "
-                        "(default), fp16, int8 (one scale per column), or auto: the most compact "
+                   help="how a student's feature tables (vm tables, density lattice, Gather-read "
+                        "planes) are stored: fp32 (default), fp16, int8 (one scale per column), "
+                        "or auto: the most compact "
                         "that loses <= 0.1 dB (against --data's images, else vs fp32 renders)")
     p.add_argument("--plane-lookup", choices=["gather", "gridsample"], default="gather",
                    help="how a --grid planes student reads its planes in the graph: gather "

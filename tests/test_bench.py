@@ -358,6 +358,12 @@ class TestShippingChoice:
                 assert not any(p["psnr"] > best["psnr"] and p["fps"] >= best["fps"]
                                for p in points.values())
 
+    def test_never_more_than_max_loss_under_the_full_student(self):
+        from nerdf.bench.frontier import pick
+        assert pick(self.POINTS, 25.0, max_loss_db=1.0)[0] == "x2"   # x4 is 2 dB under
+        name, rule = pick(self.POINTS, 100.0, max_loss_db=0.1)
+        assert name == "full" and "within 0.1 dB" in rule
+
     def test_no_candidates_refused(self):
         from nerdf.bench.frontier import pick
         with pytest.raises(ValueError):

@@ -19,7 +19,7 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
          "--scene-size", "48x36", "--teacher-minutes", "0.2", "--student-minutes", "0.2",
          "--depth", "2", "--width", "64", "--path-frames", "3", "--threads", "1",
          "--bank-max-uses", "4", "--frame-factors", "2", "--target-size", "48x36",
-         "--target-fps", "1e9"],
+         "--target-fps", "1e9", "--max-ship-loss", "100"],
         capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
@@ -111,7 +111,8 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
 @pytest.mark.parametrize("flags,message", [(["--frame-factors", "5"], "--frame-factors"),
                                            (["--frame-factors", "two"], "--frame-factors"),
                                            (["--target-size", "big"], "--target-size"),
-                                           (["--target-fps", "0"], "--target-fps")])
+                                           (["--target-fps", "0"], "--target-fps"),
+                                           (["--max-ship-loss", "-1"], "--max-ship-loss")])
 def test_pipeline_bad_shipping_flags_refused_before_training(tmp_path, flags, message):
     result = subprocess.run([sys.executable, "-m", "nerdf.bench.main_job", "-o",
                              str(tmp_path / "run"), *flags], capture_output=True, text=True,
