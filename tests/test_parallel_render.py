@@ -85,3 +85,23 @@ class TestChoice:
     def test_unknown_parallel_refused(self, graphs):
         with pytest.raises(ValueError, match="parallel"):
             NerdfModel.open(graphs[0], parallel="bands")
+
+
+class TestFpsCompare:
+    def test_models_timed_side_by_side(self, graphs, capsys):
+        import json
+
+        from nerdf.bench.fps_compare import main
+        code = main([str(graphs[0]), f"{graphs[0]}:ops", f"{graphs[1]}:chunks", "--frame-size",
+                     "32x24", "--repeats", "1", "--threads", "2"])
+        assert code == 0
+        lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+        rows = {r["model"]: r for r in lines if "model" in r}
+        assert [r["workers"] for r in rows.values()] == [2, 1, 2]
+        assert all(r["fps"] > 0 and r["frame"] == "32x24" for r in rows.values())
+        assert lines[-1]["machine"]["cpu_model"]
+
+    def test_bad_parallel_suffix_refused(self, graphs, capsys):
+        from nerdf.bench.fps_compare import main
+        assert main([f"{graphs[0]}:fast"]) == 2
+        assert "fast" in capsys.readouterr().err
