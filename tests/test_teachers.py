@@ -489,3 +489,28 @@ class TestTotalVariationGradient:
         grid.add_tv_grad(0.37)
         for b, want, p in zip(before, expected, grid.planes):
             assert torch.allclose(p.grad, b + want, atol=1e-6, rtol=1e-5)
+
+
+class TestTeacherCommandLine:
+    """nerdf-train teacher --tv: the TV prior's weight reaches the run and its metrics."""
+
+    def test_tv_weight_recorded(self, tmp_path, scene_cache):
+        import json
+
+        from nerdf.train.cli_train import main as train_main
+        out = tmp_path / "t.pt"
+        code = train_main(["teacher", "builtin:forward", "-o", str(out), "--steps", "2", "--tv",
+                           "0.7", "--quiet", "--cache", str(scene_cache), "--scene-views", "6",
+                           "--scene-size", "32x24", "--threads", "1"])
+        assert code == 0
+        opts = json.loads(out.with_name(out.name + ".metrics.json").read_text())["train_options"]
+        assert opts["tv_density"] == 0.7 and opts["tv_app"] == 0.7
+
+    @pytest.mark.parametrize("flags", [["--tv", "-1"], ["--tv", "1", "--model", "nerf"]])
+    def test_bad_tv_refused(self, tmp_path, scene_cache, capsys, flags):
+        from nerdf.train.cli_train import main as train_main
+        code = train_main(["teacher", "builtin:forward", "-o", str(tmp_path / "t.pt"), "--steps",
+                           "1", "--cache", str(scene_cache), "--scene-views", "6",
+                           "--scene-size", "32x24", *flags])
+        assert code == 2 and "--tv" in capsys.readouterr().err
+        assert not (tmp_path / "t.pt").exists()

@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="learning rate (default: the teacher model's own)")
     t.add_argument("--eval-every", type=int, default=None,
                    help="steps between held-out evaluations (default: the model's own)")
+    t.add_argument("--tv", type=float, default=None,
+                   help="grid teacher: weight of the total-variation prior on the density and "
+                        "appearance planes (default 0.1; TensoRF's LLFF setting is 1.0)")
     t.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                    help="what --minutes counts: wall time, or this process's CPU time (fair "
                         "budgets on a shared machine)")
@@ -524,6 +527,13 @@ def run_teacher(args) -> int:
 
     from nerdf.train.teacher_training import train_teacher
 
+    train_options = None
+    if args.tv is not None:   # checked before the data is read
+        if args.model != "grid":
+            raise ValueError("--tv weights the grid teacher's planes; --model nerf has none")
+        if not args.tv >= 0:
+            raise ValueError(f"--tv must be >= 0, got {args.tv}")
+        train_options = {"tv_density": args.tv, "tv_app": args.tv}
     if args.threads:
         torch.set_num_threads(args.threads)
     dataset, _ = _load_data(args.data, args)
@@ -532,7 +542,7 @@ def run_teacher(args) -> int:
     metrics = train_teacher(dataset, model_type=args.model, out_path=args.output, steps=args.steps,
                             minutes=args.minutes, clock=args.clock, seed=args.seed,
                             resume=args.resume, log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)),
-                            **options)
+                            train_options=train_options, **options)
     print(json.dumps({"output": str(args.output),
                       **{k: v for k, v in metrics.items() if isinstance(v, (int, float, str))}}))
     return 0
