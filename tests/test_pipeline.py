@@ -65,11 +65,14 @@ def test_pipeline_with_the_teachers_tables(tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "nerdf.bench.main_job", "--out", str(out), "--views", "10",
          "--scene-size", "32x24", "--teacher-minutes", "0.15", "--student-minutes", "0.15",
-         "--depth", "2", "--width", "32", "--path-frames", "2", "--threads", "1", "--grid", "vm"],
+         "--depth", "2", "--width", "32", "--path-frames", "2", "--threads", "1", "--grid", "vm",
+         "--frame-factors", "none"],
         capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["parity_max_abs"] <= 1e-4
+    # No frame models asked for: the full-resolution student is the one candidate shipped.
+    assert summary["shipped"]["shipped"] == "full" and set(summary["shipped"]["candidates"]) == {"full"}
     assert abs(summary["student_psnr_torch"] - summary["student_psnr_onnx"]) < 0.05
     ckpt = json.loads((out / "student.pt.metrics.json").read_text())["config"]["student"]
     assert ckpt["grid"] == "vm" and ckpt["vm"]["features"] == "surface"
