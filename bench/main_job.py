@@ -82,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target-fps", type=float, default=10.0,
                    help="ship the most accurate of the full-resolution student and its frame "
                         "models (--frame-factors) that renders this many frames a second at "
-                        "--target-size on this CPU; the fastest when none does (default 10)")
+                        "--target-size on this CPU; the fastest of those within --max-ship-loss when "
+                        "none does (default 10)")
     p.add_argument("--target-size", default="504x378",
                    help="frame WxH the --target-fps is measured at (default 504x378)")
     p.add_argument("--max-ship-loss", type=float, default=1.0,
