@@ -135,8 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     grid.add_argument("--vm-density-volume", type=float, default=None, metavar="FRACTION",
                       help="--grid vm: bake the teacher's density on a dense lattice at this "
                            "fraction of its resolution (8 reads a point instead of 6 a "
-                           "component: a faster graph; 1.0 is exact, 0.5 cost 0.56 dB untrained "
-                           "on horns); default: the density tables as they are")
+                           "component: 3.1x the frame rate on horns at 1.0, which is exact, "
+                           "with 3.5x the table bytes; 0.5 cost 0.56 dB untrained); default: "
+                           "the density tables as they are")
     grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
                            "teacher's, or auto (default): the teacher's own, cut to about one "
