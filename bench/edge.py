@@ -40,6 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nerdf.bench.cli import parse_size
+from nerdf.bench.frontier import frame_factors
 from nerdf.bench.sweep import frame_rays, measure_fps
 from nerdf.runtime import cpu
 from nerdf.runtime.cameras import Camera
@@ -107,16 +109,6 @@ def _frame_size(args) -> tuple[int, int]:
     return 504, 378
 
 
-def _size(text: str, flag: str) -> tuple[int, int]:
-    try:
-        depth, width = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"{flag} must be DxW (e.g. 2x128), got {text!r}") from None
-    if depth < 1 or width < 1:
-        raise ValueError(f"{flag} must be DxW with both >= 1, got {text!r}")
-    return depth, width
-
-
 def _fps(models: dict[str, NerdfModel], cam: Camera, repeats: int) -> dict[str, float]:
     """FPS of whole frames of ``cam``, the models interleaved (bench.sweep.measure_fps)."""
     timing = measure_fps(models, frame_rays([cam]), repeats, DEFAULT_CHUNK)
@@ -139,8 +131,9 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
     spec, teacher_flags, data_flags = _sources(args, out, (w, h))
     threads = args.threads or cpu.physical_cores()
     reference = args.reference or ("4x256" if args.data else "8x256")
-    sizes = {"ref": _size(reference, "--reference"), "small": _size(args.small, "--small")}
-    factors = [int(f) for f in args.upsample.split(",") if f.strip()]
+    sizes = {"ref": parse_size(reference, "--reference"),
+             "small": parse_size(args.small, "--small")}
+    factors = frame_factors(args.upsample, "--upsample")
     if args.minutes is not None and not args.minutes > 0:
         raise ValueError(f"--minutes must be > 0, got {args.minutes}")
     budget = ["--minutes", str(args.minutes)] if args.minutes else ["--steps", str(args.steps)]

@@ -23,6 +23,23 @@ import numpy as np
 DEFAULT_FACTORS = (2, 4)
 
 
+def frame_factors(text: str, option: str) -> list[int]:
+    """"2,4" -> [2, 4] (sorted, once each); "none" or "" -> []. ValueError naming ``option``
+    for anything but upsampling factors (train/upsampler.FACTORS, 2 and up)."""
+    from nerdf.train.upsampler import FACTORS
+
+    if text.strip().lower() in ("", "none"):
+        return []
+    try:
+        factors = sorted({int(f) for f in text.split(",") if f.strip()})
+    except ValueError:
+        raise ValueError(f"{option} must be factors like 2,4 or none, got {text!r}") from None
+    bad = [f for f in factors if f not in FACTORS[1:]]
+    if bad:
+        raise ValueError(f"{option}: {bad} not among {', '.join(map(str, FACTORS[1:]))}")
+    return factors
+
+
 def pick(points: dict[str, dict[str, float]], target_fps: float,
          max_loss_db: float = math.inf, reference: str = "full") -> tuple[str, str]:
     """(name, rule) of the point to ship among {name: {"psnr", "fps"}}.

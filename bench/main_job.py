@@ -103,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
 def run(args) -> int:
     import torch
 
-    from nerdf.bench.frontier import choose_shipped
+    from nerdf.bench.frontier import choose_shipped, frame_factors
     from nerdf.export.onnx_export import export_student
     from nerdf.runtime.images import write_png
     from nerdf.runtime.model import NerdfModel
@@ -117,7 +117,7 @@ def run(args) -> int:
 
     start = time.monotonic()
     # What to ship is checked before minutes of training, not after.
-    factors = _frame_factors(args.frame_factors)
+    factors = frame_factors(args.frame_factors, "--frame-factors")
     target_size = parse_wxh(args.target_size, "--target-size")
     if not args.target_fps > 0:
         raise ValueError(f"--target-fps must be > 0, got {args.target_fps}")
@@ -270,22 +270,6 @@ def run(args) -> int:
          f"{summary['teacher_psnr_held_out']:.2f} dB on the held-out views: "
          f"student_minus_teacher_db {summary['student_minus_teacher_db']:+.2f}")
     return 0
-
-
-def _frame_factors(text: str) -> list[int]:
-    """--frame-factors: "2,4" -> [2, 4]; "none" or "" -> []."""
-    from nerdf.train.upsampler import FACTORS
-
-    if text.strip().lower() in ("", "none"):
-        return []
-    try:
-        factors = sorted({int(f) for f in text.split(",") if f.strip()})
-    except ValueError:
-        raise ValueError(f"--frame-factors must be factors like 2,4 or none, got {text!r}") from None
-    bad = [f for f in factors if f not in FACTORS[1:]]
-    if bad:
-        raise ValueError(f"--frame-factors: {bad} not among {', '.join(map(str, FACTORS[1:]))}")
-    return factors
 
 
 def _teacher_config(dataset, source: dict) -> dict | None:

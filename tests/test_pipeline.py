@@ -7,6 +7,12 @@ import sys
 
 import pytest
 
+def run_main_job(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """``nerdf-pipeline ARGS`` in a fresh interpreter, output captured."""
+    return subprocess.run([sys.executable, "-m", "nerdf.bench.main_job", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
 KEYS = ("teacher_psnr", "student_psnr_torch", "student_psnr_onnx", "parity_max_abs", "fps_onnx",
         "frame_size", "provider", "minutes")
 
@@ -14,13 +20,11 @@ KEYS = ("teacher_psnr", "student_psnr_torch", "student_psnr_onnx", "parity_max_a
 @pytest.mark.slow
 def test_pipeline_writes_summary_and_frames(tmp_path):
     out = tmp_path / "demo"
-    result = subprocess.run(
-        [sys.executable, "-m", "nerdf.bench.main_job", "--out", str(out), "--views", "10",
-         "--scene-size", "48x36", "--teacher-minutes", "0.2", "--student-minutes", "0.2",
-         "--depth", "2", "--width", "64", "--path-frames", "3", "--threads", "1",
-         "--bank-max-uses", "4", "--frame-factors", "2", "--target-size", "48x36",
-         "--target-fps", "1e9", "--max-ship-loss", "100"],
-        capture_output=True, text=True, timeout=600)
+    result = run_main_job(
+        "--out", str(out), "--views", "10", "--scene-size", "48x36", "--teacher-minutes", "0.2",
+        "--student-minutes", "0.2", "--depth", "2", "--width", "64", "--path-frames", "3",
+        "--threads", "1", "--bank-max-uses", "4", "--frame-factors", "2", "--target-size",
+        "48x36", "--target-fps", "1e9", "--max-ship-loss", "100")
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     for key in KEYS:
@@ -62,12 +66,10 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
 def test_pipeline_with_the_teachers_tables(tmp_path):
     # --grid vm: the student copies the teacher the main job just trained, and exports.
     out = tmp_path / "vm"
-    result = subprocess.run(
-        [sys.executable, "-m", "nerdf.bench.main_job", "--out", str(out), "--views", "10",
-         "--scene-size", "32x24", "--teacher-minutes", "0.15", "--student-minutes", "0.15",
-         "--depth", "2", "--width", "32", "--path-frames", "2", "--threads", "1", "--grid", "vm",
-         "--frame-factors", "none"],
-        capture_output=True, text=True, timeout=600)
+    result = run_main_job(
+        "--out", str(out), "--views", "10", "--scene-size", "32x24", "--teacher-minutes", "0.15",
+        "--student-minutes", "0.15", "--depth", "2", "--width", "32", "--path-frames", "2",
+        "--threads", "1", "--grid", "vm", "--frame-factors", "none")
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["parity_max_abs"] <= 1e-4
@@ -93,12 +95,10 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
     for p in (tmp_path / "scene" / "images").iterdir():
         (photos / p.name).write_bytes(p.read_bytes())
     out = tmp_path / "run"
-    result = subprocess.run(
-        [sys.executable, "-m", "nerdf.bench.main_job", str(photos), "-o", str(out),
-         "--camera-model", "SIMPLE_PINHOLE", "--teacher-minutes", "0.2",
-         "--student-minutes", "0.2", "--depth", "2", "--width", "64", "--path-frames", "3",
-         "--threads", "1", "--test-views", "2"],
-        capture_output=True, text=True, timeout=600)
+    result = run_main_job(
+        str(photos), "-o", str(out), "--camera-model", "SIMPLE_PINHOLE", "--teacher-minutes",
+        "0.2", "--student-minutes", "0.2", "--depth", "2", "--width", "64", "--path-frames", "3",
+        "--threads", "1", "--test-views", "2")
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     for key in KEYS:
@@ -117,9 +117,7 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
                                            (["--target-fps", "0"], "--target-fps"),
                                            (["--max-ship-loss", "-1"], "--max-ship-loss")])
 def test_pipeline_bad_shipping_flags_refused_before_training(tmp_path, flags, message):
-    result = subprocess.run([sys.executable, "-m", "nerdf.bench.main_job", "-o",
-                             str(tmp_path / "run"), *flags], capture_output=True, text=True,
-                            timeout=120)
+    result = run_main_job("-o", str(tmp_path / "run"), *flags, timeout=120)
     assert result.returncode == 2, result.stderr
     assert message in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "run" / "teacher.pt").exists()
@@ -127,7 +125,6 @@ def test_pipeline_bad_shipping_flags_refused_before_training(tmp_path, flags, me
 
 def test_pipeline_bad_data_is_one_line(tmp_path):
     (tmp_path / "empty").mkdir()
-    result = subprocess.run([sys.executable, "-m", "nerdf.bench.main_job", str(tmp_path / "empty"),
-                             "-o", str(tmp_path / "run")], capture_output=True, text=True)
+    result = run_main_job(str(tmp_path / "empty"), "-o", str(tmp_path / "run"))
     assert result.returncode == 2, result.stderr
     assert result.stderr.strip().count("\n") == 0 and "no dataset found" in result.stderr

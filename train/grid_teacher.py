@@ -159,17 +159,10 @@ def _linear(table: Tensor, n: int, z: Tensor) -> Tensor:
 def weighted_rows(table: Tensor, ind: Tensor, w: Tensor) -> Tensor:
     """sum_k w[n, k] table[ind[n, k]]: [rows, C], [N, k] long, [N, k] -> [N, C].
 
-    In training and rendering, one ``F.embedding_bag`` (``_Interpolate``); inside an ONNX export
-    (embedding_bag would export as a Loop), one Gather of [N, C] rows per corner and a running
-    weighted sum, the same numbers. Unrolled on purpose: the one-Gather form
-    ``(table[ind] * w[..., None]).sum(1)`` made onnxruntime broadcast over [N, k, C] and reduce
-    over the middle axis, 75% of a vm student's frame (measured, horns 128x96, 1 thread).
+    One ``F.embedding_bag`` (``_Interpolate``), in training and rendering. Exported graphs read
+    their tables their own way (``VMGrid._forward_channels_first``, ``DensityVolume.forward``):
+    embedding_bag would export as a Loop.
     """
-    if torch.onnx.is_in_onnx_export():
-        out = table[ind[:, 0]] * w[:, 0:1]
-        for k in range(1, ind.shape[1]):
-            out = out + table[ind[:, k]] * w[:, k:k + 1]
-        return out
     return _Interpolate.apply(table, ind, w)
 
 

@@ -13,7 +13,7 @@ default (frozen; ``--grid-lr-scale`` > 0 fine-tunes them with the student). For 
 so the student's MLP only has to learn how features along a ray integrate into colour, depth and
 the Fourier series, not where the texture is. It stays one MLP evaluation per ray; the lookups
 are 4 (plane) + 2 (line) taps per component and point, exported as Gather and weighted sums (see
-grid_teacher.weighted_rows), and the tables travel in the graph as initializers.
+grid_teacher.VMGrid._forward_channels_first), and the tables travel in the graph as initializers.
 """
 
 from __future__ import annotations
