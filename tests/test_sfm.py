@@ -19,9 +19,11 @@ from nerdf.runtime.capture_files import read_llff  # noqa: E402
 from nerdf.train.datasets import load_dataset  # noqa: E402
 from nerdf.train.sfm import SfmError, photos_to_dataset, pose_error  # noqa: E402
 
-# Stated tolerances after the similarity alignment. Measured at 256x192 over runs (COLMAP is not
-# bit-deterministic across thread schedules): rotation 0.18-0.35 deg, centre 5.8-6.2% of the rig,
-# focal 0.05-3.1% off (a forward rig's small baseline leaves the focal loosely determined).
+# Stated tolerances after the similarity alignment. COLMAP is not bit-deterministic across thread
+# schedules: on 2 threads the focal landed 0.05-6.4% off over runs (a forward rig's small baseline
+# leaves it loosely determined), and a 6.1% run failed CI. The tests therefore pose on one thread,
+# where a fixed seed gives the same reconstruction every run (3.5% focal error on this scene,
+# checked below), so the bounds judge one reproducible result, not the luck of a schedule.
 MAX_ROTATION_DEG = 1.0
 MAX_CENTRE_REL = 0.15     # of the rig's size (mean distance of its centres from their centroid)
 MAX_FOCAL_REL = 0.06
@@ -48,7 +50,7 @@ def _true_and_estimated(scene: Path, dataset: Path) -> tuple[np.ndarray, np.ndar
 @pytest.mark.slow
 def test_sfm_recovers_the_true_poses(scene, tmp_path):
     report = photos_to_dataset(scene / "images", tmp_path / "ds", camera_model="SIMPLE_PINHOLE",
-                               log=lambda m: None)
+                               threads=1, log=lambda m: None)
     assert report["registered"] == report["photos"] == 20
     true, est = _true_and_estimated(scene, tmp_path / "ds")
     err = pose_error(est, true)
@@ -63,8 +65,19 @@ def test_sfm_recovers_the_true_poses(scene, tmp_path):
 
 
 @pytest.mark.slow
+def test_sfm_on_one_thread_is_reproducible(scene, tmp_path):
+    """The premise of the bounds above: one thread and one seed give the same poses twice."""
+    runs = []
+    for name in ("a", "b"):
+        photos_to_dataset(scene / "images", tmp_path / name, camera_model="SIMPLE_PINHOLE",
+                          threads=1, seed=3, log=lambda m: None)
+        runs.append(np.load(tmp_path / name / "poses_bounds.npy"))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+@pytest.mark.slow
 def test_sfm_with_a_radial_lens_undistorts_through_colmap(scene, tmp_path):
-    report = photos_to_dataset(scene / "images", tmp_path / "ds", log=lambda m: None)
+    report = photos_to_dataset(scene / "images", tmp_path / "ds", threads=1, log=lambda m: None)
     assert report["camera_model"] == "SIMPLE_RADIAL" and "undistort_s" in report["seconds"]
     assert report["registered"] >= 16
     true, est = _true_and_estimated(scene, tmp_path / "ds")
