@@ -14,7 +14,6 @@ import argparse
 import json
 import logging
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +23,7 @@ import onnxruntime as ort
 from nerdf.export.onnx_export import gemm_to_matmul
 from nerdf.runtime import cpu
 from nerdf.runtime.model import session_options
+from nerdf.runtime.timing import interleaved_best_of
 
 
 def variants(src: Path, folder: Path) -> dict[str, Path]:
@@ -66,14 +66,8 @@ def main(argv: list[str] | None = None) -> int:
                                             providers=["CPUExecutionProvider"])
                     for k, v in paths.items()}
             ref = sess["fp32"].run(["rgb"], feed)[0]
-            best = {k: float("inf") for k in sess}
-            for s in sess.values():
-                s.run(["rgb"], feed)
-            for _ in range(args.repeats):
-                for k, s in sess.items():
-                    t0 = time.perf_counter()
-                    s.run(["rgb"], feed)
-                    best[k] = min(best[k], time.perf_counter() - t0)
+            best = interleaved_best_of(
+                {k: (lambda s=s: s.run(["rgb"], feed)) for k, s in sess.items()}, args.repeats)
             result["threads"][threads] = {
                 k: {"speedup": best["fp32"] / best[k],
                     "rgb_mean_abs": float(np.abs(s.run(["rgb"], feed)[0] - ref).mean())}

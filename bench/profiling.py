@@ -33,7 +33,6 @@ from __future__ import annotations
 import collections
 import ctypes
 import json
-import math
 import os
 import tempfile
 from pathlib import Path
@@ -45,7 +44,7 @@ import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
 from nerdf.runtime.model import session_options
-from nerdf.runtime.timing import best_of  # noqa: F401  (re-exported for the sweep)
+from nerdf.runtime.timing import best_of, interleaved_best_of
 
 MATMUL_OPS = frozenset({"MatMul", "Gemm", "FusedGemm", "FusedMatMul", "DynamicQuantizeMatMul",
                         "DynamicQuantizeLinear", "MatMulInteger", "MatMulIntegerToFloat",
@@ -299,12 +298,7 @@ def time_ort_and_torch(model_path: str | Path, module, rays_o: np.ndarray, rays_
     try:
         runners = {"ort": lambda: run_chunks(sess, o, d, chunk),
                    "torch_eager": lambda: run_torch(wrapped, o, d, chunk)}
-        best = {k: math.inf for k in runners}
-        for fn in runners.values():
-            fn()  # warm-up
-        for _ in range(max(1, int(repeats))):
-            for k, fn in runners.items():
-                best[k] = min(best[k], best_of(fn, 1, warmup=0))
+        best = interleaved_best_of(runners, repeats)
     finally:
         torch.set_num_threads(old)
     return {"ort_seconds": best["ort"], "torch_eager_seconds": best["torch_eager"],

@@ -51,7 +51,8 @@ from nerdf.bench.methods import (NERDF, PAPER_DEFAULT, PROG, RATIO_KEYS, RIGHT_S
                                  BenchError, Method, SweepSettings, sweep_configs, sweep_methods)
 from nerdf.bench.report import fmt, json_default, write_markdown, write_plot
 from nerdf.runtime import cpu
-from nerdf.runtime.poses import write_text_atomic
+from nerdf.runtime.files import write_text_atomic
+from nerdf.runtime.timing import interleaved_best_of
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
@@ -139,13 +140,15 @@ def measure_fps(models: dict[str, Any], frames: list[dict], repeats: int, chunk:
 
         for m in models.values():
             once(m, warm=True)
-        best = {name: math.inf for name in models}
         scale = {}
-        for _ in range(repeats):
-            for name, m in models.items():
-                t0 = time.perf_counter()
+
+        def timed(name, m):
+            def call():
                 scale[name] = once(m)
-                best[name] = min(best[name], time.perf_counter() - t0)
+            return call
+
+        best = interleaved_best_of({name: timed(name, m) for name, m in models.items()},
+                                   repeats, warmup=0)
         for name in models:
             seconds[name].append(best[name] * scale[name])
     out = {}
