@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
+from nerdf.runtime.files import write_text_atomic
 from nerdf.train.cli_options import add_loading_options, add_sfm_options, distortion_policy
 
 # Held-out views rendered and scored through onnxruntime by default (Blender's lego has 200).
@@ -100,22 +101,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _Stages:
+    """Wall seconds of each stage, logged as each one ends (summary.json's stages_seconds)."""
+
+    def __init__(self) -> None:
+        self.start = time.monotonic()
+        self.seconds: dict[str, float] = {}
+
+    def done(self, name: str, t0: float) -> None:
+        self.seconds[name] = round(time.monotonic() - t0, 1)
+        _log(f"{name} done in {self.seconds[name]} s (total {time.monotonic() - self.start:.0f} s)")
+
+
 def run(args) -> int:
+    """The main job: scene, teacher, student, export, what to ship, renders, summary.json."""
     import torch
 
-    from nerdf.bench.frontier import choose_shipped, frame_factors
-    from nerdf.export.onnx_export import export_student
-    from nerdf.runtime.images import write_png
-    from nerdf.runtime.model import NerdfModel
-    from nerdf.runtime.poses import capture_path, write_camera_path
-    from nerdf.train.distill import DistillConfig, HeldOut, distill, load_student
-    from nerdf.train.evaluation import psnr
-    from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
-    from nerdf.train.teacher_features import vm_config_for_capture
-    from nerdf.train.teacher_training import train_teacher
-    from nerdf.train.teachers import load_teacher
+    from nerdf.bench.frontier import frame_factors
 
-    start = time.monotonic()
     # What to ship is checked before minutes of training, not after.
     factors = frame_factors(args.frame_factors, "--frame-factors")
     target_size = parse_wxh(args.target_size, "--target-size")
@@ -127,120 +130,40 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    stages: dict[str, float] = {}
-
-    def stage(name: str, t0: float) -> None:
-        stages[name] = round(time.monotonic() - t0, 1)
-        _log(f"{name} done in {stages[name]} s (total {time.monotonic() - start:.0f} s)")
+    stages = _Stages()
 
     t0 = time.monotonic()
     dataset, source = _load_data(args, out)
+    stages.done("scene", t0)
+
+    t0 = time.monotonic()
     teacher_config = _teacher_config(dataset, source)
-    test_cams, test_images = dataset.subset("test")
-    w, h = dataset.width, dataset.height
-    train_cams, train_images = dataset.subset("train")
-    stage("scene", t0)
+    teacher, teacher_metrics = _train_teacher(args, dataset, teacher_config, out / "teacher.pt")
+    stages.done("teacher", t0)
 
     t0 = time.monotonic()
-    _log(f"2/5 training the grid teacher from the images ({args.teacher_minutes} min)")
-    teacher_path = out / "teacher.pt"
-    teacher_metrics = train_teacher(dataset, model_type="grid", out_path=teacher_path,
-                                    minutes=args.teacher_minutes, seed=args.seed, log=_log,
-                                    config=teacher_config)
-    teacher = load_teacher(teacher_path)
-    stage("teacher", t0)
+    student_cfg, student_metrics = _distil(args, teacher, dataset, teacher_metrics,
+                                           out / "student.pt")
+    stages.done("student", t0)
 
     t0 = time.monotonic()
-    _log(f"3/5 distilling NeRDF D={args.depth} W={args.width} K={args.n_fourier} grid={args.grid} "
-         f"({args.student_minutes} min)")
-    student_path = out / "student.pt"
-    depths = dataset.depths[dataset.split["test"]] if dataset.depths is not None else None
-    cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
-                        checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses,
-                        finetune=args.finetune, mining=args.mining, lr=args.lr)
-    vm = (vm_config_for_capture(teacher, dataset.scene.kind, w, h) if args.grid == "vm"
-          else None)   # the teacher's tables at the resolution the scene's images resolve
-    student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,
-                                grid=args.grid, vm=vm, grid_lr_scale=GRID_LR_SCALES[args.grid],
-                                **ENCODING_DEFAULTS[args.grid])
-    last = [0.0]
-
-    def progress(step, total, info):
-        if time.monotonic() - last[0] > 20:
-            last[0] = time.monotonic()
-            _log(f"   student step {step}: " + ", ".join(f"{k} {v}" for k, v in info.items()))
-
-    student_metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
-                                 dataset.scene, student_cfg, cfg, student_path, progress=progress,
-                                 log=_log, train_images=train_images,
-                                 # scored on the same test views at every pixel just above
-                                 teacher_psnr=teacher_metrics["psnr_test"])
-    stage("student", t0)
+    report = _export(dataset, out / "student.pt", out / "scene.onnx")
+    stages.done("export", t0)
 
     t0 = time.monotonic()
-    _log("4/5 exporting to ONNX (parity against torch)")
-    student, _ = load_student(student_path)
-    onnx_path = out / "scene.onnx"
-    report = export_student(student, onnx_path, held_out_rays=HeldOut(test_cams, test_images))
-    stage("export", t0)
+    shipping = _ship(args, dataset, out, factors, target_size)
+    stages.done("ship", t0)
 
     t0 = time.monotonic()
-    _log(f"   choosing what to ship: the full-resolution student"
-         f"{''.join(f', x{f}' for f in factors)} at {args.target_fps:g} FPS, "
-         f"{target_size[0]}x{target_size[1]}")
-    shipping = choose_shipped(student_path, onnx_path, train_cams,
-                              HeldOut(test_cams, test_images),
-                              "forward" if dataset.scene.kind == "ndc" else "orbit", out,
-                              args.target_fps, target_size, args.threads, factors,
-                              max_loss_db=args.max_ship_loss, seed=args.seed, log=_log)
-    chosen = shipping["candidates"][shipping["shipped"]]
-    _log(f"   shipping {shipping['shipped']}: {chosen['psnr']:.2f} dB, {chosen['fps']:.1f} FPS "
-         f"({shipping['rule']})")
-    stage("ship", t0)
-
-    t0 = time.monotonic()
-    _log("5/5 rendering held-out views and a camera path through onnxruntime")
-    model = NerdfModel.open(onnx_path, provider=args.provider, threads=args.threads)
-    frames_dir = out / "frames"
-    onnx_psnr, frame_times = [], []
-    for i, (cam, image) in enumerate(zip(test_cams, test_images)):
-        t1 = time.perf_counter()
-        res = model.render_camera(cam)
-        frame_times.append(time.perf_counter() - t1)
-        onnx_psnr.append(psnr(res["rgb"], image))
-        write_png(frames_dir / "test" / f"view_{i:03d}.png", res["rgb"])
-    _, path = capture_path(train_cams, dataset.scene.kind, dataset.scene.near, dataset.scene.far,
-                           n_frames=args.path_frames)
-    path_fps = 30.0
-    write_camera_path(out / "camera_path.json", path, fps=path_fps)
-    # The path also as an H.264 mp4 at the camera path's fps (PyAV, in the train extra).
-    from nerdf.runtime.video import VideoError, VideoWriter
-    try:
-        video = VideoWriter(out / "camera_path.mp4", fps=path_fps)
-    except VideoError as err:
-        video = None
-        _log(f"   no camera_path.mp4: {err}")
-    try:
-        for i, cam in enumerate(path):
-            t1 = time.perf_counter()
-            res = model.render_camera(cam)
-            frame_times.append(time.perf_counter() - t1)
-            write_png(frames_dir / "path" / f"frame_{i:05d}.png", res["rgb"])
-            if video is not None:
-                video.write(res["rgb"])
-        if video is not None:
-            _log(f"   wrote {video.close()} ({video.frames} frames, {path_fps:g} fps)")
-    finally:
-        if video is not None:
-            video.abort()  # a no-op once closed; drops the temp file after an error
-    stage("render", t0)
+    rendered = _render(args, dataset, out)
+    stages.done("render", t0)
 
     summary = {
         "data": source,
         "teacher_grid": teacher_config,
         "teacher_psnr": teacher_metrics["psnr_test"],
         "student_psnr_torch": student_metrics["held_out"]["psnr"],
-        "student_psnr_onnx": float(np.mean(onnx_psnr)),
+        "student_psnr_onnx": rendered["psnr"],
         # Both on the same held-out views; negative when the student is worse than its teacher.
         "teacher_psnr_held_out": student_metrics["teacher_held_out_psnr"],
         "student_minus_teacher_db": student_metrics["student_minus_teacher_db"],
@@ -251,25 +174,151 @@ def run(args) -> int:
         # What scene.onnx is: the choice among the full-resolution student (whose PSNR is
         # student_psnr_torch) and its frame models, with every candidate's PSNR and FPS.
         "shipped": shipping,
-        "fps_onnx": float(len(frame_times) / sum(frame_times)),
-        "frame_size": [w, h],
-        "provider": model.providers[0] if model.providers else args.provider,
-        "minutes": round((time.monotonic() - start) / 60.0, 2),
-        "stages_seconds": stages,
+        "fps_onnx": rendered["fps"],
+        "frame_size": [dataset.width, dataset.height],
+        "provider": rendered["provider"],
+        "minutes": round((time.monotonic() - stages.start) / 60.0, 2),
+        "stages_seconds": stages.seconds,
         "student": student_cfg.to_dict(),
         "student_steps": student_metrics["steps"],
         "outputs": {"teacher": "teacher.pt", "student": "student.pt", "onnx": "scene.onnx",
                     "frames": "frames/", "camera_path": "camera_path.json",
-                    **({"video": "camera_path.mp4"} if video is not None else {})},
+                    **({"video": "camera_path.mp4"} if rendered["video"] else {})},
     }
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    tmp.replace(out / "summary.json")
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
     _log(f"student {summary['student_psnr_torch']:.2f} dB vs teacher "
          f"{summary['teacher_psnr_held_out']:.2f} dB on the held-out views: "
          f"student_minus_teacher_db {summary['student_minus_teacher_db']:+.2f}")
     return 0
+
+
+def _train_teacher(args, dataset, teacher_config: dict | None, path: Path):
+    """Stage 2: the grid teacher from the images -> (teacher, its metrics)."""
+    from nerdf.train.teacher_training import train_teacher
+    from nerdf.train.teachers import load_teacher
+
+    _log(f"2/5 training the grid teacher from the images ({args.teacher_minutes} min)")
+    metrics = train_teacher(dataset, model_type="grid", out_path=path,
+                            minutes=args.teacher_minutes, seed=args.seed, log=_log,
+                            config=teacher_config)
+    return load_teacher(path), metrics
+
+
+def _distil(args, teacher, dataset, teacher_metrics: dict, path: Path):
+    """Stage 3: NeRDF from the teacher -> (student config, distillation metrics)."""
+    from nerdf.train.distill import DistillConfig, HeldOut, distill
+    from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
+    from nerdf.train.teacher_features import vm_config_for_capture
+
+    _log(f"3/5 distilling NeRDF D={args.depth} W={args.width} K={args.n_fourier} grid={args.grid} "
+         f"({args.student_minutes} min)")
+    test_cams, test_images = dataset.subset("test")
+    train_cams, train_images = dataset.subset("train")
+    depths = dataset.depths[dataset.split["test"]] if dataset.depths is not None else None
+    cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
+                        checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses,
+                        finetune=args.finetune, mining=args.mining, lr=args.lr)
+    vm = (vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height)
+          if args.grid == "vm" else None)   # the teacher's tables at the resolution the images resolve
+    student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,
+                                grid=args.grid, vm=vm, grid_lr_scale=GRID_LR_SCALES[args.grid],
+                                **ENCODING_DEFAULTS[args.grid])
+    last = [0.0]
+
+    def progress(step, total, info):
+        if time.monotonic() - last[0] > 20:
+            last[0] = time.monotonic()
+            _log(f"   student step {step}: " + ", ".join(f"{k} {v}" for k, v in info.items()))
+
+    metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
+                         dataset.scene, student_cfg, cfg, path, progress=progress, log=_log,
+                         train_images=train_images,
+                         # scored on the same test views at every pixel just above
+                         teacher_psnr=teacher_metrics["psnr_test"])
+    return student_cfg, metrics
+
+
+def _export(dataset, student_path: Path, onnx_path: Path) -> dict:
+    """Stage 4: the student to one ONNX graph, parity-checked on held-out rays -> the report."""
+    from nerdf.export.onnx_export import export_student
+    from nerdf.train.distill import HeldOut, load_student
+
+    _log("4/5 exporting to ONNX (parity against torch)")
+    student, _ = load_student(student_path)
+    return export_student(student, onnx_path, held_out_rays=HeldOut(*dataset.subset("test")))
+
+
+def _ship(args, dataset, out: Path, factors, target_size) -> dict:
+    """The full-resolution student or one of its frame models, whichever the speed/accuracy
+    frontier puts first at --target-fps (bench/frontier.py) -> summary.json's "shipped"."""
+    from nerdf.bench.frontier import choose_shipped
+    from nerdf.train.distill import HeldOut
+
+    _log(f"   choosing what to ship: the full-resolution student"
+         f"{''.join(f', x{f}' for f in factors)} at {args.target_fps:g} FPS, "
+         f"{target_size[0]}x{target_size[1]}")
+    train_cams, _ = dataset.subset("train")
+    shipping = choose_shipped(out / "student.pt", out / "scene.onnx", train_cams,
+                              HeldOut(*dataset.subset("test")),
+                              "forward" if dataset.scene.kind == "ndc" else "orbit", out,
+                              args.target_fps, target_size, args.threads, factors,
+                              max_loss_db=args.max_ship_loss, seed=args.seed, log=_log)
+    chosen = shipping["candidates"][shipping["shipped"]]
+    _log(f"   shipping {shipping['shipped']}: {chosen['psnr']:.2f} dB, {chosen['fps']:.1f} FPS "
+         f"({shipping['rule']})")
+    return shipping
+
+
+def _render(args, dataset, out: Path) -> dict:
+    """Stage 5: the held-out views and a camera path through onnxruntime (PNG frames and an
+    H.264 mp4) -> {"psnr": held-out mean, "fps", "provider", "video": whether one was written}."""
+    from nerdf.runtime.images import write_png
+    from nerdf.runtime.model import NerdfModel
+    from nerdf.runtime.poses import capture_path, write_camera_path
+    from nerdf.runtime.video import VideoError, VideoWriter
+    from nerdf.train.evaluation import psnr
+
+    _log("5/5 rendering held-out views and a camera path through onnxruntime")
+    model = NerdfModel.open(out / "scene.onnx", provider=args.provider, threads=args.threads)
+    frames_dir = out / "frames"
+    scores, frame_times = [], []
+
+    def render(cam):
+        t1 = time.perf_counter()
+        res = model.render_camera(cam)
+        frame_times.append(time.perf_counter() - t1)
+        return res["rgb"]
+
+    for i, (cam, image) in enumerate(zip(*dataset.subset("test"))):
+        rgb = render(cam)
+        scores.append(psnr(rgb, image))
+        write_png(frames_dir / "test" / f"view_{i:03d}.png", rgb)
+    train_cams, _ = dataset.subset("train")
+    _, path = capture_path(train_cams, dataset.scene.kind, dataset.scene.near, dataset.scene.far,
+                           n_frames=args.path_frames)
+    path_fps = 30.0
+    write_camera_path(out / "camera_path.json", path, fps=path_fps)
+    # The path also as an H.264 mp4 at the camera path's fps (PyAV, in the train extra).
+    try:
+        video = VideoWriter(out / "camera_path.mp4", fps=path_fps)
+    except VideoError as err:
+        video = None
+        _log(f"   no camera_path.mp4: {err}")
+    try:
+        for i, cam in enumerate(path):
+            rgb = render(cam)
+            write_png(frames_dir / "path" / f"frame_{i:05d}.png", rgb)
+            if video is not None:
+                video.write(rgb)
+        if video is not None:
+            _log(f"   wrote {video.close()} ({video.frames} frames, {path_fps:g} fps)")
+    finally:
+        if video is not None:
+            video.abort()  # a no-op once closed; drops the temp file after an error
+    return {"psnr": float(np.mean(scores)), "fps": float(len(frame_times) / sum(frame_times)),
+            "provider": model.providers[0] if model.providers else args.provider,
+            "video": video is not None}
 
 
 def _teacher_config(dataset, source: dict) -> dict | None:

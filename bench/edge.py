@@ -8,7 +8,8 @@ DATA is a capture (the same vocabulary as nerdf-bench and nerdf-train: LLFF / Bl
 nerdfstudio folder) and T its teacher (nerdf-train teacher DATA); without DATA the built-in
 scene's analytic field is the teacher.
 
-Steps (each one a nerdf command, so any figure can be made again by hand):
+Steps (each one a nerdf command run in this process and logged as typed, so any
+figure can be made again by hand):
   1. the reference: the full-resolution student of the budget (--reference; default D4-W256 on a
      capture, the paper's D8-W256 on the built-in scene), fp32, one evaluation per pixel;
      the candidate: a smaller student (--small, default D2-W128) distilled the same way, for the
@@ -33,7 +34,6 @@ import argparse
 import json
 import math
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -55,17 +55,26 @@ PROG = "nerdf-edge-bench"
 EDGE_LOSS_DB = 1.0
 
 
-# The commands each step runs, as modules of this interpreter: the same code as the console
-# scripts, without depending on them being on PATH (an unactivated venv's bin/ is not).
-_MODULES = {"nerdf-train": "nerdf.train.cli_train", "nerdf-export": "nerdf.export.cli"}
-
-
 def _run(cmd: list[str], log) -> None:
+    """Run one nerdf command in this process, as typed (logged so it can be run again by hand).
+
+    Its report on stdout is dropped (edge.json holds what matters); its errors reach stderr
+    through the command's own handler, and a failure stops the bench."""
+    import contextlib
+    import io
+
+    from nerdf.export.cli import main as export_main
+    from nerdf.train.cli_train import build_parser, dispatch
+
+    def train_main(argv: list[str]) -> int:
+        args = build_parser().parse_args(argv)
+        return run_command("nerdf-train", lambda: dispatch(args), debug=False)
+
     log("$ " + " ".join(cmd))
-    done = subprocess.run([sys.executable, "-m", _MODULES[cmd[0]], *cmd[1:]],
-                          capture_output=True, text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"{cmd[0]} failed ({done.returncode}): {done.stderr.strip()[-400:]}")
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = {"nerdf-train": train_main, "nerdf-export": export_main}[cmd[0]](cmd[1:])
+    if code != 0:
+        raise RuntimeError(f"{' '.join(cmd[:2])} failed (exit {code}; its error is above)")
 
 
 def _held_out(spec: str, cache: Path, size: tuple[int, int], views: int):

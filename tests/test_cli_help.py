@@ -10,7 +10,8 @@ from nerdf.runtime import cli_render, serve
 
 pytest.importorskip("torch")
 
-from nerdf.bench import cli as bench_cli, edge as edge_bench, main_job as pipeline  # noqa: E402
+from nerdf.app import main_job as pipeline  # noqa: E402
+from nerdf.bench import cli as bench_cli, edge as edge_bench  # noqa: E402
 from nerdf.export import cli as export_cli  # noqa: E402
 from nerdf.train import cli_data, cli_train  # noqa: E402
 

@@ -9,7 +9,7 @@ import pytest
 
 def run_main_job(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     """``nerdf-pipeline ARGS`` in a fresh interpreter, output captured."""
-    return subprocess.run([sys.executable, "-m", "nerdf.bench.main_job", *args],
+    return subprocess.run([sys.executable, "-m", "nerdf.app.main_job", *args],
                           capture_output=True, text=True, timeout=timeout)
 
 

@@ -201,7 +201,7 @@ class TestInterruptAndResume:
     @pytest.mark.slow
     def test_sigterm_checkpoints_the_step_stops_the_worker_and_resumes(self, scene_cache, tmp_path):
         out = tmp_path / "s.pt"
-        cmd = [sys.executable, "-m", "nerdf.train.cli_train", "student", "--scene", "builtin:forward",
+        cmd = [sys.executable, "-m", "nerdf.app.cli_train", "student", "--scene", "builtin:forward",
                "--cache", str(scene_cache), "--scene-views", str(TINY["n_views"]),
                "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out), "--steps", "100000",
                "--depth", "2", "--width", "32", "--K", "4", "--points", "4", "--samples", "16",

@@ -103,7 +103,7 @@ class TestCliSizeAuto:
 
     def test_cli_size_auto_records_the_search_and_trains_the_chosen_size(self, tmp_path, scene_cache):
         out = tmp_path / "s.pt"
-        cmd = [sys.executable, "-m", "nerdf.train.cli_train", "student", "--scene", "builtin:forward",
+        cmd = [sys.executable, "-m", "nerdf.app.cli_train", "student", "--scene", "builtin:forward",
                "--scene-views", "8", "--scene-size", "32x24", "--cache", str(scene_cache),
                "-o", str(out), "--steps", "30", "--batch", "128", "--eval-every", "0", "--quiet",
                "--threads", "1", "--size", "auto", "--search-steps", "15",
@@ -145,7 +145,7 @@ class TestEncodingSearch:
 
     def test_cli_records_the_encoding_search_and_trains_its_choice(self, tmp_path, scene_cache):
         out = tmp_path / "s.pt"
-        cmd = [sys.executable, "-m", "nerdf.train.cli_train", "student", "--scene",
+        cmd = [sys.executable, "-m", "nerdf.app.cli_train", "student", "--scene",
                "builtin:forward", "--scene-views", "8", "--scene-size", "32x24", "--cache",
                str(scene_cache), "-o", str(out), "--steps", "10", "--batch", "128",
                "--eval-every", "0", "--quiet", "--threads", "1", "--size", "auto",

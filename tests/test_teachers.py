@@ -497,7 +497,7 @@ class TestTeacherCommandLine:
     def test_tv_weight_recorded(self, tmp_path, scene_cache):
         import json
 
-        from nerdf.train.cli_train import main as train_main
+        from nerdf.app.cli_train import main as train_main
         out = tmp_path / "t.pt"
         code = train_main(["teacher", "builtin:forward", "-o", str(out), "--steps", "2", "--tv",
                            "0.7", "--quiet", "--cache", str(scene_cache), "--scene-views", "6",
@@ -508,7 +508,7 @@ class TestTeacherCommandLine:
 
     @pytest.mark.parametrize("flags", [["--tv", "-1"], ["--tv", "1", "--model", "nerf"]])
     def test_bad_tv_refused(self, tmp_path, scene_cache, capsys, flags):
-        from nerdf.train.cli_train import main as train_main
+        from nerdf.app.cli_train import main as train_main
         code = train_main(["teacher", "builtin:forward", "-o", str(tmp_path / "t.pt"), "--steps",
                            "1", "--cache", str(scene_cache), "--scene-views", "6",
                            "--scene-size", "32x24", *flags])

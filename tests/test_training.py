@@ -140,7 +140,7 @@ class TestNonFiniteLoss:
 
 
 def _train_cmd(cache, out, steps, every=25):
-    return [sys.executable, "-m", "nerdf.train.cli_train", "student", "--scene", "builtin:forward",
+    return [sys.executable, "-m", "nerdf.app.cli_train", "student", "--scene", "builtin:forward",
             "--cache", str(cache), "--scene-views", str(TINY["n_views"]),
             "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out),
             "--steps", str(steps), "--depth", "2", "--width", "64", "--K", "6", "--points", "8",

@@ -1,6 +1,10 @@
-"""``nerdf-train teacher DATA -o teacher.pt`` and ``nerdf-train student ... -o student.pt``.
+"""``nerdf-train``'s options and its training runs: ``teacher DATA -o teacher.pt``, ``student ...
+-o student.pt`` and ``upsampler STUDENT -o frame.pt``.
 
-Both run under ``torchrun`` too (DistributedDataParallel; gloo on CPU, NCCL on GPUs).
+Both teacher and student run under ``torchrun`` too (DistributedDataParallel; gloo on CPU, NCCL
+on GPUs). The command's entry point is ``app/cli_train.py``: ``student --size auto`` exports and
+times its candidates, which the train wing may not import (docs/architecture.md), so the app
+wing hands the size search in as ``choose_size``.
 """
 
 from __future__ import annotations
@@ -9,8 +13,9 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Callable
 
-from nerdf.runtime.cli_common import add_version, parse_wxh, run_command
+from nerdf.runtime.cli_common import add_version, parse_wxh
 from nerdf.train.cli_options import add_loading_options, distortion_policy
 
 
@@ -284,7 +289,8 @@ def _check_grid_flags(args) -> None:
                          f"{args.grid_lr_scale}")
 
 
-def run_student(args) -> int:
+def run_student(args, choose_size: Callable | None = None) -> int:
+    """``nerdf-train student``; ``choose_size`` runs ``--size auto`` (app/choose_size.py)."""
     import torch
 
     from nerdf.train.distill import DistillConfig, HeldOut, distill
@@ -336,8 +342,11 @@ def run_student(args) -> int:
     steps = args.steps if args.steps or args.minutes else 20000
     extra: dict = {}
     if args.size == "auto":
-        student_cfg, extra["size_search"] = _search_size(args, teacher, train_cams, test_cams,
-                                                         test_images, dataset.scene, student_cfg)
+        if choose_size is None:
+            raise ValueError("--size auto exports and times its candidates: run it through the "
+                             "nerdf-train command (nerdf.app.cli_train)")
+        student_cfg, extra["size_search"] = choose_size(args, teacher, train_cams, test_cams,
+                                                        test_images, dataset.scene, student_cfg)
     cfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch, lr=args.lr,
                         vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
                         bf16=False if args.fp32 else (True if args.bf16 else None),
@@ -379,148 +388,6 @@ def _vm_scale(text: str) -> float | str:
         return float(text)
     except ValueError:
         raise ValueError(f"--vm-scale must be auto or a number in (0, 1], got {text!r}") from None
-
-
-def _search_size(args, teacher, train_cams, test_cams, test_images, scene, base_cfg):
-    """--size auto: run train.size_search over the ladder; returns (chosen config, record)."""
-    import dataclasses
-    import tempfile
-
-    from nerdf.train import size_search as ss
-    from nerdf.train.student import ENCODING_DEFAULTS, Student
-
-    ladder = ss.parse_ladder(args.size_ladder) if args.size_ladder else \
-        [ss.Candidate(*c) for c in ss.DEFAULT_LADDER]
-    if args.search_steps < 1:
-        raise ValueError("--search-steps must be >= 1")
-    search = ss.SizeSearch(ladder, args.max_loss, args.target_psnr, args.target_fps,
-                           patience=args.patience)
-    log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr))
-
-    def config(c: ss.Candidate):
-        return dataclasses.replace(base_cfg, depth=c.depth, width=c.width, n_fourier=c.n_fourier,
-                                   n_samples=c.n_samples)
-
-    def flops(c: ss.Candidate) -> int:
-        return Student(config(c), scene).flops_per_ray()
-
-    fps_cam = test_cams[0]
-    cache: dict = {}
-
-    def time_fps(c: ss.Candidate) -> float:
-        if c not in cache:
-            cache[c] = _graph_fps(Student(config(c), scene).eval(), fps_cam, args.threads)
-        return cache[c]
-
-    with tempfile.TemporaryDirectory(prefix="nerdf_size_") as tmp:
-        def short_run(c: ss.Candidate):
-            return _short(args, teacher, train_cams, test_cams, test_images, scene, config(c),
-                          Path(tmp) / f"{c.label}.pt")
-
-        chosen = search.run(flops, time_fps, short_run, log,
-                            model_bytes=lambda c: 4 * Student(config(c), scene).n_params())
-        chosen_cfg = config(chosen)
-        if args.search_encoding:
-            def short_run_cfg(cfg, label):
-                return _short(args, teacher, train_cams, test_cams, test_images, scene, cfg,
-                              Path(tmp) / f"{label}.pt")
-            chosen_cfg, record_enc = _search_encoding(chosen_cfg, search, chosen, scene,
-                                                      short_run_cfg, log)
-    record = search.record()
-    if args.search_encoding:
-        record["encoding_search"] = record_enc
-    # The reference is the paper's model as published: its size and its encoding (16 path points
-    # with positional encoding, no planes), whatever encoding the search itself used.
-    paper = ss.Candidate(*ss.PAPER_DEFAULT)
-    paper_student = Student(dataclasses.replace(config(paper), grid="none",
-                                                **ENCODING_DEFAULTS["none"]), scene)
-    paper_flops = paper_student.flops_per_ray()
-    record["paper_default"] = {"size": paper.label, "encoding": "paper",
-                               "flops_per_ray": paper_flops,
-                               "fps": _graph_fps(paper_student.eval(), fps_cam, args.threads)}
-    chosen_flops = Student(chosen_cfg, scene).flops_per_ray()
-    record["chosen_flops_per_ray"] = chosen_flops
-    record["chosen_model_bytes"] = 4 * Student(chosen_cfg, scene).n_params()
-    record["chosen_fps"] = (time_fps(chosen) if chosen_cfg == config(chosen) else
-                            _graph_fps(Student(chosen_cfg, scene).eval(), fps_cam, args.threads))
-    record["flops_saving_vs_paper_default"] = paper_flops / chosen_flops
-    record["fps_frame"] = f"{fps_cam.width}x{fps_cam.height}"
-    log(f"size search: chosen {chosen.label} ({search.reason}); "
-        f"{record['flops_saving_vs_paper_default']:.1f}x fewer FLOPs than {paper.label}")
-    return chosen_cfg, record
-
-
-def _short(args, teacher, train_cams, test_cams, test_images, scene, cfg, path):
-    """One short distillation of the size search -> (held-out PSNR, steps, seconds)."""
-    from nerdf.train.distill import DistillConfig, HeldOut, distill
-
-    dcfg = DistillConfig(steps=args.search_steps, batch_rays=args.batch, lr=args.lr,
-                         warmup_steps=max(1, min(100, args.search_steps // 10)),
-                         vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
-                         bf16=False if args.fp32 else (True if args.bf16 else None),
-                         eval_every=0, checkpoint_every=0, seed=args.seed, score_teacher=False)
-    metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images), scene, cfg, dcfg,
-                         path, log=lambda m: None)
-    return float(metrics["held_out"]["psnr"]), int(metrics["steps"]), float(metrics["wall_seconds"])
-
-
-def _search_encoding(cfg, search, chosen, scene, short_run_cfg, log):
-    """--search-encoding: at the chosen size, fewer path points and octaves where they cost less
-    than --max-loss; returns (config, record)."""
-    import dataclasses
-
-    from nerdf.train import size_search as ss
-    from nerdf.train.student import Student
-
-    own = next(t for t in search.trials if t.candidate == chosen and t.psnr is not None)
-    trials = []
-    for enc in ss.encoding_ladder(cfg.n_points, cfg.pe_freqs):
-        c = dataclasses.replace(cfg, n_points=enc.n_points, pe_freqs=enc.pe_freqs)
-        trial = {"encoding": enc, "label": enc.label,
-                 "flops_per_ray": int(Student(c, scene).flops_per_ray()),
-                 "in_dim": int(Student(c, scene).in_dim())}
-        if not trials:   # the size's own encoding: its size-search run
-            trial.update(psnr=own.psnr, steps=own.steps, seconds=own.seconds)
-        else:
-            trial["psnr"], trial["steps"], trial["seconds"] = short_run_cfg(c, f"enc_{enc.label}")
-        log(f"encoding search: {enc.label} ({trial['in_dim']} inputs, "
-            f"{trial['flops_per_ray'] / 1e6:.2f} MFLOP/ray) {trial['psnr']:.2f} dB")
-        trials.append(trial)
-    pick = ss.choose_encoding(trials, search.max_loss)
-    enc = pick["encoding"]
-    record = {"chosen": enc.label, "rule": f"cheapest within --max-loss {search.max_loss:g} dB "
-              f"of {trials[0]['label']}", "trials": [{k: v for k, v in t.items() if k != "encoding"}
-                                                     for t in trials]}
-    log(f"encoding search: chosen {enc.label}")
-    return dataclasses.replace(cfg, n_points=enc.n_points, pe_freqs=enc.pe_freqs), record
-
-
-def _graph_fps(student, cam, threads: int | None) -> float:
-    """Frames per second of ``student`` as deployed, on one frame of ``cam`` (best of 2).
-
-    The candidate is written as a student checkpoint and exported by the nerdf-export command,
-    then timed through the runtime: training calls deployment as a tool and never imports it
-    (train/ must not import export/, a contract CI checks; see docs/architecture.md).
-    """
-    import subprocess
-    import tempfile
-
-    from nerdf.runtime.model import NerdfModel
-    from nerdf.runtime.timing import best_of
-    from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
-
-    with tempfile.TemporaryDirectory(prefix="nerdf_fps_") as tmp:
-        ckpt, path = Path(tmp) / "candidate.pt", Path(tmp) / "candidate.onnx"
-        save_checkpoint(ckpt, build_checkpoint(
-            "student", {"type": "student", **student.config.to_dict()}, student.scene.to_dict(),
-            student.state_dict()))
-        result = subprocess.run([sys.executable, "-m", "nerdf.export.cli", str(ckpt), "-o",
-                                 str(path), "--no-bench"], capture_output=True, text=True)
-        if result.returncode != 0:
-            last = (result.stderr.strip().splitlines() or ["no message"])[-1]
-            raise RuntimeError(f"size search: exporting a candidate failed: {last}")
-        model = NerdfModel.open(path, "cpu", threads)
-        return 1.0 / best_of(lambda: model.render_camera(cam), repeats=2)
 
 
 def run_teacher(args) -> int:
@@ -587,12 +454,8 @@ def run_upsampler(args) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    body = {"student": run_student, "teacher": run_teacher,
-            "upsampler": run_upsampler}[args.command]
-    return run_command("nerdf-train", lambda: body(args), debug=args.debug)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+def dispatch(args: argparse.Namespace, choose_size: Callable | None = None) -> int:
+    """Run the subcommand that ``build_parser()`` parsed into ``args``; errors raise."""
+    if args.command == "student":
+        return run_student(args, choose_size)
+    return {"teacher": run_teacher, "upsampler": run_upsampler}[args.command](args)
