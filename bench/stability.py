@@ -200,7 +200,7 @@ def extrapolation_cameras(train_cams: list[Camera], factors: list[float], like: 
         [{"factor", "direction" (degrees), "camera"}], in factor order.
     """
     from nerdf.runtime.pose_stats import look_at_centre
-    from nerdf.runtime.poses import look_at
+    from nerdf.runtime.cameras import look_at
 
     c2ws = np.stack([c.c2w for c in train_cams])
     pos = c2ws[:, :3, 3]

@@ -206,7 +206,7 @@ def training_like_cameras(scene: SceneInfo, n: int = 8, seed: int = 0) -> list[C
     the training positions' principal axes and spread. Without usable statistics: the default
     camera alone.
     """
-    from nerdf.runtime.poses import look_at
+    from nerdf.runtime.cameras import look_at
 
     base = scene_camera(scene)
     dist = scene.pose_distribution or {}

@@ -1,4 +1,4 @@
-"""Pinhole cameras, ray generation and NDC conversion in numpy (torch-free).
+"""Pinhole cameras, look-at poses, ray generation and NDC conversion in numpy (torch-free).
 
 Conventions (shared by train/, export/ and runtime/):
 
@@ -121,6 +121,31 @@ class Camera:
             "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
             "width": self.width, "height": self.height,
         }
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """[4, 4] OpenGL camera-to-world at ``eye`` looking at ``target`` (its -z axis), y towards ``up``.
+
+    Raises PoseError when eye == target or ``up`` is parallel to the view: a caller whose up may
+    be parallel chooses another up first (train.view_sampling does).
+    """
+    z = unit_vector(np.asarray(eye, np.float64) - target, "look_at: eye - target")
+    x = unit_vector(np.cross(up, z), "look_at: up x view direction (up is parallel to the view)")
+    y = np.cross(z, x)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = x, y, z, eye
+    return c2w
+
+
+def unit_vector(v: np.ndarray, what: str) -> np.ndarray:
+    """``v / |v|``; PoseError naming ``what`` when v is (nearly) zero."""
+    n = float(np.linalg.norm(v))
+    if not n > 1e-9:
+        # checks imports this module (for Camera), so its PoseError is imported where it is raised.
+        from .checks import PoseError
+
+        raise PoseError(f"{what} is degenerate (zero length)")
+    return v / n
 
 
 def pixel_directions(cam: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:

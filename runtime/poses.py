@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import capture_files
-from .cameras import Camera, CameraError
+from .cameras import Camera, CameraError, look_at, unit_vector
 from .capture_files import llff_to_opengl  # noqa: F401  (re-exported for callers)
 from .files import write_text_atomic  # noqa: F401  (re-exported for callers)
 from .checks import (BOTTOM_ROW_TOL, MAX_PIXELS, ORTHO_TOL, PoseError, angle, check_area, check_pose, fail,  # noqa: F401
@@ -563,23 +563,6 @@ def write_camera_path(path: str | os.PathLike, cameras: Sequence[Camera], fps: f
 # --------------------------------------------------------------------------- path generators
 
 
-def _unit(v: np.ndarray, what: str) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    if not n > 1e-9:
-        raise PoseError(f"{what} is degenerate (zero length)")
-    return v / n
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """[4, 4] OpenGL camera-to-world at ``eye`` looking at ``target`` (its -z axis), y towards ``up``."""
-    z = _unit(np.asarray(eye, np.float64) - target, "look_at: eye - target")
-    x = _unit(np.cross(up, z), "look_at: up x view direction (up is parallel to the view)")
-    y = np.cross(z, x)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = x, y, z, eye
-    return c2w
-
-
 def _stack(cameras: Sequence[Camera]) -> np.ndarray:
     if not cameras:
         raise PoseError("path generation needs at least one camera")
@@ -596,12 +579,12 @@ def average_pose(c2ws: np.ndarray) -> np.ndarray:
     axis is zero (no common view direction).
     """
     c2ws = np.asarray(c2ws, np.float64)
-    z = _unit(c2ws[:, :3, 2].mean(0), "average_pose: mean view axis")
+    z = unit_vector(c2ws[:, :3, 2].mean(0), "average_pose: mean view axis")
     x = np.cross(c2ws[:, :3, 1].mean(0), z)
     if not np.linalg.norm(x) > 1e-6:
         right = c2ws[0, :3, 0]
         x = right - (right @ z) * z
-    x = _unit(x, "average_pose: mean up x mean view axis")
+    x = unit_vector(x, "average_pose: mean up x mean view axis")
     y = np.cross(z, x)
     out = np.eye(4)
     out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = x, y, z, c2ws[:, :3, 3].mean(0)
@@ -723,7 +706,7 @@ def orbit_path(cameras: Sequence[Camera], n_frames: int = 60) -> list[Camera]:
     if np.linalg.norm(start) < 1e-9 * r:
         start = np.eye(3)[int(np.argmin(np.abs(up)))]
         start = start - (start @ up) * up
-    e1 = _unit(start, "orbit_path: start azimuth")
+    e1 = unit_vector(start, "orbit_path: start azimuth")
     e2 = np.cross(up, e1)
     out = []
     for k, phi in enumerate(np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)):

@@ -54,19 +54,14 @@ class Request:
     expect: int
 
 
-def _look_at(eye: np.ndarray) -> list[list[float]]:
-    """Camera-to-world (OpenGL axes) at ``eye`` looking at the origin, z up."""
-    from nerdf.runtime.poses import look_at
-
-    return look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0])).tolist()
-
-
 def orbit_cameras(n: int = 12, radius: float = 4.0, height: float = 1.0) -> list[dict]:
     """n request bodies on a circle around the origin; every other one with its own size."""
+    from nerdf.runtime.cameras import look_at
+
     cams = []
     for k, a in enumerate(np.linspace(0.0, 2 * np.pi, n, endpoint=False)):
-        cam = {"camera_to_world": _look_at(np.array([radius * np.cos(a), radius * np.sin(a),
-                                                     height]))}
+        eye = np.array([radius * np.cos(a), radius * np.sin(a), height])
+        cam = {"camera_to_world": look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0])).tolist()}
         if k % 2:
             cam.update(width=40, height=24, fov_y=50.0)
         cams.append(cam)

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nerdf.runtime.cameras import Camera, rays_for_pixels
+from nerdf.runtime.cameras import Camera, look_at, rays_for_pixels
 from nerdf.runtime.pose_stats import (
     RISK_3DB, RISK_INSIDE, RISK_LEVELS, risk_level,
     PoseDistributionError,
@@ -27,7 +27,6 @@ from nerdf.runtime.poses import (
     detect_format,
     focus_depth_from_bounds,
     load_poses,
-    look_at,
     orbit_path,
     parse_camera_dict,
     spiral_path,

@@ -27,7 +27,7 @@ from nerdf.runtime import serve
 from nerdf.runtime.pose_stats import risk_level
 from nerdf.runtime.images import channel_names, encode_exr, encode_png, read_image
 from nerdf.runtime.model import NerdfModel
-from nerdf.runtime.poses import look_at
+from nerdf.runtime.cameras import look_at
 
 SERVE_CMD = [sys.executable, "-m", "nerdf.runtime.serve"]
 START_TIMEOUT_S = 60.0

@@ -75,7 +75,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from nerdf.runtime.cameras import Camera, camera_rays
+from nerdf.runtime.cameras import Camera, camera_rays, look_at
 from nerdf.runtime.files import build_folder
 
 PART_NAMES = ("floor", "sphere", "box", "rod", "ellipsoid")
@@ -548,16 +548,6 @@ def render_field(field, rays_o, rays_d, near: float, far: float, n_samples: int 
 # Rigs
 
 
-def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """OpenGL c2w [4,4] of a camera at eye looking at target (camera +y towards up)."""
-    back = _normalize(eye - target)
-    right = _normalize(np.cross(up, back))
-    cam_up = np.cross(back, right)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, cam_up, back, eye
-    return c2w
-
-
 def _camera(c2w: np.ndarray, width: int, height: int, name: str) -> Camera:
     focal = 0.5 * width / math.tan(0.5 * math.radians(FOV_X_DEG))
     return Camera(c2w, focal, focal, width / 2.0, height / 2.0, width, height, name)
@@ -592,7 +582,7 @@ def forward_rig(n_views: int, width: int, height: int, seed: int = 0) -> list[Ca
         eye = np.array([0.45 * radius * math.cos(theta), 0.30 * radius * math.sin(theta),
                         3.2 + 0.05 * math.sin(2.0 * theta)]) + rng.uniform(-0.02, 0.02, 3)
         target = np.array([0.0, 0.0, -0.5]) + rng.uniform(-0.05, 0.05, 3)
-        cams.append(_camera(_look_at(eye, target, np.array([0.0, 1.0, 0.0])), width, height,
+        cams.append(_camera(look_at(eye, target, np.array([0.0, 1.0, 0.0])), width, height,
                             f"{i:03d}"))
     return cams
 
@@ -614,7 +604,7 @@ def orbit_rig(n_views: int, width: int, height: int, seed: int = 0) -> list[Came
         eye = ORBIT_RADIUS * np.array([math.cos(elevation) * math.cos(azimuth),
                                        math.cos(elevation) * math.sin(azimuth),
                                        math.sin(elevation)])
-        cams.append(_camera(_look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0])), width,
+        cams.append(_camera(look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0])), width,
                             height, f"r_{i}"))
     return cams
 

@@ -19,21 +19,17 @@ import math
 import numpy as np
 import torch
 
-from nerdf.runtime.cameras import Camera, rays_for_pixels
+from nerdf.runtime.cameras import Camera, look_at, rays_for_pixels
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """OpenGL camera-to-world [4, 4] at ``eye`` looking at ``target`` (camera -z towards it)."""
+def _up_for(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """``up``, or world x where ``up`` is parallel to the view (a sample straight above the
+    centre): look_at refuses a parallel up, and any perpendicular serves a sampled view."""
     back = eye - target
     back = back / np.linalg.norm(back)
-    right = np.cross(up, back)
-    if np.linalg.norm(right) < 1e-8:  # up parallel to the view axis: pick any perpendicular
-        right = np.cross(np.array([1.0, 0.0, 0.0]), back)
-    right = right / np.linalg.norm(right)
-    true_up = np.cross(back, right)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, true_up, back, eye
-    return c2w
+    if np.linalg.norm(np.cross(up, back)) < 1e-8:
+        return np.array([1.0, 0.0, 0.0])
+    return up
 
 
 def focus_point(c2ws: np.ndarray) -> np.ndarray:
@@ -76,7 +72,7 @@ class ForwardSampler:
     def sample(self, generator: torch.Generator) -> np.ndarray:
         u = torch.rand(3, generator=generator, dtype=torch.float64).numpy() * 2.0 - 1.0
         eye = self.mean + (u * self.half_range) @ self.axes
-        return look_at(eye, self.target, self.up)
+        return look_at(eye, self.target, _up_for(eye, self.target, self.up))
 
 
 class OrbitSampler:
@@ -119,7 +115,8 @@ class OrbitSampler:
         az = self.azimuth[0] + u[2] * (self.azimuth[1] - self.azimuth[0])
         direction = (np.cos(elev) * (np.cos(az) * self.e1 + np.sin(az) * self.e2)
                      + np.sin(elev) * self.up)
-        return look_at(self.centre + radius * direction, self.centre, self.up)
+        eye = self.centre + radius * direction
+        return look_at(eye, self.centre, _up_for(eye, self.centre, self.up))
 
 
 def make_sampler(cameras: list[Camera], rig: str):

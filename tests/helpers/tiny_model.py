@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from nerdf.runtime.poses import look_at
+from nerdf.runtime.cameras import look_at
 
 
 def orbit_c2ws(n: int = 12, radius: float = 4.0, height: float = 1.0) -> np.ndarray:
