@@ -15,6 +15,7 @@ file and the checkpoint it came from describe the scene identically.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -46,40 +47,40 @@ def _number(value: Any, field: str) -> float:
     return checks.number(value, "", f"scene.{field}", error=ContractError)
 
 
-# How far a world_from_file's bottom row may be from 0 0 0 1, and its rotation part (divided by
-# the scale) from orthonormal: max |R^T R - I|, the tolerance runtime.poses uses for poses.
-BOTTOM_ROW_TOL = 1e-6
-ORTHO_TOL = 1e-3
-
-
-def similarity_matrix(value: Any, field: str = "world_from_file") -> list[list[float]]:
+def similarity_matrix(value: Any, field: str = "world_from_file",
+                      error: type[ValueError] = ContractError) -> list[list[float]]:
     """A 4x4 similarity (s R | t; R a rotation, s > 0) as nested lists of floats.
 
-    Accepts nested rows (lists, tuples or anything with ``tolist()``, e.g. a numpy array); raises
-    ContractError naming ``field`` otherwise. Pure Python: the contract needs no numpy.
+    The one check of a world_from_file, for the contract (SceneInfo) and for the pose loader
+    (runtime.poses, which passes ``error=PoseError``), with the tolerances of runtime.checks:
+    the bottom row within BOTTOM_ROW_TOL of 0 0 0 1, the rotation part (divided by the scale)
+    within ORTHO_TOL of orthonormal, as for poses. Accepts nested rows (lists, tuples or anything
+    with ``tolist()``, e.g. a numpy array); raises ``error`` naming ``field`` otherwise. Pure
+    Python: the contract needs no numpy.
     """
     if hasattr(value, "tolist"):
         value = value.tolist()
     if not isinstance(value, (list, tuple)) or len(value) != 4 or not all(
             isinstance(row, (list, tuple)) and len(row) == 4 for row in value):
-        raise ContractError(f"{field} must be a 4x4 matrix (4 rows of 4 numbers), got "
-                            f"{value!r:.80}")
-    m = [[_number(x, f"world_from_file[{r}][{c}]") for c, x in enumerate(row)]
+        raise error(f"{field} must be a 4x4 matrix (4 rows of 4 numbers), got {value!r:.80}")
+    if any(isinstance(x, float) and not math.isfinite(x) for row in value for x in row):
+        raise error(f"{field} has non-finite entries")
+    m = [[checks.number(x, "", f"{field}[{r}][{c}]", error) for c, x in enumerate(row)]
          for r, row in enumerate(value)]
-    if max(abs(a - b) for a, b in zip(m[3], (0.0, 0.0, 0.0, 1.0))) > BOTTOM_ROW_TOL:
-        raise ContractError(f"{field} bottom row must be [0, 0, 0, 1], got {m[3]}")
+    if max(abs(a - b) for a, b in zip(m[3], (0.0, 0.0, 0.0, 1.0))) > checks.BOTTOM_ROW_TOL:
+        raise error(f"{field} bottom row must be [0, 0, 0, 1], got {m[3]}")
     a = [row[:3] for row in m[:3]]
     det = (a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]))
     if not det > 0:
-        raise ContractError(f"{field} must keep handedness (det {det:.4g} <= 0)")
+        raise error(f"{field} must keep handedness (det {det:.4g} <= 0)")
     scale = det ** (1.0 / 3.0)
     for i in range(3):
         for j in range(3):
             dot = sum(a[k][i] * a[k][j] for k in range(3)) / (scale * scale)
-            if abs(dot - (1.0 if i == j else 0.0)) > ORTHO_TOL:
-                raise ContractError(f"{field} must be a rotation, uniform scale and translation")
+            if abs(dot - (1.0 if i == j else 0.0)) > checks.ORTHO_TOL:
+                raise error(f"{field} must be a rotation, uniform scale and translation")
     m[3] = [0.0, 0.0, 0.0, 1.0]
     return m
 

@@ -40,6 +40,7 @@ import numpy as np
 
 from . import capture_files
 from .cameras import Camera, CameraError, look_at, unit_vector
+from .contract import similarity_matrix
 from .capture_files import llff_to_opengl  # noqa: F401  (re-exported for callers)
 from .files import write_text_atomic  # noqa: F401  (re-exported for callers)
 from .checks import (BOTTOM_ROW_TOL, MAX_PIXELS, ORTHO_TOL, PoseError, angle, check_area, check_pose, fail,  # noqa: F401
@@ -270,25 +271,11 @@ def read_capture(path: str | os.PathLike, doc: Any = None) -> capture_files.Capt
 
 
 def _similarity(world_from_file: Any) -> tuple[float, np.ndarray, np.ndarray]:
-    """Split a 4x4 similarity transform into (scale, rotation [3,3], translation [3])."""
-    try:
-        m = np.asarray(world_from_file, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise PoseError(f"world_from_file must be a 4x4 numeric matrix ({err})") from None
-    if m.shape != (4, 4):
-        raise PoseError(f"world_from_file must be 4x4, got shape {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise PoseError("world_from_file has non-finite entries")
-    if np.max(np.abs(m[3] - [0, 0, 0, 1])) > BOTTOM_ROW_TOL:
-        raise PoseError(f"world_from_file bottom row must be [0, 0, 0, 1], got {m[3].tolist()}")
-    det = np.linalg.det(m[:3, :3])
-    if det <= 0:
-        raise PoseError(f"world_from_file must keep handedness (det {det:.4g} <= 0)")
-    scale = float(np.cbrt(det))
-    rot = m[:3, :3] / scale
-    if np.max(np.abs(rot.T @ rot - np.eye(3))) > ORTHO_TOL:
-        raise PoseError("world_from_file must be a rotation, uniform scale and translation")
-    return scale, rot, m[:3, 3]
+    """Split a 4x4 similarity transform (checked by contract.similarity_matrix) into
+    (scale, rotation [3,3], translation [3])."""
+    m = np.asarray(similarity_matrix(world_from_file, error=PoseError), dtype=np.float64)
+    scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
+    return scale, m[:3, :3] / scale, m[:3, 3]
 
 
 def _to_world(cams: list[Camera], world_from_file: Any, loc_file: str) -> list[Camera]:
