@@ -342,7 +342,8 @@ def _load_data(args, out: Path):
     """(dataset with its pose distribution, what it came from: summary.json's "data")."""
 
     from nerdf.train import builtin, sfm
-    from nerdf.train.datasets import DatasetError, detect_format
+    from nerdf.train.dataset_plan import DatasetError
+    from nerdf.train.datasets import detect_format
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
     if args.data is None:

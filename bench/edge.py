@@ -111,7 +111,7 @@ def _frame_size(args) -> tuple[int, int]:
     from nerdf.train import builtin
 
     if args.data and not builtin.is_builtin(args.data):
-        from nerdf.train.datasets import summary
+        from nerdf.train.dataset_summary import summary
 
         info = summary(args.data)
         return int(info["width"]), int(info["height"])

@@ -14,8 +14,10 @@ import OpenImageIO as oiio
 import pytest
 
 from nerdf.runtime.cameras import Camera, project
-from nerdf.train.datasets import (Dataset, DatasetError, average_pose, detect_format,
-                                  format_summary, load_dataset, summary)
+from nerdf.runtime.poses import average_pose
+from nerdf.train.dataset_plan import DatasetError
+from nerdf.train.dataset_summary import format_summary, summary
+from nerdf.train.datasets import Dataset, detect_format, load_dataset
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 RNG_SEED = 7

@@ -82,7 +82,8 @@ class TestLoadersRefusePickles:
     def test_pose_and_dataset_arrays_refuse_pickles(self, tmp_path, marker):
         """poses_bounds.npy is read with allow_pickle=False by the runtime and the dataset loader."""
         from nerdf.runtime.poses import PoseError, load_poses
-        from nerdf.train.datasets import DatasetError, load_dataset
+        from nerdf.train.dataset_plan import DatasetError
+        from nerdf.train.datasets import load_dataset
 
         folder = tmp_path / "llff"
         (folder / "images").mkdir(parents=True)

@@ -110,7 +110,7 @@ def make_scene_cmd(args) -> int:
 
 
 def info_cmd(args) -> int:
-    from nerdf.train.datasets import format_summary, summary
+    from nerdf.train.dataset_summary import format_summary, summary
 
     s = summary(args.path, factor=args.factor)
     print(json.dumps(s, indent=2) if args.json else format_summary(s))
