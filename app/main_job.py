@@ -275,7 +275,8 @@ def _render(args, dataset, out: Path) -> dict:
     H.264 mp4) -> {"psnr": held-out mean, "fps", "provider", "video": whether one was written}."""
     from nerdf.runtime.images import write_png
     from nerdf.runtime.model import NerdfModel
-    from nerdf.runtime.poses import capture_path, write_camera_path
+    from nerdf.runtime.camera_paths import capture_path
+    from nerdf.runtime.poses import write_camera_path
     from nerdf.runtime.video import VideoError, VideoWriter
     from nerdf.train.evaluation import psnr
 

@@ -14,7 +14,7 @@ import OpenImageIO as oiio
 import pytest
 
 from nerdf.runtime.cameras import Camera, project
-from nerdf.runtime.poses import average_pose
+from nerdf.runtime.camera_paths import average_pose
 from nerdf.train.dataset_plan import DatasetError
 from nerdf.train.dataset_summary import format_summary, summary
 from nerdf.train.datasets import Dataset, detect_format, load_dataset

@@ -38,7 +38,8 @@ from nerdf.runtime.cameras import Camera, rays_for_pixels
 from nerdf.runtime.cli_render import main as render_main
 from nerdf.runtime.images import read_image
 from nerdf.runtime.model import NerdfModel
-from nerdf.runtime.poses import MAX_PIXELS, PoseError, load_poses, parse_camera_dict
+from nerdf.runtime.checks import MAX_PIXELS
+from nerdf.runtime.poses import PoseError, load_poses, parse_camera_dict
 
 from test_poses import random_documents
 from test_serve import Server

@@ -12,6 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from nerdf.runtime.camera_paths import focus_depth_from_bounds, orbit_path, spiral_path
 from nerdf.runtime.cameras import Camera, look_at, rays_for_pixels
 from nerdf.runtime.pose_stats import (
     RISK_3DB, RISK_INSIDE, RISK_LEVELS, risk_level,
@@ -25,11 +26,8 @@ from nerdf.runtime.poses import (
     PoseError,
     camera_to_json,
     detect_format,
-    focus_depth_from_bounds,
     load_poses,
-    orbit_path,
     parse_camera_dict,
-    spiral_path,
     write_camera_path,
 )
 

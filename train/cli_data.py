@@ -121,7 +121,8 @@ def make_path_cmd(args) -> int:
     import numpy as np
 
     from nerdf.runtime.cameras import Camera
-    from nerdf.runtime.poses import capture_path, write_camera_path
+    from nerdf.runtime.camera_paths import capture_path
+    from nerdf.runtime.poses import write_camera_path
 
     if args.data is not None:
         from nerdf.train.datasets import load_dataset

@@ -15,7 +15,7 @@ import numpy as np
 
 from nerdf.runtime import capture_files
 from nerdf.runtime.checks import PoseError
-from nerdf.runtime.poses import average_pose
+from nerdf.runtime.camera_paths import average_pose
 from nerdf.train.dataset_images import (IMAGE_EXTENSIONS, check_stacked_depth, find_depths,
                                         image_shape, list_images)
 from nerdf.train.dataset_plan import (BOUNDED_FAR_MARGIN, BOUNDED_NEAR_MARGIN, MAX_DEFAULT_SIDE,
