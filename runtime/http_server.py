@@ -41,14 +41,15 @@ _DISCONNECTS = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError)
 
 @dataclasses.dataclass(frozen=True)
 class ConnectionLimits:
-    """What one connection may cost the server (see the module docstring)."""
+    """What one connection may cost the server (see the module docstring); the defaults are
+    nerdf-serve's."""
 
-    max_connections: int = 4096
-    max_per_address: int = 32
-    header_timeout: float = 5.0
-    body_timeout: float = 10.0
-    write_timeout: float = 30.0
-    max_header_bytes: int = 16384
+    max_connections: int = 4096       # connections open at once, all client addresses together
+    max_per_address: int = 32         # connections open at once from one client address
+    header_timeout: float = 5.0       # seconds from accept to the end of the request head
+    body_timeout: float = 10.0        # seconds from the end of the head to the end of the body
+    write_timeout: float = 30.0       # seconds for a slow reader to take the whole answer
+    max_header_bytes: int = 16384     # request line and headers together
 
 
 class HTTPError(Exception):

@@ -42,7 +42,8 @@ How load is bounded (README "Serving on a shared network", status codes there)
 - At most --max-per-address connections from one client address and --max-connections from all;
   past either, a canned 503 without reading the request.
 - The request head must arrive within --header-timeout seconds of connecting, the body within
-  BODY_TIMEOUT_S, and a slow reader must take the answer within WRITE_TIMEOUT_S (408 / close).
+  ConnectionLimits.body_timeout seconds, and a slow reader must take the answer within
+  ConnectionLimits.write_timeout seconds (408 / close).
 - Request bodies over --max-body bytes are refused (413) before they are parsed; frames wider or
   taller than --max-side or with more than --max-pixels pixels (413) before rendering; a
   Content-Type other than application/json is 415.
@@ -79,17 +80,11 @@ from .model import PARALLEL_CHOICES, ModelOutputError
 
 PROG = "nerdf-serve"
 FORMATS = {"png": "image/png", "exr": "image/x-exr"}
-MAX_CONNECTIONS = 4096        # connections open at once, all client addresses together
-MAX_PER_ADDRESS = 32          # connections open at once from one client address
-HEADER_TIMEOUT_S = 5.0        # accept -> end of the request head
-BODY_TIMEOUT_S = 10.0         # end of the head -> end of the body
-WRITE_TIMEOUT_S = 30.0        # for a slow reader to take the whole answer
 DRAIN_LIMIT = 1 << 20         # an over-limit body up to this size is read and discarded so the
 #                               client sees the 413 instead of a connection reset
 QUERY_KEYS = ("format", "pose_frame", "session")   # POST /render's query parameters
 MAX_SESSIONS = 8              # render sessions (reuse along a path) kept, least recent dropped
 ENDPOINTS = {"/healthz": ("GET", "HEAD"), "/info": ("GET", "HEAD"), "/render": ("POST",)}
-_DISCONNECTS = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,10 +97,7 @@ class Limits:
     max_side: int = 4096
     queue_timeout: float = 0.5
     max_queue: int = 8
-    connections: ConnectionLimits = ConnectionLimits(
-        max_connections=MAX_CONNECTIONS, max_per_address=MAX_PER_ADDRESS,
-        header_timeout=HEADER_TIMEOUT_S, body_timeout=BODY_TIMEOUT_S,
-        write_timeout=WRITE_TIMEOUT_S)
+    connections: ConnectionLimits = ConnectionLimits()
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -535,14 +527,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds a request waits for a free render slot before 503 (default 0.5)")
     p.add_argument("--max-queue", type=_int_at_least(0), default=8,
                    help="renders that may wait for a slot; past this 503 at once (default 8)")
-    p.add_argument("--max-connections", type=_int_at_least(1), default=MAX_CONNECTIONS,
-                   help=f"connections open at once, all clients (default {MAX_CONNECTIONS})")
-    p.add_argument("--max-per-address", type=_int_at_least(1), default=MAX_PER_ADDRESS,
+    conn = ConnectionLimits()
+    p.add_argument("--max-connections", type=_int_at_least(1), default=conn.max_connections,
+                   help=f"connections open at once, all clients (default {conn.max_connections})")
+    p.add_argument("--max-per-address", type=_int_at_least(1), default=conn.max_per_address,
                    help=f"connections open at once from one client address (default "
-                        f"{MAX_PER_ADDRESS})")
-    p.add_argument("--header-timeout", type=_seconds, default=HEADER_TIMEOUT_S,
+                        f"{conn.max_per_address})")
+    p.add_argument("--header-timeout", type=_seconds, default=conn.header_timeout,
                    help=f"seconds from connecting to the end of the request head, then 408 "
-                        f"(default {HEADER_TIMEOUT_S:g})")
+                        f"(default {conn.header_timeout:g})")
     p.add_argument("--quiet", action="store_true", help="no per-request log lines")
     p.add_argument("--debug", action="store_true", help="tracebacks for startup errors")
     return p

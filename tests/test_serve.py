@@ -24,6 +24,7 @@ import pytest
 
 from helpers.tiny_model import export_tiny_model, orbit_c2ws
 from nerdf.runtime import serve
+from nerdf.runtime.http_server import ConnectionLimits
 from nerdf.runtime.pose_stats import risk_level
 from nerdf.runtime.images import channel_names, encode_exr, encode_png, read_image
 from nerdf.runtime.model import NerdfModel
@@ -512,17 +513,17 @@ class TestLoadAndFailures:
             assert srv.request("GET", "/healthz")[0] == 200  # the idle one is surely accepted now
             t0 = time.perf_counter()
             assert srv.stop() == 0
-            assert time.perf_counter() - t0 < serve.HEADER_TIMEOUT_S / 2
+            assert time.perf_counter() - t0 < ConnectionLimits.header_timeout / 2
             assert idle.recv(10) == b""
 
     def test_connection_cap_per_address(self, server):
-        """Past MAX_PER_ADDRESS open connections from one address the server answers 503 at once
+        """Past max_per_address open connections from one address the server answers 503 at once
         to that address, keeps serving the others, then recovers."""
         import selectors
 
         extra = 8
         held = [socket.create_connection(("127.0.0.1", server.port), timeout=10)
-                for _ in range(serve.MAX_PER_ADDRESS + extra)]
+                for _ in range(ConnectionLimits.max_per_address + extra)]
         try:
             # Refused connections get a canned 503 right away; accepted idle ones hear nothing.
             answered: set[socket.socket] = set()
