@@ -10,6 +10,7 @@ import numpy as np
 
 from nerdf.bench.methods import (NELF_PLANES_NAME, NERDF_PLANES_NAME, PAPER_METHODS, RATIO_KEYS,
                                  RIGHT_SIZE_TOL_DB, is_ok)
+from nerdf.runtime.files import atomic_write, write_text_atomic
 
 
 # --------------------------------------------------------------------------- outputs
@@ -117,7 +118,7 @@ def write_markdown(path: Path, result: dict) -> None:
         lines.append("Not measured (--no-planes, or no planes student was exported beside its "
                      "baseline).")
     lines.append("")
-    path.write_text("\n".join(lines))
+    write_text_atomic(path, "\n".join(lines))
 
 
 def _pareto(pts: list[dict]) -> list[dict]:
@@ -247,7 +248,8 @@ def write_plot(path: Path, result: dict) -> list[tuple[str, tuple[float, float, 
     if right and is_ok(right):
         markers.append((right["fps"], right["psnr"], 10.0))  # the star, s=320: about 10 pt
     placed = _place_labels(fig, ax, labels, markers)
-    fig.savefig(path, dpi=120)
+    # the extension picks the format, so the temp file keeps it
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120), suffix=Path(path).suffix)
     plt.close(fig)
     return placed
 

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nerdf.runtime.files import write_text_atomic
+
 SETUPS = {
     "default (warm-up 100, clip 1.0)": {},
     "no warm-up, no clip": {"warmup_steps": 0, "grad_clip": 0.0},
@@ -99,8 +101,7 @@ def main(argv: list[str] | None = None) -> int:
             gmax = f"{entry['grad_norm_max']:.3g}" if ok else "-"
             clip = f"{entry['clipped_steps_mean']:.0f} / {args.steps}" if ok else "-"
             print(f"| {rig} | {name} | {len(ok)}/{len(mine)} | {psnr} | {gmax} | {clip} |")
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps({"command": " ".join(["python", "-m nerdf.bench.seed_study",
+    write_text_atomic(args.output, json.dumps({"command": " ".join(["python", "-m nerdf.bench.seed_study",
                                                             *(argv or sys.argv[1:])]),
                                        "steps": args.steps, "batch": args.batch,
                                        "rows": rows, "summary": summary}, indent=2))

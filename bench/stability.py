@@ -43,7 +43,7 @@ import numpy as np
 
 from nerdf.runtime.cameras import Camera, camera_rays
 from nerdf.bench.report import json_default
-from nerdf.runtime.poses import write_text_atomic
+from nerdf.runtime.files import atomic_write, write_text_atomic
 
 FAIL_DB = 3.0                       # a drop this large (dB) counts as "fails"
 TEACHER_GAP_DB = 1.0                # a student this far below its own teacher did not distil it
@@ -233,26 +233,26 @@ def extrapolation_cameras(train_cams: list[Camera], factors: list[float], like: 
 def exact_views(analytic, cams: list[Camera], n_samples: int = 1024) -> list[dict[str, np.ndarray]]:
     """Ground truth of a built-in scene at any camera of the loaded frame: the analytic field of
     ``analytic`` (train/teachers.py: AnalyticTeacher) rendered exactly as the dataset's images were
-    (train/scenes.py: render_field over the rig's [near, far] in the file frame), plus the region
-    masks of each view.
+    (train/scene_field.py: render_field over the rig's [near, far] in the file frame), plus the
+    region masks of each view.
 
     Returns:
         per camera {"rgb" [H, W, 3], "masks": {region: bool [H, W]}}.
     """
     import torch
 
-    from nerdf.train import scenes
+    from nerdf.train import scene_field, scene_rigs, scenes
 
     field, scale = analytic.field, analytic.file_scale
-    near, far = scenes.RIG_BOUNDS[field.kind]
+    near, far = scene_rigs.RIG_BOUNDS[field.kind]
     out = []
     for cam in cams:
         o, d = camera_rays(cam)
         o_file, d_file = analytic.rays_to_file(torch.from_numpy(o), torch.from_numpy(d))
         # camera_rays gives t = z-depth in the loaded frame, scale times the file frame's, so the
         # rig's file-frame bounds are scale times larger in t
-        res = scenes.render_field(field, o_file, d_file, near * scale, far * scale, n_samples,
-                                  field.background, parts=True)
+        res = scene_field.render_field(field, o_file, d_file, near * scale, far * scale,
+                                       n_samples, field.background, parts=True)
         h, w = cam.height, cam.width
         depth = res["depth"].numpy().reshape(h, w) / scale
         masks = scenes.region_masks(res["parts"].numpy().reshape(h, w, -1), depth)
@@ -266,7 +266,8 @@ def exact_views(analytic, cams: list[Camera], n_samples: int = 1024) -> list[dic
 def score_view(rgb: np.ndarray, gt: np.ndarray, masks: dict | None) -> dict[str, Any]:
     """PSNR (whole image and inside each non-empty region mask) of one render; a render with
     NaN/Inf is scored as non-finite (no PSNR), which the report counts."""
-    from nerdf.train.evaluation import psnr, ssim
+    from nerdf.runtime.metrics import psnr
+    from nerdf.train.evaluation import ssim
 
     finite = bool(np.all(np.isfinite(rgb)))
     row: dict[str, Any] = {"finite": finite}
@@ -714,10 +715,9 @@ def write_charts(out: Path, result: dict) -> list[str]:
     s, written = result["summary"], []
 
     def save(fig, name):
-        tmp = out / f".{name}.tmp.png"
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        atomic_write(out / name, lambda tmp: fig.savefig(tmp, format="png", dpi=110,
+                                                         bbox_inches="tight"), suffix=".png")
         plt.close(fig)
-        tmp.replace(out / name)
         written.append(name)
 
     fwd = s.get("forward", {}).get("methods", {})

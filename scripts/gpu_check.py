@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from nerdf.runtime.cli_common import parse_wxh
+from nerdf.runtime.files import write_text_atomic
 
 
 def default_model(folder: Path) -> Path:
@@ -76,7 +77,7 @@ def main() -> int:
             report[provider] = {"status": "ok", "providers": model.providers, "fps": fps,
                                 "rgb_max_abs_vs_cpu": err, "speedup_vs_cpu": fps / report["cpu_fps"]}
             ok = ok and err <= 1e-3
-    args.out.write_text(json.dumps(report, indent=2))
+    write_text_atomic(args.out, json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
     return 0 if ok else 1
 
