@@ -19,7 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
+from nerdf.runtime.cli_common import (add_debug, add_renamed, add_threads, add_version, parse_wxh,
+                                      run_command)
+from nerdf.runtime.cpu import physical_cores
 from nerdf.runtime.files import write_text_atomic
 from nerdf.train.cli_options import add_loading_options, add_sfm_options, distortion_policy
 
@@ -95,9 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 2,4; none: ship the full-resolution student)")
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime provider for the renders (default cpu)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch and onnxruntime threads (default: all cores)")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_threads(p, "torch and onnxruntime threads")
+    add_debug(p)
     return p
 
 
@@ -278,7 +279,7 @@ def _render(args, dataset, out: Path) -> dict:
     from nerdf.runtime.camera_paths import capture_path
     from nerdf.runtime.poses import write_camera_path
     from nerdf.runtime.video import VideoError, VideoWriter
-    from nerdf.train.evaluation import psnr
+    from nerdf.runtime.metrics import psnr
 
     _log("5/5 rendering held-out views and a camera path through onnxruntime")
     model = NerdfModel.open(out / "scene.onnx", provider=args.provider, threads=args.threads)
@@ -364,7 +365,7 @@ def _load_data(args, out: Path):
         _log(f"1/5 {folder} holds photos without poses: structure from motion "
              f"(nerdf-data sfm {folder} -o {out / 'sfm'})")
         report = sfm.photos_to_dataset(folder, out / "sfm", camera_model=args.camera_model,
-                                       threads=args.threads or 2, seed=args.seed,
+                                       threads=args.threads or physical_cores(), seed=args.seed,
                                        focal=args.focal, log=_log)
         source.update(kind="photos", sfm=report)
         folder = out / "sfm"

@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 
-from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
+from nerdf.runtime.cli_common import (add_debug, add_output, add_renamed, add_threads, add_version,
+                                      parse_wxh, run_command)
 from nerdf.bench import sweep
 from nerdf.bench.methods import DEFAULT_SIZE, PROG, QUICK_SIZE, BenchError, SweepSettings
 from nerdf.bench.sweep import log
@@ -45,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", nargs="?", help="dataset folder (LLFF / Blender / nerfstudio)")
     p.add_argument("--scene", help="builtin:forward or builtin:orbit (distilled from the exact "
                    "analytic field)")
-    p.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    add_output(p, "output folder", required=True)
     p.add_argument("--suite", choices=("speed", "stability", "training"), default="speed",
                    help="speed: PSNR against FPS of every method (default); stability: where "
                    "view synthesis breaks (bench/stability.py; DATA is then a real capture "
@@ -78,8 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frame models of the right-sized NeRDF to add, as upsampling factors "
                         "(default 2,4; --quick 2; 'none' for none): nerdf-train upsampler, "
                         "fp32 and int8")
-    p.add_argument("--threads", type=int, default=None,
-                   help="threads for torch and onnxruntime alike (default: torch's default)")
+    add_threads(p, "threads for torch and onnxruntime alike")
     p.add_argument("--frame-size", default=None, help=f"FPS frame WxH (default {DEFAULT_SIZE})")
     add_renamed(p, "--size", "--frame-size")
     budget = p.add_mutually_exclusive_group()
@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene-size", default=None, help="built-in WxH (default 128x96, --quick 32x24)")
     p.add_argument("--factor", type=int, default=None, help="image downscale factor (LLFF)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_debug(p)
     return p
 
 

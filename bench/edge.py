@@ -45,7 +45,8 @@ from nerdf.bench.frontier import frame_factors
 from nerdf.bench.sweep import frame_rays, measure_fps
 from nerdf.runtime import cpu
 from nerdf.runtime.cameras import Camera
-from nerdf.runtime.cli_common import add_version, parse_wxh, run_command
+from nerdf.runtime.cli_common import (add_debug, add_output, add_threads, add_version, parse_wxh,
+                                      run_command)
 from nerdf.runtime.files import write_text_atomic
 from nerdf.runtime.metrics import psnr
 from nerdf.runtime.model import DEFAULT_CHUNK, NerdfModel
@@ -259,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "it, --scene's built-in scene")
     p.add_argument("--teacher", default=None,
                    help="the capture's teacher checkpoint (nerdf-train teacher DATA)")
-    p.add_argument("-o", "--output", required=True, help="output folder (edge.json, models)")
+    add_output(p, "output folder (edge.json, models)", required=True)
     p.add_argument("--scene", default="builtin:forward", help="built-in scene (default forward)")
     p.add_argument("--frame-size", default=None,
                    help="frame WxH (default: the capture's own size; 504x378 built-in)")
@@ -278,9 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--small", default="2x128", help="candidate student DxW (default 2x128)")
     p.add_argument("--upsample", default="2,4,6,8", help="upsampling factors of the candidate")
     p.add_argument("--views", type=int, default=2, help="held-out views scored (default 2)")
-    p.add_argument("--threads", type=int, default=None, help="threads (default all cores)")
+    add_threads(p)
     p.add_argument("--repeats", type=int, default=3, help="timed repeats, best of (default 3)")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_debug(p)
     return p
 
 

@@ -20,7 +20,9 @@ import torch
 
 from nerdf.export import onnx_export as ox
 from nerdf.runtime.cameras import Camera
+from nerdf.runtime.cli_common import add_threads
 from nerdf.runtime.contract import SceneInfo
+from nerdf.runtime.cpu import physical_cores
 from nerdf.runtime.model import run_rays, session_options
 from nerdf.runtime.timing import best_of
 from nerdf.train.student import ENCODING_DEFAULTS, Student, StudentConfig
@@ -62,11 +64,12 @@ def compare(rays: int, threads: int, repeats: int) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rays", type=int, default=65536, help="rays timed (default 65536)")
-    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default 1)")
+    add_threads(p, "onnxruntime threads")
     p.add_argument("--repeats", type=int, default=5, help="timed runs, best kept (default 5)")
     args = p.parse_args(argv)
     warnings.simplefilter("ignore")  # the dynamo exporter's opset and torchvision notes
-    torch.set_num_threads(max(1, args.threads))
+    args.threads = args.threads or physical_cores()
+    torch.set_num_threads(args.threads)
     print(json.dumps(compare(args.rays, args.threads, args.repeats), indent=1))
     return 0
 

@@ -16,7 +16,7 @@ import json
 
 from nerdf.bench.sweep import frame_rays, measure_fps
 from nerdf.runtime import cpu
-from nerdf.runtime.cli_common import add_version, parse_wxh, run_command
+from nerdf.runtime.cli_common import add_debug, add_threads, add_version, parse_wxh, run_command
 from nerdf.runtime.model import DEFAULT_CHUNK, PARALLEL_CHOICES, NerdfModel
 
 PROG = "python -m nerdf.bench.fps_compare"
@@ -36,9 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("models", nargs="+", help="exported .onnx files, each optionally :ops or "
                                              ":chunks")
     p.add_argument("--frame-size", default="504x378", help="frame WxH (default 504x378)")
-    p.add_argument("--threads", type=int, default=None, help="threads (default all cores)")
+    add_threads(p)
     p.add_argument("--repeats", type=int, default=5, help="timed repeats, best of (default 5)")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_debug(p)
     return p
 
 

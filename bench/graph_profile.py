@@ -20,7 +20,8 @@ import torch
 from nerdf.export.onnx_export import export_student, scene_camera
 from nerdf.bench.profiling import stage_breakdown
 from nerdf.runtime.cameras import camera_rays
-from nerdf.runtime.cli_common import parse_wxh
+from nerdf.runtime.cli_common import add_threads, parse_wxh
+from nerdf.runtime.cpu import physical_cores
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train.student import Student, StudentConfig
 
@@ -35,12 +36,13 @@ def main() -> None:
     p.add_argument("--width", type=int, default=384)
     p.add_argument("--K", type=int, default=12)
     p.add_argument("--frame-size", default="504x378")
-    p.add_argument("--threads", type=int, default=1)
+    add_threads(p, "onnxruntime threads")
     p.add_argument("--chunk", type=int, default=8192)
     p.add_argument("--repeats", type=int, default=2)
     args = p.parse_args()
     w, h = parse_wxh(args.frame_size, "--frame-size")
     torch.manual_seed(0)
+    args.threads = args.threads or physical_cores()
     torch.set_num_threads(args.threads)
     student = Student(StudentConfig(depth=args.depth, width=args.width, n_fourier=args.K),
                       SCENE).eval()

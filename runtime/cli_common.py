@@ -4,9 +4,11 @@ input (any ValueError, OSError about a user path), 1 for internal errors; a trac
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import traceback
+from pathlib import Path
 from typing import Callable
 
 from nerdf.runtime.contract import FORMAT_VERSION
@@ -73,13 +75,49 @@ def add_renamed(parser, old: str, new: str) -> None:
     ``--size`` means the student's network size (nerdf-train --size fixed|auto) and nothing else;
     image sizes are ``--scene-size`` (a built-in scene's views) and ``--frame-size`` (a benchmark
     frame)."""
-    import argparse
-
     class _Renamed(argparse.Action):
         def __call__(self, parser, namespace, values, option_string=None):
             parser.error(f"{old} is now {new} (--size is only the student's size, in nerdf-train)")
 
     parser.add_argument(old, action=_Renamed, nargs="?", help=argparse.SUPPRESS)
+
+
+# The options every nerdf command shares, defined once so that each has one spelling, one type
+# and one default everywhere. Each command still says, in ``what``, what the option means to it.
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def add_threads(parser, what: str = "CPU threads") -> None:
+    """``--threads N``: default None, meaning all physical cores (runtime/cpu.py); whole >= 1."""
+    parser.add_argument("--threads", type=positive_int, default=None,
+                        help=f"{what} (default: all physical cores)")
+
+
+def add_output(parser, what: str, *, required: bool = False, default=None, dest: str | None = None,
+               aliases: tuple[str, ...] = ()) -> None:
+    """``-o`` / ``--output`` (plus any old ``aliases``): a path, as a ``pathlib.Path``."""
+    kwargs = {"dest": dest} if dest else {}
+    parser.add_argument("-o", "--output", *aliases, type=Path, required=required, default=default,
+                        help=what, **kwargs)
+
+
+def add_quiet(parser, what: str = "no progress output") -> None:
+    """``--quiet``: the command prints no progress (results and errors still appear)."""
+    parser.add_argument("--quiet", action="store_true", help=what)
+
+
+def add_debug(parser) -> None:
+    """``--debug``: full tracebacks instead of one-line errors (run_command)."""
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
 
 
 def parse_wxh(text: str, option: str) -> tuple[int, int]:

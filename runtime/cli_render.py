@@ -47,7 +47,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from .cli_common import EXIT_BAD_INPUT, add_version, emit, run_command
+from .cli_common import (EXIT_BAD_INPUT, add_debug, add_output, add_quiet, add_threads, add_version,
+                         emit, positive_int, run_command)
 from .pose_stats import RISK_3DB, RISK_INSIDE, risk_level
 from .poses import CAPTURE_FORMATS, POSE_FRAMES
 
@@ -55,16 +56,6 @@ PROG = "nerdf-render"
 FORMATS = ("png", "exr")
 DEFAULT_FPS = 30.0
 RISK_LIST = 5            # frames named in the warning
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -76,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("pose", nargs="?", help="pose file (camera JSON, transforms.json, "
                    "camera_path.json, poses_bounds.npy)")
     p.add_argument("-m", "--model", required=True, help="model file written by nerdf-export")
-    p.add_argument("-o", "--output", help="output folder (created if missing)")
+    add_output(p, "output folder (created if missing)")
     p.add_argument("--provider", default="cpu", choices=PROVIDER_CHOICES,
                    help="onnxruntime execution provider (default cpu; a GPU provider that is not "
                         "active is an error, never a silent CPU fallback)")
@@ -87,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="on a camera path, reproject the previous frame by its depth and "
                         "evaluate only the pixels it cannot give (runtime/reprojection.py); "
                         "about 2x the frame rate at ~42 dB from the full render")
-    p.add_argument("--reuse-max-age", type=_positive_int, default=None,
+    p.add_argument("--reuse-max-age", type=positive_int, default=None,
                    help="with --reuse: frames a reused colour may be carried before it is "
                         "evaluated again (default 4; higher is faster and blurrier)")
     p.add_argument("--video", metavar="PATH",
@@ -95,15 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "pip install 'nerdf[video]'); -o is then optional")
     p.add_argument("--fps", type=float, default=None,
                    help=f"video frame rate (default: the pose file's fps, else {DEFAULT_FPS:g})")
-    p.add_argument("--threads", type=_positive_int, help="threads (default: all physical cores)")
+    add_threads(p)
     p.add_argument("--parallel", choices=PARALLEL_CHOICES, default="auto",
                    help="how the CPU threads are used: chunks (several one-thread calls on "
                         "parts of a frame at once), ops (onnxruntime splits each operator) or "
                         "auto (default: chunks with several threads)")
-    p.add_argument("--chunk", type=_positive_int, default=DEFAULT_CHUNK,
+    p.add_argument("--chunk", type=positive_int, default=DEFAULT_CHUNK,
                    help=f"rays per onnxruntime call (default {DEFAULT_CHUNK}; memory grows with it)")
-    p.add_argument("--width", type=_positive_int, help="render width (intrinsics scale with it)")
-    p.add_argument("--height", type=_positive_int, help="render height (intrinsics scale with it)")
+    p.add_argument("--width", type=positive_int, help="render width (intrinsics scale with it)")
+    p.add_argument("--height", type=positive_int, help="render height (intrinsics scale with it)")
     p.add_argument("--pose-frame", default="auto", choices=POSE_FRAMES,
                    help="frame of the poses in POSE: 'capture' (the capture's own frame, mapped "
                         "through the model's world_from_file), 'model' (the frame the model was "
@@ -115,8 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "renderer makes pinhole views)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--info", action="store_true", help="print the model's metadata as JSON and exit")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_quiet(p, "no progress line")
+    add_debug(p)
     return p
 
 

@@ -13,7 +13,9 @@ import json
 import sys
 from pathlib import Path
 
-from nerdf.runtime.cli_common import add_renamed, add_version, parse_wxh, run_command
+from nerdf.runtime.cli_common import (add_debug, add_output, add_renamed, add_threads, add_version,
+                                      parse_wxh, run_command)
+from nerdf.runtime.cpu import physical_cores
 from nerdf.train.cli_options import add_sfm_options
 
 
@@ -44,9 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("sfm", help="pose a folder of plain photos by structure from motion "
                                    "(pycolmap) and write an LLFF dataset")
     f.add_argument("photos", type=Path, help="folder of photos (png, jpg, tif)")
-    f.add_argument("-o", "--output", type=Path, required=True, help="dataset folder to write")
+    add_output(f, "dataset folder to write", required=True)
     add_sfm_options(f)
-    f.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
+    add_threads(f, "COLMAP's CPU threads")
     f.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     f.add_argument("--json", action="store_true", help="print the report as JSON")
 
@@ -60,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=24.0, help="the path's frame rate (default 24)")
 
     for sp in (m, i, p, f):
-        sp.add_argument("--debug", action="store_true", help="show tracebacks")
+        add_debug(sp)
     return parser
 
 
@@ -68,7 +70,7 @@ def _add_output(parser, what: str) -> None:
     """OUT as -o/--output (every command's spelling) or, as before, the positional argument."""
     parser.add_argument("out_positional", nargs="?", type=Path, metavar="OUT",
                         help=f"{what} (or -o/--output)")
-    parser.add_argument("-o", "--output", dest="out", type=Path, default=None, help=what)
+    add_output(parser, what, dest="out")
 
 
 def _output(args) -> Path:
@@ -155,7 +157,8 @@ def sfm_cmd(args) -> int:
     from nerdf.train.sfm import photos_to_dataset
 
     report = photos_to_dataset(args.photos, args.output, camera_model=args.camera_model,
-                               threads=args.threads, seed=args.seed, focal=args.focal,
+                               threads=args.threads or physical_cores(),
+                               seed=args.seed, focal=args.focal,
                                log=lambda m: print(m, file=sys.stderr))
     if args.json:
         print(json.dumps(report, indent=2))

@@ -15,7 +15,8 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-from nerdf.runtime.cli_common import add_version, parse_wxh
+from nerdf.runtime.cli_common import (add_debug, add_output, add_quiet, add_threads, add_version,
+                                      parse_wxh)
 from nerdf.train.cli_options import add_loading_options, distortion_policy
 
 
@@ -39,9 +40,9 @@ def _progress_bar(total: int | None, desc: str, enabled: bool):
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     """Seed, threads and output verbosity: every subcommand's."""
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_threads(p, "torch intra-op threads")
+    add_quiet(p, "no progress bar")
+    add_debug(p)
 
 
 def _add_scene_options(p: argparse.ArgumentParser) -> None:
@@ -58,7 +59,7 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-o", "--output", required=True, help="checkpoint to write (atomically)")
+    add_output(p, "checkpoint to write (atomically)", required=True)
     p.add_argument("--steps", type=int, default=None, help="step budget")
     p.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
     p.add_argument("--resume", action="store_true", help="continue from --output if it exists")
@@ -220,8 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("student", help="student checkpoint (nerdf-train student)")
     u.add_argument("--data", required=True,
                    help="the dataset the student was trained on (training poses, held-out views)")
-    u.add_argument("-o", "--output", required=True, help="student checkpoint to write, with its "
-                   "upsampler (atomically)")
+    add_output(u, "student checkpoint to write, with its upsampler (atomically)", required=True)
     u.add_argument("--upsample", type=int, default=4,
                    help="f: one network evaluation per f x f pixels (2, 3, 4, 6 or 8; default 4)")
     u.add_argument("--channels", type=int, default=24, help="upsampler convolution width "
