@@ -18,7 +18,9 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from nerdf.export import onnx_export as ox
+from nerdf.export.parity import run_torch
+from nerdf.export.rays import parity_rays
+from nerdf.export.trace import EXPORTERS, GraphOutputs, trace_to_onnx
 from nerdf.runtime.cameras import Camera
 from nerdf.runtime.cli_common import add_threads
 from nerdf.runtime.contract import SceneInfo
@@ -42,11 +44,11 @@ def compare(rays: int, threads: int, repeats: int) -> list[dict]:
         torch.manual_seed(0)
         student = Student(StudentConfig(depth=4, width=128, n_fourier=8, grid=grid,
                                         **ENCODING_DEFAULTS[grid]), scene).eval()
-        o, d = ox.parity_rays(scene, rays, seed=3)
-        ref = ox.run_torch(ox.GraphOutputs(student).eval(), o, d)["rgb"]
-        for exporter in ox.EXPORTERS:
+        o, d = parity_rays(scene, rays, seed=3)
+        ref = run_torch(GraphOutputs(student).eval(), o, d)["rgb"]
+        for exporter in EXPORTERS:
             t0 = time.perf_counter()
-            model, name = ox.trace_to_onnx(student, scene, exporter=exporter)
+            model, name = trace_to_onnx(student, scene, exporter=exporter)
             export_s = time.perf_counter() - t0
             sess = ort.InferenceSession(model.SerializeToString(), session_options(threads),
                                         providers=["CPUExecutionProvider"])

@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         first = next(iter(models.values()))
         cam = first.default_camera
         if cam is None:
-            from nerdf.export.onnx_export import scene_camera
+            from nerdf.export.rays import scene_camera
             cam = scene_camera(first.scene)
         timing = measure_fps(models, frame_rays([cam.resized(w, h)]), args.repeats,
                              DEFAULT_CHUNK)

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import torch
 
-from nerdf.export.onnx_export import export_student, scene_camera
+from nerdf.export.onnx_export import export_student
+from nerdf.export.rays import scene_camera
 from nerdf.bench.profiling import stage_breakdown
 from nerdf.runtime.cameras import camera_rays
 from nerdf.runtime.cli_common import add_threads, parse_wxh

@@ -20,7 +20,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-from nerdf.export.onnx_export import gemm_to_matmul
+from nerdf.export.precision import gemm_to_matmul
 from nerdf.runtime import cpu
 from nerdf.runtime.model import session_options
 from nerdf.runtime.timing import interleaved_best_of

@@ -285,7 +285,8 @@ def time_ort_and_torch(model_path: str | Path, module, rays_o: np.ndarray, rays_
     ``threads`` for the measurement and restored."""
     import torch
 
-    from nerdf.export.onnx_export import GraphOutputs, run_torch
+    from nerdf.export.parity import run_torch
+    from nerdf.export.trace import GraphOutputs
 
     o = np.ascontiguousarray(rays_o, np.float32)
     d = np.ascontiguousarray(rays_d, np.float32)

@@ -393,7 +393,8 @@ def distil_and_export(head: str, teacher, dataset, settings: StabilitySettings, 
     """Distil one student (the suite's size and budget) from ``teacher`` on the dataset's
     training cameras and export it to ``stem``.onnx (and .int8.onnx). Returns (training record,
     {"fp32": path, "int8": path} of what was written)."""
-    from nerdf.export.onnx_export import ExportError, export_student
+    from nerdf.export.errors import ExportError
+    from nerdf.export.onnx_export import export_student
     from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill
     from nerdf.train.student import StudentConfig
 

@@ -219,7 +219,8 @@ def bench_student(method: Method, cfg, ctx: SweepContext, settings: SweepSetting
                   ) -> tuple[dict, Any]:
     """Distil, export, score and time one student (``cfg``, a StudentConfig of ``method``).
     Returns (row, student)."""
-    from nerdf.export.onnx_export import ExportError, export_student
+    from nerdf.export.errors import ExportError
+    from nerdf.export.onnx_export import export_student
     from nerdf.train.distill import HeldOut
 
     row = _point(method.name, method.label(cfg), cfg.depth, cfg.width,
@@ -252,7 +253,8 @@ def bench_frame_models(student, base_row: dict, ctx: SweepContext, settings: Swe
     evaluation per f x f pixels), each exported fp32 and int8, scored and timed like the rest."""
     import copy
 
-    from nerdf.export.onnx_export import ExportError, export_student
+    from nerdf.export.errors import ExportError
+    from nerdf.export.onnx_export import export_student
     from nerdf.train.distill import HeldOut
     from nerdf.train.upsampler import UpsamplerConfig, train_upsampler
 
@@ -335,7 +337,8 @@ def nerf_teacher(ctx: SweepContext, settings: SweepSettings, args):
 
 def bench_nerf_teacher(teacher, info: dict, ctx: SweepContext, args) -> list[dict]:
     """Rows for the NeRF teacher exported with 64 coarse samples and with 64 + 128."""
-    from nerdf.export.onnx_export import ExportError, export_teacher
+    from nerdf.export.errors import ExportError
+    from nerdf.export.onnx_export import export_teacher
 
     rows = []
     cfg = teacher.config

@@ -10,7 +10,7 @@ lookup:
            symmetric scale per column, scale_c = max_r |table[r, c]| / 127)
 
 Both run on onnxruntime's CPU provider (Gather is type-generic; no fp16 arithmetic happens).
-Which format ships is measured (``choose_tables`` in onnx_export): the most compact one that loses
+Which format ships is measured (``choose_tables`` in export/precision.py): the most compact one that loses
 at most TABLE_LOSS_DB against the fp32 graph.
 """
 

@@ -12,6 +12,9 @@ import pytest
 import torch
 
 from nerdf.export import onnx_export as ox
+from nerdf.export.errors import ExportError
+from nerdf.export.parity import PARITY_TOL
+from nerdf.export.rays import PARITY_RAYS, parity_rays
 from nerdf.export.cli import main as export_main
 from nerdf.runtime import contract
 from nerdf.runtime.cameras import Camera, camera_rays
@@ -100,8 +103,8 @@ class TestGraph:
 
     def test_fp32_parity_checker_and_metadata(self, exported):
         student, path, report = exported
-        assert report["parity"]["random"]["rgb_max_abs"] <= ox.PARITY_TOL
-        assert report["parity"]["random"]["rays"] == ox.PARITY_RAYS
+        assert report["parity"]["random"]["rgb_max_abs"] <= PARITY_TOL
+        assert report["parity"]["random"]["rays"] == PARITY_RAYS
         model = onnx.load(str(path))
         onnx.checker.check_model(model, full_check=True)
         assert [i.name for i in model.graph.input] == list(contract.INPUTS)
@@ -139,7 +142,7 @@ class TestGraph:
     @pytest.mark.parametrize("n", [1, 7, 5000])
     def test_dynamic_ray_count(self, exported, n):
         student, path, _ = exported
-        o, d = ox.parity_rays(student.scene, n, seed=n)
+        o, d = parity_rays(student.scene, n, seed=n)
         got = NerdfModel.open(path).render_rays(o, d, chunk=4096)
         ref = torch_render(student, o, d)
         assert got["rgb"].shape == (n, 3) and got["depth"].shape == (n,) and got["opacity"].shape == (n,)
@@ -174,16 +177,16 @@ class TestGraph:
         student = make_student(bounded_scene(), head="rgb", seed=3)
         cams = [Camera.from_fov(look_at([0.0, 1.0, 4.0], np.zeros(3)), 45.0, 16, 12)]
         report = ox.export_student(student, tmp_path / "nelf.onnx", held_out_rays=cams, bench=False)
-        assert report["parity_max_abs"] <= ox.PARITY_TOL and "held_out" in report["parity"]
+        assert report["parity_max_abs"] <= PARITY_TOL and "held_out" in report["parity"]
         model = NerdfModel.open(tmp_path / "nelf.onnx")
         assert model.head == "rgb" and model.scene.kind == "bounded"
-        o, d = ox.parity_rays(student.scene, 300)
+        o, d = parity_rays(student.scene, 300)
         np.testing.assert_allclose(model.render_rays(o, d)["rgb"], torch_render(student, o, d)["rgb"],
                                    atol=1e-4, rtol=0)
 
     def test_held_out_rays_pair_and_bench_report(self, tmp_path):
         student = make_student(bounded_scene(), seed=4)
-        o, d = ox.parity_rays(student.scene, 500, seed=9)
+        o, d = parity_rays(student.scene, 500, seed=9)
         report = ox.export_student(student, tmp_path / "b.onnx", held_out_rays=(o, d))
         assert report["parity"]["held_out"]["rays"] == 500
         fps = report["fps"]
@@ -207,7 +210,7 @@ class TestGraph:
         int8 = NerdfModel.open(q["path"])
         assert int8.metadata["precision"] == "int8"
         assert int8.metadata["quantization"]["ops"] == ["MatMul"]
-        o, d = ox.parity_rays(student.scene, 256)
+        o, d = parity_rays(student.scene, 256)
         diff = np.abs(int8.render_rays(o, d)["rgb"] - NerdfModel.open(out).render_rays(o, d)["rgb"])
         assert diff.max() < 0.05
         assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.int8.onnx", "scene.onnx"]
@@ -215,7 +218,7 @@ class TestGraph:
 
     def test_failed_parity_leaves_no_file(self, tmp_path):
         student = make_student(ndc_scene())
-        with pytest.raises(ox.ExportError, match="parity"):
+        with pytest.raises(ExportError, match="parity"):
             ox.export_student(student, tmp_path / "x.onnx", int8=True, bench=False, tolerance=0.0)
         assert list(tmp_path.iterdir()) == []
 
@@ -225,7 +228,7 @@ class TestGraph:
         cfg = dict(depth=2, width=32, skip=1, pe_xyz=4, pe_dir=2, n_coarse=16, n_fine=8)
         teacher = nerf_teacher.NerfTeacher(cfg, scene, seed=0).eval()
         report = ox.export_teacher(teacher, tmp_path / "nerf.onnx", bench=False)
-        assert report["parity_max_abs"] <= ox.PARITY_TOL
+        assert report["parity_max_abs"] <= PARITY_TOL
         model = NerdfModel.open(tmp_path / "nerf.onnx")
         assert model.head == "nerf" and model.metadata["model"]["type"] == "nerf"
 
@@ -282,7 +285,7 @@ class TestExportCli:
         assert export_main([str(ckpt), "--no-bench", "--json"]) == 0
         report = json.loads(capsys.readouterr().out)
         assert Path(report["path"]) == tmp_path / "run.onnx" and (tmp_path / "run.onnx").is_file()
-        assert report["parity_max_abs"] <= ox.PARITY_TOL and report["size_mb"] > 0
+        assert report["parity_max_abs"] <= PARITY_TOL and report["size_mb"] > 0
         assert NerdfModel.open(tmp_path / "run.onnx").head == "fourier"
 
     def test_cli_int8_text_report(self, tmp_path, capsys):
@@ -351,10 +354,10 @@ class TestExportCli:
 
         student = make_student(ndc_scene())
         report = ox.export_student(student, tmp_path / "d.onnx", bench=False, exporter="dynamo")
-        assert "dynamo" in report["exporter"] and report["parity_max_abs"] <= ox.PARITY_TOL
+        assert "dynamo" in report["exporter"] and report["parity_max_abs"] <= PARITY_TOL
         ox.export_student(student, tmp_path / "t.onnx", bench=False)
         a, b = NerdfModel.open(tmp_path / "d.onnx", threads=1), NerdfModel.open(tmp_path / "t.onnx", threads=1)
         cam = a.default_camera.resized(16, 12)
         np.testing.assert_allclose(a.render_camera(cam)["rgb"], b.render_camera(cam)["rgb"], atol=1e-5)
-        with pytest.raises(ox.ExportError, match="exporter must be one of"):
+        with pytest.raises(ExportError, match="exporter must be one of"):
             ox.export_student(student, tmp_path / "x.onnx", bench=False, exporter="jit")

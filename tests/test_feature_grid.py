@@ -9,6 +9,8 @@ import torch
 from torch.nn import functional as F
 
 from nerdf.export import onnx_export as ox
+from nerdf.export.parity import PARITY_TOL
+from nerdf.export.rays import parity_rays
 from nerdf.runtime.model import NerdfModel
 from nerdf.train.checkpoint import CheckpointError
 from nerdf.train.cli_train import main as train_main
@@ -47,7 +49,7 @@ class TestCardinality:
         n, lc = TINY["n_points"], 2 * 3
         assert student.in_dim() == plain.in_dim() + n * lc
         assert student.mlp.inp.in_features == student.in_dim()
-        o, d = ox.parity_rays(student.scene, 9)
+        o, d = parity_rays(student.scene, 9)
         features, _, _ = student.encode(torch.from_numpy(o), torch.from_numpy(d))
         assert features.shape == (9, student.in_dim())
         grid_params = 3 * 3 * (4 * 4 + 8 * 8)
@@ -76,7 +78,7 @@ class TestGradient:
     def test_gradient_reaches_the_planes_and_matches_torch_backward(self):
         student = grid_student(ndc_scene())
         student.train()
-        o, d = ox.parity_rays(student.scene, 64, seed=2)
+        o, d = parity_rays(student.scene, 64, seed=2)
         out = student(torch.from_numpy(o), torch.from_numpy(d), jitter=True)
         out["rgb"].sum().backward()
         for plane in student.grid.planes:
@@ -141,7 +143,7 @@ class TestExportParity:
         student.grid.export_gridsample = lookup == "gridsample"
         path = tmp_path / "grid.onnx"
         report = ox.export_student(student, path, int8=True, bench=False)
-        assert report["parity_max_abs"] <= ox.PARITY_TOL
+        assert report["parity_max_abs"] <= PARITY_TOL
         # One GridSample node per level, or none: the taps are Gathers.
         assert report["ops"].get("GridSample", 0) == (2 if lookup == "gridsample" else 0)
         assert report["int8"]["rgb_max_abs"] < 0.05
@@ -149,7 +151,7 @@ class TestExportParity:
         assert model.metadata["model"]["grid"] == "planes"
         assert model.metadata["flops_per_ray"] == student.flops_per_ray()
         assert model.metadata["params"] == student.n_params()
-        o, d = ox.parity_rays(student.scene, 300, seed=5)
+        o, d = parity_rays(student.scene, 300, seed=5)
         with torch.inference_mode():
             ref = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"].numpy()
         np.testing.assert_allclose(model.render_rays(o, d)["rgb"], ref, atol=1e-4, rtol=0)
@@ -163,7 +165,7 @@ class TestCheckpointRoundTrip:
         path = write_checkpoint(tmp_path / "grid.pt", student)
         loaded, _ = load_student(path)
         assert loaded.config == student.config and loaded.grid is not None
-        o, d = ox.parity_rays(student.scene, 50)
+        o, d = parity_rays(student.scene, 50)
         with torch.inference_mode():
             a = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
             b = loaded(torch.from_numpy(o), torch.from_numpy(d))["rgb"]

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from nerdf.export import onnx_export as ox
+from nerdf.export.rays import parity_rays, scene_camera
 from nerdf.runtime.model import NerdfModel
 from nerdf.train.student import Student, StudentConfig
 
@@ -31,7 +32,7 @@ def graphs(tmp_path_factory):
 
 
 def _camera(model: NerdfModel, w: int = 37, h: int = 29):
-    return (model.default_camera or ox.scene_camera(model.scene)).resized(w, h)
+    return (model.default_camera or scene_camera(model.scene)).resized(w, h)
 
 
 class TestEquality:
@@ -51,7 +52,7 @@ class TestEquality:
     def test_render_rays_the_same(self, graphs):
         ops = NerdfModel.open(graphs[0], threads=1)
         chunks = NerdfModel.open(graphs[0], threads=2, parallel="chunks")
-        o, d = ox.parity_rays(ops.scene, 1001, seed=3)
+        o, d = parity_rays(ops.scene, 1001, seed=3)
         a, b = ops.render_rays(o, d, chunk=128), chunks.render_rays(o, d, chunk=128)
         for key in a:
             np.testing.assert_array_equal(a[key], b[key])

@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from nerdf.export import cli as export_cli
-from nerdf.export.onnx_export import choose_precision, export_student
+from nerdf.export.onnx_export import export_student
+from nerdf.export.precision import choose_precision
 from nerdf.runtime import cpu
 from nerdf.runtime.model import NerdfModel
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint

@@ -9,6 +9,9 @@ import onnx
 import pytest
 
 from nerdf.export import onnx_export as ox
+from nerdf.export.errors import ExportError
+from nerdf.export.parity import cpu_session, run_session
+from nerdf.export.rays import parity_rays
 from nerdf.export.tables import compress_tables, quantize_columns, table_bytes, table_initializers
 from nerdf.runtime.model import NerdfModel
 
@@ -27,8 +30,8 @@ def vm_graph(tmp_path_factory):
 
 
 def _render(path, o, d):
-    sess = ox.cpu_session(path)
-    return ox.run_session(sess, o, d)
+    sess = cpu_session(path)
+    return run_session(sess, o, d)
 
 
 class TestRewrite:
@@ -49,7 +52,7 @@ class TestRewrite:
         assert table_bytes(small) == report["bytes_after"] - (
             0 if fmt == "fp16" else sum(4 * t.dims[1] for t in table_initializers(model).values()))
         onnx.save(small, str(tmp_path / "small.onnx"))
-        o, d = ox.parity_rays(ndc_scene(), 2048)
+        o, d = parity_rays(ndc_scene(), 2048)
         ref, got = _render(path, o, d), _render(tmp_path / "small.onnx", o, d)
         assert np.abs(got["rgb"] - ref["rgb"]).max() < tol
         assert np.abs(got["rgb"] - ref["rgb"]).max() > 0   # the tables did change
@@ -82,7 +85,7 @@ class TestExport:
             assert choice["tried"][choice["format"]]["within"]
         model = NerdfModel.open(tmp_path / "auto.onnx")
         assert model.metadata["tables"]["format"] == choice["format"]
-        o, d = ox.parity_rays(student.scene, 256)
+        o, d = parity_rays(student.scene, 256)
         out = model.render_rays(o, d)
         assert np.isfinite(out["rgb"]).all()
 
@@ -92,7 +95,7 @@ class TestExport:
         assert "tables" not in report
 
     def test_fp16_graph_with_tables_refused(self, vm_graph, tmp_path):
-        with pytest.raises(ox.ExportError, match="--tables"):
+        with pytest.raises(ExportError, match="--tables"):
             ox.export_student(vm_graph[0], tmp_path / "x.onnx", bench=False, tables="int8",
                               precision="fp16")
         assert not (tmp_path / "x.onnx").exists()

@@ -12,6 +12,9 @@ import torch
 from torch.nn import functional as F
 
 from nerdf.export import onnx_export as ox
+from nerdf.export.parity import PARITY_TOL
+from nerdf.export.rays import parity_rays
+from nerdf.export.trace import op_histogram
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 from nerdf.train.cli_train import main as train_main
 from nerdf.train.distill import load_student
@@ -124,7 +127,7 @@ class TestCopy:
     def test_gradients_reach_every_table_and_the_mlp(self):
         scene = ndc_scene()
         student = vm_student(scene, textured_teacher(scene)).train()
-        o, d = ox.parity_rays(scene, 64)
+        o, d = parity_rays(scene, 64)
         out = student(torch.from_numpy(o), torch.from_numpy(d), jitter=True)
         out["rgb"].sum().backward()
         for name, p in student.named_parameters():
@@ -141,7 +144,7 @@ class TestCopy:
         grid_ids = {id(p) for p in student.grid.parameters()}
         assert not grid_ids & {id(p) for p in groups[0]["params"]}
         opt = torch.optim.Adam(groups, lr=1e-2)
-        o, d = ox.parity_rays(scene, 64)
+        o, d = parity_rays(scene, 64)
         student(torch.from_numpy(o), torch.from_numpy(d))["rgb"].sum().backward()
         opt.step()
         assert all(p.grad is None for p in student.grid.parameters())
@@ -186,7 +189,7 @@ class TestComposited:
         init_from_teacher(student.grid, teacher)
         n = TINY["n_points"]
         assert student.grid.ray_channels(n) == TINY_GRID["app_dim"] + 2 + n
-        o, d = ox.parity_rays(scene, 40)
+        o, d = parity_rays(scene, 40)
         o, d = torch.from_numpy(o), torch.from_numpy(d)
         with torch.no_grad():
             feats, o_s, d_s = student.encode(o, d)
@@ -212,7 +215,7 @@ class TestComposited:
                           scene)
         init_from_teacher(student.grid, teacher)
         n, a = TINY["n_points"], TINY_GRID["app_dim"]
-        o, d = ox.parity_rays(scene, 30)
+        o, d = parity_rays(scene, 30)
         with torch.no_grad():
             feats, o_s, d_s = student.encode(torch.from_numpy(o), torch.from_numpy(d))
             s_pts = ((torch.arange(n) + 0.5) / n).expand(30, n)
@@ -238,7 +241,7 @@ class TestComposited:
                                                teacher, features="surface", surface_points=n)}),
                           scene)
         init_from_teacher(student.grid, teacher)
-        o, d = (torch.from_numpy(x) for x in ox.parity_rays(scene, 40))
+        o, d = (torch.from_numpy(x) for x in parity_rays(scene, 40))
         with torch.no_grad():
             feats, o_s, d_s, prior = student.encode_with_prior(o, d)
             s_pts = ((torch.arange(n) + 0.5) / n).expand(40, n)
@@ -275,7 +278,7 @@ class TestComposited:
                           scene)
         init_from_teacher(student.grid, teacher)
         student.eval()
-        o, d = (torch.from_numpy(a) for a in ox.parity_rays(scene, 50))
+        o, d = (torch.from_numpy(a) for a in parity_rays(scene, 50))
         with torch.no_grad():
             _, _, _, prior = student.encode_with_prior(o, d)
             want = torch.sigmoid(prior)
@@ -302,7 +305,7 @@ class TestComposited:
                           scene)
         init_from_teacher(student.grid, teacher)
         report = ox.export_student(student.eval(), tmp_path / "c.onnx", bench=False)
-        assert report["parity_max_abs"] <= ox.PARITY_TOL
+        assert report["parity_max_abs"] <= PARITY_TOL
 
     def test_unknown_features_refused(self):
         with pytest.raises(ValueError, match="--vm-features"):
@@ -347,7 +350,7 @@ class TestDensityVolume:
                                            "vm": vm}), scene)
         init_from_teacher(student.grid, teacher)
         report = ox.export_student(student.eval(), tmp_path / "v.onnx", bench=False)
-        assert report["parity_max_abs"] <= ox.PARITY_TOL
+        assert report["parity_max_abs"] <= PARITY_TOL
 
     @pytest.mark.parametrize("volume", [[4, 4], [1, 4, 4], [4.5, 4, 4], "big"])
     def test_bad_lattice_refused(self, volume):
@@ -388,8 +391,8 @@ class TestRoundTrip:
         scene = ndc_scene()
         student = vm_student(scene, textured_teacher(scene), head=head)
         report = ox.export_student(student, tmp_path / "scene.onnx", bench=False)
-        assert report["parity_max_abs"] <= ox.PARITY_TOL
-        ops = ox.op_histogram(__import__("onnx").load(str(tmp_path / "scene.onnx")))
+        assert report["parity_max_abs"] <= PARITY_TOL
+        ops = op_histogram(__import__("onnx").load(str(tmp_path / "scene.onnx")))
         assert ops.get("Gather", 0) > 0 and "Loop" not in ops
 
     def test_checkpoint_round_trip(self, tmp_path):
@@ -398,7 +401,7 @@ class TestRoundTrip:
         student = vm_student(scene, textured_teacher(scene))
         path = write_checkpoint(tmp_path / "s.pt", student)
         again, _ = load_student(path)
-        o, d = ox.parity_rays(scene, 32)
+        o, d = parity_rays(scene, 32)
         with torch.no_grad():
             a = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
             b = again(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
