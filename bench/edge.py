@@ -81,11 +81,13 @@ def _run(cmd: list[str], log) -> None:
 def _held_out(spec: str, cache: Path, size: tuple[int, int], views: int):
     """The held-out cameras and images of the scene the students were trained on: ``views`` of
     them, evenly spaced over the test split (as nerdf-train --test-views keeps them)."""
+    from nerdf.train.held_out import held_out_views
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
     loaded = load_scene(spec, test_views=views, log=lambda m: None,
                         builtin_options=BuiltinOptions(cache, 30, size[0], size[1], 0))
-    return loaded.dataset.subset("test")
+    held = held_out_views(loaded.dataset, loaded.source)
+    return held.cameras, held.images
 
 
 def _sources(args, out: Path, size: tuple[int, int]) -> tuple[str, list[str], list[str]]:

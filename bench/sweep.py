@@ -92,7 +92,8 @@ def log(msg: str) -> None:
 
 def evaluate_model(model, cameras: list, images: np.ndarray, chunk: int) -> dict[str, Any]:
     """PSNR / SSIM of a NerdfModel's renders of held-out cameras (onnxruntime) against images."""
-    from nerdf.train.evaluation import psnr, ssim
+    from nerdf.runtime.metrics import psnr
+    from nerdf.train.evaluation import ssim
 
     per_view = []
     for cam, image in zip(cameras, images):
@@ -439,6 +440,7 @@ def _row_summary(row: dict) -> str:
 
 def _load(args, settings: SweepSettings) -> SweepContext:
     """Dataset, cameras and teachers into a context dict."""
+    from nerdf.train.held_out import held_out_views
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
     from nerdf.train.teachers import load_teacher
 
@@ -450,17 +452,13 @@ def _load(args, settings: SweepSettings) -> SweepContext:
                                                        settings.seed))
     dataset, analytic, source = loaded.dataset, loaded.analytic, loaded.source
     train_cams, _ = dataset.subset("train")
-    test_cams, test_images = dataset.subset("test")
-    if not test_cams:
-        raise BenchError(f"{source}: the dataset has no test views to score on")
-    n_eval = min(len(test_cams), args.eval_views or len(test_cams))
+    test_cams = held_out_views(dataset, source).cameras
+    scored = held_out_views(dataset, source, args.eval_views or None)
     w, h = settings.size
     given = load_teacher(args.teacher) if args.teacher else None
     return SweepContext(
         dataset=dataset, scene=dataset.scene, source=source, train_cams=train_cams,
-        eval_cams=test_cams[:n_eval], eval_images=test_images[:n_eval],
-        eval_depths=(dataset.depths[dataset.split["test"]][:n_eval]
-                     if dataset.depths is not None else None),
+        eval_cams=scored.cameras, eval_images=scored.images, eval_depths=scored.depths,
         fps_cams=[c.resized(w, h) for c in test_cams[:settings.fps_frames]],
         analytic=analytic, given_teacher=given)
 

@@ -124,21 +124,18 @@ def _same_scene(a, b) -> bool:
 
 def load_held_out(spec: str, scene, max_views: int):
     """Test cameras and images of a dataset (its scene must be the checkpoint's)."""
-    from nerdf.train.distill import HeldOut
-
     if max_views < 1:
         raise ValueError(f"--max-views must be >= 1, got {max_views}")
+    from nerdf.train.held_out import held_out_views
     from nerdf.train.scene_spec import load_scene
 
     dataset = load_scene(spec, max_views=max_views).dataset
-    if "test" not in dataset.split or not dataset.split["test"]:
-        raise ValueError(f"{spec}: dataset has no test views for --data")
+    held = held_out_views(dataset, spec, max_views)
     if not _same_scene(dataset.scene, scene):
         raise ValueError(f"{spec}: dataset scene ({dataset.scene.kind}, near {dataset.scene.near:g}, "
                          f"far {dataset.scene.far:g}) is not the checkpoint's ({scene.kind}, near "
                          f"{scene.near:g}, far {scene.far:g})")
-    cams, images = dataset.subset("test")
-    return HeldOut(cams[:max_views], images[:max_views])
+    return held
 
 
 def format_report(report: dict[str, Any]) -> str:
