@@ -15,7 +15,7 @@ from torch import nn
 from nerdf.runtime import cpu
 from nerdf.runtime.cameras import camera_rays
 from nerdf.runtime.contract import SceneInfo
-from nerdf.runtime.timing import best_of
+from nerdf.runtime.timing import interleaved_best_of
 from nerdf.runtime.upsampling import frame_rays
 
 from nerdf.export.parity import EVAL_CHUNK, cpu_session, run_session, run_torch
@@ -24,10 +24,6 @@ from nerdf.export.trace import GraphOutputs
 
 BENCH_SIZE = (128, 96)
 PRECISION_TIMING_RAYS = 16384
-
-
-def _timed(fn, repeats: int) -> float:
-    return best_of(fn, repeats)  # one warm-up: allocations, arena growth, oneDNN/MLAS packing
 
 
 def time_rays(paths: dict[str, Path], scene: SceneInfo, n_rays: int = PRECISION_TIMING_RAYS,
@@ -45,14 +41,10 @@ def time_rays(paths: dict[str, Path], scene: SceneInfo, n_rays: int = PRECISION_
         o, d = camera_rays(scene_camera(scene).resized(side, side))
         o, d = o[:n_rays], d[:n_rays]
     threads = threads or cpu.physical_cores()
-    sessions = {name: cpu_session(p, threads) for name, p in paths.items()}
-    best = {name: math.inf for name in sessions}
-    for name, sess in sessions.items():  # warm-up: arena growth, weight packing
-        run_session(sess, o, d)
-    for _ in range(repeats):
-        for name, sess in sessions.items():
-            best[name] = min(best[name], best_of(lambda s=sess: run_session(s, o, d), 1,
-                                                 warmup=0))
+    runners = {name: (lambda s=cpu_session(p, threads): run_session(s, o, d))
+               for name, p in paths.items()}
+    # One warm-up call each first: arena growth, weight packing.
+    best = interleaved_best_of(runners, repeats, warmup=1)
     return {name: t * 1e6 / n_rays for name, t in best.items()}
 
 
@@ -69,10 +61,8 @@ def benchmark(model_paths: dict[str, Path], module: nn.Module | None, scene: Sce
     if module is not None:
         wrapped = GraphOutputs(module).eval()
         runners["torch_eager"] = lambda: run_torch(wrapped, o, d, chunk)
-    best = {name: math.inf for name in runners}
-    for _ in range(repeats):
-        for name, fn in runners.items():
-            best[name] = min(best[name], _timed(fn, 1))
+    # One warm-up call each first: allocations, arena growth, oneDNN/MLAS packing.
+    best = interleaved_best_of(runners, repeats, warmup=1)
     out = {f"fps_{name}": 1.0 / t for name, t in best.items()}
     if module is not None:
         for name in model_paths:

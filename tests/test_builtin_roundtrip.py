@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from nerdf.train import builtin, scenes
+from nerdf.train import builtin, scene_field, scene_rigs
 from nerdf.train.datasets import load_dataset
 from nerdf.runtime.cameras import Camera, camera_rays
-from nerdf.train.evaluation import psnr, render_camera
+from nerdf.runtime.metrics import psnr
+from nerdf.train.evaluation import render_camera
 
 from conftest import TINY
 
@@ -22,7 +23,7 @@ def rig_dataset(request, scene_cache):
 
 
 def generated_cameras(rig):
-    make = scenes.forward_rig if rig == "forward" else scenes.orbit_rig
+    make = scene_rigs.forward_rig if rig == "forward" else scene_rigs.orbit_rig
     return make(TINY["n_views"], TINY["width"], TINY["height"], TINY["seed"])
 
 
@@ -41,14 +42,14 @@ def test_poses_round_trip(rig_dataset):
 
 def test_images_round_trip_within_one_level(rig_dataset):
     rig, ds = rig_dataset
-    field = scenes.builtin_teacher(rig, seed=TINY["seed"])
-    near, far = scenes.rig_bounds(rig)
+    field = scene_field.builtin_teacher(rig, seed=TINY["seed"])
+    near, far = scene_rigs.rig_bounds(rig)
     cam_file = ds.info["file_c2w"][0]
     cam = ds.cameras[0]
     gen_cam = Camera(cam_file, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
     o, d = camera_rays(gen_cam)
-    gt = scenes.render_field(field, torch.from_numpy(o), torch.from_numpy(d), near, far,
-                             TINY["n_samples"], field.background)["rgb"].numpy()
+    gt = scene_field.render_field(field, torch.from_numpy(o), torch.from_numpy(d), near, far,
+                                  TINY["n_samples"], field.background)["rgb"].numpy()
     assert np.abs(gt.reshape(ds.images[0].shape) - ds.images[0]).max() <= 1.0 / 255 + 1e-6
 
 

@@ -12,7 +12,7 @@ import os
 import shutil
 from pathlib import Path
 
-from nerdf.train import scenes
+from nerdf.train import scene_field, scene_rigs, scenes
 from nerdf.train.datasets import Dataset, load_dataset
 
 BUILTIN_PREFIX = "builtin:"
@@ -26,7 +26,7 @@ def is_builtin(spec: str) -> bool:
 
 def parse_builtin(spec: str) -> str:
     rig = str(spec)[len(BUILTIN_PREFIX):]
-    if rig not in scenes.RIGS:
+    if rig not in scene_rigs.RIGS:
         raise ValueError(f"--scene {spec!r}: expected builtin:forward or builtin:orbit")
     return rig
 
@@ -62,7 +62,7 @@ def builtin_teacher_for(dataset: Dataset, rig: str, seed: int = 0, n_samples: in
     """The analytic field as a Teacher in the dataset's loaded frame."""
     from nerdf.train.teachers import AnalyticTeacher
 
-    field = scenes.builtin_teacher(rig, seed=seed, background=tuple(dataset.scene.background))
+    field = scene_field.builtin_teacher(rig, seed=seed, background=tuple(dataset.scene.background))
     return AnalyticTeacher(field, dataset.scene, dataset.world_from_file, n_samples=n_samples)
 
 
