@@ -198,6 +198,17 @@ def llff_to_opengl(poses: np.ndarray) -> np.ndarray:
     return c2w
 
 
+def llff_row(c2w: np.ndarray, hwf: tuple[float, float, float],
+             bounds: tuple[float, float]) -> np.ndarray:
+    """One poses_bounds.npy row [17], the inverse of what read_llff reads: an OpenGL c2w [4, 4]
+    (the file's frame) as the 3x5 block [down, right, back | translation | hwf] row-major, hwf =
+    (height, width, focal) in pixels, then the view's (near, far) depth bounds. numpy only, so
+    the SfM writer and the built-in scenes write their rows through this one."""
+    r = np.asarray(c2w, np.float64)[:3]
+    block = np.stack([-r[:, 1], r[:, 0], r[:, 2], r[:, 3], np.asarray(hwf, np.float64)], axis=1)
+    return np.concatenate([block.reshape(-1), np.asarray(bounds, np.float64)])
+
+
 def _load_npy(path: Path, loc: str) -> Any:
     try:
         return np.load(path, allow_pickle=False)
@@ -556,6 +567,6 @@ def binary_kind(path: Path) -> str | None:
 __all__ = ["BLENDER", "CAMERA_MODELS", "CAMERA_PATH", "CAPTURE_FORMATS", "CaptureFile",
            "CaptureView", "DISTORTION_KEYS", "FISHEYE_MODELS", "FRAME_KEY", "IDR", "INSTANT_NGP",
            "LLFF", "NERFSTUDIO", "PINHOLE_MODELS", "PoseError", "RADIAL_MODELS",
-           "TRANSFORMS_FORMATS", "binary_kind", "decompose_projection", "llff_to_opengl",
-           "read_camera_path", "read_idr", "read_json", "read_llff", "read_transforms",
-           "transforms_format"]
+           "TRANSFORMS_FORMATS", "binary_kind", "decompose_projection", "llff_row",
+           "llff_to_opengl", "read_camera_path", "read_idr", "read_json", "read_llff",
+           "read_transforms", "transforms_format"]

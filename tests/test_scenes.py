@@ -9,7 +9,9 @@ import pytest
 import torch
 
 from nerdf.runtime.cameras import Camera, camera_rays
-from nerdf.train import scenes as S
+from nerdf.runtime.capture_files import llff_row, llff_to_opengl
+# the built-in scene's three modules: the field, the rigs, the dataset writers
+from nerdf.train import scene_field as F, scene_rigs as R, scenes as S
 
 # Small everything: the whole file runs in seconds.
 W, H, VIEWS = 32, 24, 4
@@ -48,24 +50,24 @@ def _read_png(path, unassociated: bool = True) -> np.ndarray:
 class TestAnalyticField:
     """The analytic field: finite, in range, seeded, follows dtype, bounded in orbit."""
 
-    @pytest.mark.parametrize("kind", S.RIGS)
+    @pytest.mark.parametrize("kind", R.RIGS)
     def test_field_ranges_finite_deterministic(self, kind):
         x, d = _points()
-        field = S.AnalyticField(kind, seed=3)
+        field = F.AnalyticField(kind, seed=3)
         sigma, rgb = field.query(x, d)
         assert sigma.shape == (x.shape[0],) and rgb.shape == (x.shape[0], 3)
         assert sigma.dtype == torch.float32 and rgb.dtype == torch.float32
         assert torch.isfinite(sigma).all() and torch.isfinite(rgb).all()
         assert (sigma >= 0).all() and (rgb >= 0).all() and (rgb <= 1).all()
         assert (sigma > 50).any(), "some sampled points should be inside an opaque part"
-        sigma2, rgb2 = S.AnalyticField(kind, seed=3).query(x, d)
+        sigma2, rgb2 = F.AnalyticField(kind, seed=3).query(x, d)
         assert torch.equal(sigma, sigma2) and torch.equal(rgb, rgb2)
-        sigma3, _ = S.AnalyticField(kind, seed=4).query(x, d)
+        sigma3, _ = F.AnalyticField(kind, seed=4).query(x, d)
         assert not torch.equal(sigma, sigma3), "the seed should jitter the scene"
 
     def test_field_follows_dtype_and_direction_length(self):
         x, d = _points(dtype=torch.float64)
-        field = S.builtin_teacher("forward")
+        field = F.builtin_teacher("forward")
         sigma64, rgb64 = field.query(x, d)
         assert sigma64.dtype == torch.float64 and rgb64.dtype == torch.float64
         sigma32, rgb32 = field.query(x.float(), d.float())
@@ -79,18 +81,18 @@ class TestAnalyticField:
         g = torch.Generator().manual_seed(1)
         d = torch.randn(2000, 3, generator=g)
         x = d / d.norm(dim=-1, keepdim=True) * (1.55 + 2.0 * torch.rand(2000, 1, generator=g))
-        sigma, _ = S.AnalyticField("orbit").query(x, d)
+        sigma, _ = F.AnalyticField("orbit").query(x, d)
         assert sigma.max() < 1e-2
         # while the forward field has its floor there
         below = torch.tensor([[0.0, 0.0, -1.05], [2.0, -2.0, -1.1]])
-        assert (S.AnalyticField("forward").query(below, torch.ones_like(below))[0] > 50).all()
+        assert (F.AnalyticField("forward").query(below, torch.ones_like(below))[0] > 50).all()
 
 
 class TestViewDependence:
     """Colours change with the viewing direction, strongly on the sphere."""
 
     def test_view_dependence(self):
-        field = S.AnalyticField("orbit")
+        field = F.AnalyticField("orbit")
         # a point just inside the sphere's surface facing the light, seen from many directions
         centre = torch.tensor(field.sphere_centre, dtype=torch.float32)
         light = torch.tensor(field.light, dtype=torch.float32)
@@ -109,7 +111,7 @@ class TestMasks:
     """Point and region masks mark thin, textured, transparent, opaque parts and edges."""
 
     def test_masks_of_points(self):
-        field = S.AnalyticField("forward")
+        field = F.AnalyticField("forward")
         pts = torch.tensor(np.stack([field.rod_a * 0.5 + field.rod_b * 0.5, field.box_centre,
                                      field.ell_centre, field.sphere_centre, [0.0, 0.0, 1.4]]),
                            dtype=torch.float32)
@@ -122,10 +124,10 @@ class TestMasks:
     def test_region_masks_edges(self):
         depth = np.full((12, 14), 4.0)
         depth[2:9, 3:10] = 2.5
-        parts = np.zeros((12, 14, len(S.PART_NAMES)))
-        parts[0, 0, S.PART_NAMES.index("rod")] = 0.9
-        parts[1, 1, S.PART_NAMES.index("box")] = 0.9
-        parts[2, 2, S.PART_NAMES.index("ellipsoid")] = 0.3
+        parts = np.zeros((12, 14, len(F.PART_NAMES)))
+        parts[0, 0, F.PART_NAMES.index("rod")] = 0.9
+        parts[1, 1, F.PART_NAMES.index("box")] = 0.9
+        parts[2, 2, F.PART_NAMES.index("ellipsoid")] = 0.3
         m = S.region_masks(parts, depth)
         assert m["thin"].sum() == 1 and m["thin"][0, 0]
         assert m["texture"].sum() == 1 and m["texture"][1, 1]
@@ -139,7 +141,7 @@ class TestMasks:
 
 
 def _view_rays(rig: str, width: int = W, height: int = H, index: int = 1):
-    cam = (S.forward_rig if rig == "forward" else S.orbit_rig)(3, width, height, 0)[index]
+    cam = (R.forward_rig if rig == "forward" else R.orbit_rig)(3, width, height, 0)[index]
     o, d = camera_rays(cam)
     return torch.from_numpy(o), torch.from_numpy(d)
 
@@ -147,13 +149,13 @@ def _view_rays(rig: str, width: int = W, height: int = H, index: int = 1):
 class TestRenderField:
     """Rendering the field: converged quadrature, background on misses, depth is camera z."""
 
-    @pytest.mark.parametrize("rig", S.RIGS)
+    @pytest.mark.parametrize("rig", R.RIGS)
     def test_quadrature_converged(self, rig):
         o, d = _view_rays(rig)
-        field = S.builtin_teacher(rig)
-        near, far = S.rig_bounds(rig)
-        a = S.render_field(field, o, d, near, far, 1024)
-        b = S.render_field(field, o, d, near, far, 2048)
+        field = F.builtin_teacher(rig)
+        near, far = R.rig_bounds(rig)
+        a = F.render_field(field, o, d, near, far, 1024)
+        b = F.render_field(field, o, d, near, far, 2048)
         assert (a["rgb"] - b["rgb"]).abs().max() < 1.0 / 255.0
         assert (a["opacity"] - b["opacity"]).abs().max() < 1.0 / 255.0
         assert (a["depth"] - b["depth"]).abs().max() < 0.01 * far
@@ -161,7 +163,7 @@ class TestRenderField:
 
     def test_render_field_basics(self):
         o, d = _view_rays("orbit")
-        field = S.AnalyticField("orbit", background=(0.2, 0.4, 0.6))
+        field = F.AnalyticField("orbit", background=(0.2, 0.4, 0.6))
         res = field.render(o, d, n_samples=256, parts=True)
         assert res["rgb"].shape == (o.shape[0], 3) and res["depth"].shape == (o.shape[0],)
         # parts add up to the opacity; misses show the background at depth far
@@ -173,14 +175,14 @@ class TestRenderField:
         hit = res["opacity"] > 0.99
         assert ((res["depth"][hit] > field.near) & (res["depth"][hit] < field.far)).all()
         # chunking does not change the answer
-        res2 = S.render_field(field, o, d, field.near, field.far, 256, field.background, chunk=37)
+        res2 = F.render_field(field, o, d, field.near, field.far, 256, field.background, chunk=37)
         assert torch.allclose(res2["rgb"], res["rgb"], atol=1e-6)
-        with pytest.raises(S.SceneError, match="far"):
-            S.render_field(field, o, d, 3.0, 2.0)
+        with pytest.raises(R.SceneError, match="far"):
+            F.render_field(field, o, d, 3.0, 2.0)
 
     def test_depth_is_camera_z(self):
         """Against the flat floor, gt depth is the camera z-distance, not the ray length."""
-        field = S.AnalyticField("forward")
+        field = F.AnalyticField("forward")
         c2w = np.eye(4)
         c2w[2, 3] = 3.0   # camera at z = 3 looking down -z at the floor top z = -1
         cam = Camera(c2w, 20.0, 20.0, 16.0, 12.0, 32, 24)
@@ -188,22 +190,22 @@ class TestRenderField:
         corner = torch.tensor([[0, 0], [31, 23]]).T
         idx = corner[1] * 32 + corner[0]
         # pick rays that miss every object: the far corners of the image
-        res = S.render_field(field, torch.from_numpy(o)[idx], torch.from_numpy(d)[idx], 2.0, 5.0, 1024)
+        res = F.render_field(field, torch.from_numpy(o)[idx], torch.from_numpy(d)[idx], 2.0, 5.0, 1024)
         assert torch.allclose(res["depth"], torch.tensor([4.0, 4.0]), atol=0.03)
 
 
 class TestRigs:
     """Camera rigs face the scene, are seeded, and survive LLFF's pose rows."""
 
-    @pytest.mark.parametrize("rig", S.RIGS)
+    @pytest.mark.parametrize("rig", R.RIGS)
     def test_rigs(self, rig):
-        make = S.forward_rig if rig == "forward" else S.orbit_rig
+        make = R.forward_rig if rig == "forward" else R.orbit_rig
         cams = make(VIEWS, W, H, seed=0)
         assert len(cams) == VIEWS and all(isinstance(c, Camera) for c in cams)
-        near, far = S.rig_bounds(rig)
+        near, far = R.rig_bounds(rig)
         for cam in cams:
             assert (cam.width, cam.height) == (W, H)
-            assert np.isclose(2 * np.degrees(np.arctan(0.5 * W / cam.fx)), S.FOV_X_DEG)
+            assert np.isclose(2 * np.degrees(np.arctan(0.5 * W / cam.fx)), R.FOV_X_DEG)
             # the scene centre is in front of the camera, inside [near, far]
             w2c = np.linalg.inv(cam.c2w)
             depth = -(w2c[:3, :3] @ np.zeros(3) + w2c[:3, 3])[2]
@@ -213,25 +215,25 @@ class TestRigs:
             assert (axes[:, 2] > np.cos(np.radians(15))).all()
         else:
             radii = [np.linalg.norm(c.c2w[:3, 3]) for c in cams]
-            assert np.allclose(radii, S.ORBIT_RADIUS)
+            assert np.allclose(radii, R.ORBIT_RADIUS)
             assert all(c.c2w[2, 3] > 0 for c in cams)
         again = make(VIEWS, W, H, seed=0)
         assert all(np.array_equal(a.c2w, b.c2w) for a, b in zip(cams, again))
         other = make(VIEWS, W, H, seed=1)
         assert not np.array_equal(cams[0].c2w, other[0].c2w)
-        with pytest.raises(S.SceneError, match="n_views"):
+        with pytest.raises(R.SceneError, match="n_views"):
             make(0, W, H)
 
     def test_llff_rows_round_trip(self):
-        for cam in S.forward_rig(5, W, H, 2):
-            row = S.llff_row(cam, 1.5, 6.0)
+        for cam in R.forward_rig(5, W, H, 2):
+            row = llff_row(cam.c2w, (cam.height, cam.width, cam.fx), (1.5, 6.0))
             assert row.shape == (17,)
             mat = row[:15].reshape(3, 5)
             assert np.allclose(mat[:, 0], -cam.c2w[:3, 1])
             assert np.allclose(mat[:, 1], cam.c2w[:3, 0])
             assert np.allclose(mat[:, 2], cam.c2w[:3, 2])
             assert np.allclose(mat[:, 4], [H, W, cam.fx])
-            assert np.allclose(S.llff_row_to_c2w(row), cam.c2w)
+            assert np.allclose(llff_to_opengl(row[:15].reshape(1, 3, 5))[0], cam.c2w)
             assert tuple(row[15:]) == (1.5, 6.0)
 
 
@@ -252,9 +254,9 @@ class TestDatasetWriters:
         assert "poses_bounds.npy" in files and "scene.json" in files
         pb = np.load(a / "poses_bounds.npy")
         assert pb.shape == (VIEWS, 17)
-        cams = S.forward_rig(VIEWS, W, H, 0)
+        cams = R.forward_rig(VIEWS, W, H, 0)
         for row, cam in zip(pb, cams):
-            assert np.allclose(S.llff_row_to_c2w(row), cam.c2w)
+            assert np.allclose(llff_to_opengl(row[:15].reshape(1, 3, 5))[0], cam.c2w)
             assert np.allclose(row[:15].reshape(3, 5)[:, 4], [H, W, cam.fx])
             assert 2.0 <= row[15] < row[16] <= 5.0
         img = _read_png(a / "images/000.png")
@@ -295,8 +297,8 @@ class TestDatasetWriters:
         te = json.loads((a / "transforms_test.json").read_text())
         va = json.loads((a / "transforms_val.json").read_text())
         assert len(tr["frames"]) == 4 and len(te["frames"]) == 2 and len(va["frames"]) == 2
-        cams = S.orbit_rig(n, W, H, 0)
-        assert np.isclose(tr["camera_angle_x"], np.radians(S.FOV_X_DEG))
+        cams = R.orbit_rig(n, W, H, 0)
+        assert np.isclose(tr["camera_angle_x"], np.radians(R.FOV_X_DEG))
         for frame, cam in zip(tr["frames"] + te["frames"], cams):
             assert np.allclose(np.array(frame["transform_matrix"]), cam.c2w)
         for split, meta in (("train", tr), ("test", te), ("val", va)):
@@ -311,7 +313,7 @@ class TestDatasetWriters:
         assert (alpha == 0).any() and (alpha == 255).any()
 
         # re-compositing the straight-alpha PNG over the background reproduces the gt render
-        field = S.AnalyticField("orbit", 0)
+        field = F.AnalyticField("orbit", 0)
         o, d = camera_rays(cams[0])
         gt = field.render(torch.from_numpy(o), torch.from_numpy(d), n_samples=512)["rgb"].numpy()
         a_ = img[..., 3:].astype(np.float64) / 255.0
@@ -338,11 +340,11 @@ class TestExceptions:
     """Bad rigs, thread counts, kinds and point shapes raise SceneError naming them."""
 
     def test_bad_arguments(self, tmp_path):
-        with pytest.raises(S.SceneError, match="rig"):
+        with pytest.raises(R.SceneError, match="rig"):
             S.make_scene(tmp_path, "spiral")
-        with pytest.raises(S.SceneError, match="threads"):
+        with pytest.raises(R.SceneError, match="threads"):
             S.make_scene(tmp_path, "orbit", threads=0)
-        with pytest.raises(S.SceneError, match="kind"):
-            S.AnalyticField("sideways")
-        with pytest.raises(S.SceneError, match=r"\[N, 3\]"):
-            S.AnalyticField().query(torch.zeros(4, 2), torch.zeros(4, 2))
+        with pytest.raises(R.SceneError, match="kind"):
+            F.AnalyticField("sideways")
+        with pytest.raises(R.SceneError, match=r"\[N, 3\]"):
+            F.AnalyticField().query(torch.zeros(4, 2), torch.zeros(4, 2))

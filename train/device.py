@@ -1,7 +1,7 @@
 """Where training runs: CUDA when a GPU is present, else the CPU; and which reduced precision.
 
     pick_device("auto")        -> cuda if torch.cuda.is_available() else cpu
-    mixed_precision(device, b) -> (enabled, dtype) for torch.autocast of the student's MLP
+    mixed_precision(device, b) -> whether to run the student's MLP under bf16 torch.autocast
 
 bf16 autocast helps the CPU only with AMX tiles (measured: ~2x with AMX, 2.5x slower without, see
 ``bf16_is_fast``); on a GPU it is used where the device supports bf16. TF32 matrix products are

@@ -6,11 +6,10 @@ from typing import Callable
 
 import kornia
 import numpy as np
-
-from nerdf.runtime.metrics import psnr  # noqa: F401  (the one PSNR; re-exported)
 import torch
 
 from nerdf.runtime.cameras import Camera, camera_rays
+from nerdf.runtime.metrics import psnr
 
 RenderFn = Callable[[torch.Tensor, torch.Tensor], dict]
 

@@ -26,6 +26,9 @@ from typing import Callable
 
 import numpy as np
 
+from nerdf.runtime.capture_files import llff_row
+from nerdf.runtime.files import build_folder
+
 PHOTO_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE", "RADIAL", "OPENCV")
 PINHOLE = ("SIMPLE_PINHOLE", "PINHOLE")
@@ -156,6 +159,48 @@ def photos_to_dataset(photos: str | Path, out: str | Path, *, camera_model: str 
     ``out`` is written only when everything succeeded.
     """
     photos, out = Path(photos), Path(out)
+    files = _check_request(photos, out, camera_model, focal)
+    pycolmap = _pycolmap()
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="nerdf-sfm-") as tmp:
+        work = Path(tmp)
+        rec, times = _reconstruct(pycolmap, photos, work, camera_model, threads, seed, focal,
+                                  log)
+        image_dir = photos
+        if camera_model not in PINHOLE:
+            rec, image_dir, times["undistort_s"] = _undistort(pycolmap, rec, photos, work)
+        registered = sorted((im for im in rec.images.values() if im.has_pose),
+                            key=lambda im: im.name)
+        if len(registered) < MIN_PHOTOS:
+            raise SfmError(f"{photos}: structure from motion registered only {len(registered)} "
+                           f"of {len(files)} photos; take more photos with overlap")
+        cams = {im.camera_id for im in registered}
+        camera = rec.cameras[next(iter(cams))]
+        fx, fy, cx, cy = (float(v) for v in camera.calibration_matrix()[[0, 1, 0, 1], [0, 1, 2, 2]])
+        width, height = int(camera.width), int(camera.height)
+        rows = _llff_rows(rec, registered, (height, width, 0.5 * (fx + fy)))
+        report = {
+            "photos": len(files), "registered": len(registered),
+            "unregistered": sorted(set(p.name for p in files) - {im.name for im in registered}),
+            "camera_model": camera_model, "focal_prior": focal, "width": width, "height": height,
+            "focal": [fx, fy], "principal_point": [cx, cy],
+            "points3D": int(rec.num_points3D()),
+            "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),
+            "seconds": dict(times),
+            "pycolmap": getattr(pycolmap, "__version__", "unknown"),
+        }
+        _write_dataset(out, image_dir, [im.name for im in registered], rows, report, t_start)
+    if abs(cx - 0.5 * width) > 1.0 or abs(cy - 0.5 * height) > 1.0:
+        log(f"sfm: principal point ({cx:.1f}, {cy:.1f}) is off the centre of {width}x{height}; "
+            f"LLFF assumes the centre")
+    log(f"sfm: registered {len(registered)} of {len(files)} photos, {report['points3D']} points, "
+        f"reprojection error {report['mean_reprojection_error_px']} px -> {out}")
+    return report
+
+
+def _check_request(photos: Path, out: Path, camera_model: str, focal: float | None
+                   ) -> list[Path]:
+    """The photos to pose, once the arguments and the output folder are known to be good."""
     if focal is not None and not (isinstance(focal, (int, float)) and focal > 0):
         raise SfmError(f"focal must be a positive number of pixels, got {focal!r}")
     if camera_model not in CAMERA_MODELS:
@@ -167,73 +212,54 @@ def photos_to_dataset(photos: str | Path, out: str | Path, *, camera_model: str 
                        f"({', '.join(PHOTO_EXTENSIONS)}), found {len(files)}")
     if out.exists() and any(out.iterdir()):
         raise SfmError(f"{out}: output folder exists and is not empty")
-    pycolmap = _pycolmap()
-    t_start = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="nerdf-sfm-") as tmp:
-        work = Path(tmp)
-        rec, times = _reconstruct(pycolmap, photos, work, camera_model, threads, seed, focal,
-                                  log)
-        image_dir = photos
-        if camera_model not in PINHOLE:
-            # COLMAP's undistorter: pinhole images and cameras, at a size it chooses.
-            t0 = time.perf_counter()
-            und = work / "undistorted"
-            model_dir = work / "model"
-            model_dir.mkdir()
-            rec.write(model_dir)
-            pycolmap.undistort_images(und, model_dir, photos, output_type="COLMAP")
-            rec = pycolmap.Reconstruction(und / "sparse")
-            image_dir = und / "images"
-            times["undistort_s"] = round(time.perf_counter() - t0, 2)
-        registered = sorted((im for im in rec.images.values() if im.has_pose),
-                            key=lambda im: im.name)
-        if len(registered) < MIN_PHOTOS:
-            raise SfmError(f"{photos}: structure from motion registered only {len(registered)} "
-                           f"of {len(files)} photos; take more photos with overlap")
-        cams = {im.camera_id for im in registered}
-        camera = rec.cameras[next(iter(cams))]
-        fx, fy, cx, cy = (float(v) for v in camera.calibration_matrix()[[0, 1, 0, 1], [0, 1, 2, 2]])
-        width, height = int(camera.width), int(camera.height)
-        all_xyz = np.stack([p.xyz for p in rec.points3D.values()]) if rec.num_points3D() else None
-        rows = []
-        for im in registered:
-            c2w = c2w_opengl(im.cam_from_world())
-            w2c = np.linalg.inv(c2w)
-            all_z = np.array([1.0])
-            if all_xyz is not None:
-                all_z = -(all_xyz @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
-                all_z = all_z[all_z > 0] if np.any(all_z > 0) else np.array([1.0])
-            near, far = _view_bounds(rec, im, all_z)
-            # LLFF columns [down, right, back] = [-y, x, z] of the OpenGL camera, then hwf.
-            block = np.stack([-c2w[:3, 1], c2w[:3, 0], c2w[:3, 2], c2w[:3, 3],
-                              [height, width, 0.5 * (fx + fy)]], axis=1)
-            rows.append(np.concatenate([block.reshape(-1), [near, far]]))
-        staging = out.parent / f".{out.name}.partial"
-        shutil.rmtree(staging, ignore_errors=True)
-        (staging / "images").mkdir(parents=True)
-        for im in registered:
-            shutil.copy2(image_dir / im.name, staging / "images" / im.name)
-        np.save(staging / "poses_bounds.npy", np.stack(rows))
-        report = {
-            "photos": len(files), "registered": len(registered),
-            "unregistered": sorted(set(p.name for p in files) - {im.name for im in registered}),
-            "camera_model": camera_model, "focal_prior": focal, "width": width, "height": height,
-            "focal": [fx, fy], "principal_point": [cx, cy],
-            "points3D": int(rec.num_points3D()),
-            "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),
-            "seconds": {**times, "total_s": round(time.perf_counter() - t_start, 2)},
-            "pycolmap": getattr(pycolmap, "__version__", "unknown"),
-        }
-        (staging / "sfm.json").write_text(json.dumps(report, indent=2))
-        if out.exists():
-            out.rmdir()
-        staging.replace(out)
-    if abs(cx - 0.5 * width) > 1.0 or abs(cy - 0.5 * height) > 1.0:
-        log(f"sfm: principal point ({cx:.1f}, {cy:.1f}) is off the centre of {width}x{height}; "
-            f"LLFF assumes the centre")
-    log(f"sfm: registered {len(registered)} of {len(files)} photos, {report['points3D']} points, "
-        f"reprojection error {report['mean_reprojection_error_px']} px -> {out}")
-    return report
+    return files
+
+
+def _undistort(pycolmap, rec, photos: Path, work: Path) -> tuple[object, Path, float]:
+    """COLMAP's undistorter: pinhole images and cameras, at a size it chooses. Returns (the
+    undistorted reconstruction, its image folder, seconds taken)."""
+    t0 = time.perf_counter()
+    und = work / "undistorted"
+    model_dir = work / "model"
+    model_dir.mkdir()
+    rec.write(model_dir)
+    pycolmap.undistort_images(und, model_dir, photos, output_type="COLMAP")
+    return pycolmap.Reconstruction(und / "sparse"), und / "images", round(
+        time.perf_counter() - t0, 2)
+
+
+def _llff_rows(rec, registered: list, hwf: tuple[float, float, float]) -> list[np.ndarray]:
+    """poses_bounds.npy's rows (runtime.capture_files.llff_row): each registered pose with the
+    shared hwf and the near/far depths of the 3D points it sees (_view_bounds)."""
+    all_xyz = np.stack([p.xyz for p in rec.points3D.values()]) if rec.num_points3D() else None
+    rows = []
+    for im in registered:
+        c2w = c2w_opengl(im.cam_from_world())
+        w2c = np.linalg.inv(c2w)
+        all_z = np.array([1.0])
+        if all_xyz is not None:
+            all_z = -(all_xyz @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
+            all_z = all_z[all_z > 0] if np.any(all_z > 0) else np.array([1.0])
+        rows.append(llff_row(c2w, hwf, _view_bounds(rec, im, all_z)))
+    return rows
+
+
+def _write_dataset(out: Path, image_dir: Path, names: list[str], rows: list[np.ndarray],
+                   report: dict, t_start: float) -> None:
+    """Write the LLFF dataset all or nothing (runtime.files.build_folder): ``out`` appears, in
+    place of the empty folder if there was one, only once images/, poses_bounds.npy and sfm.json
+    are complete; a failure or a kill midway leaves it as it was. ``report["seconds"]`` gets
+    "total_s", the time since ``t_start`` once the photos are copied."""
+
+    def write(folder: Path) -> None:
+        (folder / "images").mkdir()
+        for name in names:
+            shutil.copy2(image_dir / name, folder / "images" / name)
+        np.save(folder / "poses_bounds.npy", np.stack(rows))
+        report["seconds"]["total_s"] = round(time.perf_counter() - t_start, 2)
+        (folder / "sfm.json").write_text(json.dumps(report, indent=2))
+
+    build_folder(out, write)
 
 
 def similarity_alignment(estimated: np.ndarray, true: np.ndarray

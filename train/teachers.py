@@ -123,7 +123,7 @@ class AnalyticTeacher:
     frame, world units) rendered along the student's model-space samples.
 
     Args:
-        field: the analytic field (e.g. ``nerdf.train.scenes.AnalyticField``).
+        field: the analytic field (e.g. ``nerdf.train.scene_field.AnalyticField``).
         scene: the loaded scene the student is trained in.
         world_from_file: [4, 4] similarity, x_loaded = world_from_file @ x_file.
         n_samples: M samples per ray in s.
