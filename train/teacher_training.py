@@ -21,6 +21,7 @@ Protocol (what the metrics file reports):
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -232,6 +233,57 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
     Returns:
         the metrics dict (also written as JSON).
     """
+    _check_budget(out_path, steps, minutes, clock, resume)
+    out_path = Path(out_path)
+    check_writable(out_path)  # an unwritable -o fails now, not at the first checkpoint
+    rank, world = _distributed()
+    opts = _train_options(model_type, train_options, batch_rays, lr)
+    run = _start(dataset, model_type, out_path, opts, steps, minutes, clock, seed, resume,
+                 config, rank, world, log)
+
+    rays_o, rays_d, colours = training_rays(dataset)
+    test_views = list(dataset.split.get("test", []))
+    run.periodic_views, run.eval_stride = test_views[:eval_views], eval_stride
+    if eval_every is None:
+        eval_every = max(1, (run.steps or 2000) // 20)
+    log(f"teacher {model_type}: {rays_o.shape[0]} train rays from {len(dataset.split['train'])} "
+        f"views, {run.model.n_params()} parameters, batch {opts['batch_rays']}, threads "
+        f"{torch.get_num_threads()}, run {run.steps} steps / {run.minutes} min")
+
+    wall0 = time.perf_counter()
+    last_save = time.perf_counter()
+    loss_ema = None
+    state = run.state
+    while run.progress() < 1.0:
+        value, out = _train_step(run, rays_o, rays_d, colours, log)
+        loss_ema = value if loss_ema is None else 0.95 * loss_ema + 0.05 * value
+        if state["step"] % eval_every == 0:
+            log(f"step {state['step']:6d}  train psnr(ema) {psnr_from_mse(loss_ema):.2f}  "
+                f"{state['elapsed'] / state['step']:.3f} s/step "
+                f"(cpu {state['cpu'] / state['step']:.3f})  "
+                f"samples/ray density {out.get('n_density', 0) / opts['batch_rays']:.1f} "
+                f"colour {out.get('n_colour', 0) / opts['batch_rays']:.1f}")
+            run.periodic_eval(log)
+        if time.perf_counter() - last_save > checkpoint_every_s:
+            run.save()
+            last_save = time.perf_counter()
+
+    if not state["curve"] or state["curve"][-1][1] != state["step"]:
+        run.periodic_eval(log)
+    run.save()
+    final = evaluate(run.model, dataset, test_views, final_eval_stride) if test_views else {}
+    metrics = _final_metrics(run, final, test_views, final_eval_stride,
+                             time.perf_counter() - wall0)
+    if rank == 0:
+        run.save(metrics)
+        write_json(Path(str(out_path) + ".metrics.json"), metrics, indent=1)
+        log(f"final test psnr {metrics['psnr_test']:.2f} dB after {state['step']} steps, "
+            f"{state['elapsed']:.0f} s training; wrote {out_path}")
+    return metrics
+
+
+def _check_budget(out_path, steps, minutes, clock: str, resume: bool) -> None:
+    """The run length and clock arguments (a resumed run may take its budget from out_path)."""
     if steps is None and minutes is None and not (resume and Path(out_path).is_file()):
         raise TeacherTrainingError("train_teacher: give steps and/or minutes")
     if steps is not None and int(steps) < 1:
@@ -240,9 +292,11 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         raise TeacherTrainingError(f"train_teacher: minutes must be > 0, got {minutes}")
     if clock not in ("wall", "cpu"):
         raise TeacherTrainingError(f"train_teacher: clock must be 'wall' or 'cpu', got {clock!r}")
-    out_path = Path(out_path)
-    check_writable(out_path)  # an unwritable -o fails now, not at the first checkpoint
-    rank, world = _distributed()
+
+
+def _train_options(model_type: str, train_options: dict[str, Any] | None,
+                   batch_rays: int | None, lr: float | None) -> dict[str, Any]:
+    """The per-model training defaults with the caller's overrides."""
     defaults = GRID_TRAIN_DEFAULTS if model_type == "grid" else NERF_TRAIN_DEFAULTS
     if model_type not in ("grid", "nerf"):
         raise TeacherTrainingError(f"model_type must be 'grid' or 'nerf', got {model_type!r}")
@@ -254,7 +308,75 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         opts["batch_rays"] = int(batch_rays)
     if lr is not None:
         opts["lr"] = float(lr)
+    return opts
 
+
+@dataclass
+class _Run:
+    """One training run's moving parts: what a step changes and what a checkpoint saves.
+
+    ``state`` is the schedule position the checkpoint carries: "step", "elapsed" (training wall
+    seconds), "cpu" (training CPU seconds), the grid's "upsampled" / "occupancy" /
+    "samples_stage" counters, the evaluation "curve" / "curve_cpu", and the budget ("steps",
+    "minutes", "clock").
+    """
+
+    dataset: Any
+    model_type: str
+    out_path: Path
+    opts: dict[str, Any]
+    seed: int
+    rank: int
+    world: int
+    model: Any
+    optimizer: torch.optim.Optimizer
+    gen: torch.Generator
+    state: dict[str, Any]
+    steps: int | None
+    minutes: float | None
+    clock: str
+    periodic_views: list[int] = field(default_factory=list)
+    eval_stride: int = 4
+
+    def progress(self) -> float:
+        """How far through its budget the run is (>= 1: done)."""
+        p = 0.0
+        if self.steps is not None:
+            p = max(p, self.state["step"] / self.steps)
+        if self.minutes is not None:
+            spent = self.state["elapsed" if self.clock == "wall" else "cpu"]
+            p = max(p, spent / (60.0 * self.minutes))
+        return p
+
+    def save(self, final_metrics: dict | None = None) -> None:
+        """Write the checkpoint (rank 0 only): weights, optimiser, state, RNG states."""
+        if self.rank != 0:
+            return
+        model, state = self.model, self.state
+        save_checkpoint(self.out_path, build_checkpoint(
+            "teacher", {**model.config, "type": self.model_type}, self.dataset.scene.to_dict(),
+            model.state_dict(), optimizer=self.optimizer.state_dict(), step=state["step"],
+            metrics=final_metrics or {"curve": state["curve"]},
+            train={"state": state, "options": self.opts, "seed": self.seed},
+            rng={"torch": torch.get_rng_state(), "generator": self.gen.get_state()}))
+
+    def periodic_eval(self, log) -> None:
+        """PSNR on the periodic views, appended to the curves (rank 0 only)."""
+        if not self.periodic_views or self.rank != 0:
+            return
+        state = self.state
+        ev = evaluate(self.model, self.dataset, self.periodic_views, self.eval_stride)
+        state["curve"].append([round(state["elapsed"], 2), state["step"], round(ev["psnr"], 3)])
+        state["curve_cpu"].append([round(state["cpu"], 2), state["step"], round(ev["psnr"], 3)])
+        log(f"step {state['step']:6d}  {state['elapsed']:7.1f} s  test psnr {ev['psnr']:.2f} dB "
+            f"(views {self.periodic_views}, stride {self.eval_stride}, {ev['seconds']:.1f} s)")
+
+
+def _start(dataset, model_type: str, out_path: Path, opts: dict[str, Any], steps, minutes,
+           clock: str, seed: int, resume: bool, config: dict[str, Any] | None, rank: int,
+           world: int, log) -> _Run:
+    """A fresh model and optimiser, or (resume) those of out_path with its state, options and
+    RNG states; a budget given with resume replaces the checkpoint's."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed * 1000 + rank)
     state: dict[str, Any] = {"step": 0, "elapsed": 0.0, "cpu": 0.0, "upsampled": 0,
@@ -289,133 +411,86 @@ def train_teacher(dataset, model_type: str = "grid", out_path: str | Path = "tea
         if ckpt.get("rng"):
             torch.set_rng_state(ckpt["rng"]["torch"])
             gen.set_state(ckpt["rng"]["generator"])
+    return _Run(dataset, model_type, out_path, opts, seed, rank, world, model, optimizer, gen,
+                state, steps, minutes, clock)
 
-    rays_o, rays_d, colours = training_rays(dataset)
-    n_rays = rays_o.shape[0]
-    test_views = list(dataset.split.get("test", []))
-    periodic_views = test_views[:eval_views]
-    if eval_every is None:
-        eval_every = max(1, (steps or 2000) // 20)
-    log(f"teacher {model_type}: {n_rays} train rays from {len(dataset.split['train'])} views, "
-        f"{model.n_params()} parameters, batch {opts['batch_rays']}, threads "
-        f"{torch.get_num_threads()}, run {steps} steps / {minutes} min")
 
-    def progress() -> float:
-        p = 0.0
-        if steps is not None:
-            p = max(p, state["step"] / steps)
-        if minutes is not None:
-            p = max(p, state["elapsed" if clock == "wall" else "cpu"] / (60.0 * minutes))
-        return p
-
-    def save(final_metrics: dict | None = None) -> None:
-        if rank != 0:
-            return
-        save_checkpoint(out_path, build_checkpoint(
-            "teacher", {**model.config, "type": model_type}, dataset.scene.to_dict(),
-            model.state_dict(), optimizer=optimizer.state_dict(), step=state["step"],
-            metrics=final_metrics or {"curve": state["curve"]},
-            train={"state": state, "options": opts, "seed": seed},
-            rng={"torch": torch.get_rng_state(), "generator": gen.get_state()}))
-
-    def periodic_eval() -> None:
-        if not periodic_views or rank != 0:
-            return
-        ev = evaluate(model, dataset, periodic_views, eval_stride)
-        state["curve"].append([round(state["elapsed"], 2), state["step"], round(ev["psnr"], 3)])
-        state["curve_cpu"].append([round(state["cpu"], 2), state["step"], round(ev["psnr"], 3)])
-        log(f"step {state['step']:6d}  {state['elapsed']:7.1f} s  test psnr {ev['psnr']:.2f} dB "
-            f"(views {periodic_views}, stride {eval_stride}, {ev['seconds']:.1f} s)")
-
-    wall0 = time.perf_counter()
-    last_save = time.perf_counter()
-    loss_ema = None
-    while progress() < 1.0:
-        if model_type == "grid":
-            optimizer = _grid_schedule(model, optimizer, opts, state, progress(), log)
-        set_lr(optimizer, progress(), opts["lr_final_ratio"])
-        t0, c0 = time.perf_counter(), time.process_time()
-        idx = torch.randint(0, n_rays, (opts["batch_rays"],), generator=gen)
-        target = colours[idx]
-        if model_type == "grid":
-            out = model(rays_o[idx], rays_d[idx], stratified=True, generator=gen)
-        elif opts["autocast_bf16"]:
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                out = model.training_forward(rays_o[idx], rays_d[idx], generator=gen)
-        else:
+def _train_step(run: _Run, rays_o: Tensor, rays_d: Tensor, colours: Tensor,
+                log) -> tuple[float, dict]:
+    """One optimiser step on a random batch of train rays, schedule changes first; returns the
+    batch's colour MSE and the model's outputs. A non-finite loss raises TeacherTrainingError
+    before anything is changed."""
+    model, opts, state, gen = run.model, run.opts, run.state, run.gen
+    grid = run.model_type == "grid"
+    if grid:
+        run.optimizer = _grid_schedule(model, run.optimizer, opts, state, run.progress(), log)
+    set_lr(run.optimizer, run.progress(), opts["lr_final_ratio"])
+    t0, c0 = time.perf_counter(), time.process_time()
+    idx = torch.randint(0, rays_o.shape[0], (opts["batch_rays"],), generator=gen)
+    target = colours[idx]
+    if grid:
+        out = model(rays_o[idx], rays_d[idx], stratified=True, generator=gen)
+    elif opts["autocast_bf16"]:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
             out = model.training_forward(rays_o[idx], rays_d[idx], generator=gen)
-        mse = torch.mean((out["rgb"] - target) ** 2)
-        loss = mse
-        if "rgb_coarse" in out:
-            loss = loss + torch.mean((out["rgb_coarse"] - target) ** 2)
-        # The TV prior enters as its closed-form gradient after backward (not through the loss).
-        tv_step = model_type == "grid" and bool(opts["tv_density"] or opts["tv_app"]) \
-            and state["step"] % opts["tv_every"] == 0
-        if model_type == "grid" and opts["distortion"]:
-            from nerdf.train.grid_teacher import distortion_loss
-            loss = loss + opts["distortion"] * distortion_loss(out["weights"], out["s"])
-        if not torch.isfinite(loss):
-            raise TeacherTrainingError(
-                f"{out_path}: non-finite loss ({float(loss.detach())}) at step {state['step']}; "
-                f"the last "
-                f"good checkpoint (if any) is kept at {out_path}")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if tv_step:
-            model.add_tv_grad(opts["tv_every"] * opts["tv_density"],
-                              opts["tv_every"] * opts["tv_app"])
-        _all_reduce_grads(model, world)
-        optimizer.step()
-        state["step"] += 1
-        state["elapsed"] += time.perf_counter() - t0
-        state["cpu"] += time.process_time() - c0
-        value = float(mse.detach())
-        loss_ema = value if loss_ema is None else 0.95 * loss_ema + 0.05 * value
-        if state["step"] % eval_every == 0:
-            log(f"step {state['step']:6d}  train psnr(ema) {psnr_from_mse(loss_ema):.2f}  "
-                f"{state['elapsed'] / state['step']:.3f} s/step "
-                f"(cpu {state['cpu'] / state['step']:.3f})  "
-                f"samples/ray density {out.get('n_density', 0) / opts['batch_rays']:.1f} "
-                f"colour {out.get('n_colour', 0) / opts['batch_rays']:.1f}")
-            periodic_eval()
-        if time.perf_counter() - last_save > checkpoint_every_s:
-            save()
-            last_save = time.perf_counter()
+    else:
+        out = model.training_forward(rays_o[idx], rays_d[idx], generator=gen)
+    mse = torch.mean((out["rgb"] - target) ** 2)
+    loss = mse
+    if "rgb_coarse" in out:
+        loss = loss + torch.mean((out["rgb_coarse"] - target) ** 2)
+    # The TV prior enters as its closed-form gradient after backward (not through the loss).
+    tv_step = grid and bool(opts["tv_density"] or opts["tv_app"]) \
+        and state["step"] % opts["tv_every"] == 0
+    if grid and opts["distortion"]:
+        from nerdf.train.grid_teacher import distortion_loss
+        loss = loss + opts["distortion"] * distortion_loss(out["weights"], out["s"])
+    if not torch.isfinite(loss):
+        raise TeacherTrainingError(
+            f"{run.out_path}: non-finite loss ({float(loss.detach())}) at step {state['step']}; "
+            f"the last "
+            f"good checkpoint (if any) is kept at {run.out_path}")
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if tv_step:
+        model.add_tv_grad(opts["tv_every"] * opts["tv_density"],
+                          opts["tv_every"] * opts["tv_app"])
+    _all_reduce_grads(model, run.world)
+    run.optimizer.step()
+    state["step"] += 1
+    state["elapsed"] += time.perf_counter() - t0
+    state["cpu"] += time.process_time() - c0
+    return float(mse.detach()), out
 
-    if not state["curve"] or state["curve"][-1][1] != state["step"]:
-        periodic_eval()
-    save()
-    final = evaluate(model, dataset, test_views, final_eval_stride) if test_views else {}
-    metrics = {
-        "model_type": model_type,
+
+def _final_metrics(run: _Run, final: dict[str, Any], test_views: list[int],
+                   final_eval_stride: int, wall_seconds: float) -> dict[str, Any]:
+    """The metrics file's dict: the final evaluation, the protocol, the curves and the run."""
+    state = run.state
+    return {
+        "model_type": run.model_type,
         "psnr_test": final.get("psnr"),
         "psnr_test_pooled": final.get("psnr_pooled"),
         "psnr_test_per_view": final.get("per_view"),
         "test_views": test_views,
-        "clock": clock,
+        "clock": run.clock,
         "eval_protocol": (f"final: mean of per-view PSNR over all {len(test_views)} test views at "
                           f"pixel stride {final_eval_stride} (pred clamped to [0,1]); curve: "
-                          f"views {periodic_views} at stride {eval_stride}; seconds = training "
-                          f"time excluding evaluation and checkpoint writes"),
+                          f"views {run.periodic_views} at stride {run.eval_stride}; seconds = "
+                          f"training time excluding evaluation and checkpoint writes"),
         "steps": state["step"],
         "train_seconds": state["elapsed"],
         "train_cpu_seconds": state["cpu"],
-        "wall_seconds_this_run": time.perf_counter() - wall0,
+        "wall_seconds_this_run": wall_seconds,
         "final_eval_seconds": final.get("seconds"),
         "threads": torch.get_num_threads(),
-        "seed": seed,
-        "config": model.config,
-        "train_options": opts,
-        "n_params": model.n_params(),
+        "seed": run.seed,
+        "config": run.model.config,
+        "train_options": run.opts,
+        "n_params": run.model.n_params(),
         "curve": state["curve"],
         "curve_cpu": state["curve_cpu"],
     }
-    if rank == 0:
-        save(metrics)
-        write_json(Path(str(out_path) + ".metrics.json"), metrics, indent=1)
-        log(f"final test psnr {metrics['psnr_test']:.2f} dB after {state['step']} steps, "
-            f"{state['elapsed']:.0f} s training; wrote {out_path}")
-    return metrics
 
 
 def _grid_schedule(model, optimizer, opts: dict[str, Any], state: dict[str, Any],
