@@ -1,6 +1,20 @@
-"""Shared fixtures: tiny built-in scenes generated once per test session."""
+"""Shared fixtures: the tiny built-in scenes generated once per test session, and a folder a
+child process cannot write. Builders that are not fixtures live in tests/helpers/, one module
+per thing built (poses, datasets, students, ...); test modules import them as ``helpers.<name>``
+(pytest puts tests/ on sys.path) and never import one another.
+
+Two lanes (scripts/test.sh):
+    bash scripts/test.sh           everything, as CI runs it (.ci/run)
+    bash scripts/test.sh --fast    the tests not marked ``slow``: a few minutes on 2 cores
+
+A test is marked slow (``@pytest.mark.slow``, or ``pytestmark = pytest.mark.slow`` for a whole
+module) by measurement: whatever the fast lane's ``--durations`` shows at the top, until that
+lane stays under ~2 minutes of test time.
+"""
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 # One intra-op thread per test process: the suite's figures are not timings, and on a loaded
@@ -9,10 +23,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
-
-TINY = {"n_views": 10, "width": 32, "height": 24, "seed": 0, "n_samples": 256}
+from helpers.builtin_scenes import TINY
+from helpers.subprocess_faults import ENV, obey_permissions
 
 
 @pytest.fixture(scope="session")
@@ -36,3 +48,23 @@ def tiny_forward(scene_cache):
 
     return load_builtin("builtin:forward", scene_cache, TINY["n_views"], TINY["width"],
                         TINY["height"], TINY["seed"], log=lambda m: None)
+
+
+@pytest.fixture
+def unwritable(tmp_path) -> Path:
+    """A folder (mode 0555) that the children started with ``obey_permissions`` cannot write."""
+    folder = tmp_path / "readonly"
+    folder.mkdir()
+    (folder / "earlier.txt").write_text("an earlier output\n")
+    folder.chmod(0o555)
+    try:
+        probe = subprocess.run([sys.executable, "-c", f"open({str(folder / 'p')!r}, 'w')"],
+                               capture_output=True, preexec_fn=obey_permissions, env=ENV)
+    except subprocess.SubprocessError as err:
+        folder.chmod(0o755)
+        pytest.skip(f"cannot drop root's override of file modes here ({err})")
+    if probe.returncode == 0:
+        folder.chmod(0o755)
+        pytest.skip("this user can write into a mode-0555 folder")
+    yield folder
+    folder.chmod(0o755)

@@ -24,11 +24,11 @@ from nerdf.export.cli import main as export_main
 from nerdf.runtime.cli_render import main as render_main
 from nerdf.runtime.serve import main as serve_main
 from nerdf.train.cli_data import main as data_main
-from nerdf.train.cli_train import main as train_main
+from nerdf.app.cli_train import main as train_main
 
-from conftest import TINY
-from test_datasets import _corrupt, make_blender, make_llff
-from test_faults import obey_permissions, run, unwritable  # noqa: F401 (fixture)
+from helpers.builtin_scenes import TINY
+from helpers.datasets import corrupt_png, make_blender, make_llff
+from helpers.subprocess_faults import obey_permissions, run
 
 
 def assert_bad_input(code: int, err: str, prog: str, *words: str,
@@ -54,7 +54,8 @@ def assert_bad_input(code: int, err: str, prog: str, *words: str,
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory) -> Path:
-    from test_export import make_student, ndc_scene
+    from helpers.scene_infos import ndc_scene
+    from helpers.students import make_student
 
     from nerdf.export.onnx_export import export_student
 
@@ -143,7 +144,8 @@ def _model_commands(path: Path, tmp: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def student_ckpt(tmp_path_factory) -> Path:
-    from test_export import make_student, ndc_scene, write_checkpoint
+    from helpers.scene_infos import ndc_scene
+    from helpers.students import make_student, write_checkpoint
 
     return write_checkpoint(tmp_path_factory.mktemp("ckpt") / "good.pt", make_student(ndc_scene()))
 
@@ -203,7 +205,7 @@ DATASET_CASES = {
     # name: (break the dataset folder, words)
     "missing image": (lambda r: (r / "images" / "IMG_004.png").unlink(),
                       ["images", "9 images", "10 poses"]),
-    "corrupt image": (lambda r: _corrupt(r / "images" / "IMG_003.png"), ["IMG_003.png"]),
+    "corrupt image": (lambda r: corrupt_png(r / "images" / "IMG_003.png"), ["IMG_003.png"]),
     "poses not npy": (lambda r: (r / "poses_bounds.npy").write_bytes(b"garbage"),
                       ["poses_bounds.npy"]),
     "nan pose": (lambda r: np.save(r / "poses_bounds.npy", np.full((10, 17), np.nan)),
@@ -346,11 +348,11 @@ class TestDatasets:
             assert_bad_input(code, err, prog, *words)
         assert not (tmp_path / "t.pt").exists()
 
-    def test_unreadable_image(self, tmp_path, unwritable):  # noqa: F811 (the fixture checks the drop works)
+    def test_unreadable_image(self, tmp_path, unwritable):  # unwritable skips unless the drop works
         """An image the user may not read (mode 000): the child obeys file modes even as root."""
         root = _llff(tmp_path / "data")
         (root / "images" / "IMG_002.png").chmod(0o000)
-        result = run(["nerdf.train.cli_train", "teacher", str(root), "-o", str(tmp_path / "t.pt"),
+        result = run(["nerdf.app.cli_train", "teacher", str(root), "-o", str(tmp_path / "t.pt"),
                       "--steps", "1", "--quiet"], preexec=obey_permissions)
         assert_bad_input(result.returncode, result.stderr, "nerdf-train", "IMG_002.png")
         assert not (tmp_path / "t.pt").exists()

@@ -14,7 +14,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from nerdf.bench import analysis, cli, methods as bench_methods, profiling, report, sweep
-from conftest import TINY
+from helpers.builtin_scenes import TINY
 
 TABLE_HEADER = "| method | size | depth | width | K | params | MB | FLOPs/ray | PSNR | SSIM | FPS |"
 

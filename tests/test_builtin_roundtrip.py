@@ -11,7 +11,7 @@ from nerdf.runtime.cameras import Camera, camera_rays
 from nerdf.runtime.metrics import psnr
 from nerdf.train.evaluation import render_camera
 
-from conftest import TINY
+from helpers.builtin_scenes import TINY
 
 
 @pytest.fixture(params=["forward", "orbit"])

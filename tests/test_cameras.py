@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from helpers.poses import rotation
 from nerdf.runtime.cameras import (
     Camera,
     CameraError,
@@ -15,14 +16,6 @@ from nerdf.runtime.cameras import (
     project,
     rays_for_pixels,
 )
-
-
-def rotation(axis, angle: float) -> np.ndarray:
-    """[3, 3] rotation about a unit axis (Rodrigues)."""
-    a = np.asarray(axis, np.float64)
-    a = a / np.linalg.norm(a)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
 def pose(axis=(0.3, -0.5, 0.8), angle=0.7, t=(0.4, -1.2, 3.0)) -> np.ndarray:

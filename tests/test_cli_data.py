@@ -10,7 +10,7 @@ from nerdf.runtime.poses import load_poses
 from nerdf.train import builtin
 from nerdf.train.cli_data import main
 
-from conftest import TINY
+from helpers.builtin_scenes import TINY
 
 
 def run_cli(*args):

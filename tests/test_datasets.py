@@ -10,171 +10,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-import OpenImageIO as oiio
 import pytest
 
+from helpers.datasets import (SHARED_DATA, corrupt_png, make_blender, make_idr, make_llff,
+                              make_nerfstudio, to_llff_rows, write_png)
+from helpers.poses import forward_facing_poses, orbit_poses
 from nerdf.runtime.cameras import Camera, project
 from nerdf.runtime.camera_paths import average_pose
 from nerdf.train.dataset_plan import DatasetError
 from nerdf.train.dataset_summary import format_summary, summary
 from nerdf.train.datasets import Dataset, detect_format, load_dataset
-
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-RNG_SEED = 7
-
-
-# ----------------------------------------------------------------------------------------------
-# Writers for synthetic datasets
-
-
-def write_png(path: Path, pixels_u8: np.ndarray) -> None:
-    """Write [H, W, C] uint8 (or uint16) as a PNG, alpha stored as given (unassociated)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    h, w, c = pixels_u8.shape
-    out = oiio.ImageOutput.create(str(path))
-    spec = oiio.ImageSpec(w, h, c, str(pixels_u8.dtype))
-    spec.attribute("oiio:UnassociatedAlpha", 1)
-    assert out.open(str(path), spec), oiio.geterror()
-    assert out.write_image(np.ascontiguousarray(pixels_u8))
-    out.close()
-
-
-def rotation(axis, angle: float) -> np.ndarray:
-    """Rodrigues rotation matrix [3, 3] about ``axis`` by ``angle`` radians."""
-    a = np.asarray(axis, np.float64)
-    a = a / np.linalg.norm(a)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-
-
-def pose(rot: np.ndarray, centre) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = rot, centre
-    return out
-
-
-def look_at(centre, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """OpenGL c2w at ``centre`` looking at ``target``."""
-    back = np.asarray(centre, float) - np.asarray(target, float)
-    back /= np.linalg.norm(back)
-    right = np.cross(up, back)
-    right /= np.linalg.norm(right)
-    return pose(np.stack([right, np.cross(back, right), back], axis=1), centre)
-
-
-def forward_facing_poses(n: int, rng) -> np.ndarray:
-    """[n, 4, 4] OpenGL c2w, all within ~10 degrees of a tilted common axis."""
-    base = rotation([1.0, 2.0, 0.5], 0.7)
-    out = []
-    for _ in range(n):
-        small = rotation(rng.normal(size=3), rng.uniform(0, np.deg2rad(10)))
-        offset = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-0.2, 0.2)])
-        out.append(pose(base @ small, base @ offset + np.array([3.0, -2.0, 5.0])))
-    return np.stack(out)
-
-
-def orbit_poses(n: int, radius: float = 4.0) -> np.ndarray:
-    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    return np.stack([look_at([radius * np.cos(a), radius * np.sin(a), 1.0], [0, 0, 0])
-                     for a in angles])
-
-
-def to_llff_rows(c2w: np.ndarray, hwf, bounds: np.ndarray) -> np.ndarray:
-    """poses_bounds.npy rows [n, 17] from OpenGL c2w: columns [down, right, back, t, hwf]."""
-    n = len(c2w)
-    mats = np.zeros((n, 3, 5))
-    mats[:, :, 0] = -c2w[:, :3, 1]
-    mats[:, :, 1] = c2w[:, :3, 0]
-    mats[:, :, 2] = c2w[:, :3, 2]
-    mats[:, :, 3] = c2w[:, :3, 3]
-    mats[:, :, 4] = np.asarray(hwf, float)
-    return np.concatenate([mats.reshape(n, 15), bounds], axis=1)
-
-
-def make_llff(root: Path, *, n=10, full=(12, 16), focal=14.0, folder="images", stored=None,
-              c2w=None, seed=RNG_SEED) -> dict:
-    """An LLFF folder; images in ``folder`` at size ``stored`` (default full). Returns truth."""
-    rng = np.random.default_rng(seed)
-    c2w = forward_facing_poses(n, rng) if c2w is None else c2w
-    bounds = np.stack([rng.uniform(2.0, 3.0, n), rng.uniform(8.0, 12.0, n)], axis=1)
-    root.mkdir(parents=True, exist_ok=True)
-    np.save(root / "poses_bounds.npy", to_llff_rows(c2w, (full[0], full[1], focal), bounds))
-    h, w = stored or full
-    pixels = rng.integers(0, 256, size=(n, h, w, 3), dtype=np.uint8)
-    paths = []
-    for i in range(n):
-        paths.append(root / folder / f"IMG_{i:03d}.png")
-        write_png(paths[-1], pixels[i])
-    return {"c2w": c2w, "bounds": bounds, "pixels": pixels, "paths": paths, "focal": focal}
-
-
-def make_blender(root: Path, *, counts=(3, 2, 2), size=(6, 8), angle=0.8, seed=RNG_SEED,
-                 scene=None) -> dict:
-    """A Blender folder: transforms_{train,val,test}.json, RGBA PNGs (paths without extension)."""
-    rng = np.random.default_rng(seed)
-    truth = {"pixels": [], "c2w": [], "names": []}
-    k = 0
-    for split, count in zip(("train", "val", "test"), counts):
-        if count == 0:
-            continue
-        frames = []
-        for i in range(count):
-            c2w = orbit_poses(11)[k % 11]
-            rgba = rng.integers(0, 256, size=(*size, 4), dtype=np.uint8)
-            rgba[0, 0, 3], rgba[0, 1, 3] = 0, 255  # a transparent and an opaque pixel
-            write_png(root / split / f"r_{i}.png", rgba)
-            frames.append({"file_path": f"./{split}/r_{i}", "rotation": 0.1,
-                           "transform_matrix": c2w.tolist()})
-            truth["pixels"].append(rgba)
-            truth["c2w"].append(c2w)
-            truth["names"].append(f"{split}/r_{i}")
-            k += 1
-        (root / f"transforms_{split}.json").write_text(
-            json.dumps({"camera_angle_x": angle, "frames": frames}))
-    if scene is not None:
-        (root / "scene.json").write_text(json.dumps(scene))
-    return truth
-
-
-def make_nerfstudio(root: Path, *, n=10, size=(6, 8), seed=RNG_SEED, extra=None,
-                    frame_extra=None) -> dict:
-    rng = np.random.default_rng(seed)
-    c2w = orbit_poses(n, radius=3.0)
-    c2w[:, :3, 3] += np.array([10.0, -4.0, 2.0])  # off-centre, to see the recentring
-    frames = []
-    pixels = rng.integers(0, 256, size=(n, *size, 3), dtype=np.uint8)
-    for i in range(n):
-        write_png(root / "images" / f"frame_{i:05d}.png", pixels[i])
-        frames.append({"file_path": f"images/frame_{i:05d}.png",
-                       "transform_matrix": c2w[i].tolist(), **((frame_extra or {}).get(i, {}))})
-    data = {"camera_model": "OPENCV", "fl_x": 9.0, "fl_y": 9.5, "cx": 4.1, "cy": 2.9,
-            "w": size[1], "h": size[0], "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
-            "frames": frames, **(extra or {})}
-    (root / "transforms.json").write_text(json.dumps(data))
-    return {"c2w": c2w, "pixels": pixels}
-
-
-def make_idr(root: Path, *, n=8, size=(6, 8), seed=RNG_SEED, centre=(0.3, -0.2, 5.0),
-             radius=2.5, file="cameras_sphere.npz") -> dict:
-    """An IDR / NeuS capture: image/NNNNNN.png and cameras_sphere.npz (world_mat_i = K [R | t]
-    in OpenCV axes, scale_mat_i: the unit sphere -> the object's sphere in the world)."""
-    rng = np.random.default_rng(seed)
-    h, w = size
-    K = np.array([[9.0, 0.0, 4.2, 0.0], [0.0, 9.5, 2.8, 0.0], [0.0, 0.0, 1.0, 0.0],
-                  [0.0, 0.0, 0.0, 1.0]])
-    scale_mat = np.diag([radius, radius, radius, 1.0])
-    scale_mat[:3, 3] = centre
-    c2w = orbit_poses(n, radius=3.0)
-    c2w[:, :3, 3] = c2w[:, :3, 3] * radius + np.asarray(centre)  # cameras outside the sphere
-    arrays, pixels = {}, rng.integers(0, 256, size=(n, h, w, 3), dtype=np.uint8)
-    for i in range(n):
-        cv = c2w[i].copy()
-        cv[:3, 1:3] *= -1.0  # OpenGL -> OpenCV axes
-        arrays[f"world_mat_{i}"] = K @ np.linalg.inv(cv)
-        arrays[f"scale_mat_{i}"] = scale_mat
-        write_png(root / "image" / f"{i:06d}.png", pixels[i])
-    np.savez(root / file, **arrays)
-    return {"c2w": c2w, "pixels": pixels, "K": K[:3, :3], "scale_mat": scale_mat}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -185,10 +30,6 @@ def _edit_json(path: Path, edit) -> None:
     data = json.loads(path.read_text())
     edit(data)
     path.write_text(json.dumps(data))
-
-
-def _corrupt(path: Path) -> None:
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + b"not really a png" * 4)
 
 
 def _truncate(path: Path) -> None:
@@ -210,7 +51,7 @@ LLFF_CASES = {
                 r"poses_bounds\.npy.*npy"),
     "nan pose": (lambda r: np.save(r / "poses_bounds.npy", np.full((10, 17), np.nan)),
                  r"poses_bounds\.npy.*finite"),
-    "corrupt image": (lambda r: _corrupt(r / "images" / "IMG_003.png"), r"IMG_003\.png"),
+    "corrupt image": (lambda r: corrupt_png(r / "images" / "IMG_003.png"), r"IMG_003\.png"),
     "odd image size": (lambda r: write_png(r / "images" / "IMG_005.png",
                                            np.zeros((10, 16, 3), np.uint8)),
                        r"IMG_005\.png.*16x10"),
@@ -243,7 +84,7 @@ BLENDER_CASES = {
                             r"transforms_val\.json: frame 1.*orthonormal"),
     "missing image": (lambda r: (r / "train" / "r_2.png").unlink(),
                       r"transforms_train\.json: frame 2 \(file_path './train/r_2'\).*not found"),
-    "corrupt image": (lambda r: _corrupt(r / "test" / "r_1.png"), r"test/r_1\.png"),
+    "corrupt image": (lambda r: corrupt_png(r / "test" / "r_1.png"), r"test/r_1\.png"),
     "angle type": (lambda r: _edit_json(r / "transforms_train.json",
                                         lambda d: d.update(camera_angle_x="wide")),
                    r"transforms_train\.json: frame 0: camera_angle_x must be a number"),

@@ -10,8 +10,8 @@ import pytest
 from nerdf.bench.edge import main as edge_main
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 
-from conftest import TINY as SCENE_TINY
-from test_teacher_features import textured_teacher
+from helpers.builtin_scenes import TINY as SCENE_TINY
+from helpers.teachers import textured_teacher
 
 
 @pytest.fixture()

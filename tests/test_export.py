@@ -11,6 +11,9 @@ import onnx
 import pytest
 import torch
 
+from helpers.poses import look_at
+from helpers.scene_infos import H, W, Y_UP, bounded_scene, ndc_scene
+from helpers.students import TINY, make_student, write_checkpoint
 from nerdf.export import onnx_export as ox
 from nerdf.export.errors import ExportError
 from nerdf.export.parity import PARITY_TOL
@@ -18,56 +21,8 @@ from nerdf.export.rays import PARITY_RAYS, parity_rays
 from nerdf.export.cli import main as export_main
 from nerdf.runtime import contract
 from nerdf.runtime.cameras import Camera, camera_rays
-from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.model import ModelError, NerdfModel, ProviderError, resolve_provider
-from nerdf.runtime.pose_stats import pose_distribution
-from nerdf.train.checkpoint import save_checkpoint
 from nerdf.train.distill import HeldOut
-from nerdf.train.student import Student, StudentConfig
-
-TINY = dict(depth=2, width=32, n_fourier=4, n_points=4, n_samples=16)
-W, H = 32, 24
-
-
-def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    z = np.asarray(eye, float) - target
-    z /= np.linalg.norm(z)
-    x = np.cross(up, z)
-    x /= np.linalg.norm(x)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = x, np.cross(z, x), z, eye
-    return c2w
-
-
-def ndc_scene() -> SceneInfo:
-    cams = []
-    for k in range(6):
-        c2w = np.eye(4)
-        c2w[:3, 3] = [0.1 * np.cos(k), 0.05 * np.sin(k), 0.02 * k]
-        cams.append(c2w)
-    cam = Camera(cams[0], 30.0, 30.0, W / 2, H / 2, W, H)
-    return SceneInfo(kind="ndc", near=1.0, far=8.0, background=[0.0, 0.0, 0.0],
-                     ndc={"width": W, "height": H, "focal": 30.0, "near": 1.0},
-                     default_camera=cam.to_dict(),
-                     pose_distribution=pose_distribution(np.stack(cams), "forward"))
-
-
-def bounded_scene() -> SceneInfo:
-    cams = [look_at([4 * np.cos(a), 1.0, 4 * np.sin(a)], np.zeros(3))
-            for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
-    cam = Camera.from_fov(cams[0], 45.0, W, H)
-    return SceneInfo(kind="bounded", near=2.0, far=6.0, background=[1.0, 1.0, 1.0],
-                     pos_scale=2.0, default_camera=cam.to_dict(),
-                     pose_distribution=pose_distribution(np.stack(cams), "orbit"))
-
-
-def make_student(scene: SceneInfo, head: str = "fourier", seed: int = 0) -> Student:
-    torch.manual_seed(seed)
-    student = Student(StudentConfig(head=head, **TINY), scene).eval()
-    # Random init gives nearly flat outputs; a larger last layer makes colour and density vary.
-    with torch.no_grad():
-        student.mlp.out.weight.mul_(8.0)
-    return student
 
 
 def torch_render(student, o, d) -> dict:
@@ -75,15 +30,6 @@ def torch_render(student, o, d) -> dict:
         out = student(torch.from_numpy(np.asarray(o, np.float32)),
                       torch.from_numpy(np.asarray(d, np.float32)))
     return {k: out[k].numpy() for k in contract.OUTPUTS}
-
-
-def write_checkpoint(path: Path, student: Student, **override) -> Path:
-    payload = {"kind": "student", "model": {"type": "student", **student.config.to_dict()},
-               "scene": student.scene.to_dict(), "state_dict": student.state_dict(),
-               "optimizer": None, "step": 7, "metrics": {}}
-    payload.update(override)
-    save_checkpoint(path, payload)
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -175,7 +121,7 @@ class TestGraph:
 
     def test_nelf_head_bounded_scene_exports(self, tmp_path):
         student = make_student(bounded_scene(), head="rgb", seed=3)
-        cams = [Camera.from_fov(look_at([0.0, 1.0, 4.0], np.zeros(3)), 45.0, 16, 12)]
+        cams = [Camera.from_fov(look_at([0.0, 1.0, 4.0], np.zeros(3), up=Y_UP), 45.0, 16, 12)]
         report = ox.export_student(student, tmp_path / "nelf.onnx", held_out_rays=cams, bench=False)
         assert report["parity_max_abs"] <= PARITY_TOL and "held_out" in report["parity"]
         model = NerdfModel.open(tmp_path / "nelf.onnx")

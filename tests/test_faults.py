@@ -16,67 +16,18 @@ partial or temp file.
 
 from __future__ import annotations
 
-import ctypes
 import json
-import os
-import resource
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import TINY
-
-PR_CAPBSET_DROP = 24
-CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH = 1, 2
-ENV = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "OMP_NUM_THREADS": "1"}
+from helpers.builtin_scenes import TINY
+from helpers.subprocess_faults import file_size_limit, obey_permissions, run
 
 
-# --------------------------------------------------------------------------- fault injection
-
-
-def file_size_limit(nbytes: int):
-    """preexec_fn: no file the child writes may grow past ``nbytes`` (a full disk)."""
-    def apply() -> None:
-        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
-    return apply
-
-
-def obey_permissions() -> None:
-    """preexec_fn: make root subject to file modes, like any other user (no-op for others)."""
-    if os.geteuid() != 0:
-        return
-    libc = ctypes.CDLL(None, use_errno=True)
-    for cap in (CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH):
-        if libc.prctl(PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:
-            raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP)")
-
-
-def run(args: list[str], preexec=None, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
-                          timeout=timeout, env=ENV, preexec_fn=preexec)
-
-
-@pytest.fixture
-def unwritable(tmp_path) -> Path:
-    """A folder (mode 0555) that the children started with ``obey_permissions`` cannot write."""
-    folder = tmp_path / "readonly"
-    folder.mkdir()
-    (folder / "earlier.txt").write_text("an earlier output\n")
-    folder.chmod(0o555)
-    try:
-        probe = subprocess.run([sys.executable, "-c", f"open({str(folder / 'p')!r}, 'w')"],
-                               capture_output=True, preexec_fn=obey_permissions, env=ENV)
-    except subprocess.SubprocessError as err:
-        folder.chmod(0o755)
-        pytest.skip(f"cannot drop root's override of file modes here ({err})")
-    if probe.returncode == 0:
-        folder.chmod(0o755)
-        pytest.skip("this user can write into a mode-0555 folder")
-    yield folder
-    folder.chmod(0o755)
+# --------------------------------------------------------------------------- checks
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
@@ -105,7 +56,8 @@ def assert_clean_failure(result: subprocess.CompletedProcess, prog: str, *names:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
     """A tiny student checkpoint (what nerdf-export reads)."""
-    from test_export import make_student, ndc_scene, write_checkpoint
+    from helpers.scene_infos import ndc_scene
+    from helpers.students import make_student, write_checkpoint
 
     return write_checkpoint(tmp_path_factory.mktemp("ckpt") / "run.pt", make_student(ndc_scene()))
 
@@ -113,7 +65,8 @@ def checkpoint(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def model(tmp_path_factory) -> Path:
     """A tiny exported model with a 32x24 default camera (what nerdf-render reads)."""
-    from test_export import make_student, ndc_scene
+    from helpers.scene_infos import ndc_scene
+    from helpers.students import make_student
 
     from nerdf.export.onnx_export import export_student
 
@@ -134,7 +87,7 @@ def train_cmd(cache: Path, out: Path, steps: int, command: str = "student") -> l
     source = ["--scene", "builtin:forward"] if command == "student" else ["builtin:forward"]
     student = ["--depth", "2", "--width", "64", "--K", "6", "--points", "8", "--samples", "32",
                "--batch", "512", "--eval-every", "0", "--checkpoint-every", "25"]
-    return ["nerdf.train.cli_train", command, *source, "--cache", str(cache),
+    return ["nerdf.app.cli_train", command, *source, "--cache", str(cache),
             "--scene-views", str(TINY["n_views"]),
             "--scene-size", f"{TINY['width']}x{TINY['height']}", "-o", str(out),
             "--steps", str(steps), "--threads", "1", "--quiet",

@@ -41,8 +41,9 @@ from nerdf.runtime.model import NerdfModel
 from nerdf.runtime.checks import MAX_PIXELS
 from nerdf.runtime.poses import PoseError, load_poses, parse_camera_dict
 
-from test_poses import random_documents
-from test_serve import Server
+from helpers.pose_documents import random_documents
+from helpers.poses import quaternion_rotation
+from helpers.serve_client import Server
 
 # Each document goes to the parser, nerdf-render and /render; NERDF_FUZZ_DOCUMENTS=20000 for a
 # longer hunt.
@@ -88,10 +89,7 @@ def rotations(draw) -> np.ndarray:
     q = np.array(draw(st.lists(st.floats(-1, 1), min_size=4, max_size=4)))
     if np.linalg.norm(q) < 1e-3:
         q = np.array([1.0, 0.0, 0.0, 0.0])
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return quaternion_rotation(q)
 
 
 @st.composite
@@ -264,7 +262,8 @@ def expected_status(body: bytes, default) -> int:
 @pytest.fixture(scope="module")
 def model_file(tmp_path_factory) -> Path:
     """A tiny exported NDC student with a 32x24 default camera and training-pose statistics."""
-    from test_export import make_student, ndc_scene
+    from helpers.scene_infos import ndc_scene
+    from helpers.students import make_student
 
     from nerdf.export.onnx_export import export_student
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -19,9 +18,8 @@ from onnx import numpy_helper
 
 from nerdf.runtime import cli_render, serve
 from nerdf.runtime.model import ModelError, ModelOutputError, NerdfModel
-from test_serve import Server, _big_frame, _cameras, _error, _load_script
-
-SERVE_CMD = [sys.executable, "-m", "nerdf.runtime.serve"]
+from helpers.serve_client import (SERVE_CMD, Server, big_frame, error_message,
+                                  load_serve_load, request_cameras)
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +48,7 @@ class TestFloodsCannotStarveTheServer:
     """Idle floods, slow senders and an over-cap address while clients render."""
 
     def test_renders_and_healthz_survive_idle_and_slow_floods(self, model_path):
-        load = _load_script()
+        load = load_serve_load()
         figures = load.hostile_figures(
             model_path, idle=300, slow=20, renderers=4, renders_each=10, per_address=32,
             min_seconds=4.0, server_args=("--max-concurrency", "2", "--queue-timeout", "10",
@@ -85,7 +83,7 @@ class TestFloodsCannotStarveTheServer:
         srv = Server(model_path, "--quiet", "--max-concurrency", "1", "--max-queue", "0",
                      "--queue-timeout", "30")
         try:
-            body = _big_frame(1400)   # 1.96M rays: over a second here
+            body = big_frame(1400)   # 1.96M rays: over a second here
             results = []
 
             def one():
@@ -100,7 +98,7 @@ class TestFloodsCannotStarveTheServer:
             refused_after = time.perf_counter() - t0
             first.join(60)
             assert results[0][0] == 200 and results[0][2] > refused_after
-            assert status == 503 and headers["retry-after"] == "1" and "busy" in _error(data)
+            assert status == 503 and headers["retry-after"] == "1" and "busy" in error_message(data)
             # /healthz is answered on the event loop, not behind the render
             assert srv.request("GET", "/healthz")[0] == 200
         finally:
@@ -126,7 +124,7 @@ class TestOneStatusPerError:
             assert got == status, data[:200]
             if status != 200:
                 for word in words:
-                    assert word in _error(data)
+                    assert word in error_message(data)
         finally:
             assert srv.stop() == 0
 
@@ -202,11 +200,11 @@ class TestBrokenModels:
         try:
             import http.client
             conn = http.client.HTTPConnection("127.0.0.1", srv.server_address[1], timeout=30)
-            conn.request("POST", "/render", body=json.dumps(_cameras()[0]))
+            conn.request("POST", "/render", body=json.dumps(request_cameras()[0]))
             resp = conn.getresponse()
             body = resp.read()
             assert resp.status == 500
-            assert "model failure" in _error(body) and "not finite" in _error(body)
+            assert "model failure" in error_message(body) and "not finite" in error_message(body)
             conn.close()
             conn = http.client.HTTPConnection("127.0.0.1", srv.server_address[1], timeout=30)
             conn.request("GET", "/healthz")
@@ -230,7 +228,7 @@ class TestBrokenModels:
         from nerdf.export import cli as export_cli
         from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
         from nerdf.train.student import Student, StudentConfig
-        from test_export import ndc_scene
+        from helpers.scene_infos import ndc_scene
 
         student = Student(StudentConfig(depth=2, width=16, n_fourier=2, n_points=2,
                                         n_samples=8, pe_freqs=2, sh_degrees=2), ndc_scene())

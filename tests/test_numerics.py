@@ -28,6 +28,7 @@ from hypothesis import HealthCheck, Phase, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from helpers.poses import quaternion_rotation
 from nerdf.export import onnx_export as ox
 from nerdf.runtime import contract
 from nerdf.runtime.cameras import Camera, CameraError, ndc_rays, rays_for_pixels
@@ -196,14 +197,6 @@ def float32_extremes() -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------- runtime pose path
 
 
-def rotation(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a non-zero quaternion (w, x, y, z)."""
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def camera_from_codes(code: np.ndarray) -> Camera:
     """13 integer codes -> a valid Camera: any rotation, translation and principal point with
     |x| in 1e-8 .. 1e8 (or 0), focal lengths 1e-8 .. 1e8, 1..4 x 1..3 pixels."""
@@ -212,7 +205,7 @@ def camera_from_codes(code: np.ndarray) -> Camera:
     if np.linalg.norm(q) < 1e-3:
         q = np.array([1.0, 0.0, 0.0, 0.0])
     c2w = np.eye(4)
-    c2w[:3, :3] = rotation(q)
+    c2w[:3, :3] = quaternion_rotation(q)
     c2w[:3, 3] = MAGNITUDES[code[4:7] % len(MAGNITUDES)]
     fx, fy, cx, cy = MAGNITUDES[code[7:11] % len(MAGNITUDES)]
     return Camera(c2w, abs(fx) or 1e-8, abs(fy) or 1e-8, cx, cy, 1 + code[11] % 4, 1 + code[12] % 3)

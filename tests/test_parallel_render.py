@@ -15,8 +15,8 @@ from nerdf.export.rays import parity_rays, scene_camera
 from nerdf.runtime.model import NerdfModel
 from nerdf.train.student import Student, StudentConfig
 
-from test_export import TINY, ndc_scene
-from test_upsampling import _frame_student
+from helpers.scene_infos import ndc_scene
+from helpers.students import TINY, frame_student
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def graphs(tmp_path_factory):
     with torch.no_grad():
         per_ray.mlp.out.weight.mul_(8.0)   # outputs that vary from ray to ray
     ox.export_student(per_ray, folder / "rays.onnx", bench=False)
-    ox.export_student(_frame_student(4), folder / "frame.onnx", bench=False)
+    ox.export_student(frame_student(4), folder / "frame.onnx", bench=False)
     return folder / "rays.onnx", folder / "frame.onnx"
 
 

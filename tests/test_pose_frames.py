@@ -21,8 +21,8 @@ from nerdf.runtime.poses import (PoseError, camera_to_json, load_pose_file, reso
 
 pytest.importorskip("torch")
 
-from test_datasets import make_blender, make_idr, make_llff, make_nerfstudio  # noqa: E402
-from test_export import make_student  # noqa: E402
+from helpers.datasets import make_blender, make_idr, make_llff, make_nerfstudio  # noqa: E402
+from helpers.students import make_student  # noqa: E402
 
 
 def _export(scene: SceneInfo, path: Path) -> Path:

@@ -21,7 +21,7 @@ from nerdf.train.ray_bank import RayBank, bytes_per_ray, capacity_for, lockstep_
 from nerdf.train.student import StudentConfig
 from nerdf.train.teacher_stream import TeacherStream
 
-from conftest import TINY
+from helpers.builtin_scenes import TINY
 
 SMALL = StudentConfig(depth=2, width=64, n_fourier=6, n_points=8, n_samples=32)
 M = 8

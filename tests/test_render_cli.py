@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers.pose_documents import pose_file
 from nerdf.runtime import images
 from nerdf.runtime.pose_stats import RISK_3DB
 from nerdf.runtime.cli_render import main as render_main
@@ -22,25 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory) -> Path:
     """A tiny exported NDC student with a default camera (32x24) and training-pose statistics."""
-    from test_export import make_student, ndc_scene
+    from helpers.students import export_ndc_model
 
-    from nerdf.export.onnx_export import export_student
-
-    path = tmp_path_factory.mktemp("model") / "scene.onnx"
-    export_student(make_student(ndc_scene()), path, bench=False)
-    return path
-
-
-def pose_file(tmp_path: Path, n: int = 3, name: str = "path.json", offset: float = 0.0,
-              **extra) -> Path:
-    cams = []
-    for k in range(n):
-        c2w = np.eye(4)
-        c2w[:3, 3] = [0.03 * k + offset, 0.0, 0.0]
-        cams.append({"camera_to_world": c2w.tolist(), **extra})
-    path = tmp_path / name
-    path.write_text(json.dumps({"cameras": cams}))
-    return path
+    return export_ndc_model(tmp_path_factory.mktemp("model"))
 
 
 class TestFramesOnDisk:

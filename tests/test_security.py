@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import TINY
+from helpers.builtin_scenes import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE_DIRS = ("runtime", "train", "export", "scripts")
@@ -34,7 +34,8 @@ class RunsCode:
 
 def evil_checkpoint(path: Path, marker: Path, kind: str = "student") -> Path:
     """A checkpoint with every field nerdf expects, plus the payload inside its metrics."""
-    from test_export import make_student, ndc_scene
+    from helpers.scene_infos import ndc_scene
+    from helpers.students import make_student
 
     student = make_student(ndc_scene())
     torch.save({"nerdf_checkpoint": 1, "kind": kind,
@@ -115,7 +116,7 @@ class TestCommandsRefusePickles:
     @pytest.mark.parametrize("how", ["student --teacher", "student --resume", "teacher --resume"])
     def test_nerdf_train_refuses(self, scene_cache, tmp_path, marker, capsys, how):
         from nerdf.train import builtin
-        from nerdf.train.cli_train import main
+        from nerdf.app.cli_train import main
 
         scene = ["--cache", str(scene_cache), "--scene-views", str(TINY["n_views"]),
                  "--scene-size", f"{TINY['width']}x{TINY['height']}", "--steps", "1", "--quiet"]

@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers.tiny_model import export_tiny_model, orbit_c2ws
+from helpers.serve_client import (SERVE_CMD, Server, big_frame, error_message,
+                                  load_serve_load, request_cameras)
+from helpers.tiny_model import export_tiny_model
 from nerdf.runtime import serve
 from nerdf.runtime.http_server import ConnectionLimits
 from nerdf.runtime.pose_stats import risk_level
@@ -30,8 +32,6 @@ from nerdf.runtime.images import channel_names, encode_exr, encode_png, read_ima
 from nerdf.runtime.model import NerdfModel
 from nerdf.runtime.cameras import look_at
 
-SERVE_CMD = [sys.executable, "-m", "nerdf.runtime.serve"]
-START_TIMEOUT_S = 60.0
 N_REQUESTS = 200
 N_CLIENTS = 8
 FAKE_CHECKPOINT = "/home/someone/private/runs/ckpt_final.pt"  # must not reach /info
@@ -51,72 +51,6 @@ def model(model_path) -> NerdfModel:
     return NerdfModel.open(model_path)
 
 
-class Server:
-    """A nerdf-serve subprocess; stderr is collected by a thread (the pipe never fills)."""
-
-    def __init__(self, model_path: Path, *args: str) -> None:
-        self.proc = subprocess.Popen([*SERVE_CMD, str(model_path), "--port", "0", *args],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        self.lines: list[str] = []
-        self._port: list[int] = []
-        self._ready = threading.Event()
-        threading.Thread(target=self._read, daemon=True).start()
-        if not self._ready.wait(START_TIMEOUT_S) or not self._port:
-            self.proc.kill()
-            raise AssertionError(f"nerdf-serve did not start: {self.lines}")
-        self.port = self._port[0]
-
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            self.lines.append(line.rstrip("\n"))
-            if " on http://127.0.0.1:" in line and not self._port:
-                self._port.append(int(line.rsplit(":", 1)[1]))
-                self._ready.set()
-        self._ready.set()
-
-    def request(self, method: str, path: str, body: bytes | str | None = None,
-                headers: dict | None = None, timeout: float = 60.0):
-        """-> (status, headers with lower-case names, body bytes)."""
-        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=timeout)
-        try:
-            if isinstance(body, str):
-                body = body.encode()
-            conn.request(method, path, body=body, headers=headers or {})
-            resp = conn.getresponse()
-            return resp.status, {k.lower(): v for k, v in resp.getheaders()}, resp.read()
-        finally:
-            conn.close()
-
-    def render(self, camera: dict, fmt: str | None = None):
-        path = "/render" if fmt is None else f"/render?format={fmt}"
-        return self.request("POST", path, json.dumps(camera))
-
-    def peak_rss_mb(self) -> float:
-        """VmHWM of the server process (Linux), in MiB."""
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-        return float("nan")
-
-    def wait_for_line(self, text: str, timeout: float = 10.0) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if any(text in line for line in self.lines):
-                return True
-            time.sleep(0.05)
-        return False
-
-    def stop(self, timeout: float = 30.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            raise AssertionError(f"nerdf-serve ignored SIGTERM: {self.lines[-5:]}") from None
-
-
 @pytest.fixture(scope="module")
 def server(model_path):
     # 8 clients share 2 render slots, so a request may wait for ~3 renders; a generous queue
@@ -124,24 +58,6 @@ def server(model_path):
     srv = Server(model_path, "--max-concurrency", "2", "--queue-timeout", "30")
     yield srv
     assert srv.stop() == 0, srv.lines[-5:]
-
-
-def _cameras(n: int = 4) -> list[dict]:
-    """n distinct request bodies: training-orbit poses, some with their own sizes."""
-    c2ws = orbit_c2ws()
-    out = []
-    for k in range(n):
-        cam = {"camera_to_world": c2ws[(3 * k) % len(c2ws)].tolist()}
-        if k % 2:
-            cam.update(width=40, height=24, fov_y=50.0)
-        out.append(cam)
-    return out
-
-
-def _error(body: bytes) -> str:
-    doc = json.loads(body)
-    assert set(doc) == {"error"}, doc
-    return doc["error"]
 
 
 def _decode_png(data: bytes, tmp_path: Path, name: str) -> np.ndarray:
@@ -171,21 +87,6 @@ def _raw(port: int, payload: bytes, timeout: float = 10.0) -> bytes:
 
 
 # --------------------------------------------------------------------------- load and failures
-
-
-def _big_frame(side: int) -> dict:
-    """A square frame with the default camera's pose and field of view."""
-    return {"width": side, "height": side}
-
-
-def _load_script():
-    """scripts/serve_load.py as a module (the load generator the benchmark command runs)."""
-    path = Path(__file__).resolve().parents[1] / "scripts" / "serve_load.py"
-    spec = importlib.util.spec_from_file_location("serve_load", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("serve_load", module)  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
 
 
 # --------------------------------------------------------------------------- startup
@@ -260,7 +161,7 @@ class TestEndpoints:
 
     def test_concurrent_renders_match_the_runtime(self, server, model, tmp_path):
         """200 renders, 8 at a time: no 5xx, each PNG identical to the runtime's own encoding."""
-        bodies = _cameras()
+        bodies = request_cameras()
         expected = []
         for body in bodies:
             cam = _parse(model, body)
@@ -300,7 +201,7 @@ class TestEndpoints:
                         reason="nerdf.runtime.cli_render not present")
     def test_render_matches_cli_render(self, server, model_path, tmp_path):
         """The server's PNG decodes to the pixels `nerdf-render` writes for the same camera."""
-        cam = _cameras()[1]
+        cam = request_cameras()[1]
         pose = tmp_path / "cam.json"
         pose.write_text(json.dumps(cam))
         out = tmp_path / "frames"
@@ -315,7 +216,7 @@ class TestEndpoints:
         assert data == (out / "frame_00000.png").read_bytes()
 
     def test_exr(self, server, model, tmp_path):
-        body = _cameras()[0]
+        body = request_cameras()[0]
         status, headers, data = server.render(body, "exr")
         assert status == 200 and headers["content-type"] == "image/x-exr"
         assert data[:4] == b"\x76\x2f\x31\x01"  # OpenEXR magic
@@ -374,7 +275,7 @@ class TestClientErrors:
         got, headers, data = server.request(method, path, body)
         assert got == status, data
         assert headers["content-type"] == "application/json"
-        message = _error(data)
+        message = error_message(data)
         for word in words:
             assert word in message, message
         if status == 405:
@@ -384,7 +285,7 @@ class TestClientErrors:
         big = json.dumps({"name": "x" * 70000})
         status, _, data = server.request("POST", "/render", big)
         assert status == 413
-        assert "--max-body" in _error(data)
+        assert "--max-body" in error_message(data)
 
     def test_malformed_http(self, server):
         reply = _raw(server.port, b"POST /render HTTP/1.1\r\nHost: x\r\n\r\n")
@@ -408,7 +309,7 @@ class TestLoadAndFailures:
         """One render slot, slow frames, several clients: the extra ones get 503 quickly."""
         srv = Server(model_path, "--max-concurrency", "1", "--queue-timeout", "0.05", "--quiet")
         try:
-            body = _big_frame(200)  # 40k rays: ~0.3 s here, far longer than the queue wait
+            body = big_frame(200)  # 40k rays: ~0.3 s here, far longer than the queue wait
             t0 = time.perf_counter()
             assert srv.render(body)[0] == 200
             single = time.perf_counter() - t0
@@ -426,10 +327,10 @@ class TestLoadAndFailures:
             for status, headers, data, seconds in results:
                 if status == 503:
                     assert headers["retry-after"] == "1"
-                    assert "busy" in _error(data)
+                    assert "busy" in error_message(data)
                     assert seconds < single + 2.0  # refused, not queued behind every render
             assert srv.request("GET", "/healthz")[0] == 200
-            assert srv.render(_cameras()[0])[0] == 200
+            assert srv.render(request_cameras()[0])[0] == 200
             print(f"\nnerdf-serve overload: statuses {statuses}, single render {single:.2f} s, "
                   f"server peak RSS {srv.peak_rss_mb():.0f} MiB")
         finally:
@@ -444,7 +345,7 @@ class TestLoadAndFailures:
         inside the 10 s queue timeout), no failed connection. Memory stays bounded: the resident set
         after the load is within 64 MiB of the one after warm-up, and the peak is under 1 GiB.
         """
-        load = _load_script()
+        load = load_serve_load()
         figures, plan, results = load.load_figures(model_path, n_requests=1000, concurrency=8)
         print(f"\nnerdf-serve issue-7 load: {json.dumps(figures)}")
         assert len(results) == len(plan) == 1000
@@ -462,7 +363,7 @@ class TestLoadAndFailures:
         """Clients that hang up during a large response do not take the server down."""
         srv = Server(model_path, "--max-concurrency", "2")
         try:
-            body = json.dumps(_big_frame(300)).encode()  # an EXR of ~1.5 MB
+            body = json.dumps(big_frame(300)).encode()  # an EXR of ~1.5 MB
             request = (b"POST /render?format=exr HTTP/1.1\r\nHost: x\r\nContent-Type: "
                        b"application/json\r\nContent-Length: " + str(len(body)).encode() +
                        b"\r\n\r\n" + body)
@@ -480,7 +381,7 @@ class TestLoadAndFailures:
                 sock.sendall(request)
             assert srv.wait_for_line("client disconnected", timeout=30), srv.lines[-5:]
             assert srv.request("GET", "/healthz")[0] == 200
-            status, _, data = srv.render(_cameras()[0])
+            status, _, data = srv.render(request_cameras()[0])
             assert status == 200 and data[:4] == b"\x89PNG"
             assert srv.proc.poll() is None
             assert not any("Traceback" in line for line in srv.lines), srv.lines
@@ -492,7 +393,7 @@ class TestLoadAndFailures:
         result = {}
 
         def slow():
-            result["r"] = srv.render(_big_frame(300))  # ~1 s here
+            result["r"] = srv.render(big_frame(300))  # ~1 s here
 
         thread = threading.Thread(target=slow)
         thread.start()
@@ -619,7 +520,7 @@ class TestHelpers:
             conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
             conn.request("POST", "/render", body=json.dumps({"width": 8, "height": 4}))
             resp = conn.getresponse()
-            assert resp.status == 400 and "no default camera" in _error(resp.read())
+            assert resp.status == 400 and "no default camera" in error_message(resp.read())
             conn.close()
             cam = {"camera_to_world": np.eye(4).tolist(), "fov_y": 60.0, "width": 8, "height": 4}
             conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)

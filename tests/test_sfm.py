@@ -86,7 +86,7 @@ def test_sfm_with_a_radial_lens_undistorts_through_colmap(scene, tmp_path):
 
 
 def test_pose_error_is_zero_for_a_similar_copy():
-    from test_datasets import forward_facing_poses, rotation
+    from helpers.poses import forward_facing_poses, rotation
 
     true = forward_facing_poses(8, np.random.default_rng(0))
     R, s, t = rotation([0.3, 1.0, -0.2], 1.1), 3.7, np.array([1.0, -2.0, 0.5])

@@ -13,7 +13,7 @@ import pytest
 
 from nerdf.bench import stability
 from nerdf.runtime.pose_stats import look_at_centre, pose_risk
-from conftest import TINY
+from helpers.builtin_scenes import TINY
 
 
 def _args(**kw):

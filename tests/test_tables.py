@@ -15,8 +15,9 @@ from nerdf.export.rays import parity_rays
 from nerdf.export.tables import compress_tables, quantize_columns, table_bytes, table_initializers
 from nerdf.runtime.model import NerdfModel
 
-from test_export import make_student, ndc_scene
-from test_teacher_features import textured_teacher, vm_student
+from helpers.scene_infos import ndc_scene
+from helpers.students import make_student, vm_student
+from helpers.teachers import textured_teacher
 
 
 @pytest.fixture(scope="module")

@@ -9,47 +9,23 @@ import json
 import numpy as np
 import pytest
 import torch
-from torch.nn import functional as F
 
 from nerdf.export import onnx_export as ox
 from nerdf.export.parity import PARITY_TOL
 from nerdf.export.rays import parity_rays
 from nerdf.export.trace import op_histogram
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
-from nerdf.train.cli_train import main as train_main
+from nerdf.app.cli_train import main as train_main
 from nerdf.train.distill import load_student
 from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.student import Student, StudentConfig
 from nerdf.train.teacher_features import (TeacherFieldGrid, check_vm_config,
                                           init_from_teacher, vm_config_from_teacher)
 
-from conftest import TINY as SCENE_TINY
-from test_export import TINY, ndc_scene
-
-TINY_GRID = {"res_init": [12, 10, 8], "res_final": [12, 10, 8], "n_density": [4, 2, 2],
-             "n_app": [6, 3, 3], "app_dim": 9, "mlp_width": 16, "n_samples": 32,
-             "occ_res": [8, 8, 8]}
-
-
-def textured_teacher(scene, seed: int = 0) -> GridTeacher:
-    """A tiny grid teacher with tables far from their init (as a trained one is)."""
-    teacher = GridTeacher(TINY_GRID, scene, seed=seed)
-    gen = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for p in teacher.grid_parameters():
-            p.add_(torch.randn(p.shape, generator=gen))
-    return teacher.eval()
-
-
-def vm_student(scene, teacher, seed: int = 0, res_scale: float = 1.0, **override) -> Student:
-    torch.manual_seed(seed)
-    cfg = StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
-                           "vm": vm_config_from_teacher(teacher, res_scale, "points"), **override})
-    student = Student(cfg, scene)
-    init_from_teacher(student.grid, teacher)
-    with torch.no_grad():
-        student.mlp.out.weight.mul_(8.0)   # outputs that vary (random init is nearly flat)
-    return student.eval()
+from helpers.builtin_scenes import TINY as SCENE_TINY
+from helpers.scene_infos import ndc_scene
+from helpers.students import TINY, vm_student
+from helpers.teachers import TINY_GRID, textured_teacher
 
 
 def teacher_features(teacher: GridTeacher, x_model: torch.Tensor) -> torch.Tensor:
@@ -396,7 +372,7 @@ class TestRoundTrip:
         assert ops.get("Gather", 0) > 0 and "Loop" not in ops
 
     def test_checkpoint_round_trip(self, tmp_path):
-        from test_export import write_checkpoint
+        from helpers.students import write_checkpoint
         scene = ndc_scene()
         student = vm_student(scene, textured_teacher(scene))
         path = write_checkpoint(tmp_path / "s.pt", student)

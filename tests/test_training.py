@@ -18,7 +18,7 @@ from nerdf.train.checkpoint import CheckpointError, load_checkpoint, save_checkp
 from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill, load_student
 from nerdf.train.student import StudentConfig
 
-from conftest import TINY
+from helpers.builtin_scenes import TINY
 
 SMALL = StudentConfig(depth=2, width=64, n_fourier=6, n_points=8, n_samples=32)
 

@@ -19,16 +19,8 @@ from nerdf.runtime.model import NerdfModel
 from nerdf.runtime.upsampling import HALO, bands, frame_rays, lowres_camera
 from nerdf.train.student import Student, StudentConfig
 from nerdf.train.upsampler import Upsampler, render_frame
-from test_export import ndc_scene
-
-SMALL = dict(depth=2, width=32, n_fourier=4, n_points=4, n_samples=16, pe_freqs=4, sh_degrees=2)
-
-
-def _frame_student(factor: int, seed: int = 0) -> Student:
-    torch.manual_seed(seed)
-    student = Student(StudentConfig(**SMALL, upsample=factor, upsample_channels=8), ndc_scene())
-    torch.nn.init.normal_(student.upsampler.conv3.weight, std=0.05)  # not the bilinear start
-    return student.eval()
+from helpers.scene_infos import ndc_scene
+from helpers.students import SMALL, frame_student
 
 
 class TestGeometry:
@@ -109,7 +101,7 @@ class TestUpsampler:
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    student = _frame_student(4)
+    student = frame_student(4)
     path = tmp_path_factory.mktemp("frame") / "frame.onnx"
     report = export_student(student, path, bench=False)
     return student, path, report
@@ -155,7 +147,7 @@ class TestFrameGraph:
             model.render_rays(np.zeros((4, 3)), np.ones((4, 3)))
 
     def test_int8_frame_graph_renders_close_to_fp32(self, tmp_path):
-        student = _frame_student(2, seed=1)
+        student = frame_student(2, seed=1)
         report = export_student(student, tmp_path / "f.onnx", bench=False, int8=True)
         assert report["int8"]["rgb_max_abs"] < 0.1
         fp32 = NerdfModel.open(tmp_path / "f.onnx")
@@ -170,7 +162,7 @@ class TestTrainUpsamplerCommand:
 
     def test_tiny_builtin_scene_end_to_end(self, tmp_path):
         from nerdf.export import cli as export_cli
-        from nerdf.train import cli_train
+        from nerdf.app import cli_train
 
         common = ["--cache", str(tmp_path / "cache"), "--scene-views", "6",
                   "--scene-size", "32x24"]
@@ -191,7 +183,7 @@ class TestTrainUpsamplerCommand:
 
     @pytest.mark.parametrize("flag,value", [("--upsample", "5"), ("--steps", "0")])
     def test_bad_options_exit_2_naming_the_flag(self, tmp_path, capsys, flag, value):
-        from nerdf.train import cli_train
+        from nerdf.app import cli_train
         code = cli_train.main(["upsampler", str(tmp_path / "missing.pt"), "--data",
                                "builtin:forward", "-o", str(tmp_path / "o.pt"), flag, value])
         assert code == 2 and flag in capsys.readouterr().err

@@ -11,9 +11,17 @@ import pytest
 
 from nerdf.runtime import video
 from nerdf.runtime.cli_render import main as render_main
-from test_render_cli import model_path, pose_file  # noqa: F401  (the module's model fixture)
+from helpers.pose_documents import pose_file
 
 av = pytest.importorskip("av")
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory) -> Path:
+    """The tiny exported NDC student that tests/test_render_cli.py renders too."""
+    from helpers.students import export_ndc_model
+
+    return export_ndc_model(tmp_path_factory.mktemp("model"))
 
 
 def decode(path: Path) -> tuple[list[np.ndarray], float, str]:

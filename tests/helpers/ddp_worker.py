@@ -10,7 +10,7 @@ import torch
 import torch.distributed as dist
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from conftest import TINY  # noqa: E402
+from helpers.builtin_scenes import TINY  # noqa: E402
 
 from nerdf.train.builtin import load_builtin  # noqa: E402
 from nerdf.train.batches import BankedBatches  # noqa: E402
