@@ -24,7 +24,9 @@ from nerdf.runtime.upsampling import HALO
 from nerdf.export.errors import ExportError
 from nerdf.export.rays import upsample_factor
 
+
 def as_scene(scene: SceneInfo | dict) -> SceneInfo:
+    """A SceneInfo, from itself or from its dict (metadata may carry either)."""
     return scene if isinstance(scene, SceneInfo) else SceneInfo.from_dict(scene)
 
 
@@ -54,6 +56,7 @@ def module_metadata(module: nn.Module, head: str) -> dict[str, Any]:
 
 
 def n_params(module: nn.Module) -> int:
+    """The module's parameter count (recorded as ``params``)."""
     return int(sum(p.numel() for p in module.parameters()))
 
 

@@ -29,7 +29,7 @@ from nerdf.export.rays import (PARITY_RAYS, graph_inputs, parity_rays, training_
                                upsample_factor)
 
 PARITY_TOL = 1e-4        # fp32 max |rgb_onnx - rgb_torch| allowed (DESIGN section 3)
-EVAL_CHUNK = 16384
+EVAL_CHUNK = 16384       # rays per onnxruntime / PyTorch call
 
 
 def cpu_session(model: str | Path | bytes, threads: int | None = None) -> ort.InferenceSession:

@@ -32,7 +32,7 @@ from nerdf.export.speed import PRECISION_TIMING_RAYS, time_rays
 from nerdf.export.tables import TABLE_LOSS_DB, TABLE_VS_FP32_DB, compress_tables
 from nerdf.export.trace import op_histogram
 
-PRECISIONS = ("fp32", "int8", "auto", "fp16")
+PRECISIONS = ("fp32", "int8", "auto", "fp16")   # what export_module's ``precision`` accepts
 # --precision auto: int8 ships only when it is faster here and loses at most this much PSNR.
 PRECISION_LOSS_DB = 0.3
 # Without images to score against, int8 must match the fp32 render this closely instead: extra

@@ -16,7 +16,7 @@ from nerdf.runtime.cameras import Camera, camera_rays, look_at, rays_for_pixels
 from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.upsampling import frame_rays
 
-PARITY_RAYS = 4096
+PARITY_RAYS = 4096       # random rays the parity check compares ONNX and PyTorch on
 # Frustum margin and origin jitter for the random parity rays: a little outside what the default
 # camera sees, so rays near the image border (and slightly beyond) are covered too.
 FRUSTUM_MARGIN = 0.1

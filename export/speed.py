@@ -22,8 +22,8 @@ from nerdf.export.parity import EVAL_CHUNK, cpu_session, run_session, run_torch
 from nerdf.export.rays import graph_inputs, scene_camera, upsample_factor
 from nerdf.export.trace import GraphOutputs
 
-BENCH_SIZE = (128, 96)
-PRECISION_TIMING_RAYS = 16384
+BENCH_SIZE = (128, 96)           # the frame benchmark renders (width, height)
+PRECISION_TIMING_RAYS = 16384    # rays time_rays (the precision choice) evaluates
 
 
 def time_rays(paths: dict[str, Path], scene: SceneInfo, n_rays: int = PRECISION_TIMING_RAYS,

@@ -33,7 +33,7 @@ from nerdf.runtime.upsampling import frame_rays
 from nerdf.export.errors import ExportError
 from nerdf.export.rays import parity_rays, scene_camera, upsample_factor
 
-TRACE_RAYS = 64
+TRACE_RAYS = 64          # example rays torch.onnx traces the module on (N stays dynamic)
 
 
 class GraphOutputs(nn.Module):
