@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from nerdf.bench.tables import markdown_table
+
 KS = (4, 8, 12, 16, 24)
 ENCODINGS = {  # paper Table 7 rows
     "(a) direction + origin": "origin,direction",
@@ -106,11 +108,12 @@ def markdown(ablations: dict[str, Any]) -> list[str]:
              f"teacher, steps ({rows[0]['steps'] if rows else '-'}), batch and seed; held-out "
              f"PSNR / SSIM in PyTorch float32. Δ is against the full NeRDF.", ""]
     for table, title in TABLE_TITLES.items():
-        lines += [f"### {title}", "", "| variant | PSNR dB | Δ dB | SSIM | depth abs rel |",
-                  "|---|---|---|---|---|"]
+        cells = []
         for r in (r for r in rows if r["table"] == table):
             delta = r["psnr"] - ref if ref is not None and r["psnr"] is not None else None
-            lines.append(f"| {r['name']} | {fmt(r['psnr'], '.2f')} | {fmt(delta, '+.2f')} | "
-                         f"{fmt(r['ssim'], '.3f')} | {fmt(r['depth_abs_rel'], '.3f')} |")
-        lines.append("")
+            cells.append([r["name"], fmt(r["psnr"], ".2f"), fmt(delta, "+.2f"),
+                          fmt(r["ssim"], ".3f"), fmt(r["depth_abs_rel"], ".3f")])
+        lines += [f"### {title}", "",
+                  *markdown_table(["variant", "PSNR dB", "Δ dB", "SSIM", "depth abs rel"], cells),
+                  ""]
     return lines

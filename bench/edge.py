@@ -43,6 +43,7 @@ import numpy as np
 from nerdf.bench.cli import parse_size
 from nerdf.bench.frontier import frame_factors
 from nerdf.bench.sweep import frame_rays, measure_fps
+from nerdf.bench.tables import markdown_table
 from nerdf.runtime import cpu
 from nerdf.runtime.cameras import Camera
 from nerdf.runtime.cli_common import (add_debug, add_output, add_threads, add_version, parse_wxh,
@@ -233,11 +234,11 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
 
 
 def format_table(result: dict) -> str:
-    lines = [f"| config | upsample | precision | PSNR (dB) | FPS at {result['frame']}, "
-             f"{result['threads']} threads |", "|---|---|---|---|---|"]
-    for key, p in sorted(result["points"].items(), key=lambda kv: kv[1]["fps"]):
-        lines.append(f"| {key} | {p['upsample']} | {p['precision']} | {p['psnr']:.2f} | "
-                     f"{p['fps']:.2f} |")
+    points = sorted(result["points"].items(), key=lambda kv: kv[1]["fps"])
+    lines = markdown_table(["config", "upsample", "precision", "PSNR (dB)",
+                            f"FPS at {result['frame']}, {result['threads']} threads"],
+                           [[key, p["upsample"], p["precision"], f"{p['psnr']:.2f}",
+                             f"{p['fps']:.2f}"] for key, p in points])
     r, u = result["ratios"], result["reuse"]
     lines.append(f"edge_fps {r['edge_fps']:.2f} ({r['edge_config']}, "
                  f"{r['edge_psnr_loss_db']:+.2f} dB below the reference; "

@@ -10,6 +10,7 @@ import numpy as np
 
 from nerdf.bench.methods import (NELF_PLANES_NAME, NERDF_PLANES_NAME, PAPER_METHODS, RATIO_KEYS,
                                  RIGHT_SIZE_TOL_DB, is_ok)
+from nerdf.bench.tables import markdown_table
 from nerdf.runtime.files import atomic_write, write_text_atomic
 
 
@@ -27,69 +28,89 @@ def _int(v) -> str:
 
 
 def write_markdown(path: Path, result: dict) -> None:
+    """bench.md: how the figures were measured, then one section per part of the result."""
+    lines = [f"# nerdf-bench: {result['scene']}", "", f"Command: `{result['command']}`", "",
+             _conditions(result), "",
+             "## Speed against accuracy", "", *_points_table(result),
+             "", "## Right-sized model", "", *_right_sized(result),
+             "", f"## Stage breakdown ({(result.get('stages') or {}).get('model', '-')}, "
+                 f"onnxruntime profiler)", "", *_stages(result.get("stages") or {}),
+             "", "## Precision and providers", "", *_precision(result),
+             "", "## Ratios", "", *_ratios(result),
+             "", "### Planes against the paper's encoding at equal size", "",
+             *_planes(result.get("planes_vs_paper") or []), ""]
+    write_text_atomic(path, "\n".join(lines))
+
+
+def _conditions(result: dict) -> str:
     s = result["settings"]
     w, h = s["size"]
-    lines = [f"# nerdf-bench: {result['scene']}", "",
-             f"Command: `{result['command']}`", "",
-             f"FPS: onnxruntime {result['machine']['onnxruntime']} CPU, {w}x{h} frames, "
-             f"{s['threads']} threads, best of {s['repeats']}, mean of {s['fps_frames']} held-out "
-             f"camera(s) resized to {w}x{h} (model time on the frame's rays; ray generation "
-             f"excluded). PSNR/SSIM: {result['eval']['views']} held-out view(s) at "
-             f"{result['eval']['size']}, rendered through onnxruntime. Distillation budget per "
-             f"model: {result['budget']}. Load average at start/end: "
-             f"{result['machine']['load_start']} / {result['machine']['load_end']}.", "",
-             "## Speed against accuracy", "",
-             "| method | size | depth | width | K | params | MB | FLOPs/ray | PSNR | SSIM | FPS "
-             "| encoding | note |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    return (f"FPS: onnxruntime {result['machine']['onnxruntime']} CPU, {w}x{h} frames, "
+            f"{s['threads']} threads, best of {s['repeats']}, mean of {s['fps_frames']} held-out "
+            f"camera(s) resized to {w}x{h} (model time on the frame's rays; ray generation "
+            f"excluded). PSNR/SSIM: {result['eval']['views']} held-out view(s) at "
+            f"{result['eval']['size']}, rendered through onnxruntime. Distillation budget per "
+            f"model: {result['budget']}. Load average at start/end: "
+            f"{result['machine']['load_start']} / {result['machine']['load_end']}.")
+
+
+def _points_table(result: dict) -> list[str]:
     right = result.get("right_sized") or {}
+    rows = []
     for p in result["points"]:
         note = [] if p["status"] == "ok" else [p["status"]]
         if p["method"] == "NeRDF" and p["size"] == right.get("size"):
             note.insert(0, "**right-sized**")
         if p.get("timing", {}).get("extrapolated"):
             note.append(f"timed on {p['timing']['rays_timed']} rays, extrapolated")
-        note_text = "; ".join(note).replace("|", "/")
-        lines.append(
-            f"| {p['method']} | {p['size']} | {fmt(p['depth'], 'd')} | {fmt(p['width'], 'd')} "
-            f"| {fmt(p['K'], 'd')} | {_int(p['params'])} | {fmt(p['mb'], '.2f')} "
-            f"| {_int(p['flops_per_ray'])} | {fmt(p['psnr'], '.2f')} | {fmt(p['ssim'], '.3f')} "
-            f"| {fmt(p['fps'], '.3g')} | {p.get('encoding') or '-'} | {note_text} |")
-    lines += ["", "## Right-sized model", ""]
-    if right:
-        ref = result.get("reference_point") or {}
-        lines.append(f"Cheapest NeRDF within {RIGHT_SIZE_TOL_DB} dB of the best NeRDF: "
-                     f"**{right['size']}** ({fmt(right['psnr'], '.2f')} dB, "
-                     f"{_int(right['flops_per_ray'])} FLOPs/ray, {fmt(right['fps'], '.3g')} FPS).")
-        if ref and is_ok(ref):
-            lines.append(f"Against the reference {ref['size']}: "
-                         f"{ref['flops_per_ray'] / right['flops_per_ray']:.2f}x fewer FLOPs, "
-                         f"{fmt(right['fps'] / ref['fps'], '.2f')}x the FPS, "
-                         f"{fmt(right['psnr'] - ref['psnr'], '+.2f')} dB.")
-    else:
-        lines.append("No NeRDF point was measured.")
-    st = result.get("stages") or {}
-    lines += ["", f"## Stage breakdown ({st.get('model', '-')}, onnxruntime profiler)", ""]
-    if st.get("stages"):
-        lines += ["| stage | ms per frame | share of kernel time |", "|---|---|---|"]
-        for name in ("encoding", "mlp", "rendering", "other"):
-            v = st["stages"][name]
-            lines.append(f"| {name} | {fmt(v['ms'], '.2f')} | {fmt(v['share'], '.1%')} |")
-        c = st["ceiling"]
-        lines += ["", f"Rule: {st['rule']}.", "",
-                  f"Kernels cover {fmt(st['kernel_vs_wall'], '.1%')} of the profiled frame's wall "
-                  f"time ({fmt(st['wall_ms'], '.1f')} ms, {st['rays']} rays, chunk {st['chunk']}).",
-                  f"FLOPs per ray: {_int(st.get('flops_per_ray'))} (MLP from the graph: "
-                  f"{_int(st['mlp_flops_per_ray'])}). MLP achieved "
-                  f"{fmt(st['mlp_gflops'], '.1f')} GFLOP/s; fp32 GEMM ceiling "
-                  f"[{c['rows']}, {c['width']}] x [{c['width']}, {c['width']}]: onnxruntime MatMul "
-                  f"{fmt(c['ort_matmul_gflops'], '.1f')} GFLOP/s, numpy "
-                  f"{fmt(c['numpy_gflops'], '.1f')} GFLOP/s (the ceiling used is onnxruntime's).",
-                  f"Same rays: onnxruntime {fmt(st.get('ort_seconds'), '.3f')} s, PyTorch eager "
-                  f"{fmt(st.get('torch_eager_seconds'), '.3f')} s."]
-    else:
-        lines.append(f"Not measured: {st.get('status', 'no reference model')}.")
-    lines += ["", "## Precision and providers", ""]
+        rows.append([p["method"], p["size"], fmt(p["depth"], "d"), fmt(p["width"], "d"),
+                     fmt(p["K"], "d"), _int(p["params"]), fmt(p["mb"], ".2f"),
+                     _int(p["flops_per_ray"]), fmt(p["psnr"], ".2f"), fmt(p["ssim"], ".3f"),
+                     fmt(p["fps"], ".3g"), p.get("encoding") or "-",
+                     "; ".join(note).replace("|", "/")])
+    return markdown_table(["method", "size", "depth", "width", "K", "params", "MB", "FLOPs/ray",
+                           "PSNR", "SSIM", "FPS", "encoding", "note"], rows)
+
+
+def _right_sized(result: dict) -> list[str]:
+    right = result.get("right_sized") or {}
+    if not right:
+        return ["No NeRDF point was measured."]
+    lines = [f"Cheapest NeRDF within {RIGHT_SIZE_TOL_DB} dB of the best NeRDF: "
+             f"**{right['size']}** ({fmt(right['psnr'], '.2f')} dB, "
+             f"{_int(right['flops_per_ray'])} FLOPs/ray, {fmt(right['fps'], '.3g')} FPS)."]
+    ref = result.get("reference_point") or {}
+    if ref and is_ok(ref):
+        lines.append(f"Against the reference {ref['size']}: "
+                     f"{ref['flops_per_ray'] / right['flops_per_ray']:.2f}x fewer FLOPs, "
+                     f"{fmt(right['fps'] / ref['fps'], '.2f')}x the FPS, "
+                     f"{fmt(right['psnr'] - ref['psnr'], '+.2f')} dB.")
+    return lines
+
+
+def _stages(st: dict) -> list[str]:
+    if not st.get("stages"):
+        return [f"Not measured: {st.get('status', 'no reference model')}."]
+    c = st["ceiling"]
+    return [*markdown_table(["stage", "ms per frame", "share of kernel time"],
+                            [[name, fmt(st["stages"][name]["ms"], ".2f"),
+                              fmt(st["stages"][name]["share"], ".1%")]
+                             for name in ("encoding", "mlp", "rendering", "other")]),
+            "", f"Rule: {st['rule']}.", "",
+            f"Kernels cover {fmt(st['kernel_vs_wall'], '.1%')} of the profiled frame's wall "
+            f"time ({fmt(st['wall_ms'], '.1f')} ms, {st['rays']} rays, chunk {st['chunk']}).",
+            f"FLOPs per ray: {_int(st.get('flops_per_ray'))} (MLP from the graph: "
+            f"{_int(st['mlp_flops_per_ray'])}). MLP achieved "
+            f"{fmt(st['mlp_gflops'], '.1f')} GFLOP/s; fp32 GEMM ceiling "
+            f"[{c['rows']}, {c['width']}] x [{c['width']}, {c['width']}]: onnxruntime MatMul "
+            f"{fmt(c['ort_matmul_gflops'], '.1f')} GFLOP/s, numpy "
+            f"{fmt(c['numpy_gflops'], '.1f')} GFLOP/s (the ceiling used is onnxruntime's).",
+            f"Same rays: onnxruntime {fmt(st.get('ort_seconds'), '.3f')} s, PyTorch eager "
+            f"{fmt(st.get('torch_eager_seconds'), '.3f')} s."]
+
+
+def _precision(result: dict) -> list[str]:
+    lines = []
     for name, v in result["precision"].items():
         if v.get("fps"):
             lines.append(f"- {name}: {fmt(v['fps'], '.3g')} FPS against fp32 "
@@ -97,28 +118,26 @@ def write_markdown(path: Path, result: dict) -> None:
                          f"against fp32 {fmt(v.get('psnr_fp32'), '.2f')} dB ({v['model']}).")
         else:
             lines.append(f"- {name}: {v.get('status', 'not measured')}.")
-    lines += ["", "## Ratios", "", "| ratio | value | how |", "|---|---|---|"]
-    for k in RATIO_KEYS:
-        lines.append(f"| {k} | {fmt(result['ratios'][k], '.3g')} | "
-                     f"{result['ratio_notes'][k].replace('|', '/')} |")
-    lines += ["", "### Planes against the paper's encoding at equal size", ""]
-    pairs = result.get("planes_vs_paper") or []
-    if pairs:
-        lines += ["| planes | paper | size | PSNR planes | PSNR paper | gain dB | FPS planes "
-                  "| FPS paper | FPS ratio | params ratio | MB ratio | FLOPs ratio |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-        for c in pairs:
-            lines.append(
-                f"| {c['method']} | {c['baseline']} | {c['size']} | {fmt(c['psnr'], '.2f')} "
-                f"| {fmt(c['psnr_baseline'], '.2f')} | {fmt(c['psnr_gain_db'], '+.2f')} "
-                f"| {fmt(c['fps'], '.3g')} | {fmt(c['fps_baseline'], '.3g')} "
-                f"| {fmt(c['fps_ratio'], '.2f')} | {fmt(c['params_ratio'], '.2f')} "
-                f"| {fmt(c['mb_ratio'], '.2f')} | {fmt(c['flops_ratio'], '.2f')} |")
-    else:
-        lines.append("Not measured (--no-planes, or no planes student was exported beside its "
-                     "baseline).")
-    lines.append("")
-    write_text_atomic(path, "\n".join(lines))
+    return lines
+
+
+def _ratios(result: dict) -> list[str]:
+    return markdown_table(["ratio", "value", "how"],
+                          [[k, fmt(result["ratios"][k], ".3g"),
+                            result["ratio_notes"][k].replace("|", "/")] for k in RATIO_KEYS])
+
+
+def _planes(pairs: list[dict]) -> list[str]:
+    if not pairs:
+        return ["Not measured (--no-planes, or no planes student was exported beside its "
+                "baseline)."]
+    return markdown_table(
+        ["planes", "paper", "size", "PSNR planes", "PSNR paper", "gain dB", "FPS planes",
+         "FPS paper", "FPS ratio", "params ratio", "MB ratio", "FLOPs ratio"],
+        [[c["method"], c["baseline"], c["size"], fmt(c["psnr"], ".2f"),
+          fmt(c["psnr_baseline"], ".2f"), fmt(c["psnr_gain_db"], "+.2f"), fmt(c["fps"], ".3g"),
+          fmt(c["fps_baseline"], ".3g"), fmt(c["fps_ratio"], ".2f"), fmt(c["params_ratio"], ".2f"),
+          fmt(c["mb_ratio"], ".2f"), fmt(c["flops_ratio"], ".2f")] for c in pairs])
 
 
 def _pareto(pts: list[dict]) -> list[dict]:

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nerdf.bench.tables import markdown_table
 from nerdf.runtime.files import write_text_atomic
 
 SETUPS = {
@@ -82,9 +83,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{row.get('grad_norm_max', float('nan')):8.3g}  clipped "
                           f"{row.get('clipped_steps', '-')}", file=sys.stderr, flush=True)
 
-    print("| scene | set-up | finished | PSNR dB (mean ± std) | largest grad norm | steps clipped |")
-    print("|---|---|---|---|---|---|")
-    summary = []
+    summary, table = [], []
     for rig in ("forward", "orbit"):
         for name in SETUPS:
             mine = [r for r in rows if r["scene"] == rig and r["setup"] == name]
@@ -100,11 +99,13 @@ def main(argv: list[str] | None = None) -> int:
             psnr = (f"{entry['psnr_mean']:.2f} ± {entry['psnr_std']:.2f}" if ps else "-")
             gmax = f"{entry['grad_norm_max']:.3g}" if ok else "-"
             clip = f"{entry['clipped_steps_mean']:.0f} / {args.steps}" if ok else "-"
-            print(f"| {rig} | {name} | {len(ok)}/{len(mine)} | {psnr} | {gmax} | {clip} |")
-    write_text_atomic(args.output, json.dumps({"command": " ".join(["python", "-m nerdf.bench.seed_study",
-                                                            *(argv or sys.argv[1:])]),
-                                       "steps": args.steps, "batch": args.batch,
-                                       "rows": rows, "summary": summary}, indent=2))
+            table.append([rig, name, f"{len(ok)}/{len(mine)}", psnr, gmax, clip])
+    print("\n".join(markdown_table(["scene", "set-up", "finished", "PSNR dB (mean ± std)",
+                                    "largest grad norm", "steps clipped"], table)))
+    command = " ".join(["python", "-m nerdf.bench.seed_study", *(argv or sys.argv[1:])])
+    write_text_atomic(args.output, json.dumps({"command": command, "steps": args.steps,
+                                               "batch": args.batch, "rows": rows,
+                                               "summary": summary}, indent=2))
     return 0
 
 

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from nerdf.bench.tables import markdown_table
 from nerdf.runtime.files import write_text_atomic
 
 HEADS = (("fourier", "NeRDF"), ("rgb", "NeLF"))
@@ -163,18 +164,18 @@ def _markdown(result: dict) -> str:
     lines = [f"# Training: held-out PSNR against CPU-minutes ({result['data']})", "",
              f"CPU: {m['cpu_model']} (flags: {', '.join(k for k, v in m['cpu_flags'].items() if v) or 'none of note'}), "
              f"{result['threads']} threads. Students D{result['student']['depth']} "
-             f"W{result['student']['width']}, grid {result['student']['grid']}.", "",
-             "| model | CPU-minutes | steps | held-out PSNR dB | SSIM | disparity error vs teacher |",
-             "|---|---|---|---|---|---|"]
+             f"W{result['student']['width']}, grid {result['student']['grid']}.", ""]
     t = s["teacher"]
-    lines.append(f"| teacher | {t['cpu_minutes']} | {t['curve'][-1]['step'] if t['curve'] else ''} "
-                 f"| {t['final_psnr']:.2f} | | |" if t["final_psnr"] is not None else
-                 f"| teacher | {t['cpu_minutes']} | | | | |")
+    rows = [["teacher", t["cpu_minutes"], t["curve"][-1]["step"] if t["curve"] else "",
+             f"{t['final_psnr']:.2f}", "", ""] if t["final_psnr"] is not None else
+            ["teacher", t["cpu_minutes"], "", "", "", ""]]
     for _, name in HEADS:
         r = s[name]
         disp = r["disparity_error_vs_teacher"]
-        lines.append(f"| {name} | +{r['cpu_minutes']} | {r['steps']} | {r['final_psnr']:.2f} | "
-                     f"{r['ssim']:.3f} | {'' if disp is None else f'{disp:.4f}'} |")
+        rows.append([name, f"+{r['cpu_minutes']}", r["steps"], f"{r['final_psnr']:.2f}",
+                     f"{r['ssim']:.3f}", "" if disp is None else f"{disp:.4f}"])
+    lines += markdown_table(["model", "CPU-minutes", "steps", "held-out PSNR dB", "SSIM",
+                             "disparity error vs teacher"], rows)
     return "\n".join(lines) + "\n"
 
 

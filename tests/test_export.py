@@ -11,7 +11,7 @@ import onnx
 import pytest
 import torch
 
-from helpers.poses import look_at
+from nerdf.runtime.cameras import look_at
 from helpers.scene_infos import H, W, Y_UP, bounded_scene, ndc_scene
 from helpers.students import TINY, make_student, write_checkpoint
 from nerdf.export import onnx_export as ox

@@ -1,5 +1,6 @@
 """Camera-to-world matrices for tests: rotations (about an axis, or from a quaternion), a pose
-from a rotation and a centre, look-at poses, and forward-facing and orbit rigs.
+from a rotation and a centre, and forward-facing and orbit rigs (their look-at poses come from
+runtime.cameras.look_at).
 
 Poses are OpenGL c2w [4, 4] (camera looks down its -z axis, y up), as the loaders return them.
 """
@@ -7,6 +8,8 @@ Poses are OpenGL c2w [4, 4] (camera looks down its -z axis, y up), as the loader
 from __future__ import annotations
 
 import numpy as np
+
+from nerdf.runtime.cameras import look_at
 
 
 def rotation(axis, angle: float) -> np.ndarray:
@@ -32,15 +35,6 @@ def pose(rot: np.ndarray, centre) -> np.ndarray:
     return out
 
 
-def look_at(centre, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """OpenGL c2w at ``centre`` looking at ``target``, ``up`` (default z) kept upright."""
-    back = np.asarray(centre, float) - np.asarray(target, float)
-    back /= np.linalg.norm(back)
-    right = np.cross(up, back)
-    right /= np.linalg.norm(right)
-    return pose(np.stack([right, np.cross(back, right), back], axis=1), centre)
-
-
 def forward_facing_poses(n: int, rng) -> np.ndarray:
     """[n, 4, 4] OpenGL c2w, all within ~10 degrees of a tilted common axis."""
     base = rotation([1.0, 2.0, 0.5], 0.7)
@@ -55,5 +49,6 @@ def forward_facing_poses(n: int, rng) -> np.ndarray:
 def orbit_poses(n: int, radius: float = 4.0) -> np.ndarray:
     """[n, 4, 4] cameras evenly on a circle of ``radius`` at z = 1, looking at the origin."""
     angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    return np.stack([look_at([radius * np.cos(a), radius * np.sin(a), 1.0], [0, 0, 0])
+    return np.stack([look_at([radius * np.cos(a), radius * np.sin(a), 1.0], np.zeros(3),
+                             np.array([0.0, 0.0, 1.0]))
                      for a in angles])

@@ -6,8 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from helpers.poses import look_at
-from nerdf.runtime.cameras import Camera
+from nerdf.runtime.cameras import Camera, look_at
 from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.pose_stats import pose_distribution
 
