@@ -20,9 +20,11 @@ FROM ${PYTHON_IMAGE} AS builder
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_INPUT=1
 WORKDIR /src
-# Only what the wheel is built from. train/, export/ and bench/ are packaged by pyproject but need torch,
-# which the image does not carry; their modules are present and not importable.
+# Only what the wheel is built from (every package-dir pyproject names). app/, train/, export/ and
+# bench/ are packaged by pyproject but need torch, which the image does not carry; their modules
+# are present and not importable.
 COPY pyproject.toml ./
+COPY app/ app/
 COPY runtime/ runtime/
 COPY train/ train/
 COPY export/ export/
