@@ -4,7 +4,7 @@
 Replays train/distill.py's step stage by stage with explicit timers (CPU ops are synchronous, so a
 perf_counter around each stage is exact):
 
-    rays      OVS poses + random pixels of them (BatchSource._pose / sample_rays)
+    rays      OVS poses + random pixels of them (TeacherStream._pose / sample_rays)
     teacher   teacher.render of the batch (no grad), strided to vdc_samples
     encoding  Student.encode (ray space + PE/SH), under autocast like the step
     mlp_fwd   Student.mlp (the GEMMs), under bf16 autocast when bf16
@@ -16,8 +16,9 @@ perf_counter around each stage is exact):
     clip      clip_grad_norm_ (the step takes the norm every step)
     optim     zero_grad + Adam.step (the distill.py optimiser: Adam(parameter_groups()))
 
-and also times the unsplit student step exactly as distill.py runs it (``student_step``: model
-forward, losses, one backward, clip, Adam) to check that splitting the backward costs nothing.
+and also times the unsplit student step exactly as distill.py runs it (``whole_step`` calls
+distill.distill_step: model forward, losses, one backward, clip, Adam) to check that splitting
+the backward costs nothing.
 Every configuration (threads x precision) gets its own student and optimiser and is run in turn
 inside each repetition, so all see the same machine load; medians over the repetitions.
 
@@ -50,24 +51,23 @@ from pathlib import Path
 import torch
 
 from nerdf.runtime import cpu
-from nerdf.train import compositing as comp
 from nerdf.train.device import bf16_is_fast
-from nerdf.train.distill import vdc_loss
+from nerdf.train.distill import DistillConfig, distill_step, vdc_loss
 from nerdf.train.student import Student, StudentConfig
 from nerdf.train.view_sampling import make_sampler, sample_rays
 
-# distill.py's defaults for what the step uses (DistillConfig).
-POSES_PER_BATCH, VDC_SAMPLES, VDC_WEIGHT, GRAD_CLIP = 16, 64, 0.1, 1.0
+# What the step uses (batch poses, VDC samples and weight, the clip): distillation's defaults.
+DISTILL = DistillConfig()
 
 STAGES = ("rays", "teacher", "encoding", "mlp_fwd", "decode", "vdc", "bwd_head", "bwd_mlp",
           "clip", "optim")
 STUDENT_STAGES = STAGES[2:]
 
-# What --variants proposed substitutes (each measured by this script: --alternatives times the
-# Adam and clip variants): Student.density_at through compositing.decode_at, Adam(fused=True)
-# (1.1 ms against 3.0 ms for the default per-parameter loop at D4 W256); clip_foreach saved
-# under 0.1 ms, so the clip is left as it is.
-PROPOSED = {"adam": "fused", "clip": {}}
+# What --variants proposed substitutes (measured by this script: --alternatives times the Adam
+# and clip variants): Adam(fused=True) (1.1 ms against 3.0 ms for the default per-parameter loop
+# at D4 W256), which distill.py has since adopted, as Student.density_at has the proposed
+# compositing.decode_at; clip_foreach saved under 0.1 ms, so the clip is left as it is.
+PROPOSED = {"adam": "fused"}
 
 
 def cpu_info() -> dict:
@@ -144,20 +144,11 @@ class Config:
         self.generator = torch.Generator().manual_seed(0)
         self.jitter = torch.Generator().manual_seed(7)
         self.teacher = teacher
-        self.clip_kw = PROPOSED["clip"] if variant == "proposed" else {}
-
-    def density_at(self, coeffs, s):
-        """Student.density_at, or with the proposal comp.decode_at in place of the broadcast sum."""
-        st = self.student
-        if self.variant != "proposed":
-            return st.density_at(coeffs, s)
-        raw = comp.decode_at(coeffs[:, 0], s, st.config.n_fourier)
-        return comp.density_activation(raw, st.config.density_activation)
 
     def batch(self, timer: Timer | None) -> dict:
         """distill.py's batch (OVS poses, rays, teacher render, strided to the VDC samples), with
         ray sampling and the teacher's render timed apart."""
-        n_poses = max(1, min(POSES_PER_BATCH, self.rays))
+        n_poses = max(1, min(DISTILL.poses_per_batch, self.rays))
         counts = [self.rays // n_poses + (i < self.rays % n_poses) for i in range(n_poses)]
         parts = [sample_rays(self.sampler.template, self.sampler.sample(self.generator), n,
                              self.generator) for n in counts]
@@ -167,7 +158,7 @@ class Config:
             timer.lap("rays")
         with torch.no_grad():
             target = self.teacher.render(rays_o, rays_d)
-        stride = max(1, target.s.shape[1] // VDC_SAMPLES)
+        stride = max(1, target.s.shape[1] // DISTILL.vdc_samples)
         batch = {"rays_o": rays_o, "rays_d": rays_d, "rgb": target.rgb.float(),
                  "s": target.s[:, ::stride].float(), "sigma": target.sigma_s[:, ::stride].float()}
         if timer:
@@ -187,8 +178,8 @@ class Config:
                 out = st.render_coefficients(coeffs, o, d, d_s)
         rgb_loss = torch.mean((out["rgb"].float() - batch["rgb"]) ** 2)
         timer.lap("decode")
-        sigma = self.density_at(coeffs, batch["s"])
-        loss = rgb_loss + VDC_WEIGHT * vdc_loss(sigma, batch["sigma"])
+        sigma = st.density_at(coeffs, batch["s"])
+        loss = rgb_loss + DISTILL.vdc_weight * vdc_loss(sigma, batch["sigma"])
         if not torch.isfinite(loss):
             raise RuntimeError("non-finite loss in the benchmark")
         timer.lap("vdc")
@@ -197,27 +188,17 @@ class Config:
         timer.lap("bwd_head")
         raw.backward(g_raw)
         timer.lap("bwd_mlp")
-        norm = float(torch.nn.utils.clip_grad_norm_(st.parameters(), GRAD_CLIP, **self.clip_kw))
+        norm = float(torch.nn.utils.clip_grad_norm_(st.parameters(), DISTILL.grad_clip))
         timer.lap("clip")
         opt.step()
         timer.lap("optim")
         return norm
 
     def whole_step(self, batch: dict) -> float:
-        """The student part of distill.py's loop body, unsplit. Returns milliseconds."""
-        st, opt = self.student, self.optimiser
+        """distill.py's step (distill.distill_step), unsplit. Returns milliseconds."""
         t0 = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            out = st(batch["rays_o"], batch["rays_d"], jitter=True, generator=self.jitter)
-        rgb_loss = torch.mean((out["rgb"].float() - batch["rgb"]) ** 2)
-        sigma = self.density_at(out["coeffs"], batch["s"])
-        loss = rgb_loss + VDC_WEIGHT * vdc_loss(sigma, batch["sigma"])
-        if not torch.isfinite(loss):
-            raise RuntimeError("non-finite loss in the benchmark")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        float(torch.nn.utils.clip_grad_norm_(st.parameters(), GRAD_CLIP, **self.clip_kw))
-        opt.step()
+        distill_step(self.student, self.student, self.optimiser, batch, DISTILL,
+                     jitter=self.jitter, use_bf16=self.bf16)
         return (time.perf_counter() - t0) * 1000.0
 
 
@@ -306,10 +287,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="another StudentConfig field (repeatable), e.g. --set n_fourier=8")
     p.add_argument("--adam", default="default", choices=("default", "loop", "foreach", "fused"),
-                   help="Adam implementation (default: what distill.py builds)")
+                   help="Adam implementation (default: torch's default; distill.py builds fused)")
     p.add_argument("--variants", default="current",
                    help="current | proposed | current,proposed (interleaved): 'proposed' swaps in "
-                        "the recommended density_at / Adam / clip (PROPOSED in this file)")
+                        "the recommended Adam (PROPOSED in this file)")
     p.add_argument("--teacher", default="builtin:forward",
                    help="builtin:forward | builtin:orbit | a grid/nerf teacher checkpoint")
     p.add_argument("--data", default=None, help="dataset of a --teacher checkpoint (its cameras)")

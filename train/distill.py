@@ -153,6 +153,65 @@ def _rig(scene: SceneInfo) -> str:
     return "forward" if scene.kind == "ndc" else "orbit"
 
 
+class NonFiniteLoss(TrainingError):
+    """A step's loss was NaN or infinite; raised before the backward, so the weights are as the
+    previous step left them."""
+
+    def __init__(self, value: float) -> None:
+        super().__init__(f"loss became {value}")
+        self.value = value
+
+
+@dataclass
+class StepResult:
+    """What one distillation step leaves for the loop's bookkeeping."""
+
+    loss: torch.Tensor        # the total loss (colour + VDC)
+    rgb_loss: torch.Tensor    # the colour MSE alone (the progress bar's PSNR)
+    ray_error: torch.Tensor   # [B] each ray's colour error (hard-ray mining's priority)
+    grad_norm: float          # the gradient's norm before clipping (nan/inf when it is not finite)
+
+
+def grad_norm(student: Student, grad_clip: float) -> float:
+    """The gradient's norm, clipped to ``grad_clip`` when that is > 0.
+
+    The norm is taken every step (clipping or not) so the metrics can show whether the clip is
+    doing anything: grad_norm_max and clipped_steps.
+    """
+    if grad_clip > 0:
+        return float(torch.nn.utils.clip_grad_norm_(student.parameters(), grad_clip))
+    return float(torch.linalg.vector_norm(torch.stack(
+        [torch.linalg.vector_norm(p.grad) for p in student.parameters() if p.grad is not None])))
+
+
+def distill_step(model: torch.nn.Module, student: Student, optimiser: torch.optim.Optimizer,
+                 batch: dict, cfg: DistillConfig, *, jitter: torch.Generator, use_bf16: bool,
+                 photos: bool = False) -> StepResult:
+    """One optimisation step on one batch (tensors on the student's device).
+
+    The student (``model``: itself, or its DistributedDataParallel wrapper) renders the batch's
+    rays with jittered samples; loss = colour MSE + vdc_weight x VDC at the teacher's sample
+    positions (fourier head only, and not on ``photos``: real pixels carry no teacher density);
+    backward, the gradient norm (clipped by grad_clip), Adam. Raises NonFiniteLoss before the
+    backward when the loss is not finite. The learning rate is the caller's to set.
+    """
+    with torch.autocast(batch["rays_o"].device.type, dtype=torch.bfloat16, enabled=use_bf16):
+        out = model(batch["rays_o"], batch["rays_d"], jitter=True, generator=jitter)
+    ray_error = ((out["rgb"].float() - batch["rgb"]) ** 2).mean(dim=-1)   # [B]
+    rgb_loss = ray_error.mean()
+    loss = rgb_loss
+    if student.config.head == "fourier" and cfg.vdc_weight > 0 and not photos:
+        sigma = student.density_at(out["coeffs"], batch["s"])
+        loss = loss + cfg.vdc_weight * vdc_loss(sigma, batch["sigma"])
+    if not torch.isfinite(loss):
+        raise NonFiniteLoss(loss.item())
+    optimiser.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = grad_norm(student, cfg.grad_clip)
+    optimiser.step()
+    return StepResult(loss, rgb_loss, ray_error, norm)
+
+
 def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
             student_config: StudentConfig, cfg: DistillConfig, out_path: str | Path,
             resume: bool = False, dist: Dist = Dist(), progress: Callable | None = None,
@@ -173,12 +232,7 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         (the metrics dictionary written next to the checkpoint, the trained student of this rank).
     """
     out_path = Path(out_path)
-    if cfg.steps is None and not cfg.minutes:
-        raise ValueError("distillation needs a budget: steps or minutes")
-    if not 0.0 <= cfg.finetune < 1.0:
-        raise ValueError(f"finetune must be in [0, 1), got {cfg.finetune}")
-    if cfg.finetune > 0 and train_images is None:
-        raise ValueError("finetune > 0 needs the training images (train_images)")
+    _check_request(cfg, train_images)
     check_writable(out_path)  # an unwritable -o fails now, not at the first checkpoint
     device = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
@@ -198,22 +252,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     step, elapsed_before, cpu_before, history = 0, 0.0, 0.0, []
 
     if resume and out_path.exists():
-        ckpt = load_checkpoint(out_path, kind="student")
-        if StudentConfig.from_dict(ckpt["model"]) != student_config:
-            raise TrainingError(f"{out_path}: --resume with a different student configuration "
-                                f"(checkpoint has {ckpt['model']})")
-        student.load_state_dict(ckpt["state_dict"])
-        optimiser.load_state_dict(ckpt["optimizer"])
-        # "train_state": the key of checkpoints written before build_checkpoint
-        run_state = ckpt.get("train") or ckpt["train_state"]
-        step, elapsed_before = int(ckpt["step"]), float(run_state["elapsed"])
-        cpu_before = float(run_state.get("cpu_elapsed", 0.0))
-        history = list(ckpt["metrics"].get("history", []))
-        source.load_state(ckpt["rng"]["source"], log)
-        jitter.set_state(ckpt["rng"]["jitter"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        if pixels is not None and ckpt["rng"].get("pixels") is not None:
-            pixels.generator.set_state(ckpt["rng"]["pixels"])
+        step, elapsed_before, cpu_before, history = _restore(
+            out_path, student, optimiser, source, jitter, pixels, log)
         log(f"resuming {out_path} from step {step} ({elapsed_before:.0f} s already trained)")
 
     model = DistributedDataParallel(student) if dist.enabled else student
@@ -273,42 +313,27 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
                 batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 for group in optimiser.param_groups:
                     group["lr"] = learning_rate(cfg, step, progress_frac) * group.get("lr_scale", 1.0)
-                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
-                    out = model(batch["rays_o"], batch["rays_d"], jitter=True, generator=jitter)
-                ray_error = ((out["rgb"].float() - batch["rgb"]) ** 2).mean(dim=-1)   # [B]
-                rgb_loss = ray_error.mean()
-                loss = rgb_loss
-                if student_config.head == "fourier" and cfg.vdc_weight > 0 and not photos:
-                    sigma = student.density_at(out["coeffs"], batch["s"])
-                    loss = loss + cfg.vdc_weight * vdc_loss(sigma, batch["sigma"])
-                if not torch.isfinite(loss):
-                    raise TrainingError(f"loss became {loss.item()} at step {step}; stopping. The last good "
-                                        f"checkpoint {out_path} (if any) is left as it was")
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                # The norm is taken every step (clipping or not) so the metrics can show whether the
-                # clip is doing anything: grad_norm_max and clipped_steps.
-                if cfg.grad_clip > 0:
-                    norm = float(torch.nn.utils.clip_grad_norm_(student.parameters(), cfg.grad_clip))
-                else:
-                    norm = float(torch.linalg.vector_norm(torch.stack(
-                        [torch.linalg.vector_norm(p.grad) for p in student.parameters()
-                         if p.grad is not None])))
+                try:
+                    result = distill_step(model, student, optimiser, batch, cfg, jitter=jitter,
+                                          use_bf16=use_bf16, photos=photos)
+                except NonFiniteLoss as err:
+                    raise TrainingError(f"loss became {err.value} at step {step}; stopping. The last "
+                                        f"good checkpoint {out_path} (if any) is left as it was") from None
+                norm = result.grad_norm
                 if math.isfinite(norm):
                     grad_max = max(grad_max, norm)
                 else:
                     bad_grads += 1
                 clipped += int(cfg.grad_clip > 0 and norm > cfg.grad_clip)
-                optimiser.step()
                 if slots is not None:
-                    source.bank.record_errors(slots, ray_error)   # hard-ray mining's priority
+                    source.bank.record_errors(slots, result.ray_error)   # hard-ray mining's priority
                 step += 1
-                last_loss = float(loss.detach())
+                last_loss = float(result.loss.detach())
                 step_times.append(time.monotonic() - t0)
                 if progress and (step % 10 == 0 or step == 1):
                     rate = len(step_times[-50:]) / max(sum(step_times[-50:]), 1e-9)
-                    progress(step, total, {"loss": f"{last_loss:.4f}",
-                                           "psnr": f"{-10 * math.log10(max(float(rgb_loss.detach()), 1e-10)):.2f}",
+                    psnr = -10 * math.log10(max(float(result.rgb_loss.detach()), 1e-10))
+                    progress(step, total, {"loss": f"{last_loss:.4f}", "psnr": f"{psnr:.2f}",
                                            "it/s": f"{rate:.1f}"})
                 if cfg.eval_every and step % cfg.eval_every == 0 and dist.is_main:
                     ev = score(cfg.eval_views)
@@ -325,10 +350,8 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     train_seconds, train_cpu_seconds = elapsed(), cpu_elapsed()
     if teacher_psnr is not None:
         teacher_score = {"psnr": float(teacher_psnr)}
-    elif dist.is_main and cfg.score_teacher:
-        teacher_score = teacher_held_out(teacher, held_out)
     else:
-        teacher_score = {}
+        teacher_score = teacher_held_out(teacher, held_out) if dist.is_main and cfg.score_teacher else {}
     # The teacher's depth maps: how close the student's rendered geometry is to what it learns
     # from (real captures have no ground-truth depth).
     final = score(None, teacher_score.pop("depth_maps", None)) if dist.is_main else {}
@@ -361,6 +384,38 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     if dist.is_main:
         write_json(out_path.with_name(out_path.name + ".metrics.json"), metrics)
     return metrics, student.cpu()   # callers export or score it on the CPU
+
+
+def _check_request(cfg: DistillConfig, train_images) -> None:
+    """ValueError for a distillation that cannot run: no budget, or a fine-tune without images."""
+    if cfg.steps is None and not cfg.minutes:
+        raise ValueError("distillation needs a budget: steps or minutes")
+    if not 0.0 <= cfg.finetune < 1.0:
+        raise ValueError(f"finetune must be in [0, 1), got {cfg.finetune}")
+    if cfg.finetune > 0 and train_images is None:
+        raise ValueError("finetune > 0 needs the training images (train_images)")
+
+
+def _restore(out_path: Path, student: Student, optimiser: torch.optim.Optimizer,
+             source: BankedBatches, jitter: torch.Generator, pixels: PixelBatches | None,
+             log: Callable[[str], None]) -> tuple[int, float, float, list]:
+    """Load a checkpoint of this run (--resume) into the student, optimiser and every random
+    generator. Returns (step, wall seconds trained, CPU seconds trained, evaluation history)."""
+    ckpt = load_checkpoint(out_path, kind="student")
+    if StudentConfig.from_dict(ckpt["model"]) != student.config:
+        raise TrainingError(f"{out_path}: --resume with a different student configuration "
+                            f"(checkpoint has {ckpt['model']})")
+    student.load_state_dict(ckpt["state_dict"])
+    optimiser.load_state_dict(ckpt["optimizer"])
+    # "train_state": the key of checkpoints written before build_checkpoint
+    run_state = ckpt.get("train") or ckpt["train_state"]
+    source.load_state(ckpt["rng"]["source"], log)
+    jitter.set_state(ckpt["rng"]["jitter"])
+    torch.set_rng_state(ckpt["rng"]["torch"])
+    if pixels is not None and ckpt["rng"].get("pixels") is not None:
+        pixels.generator.set_state(ckpt["rng"]["pixels"])
+    return (int(ckpt["step"]), float(run_state["elapsed"]),
+            float(run_state.get("cpu_elapsed", 0.0)), list(ckpt["metrics"].get("history", [])))
 
 
 @torch.no_grad()
