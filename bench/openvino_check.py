@@ -18,6 +18,7 @@ import numpy as np
 import onnxruntime as ort
 
 from nerdf.runtime import cpu
+from nerdf.runtime.files import write_text_atomic
 
 FP32 = os.environ.get("NERDF_FP32", "scene.onnx")
 INT8 = os.environ.get("NERDF_INT8", "scene.int8.onnx")
@@ -155,8 +156,7 @@ def main():
         res["loadavg_end"] = os.getloadavg()
     except OSError:
         pass
-    with open(out_path, "w") as f:
-        json.dump(res, f, indent=1)
+    write_text_atomic(out_path, json.dumps(res, indent=1))
     for name, v in res["variants"].items():
         if "error" in v:
             print(f"{name:18s} ERROR {v['error']}")
