@@ -6,6 +6,11 @@
                 [--max-per-address 32] [--header-timeout 5] [--quiet]
 
 Endpoints
+    GET  /                        the viewer page (runtime/viewer.py, runtime/web/): orbit, pan
+                                  and dolly inside the training poses, play the camera path,
+                                  depth; frames from POST /render?session=. It and its files
+                                  (/viewer.js, /viewer.css, /viewer.json: viewer_document) are
+                                  sent with the cross-origin isolation headers (COOP, COEP).
     GET  /healthz                 200 {"status": "ok", "model_probe": {...}} (the probe at open)
     GET  /info                    the model's metadata as JSON (no absolute paths) plus a
                                   "server" section (limits, providers, formats)
@@ -77,6 +82,8 @@ from .cli_common import add_version, run_command
 from .http_server import (ConnectionLimits, EventLoopHTTPServer, HTTPError, Request, Response,
                           json_bytes, stderr_log)
 from .model import PARALLEL_CHOICES, ModelOutputError
+from .viewer import (DOCUMENT_PATH, ISOLATION_HEADERS, PAGE_FILES, document_bytes,
+                     page_file)
 
 PROG = "nerdf-serve"
 FORMATS = {"png": "image/png", "exr": "image/x-exr"}
@@ -84,7 +91,9 @@ DRAIN_LIMIT = 1 << 20         # an over-limit body up to this size is read and d
 #                               client sees the 413 instead of a connection reset
 QUERY_KEYS = ("format", "pose_frame", "session")   # POST /render's query parameters
 MAX_SESSIONS = 8              # render sessions (reuse along a path) kept, least recent dropped
-ENDPOINTS = {"/healthz": ("GET", "HEAD"), "/info": ("GET", "HEAD"), "/render": ("POST",)}
+ENDPOINTS = {"/healthz": ("GET", "HEAD"), "/info": ("GET", "HEAD"), "/render": ("POST",),
+             # the viewer page (runtime/viewer.py): GET / and its files, and what it reads
+             **{p: ("GET", "HEAD") for p in (*PAGE_FILES, DOCUMENT_PATH)}}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -387,12 +396,12 @@ class NerdfApp:
         parts = urlsplit(target)
         allowed = ENDPOINTS.get(parts.path)
         if allowed is None:
-            raise HTTPError(404, f"no such endpoint {parts.path[:100]!r} (endpoints: GET /healthz, "
-                                 f"GET /info, POST /render)")
+            raise HTTPError(404, f"no such endpoint {parts.path[:100]!r} (endpoints: GET / (the "
+                                 f"viewer), GET /healthz, GET /info, POST /render)")
         if method not in allowed:
             raise HTTPError(405, f"{method} is not allowed on {parts.path} "
                                  f"(use {' or '.join(allowed)})", {"Allow": ", ".join(allowed)})
-        if parts.path != "/render" and parts.query:
+        if parts.path not in ("/render", *PAGE_FILES) and parts.query:  # the page: ?w=&h=...
             raise HTTPError(400, f"{parts.path} takes no query parameters")
         return parts.path, parts.query
 
@@ -406,6 +415,10 @@ class NerdfApp:
             return Response(200, json_bytes(service.health()))
         if path == "/info":
             return Response(200, service.info_body)
+        if path in PAGE_FILES:
+            return Response(200, *page_file(path), dict(ISOLATION_HEADERS))
+        if path == DOCUMENT_PATH:
+            return Response(200, document_bytes(service.model), headers=dict(ISOLATION_HEADERS))
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype and ctype != "application/json":
             raise HTTPError(415, f"Content-Type {ctype[:60]!r} is not accepted: POST /render "
