@@ -2,7 +2,7 @@
 
     nerdf-export checkpoint.pt [-o scene.onnx] [--int8] [--precision fp32|int8|auto|fp16]
                  [--opset 17] [--data DATA]
-                 [--max-views 4] [--no-bench] [--json] [--debug]
+                 [--max-views 4] [--no-bench] [--web DIR] [--json] [--debug]
 
 Students (fourier or rgb head) and NeRF teachers (head "nerf") export. With --data, the held-out
 (test) views of that dataset are checked for parity too, and --int8 reports the PSNR the
@@ -59,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the model's name in the Triton repository (default: the output's stem)")
     p.add_argument("--triton-kind", choices=["cpu", "gpu"], default="cpu",
                    help="Triton instance kind (KIND_CPU or KIND_GPU; default cpu)")
+    p.add_argument("--web", metavar="DIR",
+                   help="also write a static web bundle into DIR: the viewer page rendering the "
+                        "graph in the browser with onnxruntime-web (export/web_bundle.py; host it "
+                        "with python -m nerdf.runtime.viewer DIR)")
     p.add_argument("--data", help="dataset folder (or builtin:forward|orbit) whose test views are "
                    "checked for parity and score the int8 copy")
     p.add_argument("--max-views", type=int, default=DEFAULT_MAX_VIEWS,
@@ -204,6 +208,10 @@ def _export(args: argparse.Namespace) -> int:
     check_writable(out)  # an unwritable folder fails before the export's minutes of work
     if args.triton_name and not args.triton:
         raise ValueError("--triton-name goes with --triton REPO")
+    if args.web:   # the download and the folder fail before the export's minutes of work
+        from nerdf.export.web_bundle import check_folder, ort_web_tarball
+        check_folder(Path(args.web))
+        ort_web_tarball()
     module, kind = load_exportable(checkpoint)
     check_finite_weights(module, checkpoint)
     if hasattr(getattr(module, "grid", None), "export_gridsample"):
@@ -222,7 +230,13 @@ def _export(args: argparse.Namespace) -> int:
         folder = write_repository(out, args.triton, args.triton_name,
                                   "KIND_GPU" if args.triton_kind == "gpu" else "KIND_CPU")
         report["triton"] = str(folder)
-    emit(json.dumps(report, indent=1) if args.json else format_report(report))
+    text = None
+    if args.web:
+        from nerdf.export import web_bundle
+        report["web"] = web_bundle.write_bundle(out, args.web)
+        text = web_bundle.format_report(report["web"])
+    emit(json.dumps(report, indent=1) if args.json else
+         "\n".join(filter(None, [format_report(report), text])))
     return 0
 
 

@@ -123,7 +123,7 @@ def refusal(metadata: dict[str, Any]) -> str | None:
     return None
 
 
-def _check_folder(folder: Path) -> None:
+def check_folder(folder: Path) -> None:
     """The bundle's folder: new, empty, or an earlier bundle (overwritten); anything else is
     refused so that --web never mixes its files into someone's folder."""
     if folder.exists() and not folder.is_dir():
@@ -152,7 +152,7 @@ def write_bundle(model_path: str | Path, folder: str | Path, cache: Path | None 
     from nerdf.runtime.viewer import WEB_DIR, document_bytes
 
     model_path, folder = Path(model_path), Path(folder)
-    _check_folder(folder)
+    check_folder(folder)
     model = NerdfModel.open(model_path, threads=1)
     why = refusal(model.metadata)
     if why:
