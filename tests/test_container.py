@@ -309,6 +309,7 @@ def test_runtime_install_as_in_the_image(dockerfile, tmp_path):
                     reason="podman and buildah are not installed (apt-get install podman buildah "
                            "debootstrap); scripts/container_check.sh builds and runs the image "
                            "for real where they are (BENCHMARKS.md, issue 16)")
+@pytest.mark.slow  # builds the image: 83 s before it failed offline at debootstrap
 def test_image_builds_and_serves_for_real(tmp_path):
     """scripts/container_check.sh: podman builds the Dockerfile, nerdf-serve runs from the
     image's ENTRYPOINT, its HEALTHCHECK passes and /render gives nerdf-render's bytes."""

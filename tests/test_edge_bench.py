@@ -13,6 +13,9 @@ from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 from helpers.builtin_scenes import TINY as SCENE_TINY
 from helpers.teachers import textured_teacher
 
+# Slow lane: the edge bench on a capture took 15 s.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture()
 def grid_teacher_file(tmp_path, tiny_forward):

@@ -105,6 +105,7 @@ def _render(pose: Path, model: Path, out: Path, *extra: str) -> list[str]:
 # --------------------------------------------------------------------------- the tests, a class per behaviour
 
 
+@pytest.mark.slow  # subprocesses that train: 5 s each
 class TestTrainFaults:
     """nerdf-train on a full disk or an unwritable folder: the earlier checkpoint survives."""
 
@@ -130,6 +131,7 @@ class TestTrainFaults:
         assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
 
 
+@pytest.mark.slow  # subprocesses that export: 5-7 s each
 class TestExportFaults:
     """nerdf-export on a full disk or an unwritable folder: the earlier model survives."""
 
@@ -151,6 +153,7 @@ class TestExportFaults:
         assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
 
 
+@pytest.mark.slow  # subprocesses: 2-3 s each
 class TestRenderFaults:
     """nerdf-render on a full disk or an unwritable folder: earlier frames survive."""
 
@@ -179,6 +182,7 @@ class TestRenderFaults:
         assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
 
 
+@pytest.mark.slow  # subprocesses: 2-3 s each
 class TestDataFaults:
     """nerdf-data make-path on a full disk or an unwritable folder."""
 
@@ -243,6 +247,7 @@ class TestAtomicWriters:
         assert json.loads((tmp_path / "c.pt.metrics.json").read_text()) == {"psnr": 1.0}
 
 
+@pytest.mark.slow  # subprocesses, one full-disk scene: 4-13 s each
 class TestMakeSceneAllOrNothing:
     """nerdf-data make-scene on a full disk: no partial scene folder, an earlier scene kept."""
 

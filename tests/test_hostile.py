@@ -44,6 +44,7 @@ def nan_model(tmp_path_factory, model_path) -> Path:
     return path
 
 
+@pytest.mark.slow  # flood loads against a server: 4-8 s each
 class TestFloodsCannotStarveTheServer:
     """Idle floods, slow senders and an over-cap address while clients render."""
 

@@ -7,6 +7,10 @@ import sys
 
 import pytest
 
+# Slow lane: each pipeline run is a subprocess that trains (4-6 s each, 30 s here).
+pytestmark = pytest.mark.slow
+
+
 def run_main_job(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     """``nerdf-pipeline ARGS`` in a fresh interpreter, output captured."""
     return subprocess.run([sys.executable, "-m", "nerdf.app.main_job", *args],

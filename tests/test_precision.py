@@ -58,6 +58,7 @@ class TestCpuRecord:
         assert cpu.missing_for({"amx": True}) == []
 
 
+@pytest.mark.slow  # measures int8 against fp32 exports: 3-5 s each
 class TestPrecisionChoice:
     """--precision auto and int8: what ships and what the file records."""
 

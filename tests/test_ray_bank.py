@@ -175,6 +175,7 @@ def distil(tiny_forward, out, steps, resume=False, teacher=None, progress=None, 
                    resume=resume, progress=progress)
 
 
+@pytest.mark.slow  # interrupted and resumed training: 4 s
 class TestInterruptAndResume:
     """A run stopped by SIGTERM checkpoints its step, stops the worker, resumes exactly."""
 
@@ -272,6 +273,7 @@ class TestWorkerStops:
         assert not teacher_threads()
 
 
+@pytest.mark.slow  # two training runs: 24 s
 class TestBankBeatsReplayedCache:
     """At equal steps the bank beats a small cache of replayed rays."""
 

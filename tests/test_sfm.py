@@ -19,6 +19,9 @@ from nerdf.runtime.capture_files import read_llff  # noqa: E402
 from nerdf.train.datasets import load_dataset  # noqa: E402
 from nerdf.train.sfm import SfmError, photos_to_dataset, pose_error  # noqa: E402
 
+# Slow lane: the SfM fixture alone took 120 s on the 2-core machine.
+pytestmark = pytest.mark.slow
+
 # Stated tolerances after the similarity alignment. COLMAP is not bit-deterministic across thread
 # schedules: on 2 threads the focal landed 0.05-6.4% off over runs (a forward rig's small baseline
 # leaves it loosely determined), and a 6.1% run failed CI. The tests therefore pose on one thread,

@@ -98,6 +98,7 @@ class TestExceptions:
             ss.parse_ladder(text)
 
 
+@pytest.mark.slow  # trains the chosen size: 25 s
 class TestCliSizeAuto:
     """nerdf-train --size auto records its search and trains the size it chose."""
 
@@ -123,6 +124,7 @@ class TestCliSizeAuto:
         assert metrics["steps"] == 30
 
 
+@pytest.mark.slow  # trains the chosen encoding: 20 s
 class TestEncodingSearch:
     """--search-encoding: fewer path points and octaves where they cost less than --max-loss."""
 

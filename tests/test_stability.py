@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from nerdf.bench import stability
+from nerdf.bench import stability, stability_cases, stability_summary, stability_views
 from nerdf.runtime.pose_stats import look_at_centre, pose_risk
 from helpers.builtin_scenes import TINY
 
@@ -44,7 +44,7 @@ class TestSmoke:
         assert data["summary"]["sparse-5"]["n_train"] == 5
         for case, s in data["summary"].items():
             assert s["seeds"] == 2
-            assert set(s["methods"]) == set(stability.METHOD_ORDER) - (
+            assert set(s["methods"]) == set(stability_cases.METHOD_ORDER) - (
                 set() if case != "sparse-5" else {"NeRDF (exact teacher)", "NeLF (exact teacher)"}), case
             for m, e in s["methods"].items():
                 assert e["psnr"]["n"] == 2 and math.isfinite(e["psnr"]["mean"]), (case, m)
@@ -53,7 +53,7 @@ class TestSmoke:
         fwd = data["summary"]["forward"]["methods"]
         for m, e in fwd.items():
             # every region of the analytic scene is visible in the tiny held-out views
-            assert set(e["regions"]) == set(stability.REGIONS), m
+            assert set(e["regions"]) == set(stability_cases.REGIONS), m
             assert [c["factor"] for c in e["extrapolation"]] == [0.0, 1.0, 2.0]
             risks = [c["pose_risk"]["mean"] for c in e["extrapolation"]]
             assert risks[0] < 0.05 and risks[0] < risks[1] < risks[2], (m, risks)
@@ -66,7 +66,7 @@ class TestSmoke:
         # and orbit; every one of them finished with a finite loss
         assert all(t["runs"] == (4 if k in exact else 6) == t["finite"] for k, t in ts.items()), ts
         assert data["non_finite_views"] == 0
-        assert len(data["failures"]) == len(stability.METHOD_ORDER)
+        assert len(data["failures"]) == len(stability_cases.METHOD_ORDER)
 
         md = (out / "stability.md").read_text()
         for heading in ("## Where each method fails", "## Cases", "## Regions", "## View extrapolation",
@@ -92,6 +92,7 @@ class TestSmoke:
 # --------------------------------------------------------------------------- exceptions
 
 
+@pytest.mark.slow  # a subprocess per bad option: 4 s each
 class TestExceptions:
     """Bad options are one-line errors; --resume refuses another settings' journal."""
 
@@ -114,11 +115,11 @@ class TestExceptions:
         journal = tmp_path / "runs.jsonl"
         journal.write_text(json.dumps({"settings": {"seeds": 9}, "run": {"case": "forward",
                                                                          "seed": 0}}) + "\n")
-        with pytest.raises(stability.StabilityError, match="other settings"):
-            stability._read_journal(journal, stability.stability_settings(_args()))
+        with pytest.raises(stability_cases.StabilityError, match="other settings"):
+            stability._read_journal(journal, stability_cases.stability_settings(_args()))
         # a line cut short by a kill is skipped, not an error
         journal.write_text('{"settings": {"see')
-        assert stability._read_journal(journal, stability.stability_settings(_args())) == {}
+        assert stability._read_journal(journal, stability_cases.stability_settings(_args())) == {}
 
 
 # --------------------------------------------------------------------------- ground truth
@@ -132,11 +133,11 @@ class TestExactGroundTruth:
         view's image (to 8-bit quantisation), so extrapolated cameras get true ground truth."""
         dataset, analytic = tiny_forward
         cams, images = dataset.subset("test")
-        views = stability.exact_views(analytic, cams[:2], n_samples=TINY["n_samples"])
+        views = stability_views.exact_views(analytic, cams[:2], n_samples=TINY["n_samples"])
         for v, img in zip(views, images[:2]):
             assert v["rgb"].shape == img.shape
             assert np.abs(v["rgb"] - img).max() <= 1.0 / 255 + 1e-4
-            assert set(v["masks"]) == set(stability.REGIONS)
+            assert set(v["masks"]) == set(stability_cases.REGIONS)
             assert all(m.dtype == bool and m.shape == img.shape[:2] for m in v["masks"].values())
 
 
@@ -149,7 +150,7 @@ class TestExtrapolatedCameras:
 
         dataset = attach_pose_distribution(dataset)
         train, _ = dataset.subset("train")
-        cams = stability.extrapolation_cameras(train, [0.0, 1.0, 2.0], train[0], n_directions=4)
+        cams = stability_views.extrapolation_cameras(train, [0.0, 1.0, 2.0], train[0], n_directions=4)
         assert [c["factor"] for c in cams] == [0.0] + [1.0] * 4 + [2.0] * 4
         centre = cams[0]["camera"].c2w[:3, 3]
         np.testing.assert_allclose(centre, np.mean([c.c2w[:3, 3] for c in train], 0), atol=1e-9)
@@ -181,11 +182,11 @@ class TestRiskAtDrop:
     """The pose risk at the 3 dB drop is interpolated, or reported as never reached."""
 
     def test_risk_at_drop_interpolates_between_factors(self):
-        c = stability.risk_at_drop(_curve([(0, 0.0, 0.0), (1, 1.0, 1.0), (2, 2.0, 5.0)]))
+        c = stability_summary.risk_at_drop(_curve([(0, 0.0, 0.0), (1, 1.0, 1.0), (2, 2.0, 5.0)]))
         assert c["pose_risk"] == pytest.approx(1.5) and c["factor"] == pytest.approx(1.5)
 
     def test_risk_at_drop_says_when_never_reached(self):
-        c = stability.risk_at_drop(_curve([(0, 0.0, 0.0), (1, 1.0, 0.5), (2, 2.0, 1.0)]))
+        c = stability_summary.risk_at_drop(_curve([(0, 0.0, 0.0), (1, 1.0, 0.5), (2, 2.0, 1.0)]))
         assert c["pose_risk"] is None and c["max_drop_db"] == 1.0 and c["at_risk"] == 2.0
 
 
@@ -197,19 +198,19 @@ class TestSeedAggregation:
             row = {"finite": True, "psnr": value, "ssim": 0.5, "regions": {"thin": value - 4}}
             return {"case": "forward", "seed": seed, "n_train": 8, "training": {},
                     "eval": {"NeRDF": {"test": [row, dict(row)]}}}
-        s = stability.summarise([run(0, 20.0), run(1, 22.0)], [0.0])
+        s = stability_summary.summarise([run(0, 20.0), run(1, 22.0)], [0.0])
         e = s["forward"]["methods"]["NeRDF"]
         assert e["psnr"] == {"mean": 21.0, "std": 1.0, "n": 2}
         assert e["regions"]["thin"]["mean"] == 17.0
-        lines = stability.failures(s, {})
+        lines = stability_summary.failures(s, {})
         assert "thin regions" in lines[0] and "-4.0 dB" in lines[0]
 
     def test_non_finite_renders_are_counted_not_scored(self):
         gt = np.zeros((4, 4, 3), np.float32)
         bad = gt.copy()
         bad[0, 0, 0] = np.nan
-        assert stability.score_view(bad, gt, None) == {"finite": False}
-        assert stability.score_view(gt + 0.1, gt, None)["psnr"] == pytest.approx(20.0)
+        assert stability_views.score_view(bad, gt, None) == {"finite": False}
+        assert stability_views.score_view(gt + 0.1, gt, None)["psnr"] == pytest.approx(20.0)
 
 
 class TestFailures:
@@ -220,7 +221,7 @@ class TestFailures:
             return {"psnr": {"mean": v, "std": 0.0, "n": 1}, "regions": {}}
         s = {"forward": {"n_train": 8, "methods": {"teacher": entry(20.0), "NeLF": entry(19.8)}},
              "orbit": {"n_train": 8, "methods": {"teacher": entry(18.0), "NeLF": entry(15.0)}}}
-        teacher, nelf = stability.failures(s, {})
+        teacher, nelf = stability_summary.failures(s, {})
         assert "nothing measured here loses 3 dB" in teacher
         assert "orbit (15.00 dB, -4.8 dB against forward)" in nelf
         assert "distilling orbit (3.0 dB below its teacher)" in nelf

@@ -400,6 +400,7 @@ def _student_on_tiny_forward(tmp_path, tiny_forward, scene_cache, *flags) -> tup
     return code, teacher
 
 
+@pytest.mark.slow  # trains and exports: 27 s
 class TestCommandLine:
     """nerdf-train student --grid vm copies a teacher checkpoint; nerdf-export ships it."""
 

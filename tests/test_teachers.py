@@ -197,6 +197,7 @@ def synthetic():
     return _synthetic_dataset()
 
 
+@pytest.mark.slow  # trains a grid teacher: 4 s
 class TestGridTeacherTraining:
     """Training raises the grid teacher's test PSNR; the saved one evaluates the same."""
 
@@ -283,6 +284,7 @@ class TestGridRendering:
         assert float(distortion_loss(w, s)) == pytest.approx(float(expected), rel=1e-12)
 
 
+@pytest.mark.slow  # kills and resumes teacher training: 4 s
 class TestResume:
     """A killed run resumes to the same weights; a new step budget replaces the old."""
 

@@ -37,6 +37,7 @@ def run(tiny_forward, out, steps, **kw):
     return distill(teacher, cams, held_out(dataset), dataset.scene, SMALL, cfg, out)[0]
 
 
+@pytest.mark.slow  # distils to a PSNR gain: 11 s
 class TestDistillationLearns:
     """Distillation raises held-out PSNR and records gradient norms and clipping."""
 

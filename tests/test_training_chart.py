@@ -6,9 +6,13 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from nerdf.bench.cli import main as bench_main
 from nerdf.runtime.images import read_image
+
+# Slow lane: two end-to-end training runs, 20-26 s each.
+pytestmark = pytest.mark.slow
 
 
 class TestTrainingChart:
