@@ -13,8 +13,14 @@ What bounds a client
 - ``header_timeout`` seconds from accept to the end of the request head, ``body_timeout`` for
   the body once the head is in, ``write_timeout`` for a slow reader to take the answer: a
   connection past its deadline gets 408 (or nothing, while answering) and is closed.
-- ``max_header_bytes`` for the request line and headers together (431 past it).
-Every response closes its connection ("Connection: close"). Shutdown (``shutdown()``) stops
+- ``max_header_bytes`` for the request line and headers together (414 when the request line
+  alone is past it, 431 otherwise).
+Every response closes its connection ("Connection: close"). An error answer (4xx, 5xx, the
+canned 503s included) is a lingering close: the answer is written, our side shut for writing,
+and the client's input read and discarded until it closes, for at most ``linger_timeout``
+seconds and ``linger_bytes`` bytes. Closing a socket with unread input makes the kernel send a
+reset, and a client still sending (a 200 kB request line, a body over the limit) would then see
+ECONNRESET instead of its status. Shutdown (``shutdown()``) stops
 accepting, hangs up on connections still waiting for their request, lets the requests in
 progress finish, then ``serve_forever`` returns.
 
@@ -37,6 +43,8 @@ from typing import Any, Awaitable, Callable
 
 KNOWN_METHODS = ("GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "TRACE", "CONNECT")
 _DISCONNECTS = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError)
+MAX_LINGERING_REFUSALS = 256   # connections refused by the caps that may linger at once: they
+#                                are not counted as open, so a flood of them is bounded here
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +58,8 @@ class ConnectionLimits:
     body_timeout: float = 10.0        # seconds from the end of the head to the end of the body
     write_timeout: float = 30.0       # seconds for a slow reader to take the whole answer
     max_header_bytes: int = 16384     # request line and headers together
+    linger_timeout: float = 2.0       # seconds an error answer's connection is drained, at most
+    linger_bytes: int = 1 << 20       # bytes of client input drained then, at most
 
 
 class HTTPError(Exception):
@@ -205,6 +215,7 @@ class EventLoopHTTPServer:
                       "disconnects": 0, "open": 0, "peak_open": 0}
         self._per_address: dict[str, int] = {}
         self._waiting: set[asyncio.StreamWriter] = set()   # connected, no request head yet
+        self._lingering: set[asyncio.StreamWriter] = set()  # answered, draining before close
         self._busy: set[asyncio.Task] = set()               # requests being answered
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -241,6 +252,8 @@ class EventLoopHTTPServer:
             server.close()
             for writer in list(self._waiting):   # no request yet: nobody is owed an answer
                 writer.transport.abort()
+            for writer in list(self._lingering):  # answered already
+                writer.transport.abort()
             if self._busy:
                 await asyncio.gather(*self._busy, return_exceptions=True)
             self._stopped.set()
@@ -253,12 +266,12 @@ class EventLoopHTTPServer:
         total = self.stats["open"]
         if total >= self.limits.max_connections:
             self.stats["refused_total"] += 1
-            await self._refuse(writer, "too many connections; retry later")
+            await self._refuse(reader, writer, "too many connections; retry later")
             return
         if self._per_address.get(peer, 0) >= self.limits.max_per_address:
             self.stats["refused_per_address"] += 1
-            await self._refuse(writer, f"too many connections from {peer} (at most "
-                                       f"{self.limits.max_per_address}); retry later")
+            await self._refuse(reader, writer, f"too many connections from {peer} (at most "
+                                               f"{self.limits.max_per_address}); retry later")
             return
         self._per_address[peer] = self._per_address.get(peer, 0) + 1
         self.stats["open"] += 1
@@ -278,11 +291,37 @@ class EventLoopHTTPServer:
                 self._per_address.pop(peer, None)
             writer.close()
 
-    async def _refuse(self, writer: asyncio.StreamWriter, message: str) -> None:
+    async def _refuse(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                      message: str) -> None:
+        """A canned 503 without reading the request, then a lingering close while fewer than
+        MAX_LINGERING_REFUSALS do so (past that, a plain close: the flood is the client's)."""
         writer.write(canned(503, message, {"Retry-After": "1"}))
         with contextlib.suppress(Exception):
             await asyncio.wait_for(writer.drain(), 1.0)
+            if len(self._lingering) < MAX_LINGERING_REFUSALS:
+                await self._linger(reader, writer)
         writer.close()
+
+    async def _linger(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """After an error answer: shut our side for writing, then read and discard the client's
+        input until it closes, within the linger limits (the module docstring says why)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.limits.linger_timeout
+        left = self.limits.linger_bytes
+        self._lingering.add(writer)
+        try:
+            if writer.can_write_eof():
+                writer.write_eof()
+            while left > 0 and loop.time() < deadline:
+                chunk = await asyncio.wait_for(reader.read(min(65536, left)),
+                                               deadline - loop.time())
+                if not chunk:
+                    break
+                left -= len(chunk)
+        except (asyncio.TimeoutError, OSError, RuntimeError):
+            pass   # past the deadline, or the client is gone: close now
+        finally:
+            self._lingering.discard(writer)
 
     async def _serve_one(self, reader, writer, peer: str, task) -> None:
         t0 = time.perf_counter()
@@ -293,15 +332,14 @@ class EventLoopHTTPServer:
         except asyncio.TimeoutError:
             self.stats["header_timeouts"] += 1
             self._waiting.discard(writer)
-            await self._write(writer, error_response(HTTPError(
+            await self._answer(reader, writer, error_response(HTTPError(
                 408, f"the request head did not arrive within {self.limits.header_timeout:g} "
-                     f"s")), peer, label, t0, head_only=False)
+                     f"s")), peer, label, t0)
             return
         except asyncio.LimitOverrunError:
             self._waiting.discard(writer)
-            await self._write(writer, error_response(HTTPError(
-                431, f"request line and headers exceed {self.limits.max_header_bytes} bytes")),
-                peer, label, t0)
+            await self._answer(reader, writer, error_response(
+                await self._oversized_head(reader)), peer, label, t0)
             return
         except (asyncio.IncompleteReadError, *_DISCONNECTS):
             return  # closed before a whole request: nobody to answer
@@ -318,23 +356,43 @@ class EventLoopHTTPServer:
         except _DISCONNECTS:
             self._disconnected(peer, label)
             return
-        await self._write(writer, response, peer, label, t0, head_only=method == "HEAD")
+        self._busy.discard(task)   # answered below: shutdown need not wait for the linger
+        await self._answer(reader, writer, response, peer, label, t0,
+                           head_only=method == "HEAD")
+
+    async def _oversized_head(self, reader: asyncio.StreamReader) -> HTTPError:
+        """414 when the request line alone is over max_header_bytes, 431 when the headers
+        are. The bytes already buffered tell which; reading them starts the drain."""
+        limit = self.limits.max_header_bytes
+        buffered = await reader.read(limit + 4)   # in the buffer already: returns at once
+        if b"\r\n" not in buffered[:limit + 2]:
+            return HTTPError(414, f"the request line exceeds {limit} bytes")
+        return HTTPError(431, f"request line and headers exceed {limit} bytes")
+
+    async def _answer(self, reader, writer, response: Response, peer: str, label: str,
+                      t0: float, head_only: bool = False) -> None:
+        """Write the response; an error answer then lingers (the module docstring says why)."""
+        if await self._write(writer, response, peer, label, t0, head_only) and \
+                response.status >= 400:
+            await self._linger(reader, writer)
 
     async def _write(self, writer, response: Response, peer: str, label: str, t0: float,
-                     head_only: bool = False) -> None:
+                     head_only: bool = False) -> bool:
+        """-> whether the whole response was written (False: the client went away)."""
         data = _head(response) + (b"" if head_only else response.body)
         try:
             writer.write(data)
             await asyncio.wait_for(writer.drain(), self.limits.write_timeout)
         except (asyncio.TimeoutError, *_DISCONNECTS):
             self._disconnected(peer, label)
-            return
+            return False
         if self.log is not None:
             extra = (f" render={response.headers['X-Nerdf-Render-Ms']}ms"
                      if "X-Nerdf-Render-Ms" in response.headers else "")
             self.log(f"{peer} [{time.strftime('%d/%b/%Y %H:%M:%S')}] \"{label}\" "
                      f"{response.status} {len(response.body)}B "
                      f"{1000.0 * (time.perf_counter() - t0):.1f}ms{extra}")
+        return True
 
     def _disconnected(self, peer: str, label: str) -> None:
         self.stats["disconnects"] += 1

@@ -64,6 +64,7 @@ SIGTERM / SIGINT stop accepting connections, let in-flight requests finish, and 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -91,6 +92,10 @@ DRAIN_LIMIT = 1 << 20         # an over-limit body up to this size is read and d
 #                               client sees the 413 instead of a connection reset
 QUERY_KEYS = ("format", "pose_frame", "session")   # POST /render's query parameters
 MAX_SESSIONS = 8              # render sessions (reuse along a path) kept, least recent dropped
+BAND_PIXELS = 16384           # a larger frame renders in bands of about this many pixels, and
+#                               between two its slot may pass to a lighter address's request
+#                               (runtime/fair_share.py): a small frame then waits for one band
+#                               (two of the model's chunks), not for a whole large frame
 ENDPOINTS = {"/healthz": ("GET", "HEAD"), "/info": ("GET", "HEAD"), "/render": ("POST",),
              # the viewer page (runtime/viewer.py): GET / and its files, and what it reads
              **{p: ("GET", "HEAD") for p in (*PAGE_FILES, DOCUMENT_PATH)}}
@@ -229,11 +234,26 @@ def _scene_field(scene: Any, key: str) -> Any:
 # --------------------------------------------------------------------------- the service
 
 
+@dataclasses.dataclass
+class RenderJob:
+    """One checked POST /render: the camera in the model's frame, the output format, the session
+    and the headers known before rendering; ``pixels`` is what it costs (runtime/fair_share.py)."""
+
+    cam: Any
+    fmt: str
+    session: str | None
+    headers: dict[str, str]
+
+    @property
+    def pixels(self) -> int:
+        return int(self.cam.width) * int(self.cam.height)
+
+
 class RenderService:
-    """Everything a request needs apart from HTTP: the model, the limits and the render slots.
+    """Everything a request needs apart from HTTP: the model, the limits and the renders.
 
     Thread-safe: onnxruntime sessions accept concurrent run() calls, and the counters are guarded
-    by a lock.
+    by a lock. Who may render when (the render slots and their queue) is NerdfApp's admission.
     """
 
     def __init__(self, model: Any, limits: Limits, model_name: str = "model.onnx") -> None:
@@ -245,7 +265,6 @@ class RenderService:
         self.limits = limits
         self._encode_png, self._encode_exr = encode_png, encode_exr
         self._parse_camera = parse_camera_dict
-        self._slots = threading.BoundedSemaphore(limits.max_concurrency)
         self._lock = threading.Lock()
         self.stats = {"requests": 0, "renders": 0, "busy": 0, "disconnects": 0, "errors": 0}
         self._sessions: dict[str, tuple[Any, threading.Lock]] = {}
@@ -317,10 +336,14 @@ class RenderService:
                 "model_probe": probe}
 
     def render(self, body: bytes, query: str) -> tuple[bytes, str, dict[str, str]]:
-        """POST /render: request body and query -> (image bytes, content type, extra headers).
+        """POST /render without admission: request body and query -> (image bytes, content
+        type, extra headers). HTTPError for every client mistake."""
+        return self.run(self.prepare(body, query))
 
-        Raises HTTPError for every client mistake and for "all render slots are busy" (503).
-        """
+    def prepare(self, body: bytes, query: str) -> RenderJob:
+        """The checks of POST /render before any render: query, JSON body, camera, pose frame,
+        frame size (HTTPError 400 / 413), and the pose-risk headers. Cheap: NerdfApp runs it on
+        the event loop, so the frame's cost is known at admission."""
         fmt, frame, session = parse_render_query(query)
         if frame == "capture" and self.world_from_file is None:
             raise HTTPError(400, "pose_frame=capture needs the model's scene.world_from_file, "
@@ -345,30 +368,55 @@ class RenderService:
                 headers["X-Nerdf-Pose-Risk-Level"] = self._risk_level(risk)
             except ValueError:  # a pose the statistics cannot score: render it, say nothing
                 pass
+        return RenderJob(cam, fmt, session, headers)
 
-        if not self._slots.acquire(timeout=self.limits.queue_timeout):
-            self.count("busy")
-            raise HTTPError(503, f"all {self.limits.max_concurrency} render slots are busy; "
-                                 f"retry later", {"Retry-After": "1"})
-        try:
-            t0 = time.perf_counter()
-            if session is None:
-                out = self.model.render_camera(cam)
-            else:
-                out, evaluated = self._render_in_session(session, cam)
-                headers["X-Nerdf-Evaluated-Fraction"] = f"{evaluated:.4f}"
-            render_ms = 1000.0 * (time.perf_counter() - t0)
-            # Encoding stays inside the slot: it is CPU work proportional to the frame, too.
-            if fmt == "png":
-                data = self._encode_png(out["rgb"])
-            else:
-                data = self._encode_exr(out["rgb"], depth=out.get("depth"),
-                                        opacity=out.get("opacity"))
-        finally:
-            self._slots.release()
+    def run(self, job: RenderJob) -> tuple[bytes, str, dict[str, str]]:
+        """Render and encode a prepared job in one piece -> (image bytes, content type,
+        headers). The caller holds a render slot."""
+        return self.finish(job, [self.render_band(job)])
+
+    def bands(self, job: RenderJob) -> list[RenderJob]:
+        """The job as bands of whole rows of about BAND_PIXELS pixels each ([job] itself when
+        small, in a session, or a frame model, whose bands need a halo). A band is the same
+        camera with its principal point moved up by the band's first row, so its rays, hence
+        its pixels, are the whole frame's (tested)."""
+        cam = job.cam
+        if job.session is not None or getattr(self.model, "upsample", 1) > 1 or \
+                job.pixels <= BAND_PIXELS:
+            return [job]
+        rows = max(1, BAND_PIXELS // cam.width)
+        return [dataclasses.replace(job, cam=dataclasses.replace(
+                    cam, cy=cam.cy - r0, height=min(cam.height, r0 + rows) - r0))
+                for r0 in range(0, cam.height, rows)]
+
+    def render_band(self, job: RenderJob) -> tuple[dict, float | None, float]:
+        """Render a job or one of its bands -> (outputs, evaluated fraction in a session or
+        None, milliseconds). The caller holds a render slot."""
+        t0 = time.perf_counter()
+        evaluated = None
+        if job.session is None:
+            out = self.model.render_camera(job.cam)
+        else:
+            out, evaluated = self._render_in_session(job.session, job.cam)
+        return out, evaluated, 1000.0 * (time.perf_counter() - t0)
+
+    def finish(self, job: RenderJob, parts: list[tuple[dict, float | None, float]]
+               ) -> tuple[bytes, str, dict[str, str]]:
+        """The rendered bands joined and encoded -> (image bytes, content type, headers).
+        The caller holds a render slot: encoding is CPU work proportional to the frame, too."""
+        out = parts[0][0] if len(parts) == 1 else {
+            key: np.concatenate([part[0][key] for part in parts], axis=0) for key in parts[0][0]}
+        headers = dict(job.headers)
+        if parts[0][1] is not None:
+            headers["X-Nerdf-Evaluated-Fraction"] = f"{parts[0][1]:.4f}"
+        if job.fmt == "png":
+            data = self._encode_png(out["rgb"])
+        else:
+            data = self._encode_exr(out["rgb"], depth=out.get("depth"),
+                                    opacity=out.get("opacity"))
         self.count("renders")
-        headers["X-Nerdf-Render-Ms"] = f"{render_ms:.2f}"
-        return data, FORMATS[fmt], headers
+        headers["X-Nerdf-Render-Ms"] = f"{sum(part[2] for part in parts):.2f}"
+        return data, FORMATS[job.fmt], headers
 
 
 # --------------------------------------------------------------------------- HTTP
@@ -377,18 +425,20 @@ class RenderService:
 class NerdfApp:
     """Routing and limits of nerdf-serve's three endpoints over a RenderService: /healthz and
     /info are answered on the event loop at once; /render reads its body (within --max-body and
-    the body deadline) and renders in a bounded pool of threads."""
+    the body deadline), is checked on the loop, waits for a render slot shared fairly between
+    client addresses (runtime/fair_share.py) and renders in a pool of one thread a slot."""
 
     def __init__(self, service: RenderService) -> None:
         import concurrent.futures
 
+        from .fair_share import FairShare
+
         self.service = service
         limits = service.limits
-        # Renders in progress plus those waiting for a slot: past this a request is refused
-        # before it takes a thread (the service's own slots bound the renders themselves).
-        self.max_pending = limits.max_concurrency + limits.max_queue
-        self._pending = 0
-        self.pool = concurrent.futures.ThreadPoolExecutor(self.max_pending,
+        # The slots and their queue; only the event loop touches it (no locks).
+        self.fair = FairShare(limits.max_concurrency, limits.max_queue)
+        self._wakeup = None   # the loop's timer for a slot held for a quiet address
+        self.pool = concurrent.futures.ThreadPoolExecutor(limits.max_concurrency,
                                                           thread_name_prefix="render")
 
     def _route(self, method: str, target: str) -> tuple[str, str]:
@@ -425,28 +475,105 @@ class NerdfApp:
                                  f"takes a camera as application/json")
         limit = service.limits.max_body
         body = await request.read_body(limit, max(DRAIN_LIMIT, 4 * limit))
-        if self._pending >= self.max_pending:
-            service.count("busy")
-            raise HTTPError(503, f"all {service.limits.max_concurrency} render slots are busy "
-                                 f"and {service.limits.max_queue} requests wait; retry later",
-                            {"Retry-After": "1"})
-        self._pending += 1
+        with self._failures_as_500(request.method, path):
+            job = service.prepare(body, query)
+        ticket = await self._slot(request.peer, job.pixels)
+        loop = asyncio.get_running_loop()
         try:
-            data, ctype, headers = await asyncio.get_running_loop().run_in_executor(
-                self.pool, service.render, body, query)
+            with self._failures_as_500(request.method, path):
+                parts, bands = [], service.bands(job)
+                for k, band in enumerate(bands):
+                    if k:
+                        await self._between_bands(ticket, bands[k - 1].pixels)
+                    parts.append(await loop.run_in_executor(self.pool, service.render_band,
+                                                            band))
+                data, ctype, headers = await loop.run_in_executor(self.pool, service.finish,
+                                                                  job, parts)
+        finally:
+            self.fair.release(ticket)
+            self._arm_wakeup()
+        return Response(200, data, ctype, headers)
+
+    async def _between_bands(self, ticket, done: int) -> None:
+        """Between two bands of a large frame: back to the queue, and on once the scheduler
+        gives the slot back (at once unless a lighter address's request waits)."""
+        import asyncio
+
+        resumed = asyncio.get_running_loop().create_future()
+        ticket.notify = lambda _ticket: resumed.done() or resumed.set_result(None)
+        self.fair.between_bands(ticket, done)
+        self._arm_wakeup()
+        if ticket.state != "running":
+            await resumed
+
+    @contextlib.contextmanager
+    def _failures_as_500(self, method: str, path: str):
+        """HTTPError passes; a model's bad output or any other exception answers 500 and the
+        server keeps serving."""
+        try:
+            yield
         except HTTPError:
             raise
         except ModelOutputError as err:  # the model produced garbage: say so, keep serving
-            service.count("errors")
+            self.service.count("errors")
             raise HTTPError(500, f"model failure: {err}") from None
         except Exception as err:  # a bug or a failing provider: answer 500, keep serving
-            service.count("errors")
-            print(f"{PROG}: internal error on {request.method} {path}: "
+            self.service.count("errors")
+            print(f"{PROG}: internal error on {method} {path}: "
                   f"{type(err).__name__}: {err}", file=sys.stderr)
             raise HTTPError(500, f"internal error: {type(err).__name__}") from None
+
+    async def _slot(self, peer: str, pixels: int):
+        """Wait for a render slot (fair share between addresses, by pixels) -> its ticket, to
+        be released after the render. 503 with Retry-After when the queue is full for this
+        address, when a lighter address pushed this request out, or after --queue-timeout."""
+        import asyncio
+
+        limits = self.service.limits
+        granted = asyncio.get_running_loop().create_future()
+
+        def notify(_ticket) -> None:
+            if not granted.done():
+                granted.set_result(None)
+
+        ticket = self.fair.admit(peer, pixels, notify)
+        try:
+            if ticket.state == "queued":
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(granted, limits.queue_timeout)
+        except BaseException:   # cancelled while waiting: give the place or the slot back
+            if ticket.state == "running":
+                self.fair.release(ticket)
+            raise
         finally:
-            self._pending -= 1
-        return Response(200, data, ctype, headers)
+            if ticket.state == "queued":
+                self.fair.cancel(ticket)
+        self._arm_wakeup()
+        if ticket.state == "running":
+            return ticket
+        self.service.count("busy")
+        reason = {
+            "full": f"all {limits.max_concurrency} render slots are busy and "
+                    f"{limits.max_queue} requests wait; retry later",
+            "pushed_out": "render slots are busy: this request was pushed out of the queue by "
+                          "a client with less work in flight (fair share by pixels); retry later",
+        }.get(ticket.reason, f"all {limits.max_concurrency} render slots are busy; retry later")
+        raise HTTPError(503, reason, {"Retry-After": "1"})
+
+    def _arm_wakeup(self) -> None:
+        """Call the scheduler again when a slot held for a quiet address may be released."""
+        import asyncio
+
+        delay = self.fair.wakeup()
+        if self._wakeup is not None:
+            self._wakeup.cancel()
+            self._wakeup = None
+        if delay is not None:
+            def wake() -> None:
+                self._wakeup = None
+                self.fair.dispatch()
+                self._arm_wakeup()
+            self._wakeup = asyncio.get_running_loop().call_later(delay + 0.001, wake)
 
 
 class NerdfServer(EventLoopHTTPServer):

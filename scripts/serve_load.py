@@ -389,6 +389,109 @@ def hostile_figures(model: Path, idle: int = 2000, slow: int = 50, renderers: in
     return out
 
 
+# --------------------------------------------------------------------------- fair share
+
+
+def _render_from(port: int, address: str, body: bytes, timeout: float = 60.0
+                 ) -> tuple[int, float]:
+    """POST /render from a given loopback source address -> (status, seconds); 0 on failure."""
+    t0 = time.perf_counter()
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=timeout,
+                                      source_address=(address, 0))
+    try:
+        conn.request("POST", "/render", body=body, headers={"Content-Type": "application/json"})
+        resp = conn.getresponse()
+        resp.read()
+        return resp.status, time.perf_counter() - t0
+    except OSError:
+        return 0, time.perf_counter() - t0
+    finally:
+        conn.close()
+
+
+def _counts(statuses: list[int]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for status in statuses:
+        out[str(status)] = out.get(str(status), 0) + 1
+    return dict(sorted(out.items()))
+
+
+def fair_share_figures(port: int, large_clients: int = 12, large: tuple[int, int] = (640, 480),
+                       small: tuple[int, int] = (48, 32), small_requests: int = 10,
+                       small_clients: int = 1, head_start: float = 1.0) -> dict:
+    """One address floods, another renders small frames (issue 23): ``large_clients`` threads
+    from 127.0.0.2 send large renders back to back (a 503 is retried at once, as a hostile
+    client would) while ``small_clients`` threads from 127.0.0.1 send ``small_requests`` small
+    ones between them, one after another, once the flood has had ``head_start`` seconds to
+    fill the slots and the queue. -> per-address answer counts and the small renders' latency
+    (every answer, 503s included, client side)."""
+    big = json.dumps({"width": large[0], "height": large[1]}).encode()
+    little = json.dumps({"width": small[0], "height": small[1]}).encode()
+    done = threading.Event()
+    flood: list[tuple[int, float]] = []
+
+    def flooder() -> None:
+        while not done.is_set():
+            flood.append(_render_from(port, "127.0.0.2", big))
+
+    threads = [threading.Thread(target=flooder, daemon=True) for _ in range(large_clients)]
+    for thread in threads:
+        thread.start()
+    time.sleep(head_start)
+    with cf.ThreadPoolExecutor(small_clients) as pool:
+        smalls = list(pool.map(lambda _: _render_from(port, "127.0.0.1", little),
+                               range(small_requests)))
+    done.set()
+    for thread in threads:
+        thread.join(120)
+    lat_ms = np.array([t for _, t in smalls]) * 1000.0
+    large_ms = np.array([t for s, t in flood if s == 200] or [float("nan")]) * 1000.0
+    return {"large_clients": large_clients, "large": f"{large[0]}x{large[1]}",
+            "small_clients": small_clients, "small": f"{small[0]}x{small[1]}",
+            "answers": {"127.0.0.2 (large)": _counts([s for s, _ in flood]),
+                        "127.0.0.1 (small)": _counts([s for s, _ in smalls])},
+            "small_p50_ms": round(float(np.percentile(lat_ms, 50)), 1),
+            "small_p99_ms": round(float(np.percentile(lat_ms, 99)), 1),
+            "small_max_ms": round(float(lat_ms.max()), 1),
+            "large_200_p50_ms": round(float(np.nanpercentile(large_ms, 50)), 1)}
+
+
+def long_line_check(port: int, size: int = 200_000) -> dict:
+    """A request line of ``size`` bytes from a plain socket: the status it reads (414 when the
+    server lingers before closing) or the socket error it gets instead (ECONNRESET without)."""
+    payload = b"GET /" + b"a" * size + b" HTTP/1.1\r\nHost: x\r\n\r\n"
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        try:
+            sock.sendall(payload)
+            data = b""
+            while chunk := sock.recv(65536):
+                data += chunk
+        except OSError as err:
+            return {"request_line_bytes": size, "status": None,
+                    "error": errno_name(err)}
+    status = int(data[9:12]) if data.startswith(b"HTTP/1.1 ") else None
+    return {"request_line_bytes": size, "status": status, "error": None}
+
+
+def errno_name(err: OSError) -> str:
+    import errno
+    return errno.errorcode.get(err.errno or 0, type(err).__name__)
+
+
+def fairness_figures(model: Path, server_args: tuple[str, ...] = ("--quiet",), **kwargs) -> dict:
+    """A server with the default slots and queue: the fair-share run and the long-line check."""
+    srv = ServeProcess(model, *server_args)
+    try:
+        run_load(srv.port, request_plan(8, orbit_cameras(), bad_every=0), 2)   # warm-up
+        out = {"server_args": list(server_args), "fair_share": fair_share_figures(srv.port,
+                                                                                  **kwargs)}
+        out["long_line"] = long_line_check(srv.port)
+        out["server_alive"] = srv.proc.poll() is None
+    finally:
+        out["server_exit_code"] = srv.stop()
+    return out
+
+
 def build_tiny_model(path: Path) -> Path:
     """Export a tiny random-weight NeRDF student (bounded orbit scene, 48x32 default camera),
     the model tests/test_serve.py serves (the tests' helper: this script runs from a checkout)."""
