@@ -1,10 +1,11 @@
-"""``nerdf-bench``: the command line. Parses and checks every option into SweepSettings, then runs
-the speed/accuracy sweep (bench/sweep.py), the paper's ablations (--ablations) or the stability
-suite (--suite stability)."""
+"""``nerdf-bench``: the command line. Parses and checks every option, then runs the speed/accuracy
+sweep (bench/sweep.py; its budgets as SweepSettings, the rest as SweepOptions), the paper's
+ablations (--ablations) or the stability suite (--suite stability)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +14,7 @@ from nerdf.runtime.cli_common import (add_debug, add_output, add_renamed, add_th
                                       parse_wxh, run_command)
 from nerdf.bench import sweep
 from nerdf.bench.methods import DEFAULT_SIZE, PROG, QUICK_SIZE, BenchError, SweepSettings
-from nerdf.bench.sweep import log
+from nerdf.bench.sweep import SweepOptions, log
 
 
 # --------------------------------------------------------------------------- arguments
@@ -159,6 +160,7 @@ def settings_from_args(args) -> SweepSettings:
         else (() if args.upsample == "none" else ((2,) if q else (2, 4))),
         "upsampler_steps": 5 if q else 300,
         "upsampler_frames": 2 if q else 12,
+        "seed": args.seed,
     }
     if any(f not in (2, 3, 4, 6, 8) for f in s["upsample"]):
         raise BenchError(f"--upsample factors must be among 2,3,4,6,8, got {args.upsample!r}")
@@ -184,6 +186,16 @@ def settings_from_args(args) -> SweepSettings:
     return SweepSettings(**s)
 
 
+def sweep_options(args) -> SweepOptions:
+    """The sweep's options other than its budgets (settings_from_args checks them)."""
+    return SweepOptions(
+        output=args.output,
+        command=" ".join([PROG, *(sys.argv[1:] if args.argv is None else args.argv)]),
+        data=args.data, scene=args.scene, factor=args.factor, cache=args.cache,
+        eval_views=args.eval_views, teacher=args.teacher, ablations=args.ablations,
+        threads=args.threads, chunk=args.chunk, teacher_chunk=args.teacher_chunk,
+        fps_rays=args.fps_rays, teacher_fps_rays=args.teacher_fps_rays)
+
 
 def run(args) -> int:
     if args.suite == "stability":
@@ -194,7 +206,8 @@ def run(args) -> int:
         from nerdf.bench.training_chart import run_training
 
         return run_training(args, log)
-    return sweep.run(args, settings_from_args(args))
+    settings = settings_from_args(args)
+    return sweep.run(sweep_options(args), settings)
 
 
 def main(argv: list[str] | None = None) -> int:

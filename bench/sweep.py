@@ -80,6 +80,28 @@ class SweepContext:
     distill_teacher: Any = None    # what the students are distilled from
 
 
+@dataclass(frozen=True)
+class SweepOptions:
+    """What the command asks of a sweep besides its budgets (SweepSettings): what it measures,
+    where it writes, how it renders and times. bench.cli.sweep_options builds it from the
+    command's options; nothing here is recorded in bench.json's settings."""
+
+    output: Path                   # OUTDIR
+    command: str                   # the command line, as bench.json records it
+    data: str | None = None        # a dataset folder, or
+    scene: str | None = None       # a built-in scene (builtin:forward | builtin:orbit)
+    factor: int | None = None      # the dataset's image downscale factor
+    cache: Path = Path("runs") / "scenes"   # where built-in scenes are generated
+    eval_views: int | None = None  # held-out views scored (None: all)
+    teacher: str | None = None     # --teacher: a teacher checkpoint
+    ablations: bool = False        # the paper's ablations instead of the sweep
+    threads: int | None = None     # torch and onnxruntime threads (None: torch's default)
+    chunk: int = 8192              # rays per onnxruntime call (students)
+    teacher_chunk: int = 1024      # rays per onnxruntime call (teachers)
+    fps_rays: int = 0              # students are timed on at most this many rays a frame (0: all)
+    teacher_fps_rays: int = 8192   # teachers likewise
+
+
 _START = time.monotonic()
 
 
@@ -216,7 +238,8 @@ def _distill_one(cfg, ctx: SweepContext, settings: SweepSettings, path: Path, ov
     return metrics, student.eval()
 
 
-def bench_student(method: Method, cfg, ctx: SweepContext, settings: SweepSettings, args, int8: bool
+def bench_student(method: Method, cfg, ctx: SweepContext, settings: SweepSettings,
+                  options: SweepOptions, int8: bool
                   ) -> tuple[dict, Any]:
     """Distil, export, score and time one student (``cfg``, a StudentConfig of ``method``).
     Returns (row, student)."""
@@ -244,12 +267,12 @@ def bench_student(method: Method, cfg, ctx: SweepContext, settings: SweepSetting
     if int8:
         row["int8_report"] = {k: report["int8"].get(k) for k in
                               ("path", "per_channel", "rgb_max_abs", "psnr_loss_db", "size_mb")}
-    _measure_point(row, onnx_path, ctx, args.chunk, args.fps_rays)
+    _measure_point(row, onnx_path, ctx, options.chunk, options.fps_rays)
     return row, student
 
 
 def bench_frame_models(student, base_row: dict, ctx: SweepContext, settings: SweepSettings,
-                       args) -> list[dict]:
+                       options: SweepOptions) -> list[dict]:
     """Frame models of one trained student (nerdf-train upsampler's training, one network
     evaluation per f x f pixels), each exported fp32 and int8, scored and timed like the rest."""
     import copy
@@ -282,13 +305,14 @@ def bench_frame_models(student, base_row: dict, ctx: SweepContext, settings: Swe
                          flops_per_ray=int(round(frame_student.flops_per_pixel())),
                          upsample=f, upsampler=metrics, encoding=base_row.get("encoding"),
                          precision="int8" if "int8" in suffix else "fp32")
-            _measure_point(row, ctx.models / f"{stem}{suffix}", ctx, args.chunk, args.fps_rays)
+            _measure_point(row, ctx.models / f"{stem}{suffix}", ctx, options.chunk,
+                           options.fps_rays)
             rows.append(row)
             log(f"   {_row_summary(row)}")
     return rows
 
 
-def retime_interleaved(points: list[dict], ctx: SweepContext, args) -> int:
+def retime_interleaved(points: list[dict], ctx: SweepContext, options: SweepOptions) -> int:
     """Time every student point's ONNX file again in one interleaved measurement (each round
     times every model once: all share the machine's load), replacing each row's fps. Teachers
     keep their own timing (a NeRF teacher frame takes minutes). Returns how many were timed."""
@@ -301,7 +325,8 @@ def retime_interleaved(points: list[dict], ctx: SweepContext, args) -> int:
             models[i] = NerdfModel.open(ctx.out / row["onnx"], provider="cpu", threads=ctx.threads)
     if not models:
         return 0
-    timing = measure_fps(models, frame_rays(ctx.fps_cams, args.fps_rays), ctx.repeats, args.chunk)
+    timing = measure_fps(models, frame_rays(ctx.fps_cams, options.fps_rays), ctx.repeats,
+                         options.chunk)
     for i, t in timing.items():
         points[i]["fps_separate"] = points[i]["fps"]
         points[i]["fps"] = t.pop("fps")
@@ -309,7 +334,7 @@ def retime_interleaved(points: list[dict], ctx: SweepContext, args) -> int:
     return len(models)
 
 
-def nerf_teacher(ctx: SweepContext, settings: SweepSettings, args):
+def nerf_teacher(ctx: SweepContext, settings: SweepSettings, options: SweepOptions):
     """The NeRF teacher: --teacher when it is one, else trained briefly here. Returns
     (teacher module, info dict)."""
     from nerdf.train.teacher_training import train_teacher
@@ -317,7 +342,7 @@ def nerf_teacher(ctx: SweepContext, settings: SweepSettings, args):
 
     given = ctx.given_teacher
     if given is not None and type(given).__name__ == "NerfTeacher":
-        return given, {"source": str(args.teacher), "trained_here": False}
+        return given, {"source": str(options.teacher), "trained_here": False}
     depth, width = settings.teacher_size
     path = ctx.models / "teacher_nerf.pt"
     steps, minutes = settings.teacher_steps, settings.teacher_minutes
@@ -336,7 +361,7 @@ def nerf_teacher(ctx: SweepContext, settings: SweepSettings, args):
                                 "psnr_torch": metrics.get("psnr_test")}
 
 
-def bench_nerf_teacher(teacher, info: dict, ctx: SweepContext, args) -> list[dict]:
+def bench_nerf_teacher(teacher, info: dict, ctx: SweepContext) -> list[dict]:
     """Rows for the NeRF teacher exported with 64 coarse samples and with 64 + 128."""
     from nerdf.export.errors import ExportError
     from nerdf.export.onnx_export import export_teacher
@@ -359,7 +384,7 @@ def bench_nerf_teacher(teacher, info: dict, ctx: SweepContext, args) -> list[dic
         try:
             report = export_teacher(module, path, bench=False, n_parity_rays=1024)
             row["parity_max_abs"] = report["parity_max_abs"]
-            _measure_point(row, path, ctx, args.teacher_chunk, args.teacher_fps_rays,
+            _measure_point(row, path, ctx, ctx.teacher_chunk, ctx.teacher_fps_rays,
                            fps_frames=1, repeats=min(2, ctx.repeats))
         except ExportError as err:
             row["status"] = f"export failed: {_one_line(err, 400)}"
@@ -438,24 +463,24 @@ def _row_summary(row: dict) -> str:
 # --------------------------------------------------------------------------- the run
 
 
-def _load(args, settings: SweepSettings) -> SweepContext:
+def _load(options: SweepOptions, settings: SweepSettings) -> SweepContext:
     """Dataset, cameras and teachers into a context dict."""
     from nerdf.train.held_out import held_out_views
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
     from nerdf.train.teachers import load_teacher
 
-    if not args.scene and not Path(args.data).is_dir():
-        raise BenchError(f"{args.data}: dataset folder not found")
+    if not options.scene and not Path(options.data).is_dir():
+        raise BenchError(f"{options.data}: dataset folder not found")
     w, h = settings.scene_size
-    loaded = load_scene(args.scene or args.data, factor=args.factor, log=log,
-                        builtin_options=BuiltinOptions(args.cache, settings.scene_views, w, h,
+    loaded = load_scene(options.scene or options.data, factor=options.factor, log=log,
+                        builtin_options=BuiltinOptions(options.cache, settings.scene_views, w, h,
                                                        settings.seed))
     dataset, analytic, source = loaded.dataset, loaded.analytic, loaded.source
     train_cams, _ = dataset.subset("train")
     test_cams = held_out_views(dataset, source).cameras
-    scored = held_out_views(dataset, source, args.eval_views or None)
+    scored = held_out_views(dataset, source, options.eval_views or None)
     w, h = settings.size
-    given = load_teacher(args.teacher) if args.teacher else None
+    given = load_teacher(options.teacher) if options.teacher else None
     return SweepContext(
         dataset=dataset, scene=dataset.scene, source=source, train_cams=train_cams,
         eval_cams=scored.cameras, eval_images=scored.images, eval_depths=scored.depths,
@@ -470,7 +495,7 @@ def _reference_config(settings: SweepSettings):
     return depth, width, min(settings.ks, key=lambda v: abs(v - k))
 
 
-def _precision_and_providers(ref_row: dict, ctx: SweepContext, args) -> dict:
+def _precision_and_providers(ref_row: dict, ctx: SweepContext, options: SweepOptions) -> dict:
     """int8 copy and OpenVINO EP of the reference NeRDF, timed interleaved with its fp32 CPU run."""
     import onnxruntime as ort
 
@@ -484,21 +509,21 @@ def _precision_and_providers(ref_row: dict, ctx: SweepContext, args) -> dict:
     if int8_path.is_file():
         models["int8"] = NerdfModel.open(int8_path, "cpu", ctx.threads)
         quality["int8"] = evaluate_model(models["int8"], ctx.eval_cams, ctx.eval_images,
-                                         args.chunk)
+                                         options.chunk)
     else:
         out["int8"] = {"status": f"no int8 copy was written ({ref_row.get('status')})"}
     if "OpenVINOExecutionProvider" in ort.get_available_providers():
         try:
             models["openvino"] = NerdfModel.open(fp32_path, "openvino", ctx.threads)
             quality["openvino"] = evaluate_model(models["openvino"], ctx.eval_cams,
-                                                 ctx.eval_images, args.chunk)
+                                                 ctx.eval_images, options.chunk)
         except Exception as err:  # a provider that fails to start is a result, not a crash
             out["openvino"] = {"status": f"OpenVINO EP failed: {_one_line(err)}"}
     else:
         out["openvino"] = {"status": "not installed (onnxruntime has no OpenVINOExecutionProvider;"
                                      " the onnxruntime-openvino wheel provides it)"}
-    timing = measure_fps(models, frame_rays(ctx.fps_cams, args.fps_rays), ctx.repeats,
-                         args.chunk)
+    timing = measure_fps(models, frame_rays(ctx.fps_cams, options.fps_rays), ctx.repeats,
+                         options.chunk)
     for name in models:
         if name == "fp32":
             continue
@@ -511,116 +536,59 @@ def _precision_and_providers(ref_row: dict, ctx: SweepContext, args) -> dict:
     return out
 
 
-def run(args, settings: SweepSettings) -> int:
-    """The speed/accuracy sweep (or, with --ablations, the paper's tables) with ``settings``
-    (bench.cli.settings_from_args); writes OUTDIR/bench.json, bench.md and psnr_vs_fps.png."""
-    import onnxruntime as ort
+def run(options: SweepOptions, settings: SweepSettings) -> int:
+    """The speed/accuracy sweep (or, with options.ablations, the paper's tables) with
+    ``settings`` (bench.cli.settings_from_args); writes OUTDIR/bench.json, bench.md and
+    psnr_vs_fps.png."""
     import torch
 
-    from nerdf.bench import profiling
-
     t_start = time.monotonic()
-    settings.seed = args.seed
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    threads = args.threads or torch.get_num_threads()
-    settings.threads = threads
-    out = args.output
+    if options.threads:
+        torch.set_num_threads(options.threads)
+    threads = options.threads or torch.get_num_threads()
+    settings = dataclasses.replace(settings, threads=threads)   # bench.json records them
+    out = options.output
     out.mkdir(parents=True, exist_ok=True)
     models_dir = out / "models"
     models_dir.mkdir(exist_ok=True)
     load_start = [round(v, 2) for v in os.getloadavg()]
 
-    ctx = _load(args, settings)
+    ctx = _load(options, settings)
     ctx = dataclasses.replace(ctx, out=out, models=models_dir, threads=threads,
-                              repeats=settings.repeats, teacher_chunk=args.teacher_chunk,
-                              teacher_fps_rays=args.teacher_fps_rays)
+                              repeats=settings.repeats, teacher_chunk=options.teacher_chunk,
+                              teacher_fps_rays=options.teacher_fps_rays)
     log(f"{ctx.source}: {len(ctx.train_cams)} train / {len(ctx.eval_cams)} held-out "
          f"views; FPS at {settings.size[0]}x{settings.size[1]}, {threads} threads")
 
-    if args.ablations:
-        return run_ablation_study(args, settings, ctx, t_start)
-    teacher, teacher_info = nerf_teacher(ctx, settings, args)
-    if ctx.analytic is not None:
-        ctx.distill_teacher = ctx.analytic
-        distill_from = f"the analytic field of {ctx.source}"
-    elif ctx.given_teacher is not None:
-        ctx.distill_teacher = ctx.given_teacher
-        distill_from = f"--teacher {args.teacher}"
-    else:
-        ctx.distill_teacher = teacher
-        distill_from = "the NeRF teacher trained in this run"
+    if options.ablations:
+        return run_ablation_study(options, settings, ctx, t_start)
+    teacher, teacher_info = nerf_teacher(ctx, settings, options)
+    distill_from = _choose_distill_teacher(ctx, teacher, options)
+    points, students, reference_student, reference_row = _bench_students(
+        ctx, settings, options, distill_from)
 
-    ref_dwk = _reference_config(settings)
-    configs = sweep_configs(settings)
-    points: list[dict] = []
-    students: dict[int, Any] = {}
-    reference_student, reference_row = None, None
-    for i, (method, cfg) in enumerate(configs, 1):
-        is_ref = method is NERDF and (cfg.depth, cfg.width, cfg.n_fourier) == ref_dwk
-        log(f"[{i}/{len(configs)}] {method.name} {method.label(cfg)}: distil from "
-             f"{distill_from}, export{' (+ int8)' if is_ref else ''}, measure")
-        row, student = bench_student(method, cfg, ctx, settings, args, int8=is_ref)
-        row["reference"] = is_ref
-        if method is NERDF:
-            students[len(points)] = student
-        points.append(row)
-        log(f"   {_row_summary(row)}")
-        if is_ref:
-            reference_student, reference_row = student, row
-
-    teacher_rows = bench_nerf_teacher(teacher, teacher_info, ctx, args)
+    teacher_rows = bench_nerf_teacher(teacher, teacher_info, ctx)
     points += teacher_rows
     log("grid teacher: trying the export")
     grid_row = bench_grid_teacher(ctx)
     points.append(grid_row)
     log(f"   {_row_summary(grid_row)}")
 
-    stages: dict[str, Any] = {"status": "the reference NeRDF was not exported"}
-    precision: dict[str, dict] = {"int8": {"status": "the reference NeRDF was not exported"},
-                                  "openvino": {"status": "the reference NeRDF was not exported"}}
-    if reference_row is not None and reference_row["status"] == "ok":
-        log(f"profiling the reference NeRDF {reference_row['size']} (stages, GEMM ceiling, "
-             "PyTorch eager)")
-        fr = frame_rays(ctx.fps_cams[:1])[0]
-        try:
-            stages = profiling.stage_breakdown(out / reference_row["onnx"], reference_student,
-                                               fr["rays_o"], fr["rays_d"], threads, args.chunk,
-                                               settings.repeats, settings.gemm_rows)
-            stages["model"] = f"NeRDF {reference_row['size']}"
-        except ValueError as err:
-            stages = {"status": f"profiling failed: {_one_line(err)}"}
-        log("int8 and providers of the reference NeRDF")
-        precision = _precision_and_providers(reference_row, ctx, args)
-        for name, v in precision.items():
-            if v.get("fps"):
-                row = _point(f"NeRDF {'int8' if name == 'int8' else 'OpenVINO'}",
-                             reference_row["size"], reference_row["depth"],
-                             reference_row["width"], reference_row["K"],
-                             params=reference_row["params"], mb=v["mb"],
-                             flops_per_ray=reference_row["flops_per_ray"], psnr=v["psnr"],
-                             ssim=v["ssim"], fps=v["fps"], provider=v["provider"], onnx=v["file"],
-                             encoding=reference_row.get("encoding"))
-                points.append(row)
-
+    stages, precision = _bench_reference(reference_student, reference_row, ctx, settings,
+                                         options, points)
     right = right_sized(points)
     if right is not None and settings.upsample:
         base = next(i for i, p in enumerate(points) if p is right)
         log(f"frame models of the right-sized NeRDF {right['size']}: upsample "
             f"{', '.join(map(str, settings.upsample))}")
-        points += bench_frame_models(students[base], right, ctx, settings, args)
+        points += bench_frame_models(students[base], right, ctx, settings, options)
     log("timing every student again, interleaved")
-    retime_interleaved(points, ctx, args)
+    retime_interleaved(points, ctx, options)
     right = right_sized(points)
     ratios, notes = compute_ratios(points, stages, precision, teacher_rows[-1])
     result = {
-        **_run_header(args, settings, ctx, distill_from),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                    "processor": platform.processor(), "onnxruntime": ort.__version__,
-                    "cpu_model": cpu.cpu_model(), "cpu_flags": cpu.cpu_flags(),
-                    "physical_cores": cpu.physical_cores(),
-                    "torch": torch.__version__, "numpy": np.__version__,
-                    "load_start": load_start, "load_end": [round(v, 2) for v in os.getloadavg()]},
+        **_run_header(options, settings, ctx, distill_from),
+        "machine": _machine(load_start),
         "methods": [asdict(m) for m in sweep_methods(settings)],
         "points": points,
         "right_sized": right,
@@ -644,11 +612,103 @@ def run(args, settings: SweepSettings) -> int:
     return 0
 
 
-def _run_header(args, settings: SweepSettings, ctx: SweepContext, distill_from: str) -> dict[str, Any]:
+def _choose_distill_teacher(ctx: SweepContext, teacher, options: SweepOptions) -> str:
+    """Set ctx.distill_teacher: a built-in scene's analytic field, else --teacher, else the NeRF
+    teacher trained in this run. Returns what it is, in words (bench.json's distilled_from)."""
+    if ctx.analytic is not None:
+        ctx.distill_teacher = ctx.analytic
+        return f"the analytic field of {ctx.source}"
+    if ctx.given_teacher is not None:
+        ctx.distill_teacher = ctx.given_teacher
+        return f"--teacher {options.teacher}"
+    ctx.distill_teacher = teacher
+    return "the NeRF teacher trained in this run"
+
+
+def _bench_students(ctx: SweepContext, settings: SweepSettings, options: SweepOptions,
+                    distill_from: str) -> tuple[list[dict], dict[int, Any], Any, dict | None]:
+    """Every student of the sweep, distilled, exported, scored and timed; the reference NeRDF
+    (closest to the paper's size) also gets an int8 copy.
+
+    Returns:
+        (their rows, {row index: NeRDF student}, the reference student, its row).
+    """
+    ref_dwk = _reference_config(settings)
+    configs = sweep_configs(settings)
+    points: list[dict] = []
+    students: dict[int, Any] = {}
+    reference_student, reference_row = None, None
+    for i, (method, cfg) in enumerate(configs, 1):
+        is_ref = method is NERDF and (cfg.depth, cfg.width, cfg.n_fourier) == ref_dwk
+        log(f"[{i}/{len(configs)}] {method.name} {method.label(cfg)}: distil from "
+             f"{distill_from}, export{' (+ int8)' if is_ref else ''}, measure")
+        row, student = bench_student(method, cfg, ctx, settings, options, int8=is_ref)
+        row["reference"] = is_ref
+        if method is NERDF:
+            students[len(points)] = student
+        points.append(row)
+        log(f"   {_row_summary(row)}")
+        if is_ref:
+            reference_student, reference_row = student, row
+    return points, students, reference_student, reference_row
+
+
+def _bench_reference(student, row: dict | None, ctx: SweepContext, settings: SweepSettings,
+                     options: SweepOptions, points: list[dict]) -> tuple[dict, dict]:
+    """Profile the reference NeRDF (stages, GEMM ceiling, PyTorch eager) and measure its int8
+    copy and providers, appending a row to ``points`` for each of those measured.
+
+    Returns:
+        (stages, precision), each a status alone when the reference was not exported.
+    """
+    from nerdf.bench import profiling
+
+    stages: dict[str, Any] = {"status": "the reference NeRDF was not exported"}
+    precision: dict[str, dict] = {"int8": {"status": "the reference NeRDF was not exported"},
+                                  "openvino": {"status": "the reference NeRDF was not exported"}}
+    if row is None or row["status"] != "ok":
+        return stages, precision
+    log(f"profiling the reference NeRDF {row['size']} (stages, GEMM ceiling, PyTorch eager)")
+    fr = frame_rays(ctx.fps_cams[:1])[0]
+    try:
+        stages = profiling.stage_breakdown(ctx.out / row["onnx"], student, fr["rays_o"],
+                                           fr["rays_d"], ctx.threads, options.chunk,
+                                           settings.repeats, settings.gemm_rows)
+        stages["model"] = f"NeRDF {row['size']}"
+    except ValueError as err:
+        stages = {"status": f"profiling failed: {_one_line(err)}"}
+    log("int8 and providers of the reference NeRDF")
+    precision = _precision_and_providers(row, ctx, options)
+    for name, v in precision.items():
+        if v.get("fps"):
+            points.append(_point(f"NeRDF {'int8' if name == 'int8' else 'OpenVINO'}",
+                                 row["size"], row["depth"], row["width"], row["K"],
+                                 params=row["params"], mb=v["mb"],
+                                 flops_per_ray=row["flops_per_ray"], psnr=v["psnr"],
+                                 ssim=v["ssim"], fps=v["fps"], provider=v["provider"],
+                                 onnx=v["file"], encoding=row.get("encoding")))
+    return stages, precision
+
+
+def _machine(load_start: list[float]) -> dict[str, Any]:
+    """bench.json's machine: CPUs, platform, library versions, the load before and now."""
+    import onnxruntime as ort
+    import torch
+
+    return {"cpus": os.cpu_count(), "platform": platform.platform(),
+            "processor": platform.processor(), "onnxruntime": ort.__version__,
+            "cpu_model": cpu.cpu_model(), "cpu_flags": cpu.cpu_flags(),
+            "physical_cores": cpu.physical_cores(),
+            "torch": torch.__version__, "numpy": np.__version__,
+            "load_start": load_start, "load_end": [round(v, 2) for v in os.getloadavg()]}
+
+
+def _run_header(options: SweepOptions, settings: SweepSettings, ctx: SweepContext,
+                distill_from: str) -> dict[str, Any]:
     """The keys every bench.json starts with: command, scene, teacher, settings, budget, eval."""
     return {
         "version": 1,
-        "command": " ".join([PROG, *(sys.argv[1:] if args.argv is None else args.argv)]),
+        "command": options.command,
         "scene": ctx.source, "distilled_from": distill_from,
         "settings": settings.to_dict(),
         "budget": (f"{settings.steps} steps" if settings.steps else
@@ -658,7 +718,8 @@ def _run_header(args, settings: SweepSettings, ctx: SweepContext, distill_from: 
     }
 
 
-def run_ablation_study(args, settings: SweepSettings, ctx: SweepContext, t_start: float) -> int:
+def run_ablation_study(options: SweepOptions, settings: SweepSettings, ctx: SweepContext,
+                       t_start: float) -> int:
     """--ablations: distil every variant of bench/ablations.py and write its tables."""
     from nerdf.bench import ablations
     from nerdf.train.student import StudentConfig
@@ -666,7 +727,7 @@ def run_ablation_study(args, settings: SweepSettings, ctx: SweepContext, t_start
     if ctx.analytic is not None:
         ctx.distill_teacher, distill_from = ctx.analytic, f"the analytic field of {ctx.source}"
     elif ctx.given_teacher is not None:
-        ctx.distill_teacher, distill_from = ctx.given_teacher, f"--teacher {args.teacher}"
+        ctx.distill_teacher, distill_from = ctx.given_teacher, f"--teacher {options.teacher}"
     else:
         raise BenchError("--ablations on a dataset needs --teacher (a trained teacher checkpoint)")
     depth, width = settings.ablation_size
@@ -680,7 +741,7 @@ def run_ablation_study(args, settings: SweepSettings, ctx: SweepContext, t_start
         return metrics
 
     study = ablations.run_ablations(base, distil, ctx.models, log)
-    result = {**_run_header(args, settings, ctx, distill_from),
+    result = {**_run_header(options, settings, ctx, distill_from),
               "ablations": study, "seconds": round(time.monotonic() - t_start, 1)}
     out = ctx.out
     write_text_atomic(out / "bench.json", json.dumps(result, indent=2, default=json_default))
