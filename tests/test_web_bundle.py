@@ -151,6 +151,7 @@ def test_export_cli_writes_the_bundle(tarball, tmp_path):
 # --------------------------------------------------------------------------- in the browser
 
 
+@pytest.mark.slow  # headless Chromium renders a page: 10-12 s each
 @pytest.mark.parametrize("which", ["ndc_model", "frame_model"])
 def test_page_render_matches_nerdf_render(which, request, tarball, browser, tmp_path):
     model = request.getfixturevalue(which)
