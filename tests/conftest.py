@@ -5,8 +5,8 @@ per thing built (poses, datasets, students, ...); test modules import them as ``
 
 Two lanes (scripts/test.sh):
     bash scripts/test.sh           everything, as CI runs it (.ci/run)
-    bash scripts/test.sh --fast    the tests not marked ``slow`` (pytest -m "not slow"): 672
-                                   tests in 1m45s on a 2-core machine, the edit-test loop
+    bash scripts/test.sh --fast    the tests not marked ``slow`` (pytest -m "not slow"): ~680
+                                   tests in about 2 minutes on 2 cores, the edit-test loop
 
 A test is marked slow (``@pytest.mark.slow``, or ``pytestmark = pytest.mark.slow`` for a whole
 module) by measurement: whatever the fast lane's ``--durations`` shows at the top, until that
