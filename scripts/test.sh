@@ -3,7 +3,7 @@
 #
 #   bash scripts/test.sh            every test, slow ones included: what CI runs (.ci/run)
 #   bash scripts/test.sh --fast     only the tests not marked slow (pytest -m "not slow"):
-#                                   the edit-test loop: ~680 tests in about 2 minutes on 2 cores
+#                                   the edit-test loop: ~700 tests in about 2 minutes on 2 cores
 #
 # Any other arguments go to pytest (a file, -k EXPR, -x ...), after --fast if both are given.
 # Tests are marked slow by measurement (tests/conftest.py says how).

@@ -5,7 +5,7 @@ per thing built (poses, datasets, students, ...); test modules import them as ``
 
 Two lanes (scripts/test.sh):
     bash scripts/test.sh           everything, as CI runs it (.ci/run)
-    bash scripts/test.sh --fast    the tests not marked ``slow`` (pytest -m "not slow"): ~680
+    bash scripts/test.sh --fast    the tests not marked ``slow`` (pytest -m "not slow"): ~700
                                    tests in about 2 minutes on 2 cores, the edit-test loop
 
 A test is marked slow (``@pytest.mark.slow``, or ``pytestmark = pytest.mark.slow`` for a whole
