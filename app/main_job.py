@@ -19,8 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from nerdf.runtime.cli_common import (add_debug, add_renamed, add_threads, add_version, parse_wxh,
-                                      run_command)
+from nerdf.runtime.cli_common import (
+    add_debug,
+    add_renamed,
+    add_threads,
+    add_version,
+    parse_wxh,
+    run_command,
+)
 from nerdf.runtime.cpu import physical_cores
 from nerdf.runtime.files import write_text_atomic
 from nerdf.train.cli_options import add_loading_options, add_sfm_options, distortion_policy
@@ -274,12 +280,12 @@ def _ship(args, dataset, out: Path, factors, target_size) -> dict:
 def _render(args, dataset, out: Path) -> dict:
     """Stage 5: the held-out views and a camera path through onnxruntime (PNG frames and an
     H.264 mp4) -> {"psnr": held-out mean, "fps", "provider", "video": whether one was written}."""
-    from nerdf.runtime.images import write_png
-    from nerdf.runtime.model import NerdfModel
     from nerdf.runtime.camera_paths import capture_path
+    from nerdf.runtime.images import write_png
+    from nerdf.runtime.metrics import psnr
+    from nerdf.runtime.model import NerdfModel
     from nerdf.runtime.poses import write_camera_path
     from nerdf.runtime.video import VideoError, VideoWriter
-    from nerdf.runtime.metrics import psnr
 
     _log("5/5 rendering held-out views and a camera path through onnxruntime")
     model = NerdfModel.open(out / "scene.onnx", provider=args.provider, threads=args.threads)

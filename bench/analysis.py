@@ -7,10 +7,16 @@ import math
 
 import numpy as np
 
-from nerdf.bench.methods import (EDGE_LOSS_DB, EDGE_REFERENCE, NERDF_PLANES_NAME, PAPER_DEFAULT,
-                                 RATIO_KEYS, RIGHT_SIZE_TOL_DB, is_ok)
+from nerdf.bench.methods import (
+    EDGE_LOSS_DB,
+    EDGE_REFERENCE,
+    NERDF_PLANES_NAME,
+    PAPER_DEFAULT,
+    RATIO_KEYS,
+    RIGHT_SIZE_TOL_DB,
+    is_ok,
+)
 from nerdf.bench.report import fmt
-
 
 # --------------------------------------------------------------------------- analysis
 

@@ -46,8 +46,14 @@ from nerdf.bench.sweep import frame_rays, measure_fps
 from nerdf.bench.tables import markdown_table
 from nerdf.runtime import cpu
 from nerdf.runtime.cameras import Camera
-from nerdf.runtime.cli_common import (add_debug, add_output, add_threads, add_version, parse_wxh,
-                                      run_command)
+from nerdf.runtime.cli_common import (
+    add_debug,
+    add_output,
+    add_threads,
+    add_version,
+    parse_wxh,
+    run_command,
+)
 from nerdf.runtime.files import write_text_atomic
 from nerdf.runtime.metrics import psnr
 from nerdf.runtime.model import DEFAULT_CHUNK, NerdfModel

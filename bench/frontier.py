@@ -80,8 +80,8 @@ def choose_shipped(student_path: Path, full_onnx: Path, train_cameras: list, hel
     """
     from nerdf.bench.sweep import frame_rays, measure_fps
     from nerdf.export.onnx_export import export_student
-    from nerdf.runtime.model import DEFAULT_CHUNK, NerdfModel
     from nerdf.runtime.metrics import psnr
+    from nerdf.runtime.model import DEFAULT_CHUNK, NerdfModel
     from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
     from nerdf.train.distill import HeldOut, load_student
     from nerdf.train.upsampler import UpsamplerConfig, train_upsampler

@@ -17,13 +17,13 @@ from pathlib import Path
 
 import torch
 
+from nerdf.bench.profiling import stage_breakdown
 from nerdf.export.onnx_export import export_student
 from nerdf.export.rays import scene_camera
-from nerdf.bench.profiling import stage_breakdown
 from nerdf.runtime.cameras import camera_rays
 from nerdf.runtime.cli_common import add_threads, parse_wxh
-from nerdf.runtime.cpu import physical_cores
 from nerdf.runtime.contract import SceneInfo
+from nerdf.runtime.cpu import physical_cores
 from nerdf.train.student import Student, StudentConfig
 
 # A forward-facing NDC scene at 504x378 (LLFF-like); only the camera and the NDC set-up matter.

@@ -8,11 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from nerdf.bench.methods import (NELF_PLANES_NAME, NERDF_PLANES_NAME, PAPER_METHODS, RATIO_KEYS,
-                                 RIGHT_SIZE_TOL_DB, is_ok)
+from nerdf.bench.methods import (
+    NELF_PLANES_NAME,
+    NERDF_PLANES_NAME,
+    PAPER_METHODS,
+    RATIO_KEYS,
+    RIGHT_SIZE_TOL_DB,
+    is_ok,
+)
 from nerdf.bench.tables import markdown_table
 from nerdf.runtime.files import atomic_write, write_text_atomic
-
 
 # --------------------------------------------------------------------------- outputs
 

@@ -47,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from nerdf.train import builtin
-    from nerdf.train.scene_spec import attach_pose_distribution
     from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill
+    from nerdf.train.scene_spec import attach_pose_distribution
     from nerdf.train.student import StudentConfig
 
     torch.set_num_threads(args.threads)

@@ -59,6 +59,8 @@ def run_training(args, log: Callable[[str], None]) -> int:
     """Train (or load) the teacher, distil NeRDF and NeLF, and write the chart and its figures."""
     import torch
 
+    from nerdf.bench.cli import parse_size
+    from nerdf.bench.methods import BenchError
     from nerdf.train import builtin
     from nerdf.train.checkpoint import load_checkpoint
     from nerdf.train.distill import DistillConfig, HeldOut, distill
@@ -67,9 +69,6 @@ def run_training(args, log: Callable[[str], None]) -> int:
     from nerdf.train.teacher_features import vm_config_for_capture
     from nerdf.train.teacher_training import train_teacher
     from nerdf.train.teachers import load_teacher
-
-    from nerdf.bench.cli import parse_size
-    from nerdf.bench.methods import BenchError
 
     if bool(args.data) == bool(args.scene):
         raise BenchError("give a dataset folder or --scene builtin:forward|orbit (exactly one)")

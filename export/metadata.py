@@ -16,13 +16,12 @@ from typing import Any
 import onnx
 from torch import nn
 
+from nerdf.export.errors import ExportError
+from nerdf.export.rays import upsample_factor
 from nerdf.runtime import contract
 from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.files import temp_beside
 from nerdf.runtime.upsampling import HALO
-
-from nerdf.export.errors import ExportError
-from nerdf.export.rays import upsample_factor
 
 
 def as_scene(scene: SceneInfo | dict) -> SceneInfo:

@@ -32,17 +32,37 @@ import onnx
 from torch import nn
 
 from nerdf.export.errors import ExportError
-from nerdf.export.metadata import (as_scene, full_metadata, int8_path_for, metadata_dict,
-                                   module_metadata, n_params, save_model, set_metadata,
-                                   student_metadata, temp_model_path)
+from nerdf.export.metadata import (
+    as_scene,
+    full_metadata,
+    int8_path_for,
+    metadata_dict,
+    module_metadata,
+    n_params,
+    save_model,
+    set_metadata,
+    student_metadata,
+    temp_model_path,
+)
 from nerdf.export.parity import PARITY_TOL, check_parity, cpu_session, parity_views
-from nerdf.export.precision import (PRECISIONS, choose_precision, choose_tables, convert_fp16,
-                                    export_int8)
+from nerdf.export.precision import (
+    PRECISIONS,
+    choose_precision,
+    choose_tables,
+    convert_fp16,
+    export_int8,
+)
 from nerdf.export.rays import PARITY_RAYS
 from nerdf.export.speed import benchmark
 from nerdf.export.tables import TABLE_FORMATS, table_initializers
-from nerdf.export.trace import (GraphOutputs, graph_audit, op_histogram, optimize_graph,
-                                optimized_histogram, trace_to_onnx)
+from nerdf.export.trace import (
+    GraphOutputs,
+    graph_audit,
+    op_histogram,
+    optimize_graph,
+    optimized_histogram,
+    trace_to_onnx,
+)
 
 
 def export_module(module: nn.Module, meta: dict[str, Any], out_path: str | Path, opset: int = 17,

@@ -18,15 +18,19 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
+from nerdf.export.errors import ExportError
+from nerdf.export.rays import (
+    PARITY_RAYS,
+    graph_inputs,
+    parity_rays,
+    training_like_cameras,
+    upsample_factor,
+)
 from nerdf.runtime import contract
 from nerdf.runtime.cameras import Camera, camera_rays
 from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.model import run_rays, session_options
 from nerdf.runtime.upsampling import frame_rays
-
-from nerdf.export.errors import ExportError
-from nerdf.export.rays import (PARITY_RAYS, graph_inputs, parity_rays, training_like_cameras,
-                               upsample_factor)
 
 PARITY_TOL = 1e-4        # fp32 max |rgb_onnx - rgb_torch| allowed (DESIGN section 3)
 EVAL_CHUNK = 16384       # rays per onnxruntime / PyTorch call

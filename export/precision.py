@@ -21,16 +21,15 @@ import onnx
 from onnx import numpy_helper
 from torch import nn
 
-from nerdf.runtime import cpu
-from nerdf.runtime.contract import SceneInfo
-from nerdf.runtime.metrics import psnr
-
 from nerdf.export.errors import ExportError
 from nerdf.export.metadata import full_metadata, save_model, set_metadata, temp_model_path
 from nerdf.export.parity import cpu_session, output_errors, run_session
 from nerdf.export.speed import PRECISION_TIMING_RAYS, time_rays
 from nerdf.export.tables import TABLE_LOSS_DB, TABLE_VS_FP32_DB, compress_tables
 from nerdf.export.trace import op_histogram
+from nerdf.runtime import cpu
+from nerdf.runtime.contract import SceneInfo
+from nerdf.runtime.metrics import psnr
 
 PRECISIONS = ("fp32", "int8", "auto", "fp16")   # what export_module's ``precision`` accepts
 # --precision auto: int8 ships only when it is faster here and loses at most this much PSNR.

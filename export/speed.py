@@ -12,15 +12,14 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from nerdf.export.parity import EVAL_CHUNK, cpu_session, run_session, run_torch
+from nerdf.export.rays import graph_inputs, scene_camera, upsample_factor
+from nerdf.export.trace import GraphOutputs
 from nerdf.runtime import cpu
 from nerdf.runtime.cameras import camera_rays
 from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.timing import interleaved_best_of
 from nerdf.runtime.upsampling import frame_rays
-
-from nerdf.export.parity import EVAL_CHUNK, cpu_session, run_session, run_torch
-from nerdf.export.rays import graph_inputs, scene_camera, upsample_factor
-from nerdf.export.trace import GraphOutputs
 
 BENCH_SIZE = (128, 96)           # the frame benchmark renders (width, height)
 PRECISION_TIMING_RAYS = 16384    # rays time_rays (the precision choice) evaluates

@@ -25,13 +25,12 @@ import torch
 from onnx import TensorProto, numpy_helper
 from torch import nn
 
+from nerdf.export.errors import ExportError
+from nerdf.export.rays import parity_rays, scene_camera, upsample_factor
 from nerdf.runtime import contract
 from nerdf.runtime.contract import SceneInfo
 from nerdf.runtime.model import session_options
 from nerdf.runtime.upsampling import frame_rays
-
-from nerdf.export.errors import ExportError
-from nerdf.export.rays import parity_rays, scene_camera, upsample_factor
 
 TRACE_RAYS = 64          # example rays torch.onnx traces the module on (N stays dynamic)
 

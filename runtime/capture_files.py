@@ -39,8 +39,19 @@ from typing import Any
 import numpy as np
 
 from .cameras import Camera
-from .checks import (PoseError, angle, check_pose, fail, focal_from_fov, json_kind,
-                          make_camera, number, pose, positive, side)
+from .checks import (
+    PoseError,
+    angle,
+    check_pose,
+    fail,
+    focal_from_fov,
+    json_kind,
+    make_camera,
+    number,
+    pose,
+    positive,
+    side,
+)
 
 LLFF = "llff poses_bounds.npy"
 BLENDER = "blender transforms"

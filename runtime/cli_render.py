@@ -47,8 +47,17 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from .cli_common import (EXIT_BAD_INPUT, add_debug, add_output, add_quiet, add_threads, add_version,
-                         emit, positive_int, run_command)
+from .cli_common import (
+    EXIT_BAD_INPUT,
+    add_debug,
+    add_output,
+    add_quiet,
+    add_threads,
+    add_version,
+    emit,
+    positive_int,
+    run_command,
+)
 from .pose_stats import RISK_3DB, RISK_INSIDE, risk_level
 from .poses import CAPTURE_FORMATS, POSE_FRAMES
 

@@ -20,8 +20,8 @@ import numpy as np
 import onnxruntime as ort
 
 from . import contract, cpu
-from .cli_common import CommandFailure
 from .cameras import Camera, rays_for_pixels
+from .cli_common import CommandFailure
 from .contract import SceneInfo
 from .upsampling import HALO, bands, frame_rays, lowres_camera
 

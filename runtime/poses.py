@@ -26,22 +26,33 @@ failure raises PoseError whose message names the file, the frame and the field, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
 from collections.abc import Collection, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import dataclasses
-from dataclasses import dataclass
 
 import numpy as np
 
 from . import capture_files
 from .cameras import Camera, CameraError
-from .checks import (PoseError, angle, check_area, check_pose, fail, focal_from_fov, json_kind,
-                     make_camera, number, pose, positive, side)
+from .checks import (
+    PoseError,
+    angle,
+    check_area,
+    check_pose,
+    fail,
+    focal_from_fov,
+    json_kind,
+    make_camera,
+    number,
+    pose,
+    positive,
+    side,
+)
 from .contract import similarity_matrix
 from .files import write_text_atomic
 

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from .cameras import Camera, rays_for_pixels, pixel_grid
+from .cameras import Camera, pixel_grid, rays_for_pixels
 
 # Low-resolution pixels the upsampler sees beyond its own: three 3x3 convolutions (1 each) and
 # the bilinear base (1). Kept in the model's metadata ("upsample": {"halo": ...}).

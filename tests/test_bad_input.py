@@ -20,15 +20,14 @@ import pytest
 import torch
 from onnx import TensorProto, helper
 
+from helpers.builtin_scenes import TINY
+from helpers.datasets import corrupt_png, make_blender, make_llff
+from helpers.subprocess_faults import obey_permissions, run
+from nerdf.app.cli_train import main as train_main
 from nerdf.export.cli import main as export_main
 from nerdf.runtime.cli_render import main as render_main
 from nerdf.runtime.serve import main as serve_main
 from nerdf.train.cli_data import main as data_main
-from nerdf.app.cli_train import main as train_main
-
-from helpers.builtin_scenes import TINY
-from helpers.datasets import corrupt_png, make_blender, make_llff
-from helpers.subprocess_faults import obey_permissions, run
 
 
 def assert_bad_input(code: int, err: str, prog: str, *words: str,
@@ -56,7 +55,6 @@ def assert_bad_input(code: int, err: str, prog: str, *words: str,
 def model(tmp_path_factory) -> Path:
     from helpers.scene_infos import ndc_scene
     from helpers.students import make_student
-
     from nerdf.export.onnx_export import export_student
 
     path = tmp_path_factory.mktemp("model") / "scene.onnx"

@@ -13,8 +13,9 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from nerdf.bench import analysis, cli, methods as bench_methods, profiling, report, sweep
 from helpers.builtin_scenes import TINY
+from nerdf.bench import analysis, cli, profiling, report, sweep
+from nerdf.bench import methods as bench_methods
 
 TABLE_HEADER = "| method | size | depth | width | K | params | MB | FLOPs/ray | PSNR | SSIM | FPS |"
 

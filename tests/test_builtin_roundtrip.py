@@ -5,13 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from nerdf.train import builtin, scene_field, scene_rigs
-from nerdf.train.datasets import load_dataset
+from helpers.builtin_scenes import TINY
 from nerdf.runtime.cameras import Camera, camera_rays
 from nerdf.runtime.metrics import psnr
+from nerdf.train import builtin, scene_field, scene_rigs
+from nerdf.train.datasets import load_dataset
 from nerdf.train.evaluation import render_camera
-
-from helpers.builtin_scenes import TINY
 
 
 @pytest.fixture(params=["forward", "orbit"])

@@ -6,11 +6,10 @@ import sys
 
 import pytest
 
+from helpers.builtin_scenes import TINY
 from nerdf.runtime.poses import load_poses
 from nerdf.train import builtin
 from nerdf.train.cli_data import main
-
-from helpers.builtin_scenes import TINY
 
 
 def run_cli(*args):

@@ -11,7 +11,8 @@ from nerdf.runtime import cli_render, serve
 pytest.importorskip("torch")
 
 from nerdf.app import main_job as pipeline  # noqa: E402
-from nerdf.bench import cli as bench_cli, edge as edge_bench  # noqa: E402
+from nerdf.bench import cli as bench_cli  # noqa: E402
+from nerdf.bench import edge as edge_bench
 from nerdf.export import cli as export_cli  # noqa: E402
 from nerdf.train import cli_data, cli_train  # noqa: E402
 

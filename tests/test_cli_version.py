@@ -3,17 +3,17 @@ the main job takes -o/--output like every other command."""
 
 import pytest
 
+from nerdf.app.cli_train import main as train_main
+from nerdf.app.main_job import build_parser as pipeline_parser
+from nerdf.app.main_job import main as pipeline_main
 from nerdf.bench.cli import main as bench_main
 from nerdf.bench.edge import main as edge_main
 from nerdf.export.cli import main as export_main
-from nerdf.app.main_job import build_parser as pipeline_parser
-from nerdf.app.main_job import main as pipeline_main
 from nerdf.runtime.cli_common import package_version
 from nerdf.runtime.cli_render import main as render_main
 from nerdf.runtime.contract import FORMAT_VERSION
 from nerdf.runtime.serve import main as serve_main
 from nerdf.train.cli_data import main as data_main
-from nerdf.app.cli_train import main as train_main
 
 COMMANDS = {"nerdf-data": data_main, "nerdf-train": train_main, "nerdf-export": export_main,
             "nerdf-render": render_main, "nerdf-serve": serve_main,

@@ -12,15 +12,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers.datasets import (SHARED_DATA, corrupt_png, make_blender, make_idr, make_llff,
-                              make_nerfstudio, to_llff_rows, write_png)
+from helpers.datasets import (
+    SHARED_DATA,
+    corrupt_png,
+    make_blender,
+    make_idr,
+    make_llff,
+    make_nerfstudio,
+    to_llff_rows,
+    write_png,
+)
 from helpers.poses import forward_facing_poses, orbit_poses
-from nerdf.runtime.cameras import Camera, project
 from nerdf.runtime.camera_paths import average_pose
+from nerdf.runtime.cameras import Camera, project
 from nerdf.train.dataset_plan import DatasetError
 from nerdf.train.dataset_summary import format_summary, summary
 from nerdf.train.datasets import Dataset, detect_format, load_dataset
-
 
 # ----------------------------------------------------------------------------------------------
 # Bad-input cases (TestBadInput)

@@ -7,11 +7,10 @@ import json
 
 import pytest
 
-from nerdf.bench.edge import main as edge_main
-from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
-
 from helpers.builtin_scenes import TINY as SCENE_TINY
 from helpers.teachers import textured_teacher
+from nerdf.bench.edge import main as edge_main
+from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 
 # Slow lane: the edge bench on a capture took 15 s.
 pytestmark = pytest.mark.slow

@@ -6,8 +6,13 @@ import math
 import pytest
 import torch
 
-from nerdf.train.encoding import (encode_rays, encoding_dim, positional_encoding,
-                                  spherical_harmonics, stratified_s)
+from nerdf.train.encoding import (
+    encode_rays,
+    encoding_dim,
+    positional_encoding,
+    spherical_harmonics,
+    stratified_s,
+)
 
 
 def fibonacci_sphere(n: int) -> torch.Tensor:

@@ -11,16 +11,15 @@ import onnx
 import pytest
 import torch
 
-from nerdf.runtime.cameras import look_at
-from helpers.scene_infos import H, W, Y_UP, bounded_scene, ndc_scene
+from helpers.scene_infos import Y_UP, H, W, bounded_scene, ndc_scene
 from helpers.students import TINY, make_student, write_checkpoint
 from nerdf.export import onnx_export as ox
+from nerdf.export.cli import main as export_main
 from nerdf.export.errors import ExportError
 from nerdf.export.parity import PARITY_TOL
 from nerdf.export.rays import PARITY_RAYS, parity_rays
-from nerdf.export.cli import main as export_main
 from nerdf.runtime import contract
-from nerdf.runtime.cameras import Camera, camera_rays
+from nerdf.runtime.cameras import Camera, camera_rays, look_at
 from nerdf.runtime.model import ModelError, NerdfModel, ProviderError, resolve_provider
 from nerdf.train.distill import HeldOut
 

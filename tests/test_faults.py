@@ -26,7 +26,6 @@ import pytest
 from helpers.builtin_scenes import TINY
 from helpers.subprocess_faults import file_size_limit, obey_permissions, run
 
-
 # --------------------------------------------------------------------------- checks
 
 
@@ -67,7 +66,6 @@ def model(tmp_path_factory) -> Path:
     """A tiny exported model with a 32x24 default camera (what nerdf-render reads)."""
     from helpers.scene_infos import ndc_scene
     from helpers.students import make_student
-
     from nerdf.export.onnx_export import export_student
 
     path = tmp_path_factory.mktemp("model") / "scene.onnx"

@@ -8,18 +8,17 @@ import pytest
 import torch
 from torch.nn import functional as F
 
+from helpers.scene_infos import bounded_scene, ndc_scene
+from helpers.students import TINY, write_checkpoint
+from nerdf.app.cli_train import main as train_main
 from nerdf.export import onnx_export as ox
 from nerdf.export.parity import PARITY_TOL
 from nerdf.export.rays import parity_rays
 from nerdf.runtime.model import NerdfModel
 from nerdf.train.checkpoint import CheckpointError
-from nerdf.app.cli_train import main as train_main
 from nerdf.train.distill import load_student
 from nerdf.train.feature_grid import BOX, TriPlaneGrid, gather_planes, sample_planes
 from nerdf.train.student import Student, StudentConfig
-
-from helpers.scene_infos import bounded_scene, ndc_scene
-from helpers.students import TINY, write_checkpoint
 
 GRID = dict(grid="planes", grid_res=4, grid_levels=2, grid_channels=3)
 

@@ -33,17 +33,16 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from nerdf.runtime import serve
-from nerdf.runtime.cameras import Camera, rays_for_pixels
-from nerdf.runtime.cli_render import main as render_main
-from nerdf.runtime.images import read_image
-from nerdf.runtime.model import NerdfModel
-from nerdf.runtime.checks import MAX_PIXELS
-from nerdf.runtime.poses import PoseError, load_poses, parse_camera_dict
-
 from helpers.pose_documents import random_documents
 from helpers.poses import quaternion_rotation
 from helpers.serve_client import Server
+from nerdf.runtime import serve
+from nerdf.runtime.cameras import Camera, rays_for_pixels
+from nerdf.runtime.checks import MAX_PIXELS
+from nerdf.runtime.cli_render import main as render_main
+from nerdf.runtime.images import read_image
+from nerdf.runtime.model import NerdfModel
+from nerdf.runtime.poses import PoseError, load_poses, parse_camera_dict
 
 # Each document goes to the parser, nerdf-render and /render; NERDF_FUZZ_DOCUMENTS=20000 for a
 # longer hunt.
@@ -264,7 +263,6 @@ def model_file(tmp_path_factory) -> Path:
     """A tiny exported NDC student with a 32x24 default camera and training-pose statistics."""
     from helpers.scene_infos import ndc_scene
     from helpers.students import make_student
-
     from nerdf.export.onnx_export import export_student
 
     path = tmp_path_factory.mktemp("fuzz_model") / "scene.onnx"

@@ -10,13 +10,12 @@ import numpy as np
 import pytest
 import torch
 
+from helpers.scene_infos import ndc_scene
+from helpers.students import TINY, frame_student
 from nerdf.export import onnx_export as ox
 from nerdf.export.rays import parity_rays, scene_camera
 from nerdf.runtime.model import NerdfModel
 from nerdf.train.student import Student, StudentConfig
-
-from helpers.scene_infos import ndc_scene
-from helpers.students import TINY, frame_student
 
 
 @pytest.fixture(scope="module")

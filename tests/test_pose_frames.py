@@ -16,8 +16,13 @@ from nerdf.runtime.cameras import Camera
 from nerdf.runtime.cli_render import main as render_main
 from nerdf.runtime.contract import ContractError, SceneInfo
 from nerdf.runtime.model import NerdfModel
-from nerdf.runtime.poses import (PoseError, camera_to_json, load_pose_file, resolve_pose_frame,
-                                 write_camera_path)
+from nerdf.runtime.poses import (
+    PoseError,
+    camera_to_json,
+    load_pose_file,
+    resolve_pose_frame,
+    write_camera_path,
+)
 
 pytest.importorskip("torch")
 

@@ -12,18 +12,29 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from helpers.datasets import SHARED_DATA
-from helpers.pose_documents import (blender_doc, camera_path_doc, known_cameras, llff_array,
-                                    nerfstudio_doc, ours_list, ours_single, random_documents)
+from helpers.pose_documents import (
+    blender_doc,
+    camera_path_doc,
+    known_cameras,
+    llff_array,
+    nerfstudio_doc,
+    ours_list,
+    ours_single,
+    random_documents,
+)
 from helpers.poses import rotation
 from nerdf.runtime.camera_paths import focus_depth_from_bounds, orbit_path, spiral_path
 from nerdf.runtime.cameras import Camera, look_at, rays_for_pixels
 from nerdf.runtime.pose_stats import (
-    RISK_3DB, RISK_INSIDE, RISK_LEVELS, risk_level,
+    RISK_3DB,
+    RISK_INSIDE,
+    RISK_LEVELS,
     PoseDistributionError,
     look_at_centre,
     pose_distribution,
     pose_risk,
     pose_risk_terms,
+    risk_level,
 )
 from nerdf.runtime.poses import (
     PoseError,
@@ -33,7 +44,6 @@ from nerdf.runtime.poses import (
     parse_camera_dict,
     write_camera_path,
 )
-
 
 # --------------------------------------------------------------------------- fixtures / writers
 

@@ -11,6 +11,7 @@ import onnx
 import pytest
 import torch
 
+from helpers.scene_infos import ndc_scene
 from nerdf.export import cli as export_cli
 from nerdf.export.onnx_export import export_student
 from nerdf.export.precision import choose_precision
@@ -18,7 +19,6 @@ from nerdf.runtime import cpu
 from nerdf.runtime.model import NerdfModel
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 from nerdf.train.student import Student, StudentConfig
-from helpers.scene_infos import ndc_scene
 
 SMALL = dict(depth=2, width=64, n_fourier=4, n_points=4, n_samples=16, pe_freqs=4, sh_degrees=2)
 

@@ -14,14 +14,12 @@ from collections import Counter
 import pytest
 import torch
 
+from helpers.builtin_scenes import TINY
 from nerdf.train.checkpoint import load_checkpoint
-from nerdf.train.distill import (DistillConfig, HeldOut, TrainingError, TrainingInterrupted,
-                                  distill)
+from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, TrainingInterrupted, distill
 from nerdf.train.ray_bank import RayBank, bytes_per_ray, capacity_for, lockstep_chunk
 from nerdf.train.student import StudentConfig
 from nerdf.train.teacher_stream import TeacherStream
-
-from helpers.builtin_scenes import TINY
 
 SMALL = StudentConfig(depth=2, width=64, n_fourier=6, n_points=8, n_samples=32)
 M = 8

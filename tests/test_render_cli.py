@@ -14,8 +14,8 @@ import pytest
 
 from helpers.pose_documents import pose_file
 from nerdf.runtime import images
-from nerdf.runtime.pose_stats import RISK_3DB
 from nerdf.runtime.cli_render import main as render_main
+from nerdf.runtime.pose_stats import RISK_3DB
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -10,8 +10,11 @@ import torch
 
 from nerdf.runtime.cameras import Camera, camera_rays
 from nerdf.runtime.capture_files import llff_row, llff_to_opengl
+
 # the built-in scene's three modules: the field, the rigs, the dataset writers
-from nerdf.train import scene_field as F, scene_rigs as R, scenes as S
+from nerdf.train import scene_field as F
+from nerdf.train import scene_rigs as R
+from nerdf.train import scenes as S
 
 # Small everything: the whole file runs in seconds.
 W, H, VIEWS = 32, 24, 4

@@ -115,8 +115,8 @@ class TestCommandsRefusePickles:
 
     @pytest.mark.parametrize("how", ["student --teacher", "student --resume", "teacher --resume"])
     def test_nerdf_train_refuses(self, scene_cache, tmp_path, marker, capsys, how):
-        from nerdf.train import builtin
         from nerdf.app.cli_train import main
+        from nerdf.train import builtin
 
         scene = ["--cache", str(scene_cache), "--scene-views", str(TINY["n_views"]),
                  "--scene-size", f"{TINY['width']}x{TINY['height']}", "--steps", "1", "--quiet"]

@@ -8,16 +8,15 @@ import numpy as np
 import onnx
 import pytest
 
+from helpers.scene_infos import ndc_scene
+from helpers.students import make_student, vm_student
+from helpers.teachers import textured_teacher
 from nerdf.export import onnx_export as ox
 from nerdf.export.errors import ExportError
 from nerdf.export.parity import cpu_session, run_session
 from nerdf.export.rays import parity_rays
 from nerdf.export.tables import compress_tables, quantize_columns, table_bytes, table_initializers
 from nerdf.runtime.model import NerdfModel
-
-from helpers.scene_infos import ndc_scene
-from helpers.students import make_student, vm_student
-from helpers.teachers import textured_teacher
 
 
 @pytest.fixture(scope="module")

@@ -10,22 +10,25 @@ import numpy as np
 import pytest
 import torch
 
+from helpers.builtin_scenes import TINY as SCENE_TINY
+from helpers.scene_infos import ndc_scene
+from helpers.students import TINY, vm_student
+from helpers.teachers import TINY_GRID, textured_teacher
+from nerdf.app.cli_train import main as train_main
 from nerdf.export import onnx_export as ox
 from nerdf.export.parity import PARITY_TOL
 from nerdf.export.rays import parity_rays
 from nerdf.export.trace import op_histogram
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
-from nerdf.app.cli_train import main as train_main
 from nerdf.train.distill import load_student
 from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.student import Student, StudentConfig
-from nerdf.train.teacher_features import (TeacherFieldGrid, check_vm_config,
-                                          init_from_teacher, vm_config_from_teacher)
-
-from helpers.builtin_scenes import TINY as SCENE_TINY
-from helpers.scene_infos import ndc_scene
-from helpers.students import TINY, vm_student
-from helpers.teachers import TINY_GRID, textured_teacher
+from nerdf.train.teacher_features import (
+    TeacherFieldGrid,
+    check_vm_config,
+    init_from_teacher,
+    vm_config_from_teacher,
+)
 
 
 def teacher_features(teacher: GridTeacher, x_model: torch.Tensor) -> torch.Tensor:

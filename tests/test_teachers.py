@@ -18,10 +18,22 @@ from nerdf.train.checkpoint import CheckpointError, load_checkpoint, save_checkp
 from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.nerf_teacher import NerfTeacher, sample_pdf
 from nerdf.train.rayspace import RaySpace
-from nerdf.train.teacher_training import (TeacherTrainingError, build_model, camera_pixel_rays,
-                                          evaluate, train_teacher)
-from nerdf.train.teachers import (AnalyticTeacher, Teacher, TeacherError, interval_edges,
-                                  interval_lengths, load_teacher, sample_s)
+from nerdf.train.teacher_training import (
+    TeacherTrainingError,
+    build_model,
+    camera_pixel_rays,
+    evaluate,
+    train_teacher,
+)
+from nerdf.train.teachers import (
+    AnalyticTeacher,
+    Teacher,
+    TeacherError,
+    interval_edges,
+    interval_lengths,
+    load_teacher,
+    sample_s,
+)
 
 NDC_SCENE = SceneInfo(kind="ndc", near=1.5, far=20.0, background=[0.2, 0.3, 0.4],
                       ndc={"width": 32, "height": 24, "focal": 30.0, "near": 1.0})

@@ -10,15 +10,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
+from helpers.builtin_scenes import TINY
 from nerdf.train.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from nerdf.train.distill import DistillConfig, HeldOut, TrainingError, distill, load_student
 from nerdf.train.student import StudentConfig
-
-from helpers.builtin_scenes import TINY
 
 SMALL = StudentConfig(depth=2, width=64, n_fourier=6, n_points=8, n_samples=32)
 

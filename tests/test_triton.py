@@ -9,12 +9,12 @@ import pytest
 import torch
 from google.protobuf import text_format
 
+from helpers.scene_infos import ndc_scene
 from nerdf.export import cli as export_cli
 from nerdf.export.onnx_export import export_student
 from nerdf.export.triton import TritonError, write_repository
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 from nerdf.train.student import Student, StudentConfig
-from helpers.scene_infos import ndc_scene
 
 model_config_pb2 = pytest.importorskip("tritonclient.grpc.model_config_pb2")
 SMALL = dict(depth=2, width=32, n_fourier=4, n_points=4, n_samples=16, pe_freqs=4, sh_degrees=2)

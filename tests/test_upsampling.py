@@ -13,14 +13,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from helpers.scene_infos import ndc_scene
+from helpers.students import SMALL, frame_student
 from nerdf.export.onnx_export import export_student
 from nerdf.runtime.cameras import Camera, camera_rays
 from nerdf.runtime.model import NerdfModel
 from nerdf.runtime.upsampling import HALO, bands, frame_rays, lowres_camera
 from nerdf.train.student import Student, StudentConfig
 from nerdf.train.upsampler import Upsampler, render_frame
-from helpers.scene_infos import ndc_scene
-from helpers.students import SMALL, frame_student
 
 
 class TestGeometry:
@@ -161,8 +161,8 @@ class TestTrainUpsamplerCommand:
     """nerdf-train upsampler: a student in, a frame student out, scored against the photos."""
 
     def test_tiny_builtin_scene_end_to_end(self, tmp_path):
-        from nerdf.export import cli as export_cli
         from nerdf.app import cli_train
+        from nerdf.export import cli as export_cli
 
         common = ["--cache", str(tmp_path / "cache"), "--scene-views", "6",
                   "--scene-size", "32x24"]

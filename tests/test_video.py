@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers.pose_documents import pose_file
 from nerdf.runtime import video
 from nerdf.runtime.cli_render import main as render_main
-from helpers.pose_documents import pose_file
 
 av = pytest.importorskip("av")
 

@@ -8,11 +8,20 @@ from pathlib import Path
 import numpy as np
 
 from nerdf.runtime import capture_files
-from nerdf.train.dataset_images import (check_stacked_depth, find_depths, frame_image,
-                                        same_size)
-from nerdf.train.dataset_plan import (SPLITS, DatasetPlan, builtin_info, plan_lenses,
-                                      read_capture, read_scene_json, scaled_cameras, scene_info,
-                                      select_views, stored_factor, view_intrinsics)
+from nerdf.train.dataset_images import check_stacked_depth, find_depths, frame_image, same_size
+from nerdf.train.dataset_plan import (
+    SPLITS,
+    DatasetPlan,
+    builtin_info,
+    plan_lenses,
+    read_capture,
+    read_scene_json,
+    scaled_cameras,
+    scene_info,
+    select_views,
+    stored_factor,
+    view_intrinsics,
+)
 
 # near / far unless scene.json or the near/far arguments say otherwise.
 BLENDER_NEAR, BLENDER_FAR = 2.0, 6.0

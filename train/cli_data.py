@@ -13,8 +13,15 @@ import json
 import sys
 from pathlib import Path
 
-from nerdf.runtime.cli_common import (add_debug, add_output, add_renamed, add_threads, add_version,
-                                      parse_wxh, run_command)
+from nerdf.runtime.cli_common import (
+    add_debug,
+    add_output,
+    add_renamed,
+    add_threads,
+    add_version,
+    parse_wxh,
+    run_command,
+)
 from nerdf.runtime.cpu import physical_cores
 from nerdf.train.cli_options import add_sfm_options
 
@@ -122,8 +129,8 @@ def info_cmd(args) -> int:
 def make_path_cmd(args) -> int:
     import numpy as np
 
-    from nerdf.runtime.cameras import Camera
     from nerdf.runtime.camera_paths import capture_path
+    from nerdf.runtime.cameras import Camera
     from nerdf.runtime.poses import write_camera_path
 
     if args.data is not None:

@@ -15,10 +15,15 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-from nerdf.runtime.cli_common import (add_debug, add_output, add_quiet, add_threads, add_version,
-                                      parse_wxh)
+from nerdf.runtime.cli_common import (
+    add_debug,
+    add_output,
+    add_quiet,
+    add_threads,
+    add_version,
+    parse_wxh,
+)
 from nerdf.train.cli_options import add_loading_options, distortion_policy
-
 
 
 def _progress_bar(total: int | None, desc: str, enabled: bool):

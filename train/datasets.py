@@ -48,8 +48,15 @@ from nerdf.runtime.cameras import Camera
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train.blender_dataset import plan_blender
 from nerdf.train.dataset_images import area_downsample, read_depth, read_image
-from nerdf.train.dataset_plan import (LLFF_HOLDOUT, SPLITS, DatasetError, DatasetPlan,
-                                      finite_number, to_loaded, whole_option)
+from nerdf.train.dataset_plan import (
+    LLFF_HOLDOUT,
+    SPLITS,
+    DatasetError,
+    DatasetPlan,
+    finite_number,
+    to_loaded,
+    whole_option,
+)
 from nerdf.train.idr_dataset import IDR_CAMERA_FILES, plan_idr
 from nerdf.train.llff_dataset import plan_llff
 from nerdf.train.nerfstudio_dataset import plan_nerfstudio

@@ -13,7 +13,6 @@ from torch import Tensor
 
 from nerdf.runtime.cameras import MIN_DIRECTION
 
-
 # Octaves evaluated with a real sin/cos; the ones between come from double-angle identities.
 # Restarting every 5 octaves keeps the float32 error of the top octave near 1e-6 (a chain of 9
 # doublings reaches 5e-5); tests/test_encoding.py measures it against float64.

@@ -37,8 +37,14 @@ from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.encoding import positional_encoding, spherical_harmonics
 from nerdf.train.rayspace import RaySpace
-from nerdf.train.teachers import (TeacherError, TeacherRender, interval_edges, interval_lengths,
-                                   render_in_chunks, sample_s)
+from nerdf.train.teachers import (
+    TeacherError,
+    TeacherRender,
+    interval_edges,
+    interval_lengths,
+    render_in_chunks,
+    sample_s,
+)
 
 # (plane axes, line axis) of the three VM pairs; axis 0 = x, 1 = y, 2 = z.
 PAIRS = (((0, 1), 2), ((0, 2), 1), ((1, 2), 0))

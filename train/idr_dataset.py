@@ -10,10 +10,21 @@ import numpy as np
 
 from nerdf.runtime import capture_files
 from nerdf.train.dataset_images import same_size
-from nerdf.train.dataset_plan import (BOUNDED_FAR_MARGIN, BOUNDED_NEAR_MARGIN, DatasetError,
-                                      DatasetPlan, builtin_info, holdout_split, read_capture,
-                                      read_scene_json, scaled_cameras, scene_info, select_views,
-                                      stored_factor, to_loaded)
+from nerdf.train.dataset_plan import (
+    BOUNDED_FAR_MARGIN,
+    BOUNDED_NEAR_MARGIN,
+    DatasetError,
+    DatasetPlan,
+    builtin_info,
+    holdout_split,
+    read_capture,
+    read_scene_json,
+    scaled_cameras,
+    scene_info,
+    select_views,
+    stored_factor,
+    to_loaded,
+)
 from nerdf.train.nerfstudio_dataset import centre_and_scale
 
 IDR_CAMERA_FILES = ("cameras_sphere.npz", "cameras.npz")

@@ -14,14 +14,30 @@ from pathlib import Path
 import numpy as np
 
 from nerdf.runtime import capture_files
-from nerdf.runtime.checks import PoseError
 from nerdf.runtime.camera_paths import average_pose
-from nerdf.train.dataset_images import (IMAGE_EXTENSIONS, check_stacked_depth, find_depths,
-                                        image_shape, list_images)
-from nerdf.train.dataset_plan import (BOUNDED_FAR_MARGIN, BOUNDED_NEAR_MARGIN, MAX_DEFAULT_SIDE,
-                                      DatasetError, DatasetPlan, builtin_info, cap_factor,
-                                      dataset_camera, holdout_split, read_capture,
-                                      read_scene_json, scene_info, select_views)
+from nerdf.runtime.checks import PoseError
+from nerdf.train.dataset_images import (
+    IMAGE_EXTENSIONS,
+    check_stacked_depth,
+    find_depths,
+    image_shape,
+    list_images,
+)
+from nerdf.train.dataset_plan import (
+    BOUNDED_FAR_MARGIN,
+    BOUNDED_NEAR_MARGIN,
+    MAX_DEFAULT_SIDE,
+    DatasetError,
+    DatasetPlan,
+    builtin_info,
+    cap_factor,
+    dataset_camera,
+    holdout_split,
+    read_capture,
+    read_scene_json,
+    scene_info,
+    select_views,
+)
 
 # NeRF's LLFF constants: bounds are scaled so that BD_FACTOR * min(near) = 1, and views whose axes
 # stay within FORWARD_FACING_DEG of the mean axis are treated as forward-facing (NDC).

@@ -25,7 +25,13 @@ from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.encoding import positional_encoding
 from nerdf.train.rayspace import RaySpace
-from nerdf.train.teachers import TeacherError, TeacherRender, interval_edges, render_in_chunks, sample_s
+from nerdf.train.teachers import (
+    TeacherError,
+    TeacherRender,
+    interval_edges,
+    render_in_chunks,
+    sample_s,
+)
 
 DEFAULTS: dict[str, Any] = {
     "type": "nerf",

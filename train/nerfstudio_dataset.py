@@ -12,12 +12,22 @@ import numpy as np
 
 from nerdf.runtime import capture_files
 from nerdf.runtime.capture_files import CaptureFile
-from nerdf.train.dataset_images import (check_stacked_depth, find_depths, frame_image,
-                                        same_size)
-from nerdf.train.dataset_plan import (DatasetError, DatasetPlan, builtin_info, holdout_split,
-                                      plan_lenses, read_capture, read_scene_json, scaled_cameras,
-                                      scene_info, select_views, stored_factor, to_loaded,
-                                      view_intrinsics)
+from nerdf.train.dataset_images import check_stacked_depth, find_depths, frame_image, same_size
+from nerdf.train.dataset_plan import (
+    DatasetError,
+    DatasetPlan,
+    builtin_info,
+    holdout_split,
+    plan_lenses,
+    read_capture,
+    read_scene_json,
+    scaled_cameras,
+    scene_info,
+    select_views,
+    stored_factor,
+    to_loaded,
+    view_intrinsics,
+)
 
 # Unless scene.json or the near/far arguments say otherwise: the content is assumed to lie inside
 # the sphere through the farthest camera (radius 1), and 2 is that sphere's diameter.

@@ -19,7 +19,13 @@ from torch import Tensor, nn
 
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
-from nerdf.train.encoding import COMPONENTS, encode_rays, encoding_dim, parse_components, stratified_s
+from nerdf.train.encoding import (
+    COMPONENTS,
+    encode_rays,
+    encoding_dim,
+    parse_components,
+    stratified_s,
+)
 from nerdf.train.feature_grid import BOX, COMBINES, TriPlaneGrid
 from nerdf.train.rayspace import RaySpace
 from nerdf.train.teacher_features import TeacherFieldGrid, check_vm_config

@@ -27,14 +27,18 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-
-from nerdf.runtime.metrics import psnr_from_mse
 from torch import Tensor
 
 from nerdf.runtime.cameras import Camera, rays_for_pixels
-from nerdf.train.checkpoint import (CheckpointError, build_checkpoint, check_writable,
-                                    load_checkpoint,
-                                    save_checkpoint, write_json)
+from nerdf.runtime.metrics import psnr_from_mse
+from nerdf.train.checkpoint import (
+    CheckpointError,
+    build_checkpoint,
+    check_writable,
+    load_checkpoint,
+    save_checkpoint,
+    write_json,
+)
 
 
 class TeacherTrainingError(ValueError):

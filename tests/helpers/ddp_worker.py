@@ -11,9 +11,8 @@ import torch.distributed as dist
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from helpers.builtin_scenes import TINY  # noqa: E402
-
-from nerdf.train.builtin import load_builtin  # noqa: E402
 from nerdf.train.batches import BankedBatches  # noqa: E402
+from nerdf.train.builtin import load_builtin  # noqa: E402
 from nerdf.train.distill import DistillConfig, HeldOut, distill  # noqa: E402
 from nerdf.train.distributed import init_distributed  # noqa: E402
 from nerdf.train.student import StudentConfig  # noqa: E402
