@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The test suite: set up .venv if needed, check the layering, then pytest.
+# The test suite: set up .venv if needed, lint, check the layering, then pytest.
 #
 #   bash scripts/test.sh            every test, slow ones included: what CI runs (.ci/run)
 #   bash scripts/test.sh --fast     only the tests not marked slow (pytest -m "not slow"):
@@ -13,6 +13,9 @@ bash scripts/setup.sh
 # The layering contract (pyproject [tool.importlinter]): wings import downwards only, and the
 # runtime never imports torch. A broken contract fails the run before the tests start.
 .venv/bin/lint-imports
+# Lint (pyproject [tool.ruff]: pyflakes and import order): an unused import or a name that does
+# not exist fails the run here, before minutes of tests.
+.venv/bin/ruff check --quiet .
 if [[ "${1:-}" == "--fast" ]]; then
     shift
     exec .venv/bin/python -m pytest -q -m "not slow" "$@"
