@@ -42,8 +42,16 @@ render slot; /healthz and /info are answered on the loop while renders run in a 
 (onnxruntime releases the GIL).
 
 How load is bounded (README "Serving on a shared network", status codes there)
-- At most --max-concurrency renders run at once (a semaphore) and --max-queue more wait, each at
-  most --queue-timeout seconds; past either, 503 with Retry-After: 1 at once.
+- At most --max-concurrency renders run at once and --max-queue more wait, each at most
+  --queue-timeout seconds; past either, 503 with Retry-After: 1 (at once when the queue is full).
+  The slots and the queue are shared fairly between client addresses, cost counted in pixels
+  (runtime/fair_share.py has the rule): an address alone may use them all; when they are full, a
+  request from an address with less work in flight takes the place of the heaviest address's
+  newest waiting request (which gets the 503); free slots go by start-time fair queuing on
+  pixels; while several addresses are active one runs at most its share of the slots; and a
+  frame over BAND_PIXELS renders in bands, between which its slot may pass to a lighter request.
+  The checks of a render request (RenderService.prepare) run on the event loop, so its cost is
+  known when it is admitted.
 - At most --max-per-address connections from one client address and --max-connections from all;
   past either, a canned 503 without reading the request.
 - The request head must arrive within --header-timeout seconds of connecting, the body within
@@ -52,7 +60,8 @@ How load is bounded (README "Serving on a shared network", status codes there)
 - Request bodies over --max-body bytes are refused (413) before they are parsed; frames wider or
   taller than --max-side or with more than --max-pixels pixels (413) before rendering; a
   Content-Type other than application/json is 415.
-- Every response closes its connection ("Connection: close").
+- Every response closes its connection ("Connection: close"); an error answer closes lingering
+  (runtime/http_server.py), so a client still sending reads its 4xx / 503 instead of a reset.
 - The model is probed at start (NerdfModel.open); every render's outputs are checked, and a bad
   one answers 500 with the reason.
 

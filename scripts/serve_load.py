@@ -3,6 +3,7 @@
 
     python scripts/serve_load.py [--model scene.onnx] [--requests 1000] [--concurrency 8]
                                  [--max-concurrency 2] [--queue-timeout 10]
+                                 [--hostile [--idle 2000] [--slow 50]]
 
 Without --model a tiny random-weight student is exported to a temporary folder first (needs the
 [train] extra: torch). The script starts ``python -m nerdf.runtime.serve MODEL --port 0`` itself,
@@ -10,6 +11,12 @@ sends the requests from --concurrency client threads (one connection per request
 closes each), and prints one JSON line: requests, concurrency, statuses, count of 5xx, latency
 p50 / p90 / p99 / max in ms (client side: connect to last byte), requests/s, and the server's
 peak resident memory (VmHWM from /proc) plus its resident memory after warm-up and at the end.
+
+--hostile: the floods (hostile_figures), then under "fairness" (fairness_figures, a server with
+the default 2 slots and 8-deep queue): 12 client threads from 127.0.0.2 sending 640x480 renders
+back to back while 10 small 48x32 renders come one after another from 127.0.0.1 (per-address
+answer counts, the small ones' p50 / p99 latency), and a 200 kB request line from a plain socket
+(the status it reads: 414, or the socket error where the server resets it).
 
 One request in ten is a malformed one (bad JSON, a negative focal length, a frame over the size
 limit, an unknown endpoint) whose 4xx answer is checked too: a server under load must keep
@@ -510,7 +517,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--queue-timeout", default="10", help="the server's wait for a slot (s)")
     p.add_argument("--hostile", action="store_true",
                    help="renders while --idle idle and --slow slow connections flood the server "
-                        "from other loopback addresses, and one address exceeds the cap")
+                        "from other loopback addresses, and one address exceeds the cap; then "
+                        "the fair-share run (12 large renders from 127.0.0.2, small ones from "
+                        "127.0.0.1) and the 200 kB request line")
     p.add_argument("--idle", type=int, default=2000)
     p.add_argument("--slow", type=int, default=50)
     args = p.parse_args(argv)
@@ -519,9 +528,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.hostile:
             figures = hostile_figures(model, args.idle, args.slow, args.concurrency,
                                       max(1, args.requests // args.concurrency))
+            figures["fairness"] = fairness_figures(model)
             print(json.dumps(figures))
+            fair = figures["fairness"]
             ok = (figures["n_5xx"] == 0 and figures["n_failed"] == 0
-                  and figures["healthz_failed"] == 0)
+                  and figures["healthz_failed"] == 0
+                  and set(fair["fair_share"]["answers"]["127.0.0.1 (small)"]) == {"200"}
+                  and fair["long_line"]["status"] == 414)
             return 0 if ok else 1
         figures, _, _ = load_figures(model, args.requests, args.concurrency,
                                      ("--max-concurrency", args.max_concurrency,

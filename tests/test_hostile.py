@@ -106,6 +106,63 @@ class TestFloodsCannotStarveTheServer:
             assert srv.stop() == 0
 
 
+class TestFairShare:
+    """One address's flood of large renders cannot starve another address's small ones, and
+    every early refusal is read by the client instead of a reset (issue 23)."""
+
+    def test_small_renders_are_answered_while_another_address_floods(self, model_path):
+        load = load_serve_load()
+        figures = load.fairness_figures(model_path, large_clients=12, small_requests=10)
+        print(f"\nnerdf-serve fair share: {json.dumps(figures)}")
+        fair = figures["fair_share"]
+        assert fair["answers"]["127.0.0.1 (small)"] == {"200": 10}, fair
+        assert fair["small_p50_ms"] < 1000, fair      # the issue's target; ~70 ms here
+        assert fair["answers"]["127.0.0.2 (large)"].get("200", 0) > 0, fair   # not starved
+        assert set(fair["answers"]["127.0.0.2 (large)"]) <= {"200", "503"}, fair
+        assert figures["long_line"] == {"request_line_bytes": 200_000, "status": 414,
+                                        "error": None}, figures
+        assert figures["server_alive"] and figures["server_exit_code"] == 0
+
+    @staticmethod
+    def _send_then_read(port: int, payload: bytes, source: str = "127.0.0.1") -> bytes:
+        """Send everything, then read the answer to the end: a reset raises here."""
+        with socket.socket() as sock:
+            sock.bind((source, 0))
+            sock.settimeout(10)
+            sock.connect(("127.0.0.1", port))
+            sock.sendall(payload)
+            chunks = []
+            while chunk := sock.recv(65536):
+                chunks.append(chunk)
+        return b"".join(chunks)
+
+    def test_early_refusals_are_read_not_reset(self, model_path):
+        srv = Server(model_path, "--quiet", "--max-per-address", "2")
+        try:
+            cases = [
+                (b"GET /" + b"a" * 200_000 + b" HTTP/1.1\r\n\r\n", b"414", b"request line"),
+                (b"GET /healthz HTTP/1.1\r\nX-A: " + b"a" * 200_000 + b"\r\n\r\n", b"431",
+                 b"headers"),
+                # declared past the body drain limit (4 x --max-body here): answered unread
+                (b"POST /render HTTP/1.1\r\nContent-Length: 5000000\r\n\r\n" + b"x" * 500_000,
+                 b"413", b"--max-body"),
+            ]
+            for k, (payload, status, words) in enumerate(cases):
+                # each from its own address: a lingering one still counts against the cap of 2
+                reply = self._send_then_read(srv.port, payload, f"127.0.0.{11 + k}")
+                assert reply.startswith(b"HTTP/1.1 " + status) and words in reply, reply[:300]
+            # the per-address cap's canned 503, while the refused client is still sending
+            with socket.create_connection(("127.0.0.1", srv.port)) as a, \
+                    socket.create_connection(("127.0.0.1", srv.port)) as b:
+                reply = self._send_then_read(srv.port, b"POST /render HTTP/1.1\r\n"
+                                             b"Content-Length: 300000\r\n\r\n" + b"{" * 300_000)
+                assert reply.startswith(b"HTTP/1.1 503") and b"Retry-After: 1" in reply, reply
+                del a, b
+            assert srv.request("GET", "/healthz")[0] == 200
+        finally:
+            assert srv.stop() == 0
+
+
 class TestOneStatusPerError:
     """400 malformed, 413 too large, 415 wrong type, 503 busy, 500 model failure (README table)."""
 
@@ -134,7 +191,7 @@ class TestOneStatusPerError:
         table = readme.split("### Status codes", 1)[1].split("\n\n", 2)[1]
         codes = {int(line.split("|")[1].strip()) for line in table.splitlines()
                  if line.startswith("| ") and line.split("|")[1].strip().isdigit()}
-        assert {400, 404, 405, 408, 411, 413, 415, 431, 500, 501, 503, 505} == codes
+        assert {400, 404, 405, 408, 411, 413, 414, 415, 431, 500, 501, 503, 505} == codes
 
 
 class TestBrokenModels:

@@ -233,6 +233,23 @@ class TestEndpoints:
         assert np.array_equal(img[..., :3], out["rgb"])
         assert np.array_equal(img[..., 3], out["opacity"]) and np.array_equal(img[..., 4], out["depth"])
 
+    def test_a_frame_rendered_in_bands_is_the_whole_frame(self, server, model, tmp_path):
+        """A frame over serve.BAND_PIXELS renders in bands (its slot may pass to another
+        address between two); the served pixels are exactly one whole-frame render's."""
+        body = {**request_cameras()[0], "width": 210, "height": 170, "fov_y": 45.0}
+        service = serve.RenderService(model, serve.Limits())
+        job = service.prepare(json.dumps(body).encode(), "format=exr")
+        assert len(service.bands(job)) == -(-170 // (serve.BAND_PIXELS // 210)) > 1
+        status, _, data = server.render(body, "exr")
+        assert status == 200
+        path = tmp_path / "banded.exr"
+        path.write_bytes(data)
+        whole = model.render_camera(_parse(model, body))
+        img = read_image(path)
+        assert np.array_equal(img[..., :3], whole["rgb"])
+        assert np.array_equal(img[..., 3], whole["opacity"])
+        assert np.array_equal(img[..., 4], whole["depth"])
+
     def test_pose_risk_header_grows_off_the_training_poses(self, server):
         far = look_at(np.array([0.0, 0.0, 12.0]), np.zeros(3), np.array([0.0, 1.0, 0.0]))
         status, headers, _ = server.render({"camera_to_world": far.tolist()})
