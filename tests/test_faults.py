@@ -200,6 +200,47 @@ class TestDataFaults:
         assert snapshot(unwritable) == {"earlier.txt": b"an earlier output\n"}
 
 
+def no_temp_files(folder: Path) -> list[str]:
+    """Every file or folder under ``folder`` that looks like a writer's leftover: hidden (the
+    runtime.files temp names start with a dot), *.tmp*, *.partial."""
+    return [str(p.relative_to(folder)) for p in folder.rglob("*")
+            if p.name.startswith(".") or ".tmp" in p.name or ".partial" in p.name]
+
+
+@pytest.mark.slow  # one main job that stops at its teacher: about 15 s
+class TestPipelineFaults:
+    """nerdf-pipeline on a full disk: one error line naming the file, no temp file anywhere in its
+    output folder, and every file it did write is whole (parses)."""
+
+    def test_main_job_full_disk_names_the_file_and_leaves_no_partial_file(self, tmp_path):
+        out = tmp_path / "run"
+        # 20 kB: the built-in scene's files fit (each under 10 kB), the teacher's checkpoint
+        # (hundreds of kB) is the first write that cannot.
+        result = run(["nerdf.app.main_job", "--out", str(out), "--views", "10", "--scene-size",
+                      "48x36", "--teacher-minutes", "0.05", "--student-minutes", "0.05",
+                      "--depth", "2", "--width", "64", "--path-frames", "3", "--threads", "1",
+                      "--frame-factors", "none"], preexec=file_size_limit(20_000))
+        # Its progress lines come first (the main job logs each stage); then one error line.
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+        errors = [ln for ln in result.stderr.splitlines() if ln.startswith("nerdf-pipeline: error:")]
+        assert len(errors) == 1 and result.stderr.strip().splitlines()[-1] == errors[0]
+        assert str(out / "teacher.pt") in errors[0] and "unchanged" in errors[0]
+        assert no_temp_files(out) == []
+        written = [p for p in out.rglob("*") if p.is_file()]
+        assert written and not (out / "teacher.pt").exists()
+        from nerdf.runtime.images import read_image
+
+        for path in written:   # each one whole: it parses
+            if path.suffix == ".png":
+                assert read_image(path).shape[:2] == (36, 48), path
+            elif path.suffix == ".npy":
+                np.load(path)
+            elif path.suffix == ".npz":
+                np.load(path).files
+            elif path.suffix == ".json":
+                json.loads(path.read_text())
+
+
 class TestAtomicWriters:
     """The checkpoint writer in-process: errors name the target, temp files are cleaned up."""
 
