@@ -24,7 +24,7 @@ import math
 import signal
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -234,6 +234,107 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     out_path = Path(out_path)
     _check_request(cfg, train_images)
     check_writable(out_path)  # an unwritable -o fails now, not at the first checkpoint
+    run = _start(teacher, train_cameras, train_images, held_out, scene, student_config, cfg,
+                 out_path, resume, dist, log)
+    _train(run, progress)
+    metrics = _final_metrics(run, teacher, teacher_psnr, extra_metrics)
+    run.checkpoint(metrics)
+    if dist.is_main:
+        write_json(out_path.with_name(out_path.name + ".metrics.json"), metrics)
+    return metrics, run.student.cpu()   # callers export or score it on the CPU
+
+
+@dataclass
+class _Run:
+    """One distillation in progress: the student, its optimiser and batches, the random
+    generators, the clock (resumed runs count the time already trained) and the counters the
+    metrics report."""
+
+    cfg: DistillConfig
+    scene: SceneInfo
+    held_out: HeldOut
+    out_path: Path
+    dist: Dist
+    device: torch.device
+    student: Student
+    model: torch.nn.Module            # the student, or its DistributedDataParallel wrapper
+    optimiser: torch.optim.Optimizer
+    source: BankedBatches
+    pixels: PixelBatches | None       # the training images' pixels (the final fine-tune)
+    jitter: torch.Generator
+    use_bf16: bool
+    step: int
+    elapsed_before: float             # wall seconds trained before a resume
+    cpu_before: float                 # CPU seconds likewise
+    history: list                     # the periodic evaluations
+    start: float = field(default_factory=time.monotonic)
+    cpu_start: float = field(default_factory=time.process_time)
+    last_loss: float = float("nan")
+    step_times: list = field(default_factory=list)
+    # over this run's steps (a resume restarts them)
+    grad_max: float = 0.0
+    clipped: int = 0
+    bad_grads: int = 0
+    finetune_steps: int = 0
+
+    def elapsed(self) -> float:
+        return self.elapsed_before + time.monotonic() - self.start
+
+    def cpu_elapsed(self) -> float:
+        """CPU time of the whole process (the teacher thread included): the training chart's
+        clock."""
+        return self.cpu_before + time.process_time() - self.cpu_start
+
+    def budget_s(self) -> float | None:
+        return self.cfg.minutes * 60.0 if self.cfg.minutes else None
+
+    def progress_fraction(self) -> float:
+        """How far through the budget (steps or minutes, whichever is further)."""
+        total, budget_s = self.cfg.steps, self.budget_s()
+        return max(self.step / total if total else 0.0,
+                   self.elapsed() / budget_s if budget_s else 0.0)
+
+    def done(self) -> bool:
+        total, budget_s = self.cfg.steps, self.budget_s()
+        over = (total is not None and self.step >= total) or \
+            (budget_s is not None and self.elapsed() >= budget_s)
+        return broadcast_flag(self.dist, over)
+
+    def checkpoint(self, metrics: dict) -> None:
+        """Save everything a resume needs (rank 0 only)."""
+        if not self.dist.is_main:
+            return
+        save_checkpoint(self.out_path, build_checkpoint(
+            "student", {"type": "student", **self.student.config.to_dict()}, self.scene.to_dict(),
+            self.student.state_dict(), optimizer=self.optimiser.state_dict(), step=self.step,
+            metrics={**metrics, "history": self.history},
+            train={"elapsed": self.elapsed(), "cpu_elapsed": self.cpu_elapsed(),
+                   "config": self.cfg.to_dict()},
+            rng={"source": self.source.state(), "jitter": self.jitter.get_state(),
+                 "torch": torch.get_rng_state(),
+                 "pixels": self.pixels.generator.get_state() if self.pixels is not None else None}))
+
+    def score(self, n_views: int | None, teacher_depths: list | None = None) -> dict:
+        """evaluate_views of the student on the first ``n_views`` held-out views (None: all);
+        depth is scored for the fourier head only (NeLF renders none)."""
+        held_out, student, device = self.held_out, self.student, self.device
+        student.eval()
+        views = len(held_out.cameras) if n_views is None else min(n_views, len(held_out.cameras))
+        fourier = student.config.head == "fourier"   # NeLF renders no depth
+        depths = held_out.depths[:views] if held_out.depths is not None and fourier else None
+        result = evaluate_views(lambda o, d: student(o.to(device), d.to(device)), held_out.cameras[:views],
+                                held_out.images[:views], depths,
+                                reference_depths=teacher_depths if fourier else None,
+                                near=float(self.scene.near))
+        student.train()
+        return result
+
+
+def _start(teacher, train_cameras: list, train_images, held_out: HeldOut, scene: SceneInfo,
+           student_config: StudentConfig, cfg: DistillConfig, out_path: Path, resume: bool,
+           dist: Dist, log: Callable[[str], None]) -> _Run:
+    """The student (fresh, or restored from ``out_path`` with ``resume``), its optimiser, the
+    teacher's ray stream and the random generators, on the chosen device; the clock starts."""
     device = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
     student = Student(student_config, scene).to(device)
@@ -247,7 +348,6 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
     optimiser = torch.optim.Adam(student.parameter_groups(), lr=cfg.lr, fused=True)
     source = BankedBatches(teacher, train_cameras, _rig(scene), cfg, dist.rank)
     pixels = PixelBatches(train_cameras, train_images, cfg.seed, dist.rank) if cfg.finetune > 0 else None
-    finetune_steps = 0
     jitter = torch.Generator(device=device).manual_seed(cfg.seed * 1000 + dist.rank + 7)
     step, elapsed_before, cpu_before, history = 0, 0.0, 0.0, []
 
@@ -257,133 +357,126 @@ def distill(teacher, train_cameras: list, held_out: HeldOut, scene: SceneInfo,
         log(f"resuming {out_path} from step {step} ({elapsed_before:.0f} s already trained)")
 
     model = DistributedDataParallel(student) if dist.enabled else student
-
-    def checkpoint(metrics: dict) -> None:
-        if not dist.is_main:
-            return
-        save_checkpoint(out_path, build_checkpoint(
-            "student", {"type": "student", **student_config.to_dict()}, scene.to_dict(),
-            student.state_dict(), optimizer=optimiser.state_dict(), step=step,
-            metrics={**metrics, "history": history},
-            train={"elapsed": elapsed(), "cpu_elapsed": cpu_elapsed(), "config": cfg.to_dict()},
-            rng={"source": source.state(), "jitter": jitter.get_state(),
-                 "torch": torch.get_rng_state(),
-                 "pixels": pixels.generator.get_state() if pixels is not None else None}))
-
     use_bf16 = mixed_precision(device, cfg.bf16)  # in the metrics file
-    start, cpu_start = time.monotonic(), time.process_time()
-    elapsed = lambda: elapsed_before + time.monotonic() - start
-    # CPU time of the whole process (the teacher thread included): the training chart's clock.
-    cpu_elapsed = lambda: cpu_before + time.process_time() - cpu_start
-    budget_s = cfg.minutes * 60.0 if cfg.minutes else None
-    total = cfg.steps
-    last_loss, step_times = float("nan"), []
-    grad_max, clipped, bad_grads = 0.0, 0, 0   # over this run's steps (a resume restarts them)
+    return _Run(cfg, scene, held_out, out_path, dist, device, student, model, optimiser, source,
+                pixels, jitter, use_bf16, step, elapsed_before, cpu_before, history)
 
-    def done() -> bool:
-        over = (total is not None and step >= total) or (budget_s is not None and elapsed() >= budget_s)
-        return broadcast_flag(dist, over)
 
-    def score(n_views: int | None, teacher_depths: list | None = None) -> dict:
-        student.eval()
-        views = len(held_out.cameras) if n_views is None else min(n_views, len(held_out.cameras))
-        fourier = student_config.head == "fourier"   # NeLF renders no depth
-        depths = held_out.depths[:views] if held_out.depths is not None and fourier else None
-        result = evaluate_views(lambda o, d: student(o.to(device), d.to(device)), held_out.cameras[:views],
-                                held_out.images[:views], depths,
-                                reference_depths=teacher_depths if fourier else None,
-                                near=float(scene.near))
-        student.train()
-        return result
-
-    student.train()
-    # SIGTERM (an orchestrator stopping the job) ends the run at the next step boundary with
-    # a checkpoint, like the end of the budget; the teacher worker is stopped either way.
+def _train(run: _Run, progress: Callable | None) -> None:
+    """Steps until the budget is spent. SIGTERM (an orchestrator stopping the job) ends the run
+    at the next step boundary with a checkpoint, like the end of the budget, then raises
+    TrainingInterrupted; the teacher worker is stopped either way."""
+    run.student.train()
     with stop_on_sigterm() as stop_requested:
         try:
-            while not done() and not stop_requested():
+            while not run.done() and not stop_requested():
                 t0 = time.monotonic()
-                progress_frac = max(step / total if total else 0.0, elapsed() / budget_s if budget_s else 0.0)
-                photos = pixels is not None and progress_frac >= 1.0 - cfg.finetune
-                if photos:   # the final fine-tune on the training images
-                    batch, slots = pixels.next(cfg.batch_rays), None
-                    finetune_steps += 1
-                else:
-                    batch, slots = source.next()
-                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-                for group in optimiser.param_groups:
-                    group["lr"] = learning_rate(cfg, step, progress_frac) * group.get("lr_scale", 1.0)
-                try:
-                    result = distill_step(model, student, optimiser, batch, cfg, jitter=jitter,
-                                          use_bf16=use_bf16, photos=photos)
-                except NonFiniteLoss as err:
-                    raise TrainingError(f"loss became {err.value} at step {step}; stopping. The last "
-                                        f"good checkpoint {out_path} (if any) is left as it was") from None
-                norm = result.grad_norm
-                if math.isfinite(norm):
-                    grad_max = max(grad_max, norm)
-                else:
-                    bad_grads += 1
-                clipped += int(cfg.grad_clip > 0 and norm > cfg.grad_clip)
-                if slots is not None:
-                    source.bank.record_errors(slots, result.ray_error)   # hard-ray mining's priority
-                step += 1
-                last_loss = float(result.loss.detach())
-                step_times.append(time.monotonic() - t0)
-                if progress and (step % 10 == 0 or step == 1):
-                    rate = len(step_times[-50:]) / max(sum(step_times[-50:]), 1e-9)
-                    psnr = -10 * math.log10(max(float(result.rgb_loss.detach()), 1e-10))
-                    progress(step, total, {"loss": f"{last_loss:.4f}", "psnr": f"{psnr:.2f}",
-                                           "it/s": f"{rate:.1f}"})
-                if cfg.eval_every and step % cfg.eval_every == 0 and dist.is_main:
-                    ev = score(cfg.eval_views)
-                    history.append({"step": step, "seconds": round(elapsed(), 1),
-                                    "cpu_seconds": round(cpu_elapsed(), 1), "psnr": ev["psnr"]})
-                if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
-                    checkpoint({"loss": last_loss})
+                _record_step(run, _step(run), t0, progress)
+                _periodic(run)
             if stop_requested():
-                checkpoint({"loss": last_loss})
-                raise TrainingInterrupted(f"stopped by SIGTERM at step {step}; {out_path} holds "
-                                          f"that step (continue with --resume)")
+                run.checkpoint({"loss": run.last_loss})
+                raise TrainingInterrupted(f"stopped by SIGTERM at step {run.step}; {run.out_path} "
+                                          "holds that step (continue with --resume)")
         finally:
-            source.stop()
-    train_seconds, train_cpu_seconds = elapsed(), cpu_elapsed()
+            run.source.stop()
+
+
+def _step(run: _Run) -> StepResult:
+    """One step: the next batch (the teacher's rays, or the training pixels in the final
+    fine-tune), the scheduled learning rate, distill_step; a non-finite loss stops the run."""
+    cfg = run.cfg
+    progress_frac = run.progress_fraction()
+    photos = run.pixels is not None and progress_frac >= 1.0 - cfg.finetune
+    if photos:   # the final fine-tune on the training images
+        batch, slots = run.pixels.next(cfg.batch_rays), None
+        run.finetune_steps += 1
+    else:
+        batch, slots = run.source.next()
+    batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
+    for group in run.optimiser.param_groups:
+        group["lr"] = learning_rate(cfg, run.step, progress_frac) * group.get("lr_scale", 1.0)
+    try:
+        result = distill_step(run.model, run.student, run.optimiser, batch, cfg, jitter=run.jitter,
+                              use_bf16=run.use_bf16, photos=photos)
+    except NonFiniteLoss as err:
+        raise TrainingError(f"loss became {err.value} at step {run.step}; stopping. The last "
+                            f"good checkpoint {run.out_path} (if any) is left as it was") from None
+    if slots is not None:
+        run.source.bank.record_errors(slots, result.ray_error)   # hard-ray mining's priority
+    return result
+
+
+def _record_step(run: _Run, result: StepResult, t0: float, progress: Callable | None) -> None:
+    """Count the step begun at ``t0`` (gradient norms, clipping, loss, time) and report progress
+    every 10 steps."""
+    norm = result.grad_norm
+    if math.isfinite(norm):
+        run.grad_max = max(run.grad_max, norm)
+    else:
+        run.bad_grads += 1
+    run.clipped += int(run.cfg.grad_clip > 0 and norm > run.cfg.grad_clip)
+    run.step += 1
+    run.last_loss = float(result.loss.detach())   # waits for the device: the step's true time
+    run.step_times.append(time.monotonic() - t0)
+    if progress and (run.step % 10 == 0 or run.step == 1):
+        rate = len(run.step_times[-50:]) / max(sum(run.step_times[-50:]), 1e-9)
+        psnr = -10 * math.log10(max(float(result.rgb_loss.detach()), 1e-10))
+        progress(run.step, run.cfg.steps, {"loss": f"{run.last_loss:.4f}", "psnr": f"{psnr:.2f}",
+                                           "it/s": f"{rate:.1f}"})
+
+
+def _periodic(run: _Run) -> None:
+    """Every eval_every steps a held-out score into the history (rank 0), every
+    checkpoint_every steps a checkpoint."""
+    cfg, step = run.cfg, run.step
+    if cfg.eval_every and step % cfg.eval_every == 0 and run.dist.is_main:
+        ev = run.score(cfg.eval_views)
+        run.history.append({"step": step, "seconds": round(run.elapsed(), 1),
+                            "cpu_seconds": round(run.cpu_elapsed(), 1), "psnr": ev["psnr"]})
+    if cfg.checkpoint_every and step % cfg.checkpoint_every == 0:
+        run.checkpoint({"loss": run.last_loss})
+
+
+def _final_metrics(run: _Run, teacher, teacher_psnr: float | None,
+                   extra_metrics: dict | None) -> dict:
+    """The metrics of the finished run: the budget spent, the final held-out score (all views)
+    beside the teacher's, the ray bank's statistics, the weights along rays, the sizes."""
+    train_seconds, train_cpu_seconds = run.elapsed(), run.cpu_elapsed()
+    dist, student, held_out, cfg = run.dist, run.student, run.held_out, run.cfg
     if teacher_psnr is not None:
         teacher_score = {"psnr": float(teacher_psnr)}
     else:
         teacher_score = teacher_held_out(teacher, held_out) if dist.is_main and cfg.score_teacher else {}
     # The teacher's depth maps: how close the student's rendered geometry is to what it learns
     # from (real captures have no ground-truth depth).
-    final = score(None, teacher_score.pop("depth_maps", None)) if dist.is_main else {}
-    weights = (head_weights(student, teacher, held_out.cameras[0], device)
-               if dist.is_main and student_config.head == "fourier" and held_out.cameras else None)
+    final = run.score(None, teacher_score.pop("depth_maps", None)) if dist.is_main else {}
+    head = student.config.head
+    weights = (head_weights(student, teacher, held_out.cameras[0], run.device)
+               if dist.is_main and head == "fourier" and held_out.cameras else None)
     gap = (final["psnr"] - teacher_score["psnr"]) if teacher_score.get("psnr") is not None else None
-    metrics = {
-        "kind": "student", "head": student_config.head, "steps": step,
+    step_times = run.step_times
+    return {
+        "kind": "student", "head": head, "steps": run.step,
         "wall_seconds": round(train_seconds, 2), "cpu_seconds": round(train_cpu_seconds, 2),
-        "precision": "bf16" if use_bf16 else "fp32",
-        "device": str(device),
+        "precision": "bf16" if run.use_bf16 else "fp32",
+        "device": str(run.device),
         "step_ms_median": round(1000 * float(np.median(step_times)), 2) if step_times else None,
-        "final_loss": last_loss, "grad_norm_max": grad_max, "clipped_steps": clipped,
-        "nonfinite_grad_steps": bad_grads,
+        "final_loss": run.last_loss, "grad_norm_max": run.grad_max, "clipped_steps": run.clipped,
+        "nonfinite_grad_steps": run.bad_grads,
         "held_out": {k: v for k, v in final.items() if k != "per_view"},
         "per_view": final.get("per_view"),
         # The student's loss against its teacher on the same held-out views (negative: worse).
         "teacher_held_out_psnr": teacher_score.get("psnr"),
         "student_minus_teacher_db": round(gap, 3) if gap is not None else None,
-        "ray_bank": source.stats(train_seconds),
-        "finetune_steps": finetune_steps,
+        "ray_bank": run.source.stats(train_seconds),
+        "finetune_steps": run.finetune_steps,
         # Is the distribution used? The student's weights along held-out rays beside the
         # teacher's (evaluation.weight_statistics); None for NeLF, which has no weights.
         "weights": weights,
         "params": student.n_params(), "flops_per_ray": student.flops_per_ray(),
-        "config": {"student": student_config.to_dict(), "train": cfg.to_dict()},
-        "history": history, **(extra_metrics or {}),
+        "config": {"student": student.config.to_dict(), "train": cfg.to_dict()},
+        "history": run.history, **(extra_metrics or {}),
     }
-    checkpoint(metrics)
-    if dist.is_main:
-        write_json(out_path.with_name(out_path.name + ".metrics.json"), metrics)
-    return metrics, student.cpu()   # callers export or score it on the CPU
 
 
 def _check_request(cfg: DistillConfig, train_images) -> None:
