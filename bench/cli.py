@@ -1,6 +1,9 @@
-"""``nerdf-bench``: the command line. Parses and checks every option, then runs the speed/accuracy
-sweep (bench/sweep.py; its budgets as SweepSettings, the rest as SweepOptions), the paper's
-ablations (--ablations) or the stability suite (--suite stability)."""
+"""``nerdf-bench``: speed against accuracy of every method, the paper's ablations, the suites.
+
+The command line: parses and checks every option, then runs the speed/accuracy sweep
+(bench/sweep.py; its budgets as SweepSettings, the rest as SweepOptions), the paper's ablations
+(--ablations), the stability suite (--suite stability) or the training chart (--suite training).
+"""
 
 from __future__ import annotations
 
@@ -41,18 +44,8 @@ def parse_size(text: str, option: str = "--frame-size") -> tuple[int, int]:
     return w, h
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
-    add_version(p)
-    p.add_argument("data", nargs="?", help="dataset folder (LLFF / Blender / nerfstudio)")
-    p.add_argument("--scene", help="builtin:forward or builtin:orbit (distilled from the exact "
-                   "analytic field)")
-    add_output(p, "output folder", required=True)
-    p.add_argument("--suite", choices=("speed", "stability", "training"), default="speed",
-                   help="speed: PSNR against FPS of every method (default); stability: where "
-                   "view synthesis breaks (bench/stability.py; DATA is then a real capture "
-                   "scored alongside the built-in cases); training: held-out PSNR against "
-                   "CPU-minutes for teacher, NeRDF and NeLF (bench/training_chart.py)")
+def _add_suite_options(p: argparse.ArgumentParser) -> None:
+    """The options of --suite training and --suite stability, each in its own help group."""
     train = p.add_argument_group("--suite training")
     train.add_argument("--student-size", default=None,
                        help="DxW of both students (default 4x256, --quick 2x32)")
@@ -70,6 +63,21 @@ def build_parser() -> argparse.ArgumentParser:
                       "interrupted suite in OUTDIR (runs.jsonl; same options only); with "
                       "--suite training, finished students in OUTDIR (nerdf.pt, nelf.pt of the "
                       "same size and grid) are kept, e.g. two run side by side with nerdf-train")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    add_version(p)
+    p.add_argument("data", nargs="?", help="dataset folder (LLFF / Blender / nerfstudio)")
+    p.add_argument("--scene", help="builtin:forward or builtin:orbit (distilled from the exact "
+                   "analytic field)")
+    add_output(p, "output folder", required=True)
+    p.add_argument("--suite", choices=("speed", "stability", "training"), default="speed",
+                   help="speed: PSNR against FPS of every method (default); stability: where "
+                   "view synthesis breaks (bench/stability.py; DATA is then a real capture "
+                   "scored alongside the built-in cases); training: held-out PSNR against "
+                   "CPU-minutes for teacher, NeRDF and NeLF (bench/training_chart.py)")
+    _add_suite_options(p)
     p.add_argument("--quick", action="store_true",
                    help="tiny sweep and budgets (the test suite's mode): two sizes per method, "
                    f"few steps, a {QUICK_SIZE} frame, small planes")
