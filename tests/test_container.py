@@ -305,14 +305,29 @@ def test_runtime_install_as_in_the_image(dockerfile, tmp_path):
         assert proc.wait(30) == 0, lines
 
 
-@pytest.mark.skipif(shutil.which("podman") is None or shutil.which("buildah") is None,
-                    reason="podman and buildah are not installed (apt-get install podman buildah "
-                           "debootstrap); scripts/container_check.sh builds and runs the image "
-                           "for real where they are (BENCHMARKS.md, issue 16)")
-@pytest.mark.slow  # builds the image: 83 s before it failed offline at debootstrap
+def container_tools_missing() -> str | None:
+    """Why scripts/container_check.sh cannot run here (None: it can). debootstrap is needed only
+    while podman lacks the base image it makes."""
+    missing = [tool for tool in ("podman", "buildah") if shutil.which(tool) is None]
+    if shutil.which("debootstrap") is None and (missing or subprocess.run(
+            ["podman", "image", "exists", "localhost/nerdf-python:3.11-bookworm"],
+            capture_output=True, timeout=60).returncode != 0):
+        missing.append("debootstrap")
+    if not missing:
+        return None
+    why = os.environ.get("NERDF_CI_INSTALL_NOTE") or "install them: apt-get install -y podman " \
+                                                     "buildah debootstrap (as root)"
+    return (f"{', '.join(missing)} not installed ({why}); scripts/container_check.sh builds and "
+            f"runs the image for real where they are, as .ci/run arranges in CI")
+
+
+@pytest.mark.slow  # builds the image from nothing: 93 s here (debootstrap base 65 s, build 23 s)
 def test_image_builds_and_serves_for_real(tmp_path):
     """scripts/container_check.sh: podman builds the Dockerfile, nerdf-serve runs from the
     image's ENTRYPOINT, its HEALTHCHECK passes and /render gives nerdf-render's bytes."""
+    reason = container_tools_missing()
+    if reason:
+        pytest.skip(reason)
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.run(["bash", str(root / "scripts" / "container_check.sh"), str(tmp_path)],
                           capture_output=True, text=True, timeout=1200, cwd=root)
