@@ -9,8 +9,8 @@ bench/stability.py's, how it is scored bench/stability_views.py's.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 

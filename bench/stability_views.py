@@ -15,7 +15,6 @@ import numpy as np
 from nerdf.bench.stability_cases import REGIONS, Case, StabilitySettings
 from nerdf.runtime.cameras import Camera, camera_rays
 
-
 # --------------------------------------------------------------------------- cameras and truth
 
 
@@ -46,8 +45,8 @@ def extrapolation_cameras(train_cams: list[Camera], factors: list[float], like: 
     Returns:
         [{"factor", "direction" (degrees), "camera"}], in factor order.
     """
-    from nerdf.runtime.pose_stats import look_at_centre
     from nerdf.runtime.cameras import look_at
+    from nerdf.runtime.pose_stats import look_at_centre
 
     c2ws = np.stack([c.c2w for c in train_cams])
     pos = c2ws[:, :3, 3]
