@@ -20,7 +20,8 @@ canned 503s included) is a lingering close: the answer is written, our side shut
 and the client's input read and discarded until it closes, for at most ``linger_timeout``
 seconds and ``linger_bytes`` bytes. Closing a socket with unread input makes the kernel send a
 reset, and a client still sending (a 200 kB request line, a body over the limit) would then see
-ECONNRESET instead of its status. Shutdown (``shutdown()``) stops
+ECONNRESET instead of its status. A lingering connection has been answered: it no longer counts
+against the connection caps, and at most MAX_LINGERING linger at once. Shutdown (``shutdown()``) stops
 accepting, hangs up on connections still waiting for their request, lets the requests in
 progress finish, then ``serve_forever`` returns.
 
@@ -43,8 +44,9 @@ from typing import Any, Awaitable, Callable
 
 KNOWN_METHODS = ("GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "TRACE", "CONNECT")
 _DISCONNECTS = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError)
-MAX_LINGERING_REFUSALS = 256   # connections refused by the caps that may linger at once: they
-#                                are not counted as open, so a flood of them is bounded here
+MAX_LINGERING = 256   # answered connections lingering at once, all addresses together: they no
+#                       longer count as open (against the caps), so they are bounded here; past
+#                       it, a plain close. nerdf-serve's open-file budget includes them.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,8 +280,9 @@ class EventLoopHTTPServer:
         self.stats["peak_open"] = max(self.stats["peak_open"], self.stats["open"])
         self._waiting.add(writer)
         task = asyncio.current_task()
+        linger = False
         try:
-            await self._serve_one(reader, writer, peer, task)
+            linger = await self._serve_one(reader, writer, peer, task)
         finally:
             self._waiting.discard(writer)
             self._busy.discard(task)
@@ -289,16 +292,18 @@ class EventLoopHTTPServer:
                 self._per_address[peer] = left
             else:
                 self._per_address.pop(peer, None)
+            if linger and len(self._lingering) < MAX_LINGERING:
+                await self._linger(reader, writer)
             writer.close()
 
     async def _refuse(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
                       message: str) -> None:
         """A canned 503 without reading the request, then a lingering close while fewer than
-        MAX_LINGERING_REFUSALS do so (past that, a plain close: the flood is the client's)."""
+        MAX_LINGERING do so (past that, a plain close: the flood is the client's)."""
         writer.write(canned(503, message, {"Retry-After": "1"}))
         with contextlib.suppress(Exception):
             await asyncio.wait_for(writer.drain(), 1.0)
-            if len(self._lingering) < MAX_LINGERING_REFUSALS:
+            if len(self._lingering) < MAX_LINGERING:
                 await self._linger(reader, writer)
         writer.close()
 
@@ -323,7 +328,9 @@ class EventLoopHTTPServer:
         finally:
             self._lingering.discard(writer)
 
-    async def _serve_one(self, reader, writer, peer: str, task) -> None:
+    async def _serve_one(self, reader, writer, peer: str, task) -> bool:
+        """Read, answer and log one request -> whether to close lingering (an error answer
+        was written)."""
         t0 = time.perf_counter()
         label = "-"
         try:
@@ -332,17 +339,15 @@ class EventLoopHTTPServer:
         except asyncio.TimeoutError:
             self.stats["header_timeouts"] += 1
             self._waiting.discard(writer)
-            await self._answer(reader, writer, error_response(HTTPError(
+            return await self._answer(writer, error_response(HTTPError(
                 408, f"the request head did not arrive within {self.limits.header_timeout:g} "
                      f"s")), peer, label, t0)
-            return
         except asyncio.LimitOverrunError:
             self._waiting.discard(writer)
-            await self._answer(reader, writer, error_response(
+            return await self._answer(writer, error_response(
                 await self._oversized_head(reader)), peer, label, t0)
-            return
         except (asyncio.IncompleteReadError, *_DISCONNECTS):
-            return  # closed before a whole request: nobody to answer
+            return False  # closed before a whole request: nobody to answer
         self._waiting.discard(writer)
         self._busy.add(task)
         label = head.split(b"\r\n", 1)[0][:200].decode("latin-1")
@@ -355,10 +360,10 @@ class EventLoopHTTPServer:
             response = error_response(err)
         except _DISCONNECTS:
             self._disconnected(peer, label)
-            return
+            return False
         self._busy.discard(task)   # answered below: shutdown need not wait for the linger
-        await self._answer(reader, writer, response, peer, label, t0,
-                           head_only=method == "HEAD")
+        return await self._answer(writer, response, peer, label, t0,
+                                  head_only=method == "HEAD")
 
     async def _oversized_head(self, reader: asyncio.StreamReader) -> HTTPError:
         """414 when the request line alone is over max_header_bytes, 431 when the headers
@@ -369,12 +374,12 @@ class EventLoopHTTPServer:
             return HTTPError(414, f"the request line exceeds {limit} bytes")
         return HTTPError(431, f"request line and headers exceed {limit} bytes")
 
-    async def _answer(self, reader, writer, response: Response, peer: str, label: str,
-                      t0: float, head_only: bool = False) -> None:
-        """Write the response; an error answer then lingers (the module docstring says why)."""
-        if await self._write(writer, response, peer, label, t0, head_only) and \
-                response.status >= 400:
-            await self._linger(reader, writer)
+    async def _answer(self, writer, response: Response, peer: str, label: str, t0: float,
+                      head_only: bool = False) -> bool:
+        """Write the response -> whether it was an error answer written whole, whose
+        connection closes lingering (the module docstring says why)."""
+        return await self._write(writer, response, peer, label, t0, head_only) and \
+            response.status >= 400
 
     async def _write(self, writer, response: Response, peer: str, label: str, t0: float,
                      head_only: bool = False) -> bool:

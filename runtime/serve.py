@@ -89,8 +89,8 @@ from urllib.parse import parse_qsl, urlsplit
 import numpy as np
 
 from .cli_common import add_version, run_command
-from .http_server import (ConnectionLimits, EventLoopHTTPServer, HTTPError, Request, Response,
-                          json_bytes, stderr_log)
+from .http_server import (MAX_LINGERING, ConnectionLimits, EventLoopHTTPServer, HTTPError,
+                          Request, Response, json_bytes, stderr_log)
 from .model import PARALLEL_CHOICES, ModelOutputError
 from .viewer import (DOCUMENT_PATH, ISOLATION_HEADERS, PAGE_FILES, document_bytes,
                      page_file)
@@ -696,7 +696,9 @@ def open_file_budget(wanted: int) -> int:
     EMFILE would refuse clients without an answer."""
     import resource
 
-    margin = 64   # the model, the listening socket, logs, the render threads' files
+    # the model, the listening socket, logs, the render threads' files; and the answered
+    # connections that linger before closing (not counted as open)
+    margin = 64 + MAX_LINGERING
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     target = wanted + margin if hard == resource.RLIM_INFINITY else min(hard, wanted + margin)
     if soft != resource.RLIM_INFINITY and soft < target:
