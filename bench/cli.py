@@ -12,13 +12,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
-
-from nerdf.runtime.cli_common import (add_debug, add_output, add_renamed, add_threads, add_version,
-                                      parse_wxh, run_command)
 from nerdf.bench import sweep
 from nerdf.bench.methods import DEFAULT_SIZE, PROG, QUICK_SIZE, BenchError, SweepSettings
 from nerdf.bench.sweep import SweepOptions, log
-
+from nerdf.runtime.cli_common import (
+    add_debug,
+    add_output,
+    add_renamed,
+    add_threads,
+    add_version,
+    parse_wxh,
+    run_command,
+)
 
 # --------------------------------------------------------------------------- arguments
 

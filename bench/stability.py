@@ -35,20 +35,31 @@ the figures over seeds bench/stability_summary.py's and the report bench/stabili
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
 import json
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 from nerdf.bench.report import json_default
-from nerdf.bench.stability_cases import (Case, StabilityError, StabilitySettings,
-                                         stability_settings, suite_cases)
+from nerdf.bench.stability_cases import (
+    Case,
+    StabilityError,
+    StabilitySettings,
+    stability_settings,
+    suite_cases,
+)
 from nerdf.bench.stability_models import train_exact_students, train_models
 from nerdf.bench.stability_report import fmt_value, write_charts, write_markdown
-from nerdf.bench.stability_summary import (FAIL_DB, failures, risk_at_drop, summarise,
-                                           training_stability, view_mean)
+from nerdf.bench.stability_summary import (
+    FAIL_DB,
+    failures,
+    risk_at_drop,
+    summarise,
+    training_stability,
+    view_mean,
+)
 from nerdf.bench.stability_views import evaluation_views, score_view
 from nerdf.runtime.files import write_text_atomic
 

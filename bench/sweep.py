@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import io
 import json
 import logging
@@ -39,7 +40,6 @@ import platform
 import re
 import sys
 import time
-import dataclasses
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -47,8 +47,18 @@ from typing import Any
 import numpy as np
 
 from nerdf.bench.analysis import compute_ratios, planes_vs_paper, right_sized
-from nerdf.bench.methods import (NERDF, PAPER_DEFAULT, PROG, RATIO_KEYS, RIGHT_SIZE_TOL_DB,
-                                 BenchError, Method, SweepSettings, sweep_configs, sweep_methods)
+from nerdf.bench.methods import (
+    NERDF,
+    PAPER_DEFAULT,
+    PROG,
+    RATIO_KEYS,
+    RIGHT_SIZE_TOL_DB,
+    BenchError,
+    Method,
+    SweepSettings,
+    sweep_configs,
+    sweep_methods,
+)
 from nerdf.bench.report import fmt, json_default, write_markdown, write_plot
 from nerdf.runtime import cpu
 from nerdf.runtime.files import write_text_atomic

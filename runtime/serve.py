@@ -89,11 +89,18 @@ from urllib.parse import parse_qsl, urlsplit
 import numpy as np
 
 from .cli_common import add_version, run_command
-from .http_server import (MAX_LINGERING, ConnectionLimits, EventLoopHTTPServer, HTTPError,
-                          Request, Response, json_bytes, stderr_log)
+from .http_server import (
+    MAX_LINGERING,
+    ConnectionLimits,
+    EventLoopHTTPServer,
+    HTTPError,
+    Request,
+    Response,
+    json_bytes,
+    stderr_log,
+)
 from .model import PARALLEL_CHOICES, ModelOutputError
-from .viewer import (DOCUMENT_PATH, ISOLATION_HEADERS, PAGE_FILES, document_bytes,
-                     page_file)
+from .viewer import DOCUMENT_PATH, ISOLATION_HEADERS, PAGE_FILES, document_bytes, page_file
 
 PROG = "nerdf-serve"
 FORMATS = {"png": "image/png", "exr": "image/x-exr"}

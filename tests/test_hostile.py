@@ -16,10 +16,16 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
+from helpers.serve_client import (
+    SERVE_CMD,
+    Server,
+    big_frame,
+    error_message,
+    load_serve_load,
+    request_cameras,
+)
 from nerdf.runtime import cli_render, serve
 from nerdf.runtime.model import ModelError, ModelOutputError, NerdfModel
-from helpers.serve_client import (SERVE_CMD, Server, big_frame, error_message,
-                                  load_serve_load, request_cameras)
 
 
 @pytest.fixture(scope="module")
@@ -283,10 +289,10 @@ class TestBrokenModels:
     def test_nerdf_export_refuses_non_finite_weights(self, tmp_path, capsys):
         import torch
 
+        from helpers.scene_infos import ndc_scene
         from nerdf.export import cli as export_cli
         from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
         from nerdf.train.student import Student, StudentConfig
-        from helpers.scene_infos import ndc_scene
 
         student = Student(StudentConfig(depth=2, width=16, n_fourier=2, n_points=2,
                                         n_samples=8, pe_freqs=2, sh_degrees=2), ndc_scene())

@@ -22,15 +22,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers.serve_client import (SERVE_CMD, Server, big_frame, error_message,
-                                  load_serve_load, request_cameras)
+from helpers.serve_client import (
+    SERVE_CMD,
+    Server,
+    big_frame,
+    error_message,
+    load_serve_load,
+    request_cameras,
+)
 from helpers.tiny_model import export_tiny_model
 from nerdf.runtime import serve
+from nerdf.runtime.cameras import look_at
 from nerdf.runtime.http_server import ConnectionLimits
-from nerdf.runtime.pose_stats import risk_level
 from nerdf.runtime.images import channel_names, encode_exr, encode_png, read_image
 from nerdf.runtime.model import NerdfModel
-from nerdf.runtime.cameras import look_at
+from nerdf.runtime.pose_stats import risk_level
 
 N_REQUESTS = 200
 N_CLIENTS = 8

@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
+from helpers.builtin_scenes import TINY
 from nerdf.bench import stability, stability_cases, stability_summary, stability_views
 from nerdf.runtime.pose_stats import look_at_centre, pose_risk
-from helpers.builtin_scenes import TINY
 
 
 def _args(**kw):

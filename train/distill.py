@@ -36,9 +36,14 @@ from nerdf.runtime.cameras import camera_rays
 from nerdf.runtime.contract import SceneInfo
 from nerdf.train import compositing as comp
 from nerdf.train.batches import BankedBatches, PixelBatches
-from nerdf.train.checkpoint import (CheckpointError, build_checkpoint, check_writable,
-                                    load_checkpoint,
-                                    save_checkpoint, write_json)
+from nerdf.train.checkpoint import (
+    CheckpointError,
+    build_checkpoint,
+    check_writable,
+    load_checkpoint,
+    save_checkpoint,
+    write_json,
+)
 from nerdf.train.device import mixed_precision, pick_device
 from nerdf.train.distributed import Dist, broadcast_flag
 from nerdf.train.evaluation import evaluate_views, weight_statistics
