@@ -30,6 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from nerdf.runtime.cli_common import add_debug, add_output, positive_int, run_command
+from nerdf.runtime.files import atomic_write, write_text_atomic
+
 # Renders the given camera ``arguments[1]`` times in the page (after the warm-up frame the page
 # drew on load); -> the milliseconds of each.
 TIMED_FRAMES_JS = """
@@ -93,7 +96,9 @@ def browser_fps(bundle: Path, camera: dict, frames: int, out: Path, timeout: flo
             _page(browser, f"http://127.0.0.1:{server.server_address[1]}/?w={w}&h={h}", timeout)
             times = browser.execute(TIMED_FRAMES_JS, camera, frames)
             canvas = canvas_rgb(browser)
-            (out / "browser_client.png").write_bytes(browser.screenshot())
+            shot = browser.screenshot()
+            atomic_write(out / "browser_client.png", lambda tmp: Path(tmp).write_bytes(shot),
+                         suffix=".png")
             info = browser.execute("return [window.nerdfViewer.backend, self.crossOriginIsolated,"
                                    " navigator.hardwareConcurrency]")
             version = browser.version
@@ -119,7 +124,9 @@ def server_page_screenshot(model: Any, camera: dict, out: Path, timeout: float) 
             browser.set_script_timeout(timeout)
             _page(browser, f"http://127.0.0.1:{server.server_address[1]}/?w={w}&h={h}", timeout)
             times = browser.execute(TIMED_FRAMES_JS, camera, 2)
-            (out / "browser_server.png").write_bytes(browser.screenshot())
+            shot = browser.screenshot()
+            atomic_write(out / "browser_server.png", lambda tmp: Path(tmp).write_bytes(shot),
+                         suffix=".png")
     finally:
         server.shutdown()
         server.server_close()
@@ -156,7 +163,7 @@ def run(model_path: Path, out: Path, width: int, height: int, frames: int,
         "cpu": cpu.describe(), "python": platform.python_version(),
         "screenshots": ["browser_client.png", "browser_server.png"],
     }
-    (out / "browser_fps.json").write_text(json.dumps(report, indent=1) + "\n")
+    write_text_atomic(out / "browser_fps.json", json.dumps(report, indent=1) + "\n")
     return report
 
 
@@ -165,14 +172,18 @@ def main(argv: list[str] | None = None) -> int:
                                 description="Browser (onnxruntime-web in headless Chromium) "
                                 "against native frame rate of one model at one pose.")
     p.add_argument("model", help="model file (scene.onnx)")
-    p.add_argument("-o", "--output", required=True, help="folder for the bundle, screenshots "
-                   "and browser_fps.json")
-    p.add_argument("--width", type=int, default=504)
-    p.add_argument("--height", type=int, default=378)
-    p.add_argument("--frames", type=int, default=3, help="timed frames each (default 3)")
+    add_output(p, "folder for the bundle, screenshots and browser_fps.json", required=True)
+    p.add_argument("--width", type=positive_int, default=504, help="frame width (default 504)")
+    p.add_argument("--height", type=positive_int, default=378, help="frame height (default 378)")
+    p.add_argument("--frames", type=positive_int, default=3, help="timed frames each (default 3)")
     p.add_argument("--timeout", type=float, default=600.0,
                    help="seconds the page may take for its frames (default 600)")
+    add_debug(p)
     args = p.parse_args(argv)
+    return run_command("browser_fps", lambda: _report(args), debug=args.debug)
+
+
+def _report(args) -> int:
     report = run(Path(args.model), Path(args.output), args.width, args.height, args.frames,
                  args.timeout)
     b, n = report["browser"], report["native"]

@@ -36,10 +36,11 @@ import os
 import shutil
 import sys
 import tarfile
-import tempfile
 import urllib.request
 from pathlib import Path
 from typing import Any
+
+from nerdf.runtime.files import atomic_write, build_folder
 
 ORT_WEB_VERSION = "1.31.1"
 ORT_WEB_URL = (f"https://registry.npmjs.org/onnxruntime-web/-/onnxruntime-web-"
@@ -89,10 +90,7 @@ def ort_web_tarball(cache: Path | None = None, download: bool = True) -> Path:
     if got != ORT_WEB_INTEGRITY:
         raise BundleError(f"{ORT_WEB_URL}: integrity {got[:30]}... is not the pinned "
                           f"{ORT_WEB_INTEGRITY[:30]}...; refusing it")
-    folder.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=folder, delete=False, suffix=".part") as tmp:
-        tmp.write(data)
-    os.replace(tmp.name, path)
+    atomic_write(path, lambda tmp: Path(tmp).write_bytes(data), suffix=".part")
     return path
 
 
@@ -176,11 +174,13 @@ def write_bundle(model_path: str | Path, folder: str | Path, cache: Path | None 
                 "reuse": False}
     files["bundle.json"] = (json.dumps(manifest, indent=1) + "\n").encode("utf-8")
     files["README.txt"] = _readme(model_path.name).encode("utf-8")
-    folder.mkdir(parents=True, exist_ok=True)
-    for name, data in files.items():
-        (folder / name).write_bytes(data)
-    if (folder / MODEL_NAME).resolve() != model_path.resolve():
-        shutil.copyfile(model_path, folder / MODEL_NAME)
+
+    def build(tmp: Path) -> None:   # all or nothing: an earlier bundle stays until this is whole
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
+        shutil.copyfile(model_path, tmp / MODEL_NAME)   # before the earlier folder goes
+
+    build_folder(folder, build)
     sizes = {p.name: p.stat().st_size for p in sorted(folder.iterdir()) if p.is_file()}
     return {"folder": str(folder), "files": sizes,
             "size_mb": sum(sizes.values()) / 1e6, "onnxruntime_web": ORT_WEB_VERSION,

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from .cli_common import add_debug, add_quiet, run_command
+
 WEB_DIR = Path(__file__).resolve().parent / "web"
 # URL path -> (file in WEB_DIR, content type): the page's own files.
 PAGE_FILES = {
@@ -151,13 +153,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("folder", help="the bundle folder")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0 picks one)")
-    p.add_argument("--quiet", action="store_true", help="no per-request log lines")
+    add_quiet(p, "no per-request log lines")
+    add_debug(p)
     args = p.parse_args(argv)
-    try:
-        server = make_static_server(args.folder, args.host, args.port, args.quiet)
-    except (OSError, FileNotFoundError) as err:
-        print(f"viewer: {err}", file=sys.stderr)
-        return 2
+    return run_command("viewer", lambda: _serve(args), debug=args.debug)
+
+
+def _serve(args) -> int:
+    server = make_static_server(args.folder, args.host, args.port, args.quiet)
     host, port = server.server_address[:2]
     print(f"viewer: serving {args.folder} on http://{host}:{port}/", file=sys.stderr, flush=True)
     try:
