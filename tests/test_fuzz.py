@@ -364,6 +364,7 @@ def test_pose_documents_at_parser_render_and_server(body, model_file, opened, fu
     _seen["documents"] += 1
 
 
+@pytest.mark.slow  # checks what the slow fuzz test above saw: the same lane
 def test_fuzz_reached_both_verdicts():
     """The generator is not degenerate: runs after the fuzz test (file order) and checks that a
     fair share of documents was accepted and served, not only refused."""
