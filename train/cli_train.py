@@ -73,10 +73,18 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``nerdf-train`` parser: the teacher, student and upsampler subcommands."""
     parser = argparse.ArgumentParser(prog="nerdf-train", description=__doc__.splitlines()[0])
     add_version(parser)
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_teacher_parser(sub)
+    _add_student_parser(sub)
+    _add_upsampler_parser(sub)
+    return parser
 
+
+def _add_teacher_parser(sub) -> None:
+    """Adds ``teacher``: the model, its optimiser and budget options."""
     t = sub.add_parser("teacher", help="train a teacher radiance field from posed images")
     t.add_argument("data", help="dataset folder (LLFF / Blender / nerfstudio) or builtin:forward|orbit")
     t.add_argument("--model", choices=["grid", "nerf"], default="grid",
@@ -94,10 +102,25 @@ def build_parser() -> argparse.ArgumentParser:
                         "budgets on a shared machine)")
     _add_common(t)
 
+
+def _add_student_parser(sub) -> None:
+    """Adds ``student``: the source, then the option groups of the model, training, bank and size."""
     s = sub.add_parser("student", help="distil a NeRDF (or NeLF) student from a teacher")
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--teacher", help="teacher checkpoint (nerdf-train teacher)")
     src.add_argument("--scene", help="builtin:forward or builtin:orbit (exact analytic teacher)")
+    _add_student_model_options(s)
+    _add_feature_grid_options(s)
+    _add_student_training_options(s)
+    _add_ray_bank_options(s)
+    # the removed flag, still parsed so that _check_bank_flags can name its replacement
+    s.add_argument("--teacher-cache", type=int, default=None, help=argparse.SUPPRESS)
+    _add_size_search_options(s)
+    _add_common(s)
+
+
+def _add_student_model_options(s: argparse.ArgumentParser) -> None:
+    """Adds the student's data, head, MLP and ray-encoding options."""
     s.add_argument("--data", help="dataset the teacher was trained on (held-out views, poses)")
     s.add_argument("--head", choices=["fourier", "rgb"], default="fourier",
                    help="fourier: NeRDF; rgb: NeLF baseline with identical encoding and MLP")
@@ -119,6 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="encoded ray components, a subset of origin,direction,points (default: "
                         "origin,direction with --grid planes, whose features replace the "
                         "points' encoding; all three without)")
+
+
+def _add_feature_grid_options(s: argparse.ArgumentParser) -> None:
+    """Adds the feature-grid group (--grid, --vm-*, --grid-*)."""
     grid = s.add_argument_group("feature grid (learned planes at the path points, "
                                 "train/feature_grid.py)")
     grid.add_argument("--grid", choices=["auto", "none", "planes", "vm"], default="auto",
@@ -163,6 +190,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="the grid's learning rate as a multiple of --lr (default 50 for "
                            "planes, which start random; 0 for vm: the teacher's tables used as "
                            "they are, measured best; > 0 fine-tunes them)")
+
+
+def _add_student_training_options(s: argparse.ArgumentParser) -> None:
+    """Adds the optimiser, ray sampling, VDC, precision, device and cadence options."""
     s.add_argument("--batch", type=int, default=2048, help="rays per step (default 2048)")
     s.add_argument("--lr", type=float, default=5e-4, help="learning rate (default 5e-4)")
     s.add_argument("--no-ovs", action="store_true", help="rays from training cameras only")
@@ -184,6 +215,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps between held-out evaluations (default 1000)")
     s.add_argument("--checkpoint-every", type=int, default=500,
                    help="steps between checkpoints (default 500)")
+
+
+def _add_ray_bank_options(s: argparse.ArgumentParser) -> None:
+    """Adds the ray-bank group (--bank-*, --teacher-threads, --mining)."""
     bank = s.add_argument_group("ray bank (teacher rays rendered in the background while the "
                                 "student trains; train/ray_bank.py)")
     bank.add_argument("--bank-mb", type=float, default=256.0,
@@ -199,7 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
     bank.add_argument("--mining", type=float, default=0.0,
                       help="fraction of each batch drawn in proportion to the student's error "
                            "(hard-ray mining, 0..1)")
-    s.add_argument("--teacher-cache", type=int, default=None, help=argparse.SUPPRESS)
+
+
+def _add_size_search_options(s: argparse.ArgumentParser) -> None:
+    """Adds the size-search group (--size auto and its goals and limits)."""
     size = s.add_argument_group("size search (--size auto: model no more than the scene needs)")
     size.add_argument("--size", choices=["fixed", "auto"], default="fixed",
                       help="fixed: --depth/--width/--K/--samples; auto: short runs from small to "
@@ -219,8 +257,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "at the chosen size; keep the cheapest within --max-loss")
     size.add_argument("--size-ladder", default=None,
                       help="auto: candidates DxWxKxS,... (default: 2x64x4x32 .. 8x384x12x64)")
-    _add_common(s)
 
+
+def _add_upsampler_parser(sub) -> None:
+    """Adds ``upsampler``: the student to extend, the factor and its training options."""
     u = sub.add_parser("upsampler", help="teach a trained student to render frames from an "
                        "f-times smaller ray map (f^2 fewer network evaluations per frame)")
     u.add_argument("student", help="student checkpoint (nerdf-train student)")
@@ -237,7 +277,6 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--steps", type=int, default=400, help="upsampler steps (default 400)")
     _add_run_options(u)
     _add_scene_options(u)
-    return parser
 
 
 def _load_data(spec: str, args):
@@ -298,28 +337,65 @@ def run_student(args, choose_size: Callable | None = None) -> int:
     """``nerdf-train student``; ``choose_size`` runs ``--size auto`` (app/choose_size.py)."""
     import torch
 
-    from nerdf.train.distill import DistillConfig, HeldOut, distill
+    from nerdf.train.distill import HeldOut, distill
     from nerdf.train.distributed import init_distributed, shutdown
-    from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
-    from nerdf.train.teacher_features import DEFAULT_SURFACE_POINTS, vm_config_for_capture
-    from nerdf.train.teachers import load_teacher
 
     _check_grid_flags(args)
     _check_bank_flags(args)
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.scene:
-        dataset, teacher = _load_data(args.scene, args)
-    else:
-        if not args.data:
-            raise ValueError("--data is required with --teacher (held-out views and poses)")
-        dataset, _ = _load_data(args.data, args)
-        teacher = load_teacher(args.teacher)
+    dataset, teacher = _load_student_sources(args)
     train_cams, train_images = dataset.subset("train")
     test_cams, test_images = dataset.subset("test")
     depths = None
     if dataset.depths is not None:
         depths = dataset.depths[dataset.split["test"]]
+    student_cfg = _student_config(args, teacher, dataset)
+    if args.poses_per_batch < 1:
+        raise ValueError(f"--poses-per-batch must be >= 1, got {args.poses_per_batch}")
+    steps = args.steps if args.steps or args.minutes else 20000
+    extra: dict = {}
+    if args.size == "auto":
+        if choose_size is None:
+            raise ValueError("--size auto exports and times its candidates: run it through the "
+                             "nerdf-train command (nerdf.app.cli_train)")
+        student_cfg, extra["size_search"] = choose_size(args, teacher, train_cams, test_cams,
+                                                        test_images, dataset.scene, student_cfg)
+    cfg = _distill_config(args, steps)
+    dist = init_distributed()
+    update, close = _progress_bar(steps, f"student ({args.head})", dist.is_main and not args.quiet)
+    try:
+        metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
+                          dataset.scene, student_cfg, cfg, args.output, resume=args.resume,
+                          dist=dist, progress=update,
+                          extra_metrics={"source": args.scene or args.teacher,
+                                         "data": str(args.data or args.scene), **extra},
+                          log=lambda m: print(m, file=sys.stderr), train_images=train_images)
+    finally:
+        close()
+        shutdown(dist)
+    if dist.is_main:
+        _report_student(args, metrics)
+    return 0
+
+
+def _load_student_sources(args):
+    """(dataset, teacher): --scene's data with its analytic teacher, or --data and --teacher."""
+    from nerdf.train.teachers import load_teacher
+
+    if args.scene:
+        return _load_data(args.scene, args)
+    if not args.data:
+        raise ValueError("--data is required with --teacher (held-out views and poses)")
+    dataset, _ = _load_data(args.data, args)
+    return dataset, load_teacher(args.teacher)
+
+
+def _student_config(args, teacher, dataset):
+    """The StudentConfig of the flags, their defaults (which depend on --grid) filled into args."""
+    from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
+    from nerdf.train.teacher_features import DEFAULT_SURFACE_POINTS, vm_config_for_capture
+
     if args.grid == "auto":   # the teacher's own tables where it has them
         args.grid = "vm" if getattr(teacher, "config", {}).get("type") == "grid" else "planes"
     if args.grid_lr_scale is None:
@@ -335,54 +411,40 @@ def run_student(args, choose_size: Callable | None = None) -> int:
         args.n_points = defaults["n_points"]
     if args.encoding is None:
         args.encoding = defaults["encoding"]
-    student_cfg = StudentConfig(head=args.head, depth=args.depth, width=args.width,
-                                n_fourier=args.n_fourier, n_points=args.n_points,
-                                n_samples=args.n_samples, pe_freqs=args.pe_freqs,
-                                sh_degrees=args.sh_degrees, density_activation=args.density,
-                                encoding=args.encoding, grid=args.grid, grid_res=args.grid_res,
-                                grid_levels=args.grid_levels, grid_channels=args.grid_channels,
-                                grid_combine=args.grid_combine, grid_lr_scale=args.grid_lr_scale, vm=vm)
-    if args.poses_per_batch < 1:
-        raise ValueError(f"--poses-per-batch must be >= 1, got {args.poses_per_batch}")
-    steps = args.steps if args.steps or args.minutes else 20000
-    extra: dict = {}
-    if args.size == "auto":
-        if choose_size is None:
-            raise ValueError("--size auto exports and times its candidates: run it through the "
-                             "nerdf-train command (nerdf.app.cli_train)")
-        student_cfg, extra["size_search"] = choose_size(args, teacher, train_cams, test_cams,
-                                                        test_images, dataset.scene, student_cfg)
-    cfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch, lr=args.lr,
-                        vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
-                        bf16=False if args.fp32 else (True if args.bf16 else None),
-                        poses_per_batch=args.poses_per_batch, eval_every=args.eval_every,
-                        checkpoint_every=args.checkpoint_every, bank_mb=args.bank_mb,
-                        bank_max_uses=args.bank_max_uses, bank_refill=args.bank_refill,
-                        teacher_threads=args.teacher_threads, mining=args.mining, seed=args.seed,
-                        device=args.device, finetune=args.finetune)
-    dist = init_distributed()
-    update, close = _progress_bar(steps, f"student ({args.head})", dist.is_main and not args.quiet)
-    try:
-        metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images, depths),
-                          dataset.scene, student_cfg, cfg, args.output, resume=args.resume,
-                          dist=dist, progress=update,
-                          extra_metrics={"source": args.scene or args.teacher,
-                                         "data": str(args.data or args.scene), **extra},
-                          log=lambda m: print(m, file=sys.stderr), train_images=train_images)
-    finally:
-        close()
-        shutdown(dist)
-    if dist.is_main:
-        print(json.dumps({"output": str(args.output), **metrics["held_out"],
-                          "teacher_psnr": metrics["teacher_held_out_psnr"],
-                          "student_minus_teacher_db": metrics["student_minus_teacher_db"],
-                          "steps": metrics["steps"], "wall_seconds": metrics["wall_seconds"]}))
-        if metrics["student_minus_teacher_db"] is not None:
-            print(f"student {metrics['held_out']['psnr']:.2f} dB, teacher "
-                  f"{metrics['teacher_held_out_psnr']:.2f} dB on the same held-out views: "
-                  f"student_minus_teacher_db {metrics['student_minus_teacher_db']:+.2f}",
-                  file=sys.stderr)
-    return 0
+    return StudentConfig(head=args.head, depth=args.depth, width=args.width,
+                         n_fourier=args.n_fourier, n_points=args.n_points,
+                         n_samples=args.n_samples, pe_freqs=args.pe_freqs,
+                         sh_degrees=args.sh_degrees, density_activation=args.density,
+                         encoding=args.encoding, grid=args.grid, grid_res=args.grid_res,
+                         grid_levels=args.grid_levels, grid_channels=args.grid_channels,
+                         grid_combine=args.grid_combine, grid_lr_scale=args.grid_lr_scale, vm=vm)
+
+
+def _distill_config(args, steps: int | None):
+    """The DistillConfig of the training, ray-bank and device flags."""
+    from nerdf.train.distill import DistillConfig
+
+    return DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch, lr=args.lr,
+                         vdc_weight=0.0 if args.no_vdc else args.vdc_weight, ovs=not args.no_ovs,
+                         bf16=False if args.fp32 else (True if args.bf16 else None),
+                         poses_per_batch=args.poses_per_batch, eval_every=args.eval_every,
+                         checkpoint_every=args.checkpoint_every, bank_mb=args.bank_mb,
+                         bank_max_uses=args.bank_max_uses, bank_refill=args.bank_refill,
+                         teacher_threads=args.teacher_threads, mining=args.mining, seed=args.seed,
+                         device=args.device, finetune=args.finetune)
+
+
+def _report_student(args, metrics: dict) -> None:
+    """Prints the JSON summary on stdout and the student-against-teacher line on stderr."""
+    print(json.dumps({"output": str(args.output), **metrics["held_out"],
+                      "teacher_psnr": metrics["teacher_held_out_psnr"],
+                      "student_minus_teacher_db": metrics["student_minus_teacher_db"],
+                      "steps": metrics["steps"], "wall_seconds": metrics["wall_seconds"]}))
+    if metrics["student_minus_teacher_db"] is not None:
+        print(f"student {metrics['held_out']['psnr']:.2f} dB, teacher "
+              f"{metrics['teacher_held_out_psnr']:.2f} dB on the same held-out views: "
+              f"student_minus_teacher_db {metrics['student_minus_teacher_db']:+.2f}",
+              file=sys.stderr)
 
 
 def _vm_scale(text: str) -> float | str:
