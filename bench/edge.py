@@ -144,7 +144,97 @@ def _path(cam: Camera, frames: int = 24) -> list[Camera]:
     return out
 
 
+def _train_candidates(out: Path, sizes: dict, factors: list[int], budget: list[str],
+                      grid: list[str], teacher_flags: list[str], data_flags: list[str],
+                      upsampler_steps: int, threads: int, log) -> list[str]:
+    """Distil the reference and the candidate and fit the candidate's upsamplers; returns the
+    stems of the checkpoints written (OUT/STEM.pt)."""
+    for name, (depth, width) in sizes.items():
+        _run(["nerdf-train", "student", *teacher_flags, "-o", str(out / f"{name}.pt"),
+              "--depth", str(depth), "--width", str(width), *budget, *grid,
+              "--batch", "1024", "--eval-every", "0", "--quiet", "--test-views", "2",
+              "--threads", str(threads)], log)
+    for f in factors:
+        _run(["nerdf-train", "upsampler", str(out / "small.pt"), *data_flags,
+              "-o", str(out / f"small_up{f}.pt"), "--upsample", str(f), "--frames", "12",
+              "--steps", str(upsampler_steps), "--quiet", "--test-views", "2",
+              "--threads", str(threads)], log)
+    return ["ref", "small"] + [f"small_up{f}" for f in factors]
+
+
+def _export(out: Path, stems: list[str], log) -> None:
+    """Export every checkpoint fp32 and int8 (OUT/STEM.onnx, OUT/STEM.int8.onnx); returns nothing."""
+    for stem in stems:
+        _run(["nerdf-export", str(out / f"{stem}.pt"), "--int8", "--no-bench"], log)
+
+
+def _score(out: Path, stems: list[str], threads: int, cams: list[Camera],
+           images: list) -> tuple[dict[str, NerdfModel], dict[str, dict]]:
+    """(the opened models, their points: held-out PSNR, precision, upsample, FLOPs per pixel),
+    both keyed STEM_PRECISION."""
+    models, points = {}, {}
+    for stem in stems:
+        for precision, suffix in (("fp32", ".onnx"), ("int8", ".int8.onnx")):
+            key = f"{stem}_{precision}"
+            m = NerdfModel.open(out / f"{stem}{suffix}", threads=threads)
+            models[key] = m
+            score = float(np.mean([psnr(m.render_camera(c)["rgb"], img)
+                                   for c, img in zip(cams, images)]))
+            points[key] = {"psnr": score, "precision": precision, "upsample": m.upsample,
+                           "model": stem, "flops_per_pixel": m.metadata.get(
+                               "flops_per_pixel", m.metadata["flops_per_ray"])}
+    return models, points
+
+
+def _edge_config(points: dict[str, dict]) -> str:
+    """The key of the fastest point within EDGE_LOSS_DB of the fp32 reference."""
+    ref = points["ref_fp32"]
+    within = {k: p for k, p in points.items() if p["psnr"] >= ref["psnr"] - EDGE_LOSS_DB}
+    return max(within, key=lambda k: within[k]["fps"])
+
+
+def _thread_scaling(models: dict[str, NerdfModel], keys: tuple[str, ...], cam: Camera,
+                    repeats: int) -> dict[str, dict[str, float]]:
+    """{key: {"T": FPS, "T ops": FPS}} for T = 1 .. all physical cores: threads on chunks of the
+    frame, and (T > 1) the same threads splitting each operator instead."""
+    scaling = {}
+    for key in keys:
+        path = models[key].path
+        scaling[key] = {}
+        for t in range(1, cpu.physical_cores() + 1):
+            m = NerdfModel.open(path, threads=t)
+            scaling[key][str(t)] = _fps({key: m}, cam, repeats)[key]
+            if t > 1:
+                m = NerdfModel.open(path, threads=t, parallel="ops")
+                scaling[key][f"{t} ops"] = _fps({key: m}, cam, repeats)[key]
+    return scaling
+
+
+def _reuse_figures(models: dict[str, NerdfModel], points: dict[str, dict], cam: Camera) -> dict:
+    """The reuse figures (model, frames, speed-up, evaluated fraction, PSNR against the full
+    renders) of FrameReuse on a path from ``cam``, for the fastest per-ray model (frame models
+    render every frame whole)."""
+    per_ray = [k for k, p in points.items() if p["upsample"] == 1]
+    reuse_key = max(per_ray, key=lambda k: points[k]["fps"])
+    model = models[reuse_key]
+    path = _path(cam)
+    t0 = time.perf_counter()
+    full = [model.render_camera(c)["rgb"] for c in path]
+    t_full = time.perf_counter() - t0
+    reuse = FrameReuse(model)
+    t0 = time.perf_counter()
+    reused = [reuse.render(c)["rgb"] for c in path]
+    t_reuse = time.perf_counter() - t0
+    vs_full = [psnr(a, b) for a, b in zip(reused, full)]
+    return {"model": reuse_key, "frames": len(path), "speedup": t_full / t_reuse,
+            "evaluated_fraction": reuse.stats.evaluated_fraction,
+            "psnr_vs_full_mean": float(np.mean(vs_full[1:])),
+            "psnr_vs_full_min": float(np.min(vs_full))}
+
+
 def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
+    """Train, export, score and time every configuration; returns the figures written to
+    OUT/edge.json."""
     out = Path(args.output)
     w, h = _frame_size(args)
     spec, teacher_flags, data_flags = _sources(args, out, (w, h))
@@ -160,65 +250,20 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
     grid += shlex.split(args.student_args or "")
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    for name, (depth, width) in sizes.items():
-        _run(["nerdf-train", "student", *teacher_flags, "-o", str(out / f"{name}.pt"),
-              "--depth", str(depth), "--width", str(width), *budget, *grid,
-              "--batch", "1024", "--eval-every", "0", "--quiet", "--test-views", "2",
-              "--threads", str(threads)], log)
-    for f in factors:
-        _run(["nerdf-train", "upsampler", str(out / "small.pt"), *data_flags,
-              "-o", str(out / f"small_up{f}.pt"), "--upsample", str(f), "--frames", "12",
-              "--steps", str(args.upsampler_steps), "--quiet", "--test-views", "2",
-              "--threads", str(threads)], log)
-    stems = ["ref", "small"] + [f"small_up{f}" for f in factors]
-    for stem in stems:
-        _run(["nerdf-export", str(out / f"{stem}.pt"), "--int8", "--no-bench"], log)
+    stems = _train_candidates(out, sizes, factors, budget, grid, teacher_flags, data_flags,
+                              args.upsampler_steps, threads, log)
+    _export(out, stems, log)
 
     cams, images = _held_out(spec, out / "cache", (w, h), args.views)
-    models, points = {}, {}
-    for stem in stems:
-        for precision, suffix in (("fp32", ".onnx"), ("int8", ".int8.onnx")):
-            key = f"{stem}_{precision}"
-            m = NerdfModel.open(out / f"{stem}{suffix}", threads=threads)
-            models[key] = m
-            score = float(np.mean([psnr(m.render_camera(c)["rgb"], img)
-                                   for c, img in zip(cams, images)]))
-            points[key] = {"psnr": score, "precision": precision, "upsample": m.upsample,
-                           "model": stem, "flops_per_pixel": m.metadata.get(
-                               "flops_per_pixel", m.metadata["flops_per_ray"])}
+    models, points = _score(out, stems, threads, cams, images)
     frame_cam = cams[0].resized(w, h)
     fps = _fps(models, frame_cam, args.repeats)
     for key, value in fps.items():
         points[key]["fps"] = value
     ref = points["ref_fp32"]
-    within = {k: p for k, p in points.items() if p["psnr"] >= ref["psnr"] - EDGE_LOSS_DB}
-    best = max(within, key=lambda k: within[k]["fps"])
-
-    # Thread scaling of the edge configuration and of the reference: 1 .. all physical cores.
-    scaling = {}
-    for key in (best, "ref_fp32"):
-        path = models[key].path
-        scaling[key] = {}
-        for t in range(1, cpu.physical_cores() + 1):
-            m = NerdfModel.open(path, threads=t)
-            scaling[key][str(t)] = _fps({key: m}, frame_cam, args.repeats)[key]
-            if t > 1:   # the same threads splitting each operator instead of chunks of frame
-                m = NerdfModel.open(path, threads=t, parallel="ops")
-                scaling[key][f"{t} ops"] = _fps({key: m}, frame_cam, args.repeats)[key]
-
-    # Reuse on a path, for the fastest per-ray model (frame models render every frame whole).
-    per_ray = [k for k, p in points.items() if p["upsample"] == 1]
-    reuse_key = max(per_ray, key=lambda k: points[k]["fps"])
-    model = models[reuse_key]
-    path = _path(frame_cam)
-    t0 = time.perf_counter()
-    full = [model.render_camera(c)["rgb"] for c in path]
-    t_full = time.perf_counter() - t0
-    reuse = FrameReuse(model)
-    t0 = time.perf_counter()
-    reused = [reuse.render(c)["rgb"] for c in path]
-    t_reuse = time.perf_counter() - t0
-    vs_full = [psnr(a, b) for a, b in zip(reused, full)]
+    best = _edge_config(points)
+    scaling = _thread_scaling(models, (best, "ref_fp32"), frame_cam, args.repeats)
+    reuse = _reuse_figures(models, points, frame_cam)
     result = {
         "scene": spec, "teacher": args.teacher or spec, "frame": f"{w}x{h}",
         "threads": threads, "budget": {"minutes": args.minutes} if args.minutes else
@@ -228,10 +273,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
                    "edge_psnr_loss_db": ref["psnr"] - points[best]["psnr"],
                    "reference_fps": ref["fps"], "edge_speedup": points[best]["fps"] / ref["fps"]},
         "thread_scaling_fps": scaling,
-        "reuse": {"model": reuse_key, "frames": len(path), "speedup": t_full / t_reuse,
-                  "evaluated_fraction": reuse.stats.evaluated_fraction,
-                  "psnr_vs_full_mean": float(np.mean(vs_full[1:])),
-                  "psnr_vs_full_min": float(np.min(vs_full))},
+        "reuse": reuse,
         "machine": {**cpu.describe(), "onnxruntime": __import__("onnxruntime").__version__},
         "minutes": (time.perf_counter() - start) / 60,
     }
