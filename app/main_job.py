@@ -21,6 +21,7 @@ import numpy as np
 
 from nerdf.runtime.cli_common import (
     add_debug,
+    add_output,
     add_renamed,
     add_threads,
     add_version,
@@ -53,8 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a posed dataset (LLFF, Blender, nerfstudio / instant-ngp, IDR / NeuS "
                         "folder) or a folder of plain photos (poses by structure from motion, "
                         "nerdf-data sfm); default: the built-in forward-facing scene")
-    p.add_argument("-o", "--output", "--out", dest="out", type=Path, default=Path("runs/demo"),
-                   help="output folder (default runs/demo; --out is the older spelling)")
+    add_output(p, "output folder (default runs/demo; --out is the older spelling)",
+               default=Path("runs/demo"), dest="out", aliases=("--out",))
     add_loading_options(p)
     add_sfm_options(p)  # for a folder of photos without poses
     p.add_argument("--test-views", type=int, default=DEFAULT_TEST_VIEWS,

@@ -22,6 +22,7 @@ import onnxruntime as ort
 
 from nerdf.export.precision import gemm_to_matmul
 from nerdf.runtime import cpu
+from nerdf.runtime.cli_common import add_threads
 from nerdf.runtime.model import session_options
 from nerdf.runtime.timing import interleaved_best_of
 
@@ -50,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("model", type=Path, help="an exported per-ray nerdf model (.onnx)")
     p.add_argument("--rays", type=int, default=16384)
-    p.add_argument("--threads", default="1,2")
+    add_threads(p, "onnxruntime threads", many=True)
     p.add_argument("--repeats", type=int, default=4)
     args = p.parse_args(argv)
     rng = np.random.default_rng(0)
@@ -61,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {"model": str(args.model), "rays": args.rays, **cpu.describe(), "threads": {}}
     with tempfile.TemporaryDirectory() as tmp:
         paths = variants(args.model, Path(tmp))
-        for threads in (int(t) for t in args.threads.split(",")):
+        for threads in args.threads or [cpu.physical_cores()]:
             sess = {k: ort.InferenceSession(str(v), session_options(threads),
                                             providers=["CPUExecutionProvider"])
                     for k, v in paths.items()}

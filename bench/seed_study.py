@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from nerdf.bench.tables import markdown_table
+from nerdf.runtime.cli_common import add_output, add_threads
+from nerdf.runtime.cpu import physical_cores
 from nerdf.runtime.files import write_text_atomic
 
 SETUPS = {
@@ -36,12 +38,12 @@ SETUPS = {
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("-o", "--output", type=Path, required=True)
+    add_output(p, "the study's JSON file", required=True)
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--batch", type=int, default=512)
     p.add_argument("--cache", type=Path, default=Path("runs") / "scenes")
-    p.add_argument("--threads", type=int, default=1)
+    add_threads(p, "torch threads")
     args = p.parse_args(argv)
 
     import torch
@@ -51,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from nerdf.train.scene_spec import attach_pose_distribution
     from nerdf.train.student import StudentConfig
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or physical_cores())
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for rig in ("forward", "orbit"):

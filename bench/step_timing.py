@@ -51,6 +51,7 @@ from pathlib import Path
 import torch
 
 from nerdf.runtime import cpu
+from nerdf.runtime.cli_common import add_threads
 from nerdf.train.device import bf16_is_fast
 from nerdf.train.distill import DistillConfig, distill_step, vdc_loss
 from nerdf.train.student import Student, StudentConfig
@@ -280,8 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=384)
     p.add_argument("--rays", type=int, default=2048)
     p.add_argument("--repeats", type=int, default=5, help="timed repetitions (after 2 warm-up)")
-    p.add_argument("--threads", default=None,
-                   help="torch threads, or a comma list run interleaved (default: all usable cores)")
+    add_threads(p, "torch threads", many=True)
     p.add_argument("--precision", default="auto",
                    help="fp32 | bf16 | auto (bf16 where AMX, as distill.py) or a comma list")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -310,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
         extra[key] = kind(value)
     args.set = extra
 
-    threads_list = parse_list(args.threads, int) if args.threads else [cpu.usable_cpus()]
+    threads_list = args.threads or [cpu.physical_cores()]
     bf16_list = []
     for prec in parse_list(args.precision, str):
         if prec not in ("fp32", "bf16", "auto"):

@@ -18,7 +18,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from nerdf.runtime.cli_common import add_version, emit, run_command
+from nerdf.runtime.cli_common import add_debug, add_output, add_version, emit, run_command
 
 PROG = "nerdf-export"
 DEFAULT_MAX_VIEWS = 4
@@ -29,8 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 "teacher) as one ONNX graph with the nerdf metadata.")
     add_version(p)
     p.add_argument("checkpoint", help="checkpoint .pt written by nerdf-train")
-    p.add_argument("-o", "--output", help="model file to write (default: the checkpoint's name "
-                   "with .onnx)")
+    add_output(p, "model file to write (default: the checkpoint's name with .onnx)")
     p.add_argument("--int8", action="store_true", help="also write a dynamically quantised int8 "
                    "copy (NAME.int8.onnx beside the output) and report its error")
     p.add_argument("--precision", choices=["fp32", "int8", "auto", "fp16"], default="fp32",
@@ -69,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"held-out views used from --data (default {DEFAULT_MAX_VIEWS})")
     p.add_argument("--no-bench", action="store_true", help="skip the 128x96 speed measurement")
     p.add_argument("--json", action="store_true", help="print the report as one JSON document")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_debug(p)
     return p
 
 

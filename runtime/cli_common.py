@@ -96,10 +96,17 @@ def positive_int(text: str) -> int:
     return value
 
 
-def add_threads(parser, what: str = "CPU threads") -> None:
-    """``--threads N``: default None, meaning all physical cores (runtime/cpu.py); whole >= 1."""
-    parser.add_argument("--threads", type=positive_int, default=None,
-                        help=f"{what} (default: all physical cores)")
+def thread_counts(text: str) -> list[int]:
+    """argparse type: ``1,2`` -> [1, 2], each a whole number >= 1."""
+    return [positive_int(part) for part in str(text).split(",")]
+
+
+def add_threads(parser, what: str = "CPU threads", *, many: bool = False) -> None:
+    """``--threads N``: default None, meaning all physical cores (runtime/cpu.py); whole >= 1.
+    ``many``: a benchmark that times several counts side by side takes a comma list (``1,2``)."""
+    parser.add_argument("--threads", type=thread_counts if many else positive_int, default=None,
+                        help=f"{what} (default: all physical cores"
+                             f"{'; a comma list times each, interleaved' if many else ''})")
 
 
 def add_output(parser, what: str, *, required: bool = False, default=None, dest: str | None = None,

@@ -88,7 +88,7 @@ from urllib.parse import parse_qsl, urlsplit
 
 import numpy as np
 
-from .cli_common import add_version, run_command
+from .cli_common import add_debug, add_quiet, add_threads, add_version, run_command
 from .http_server import (
     MAX_LINGERING,
     ConnectionLimits,
@@ -665,8 +665,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=_port, default=8080, help="TCP port (default 8080; 0 picks one)")
     p.add_argument("--provider", default="cpu",
                    help="onnxruntime execution provider: cpu, cuda, tensorrt, ... (default cpu)")
-    p.add_argument("--threads", type=_int_at_least(1), default=None,
-                   help="threads per render (default: all physical cores)")
+    add_threads(p, "threads per render")
     p.add_argument("--parallel", choices=PARALLEL_CHOICES, default="auto",
                    help="how the CPU threads are used: chunks (several one-thread calls on "
                         "parts of a frame at once), ops (onnxruntime splits each operator) or "
@@ -692,8 +691,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--header-timeout", type=_seconds, default=conn.header_timeout,
                    help=f"seconds from connecting to the end of the request head, then 408 "
                         f"(default {conn.header_timeout:g})")
-    p.add_argument("--quiet", action="store_true", help="no per-request log lines")
-    p.add_argument("--debug", action="store_true", help="tracebacks for startup errors")
+    add_quiet(p, "no per-request log lines")
+    add_debug(p)
     return p
 
 
