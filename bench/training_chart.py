@@ -39,6 +39,7 @@ def _teacher_curve(metrics: dict) -> list[dict]:
 
 
 def _student_curve(metrics: dict, offset_minutes: float) -> list[dict]:
+    """A student's history as points, its CPU-minutes counted from ``offset_minutes``."""
     return [{"cpu_minutes": round(offset_minutes + h.get("cpu_seconds", h["seconds"]) / 60.0, 3),
              "step": int(h["step"]), "psnr": float(h["psnr"])} for h in metrics["history"]]
 
@@ -55,23 +56,12 @@ def _finished(path: Path, cfg) -> dict | None:
     return metrics if same and metrics.get("history") else None
 
 
-def run_training(args, log: Callable[[str], None]) -> int:
-    """Train (or load) the teacher, distil NeRDF and NeLF, and write the chart and its figures."""
-    import torch
-
+def _student_budget(args) -> tuple[int, int, int | None]:
+    """(depth, width, steps) of the students: --student-size and --steps, else the defaults of
+    a full or a --quick run (steps None: --minutes alone bounds them)."""
     from nerdf.bench.cli import parse_size
     from nerdf.bench.methods import BenchError
-    from nerdf.train import builtin
-    from nerdf.train.checkpoint import load_checkpoint
-    from nerdf.train.distill import DistillConfig, HeldOut, distill
-    from nerdf.train.scene_spec import BuiltinOptions, load_scene
-    from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
-    from nerdf.train.teacher_features import vm_config_for_capture
-    from nerdf.train.teacher_training import train_teacher
-    from nerdf.train.teachers import load_teacher
 
-    if bool(args.data) == bool(args.scene):
-        raise BenchError("give a dataset folder or --scene builtin:forward|orbit (exactly one)")
     quick = args.quick
     depth, width = parse_size(args.student_size or ("2x32" if quick else "4x256"),
                               "--student-size")
@@ -79,20 +69,31 @@ def run_training(args, log: Callable[[str], None]) -> int:
                                                        (30 if quick else 4000))
     if steps is not None and steps < 1:
         raise BenchError(f"--steps must be >= 1, got {steps}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
+    return depth, width, steps
+
+
+def _load_dataset(args, log: Callable[[str], None]):
+    """The capture, or the built-in scene generated at --scene-size (smaller under --quick)."""
+    from nerdf.bench.cli import parse_size
+    from nerdf.train import builtin
+    from nerdf.train.scene_spec import BuiltinOptions, load_scene
+
+    quick = args.quick
     w, h = parse_size(args.scene_size or ("32x24" if quick else "128x96"), "--scene-size")
     loaded = load_scene(args.data or args.scene, factor=args.factor,
                         builtin_options=BuiltinOptions(args.cache or builtin.DEFAULT_CACHE,
                                                        args.scene_views or (10 if quick else 30),
                                                        w, h, args.seed), log=log)
-    dataset = loaded.dataset
-    train_cams, train_images = dataset.subset("train")
-    test_cams, test_images = dataset.subset("test")
-    started = time.monotonic()
+    return loaded.dataset
 
+
+def _teacher(args, out: Path, dataset, log: Callable[[str], None]) -> tuple[Path, dict]:
+    """(the teacher's checkpoint, its metrics): --teacher's with its recorded curve, else a grid
+    teacher trained here on the CPU clock for --teacher-minutes / --teacher-steps."""
+    from nerdf.train.checkpoint import load_checkpoint
+    from nerdf.train.teacher_training import train_teacher
+
+    quick = args.quick
     if args.teacher:
         teacher_path = Path(args.teacher)
         teacher_metrics = load_checkpoint(teacher_path, kind="teacher").get("metrics") or {}
@@ -100,17 +101,80 @@ def run_training(args, log: Callable[[str], None]) -> int:
         if side.exists():
             teacher_metrics = json.loads(side.read_text())
         log(f"teacher: {teacher_path} (its recorded curve)")
-    else:
-        teacher_path = out / "teacher.pt"
-        budget = {"steps": args.teacher_steps or (60 if quick else None),
-                  "minutes": args.teacher_minutes if args.teacher_minutes or quick else 30.0}
-        if budget["steps"] is None and budget["minutes"] is None:
-            budget["minutes"] = 30.0
-        log(f"teacher: training a grid teacher ({budget})")
-        teacher_metrics = train_teacher(dataset, "grid", teacher_path, clock="cpu", seed=args.seed,
-                                        log=log, eval_every=max(1, (budget["steps"] or 0) // 10)
-                                        if budget["steps"] else None,
-                                        config=QUICK_TEACHER if quick else None, **budget)
+        return teacher_path, teacher_metrics
+    teacher_path = out / "teacher.pt"
+    budget = {"steps": args.teacher_steps or (60 if quick else None),
+              "minutes": args.teacher_minutes if args.teacher_minutes or quick else 30.0}
+    if budget["steps"] is None and budget["minutes"] is None:
+        budget["minutes"] = 30.0
+    log(f"teacher: training a grid teacher ({budget})")
+    teacher_metrics = train_teacher(dataset, "grid", teacher_path, clock="cpu", seed=args.seed,
+                                    log=log, eval_every=max(1, (budget["steps"] or 0) // 10)
+                                    if budget["steps"] else None,
+                                    config=QUICK_TEACHER if quick else None, **budget)
+    return teacher_path, teacher_metrics
+
+
+def _student_configs(args, head: str, depth: int, width: int, grid: str, vm,
+                     steps: int | None):
+    """(StudentConfig, DistillConfig) of one student: its head at the shared size, grid and
+    budget, POINTS periodic evaluations."""
+    from nerdf.train.distill import DistillConfig
+    from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
+
+    cfg = StudentConfig(head=head, depth=depth, width=width, grid=grid, vm=vm,
+                        grid_lr_scale=GRID_LR_SCALES[grid],
+                        **ENCODING_DEFAULTS[grid])
+    dcfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch or
+                         (256 if args.quick else 2048), eval_every=max(1, (steps or 2000) // POINTS),
+                         eval_views=args.eval_views or 2, checkpoint_every=0, seed=args.seed,
+                         bank_max_uses=args.bank_max_uses)
+    return cfg, dcfg
+
+
+def _student_series(metrics: dict, teacher_cpu_min: float) -> dict:
+    """One student's series: its curve from the teacher's CPU-minutes on, and its final figures."""
+    held = metrics["held_out"]
+    return {"curve": _student_curve(metrics, teacher_cpu_min),
+            "final_psnr": held["psnr"], "ssim": held["ssim"],
+            "disparity_error_vs_teacher": held.get("disparity_error_vs_teacher"),
+            "steps": metrics["steps"], "cpu_minutes": round(
+                metrics["cpu_seconds"] / 60.0, 2),
+            "wall_minutes": round(metrics["wall_seconds"] / 60.0, 2)}
+
+
+def _write_outputs(out: Path, result: dict, log: Callable[[str], None]) -> None:
+    """Write training.json, training.md and training.png into ``out``; returns nothing."""
+    write_text_atomic(out / "training.json", json.dumps(result, indent=1))
+    write_text_atomic(out / "training.md", _markdown(result))
+    _plot(out / "training.png", result)
+    log(f"wrote {out / 'training.png'}, training.json and training.md")
+
+
+def run_training(args, log: Callable[[str], None]) -> int:
+    """Train (or load) the teacher, distil NeRDF and NeLF, and write the chart and its figures;
+    returns the exit status (0)."""
+    import torch
+
+    from nerdf.bench.methods import BenchError
+    from nerdf.runtime import cpu
+    from nerdf.train.distill import HeldOut, distill
+    from nerdf.train.teacher_features import vm_config_for_capture
+    from nerdf.train.teachers import load_teacher
+
+    if bool(args.data) == bool(args.scene):
+        raise BenchError("give a dataset folder or --scene builtin:forward|orbit (exactly one)")
+    depth, width, steps = _student_budget(args)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = _load_dataset(args, log)
+    train_cams, train_images = dataset.subset("train")
+    test_cams, test_images = dataset.subset("test")
+    started = time.monotonic()
+
+    teacher_path, teacher_metrics = _teacher(args, out, dataset, log)
     teacher = load_teacher(teacher_path)
     teacher_cpu_min = float(teacher_metrics.get("train_cpu_seconds")
                             or teacher_metrics.get("train_seconds") or 0.0) / 60.0
@@ -121,15 +185,8 @@ def run_training(args, log: Callable[[str], None]) -> int:
     series: dict[str, Any] = {"teacher": {"curve": _teacher_curve(teacher_metrics),
                                           "final_psnr": teacher_metrics.get("psnr_test"),
                                           "cpu_minutes": round(teacher_cpu_min, 2)}}
-    eval_every = max(1, (steps or 2000) // POINTS)
     for head, name in HEADS:
-        cfg = StudentConfig(head=head, depth=depth, width=width, grid=grid, vm=vm,
-                            grid_lr_scale=GRID_LR_SCALES[grid],
-                            **ENCODING_DEFAULTS[grid])
-        dcfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch or
-                             (256 if quick else 2048), eval_every=eval_every,
-                             eval_views=args.eval_views or 2, checkpoint_every=0, seed=args.seed,
-                             bank_max_uses=args.bank_max_uses)
+        cfg, dcfg = _student_configs(args, head, depth, width, grid, vm, steps)
         path = out / f"{name.lower()}.pt"
         metrics = _finished(path, cfg) if args.resume else None
         if metrics is not None:
@@ -139,22 +196,12 @@ def run_training(args, log: Callable[[str], None]) -> int:
                 f"{f'{args.minutes} min' if args.minutes else f'{steps} steps'}")
             metrics, _ = distill(teacher, train_cams, HeldOut(test_cams, test_images),
                                  dataset.scene, cfg, dcfg, path, log=log)
-        held = metrics["held_out"]
-        series[name] = {"curve": _student_curve(metrics, teacher_cpu_min),
-                        "final_psnr": held["psnr"], "ssim": held["ssim"],
-                        "disparity_error_vs_teacher": held.get("disparity_error_vs_teacher"),
-                        "steps": metrics["steps"], "cpu_minutes": round(
-                            metrics["cpu_seconds"] / 60.0, 2),
-                        "wall_minutes": round(metrics["wall_seconds"] / 60.0, 2)}
-    from nerdf.runtime import cpu
+        series[name] = _student_series(metrics, teacher_cpu_min)
     result = {"data": str(args.data or args.scene), "student": {"depth": depth, "width": width,
                                                                  "grid": grid},
               "series": series, "machine": cpu.describe(), "threads": torch.get_num_threads(),
               "wall_seconds": round(time.monotonic() - started, 1)}
-    write_text_atomic(out / "training.json", json.dumps(result, indent=1))
-    write_text_atomic(out / "training.md", _markdown(result))
-    _plot(out / "training.png", result)
-    log(f"wrote {out / 'training.png'}, training.json and training.md")
+    _write_outputs(out, result, log)
     return 0
 
 
