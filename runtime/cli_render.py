@@ -232,9 +232,8 @@ def _report_frame(poses, args: argparse.Namespace, model) -> None:
 
 
 def _render(args: argparse.Namespace) -> int:
-    from .images import depth_range, depth_to_png, write_exr, write_png
+    """``nerdf-render``: --info, or every pose rendered to images and/or a video; the exit status."""
     from .model import NerdfModel
-    from .poses import load_pose_file
 
     model = NerdfModel.open(args.model, provider=args.provider, threads=args.threads,
                             parallel=args.parallel)
@@ -245,6 +244,41 @@ def _render(args: argparse.Namespace) -> int:
                 **model.metadata_json()}
         emit(json.dumps(info, indent=2))
         return 0
+    out_dir = _output_folder(args)
+    poses, cameras, risks = _load_cameras(args, model)
+
+    video = _open_video(args, poses.fps)
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    reuse = _frame_reuse(args, model)
+    render = reuse.render if reuse is not None else (
+        lambda cam: model.render_camera(cam, chunk=args.chunk))
+    update, close = _progress(not args.quiet, len(cameras))
+    start = time.perf_counter()
+    try:
+        outputs, depth_outputs, render_s = _render_frames(cameras, render, args, out_dir, video,
+                                                          update)
+        if video is not None:
+            video.close()
+    finally:
+        close()
+        if video is not None:
+            video.abort()  # after close() a no-op; after an error it drops the temp file
+    wall = time.perf_counter() - start
+    summary = _summary(args, model, poses, cameras, risks, video, reuse,
+                       outputs=outputs, depth_outputs=depth_outputs, render_s=render_s, wall=wall)
+    if args.json:
+        emit(json.dumps(summary))
+    elif not args.quiet:
+        where = " and ".join(([f"{len(outputs)} frames to {out_dir}"] if out_dir else [])
+                             + ([f"{video.path} ({video.fps:g} fps)"] if video else []))
+        print(f"{PROG}: wrote {where} ({summary['mean_fps']:.2f} fps rendering, "
+              f"{model.provider})", file=sys.stderr)
+    return 0
+
+
+def _output_folder(args: argparse.Namespace) -> Path | None:
+    """The -o folder (None with --video alone), after the checks of what is to be written."""
     if not args.pose:
         raise ValueError("a POSE file is required (or --info)")
     if not args.output and not args.video:
@@ -254,6 +288,12 @@ def _render(args: argparse.Namespace) -> int:
         raise NotADirectoryError(f"{out_dir}: output exists and is not a folder")
     if args.fps is not None and not args.video:
         raise ValueError("--fps is the frame rate of --video; give --video PATH too")
+    return out_dir
+
+
+def _load_cameras(args: argparse.Namespace, model):
+    """(the parsed pose file, its cameras at the size to render, their pose risks or None)."""
+    from .poses import load_pose_file
 
     # Parse and check every pose before rendering or creating anything.
     poses = load_pose_file(args.pose, frame=args.pose_frame,
@@ -265,54 +305,58 @@ def _render(args: argparse.Namespace) -> int:
     _report_frame(poses, args, model)
     risks = pose_risks(model, cameras)
     _warn_risk(risks, cameras, args.pose)
-    cameras = _training_size(cameras, model, args, poses.format)
+    return poses, _training_size(cameras, model, args, poses.format), risks
 
-    video = _open_video(args, poses.fps)
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    reuse = None
+
+def _frame_reuse(args: argparse.Namespace, model):
+    """A FrameReuse for --reuse (runtime/reprojection.py), or None."""
     if args.reuse_max_age is not None and not args.reuse:
         raise ValueError("--reuse-max-age goes with --reuse")
-    if args.reuse:
-        from .reprojection import FrameReuse, ReuseSettings
-        settings = ReuseSettings(**({"max_age": args.reuse_max_age} if args.reuse_max_age else {}))
-        reuse = FrameReuse(model, settings, chunk=args.chunk)
-    update, close = _progress(not args.quiet, len(cameras))
+    if not args.reuse:
+        return None
+    from .reprojection import FrameReuse, ReuseSettings
+
+    settings = ReuseSettings(**({"max_age": args.reuse_max_age} if args.reuse_max_age else {}))
+    return FrameReuse(model, settings, chunk=args.chunk)
+
+
+def _render_frames(cameras, render, args: argparse.Namespace, out_dir: Path | None, video,
+                   update) -> tuple[list[str], list[str], float]:
+    """(image files, depth image files, seconds spent rendering): every camera rendered, fed to
+    the video and written to ``out_dir``."""
+    from .images import depth_range, depth_to_png, write_exr, write_png
+
     outputs, depth_outputs = [], []
-    render_s, start = 0.0, time.perf_counter()
+    render_s = 0.0
     depth_span = None
-    try:
-        for k, cam in enumerate(cameras):
-            t0 = time.perf_counter()
-            out = (reuse.render(cam) if reuse is not None
-                   else model.render_camera(cam, chunk=args.chunk))
-            render_s += time.perf_counter() - t0
-            if video is not None:
-                video.write(out["rgb"])
-            if out_dir is None:
-                update(k + 1, (k + 1) / render_s if render_s > 0 else 0.0)
-                continue
-            name = f"frame_{k:05d}.{args.format}"
+    for k, cam in enumerate(cameras):
+        t0 = time.perf_counter()
+        out = render(cam)
+        render_s += time.perf_counter() - t0
+        if video is not None:
+            video.write(out["rgb"])
+        if out_dir is not None:
+            name = out_dir / f"frame_{k:05d}.{args.format}"
             if args.format == "png":
-                write_png(out_dir / name, out["rgb"])
+                write_png(name, out["rgb"])
             else:
-                write_exr(out_dir / name, out["rgb"], depth=out["depth"], opacity=out["opacity"])
-            outputs.append(str(out_dir / name))
+                write_exr(name, out["rgb"], depth=out["depth"], opacity=out["opacity"])
+            outputs.append(str(name))
             if args.depth:
                 if depth_span is None:  # one range for the whole path: no flicker
                     depth_span = depth_range(out["depth"], out["opacity"])
                 dname = out_dir / f"depth_{k:05d}.png"
                 depth_to_png(dname, out["depth"], out["opacity"], *depth_span)
                 depth_outputs.append(str(dname))
-            update(k + 1, (k + 1) / render_s if render_s > 0 else 0.0)
-        if video is not None:
-            video.close()
-    finally:
-        close()
-        if video is not None:
-            video.abort()  # after close() a no-op; after an error it drops the temp file
-    wall = time.perf_counter() - start
-    summary: dict[str, Any] = {
+        update(k + 1, (k + 1) / render_s if render_s > 0 else 0.0)
+    return outputs, depth_outputs, render_s
+
+
+def _summary(args: argparse.Namespace, model, poses, cameras, risks, video, reuse, *,
+             outputs: list[str], depth_outputs: list[str], render_s: float,
+             wall: float) -> dict[str, Any]:
+    """The run's summary, as --json prints it."""
+    return {
         "frames": len(cameras),
         "mean_fps": len(cameras) / render_s if render_s > 0 else None,
         "wall_fps": len(cameras) / wall if wall > 0 else None,
@@ -333,14 +377,6 @@ def _render(args: argparse.Namespace) -> int:
         "seconds": wall,
         "reuse": reuse.stats.to_dict() if reuse is not None else None,
     }
-    if args.json:
-        emit(json.dumps(summary))
-    elif not args.quiet:
-        where = " and ".join(([f"{len(outputs)} frames to {out_dir}"] if out_dir else [])
-                             + ([f"{video.path} ({video.fps:g} fps)"] if video else []))
-        print(f"{PROG}: wrote {where} ({summary['mean_fps']:.2f} fps rendering, "
-              f"{model.provider})", file=sys.stderr)
-    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -173,6 +173,8 @@ class FrameReuse:
         self.stats.per_frame.append(evaluated / n)
 
     def render(self, cam: Camera) -> dict[str, np.ndarray]:
+        """The frame of ``cam`` ({"rgb", "depth", "opacity"}), reusing the previous one's pixels
+        where they can be trusted."""
         prev = self.previous
         if prev is None or not self.per_ray or not _same_intrinsics(prev.cam, cam):
             return self._full(cam)
@@ -182,83 +184,12 @@ class FrameReuse:
         s = self.settings
         h, w = cam.height, cam.width
         n = h * w
-
-        # 1. splat the previous surface points into the new camera (nearest wins)
         u0, v0 = pixel_grid(w, h)
-        o, d = prev.rays if prev.rays is not None else rays_for_pixels(prev.cam, u0.ravel(),
-                                                                         v0.ravel())
         prev_surface = surface_depth(prev.depth, prev.opacity, self.far)
-        points = o + prev_surface.reshape(-1, 1).astype(np.float64) * d
-        u, v, z = _project(cam, points)
-        ok = (z > 0) & np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        ok &= prev.opacity.ravel() > s.empty   # background has no surface to splat
-        target = np.floor(v[ok]).astype(np.int64) * w + np.floor(u[ok]).astype(np.int64)
-        zbuf = np.full(n, np.inf)
-        np.minimum.at(zbuf, target, z[ok])
-        # Fill one-pixel cracks between splats with the nearest neighbour's depth: the trust
-        # test below still rejects any that land on another surface.
-        grid = zbuf.reshape(h, w)
-        padded = np.pad(grid, 1, constant_values=np.inf)
-        near = np.min([padded[1 + dy:h + 1 + dy, 1 + dx:w + 1 + dx]
-                       for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
-        z_new = np.where(np.isfinite(grid), grid, near).ravel()
-        landed = np.isfinite(z_new)
-
-        # 2. lift each new pixel centre to that depth, gather from the previous frame
+        z_new = self._splat(prev, prev_surface, cam, u0, v0)
         on, dn = rays_for_pixels(cam, u0.ravel(), v0.ravel())
-        lifted = on + np.where(landed, z_new, 0.0)[:, None] * dn      # camera z of dn is -1
-        pu, pv, pz = _project(prev.cam, lifted)
-        eps = 1e-6  # border pixel centres map onto themselves up to rounding
-        inside = landed & (pz > 0) & (pu >= 0.5 - eps) & (pu <= w - 0.5 + eps) & \
-            (pv >= 0.5 - eps) & (pv <= h - 0.5 + eps)
-        trusted = inside.copy()
-        idx = np.flatnonzero(inside)
-        rgb = np.empty((n, 3), np.float32)
-        depth = np.empty(n, np.float32)
-        opacity = np.empty(n, np.float32)
-        eye = np.empty((n, 3))
-        age = np.zeros(n, np.int32)
-        if idx.size:
-            stacked = np.concatenate([prev.rgb, prev_surface[..., None], prev.opacity[..., None],
-                                      prev.eye], axis=-1).astype(np.float64)
-            value, corners = _bilinear(stacked, pu[idx], pv[idx])
-            corner_depth = np.stack([prev_surface[r, c] for r, c in corners], 1)
-            corner_opacity = np.stack([prev.opacity[r, c] for r, c in corners], 1)
-            # the age of the nearest previous pixel (the max of four staggered ages would
-            # expire almost every pixel early)
-            near_r = np.clip(np.rint(pv[idx] - 0.5).astype(np.int64), 0, h - 1)
-            near_c = np.clip(np.rint(pu[idx] - 0.5).astype(np.int64), 0, w - 1)
-            corner_age = prev.age[near_r, near_c]
-            spread = corner_depth.max(1) / np.maximum(corner_depth.min(1), 1e-9) - 1.0
-            # parallax: pixels in the previous frame per unit of relative depth at this pixel
-            eps = 1e-3
-            qu, qv, _ = _project(prev.cam, on[idx] + (z_new[idx] * (1 + eps))[:, None] * dn[idx])
-            parallax = np.hypot(qu - pu[idx], qv - pv[idx]) / eps
-            mismatch = np.abs(value[:, 3] - pz[idx]) / np.maximum(pz[idx], 1e-9)
-            agree = parallax * mismatch <= s.pixel_tolerance
-            solid = (corner_opacity.min(1) >= s.opaque) & \
-                (corner_opacity.max(1) - corner_opacity.min(1) <= s.opacity_tolerance)
-            # view direction from which each colour was evaluated vs now
-            x = lifted[idx]
-            a, b = x - value[:, 5:8], x - cam.c2w[:3, 3]
-            cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1),
-                                              1e-12)
-            turned = cos < np.cos(np.deg2rad(s.max_angle_deg))
-            young = corner_age + 1 <= s.max_age
-            flat = parallax * spread <= s.pixel_tolerance
-            ok_idx = flat & agree & solid & ~turned & young
-            self.last_reasons = {"not_landed": int(n - landed.sum()),
-                                 "outside": int(landed.sum() - idx.size),
-                                 "depth_edge": int((~flat).sum()), "off_surface": int((~agree).sum()),
-                                 "silhouette": int((~solid).sum()), "view_turned": int(turned.sum()),
-                                 "too_old": int((~young).sum())}
-            trusted[idx] = ok_idx
-            # the model's depth of the new ray: the surface where it was lifted, plus the
-            # background's share at the far bound (as the model composites it)
-            new_depth = z_new[idx] if self.far is None else \
-                value[:, 4] * z_new[idx] + (1.0 - value[:, 4]) * self.far
-            rgb[idx], depth[idx], opacity[idx] = value[:, :3], new_depth, value[:, 4]
-            eye[idx], age[idx] = value[:, 5:8], corner_age + 1
+        (rgb, depth, opacity, eye, age), trusted = self._reused_pixels(prev, prev_surface, cam,
+                                                                       on, dn, z_new)
 
         # 3./4. render what cannot be trusted, or the whole frame past the bound
         fresh = np.flatnonzero(~trusted)
@@ -276,3 +207,114 @@ class FrameReuse:
         self.previous = frame
         self._count(cam, int(fresh.size), full=False)
         return {"rgb": frame.rgb, "depth": frame.depth, "opacity": frame.opacity}
+
+    def _splat(self, prev: _Frame, prev_surface: np.ndarray, cam: Camera, u0: np.ndarray,
+               v0: np.ndarray) -> np.ndarray:
+        """The new camera's depth per pixel [H * W] where the previous surface lands (inf
+        elsewhere)."""
+        # 1. splat the previous surface points into the new camera (nearest wins)
+        h, w = cam.height, cam.width
+        o, d = prev.rays if prev.rays is not None else rays_for_pixels(prev.cam, u0.ravel(),
+                                                                         v0.ravel())
+        points = o + prev_surface.reshape(-1, 1).astype(np.float64) * d
+        u, v, z = _project(cam, points)
+        ok = (z > 0) & np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        ok &= prev.opacity.ravel() > self.settings.empty   # background has no surface to splat
+        target = np.floor(v[ok]).astype(np.int64) * w + np.floor(u[ok]).astype(np.int64)
+        zbuf = np.full(h * w, np.inf)
+        np.minimum.at(zbuf, target, z[ok])
+        return _fill_cracks(zbuf.reshape(h, w)).ravel()
+
+    def _reused_pixels(self, prev: _Frame, prev_surface: np.ndarray, cam: Camera, on: np.ndarray,
+                       dn: np.ndarray, z_new: np.ndarray):
+        """((rgb, depth, opacity, eye, age) [H * W, ...], filled at the trusted pixels from the
+        previous frame; trusted bool [H * W])."""
+        # 2. lift each new pixel centre to that depth, gather from the previous frame
+        h, w = cam.height, cam.width
+        n = h * w
+        landed = np.isfinite(z_new)
+        lifted = on + np.where(landed, z_new, 0.0)[:, None] * dn      # camera z of dn is -1
+        pu, pv, pz = _project(prev.cam, lifted)
+        eps = 1e-6  # border pixel centres map onto themselves up to rounding
+        inside = landed & (pz > 0) & (pu >= 0.5 - eps) & (pu <= w - 0.5 + eps) & \
+            (pv >= 0.5 - eps) & (pv <= h - 0.5 + eps)
+        trusted = inside.copy()
+        idx = np.flatnonzero(inside)
+        rgb = np.empty((n, 3), np.float32)
+        depth = np.empty(n, np.float32)
+        opacity = np.empty(n, np.float32)
+        eye = np.empty((n, 3))
+        age = np.zeros(n, np.int32)
+        if idx.size:
+            value, corner_depth, corner_opacity, corner_age = _gather(prev, prev_surface,
+                                                                      pu[idx], pv[idx])
+            parallax = _parallax(prev.cam, on[idx], dn[idx], z_new[idx], pu[idx], pv[idx])
+            failed = self._failures(parallax, value, pz[idx], corner_depth, corner_opacity,
+                                    corner_age, lifted[idx], cam.c2w[:3, 3])
+            self.last_reasons = {"not_landed": int(n - landed.sum()),
+                                 "outside": int(landed.sum() - idx.size),
+                                 **{k: int(v.sum()) for k, v in failed.items()}}
+            trusted[idx] = ~np.any(list(failed.values()), axis=0)
+            # the model's depth of the new ray: the surface where it was lifted, plus the
+            # background's share at the far bound (as the model composites it)
+            new_depth = z_new[idx] if self.far is None else \
+                value[:, 4] * z_new[idx] + (1.0 - value[:, 4]) * self.far
+            rgb[idx], depth[idx], opacity[idx] = value[:, :3], new_depth, value[:, 4]
+            eye[idx], age[idx] = value[:, 5:8], corner_age + 1
+        return (rgb, depth, opacity, eye, age), trusted
+
+    def _failures(self, parallax: np.ndarray, value: np.ndarray, pz: np.ndarray,
+                  corner_depth: np.ndarray, corner_opacity: np.ndarray, corner_age: np.ndarray,
+                  x: np.ndarray, eye_now: np.ndarray) -> dict[str, np.ndarray]:
+        """Per trust test (depth_edge, off_surface, silhouette, view_turned, too_old), bool [M]:
+        the gathered pixels that fail it."""
+        s = self.settings
+        spread = corner_depth.max(1) / np.maximum(corner_depth.min(1), 1e-9) - 1.0
+        mismatch = np.abs(value[:, 3] - pz) / np.maximum(pz, 1e-9)
+        agree = parallax * mismatch <= s.pixel_tolerance
+        solid = (corner_opacity.min(1) >= s.opaque) & \
+            (corner_opacity.max(1) - corner_opacity.min(1) <= s.opacity_tolerance)
+        # view direction from which each colour was evaluated vs now
+        a, b = x - value[:, 5:8], x - eye_now
+        cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1),
+                                          1e-12)
+        turned = cos < np.cos(np.deg2rad(s.max_angle_deg))
+        young = corner_age + 1 <= s.max_age
+        flat = parallax * spread <= s.pixel_tolerance
+        return {"depth_edge": ~flat, "off_surface": ~agree, "silhouette": ~solid,
+                "view_turned": turned, "too_old": ~young}
+
+
+def _fill_cracks(grid: np.ndarray) -> np.ndarray:
+    """The splatted depths [H, W] with each empty (inf) pixel given its nearest neighbour's."""
+    # One-pixel cracks between splats: the trust tests still reject any filled pixel that lands
+    # on another surface.
+    h, w = grid.shape
+    padded = np.pad(grid, 1, constant_values=np.inf)
+    near = np.min([padded[1 + dy:h + 1 + dy, 1 + dx:w + 1 + dx]
+                   for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
+    return np.where(np.isfinite(grid), grid, near)
+
+
+def _gather(prev: _Frame, prev_surface: np.ndarray, pu: np.ndarray, pv: np.ndarray):
+    """(the previous frame's rgb, surface depth, opacity and eye [M, 8] sampled bilinearly at
+    pu, pv; its four corners' depths and opacities [M, 4]; the nearest pixel's age [M])."""
+    h, w = prev_surface.shape
+    stacked = np.concatenate([prev.rgb, prev_surface[..., None], prev.opacity[..., None],
+                              prev.eye], axis=-1).astype(np.float64)
+    value, corners = _bilinear(stacked, pu, pv)
+    corner_depth = np.stack([prev_surface[r, c] for r, c in corners], 1)
+    corner_opacity = np.stack([prev.opacity[r, c] for r, c in corners], 1)
+    # the age of the nearest previous pixel (the max of four staggered ages would expire almost
+    # every pixel early)
+    near_r = np.clip(np.rint(pv - 0.5).astype(np.int64), 0, h - 1)
+    near_c = np.clip(np.rint(pu - 0.5).astype(np.int64), 0, w - 1)
+    return value, corner_depth, corner_opacity, prev.age[near_r, near_c]
+
+
+def _parallax(prev_cam: Camera, on: np.ndarray, dn: np.ndarray, z: np.ndarray, pu: np.ndarray,
+              pv: np.ndarray) -> np.ndarray:
+    """Pixels [M] the previous frame's sample moves per unit of relative depth at each pixel."""
+    eps = 1e-3
+    qu, qv, _ = _project(prev_cam, on + (z * (1 + eps))[:, None] * dn)
+    return np.hypot(qu - pu, qv - pv) / eps

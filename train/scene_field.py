@@ -417,70 +417,101 @@ def render_field(field, rays_o, rays_d, near: float, far: float, n_samples: int 
         raise SceneError(f"render_field: far ({far}) must exceed near ({near})")
     if int(n_samples) < 1:
         raise SceneError(f"render_field: n_samples must be >= 1, got {n_samples}")
-    rays_o = rays_o if torch.is_tensor(rays_o) else torch.as_tensor(np.asarray(rays_o, np.float32))
-    rays_d = torch.as_tensor(rays_d, dtype=rays_o.dtype, device=rays_o.device)
-    if rays_o.dim() != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
-        raise SceneError(f"render_field: rays_o and rays_d must both be [R, 3], "
-                         f"got {tuple(rays_o.shape)} and {tuple(rays_d.shape)}")
+    rays_o, rays_d = _as_rays(rays_o, rays_d)
     s = int(n_samples)
     step = (far - near) / s
     t = near + (torch.arange(s, dtype=rays_o.dtype, device=rays_o.device) + 0.5) * step
     bg = torch.as_tensor(background, dtype=rays_o.dtype, device=rays_o.device)
-    mask_fn = getattr(field, "sample_mask", None)
     split = all(hasattr(field, k) for k in ("query_density_parts", "query_colour"))
     out = {"rgb": [], "depth": [], "opacity": []}
     if parts:
         out["parts"] = []
     with torch.no_grad():
         for start in range(0, rays_o.shape[0], chunk):
-            o, d = rays_o[start:start + chunk], rays_d[start:start + chunk]
-            r = o.shape[0]
-            if mask_fn is not None:
-                flat = mask_fn(o, d, near, far, s).view(-1).nonzero().squeeze(1)
-            else:
-                flat = torch.arange(r * s, device=o.device)
-            ray_id = torch.div(flat, s, rounding_mode="floor")
-            # index_select: much cheaper than advanced indexing on CPU
-            d_q = d.index_select(0, ray_id)
-            t_q = t.index_select(0, flat - ray_id * s)
-            x = o.index_select(0, ray_id) + t_q[:, None] * d_q
-            if split:
-                sigma_parts = field.query_density_parts(x)
-                sigma = sigma_parts.sum(-1)
-            elif parts:
-                sigma_parts, rgb = field.query_parts(x, d_q)
-                sigma = sigma_parts.sum(-1)
-            else:
-                sigma, rgb = field.query(x, d_q)
-            seg = (step * d.norm(dim=-1)).index_select(0, ray_id)
-            tau = sigma * seg
-            # Compositing over the queried samples only (the others have tau = 0, so they leave T
-            # unchanged and get zero weight). The exclusive cumsum runs in float64 over all rays'
-            # samples at once; subtracting each ray's starting value restarts it per ray.
-            tau64 = tau.to(torch.float64)
-            # shifted inclusive cumsum, not cumsum - tau (cancellation after an opaque sample)
-            exclusive = torch.cat([tau64.new_zeros(1), torch.cumsum(tau64, 0)[:-1]])
-            count = torch.bincount(ray_id, minlength=r)
-            first = (torch.cumsum(count, 0) - count).clamp_max(max(flat.numel() - 1, 0))
-            if flat.numel():
-                exclusive = exclusive - exclusive.index_select(0, first).index_select(0, ray_id)
-            w_q = (torch.exp(-exclusive) * -torch.expm1(-tau64)).to(o.dtype)
-            opacity = o.new_zeros(r).index_add_(0, ray_id, w_q)
-            out["depth"].append(o.new_zeros(r).index_add_(0, ray_id, w_q * t_q)
-                                + (1.0 - opacity) * far)
-            out["opacity"].append(opacity)
-            if split:
-                # colour only where it can show: the skipped weights sum to < S * SKIP_WEIGHT
-                keep = (w_q > SKIP_WEIGHT).nonzero().squeeze(1)
-                rgb = field.query_colour(x.index_select(0, keep), d_q.index_select(0, keep),
-                                         sigma_parts.index_select(0, keep))
-                colour = o.new_zeros(r, 3).index_add_(
-                    0, ray_id.index_select(0, keep), w_q.index_select(0, keep)[:, None] * rgb)
-            else:
-                colour = o.new_zeros(r, 3).index_add_(0, ray_id, w_q[:, None] * rgb)
-            out["rgb"].append(colour + (1.0 - opacity)[:, None] * bg)
-            if parts:
-                share = sigma_parts / sigma.clamp_min(1e-30)[:, None]
-                out["parts"].append(o.new_zeros(r, share.shape[1]).index_add_(
-                    0, ray_id, w_q[:, None] * share))
+            got = _render_chunk(field, rays_o[start:start + chunk], rays_d[start:start + chunk],
+                                t, step=step, near=near, far=far, bg=bg, split=split, parts=parts)
+            for k, v in got.items():
+                out[k].append(v)
     return {k: torch.cat(v) for k, v in out.items()}
+
+
+def _as_rays(rays_o, rays_d) -> tuple[Tensor, Tensor]:
+    """rays_o, rays_d as [R, 3] tensors of one dtype and device (arrays become float32)."""
+    rays_o = rays_o if torch.is_tensor(rays_o) else torch.as_tensor(np.asarray(rays_o, np.float32))
+    rays_d = torch.as_tensor(rays_d, dtype=rays_o.dtype, device=rays_o.device)
+    if rays_o.dim() != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
+        raise SceneError(f"render_field: rays_o and rays_d must both be [R, 3], "
+                         f"got {tuple(rays_o.shape)} and {tuple(rays_d.shape)}")
+    return rays_o, rays_d
+
+
+def _render_chunk(field, o: Tensor, d: Tensor, t: Tensor, *, step: float, near: float,
+                  far: float, bg: Tensor, split: bool, parts: bool) -> dict[str, Tensor]:
+    """One chunk of rays' {"rgb", "depth", "opacity"} (and "parts"), as ``render_field``'s."""
+    r, s = o.shape[0], t.shape[0]
+    flat, ray_id = _queried_samples(field, o, d, near, far, s)
+    # index_select: much cheaper than advanced indexing on CPU
+    d_q = d.index_select(0, ray_id)
+    t_q = t.index_select(0, flat - ray_id * s)
+    x = o.index_select(0, ray_id) + t_q[:, None] * d_q
+    sigma, sigma_parts, rgb = _query_samples(field, x, d_q, split, parts)
+    seg = (step * d.norm(dim=-1)).index_select(0, ray_id)
+    w_q = _ray_weights(sigma * seg, ray_id, r).to(o.dtype)
+    opacity = o.new_zeros(r).index_add_(0, ray_id, w_q)
+    got = {"depth": o.new_zeros(r).index_add_(0, ray_id, w_q * t_q) + (1.0 - opacity) * far,
+           "opacity": opacity}
+    if split:
+        # colour only where it can show: the skipped weights sum to < S * SKIP_WEIGHT
+        keep = (w_q > SKIP_WEIGHT).nonzero().squeeze(1)
+        rgb = field.query_colour(x.index_select(0, keep), d_q.index_select(0, keep),
+                                 sigma_parts.index_select(0, keep))
+        colour = o.new_zeros(r, 3).index_add_(
+            0, ray_id.index_select(0, keep), w_q.index_select(0, keep)[:, None] * rgb)
+    else:
+        colour = o.new_zeros(r, 3).index_add_(0, ray_id, w_q[:, None] * rgb)
+    got["rgb"] = colour + (1.0 - opacity)[:, None] * bg
+    if parts:
+        share = sigma_parts / sigma.clamp_min(1e-30)[:, None]
+        got["parts"] = o.new_zeros(r, share.shape[1]).index_add_(0, ray_id, w_q[:, None] * share)
+    return got
+
+
+def _queried_samples(field, o: Tensor, d: Tensor, near: float, far: float,
+                     s: int) -> tuple[Tensor, Tensor]:
+    """(flat indices into the chunk's [r, S] samples to query, the ray of each): those the
+    field's ``sample_mask`` marks where it has one, else all."""
+    mask_fn = getattr(field, "sample_mask", None)
+    if mask_fn is not None:
+        flat = mask_fn(o, d, near, far, s).view(-1).nonzero().squeeze(1)
+    else:
+        flat = torch.arange(o.shape[0] * s, device=o.device)
+    return flat, torch.div(flat, s, rounding_mode="floor")
+
+
+def _query_samples(field, x: Tensor, d_q: Tensor, split: bool,
+                   parts: bool) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """(sigma [M], sigma_parts [M, P] or None, rgb [M, 3], or None for a split field, whose
+    colour is asked for later at the samples that show)."""
+    if split:
+        sigma_parts = field.query_density_parts(x)
+        return sigma_parts.sum(-1), sigma_parts, None
+    if parts:
+        sigma_parts, rgb = field.query_parts(x, d_q)
+        return sigma_parts.sum(-1), sigma_parts, rgb
+    sigma, rgb = field.query(x, d_q)
+    return sigma, None, rgb
+
+
+def _ray_weights(tau: Tensor, ray_id: Tensor, r: int) -> Tensor:
+    """Compositing weights (float64) of the queried samples, from their optical depths tau."""
+    # Compositing over the queried samples only (the others have tau = 0, so they leave T
+    # unchanged and get zero weight). The exclusive cumsum runs in float64 over all rays'
+    # samples at once; subtracting each ray's starting value restarts it per ray.
+    tau64 = tau.to(torch.float64)
+    # shifted inclusive cumsum, not cumsum - tau (cancellation after an opaque sample)
+    exclusive = torch.cat([tau64.new_zeros(1), torch.cumsum(tau64, 0)[:-1]])
+    count = torch.bincount(ray_id, minlength=r)
+    first = (torch.cumsum(count, 0) - count).clamp_max(max(ray_id.numel() - 1, 0))
+    if ray_id.numel():
+        exclusive = exclusive - exclusive.index_select(0, first).index_select(0, ray_id)
+    return torch.exp(-exclusive) * -torch.expm1(-tau64)
