@@ -99,6 +99,25 @@ def compute_ratios(points: list[dict], stages: dict | None, precision: dict,
     """
     r: dict[str, float | None] = {k: None for k in RATIO_KEYS}
     notes: dict[str, str] = {}
+    for measured, how in (_stage_ratios(stages), _teacher_ratio(points, teacher_full),
+                          _int8_ratios(precision), _nelf_ratio(points), _planes_ratios(points)):
+        r.update(measured)
+        notes.update(how)
+    for k, v in r.items():
+        if v is not None and not math.isfinite(v):
+            r[k] = None
+            notes[k] += " (not finite)"
+    edge, edge_notes = edge_ratios(points)
+    r.update(edge)
+    notes.update(edge_notes)
+    return r, notes
+
+
+def _stage_ratios(stages: dict | None) -> tuple[dict, dict]:
+    """(onnx_vs_torch_eager, overhead_share and mlp_vs_gemm_ceiling where the reference NeRDF was
+    profiled, a note for each) from its stage breakdown."""
+    r: dict[str, float] = {}
+    notes: dict[str, str] = {}
     if stages and stages.get("onnx_vs_torch_eager"):
         r["onnx_vs_torch_eager"] = stages["onnx_vs_torch_eager"]
         notes["onnx_vs_torch_eager"] = (
@@ -124,6 +143,14 @@ def compute_ratios(points: list[dict], stages: dict | None, precision: dict,
             f"{c['numpy_gflops']:.1f})")
     else:
         notes["mlp_vs_gemm_ceiling"] = "no profile" + _why(stages)
+    return r, notes
+
+
+def _teacher_ratio(points: list[dict], teacher_full: dict | None) -> tuple[dict, dict]:
+    """(nerdf_vs_teacher_speedup where both were measured, its note): the NeRDF point closest
+    to the teacher's size against the NeRF teacher's 64+128 row."""
+    r: dict[str, float] = {}
+    notes: dict[str, str] = {}
     nerdf = [p for p in points if p["method"] == "NeRDF"]
     if teacher_full is not None and is_ok(teacher_full):
         twin = closest(nerdf, teacher_full["depth"], teacher_full["width"], PAPER_DEFAULT[2])
@@ -140,6 +167,13 @@ def compute_ratios(points: list[dict], stages: dict | None, precision: dict,
     else:
         notes["nerdf_vs_teacher_speedup"] = ("the NeRF teacher (64+128) was not measured"
                                              + (f": {teacher_full['status']}" if teacher_full else ""))
+    return r, notes
+
+
+def _int8_ratios(precision: dict) -> tuple[dict, dict]:
+    """(int8_speedup and int8_psnr_loss where an int8 model was measured, a note for each)."""
+    r: dict[str, float] = {}
+    notes: dict[str, str] = {}
     int8 = precision.get("int8") or {}
     if int8.get("fps") and int8.get("fps_fp32"):
         r["int8_speedup"] = int8["fps"] / int8["fps_fp32"]
@@ -151,6 +185,13 @@ def compute_ratios(points: list[dict], stages: dict | None, precision: dict,
     else:
         why = int8.get("status", "no int8 model was measured")
         notes["int8_speedup"] = notes["int8_psnr_loss"] = why
+    return r, notes
+
+
+def _nelf_ratio(points: list[dict]) -> tuple[dict, dict]:
+    """(nerdf_minus_nelf_db_at_equal_fps of the right-sized NeRDF, its note)."""
+    r: dict[str, float | None] = {}
+    notes: dict[str, str] = {}
     target = right_sized(points)
     nelf = [p for p in points if p["method"] == "NeLF"]
     if target is not None:
@@ -158,6 +199,14 @@ def compute_ratios(points: list[dict], stages: dict | None, precision: dict,
         notes["nerdf_minus_nelf_db_at_equal_fps"] = f"right-sized NeRDF {target['size']}: {how}"
     else:
         notes["nerdf_minus_nelf_db_at_equal_fps"] = "no NeRDF point was measured"
+    return r, notes
+
+
+def _planes_ratios(points: list[dict]) -> tuple[dict, dict]:
+    """(planes_minus_paper_db_at_equal_size and planes_vs_paper_fps_at_equal_size at the measured
+    size closest to the paper's, a note for each)."""
+    r: dict[str, float | None] = {}
+    notes: dict[str, str] = {}
     pairs = [c for c in planes_vs_paper(points) if c["method"] == NERDF_PLANES_NAME]
     if pairs:
         d, w, k = PAPER_DEFAULT
@@ -177,17 +226,11 @@ def compute_ratios(points: list[dict], stages: dict | None, precision: dict,
         notes["planes_minus_paper_db_at_equal_size"] = notes["planes_vs_paper_fps_at_equal_size"] = (
             f"no {NERDF_PLANES_NAME} point with a NeRDF point of the same size was measured "
             "(--no-planes, or an export failed)")
-    for k, v in r.items():
-        if v is not None and not math.isfinite(v):
-            r[k] = None
-            notes[k] += " (not finite)"
-    edge, edge_notes = edge_ratios(points)
-    r.update(edge)
-    notes.update(edge_notes)
     return r, notes
 
 
 def _why(section: dict | None) -> str:
+    """": STATUS" of a section that says why it was not measured, else ""."""
     return f": {section['status']}" if section and section.get("status") else ""
 
 
