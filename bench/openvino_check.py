@@ -76,9 +76,9 @@ def frame(sess, o, d):
     return {k: np.concatenate(v, 0) for k, v in outs.items() if v}
 
 
-def main():
-    out_path = sys.argv[1] if len(sys.argv) > 1 else "openvino_check.json"
-    o, d = rays()
+def header(o):
+    """The run's description: onnxruntime, its providers, the frame, the CPU, the load at the start;
+    "variants" is filled in by set_up."""
     res = {"onnxruntime_version": ort.__version__, "available_providers": ort.get_available_providers(),
            "n_rays": int(o.shape[0]), "chunk": CHUNK, "reps": REPS, "cpu_flags": cpu.cpu_flags(),
            "cpu_model": cpu.cpu_model(), "variants": {}}
@@ -86,6 +86,40 @@ def main():
         res["loadavg_start"] = os.getloadavg()
     except OSError:
         pass
+    return res
+
+
+def all_on_provider(v, path, ep, opts):
+    """Records in ``v`` whether ``ep`` took the whole graph (a session that may not fall back to the
+    CPU provider fails if any node would); returns nothing."""
+    try:
+        so = sess_opts(no_fallback=True)
+        ort.InferenceSession(path, so, providers=[(ep, opts)])
+        v["all_nodes_on_openvino"] = True
+    except Exception as e:  # noqa
+        v["all_nodes_on_openvino"] = False
+        v["fallback_check_error"] = str(e).splitlines()[0][:300]
+
+
+def probe(name, s, v, o, d):
+    """Times PROBE_RAYS rays of a variant too slow for whole frames, into ``v`` (the rgb kept for
+    compare); returns nothing."""
+    n = PROBE_RAYS
+    feed = {"rays_o": o[:n], "rays_d": d[:n]}
+    s.run(None, feed)  # warm-up
+    t0 = time.perf_counter()
+    r = s.run(["rgb"], feed)[0]
+    dt = time.perf_counter() - t0
+    v["probe_rays"] = n
+    v["probe_s"] = round(dt, 3)
+    v["extrapolated_s_per_frame"] = round(dt * o.shape[0] / n, 1)
+    v["probe_rgb"] = r
+    print(name, "probe", v["probe_s"], "s for", n, "rays", flush=True)
+
+
+def set_up(res, o, d):
+    """(sessions, warm-up outputs) of the variants to time, each keyed by variant; every variant's
+    setup (or its error, or its probe) recorded under res["variants"]."""
     sessions, outputs = {}, {}
     for name, path, ep, opts in VARIANTS:
         v = res["variants"][name] = {"model": os.path.basename(path), "provider": ep, "provider_options": opts}
@@ -95,26 +129,9 @@ def main():
             v["session_create_s"] = round(time.perf_counter() - t0, 3)
             v["session_providers"] = s.get_providers()
             if ep != "CPUExecutionProvider":
-                # check that OpenVINO took the whole graph (errors if any node would fall back to CPU EP)
-                try:
-                    so = sess_opts(no_fallback=True)
-                    ort.InferenceSession(path, so, providers=[(ep, opts)])
-                    v["all_nodes_on_openvino"] = True
-                except Exception as e:  # noqa
-                    v["all_nodes_on_openvino"] = False
-                    v["fallback_check_error"] = str(e).splitlines()[0][:300]
+                all_on_provider(v, path, ep, opts)
             if name in PROBE_ONLY:
-                n = PROBE_RAYS
-                feed = {"rays_o": o[:n], "rays_d": d[:n]}
-                s.run(None, feed)  # warm-up
-                t0 = time.perf_counter()
-                r = s.run(["rgb"], feed)[0]
-                dt = time.perf_counter() - t0
-                v["probe_rays"] = n
-                v["probe_s"] = round(dt, 3)
-                v["extrapolated_s_per_frame"] = round(dt * o.shape[0] / n, 1)
-                v["probe_rgb"] = r
-                print(name, "probe", v["probe_s"], "s for", n, "rays", flush=True)
+                probe(name, s, v, o, d)
                 continue
             t0 = time.perf_counter()
             outputs[name] = frame(s, o, d)  # warm-up
@@ -125,6 +142,11 @@ def main():
             v["error"] = " ".join(str(e).split())[:500]
             print(name, "ERROR", v["error"], flush=True)
         print("setup", name, "done", flush=True)
+    return sessions, outputs
+
+
+def time_frames(res, sessions, o, d):
+    """Times REPS whole frames of every session, interleaved, into res["variants"]; returns nothing."""
     for rep in range(REPS):
         for name in list(sessions):
             t0 = time.perf_counter()
@@ -132,6 +154,11 @@ def main():
             dt = time.perf_counter() - t0
             res["variants"][name]["times_s"].append(round(dt, 4))
             print(f"rep {rep} {name}: {dt:.3f}s", flush=True)
+
+
+def compare(res, sessions, outputs):
+    """Adds each variant's best time, speed-up and output differences against the CPU provider's
+    fp32 to res["variants"]; returns nothing."""
     ref = outputs.get("a_cpu_fp32")
     base = min(res["variants"]["a_cpu_fp32"]["times_s"]) if "a_cpu_fp32" in sessions else None
     for name, v in res["variants"].items():
@@ -152,11 +179,10 @@ def main():
                 if k in outputs[name]:
                     v[f"{k}_max_abs_diff"] = float(np.abs(outputs[name][k].astype(np.float64) - ref[k]).max())
             v["valid_fp32_result(rgb_diff<=1e-3)"] = v["rgb_max_abs_diff"] <= 1e-3
-    try:
-        res["loadavg_end"] = os.getloadavg()
-    except OSError:
-        pass
-    write_text_atomic(out_path, json.dumps(res, indent=1))
+
+
+def print_summary(res):
+    """Prints one line a variant: its error, its probe or its best frame time; returns nothing."""
     for name, v in res["variants"].items():
         if "error" in v:
             print(f"{name:18s} ERROR {v['error']}")
@@ -167,6 +193,23 @@ def main():
         else:
             print(f"{name:18s} best {v['best_s_per_frame']:.3f}s  x{v.get('speedup_vs_cpu_fp32')}  "
                   f"rgb_diff {v.get('rgb_max_abs_diff'):.3g}  all_on_ov={v.get('all_nodes_on_openvino', '-')}")
+
+
+def main():
+    """Sets up, times and compares every variant, writes the JSON and prints the summary; returns
+    nothing."""
+    out_path = sys.argv[1] if len(sys.argv) > 1 else "openvino_check.json"
+    o, d = rays()
+    res = header(o)
+    sessions, outputs = set_up(res, o, d)
+    time_frames(res, sessions, o, d)
+    compare(res, sessions, outputs)
+    try:
+        res["loadavg_end"] = os.getloadavg()
+    except OSError:
+        pass
+    write_text_atomic(out_path, json.dumps(res, indent=1))
+    print_summary(res)
 
 
 if __name__ == "__main__":
