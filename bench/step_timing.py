@@ -275,7 +275,8 @@ def parse_list(text: str, cast) -> list:
     return [cast(v) for v in str(text).split(",") if v.strip()]
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line: the student's size, the threads and precisions, the teacher, the extras."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--depth", type=int, default=8)
     p.add_argument("--width", type=int, default=384)
@@ -299,6 +300,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="also time Adam loop/foreach/fused and clip variants")
     p.add_argument("--profile", type=int, default=0, metavar="ROWS",
                    help="print a torch.autograd.profiler table of that many rows to stderr")
+    return p
+
+
+def parse_options(p: argparse.ArgumentParser, argv: list[str] | None
+                  ) -> tuple[argparse.Namespace, list[int], list[bool]]:
+    """(the options, --set made a dict of StudentConfig fields; the thread counts; the
+    precisions as bf16 flags, each once)."""
     args = p.parse_args(argv)
     fields = StudentConfig.__dataclass_fields__
     extra = {}
@@ -316,10 +324,12 @@ def main(argv: list[str] | None = None) -> int:
         if prec not in ("fp32", "bf16", "auto"):
             p.error(f"--precision: fp32, bf16 or auto, got {prec!r}")
         bf16_list.append(bf16_is_fast() if prec == "auto" else prec == "bf16")
-    bf16_list = list(dict.fromkeys(bf16_list))
+    return args, threads_list, list(dict.fromkeys(bf16_list))
 
-    log = lambda m: print(f"[bench_step] {m}", file=sys.stderr, flush=True)
-    load_before = loadavg()
+
+def load_teacher_and_cameras(p: argparse.ArgumentParser, args, log) -> tuple:
+    """(the teacher, the training cameras rays are drawn from, the scene): the built-in scene's
+    analytic field, or a --teacher checkpoint with its --data."""
     if args.teacher.startswith("builtin:"):
         from nerdf.train import builtin
 
@@ -335,22 +345,26 @@ def main(argv: list[str] | None = None) -> int:
         dataset = load_dataset(args.data)
     cameras = [dataset.cameras[i] for i in dataset.split["train"]]
     scene = teacher.scene if hasattr(teacher, "scene") else dataset.scene
+    return teacher, cameras, scene
 
-    variants = parse_list(args.variants, str)
-    if not set(variants) <= {"current", "proposed"}:
-        p.error(f"--variants: current and/or proposed, got {args.variants!r}")
-    configs = [Config(t, b, args, teacher, cameras, scene, args.adam, v)
-               for t in threads_list for b in bf16_list for v in variants]
+
+def student_flops(conf: Config, rays: int) -> tuple[int, int, int]:
+    """(the student's input width, its GEMM FLOPs a step, those actually executed)."""
     from nerdf.train.encoding import encoding_dim
-    sc = configs[0].student_config
-    in_dim = (configs[0].student.in_dim() if hasattr(configs[0].student, "in_dim") else
-              encoding_dim(sc.pe_freqs, sc.sh_degrees, sc.n_points, sc.components))
-    flops, flops_exec = gemm_flops(sc, in_dim, args.rays)
 
+    sc = conf.student_config
+    in_dim = (conf.student.in_dim() if hasattr(conf.student, "in_dim") else
+              encoding_dim(sc.pe_freqs, sc.sh_degrees, sc.n_points, sc.components))
+    return (in_dim, *gemm_flops(sc, in_dim, rays))
+
+
+def time_configs(configs: list[Config], repeats: int, start: float, log
+                 ) -> tuple[dict[str, dict[str, list[float]]], dict[str, list[float]]]:
+    """({label: {stage: ms each repetition}}, {label: unsplit step ms each repetition}), the
+    configurations interleaved, after 2 warm-up repetitions."""
     laps = {c.label: {s: [] for s in STAGES} for c in configs}
     whole = {c.label: [] for c in configs}
-    start = time.perf_counter()
-    for rep in range(args.repeats + 2):
+    for rep in range(repeats + 2):
         for conf in configs:
             torch.set_num_threads(conf.threads)
             timer = Timer()
@@ -361,37 +375,63 @@ def main(argv: list[str] | None = None) -> int:
                 for s in STAGES:
                     laps[conf.label][s].append(timer.laps[s])
                 whole[conf.label].append(ms)
-        log(f"repetition {rep + 1}/{args.repeats + 2} ({time.perf_counter() - start:.0f} s)")
+        log(f"repetition {rep + 1}/{repeats + 2} ({time.perf_counter() - start:.0f} s)")
+    return laps, whole
 
+
+def config_figures(conf: Config, laps: dict[str, list[float]], whole: list[float], flops: int,
+                   args, dtypes: list[torch.dtype]) -> dict:
+    """One configuration's figures: median stage times, their shares, achieved GFLOP/s and the
+    fraction of the GEMM ceiling measured here for its threads."""
+    med = {s: median(v) for s, v in laps.items()}
+    student_ms = sum(med[s] for s in STUDENT_STAGES)
+    total_ms = student_ms + med["rays"] + med["teacher"]
+    gemm_ms = med["mlp_fwd"] + med["bwd_mlp"]
+    ceiling = gemm_ceiling(args.width, args.rays, dtypes, conf.threads, max(5, args.repeats))
+    prec = "bf16" if conf.bf16 else "fp32"
+    # The ceiling is the best timing (what the machine can do; on a machine shared with
+    # other jobs the median of a 2-thread mm can fall 10x below it).
+    ceil = max(ceiling[f"{'bfloat16' if conf.bf16 else 'float32'}_{k}"]["gflops_best"]
+               for k in ("square", "layer"))
+    return {
+        "threads": conf.threads, "precision": prec, "variant": conf.variant,
+        "stages_ms": med,
+        "student_step_ms": round(student_ms, 2), "total_ms": round(total_ms, 2),
+        "student_step_unsplit_ms": median(whole),
+        "share_of_student_step": {s: round(med[s] / student_ms, 3) for s in STUDENT_STAGES},
+        "gemm_ms": round(gemm_ms, 2),
+        "gflops_step_with_teacher": round(flops / total_ms / 1e6, 1),
+        "gflops_student_step": round(flops / student_ms / 1e6, 1),
+        "gflops_gemm_stages": round(flops / gemm_ms / 1e6, 1),
+        "gemm_ceiling": ceiling,
+        "ceiling_gflops": ceil,
+        "fraction_of_ceiling": {"student_step": round(flops / student_ms / 1e6 / ceil, 3),
+                                "gemm_stages": round(flops / gemm_ms / 1e6 / ceil, 3)},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Time every configuration and print the report as JSON on stdout; returns 0."""
+    p = build_parser()
+    args, threads_list, bf16_list = parse_options(p, argv)
+    log = lambda m: print(f"[bench_step] {m}", file=sys.stderr, flush=True)
+    load_before = loadavg()
+    teacher, cameras, scene = load_teacher_and_cameras(p, args, log)
+
+    variants = parse_list(args.variants, str)
+    if not set(variants) <= {"current", "proposed"}:
+        p.error(f"--variants: current and/or proposed, got {args.variants!r}")
+    configs = [Config(t, b, args, teacher, cameras, scene, args.adam, v)
+               for t in threads_list for b in bf16_list for v in variants]
+    sc = configs[0].student_config
+    in_dim, flops, flops_exec = student_flops(configs[0], args.rays)
+
+    start = time.perf_counter()
+    laps, whole = time_configs(configs, args.repeats, start, log)
     dtypes = [torch.float32] + ([torch.bfloat16] if any(bf16_list) or cpu_info()["torch_amx"]
                                 else [])
-    results = {}
-    for conf in configs:
-        med = {s: median(v) for s, v in laps[conf.label].items()}
-        student_ms = sum(med[s] for s in STUDENT_STAGES)
-        total_ms = student_ms + med["rays"] + med["teacher"]
-        gemm_ms = med["mlp_fwd"] + med["bwd_mlp"]
-        ceiling = gemm_ceiling(args.width, args.rays, dtypes, conf.threads, max(5, args.repeats))
-        prec = "bf16" if conf.bf16 else "fp32"
-        # The ceiling is the best timing (what the machine can do; on a machine shared with
-        # other jobs the median of a 2-thread mm can fall 10x below it).
-        ceil = max(ceiling[f"{'bfloat16' if conf.bf16 else 'float32'}_{k}"]["gflops_best"]
-                   for k in ("square", "layer"))
-        results[conf.label] = {
-            "threads": conf.threads, "precision": prec, "variant": conf.variant,
-            "stages_ms": med,
-            "student_step_ms": round(student_ms, 2), "total_ms": round(total_ms, 2),
-            "student_step_unsplit_ms": median(whole[conf.label]),
-            "share_of_student_step": {s: round(med[s] / student_ms, 3) for s in STUDENT_STAGES},
-            "gemm_ms": round(gemm_ms, 2),
-            "gflops_step_with_teacher": round(flops / total_ms / 1e6, 1),
-            "gflops_student_step": round(flops / student_ms / 1e6, 1),
-            "gflops_gemm_stages": round(flops / gemm_ms / 1e6, 1),
-            "gemm_ceiling": ceiling,
-            "ceiling_gflops": ceil,
-            "fraction_of_ceiling": {"student_step": round(flops / student_ms / 1e6 / ceil, 3),
-                                    "gemm_stages": round(flops / gemm_ms / 1e6 / ceil, 3)},
-        }
+    results = {conf.label: config_figures(conf, laps[conf.label], whole[conf.label], flops, args,
+                                          dtypes) for conf in configs}
     report = {
         "student": {"depth": args.depth, "width": args.width, "rays": args.rays,
                     "n_fourier": sc.n_fourier, "n_samples": sc.n_samples, "in_dim": in_dim,
