@@ -310,6 +310,66 @@ def _get_health(port: int, address: str) -> tuple[int, float]:
         return 0, time.perf_counter() - t0
 
 
+def _over_cap(port: int, per_address: int) -> tuple[list[socket.socket], int]:
+    """(the connections opened from one address past the cap, how many were answered 503): exactly
+    the excess should be refused, at once."""
+    over = []
+    for _ in range(per_address + 10):
+        try:
+            over.append(_connect_from("127.0.0.3", port))
+        except OSError:
+            break
+    time.sleep(0.5)
+    refused = 0
+    for sock in over:
+        sock.settimeout(0.05)
+        try:
+            if sock.recv(64).startswith(b"HTTP/1.1 503"):
+                refused += 1
+        except (socket.timeout, OSError):
+            pass
+    return over, refused
+
+
+def _render_rounds(port: int, cameras: list[dict], renderers: int, renders_each: int,
+                   min_seconds: float) -> tuple[list[Request], list[tuple[int, float, int]],
+                                                list[tuple[int, float]], float]:
+    """(the plan sent, its results, the /healthz probes made meanwhile, the wall seconds): rounds
+    of ``renders_each`` renders a renderer until ``min_seconds`` have passed (at most 20)."""
+    health: list[tuple[int, float]] = []
+    done = threading.Event()
+
+    def prober() -> None:
+        while not done.is_set():
+            health.append(_get_health(port, "127.0.0.2"))
+            time.sleep(0.05)
+
+    probe_thread = threading.Thread(target=prober, daemon=True)
+    probe_thread.start()
+    plan, results = [], []
+    t1 = time.perf_counter()
+    for _ in range(20):
+        round_plan = request_plan(renderers * renders_each, cameras, bad_every=0)
+        results += run_load(port, round_plan, renderers)
+        plan += round_plan
+        if time.perf_counter() - t1 >= min_seconds:
+            break
+    wall = time.perf_counter() - t1
+    done.set()
+    probe_thread.join(10)
+    return plan, results, health, wall
+
+
+def _health_figures(health: list[tuple[int, float]]) -> dict:
+    """The /healthz figures: requests, failures, p50 / p99 / max latency in ms."""
+    h_ms = np.array([t for _, t in health]) * 1000.0
+    return {"healthz_requests": len(health),
+            "healthz_failed": sum(1 for code, _ in health if code != 200),
+            "healthz_p50_ms": round(float(np.percentile(h_ms, 50)), 1),
+            "healthz_p99_ms": round(float(np.percentile(h_ms, 99)), 1),
+            "healthz_max_ms": round(float(h_ms.max()), 1)}
+
+
 def hostile_figures(model: Path, idle: int = 2000, slow: int = 50, renderers: int = 8,
                     renders_each: int = 25, per_address: int = 32, min_seconds: float = 12.0,
                     server_args: tuple[str, ...] = ("--max-concurrency", "2",
@@ -334,55 +394,16 @@ def hostile_figures(model: Path, idle: int = 2000, slow: int = 50, renderers: in
         floods.append(Flood(srv.port, idle, per, first=10).start())
         floods.append(Flood(srv.port, slow, per, first=10 + idle // per + 2, slow=True).start())
         out["flood_open_seconds"] = round(time.perf_counter() - t0, 2)
-        # one address past the cap: exactly the excess is refused, at once
-        over = []
-        for _ in range(per_address + 10):
-            try:
-                over.append(_connect_from("127.0.0.3", srv.port))
-            except OSError:
-                break
-        time.sleep(0.5)
-        refused = 0
-        for sock in over:
-            sock.settimeout(0.05)
-            try:
-                if sock.recv(64).startswith(b"HTTP/1.1 503"):
-                    refused += 1
-            except (socket.timeout, OSError):
-                pass
+        over, refused = _over_cap(srv.port, per_address)
         out["over_cap_connections"], out["over_cap_refused_503"] = len(over), refused
-        health: list[tuple[int, float]] = []
-        done = threading.Event()
-
-        def prober() -> None:
-            while not done.is_set():
-                health.append(_get_health(srv.port, "127.0.0.2"))
-                time.sleep(0.05)
-
-        probe_thread = threading.Thread(target=prober, daemon=True)
-        probe_thread.start()
-        plan, results = [], []
-        t1 = time.perf_counter()
-        for _ in range(20):
-            round_plan = request_plan(renderers * renders_each, cameras, bad_every=0)
-            results += run_load(srv.port, round_plan, renderers)
-            plan += round_plan
-            if time.perf_counter() - t1 >= min_seconds:
-                break
-        wall = time.perf_counter() - t1
-        done.set()
-        probe_thread.join(10)
+        plan, results, health, wall = _render_rounds(srv.port, cameras, renderers, renders_each,
+                                                     min_seconds)
         after = proc_memory_mb(srv.proc.pid)
         for sock in over:
             sock.close()
         out.update(summarise(plan, results, wall, renderers))
-        h_ms = np.array([t for _, t in health]) * 1000.0
-        out.update({"healthz_requests": len(health),
-                    "healthz_failed": sum(1 for code, _ in health if code != 200),
-                    "healthz_p50_ms": round(float(np.percentile(h_ms, 50)), 1),
-                    "healthz_p99_ms": round(float(np.percentile(h_ms, 99)), 1),
-                    "healthz_max_ms": round(float(h_ms.max()), 1),
-                    "idle_reopened": floods[0].closed_by_server,
+        out.update(_health_figures(health))
+        out.update({"idle_reopened": floods[0].closed_by_server,
                     "idle_answers": floods[0].answers, "slow_answers": floods[1].answers,
                     "flood_connect_failures": floods[0].refused + floods[1].refused,
                     "server_rss_before_mib": round(before["VmRSS"], 1),
