@@ -8,6 +8,7 @@ onnxruntime-openvino replaces the plain onnxruntime package, so it lives in its 
 Single-threaded, best of 3 after one warm-up, variants interleaved, on a 252x189 forward-facing
 frame; rgb is compared with the CPU provider's fp32 output.
 """
+import argparse
 import json
 import os
 import sys
@@ -195,10 +196,14 @@ def print_summary(res):
                   f"rgb_diff {v.get('rgb_max_abs_diff'):.3g}  all_on_ov={v.get('all_nodes_on_openvino', '-')}")
 
 
-def main():
+def main(argv: list[str] | None = None) -> None:
     """Sets up, times and compares every variant, writes the JSON and prints the summary; returns
     nothing."""
-    out_path = sys.argv[1] if len(sys.argv) > 1 else "openvino_check.json"
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out", nargs="?", default="openvino_check.json",
+                        help="JSON file to write (default openvino_check.json); the models come "
+                             "from NERDF_FP32 and NERDF_INT8")
+    out_path = parser.parse_args(argv).out
     o, d = rays()
     res = header(o)
     sessions, outputs = set_up(res, o, d)
