@@ -11,7 +11,6 @@ frame; rgb is compared with the CPU provider's fp32 output.
 import argparse
 import json
 import os
-import sys
 import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
