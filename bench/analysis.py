@@ -16,9 +16,17 @@ from nerdf.bench.methods import (
     RIGHT_SIZE_TOL_DB,
     is_ok,
 )
-from nerdf.bench.report import fmt
+from nerdf.bench.report import fmt, pareto_front
 
 # --------------------------------------------------------------------------- analysis
+
+
+def frontier(points: list[dict]) -> list[dict]:
+    """The measured configurations (students, frame models, precisions; not teachers) that no
+    other beats in both FPS and PSNR, by increasing FPS: bench.json's "frontier"."""
+    pts = [p for p in points if is_ok(p) and "teacher" not in p["method"]]
+    return [{k: p.get(k) for k in ("method", "size", "psnr", "fps", "encoding", "onnx")}
+            for p in pareto_front(pts)]
 
 
 def right_sized(points: list[dict], tol_db: float = RIGHT_SIZE_TOL_DB) -> dict | None:

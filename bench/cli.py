@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-planes", action="store_true",
                    help="skip the students on learned tri-plane features (NeRDF+planes, "
                    "NeLF+planes): the paper's encoding only")
+    p.add_argument("--no-vm", action="store_true",
+                   help="with a grid --teacher, skip the students on its own tables (NeRDF+vm, "
+                   "NeLF+vm: train/teacher_features.py), which are added by default")
     p.add_argument("--upsample", default=None,
                    help="frame models of the right-sized NeRDF to add, as upsampling factors "
                         "(default 2,4; --quick 2; 'none' for none): nerdf-train upsampler, "
@@ -153,6 +156,7 @@ def settings_from_args(args) -> SweepSettings:
     s: dict[str, Any] = {
         "quick": q,
         "planes": not getattr(args, "no_planes", False),
+        "vm": not getattr(args, "no_vm", False),
         "size": parse_size(args.frame_size or (QUICK_SIZE if q else DEFAULT_SIZE)),
         "depths": _ints(args.depths or ("2" if q else "4,8"), "--depths"),
         "widths": _ints(args.widths or ("16,32" if q else "128,256,384"), "--widths"),

@@ -7,7 +7,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from nerdf.train.student import ENCODING_DEFAULTS
+from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES
 
 PROG = "nerdf-bench"
 DEFAULT_SIZE = "504x378"
@@ -56,6 +56,27 @@ GRID_QUICK = GridSpec(res=8, levels=2, channels=4)  # --quick: a few thousand te
 
 
 @dataclass(frozen=True)
+class VmSpec:
+    """The grid teacher's own factorised tables as a student's features (``--grid vm``,
+    train/teacher_features.py): density read at every path point, appearance and the teacher's
+    colour head at the points of largest weight, the tables frozen; ``vm`` is
+    ``vm_config_for_capture``'s dict for the capture. Only a sweep distilled from a grid teacher
+    has it; on real captures these students are the accurate ones (BENCHMARKS.md, issue 21)."""
+
+    vm: dict
+    n_points: int = ENCODING_DEFAULTS["vm"]["n_points"]
+    encoding: str = ENCODING_DEFAULTS["vm"]["encoding"]
+
+    def student_fields(self) -> dict[str, Any]:
+        return {"grid": "vm", "vm": self.vm, "grid_lr_scale": GRID_LR_SCALES["vm"],
+                "n_points": self.n_points, "encoding": self.encoding}
+
+    def describe(self) -> str:
+        res = "x".join(str(r) for r in self.vm["res"])
+        return f"{self.encoding} + the teacher's VM tables ({res}), N {self.n_points}"
+
+
+@dataclass(frozen=True)
 class Method:
     """One curve of the sweep: a student head on an encoding.
 
@@ -66,7 +87,7 @@ class Method:
 
     name: str
     head: str
-    grid: GridSpec | None = None
+    grid: GridSpec | VmSpec | None = None
     baseline: str | None = None
 
     @property
@@ -100,6 +121,7 @@ NERDF = Method("NeRDF", "fourier")
 NELF = Method("NeLF", "rgb")
 PAPER_METHODS = (NERDF, NELF)
 NERDF_PLANES_NAME, NELF_PLANES_NAME = "NeRDF+planes", "NeLF+planes"
+NERDF_VM_NAME, NELF_VM_NAME = "NeRDF+vm", "NeLF+vm"
 
 
 def planes_methods(grid: GridSpec = GRID_FULL) -> tuple[Method, Method]:
@@ -136,24 +158,34 @@ class SweepSettings:
     upsample: tuple[int, ...] = (2, 4)   # frame models of the right-sized NeRDF (() for none)
     upsampler_steps: int = 300
     upsampler_frames: int = 12
+    vm: bool = True                      # with a grid teacher, also its tables (not --no-vm)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (tuples as lists), as bench.json records it."""
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
 
-def sweep_methods(settings: SweepSettings) -> list[Method]:
-    """The methods of the speed sweep: the paper's two, then (unless --no-planes) the planes."""
+def vm_methods(vm: VmSpec) -> tuple[Method, Method]:
+    """NeRDF and NeLF on the teacher's own tables ``vm`` (no baseline: the planes-against-paper
+    comparison is about learned planes)."""
+    return (Method(NERDF_VM_NAME, "fourier", vm), Method(NELF_VM_NAME, "rgb", vm))
+
+
+def sweep_methods(settings: SweepSettings, vm: VmSpec | None = None) -> list[Method]:
+    """The methods of the speed sweep: the paper's two, then (unless --no-planes) the planes,
+    then, when distilling from a grid teacher (``vm``) and not --no-vm, its tables."""
     methods = list(PAPER_METHODS)
     if settings.planes:
         methods += planes_methods(GRID_QUICK if settings.quick else GRID_FULL)
+    if vm is not None and settings.vm:
+        methods += vm_methods(vm)
     return methods
 
 
-def sweep_configs(settings: SweepSettings) -> list[tuple[Method, Any]]:
+def sweep_configs(settings: SweepSettings, vm: VmSpec | None = None) -> list[tuple[Method, Any]]:
     """(method, StudentConfig) of every student of the sweep: each method at every depth x width
     (x K for the fourier head), in method order."""
-    return [(m, m.config(d, w, k)) for m in sweep_methods(settings)
+    return [(m, m.config(d, w, k)) for m in sweep_methods(settings, vm)
             for d in settings.depths for w in settings.widths
             for k in (settings.ks if m.uses_k else [None])]
 

@@ -10,7 +10,9 @@ import numpy as np
 
 from nerdf.bench.methods import (
     NELF_PLANES_NAME,
+    NELF_VM_NAME,
     NERDF_PLANES_NAME,
+    NERDF_VM_NAME,
     PAPER_METHODS,
     RATIO_KEYS,
     RIGHT_SIZE_TOL_DB,
@@ -43,7 +45,8 @@ def write_markdown(path: Path, result: dict) -> None:
              "", "## Precision and providers", "", *_precision(result),
              "", "## Ratios", "", *_ratios(result),
              "", "### Planes against the paper's encoding at equal size", "",
-             *_planes(result.get("planes_vs_paper") or []), ""]
+             *_planes(result.get("planes_vs_paper") or []),
+             "", "## The frontier", "", *_frontier(result.get("frontier") or []), ""]
     write_text_atomic(path, "\n".join(lines))
 
 
@@ -145,7 +148,18 @@ def _planes(pairs: list[dict]) -> list[str]:
           fmt(c["mb_ratio"], ".2f"), fmt(c["flops_ratio"], ".2f")] for c in pairs])
 
 
-def _pareto(pts: list[dict]) -> list[dict]:
+def _frontier(front: list[dict]) -> list[str]:
+    if not front:
+        return ["No configuration was measured."]
+    return ["The configurations no other one beats in both FPS and held-out PSNR (every student, "
+            "frame model and precision; teachers left out), by increasing FPS: the dashed line "
+            "of psnr_vs_fps.png.", "", *markdown_table(
+                ["method", "size", "PSNR", "FPS", "encoding"],
+                [[c["method"], c["size"], fmt(c["psnr"], ".2f"), fmt(c["fps"], ".3g"),
+                  c.get("encoding") or "-"] for c in front])]
+
+
+def pareto_front(pts: list[dict]) -> list[dict]:
     """Points no other point beats in both FPS and PSNR, by increasing FPS."""
     front = [p for p in pts if not any(q["fps"] >= p["fps"] and q["psnr"] > p["psnr"]
                                        or q["fps"] > p["fps"] and q["psnr"] >= p["psnr"]
@@ -156,6 +170,7 @@ def _pareto(pts: list[dict]) -> list[dict]:
 PLOT_STYLES: dict[str, tuple[str, str]] = {   # method -> (colour, marker), one each
     "NeRDF": ("tab:blue", "o"), "NeLF": ("tab:orange", "s"),
     NERDF_PLANES_NAME: ("tab:cyan", "h"), NELF_PLANES_NAME: ("tab:pink", "X"),
+    NERDF_VM_NAME: ("tab:red", "p"), NELF_VM_NAME: ("goldenrod", "d"),
     "NeRF teacher": ("tab:green", "^"), "grid teacher": ("tab:olive", "v"),
     "NeRDF int8": ("tab:purple", "D"), "NeRDF OpenVINO": ("tab:brown", "P")}
 _SPARE_STYLES = (("tab:gray", "x"), ("black", "+"), ("tab:gray", "1"), ("black", "*"))
@@ -222,7 +237,8 @@ def _place_labels(fig, ax, items: list[tuple[str, float, float, str]],
 
 
 def write_plot(path: Path, result: dict) -> list[tuple[str, tuple[float, float, float, float]]]:
-    """PSNR against log FPS, one curve (Pareto front line + all points) per method, each method
+    """PSNR against log FPS, one curve (Pareto front line + all points) per method and the
+    frontier over every configuration (dashed), each method
     its own colour and marker, the legend outside the axes and the curve points labelled with
     their size without overlaps (_place_labels). Returns the labels placed."""
     import matplotlib
@@ -244,11 +260,16 @@ def write_plot(path: Path, result: dict) -> list[tuple[str, tuple[float, float, 
         # A sweep's curve is its Pareto front (every size is still a dot); a method measured at
         # a few settings (the teacher's 64 and 64+128 samples) is one line through them all.
         sweep = method in sweeps and len(pts) > 2
-        line = _pareto(pts) if sweep else sorted(pts, key=lambda p: p["fps"])
+        line = pareto_front(pts) if sweep else sorted(pts, key=lambda p: p["fps"])
         ax.plot([p["fps"] for p in line], [p["psnr"] for p in line], color=colour,
                 marker=marker, label=f"{method} (line: Pareto front)" if sweep else method,
                 zorder=2)
         labels += [(p["size"], p["fps"], p["psnr"], colour) for p in line]  # the curve only
+    front = [p for p in pareto_front([p for p in points if "teacher" not in p["method"]])]
+    if len(front) > 1:   # the frontier over every configuration, whatever its method
+        ax.plot([p["fps"] for p in front], [p["psnr"] for p in front], color="black",
+                linestyle="--", linewidth=2.2, alpha=0.45, zorder=1,
+                label="frontier (every configuration)")
     right = result.get("right_sized")
     if right and is_ok(right):
         ax.scatter([right["fps"]], [right["psnr"]], s=320, marker="*", facecolors="none",

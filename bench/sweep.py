@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from nerdf.bench.analysis import compute_ratios, planes_vs_paper, right_sized
+from nerdf.bench.analysis import compute_ratios, frontier, planes_vs_paper, right_sized
 from nerdf.bench.methods import (
     NERDF,
     PAPER_DEFAULT,
@@ -56,6 +56,7 @@ from nerdf.bench.methods import (
     BenchError,
     Method,
     SweepSettings,
+    VmSpec,
     sweep_configs,
     sweep_methods,
 )
@@ -574,8 +575,9 @@ def run(options: SweepOptions, settings: SweepSettings) -> int:
         return run_ablation_study(options, settings, ctx, t_start)
     teacher, teacher_info = nerf_teacher(ctx, settings, options)
     distill_from = _choose_distill_teacher(ctx, teacher, options)
+    vm = _vm_spec(ctx, settings)
     points, students, reference_student, reference_row = _bench_students(
-        ctx, settings, options, distill_from)
+        ctx, settings, options, distill_from, vm)
 
     teacher_rows = bench_nerf_teacher(teacher, teacher_info, ctx)
     points += teacher_rows
@@ -599,7 +601,7 @@ def run(options: SweepOptions, settings: SweepSettings) -> int:
     result = {
         **_run_header(options, settings, ctx, distill_from),
         "machine": _machine(load_start),
-        "methods": [asdict(m) for m in sweep_methods(settings)],
+        "methods": [asdict(m) for m in sweep_methods(settings, vm)],
         "points": points,
         "right_sized": right,
         "right_size_rule": f"cheapest NeRDF by FLOPs per ray within {RIGHT_SIZE_TOL_DB} dB of "
@@ -608,6 +610,7 @@ def run(options: SweepOptions, settings: SweepSettings) -> int:
         "stages": stages, "precision": precision, "teacher": teacher_info,
         "ratios": ratios, "ratio_notes": notes,
         "planes_vs_paper": planes_vs_paper(points),
+        "frontier": frontier(points),
         "seconds": round(time.monotonic() - t_start, 1),
     }
     write_text_atomic(out / "bench.json", json.dumps(result, indent=2, default=json_default))
@@ -635,8 +638,21 @@ def _choose_distill_teacher(ctx: SweepContext, teacher, options: SweepOptions) -
     return "the NeRF teacher trained in this run"
 
 
+def _vm_spec(ctx: SweepContext, settings: SweepSettings) -> VmSpec | None:
+    """The distillation teacher's own tables for the capture (NeRDF+vm, NeLF+vm), when it is a
+    grid teacher and --no-vm was not given; else None."""
+    teacher = ctx.distill_teacher
+    if not settings.vm or getattr(teacher, "config", {}).get("type") != "grid":
+        return None
+    from nerdf.train.teacher_features import vm_config_for_capture
+
+    return VmSpec(vm_config_for_capture(teacher, ctx.scene.kind, ctx.dataset.width,
+                                        ctx.dataset.height))
+
+
 def _bench_students(ctx: SweepContext, settings: SweepSettings, options: SweepOptions,
-                    distill_from: str) -> tuple[list[dict], dict[int, Any], Any, dict | None]:
+                    distill_from: str, vm: VmSpec | None = None
+                    ) -> tuple[list[dict], dict[int, Any], Any, dict | None]:
     """Every student of the sweep, distilled, exported, scored and timed; the reference NeRDF
     (closest to the paper's size) also gets an int8 copy.
 
@@ -644,7 +660,7 @@ def _bench_students(ctx: SweepContext, settings: SweepSettings, options: SweepOp
         (their rows, {row index: NeRDF student}, the reference student, its row).
     """
     ref_dwk = _reference_config(settings)
-    configs = sweep_configs(settings)
+    configs = sweep_configs(settings, vm)
     points: list[dict] = []
     students: dict[int, Any] = {}
     reference_student, reference_row = None, None

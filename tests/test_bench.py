@@ -26,6 +26,66 @@ def _png_size(data: bytes) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
+class TestQuickBenchOnACapture:
+    """nerdf-bench DATA --teacher GRID --quick: the teacher's own tables join the sweep (NeRDF+vm,
+    NeLF+vm) and the frontier over every configuration is in bench.json, bench.md and the chart."""
+
+    @pytest.mark.slow  # a quick sweep of six methods: about 60 s
+    def test_grid_teacher_adds_the_vm_students_and_the_frontier(self, scene_cache, tiny_forward,
+                                                                 tmp_path):
+        from helpers.teachers import textured_teacher
+        from nerdf.train import builtin
+        from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
+
+        dataset, _ = tiny_forward
+        teacher = textured_teacher(dataset.scene)
+        save_checkpoint(tmp_path / "t.pt", build_checkpoint(
+            "teacher", dict(teacher.config), dataset.scene.to_dict(), teacher.state_dict()))
+        data = builtin.builtin_dir(scene_cache, "forward", TINY["n_views"], TINY["width"],
+                                   TINY["height"], TINY["seed"])
+        out = tmp_path / "bench"
+        cmd = [sys.executable, "-m", "nerdf.bench.cli", str(data), "--teacher",
+               str(tmp_path / "t.pt"), "--quick", "--upsample", "none", "-o", str(out),
+               "--threads", "1"]
+        result = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        assert result.returncode == 0, result.stderr[-3000:]
+        bench = json.loads((out / "bench.json").read_text())
+        names = {m["name"] for m in bench["methods"]}
+        assert {"NeRDF+vm", "NeLF+vm"} <= names
+        vm_rows = [p for p in bench["points"] if p["method"].endswith("+vm")]
+        assert len(vm_rows) == 4   # two quick sizes each
+        for row in vm_rows:
+            assert row["status"] == "ok", row["status"]
+            assert row["grid"]["vm"]["res"] and "VM tables" in row["encoding"]
+            assert row["parity_max_abs"] <= 1e-4
+        # The frontier: measured configurations no other beats in both FPS and PSNR.
+        front = bench["frontier"]
+        ok = [p for p in bench["points"] if bench_methods.is_ok(p) and "teacher" not in p["method"]]
+        assert front and all(any(q["method"] == f["method"] and q["size"] == f["size"] for q in ok)
+                             for f in front)
+        for f in front:
+            assert not any(q["fps"] > f["fps"] and q["psnr"] > f["psnr"] for q in ok), f
+        assert [f["fps"] for f in front] == sorted(f["fps"] for f in front)
+        assert "## The frontier" in (out / "bench.md").read_text()
+        assert (out / "psnr_vs_fps.png").stat().st_size > 10_000
+
+    def test_no_vm_without_a_grid_teacher_or_with_no_vm(self):
+        from helpers.scene_infos import ndc_scene
+        from helpers.teachers import textured_teacher
+        from nerdf.train.teacher_features import vm_config_from_teacher
+
+        settings = cli.settings_from_args(cli.build_parser().parse_args(
+            ["--scene", "builtin:forward", "--quick", "-o", "x"]))
+        tables = vm_config_from_teacher(textured_teacher(ndc_scene()))
+        vm = bench_methods.VmSpec(tables)
+        names = lambda s, v: [m.name for m in bench_methods.sweep_methods(s, v)]
+        assert "NeRDF+vm" not in names(settings, None)
+        assert names(settings, vm)[-2:] == ["NeRDF+vm", "NeLF+vm"]
+        assert "NeRDF+vm" not in names(dataclasses.replace(settings, vm=False), vm)
+        cfg = bench_methods.vm_methods(vm)[0].config(2, 16, 4)
+        assert cfg.grid == "vm" and cfg.vm == tables and cfg.grid_lr_scale == 0.0
+
+
 class TestQuickBench:
     """nerdf-bench --quick writes every key, the markdown table and the plot."""
 
