@@ -9,7 +9,8 @@
 #
 # Checks, in the built image: nerdf-serve starts with the image's ENTRYPOINT (port appended, as
 # `docker run IMAGE --port N` would), the image's own HEALTHCHECK command passes, a POST /render
-# returns the same bytes as nerdf-render of the same pose inside the image, and the image size.
+# returns the same bytes as nerdf-render of the same pose inside the image, GET / serves the
+# viewer page, and the image size.
 # Writes OUTDIR/container_check.json; exits non-zero on any failed check.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -99,6 +100,10 @@ cp "$mnt/tmp/frames/frame_00000.png" "$OUT/cli.png"
 buildah umount "$ctr" >/dev/null
 same=false
 cmp -s "$OUT/served.png" "$OUT/cli.png" && same=true
+# The viewer page ships inside the image (package data) and is served at /.
+viewer=false
+curl -sf "http://127.0.0.1:$port/" -o "$OUT/viewer.html" && grep -q "viewer.js" "$OUT/viewer.html" \
+    && viewer=true
 torch_free=false
 buildah run --isolation chroot "$ctr" -- python -c "import importlib.util as u, sys; sys.exit(any(u.find_spec(m) for m in ('torch', 'kornia', 'onnx')))" \
     && torch_free=true
@@ -107,17 +112,19 @@ wait "$server" 2>/dev/null || true
 server=""
 t_end=$(date +%s)
 
-"$PY" - "$OUT" "$size" "$base_size" "$health_ok" "$same" "$torch_free" \
+"$PY" - "$OUT" "$size" "$base_size" "$health_ok" "$same" "$torch_free" "$viewer" \
     "$((t_base - t0))" "$((t_build - t_base))" "$((t_end - t0))" <<'EOF'
 import json, sys
-out, size, base, health, same, free, t_base, t_build, t_all = sys.argv[1:]
+out, size, base, health, same, free, viewer, t_base, t_build, t_all = sys.argv[1:]
 res = {"image": "localhost/nerdf-serve:check", "image_bytes": int(size),
        "image_mb": round(int(size) / 1e6, 1), "base_image_mb": round(int(base) / 1e6, 1),
        "added_by_nerdf_mb": round((int(size) - int(base)) / 1e6, 1),
        "healthcheck_passed": health == "true", "render_matches_cli_bytes": same == "true",
-       "image_is_torch_free": free == "true", "base_seconds": int(t_base),
+       "image_is_torch_free": free == "true", "viewer_page_served": viewer == "true",
+       "base_seconds": int(t_base),
        "build_seconds": int(t_build), "total_seconds": int(t_all)}
 open(f"{out}/container_check.json", "w").write(json.dumps(res, indent=1) + "\n")
 print(json.dumps(res))
-sys.exit(0 if res["healthcheck_passed"] and res["render_matches_cli_bytes"] and res["image_is_torch_free"] else 1)
+sys.exit(0 if all(res[k] for k in ("healthcheck_passed", "render_matches_cli_bytes",
+                                    "image_is_torch_free", "viewer_page_served")) else 1)
 EOF

@@ -324,7 +324,8 @@ def container_tools_missing() -> str | None:
 @pytest.mark.slow  # builds the image from nothing: 93 s here (debootstrap base 65 s, build 23 s)
 def test_image_builds_and_serves_for_real(tmp_path):
     """scripts/container_check.sh: podman builds the Dockerfile, nerdf-serve runs from the
-    image's ENTRYPOINT, its HEALTHCHECK passes and /render gives nerdf-render's bytes."""
+    image's ENTRYPOINT, its HEALTHCHECK passes, /render gives nerdf-render's bytes and / serves
+    the viewer page."""
     reason = container_tools_missing()
     if reason:
         pytest.skip(reason)
@@ -335,3 +336,4 @@ def test_image_builds_and_serves_for_real(tmp_path):
     res = json.loads((tmp_path / "container_check.json").read_text())
     assert res["healthcheck_passed"] and res["render_matches_cli_bytes"]
     assert res["image_is_torch_free"] and res["image_mb"] > 0
+    assert res["viewer_page_served"]
