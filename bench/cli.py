@@ -89,6 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-planes", action="store_true",
                    help="skip the students on learned tri-plane features (NeRDF+planes, "
                    "NeLF+planes): the paper's encoding only")
+    p.add_argument("--no-nerf-teacher", action="store_true",
+                   help="no NeRF teacher point: none is trained here nor exported (on a real "
+                   "capture a briefly trained NeRF teacher is a few dB and takes tens of CPU-minutes "
+                   "to score at full resolution)")
     p.add_argument("--no-vm", action="store_true",
                    help="with a grid --teacher, skip the students on its own tables (NeRDF+vm, "
                    "NeLF+vm: train/teacher_features.py), which are added by default")
@@ -157,6 +161,7 @@ def settings_from_args(args) -> SweepSettings:
         "quick": q,
         "planes": not getattr(args, "no_planes", False),
         "vm": not getattr(args, "no_vm", False),
+        "nerf_teacher": not getattr(args, "no_nerf_teacher", False),
         "size": parse_size(args.frame_size or (QUICK_SIZE if q else DEFAULT_SIZE)),
         "depths": _ints(args.depths or ("2" if q else "4,8"), "--depths"),
         "widths": _ints(args.widths or ("16,32" if q else "128,256,384"), "--widths"),

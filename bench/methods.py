@@ -159,6 +159,7 @@ class SweepSettings:
     upsampler_steps: int = 300
     upsampler_frames: int = 12
     vm: bool = True                      # with a grid teacher, also its tables (not --no-vm)
+    nerf_teacher: bool = True            # train / bench a NeRF teacher (not --no-nerf-teacher)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (tuples as lists), as bench.json records it."""

@@ -354,6 +354,8 @@ def nerf_teacher(ctx: SweepContext, settings: SweepSettings, options: SweepOptio
     given = ctx.given_teacher
     if given is not None and type(given).__name__ == "NerfTeacher":
         return given, {"source": str(options.teacher), "trained_here": False}
+    if not settings.nerf_teacher:
+        return None, {"source": "none (--no-nerf-teacher)", "trained_here": False}
     depth, width = settings.teacher_size
     path = ctx.models / "teacher_nerf.pt"
     steps, minutes = settings.teacher_steps, settings.teacher_minutes
@@ -373,11 +375,14 @@ def nerf_teacher(ctx: SweepContext, settings: SweepSettings, options: SweepOptio
 
 
 def bench_nerf_teacher(teacher, info: dict, ctx: SweepContext) -> list[dict]:
-    """Rows for the NeRF teacher exported with 64 coarse samples and with 64 + 128."""
+    """Rows for the NeRF teacher exported with 64 coarse samples and with 64 + 128 (none
+    without a teacher: --no-nerf-teacher)."""
     from nerdf.export.errors import ExportError
     from nerdf.export.onnx_export import export_teacher
 
     rows = []
+    if teacher is None:
+        return rows
     cfg = teacher.config
     for coarse in (True, False):
         module = copy.deepcopy(teacher)
@@ -597,7 +602,8 @@ def run(options: SweepOptions, settings: SweepSettings) -> int:
     log("timing every student again, interleaved")
     retime_interleaved(points, ctx, options)
     right = right_sized(points)
-    ratios, notes = compute_ratios(points, stages, precision, teacher_rows[-1])
+    ratios, notes = compute_ratios(points, stages, precision,
+                                   teacher_rows[-1] if teacher_rows else None)
     result = {
         **_run_header(options, settings, ctx, distill_from),
         "machine": _machine(load_start),
@@ -634,6 +640,8 @@ def _choose_distill_teacher(ctx: SweepContext, teacher, options: SweepOptions) -
     if ctx.given_teacher is not None:
         ctx.distill_teacher = ctx.given_teacher
         return f"--teacher {options.teacher}"
+    if teacher is None:
+        raise BenchError("--no-nerf-teacher leaves nothing to distil from: give --teacher T")
     ctx.distill_teacher = teacher
     return "the NeRF teacher trained in this run"
 

@@ -46,7 +46,7 @@ class TestQuickBenchOnACapture:
         out = tmp_path / "bench"
         cmd = [sys.executable, "-m", "nerdf.bench.cli", str(data), "--teacher",
                str(tmp_path / "t.pt"), "--quick", "--upsample", "none", "-o", str(out),
-               "--threads", "1"]
+               "--threads", "1", "--no-nerf-teacher"]
         result = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
         assert result.returncode == 0, result.stderr[-3000:]
         bench = json.loads((out / "bench.json").read_text())
@@ -67,7 +67,22 @@ class TestQuickBenchOnACapture:
             assert not any(q["fps"] > f["fps"] and q["psnr"] > f["psnr"] for q in ok), f
         assert [f["fps"] for f in front] == sorted(f["fps"] for f in front)
         assert "## The frontier" in (out / "bench.md").read_text()
+        # --no-nerf-teacher: no NeRF teacher point, and the ratio that needs one says why.
+        assert not any(p["method"] == "NeRF teacher" for p in bench["points"])
+        assert bench["teacher"]["source"] == "none (--no-nerf-teacher)"
+        assert "not measured" in bench["ratio_notes"]["nerdf_vs_teacher_speedup"]
         assert (out / "psnr_vs_fps.png").stat().st_size > 10_000
+
+    def test_no_nerf_teacher_needs_a_teacher_to_distil_from(self, scene_cache, tmp_path):
+        from nerdf.train import builtin
+
+        data = builtin.builtin_dir(scene_cache, "forward", TINY["n_views"], TINY["width"],
+                                   TINY["height"], TINY["seed"])
+        result = subprocess.run([sys.executable, "-m", "nerdf.bench.cli", str(data), "--quick",
+                                 "--no-nerf-teacher", "-o", str(tmp_path / "b")],
+                                capture_output=True, text=True, timeout=300)
+        assert result.returncode == 2 and "Traceback" not in result.stderr
+        assert "--no-nerf-teacher" in result.stderr and "--teacher" in result.stderr
 
     def test_no_vm_without_a_grid_teacher_or_with_no_vm(self):
         from helpers.scene_infos import ndc_scene
