@@ -20,6 +20,7 @@ onnxruntime-web versions, the CPU: runtime/cpu.py describe).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
 import sys
@@ -80,31 +81,44 @@ def _page(browser, url: str, timeout: float) -> None:
         raise RuntimeError(f"{url}: {state}")
 
 
-def browser_fps(bundle: Path, camera: dict, frames: int, out: Path, timeout: float
-                ) -> tuple[dict, np.ndarray]:
-    """({fps, frame_ms, backend, version, cross_origin_isolated}, the canvas) of the bundle's
-    page in headless Chromium; its screenshot saved as out/browser_client.png."""
-    from nerdf.bench.chromium import Chromium, canvas_rgb
-    from nerdf.runtime.viewer import make_static_server
+@contextlib.contextmanager
+def _viewer_in_chromium(server, camera: dict, timeout: float):
+    """Serve ``server`` on a thread and open its viewer page at the camera's size in headless
+    Chromium; yields the browser once the page is ready, then stops both."""
+    from nerdf.bench.chromium import Chromium
 
-    server = make_static_server(bundle, port=0, quiet=True)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     w, h = camera["width"], camera["height"]
     try:
         with Chromium(w + 40, h + 160) as browser:
             browser.set_script_timeout(timeout)
             _page(browser, f"http://127.0.0.1:{server.server_address[1]}/?w={w}&h={h}", timeout)
-            times = browser.execute(TIMED_FRAMES_JS, camera, frames)
-            canvas = canvas_rgb(browser)
-            shot = browser.screenshot()
-            atomic_write(out / "browser_client.png", lambda tmp: Path(tmp).write_bytes(shot),
-                         suffix=".png")
-            info = browser.execute("return [window.nerdfViewer.backend, self.crossOriginIsolated,"
-                                   " navigator.hardwareConcurrency]")
-            version = browser.version
+            yield browser
     finally:
         server.shutdown()
         server.server_close()
+
+
+def _save_screenshot(browser, path: Path) -> None:
+    shot = browser.screenshot()
+    atomic_write(path, lambda tmp: Path(tmp).write_bytes(shot), suffix=".png")
+
+
+def browser_fps(bundle: Path, camera: dict, frames: int, out: Path, timeout: float
+                ) -> tuple[dict, np.ndarray]:
+    """({fps, frame_ms, backend, version, cross_origin_isolated}, the canvas) of the bundle's
+    page in headless Chromium; its screenshot saved as out/browser_client.png."""
+    from nerdf.bench.chromium import canvas_rgb
+    from nerdf.runtime.viewer import make_static_server
+
+    with _viewer_in_chromium(make_static_server(bundle, port=0, quiet=True), camera,
+                             timeout) as browser:
+        times = browser.execute(TIMED_FRAMES_JS, camera, frames)
+        canvas = canvas_rgb(browser)
+        _save_screenshot(browser, out / "browser_client.png")
+        info = browser.execute("return [window.nerdfViewer.backend, self.crossOriginIsolated,"
+                               " navigator.hardwareConcurrency]")
+        version = browser.version
     return {"fps": 1000.0 * len(times) / sum(times), "frame_ms": times, "backend": info[0],
             "cross_origin_isolated": info[1], "hardware_concurrency": info[2],
             "chromium": version}, canvas
@@ -113,23 +127,11 @@ def browser_fps(bundle: Path, camera: dict, frames: int, out: Path, timeout: flo
 def server_page_screenshot(model: Any, camera: dict, out: Path, timeout: float) -> dict:
     """nerdf-serve's viewer page on the same model: a screenshot (out/browser_server.png) and
     its frame rate over a few frames of the camera path (frames from POST /render?session=)."""
-    from nerdf.bench.chromium import Chromium
     from nerdf.runtime.serve import make_server
 
-    server = make_server(model, port=0, quiet=True)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    w, h = camera["width"], camera["height"]
-    try:
-        with Chromium(w + 40, h + 160) as browser:
-            browser.set_script_timeout(timeout)
-            _page(browser, f"http://127.0.0.1:{server.server_address[1]}/?w={w}&h={h}", timeout)
-            times = browser.execute(TIMED_FRAMES_JS, camera, 2)
-            shot = browser.screenshot()
-            atomic_write(out / "browser_server.png", lambda tmp: Path(tmp).write_bytes(shot),
-                         suffix=".png")
-    finally:
-        server.shutdown()
-        server.server_close()
+    with _viewer_in_chromium(make_server(model, port=0, quiet=True), camera, timeout) as browser:
+        times = browser.execute(TIMED_FRAMES_JS, camera, 2)
+        _save_screenshot(browser, out / "browser_server.png")
     return {"fps_same_pose": 1000.0 * len(times) / sum(times), "frame_ms": times}
 
 
