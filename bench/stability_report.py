@@ -142,9 +142,15 @@ def _extrapolation_chart(plt, fwd: dict):
         c = [p for p in e["extrapolation"] if p["psnr"]["mean"] is not None]
         ax.errorbar([p["factor"] for p in c], [p["psnr"]["mean"] for p in c],
                     yerr=[p["psnr"]["std"] for p in c], marker="o", capsize=3, label=m)
-    ax.set_xlabel("camera offset / training pose spread")
-    ax.set_ylabel("PSNR (dB)")
-    ax.set_title("View extrapolation (built-in forward scene)")
+    return _labelled(fig, ax, "camera offset / training pose spread", "PSNR (dB)",
+                     "View extrapolation (built-in forward scene)")
+
+
+def _labelled(fig, ax, xlabel: str, ylabel: str, title: str):
+    """The PSNR curves' axes labelled, gridded and with a legend; returns ``fig``."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
     return fig
@@ -165,12 +171,8 @@ def _sparse_chart(plt, s: dict):
             ax.errorbar([p[0] for p in pts], [p[1]["mean"] for p in pts],
                         yerr=[p[1]["std"] for p in pts], marker="o", capsize=3, label=m)
     ax.set_xscale("log")
-    ax.set_xlabel("training views")
-    ax.set_ylabel("held-out PSNR (dB)")
-    ax.set_title("Sparse training views (teacher, then students)")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    return fig
+    return _labelled(fig, ax, "training views", "held-out PSNR (dB)",
+                     "Sparse training views (teacher, then students)")
 
 
 def _regions_chart(plt, fwd: dict):
