@@ -69,8 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="teacher budget, wall-clock minutes (default 4)")
     p.add_argument("--student-minutes", type=float, default=6.0,
                    help="student budget, wall-clock minutes (default 6)")
-    p.add_argument("--depth", type=int, default=4, help="student depth (paper default 8)")
-    p.add_argument("--width", type=int, default=256, help="student width (paper default 384)")
+    # D2 W128: on the built-in scene at equal time 32.58 dB against D4 W256's 32.46, at 1.9-2.2x
+    # the frame rate (BENCHMARKS.md, issue 24): with planes features the MLP only has to
+    # integrate them, and a wider one is time spent per pixel for nothing.
+    p.add_argument("--depth", type=int, default=2, help="student depth (default 2; paper 8)")
+    p.add_argument("--width", type=int, default=128, help="student width (default 128; paper 384)")
     p.add_argument("--K", dest="n_fourier", type=int, default=12,
                    help="Fourier terms per ray (default 12)")
     p.add_argument("--grid", choices=["planes", "vm", "none"], default="planes",
@@ -80,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "against planes' 3.42 on an AVX2 CPU, but its graph is slow: 0.76 FPS at "
                         "128x96 on 1 thread, BENCHMARKS.md issue 21); none: the paper's encoding "
                         "(16 points)")
+    # One 128^2 level: on the built-in scene at equal time 32.69 dB against 32.58 for the two
+    # levels of 64^2 and 128^2 (D2 W128), with half the lookups (BENCHMARKS.md, issue 24).
+    p.add_argument("--grid-res", type=int, default=128,
+                   help="planes: coarsest plane resolution (default 128)")
+    p.add_argument("--grid-levels", type=int, default=1,
+                   help="planes: levels, each twice the resolution of the last (default 1)")
     p.add_argument("--path-frames", type=int, default=30,
                    help="frames of the camera path video (default 30)")
     p.add_argument("--bank-max-uses", type=int, default=4,
@@ -132,6 +141,9 @@ def run(args) -> int:
     target_size = parse_wxh(args.target_size, "--target-size")
     if not args.target_fps > 0:
         raise ValueError(f"--target-fps must be > 0, got {args.target_fps}")
+    if args.grid_res < 2 or args.grid_levels < 1:
+        raise ValueError(f"--grid-res must be >= 2 and --grid-levels >= 1, got {args.grid_res} "
+                         f"and {args.grid_levels}")
     if not args.max_ship_loss >= 0:
         raise ValueError(f"--max-ship-loss must be >= 0, got {args.max_ship_loss}")
     if args.threads:
@@ -231,6 +243,7 @@ def _distil(args, teacher, dataset, teacher_metrics: dict, path: Path):
           if args.grid == "vm" else None)   # the teacher's tables at the resolution the images resolve
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,
                                 grid=args.grid, vm=vm, grid_lr_scale=GRID_LR_SCALES[args.grid],
+                                grid_res=args.grid_res, grid_levels=args.grid_levels,
                                 **ENCODING_DEFAULTS[args.grid])
     last = [0.0]
 

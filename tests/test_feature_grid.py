@@ -17,7 +17,14 @@ from nerdf.export.rays import parity_rays
 from nerdf.runtime.model import NerdfModel
 from nerdf.train.checkpoint import CheckpointError
 from nerdf.train.distill import load_student
-from nerdf.train.feature_grid import BOX, TriPlaneGrid, gather_planes, sample_planes
+from nerdf.train.feature_grid import (
+    BOX,
+    PLANE_AXES,
+    TriPlaneGrid,
+    gather_planes,
+    gather_planes_summed,
+    sample_planes,
+)
 from nerdf.train.student import Student, StudentConfig
 
 GRID = dict(grid="planes", grid_res=4, grid_levels=2, grid_channels=3)
@@ -131,6 +138,25 @@ class TestGatherLookup:
         got = gather_planes(planes, grid)
         assert got.shape == (3, 5, 205)
         torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+
+    def test_packed_taps_sum_the_three_planes_as_grid_sample_does(self):
+        gen = torch.Generator().manual_seed(4)
+        planes = torch.randn(3, 5, 7, 6, generator=gen)             # [3, C, h, w], h != w
+        u = torch.cat([2 * torch.rand(300, 3, generator=gen) - 1,
+                       torch.tensor([[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0], [1.0, -1.0, 1.0]])])
+        grid = torch.stack([torch.stack([u[:, a], u[:, b]], dim=-1) for a, b in PLANE_AXES])
+        want = F.grid_sample(planes, grid[:, None], mode="bilinear", padding_mode="border",
+                             align_corners=True)[:, :, 0].sum(0).t()      # [P, C]
+        got = gather_planes_summed(planes, u)
+        assert got.shape == (303, 5)
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+    @pytest.mark.parametrize("combine", ["sum", "product"])
+    def test_point_major_is_forward_transposed(self, combine):
+        grid = TriPlaneGrid(4, 2, 3, BOX["ndc"], combine=combine)
+        points = torch.randn(50, 3)
+        torch.testing.assert_close(grid.point_major(points), grid(points).t())
 
 
 class TestExportParity:

@@ -90,6 +90,41 @@ def gather_planes(planes: Tensor, grid: Tensor) -> Tensor:
     return (rows[index].permute(0, 1, 3, 2) * weight[:, :, None]).sum(0)
 
 
+def packed_taps(planes: Tensor) -> Tensor:
+    """[B, C, h, w] planes -> [B h w, 4 C] rows: texel (x, y) then its +x, +y and +x+y
+    neighbours, so that one Gather of a point's lower-left texel fetches all four bilinear taps.
+    The last column and row repeat themselves; ``_taps`` never reads past them (the lower index
+    stops at n - 2)."""
+    b, c, h, w = planes.shape
+    t = planes.permute(0, 2, 3, 1)                                          # [B, h, w, C]
+    nx = torch.cat([t[:, :, 1:], t[:, :, -1:]], dim=2)
+    ny = torch.cat([t[:, 1:], t[:, -1:]], dim=1)
+    nxy = torch.cat([nx[:, 1:], nx[:, -1:]], dim=1)
+    return torch.cat([t, nx, ny, nxy], dim=-1).reshape(b * h * w, 4 * c)
+
+
+def gather_planes_summed(planes: Tensor, u: Tensor) -> Tensor:
+    """The "sum" combine of the three planes of a level at points u [P, 3] in [-1, 1], point-major
+    [P, C]: the exported form of ``sample_planes`` + sum, for onnxruntime's CPU provider.
+
+    One Gather a plane of the point's packed row (``packed_taps``: four taps of C) gives [P, 12, C];
+    one batched MatMul with the [P, 1, 12] bilinear weights sums taps and planes at once. Measured
+    against ``gather_planes`` + the transposes the student needs after it (P = 98,304 points, two
+    levels of C = 8, 1 thread, AMD EPYC avx2): 59 against 85 ms. Numbers are grid_sample's to
+    float rounding (border, corners aligned).
+    """
+    b, c, h, w = planes.shape
+    rows = packed_taps(planes)
+    gx = torch.stack([u[:, a] for a, _ in PLANE_AXES], dim=1)              # [P, 3]
+    gy = torch.stack([u[:, b_] for _, b_ in PLANE_AXES], dim=1)
+    x0, fx = _taps(gx, w)
+    y0, fy = _taps(gy, h)
+    index = (torch.arange(b, device=u.device) * (h * w))[None, :] + y0 * w + x0     # [P, 3]
+    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=2)
+    taps = rows[index].reshape(-1, 3 * 4, c)                                # [P, 12, C]
+    return torch.matmul(weight.reshape(-1, 1, 3 * 4), taps)[:, 0]           # [P, C]
+
+
 class _PlaneSample(torch.autograd.Function):
     """grid_sample forward; backward scatters the output gradient into the planes' texels with
     one ``index_add_``. No gradient to the sample positions: the
@@ -178,6 +213,17 @@ class TriPlaneGrid(nn.Module):
             f = sample_planes(plane, grid, self.export_gridsample)                     # [3, C, P]
             out.append(f[0] * f[1] * f[2] if self.combine == "product" else f[0] + f[1] + f[2])
         return torch.cat(out, dim=0)
+
+    def point_major(self, points: Tensor) -> Tensor:
+        """The same features as ``forward``, point-major [P, L * C] (row p is point p's levels):
+        what the first layer reads, with no transpose between. Exported "sum" grids take
+        ``gather_planes_summed``; anything else transposes ``forward``."""
+        if not (torch.onnx.is_in_onnx_export() and self.combine == "sum"
+                and not self.export_gridsample):
+            return self.forward(points).t()
+        x, y, z = points.unbind(-1)
+        u = torch.stack([x * self.inv_box[0], y * self.inv_box[1], z * self.inv_box[2]], dim=-1)
+        return torch.cat([gather_planes_summed(plane, u) for plane in self.planes], dim=-1)
 
     def macs_per_point(self) -> int:
         """Multiply-adds of one point: 4 bilinear taps x C per plane, 3 planes, and the combine

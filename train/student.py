@@ -207,6 +207,12 @@ class Student(nn.Module):
                                                     self.background)          # [R, F]
                 return torch.cat([features.float(), ray], dim=-1), o_s, d_s, prior
             n_rays = o_s.shape[0]
+            if torch.onnx.is_in_onnx_export() and hasattr(self.grid, "point_major"):
+                # Ray-major points [R, N, 3], point-major features [R N, LC]: the first layer's
+                # input rows come out of the lookup as they are (the same columns as below).
+                points = o_s[:, None] + s_points[:, :, None] * d_s[:, None]     # [R, N, 3]
+                grid = self.grid.point_major(points.reshape(-1, 3)).reshape(n_rays, -1)
+                return torch.cat([features.float(), grid], dim=-1), o_s, d_s, None
             points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
             grid = self.grid(points.reshape(-1, 3))                             # [LC, N*R]
             # [LC, N, R] -> [N, LC, R] -> [N*LC, R]: channel-major like encode_rays' blocks,
