@@ -46,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how a --grid planes student reads its planes in the graph: gather "
                         "(default: four Gathers and a weighted sum, faster on onnxruntime's CPU "
                         "provider) or the GridSample node; the same numbers either way")
+    p.add_argument("--density-lattice", action="store_true",
+                   help="a vm student (--grid vm): bake its density tables into a dense lattice "
+                        "before export, exact at their resolution: 8 reads a path point instead "
+                        "of 6 per density component (3.1x the frame rate on horns, 3.5x the "
+                        "table bytes; --tables fp16 halves them)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript",
                    help="torch exporter: torchscript (default; dynamo if tracing fails) or "
@@ -213,6 +218,11 @@ def _export(args: argparse.Namespace) -> int:
         ort_web_tarball()
     module, kind = load_exportable(checkpoint)
     check_finite_weights(module, checkpoint)
+    if args.density_lattice:
+        from nerdf.train.teacher_features import bake_density_lattice
+        if kind != "student" or not bake_density_lattice(module):
+            raise ValueError(f"{checkpoint}: --density-lattice needs a vm student (nerdf-train "
+                             f"student --grid vm) whose density is still its VM tables")
     if hasattr(getattr(module, "grid", None), "export_gridsample"):
         module.grid.export_gridsample = args.plane_lookup == "gridsample"
     held_out = load_held_out(args.data, module.scene, args.max_views) if args.data else None

@@ -29,8 +29,9 @@ MIN_TABLE_VALUES = 256     # smaller Gather sources (index constants, short line
 
 
 def table_initializers(model: onnx.ModelProto) -> dict[str, onnx.TensorProto]:
-    """The float32 2-D initializers of at least MIN_TABLE_VALUES values that feed only Gathers
-    as their data input (the feature tables), by name."""
+    """The float32 1-D or 2-D initializers of at least MIN_TABLE_VALUES values that feed only
+    Gathers as their data input (the feature tables, and a baked density lattice's values), by
+    name."""
     inits = {i.name: i for i in model.graph.initializer}
     gathered, other_use = set(), set()
     for node in model.graph.node:
@@ -39,7 +40,7 @@ def table_initializers(model: onnx.ModelProto) -> dict[str, onnx.TensorProto]:
                 continue
             (gathered if node.op_type == "Gather" and k == 0 else other_use).add(name)
     return {name: inits[name] for name in gathered - other_use
-            if inits[name].data_type == TensorProto.FLOAT and len(inits[name].dims) == 2
+            if inits[name].data_type == TensorProto.FLOAT and len(inits[name].dims) in (1, 2)
             and int(np.prod(inits[name].dims)) >= MIN_TABLE_VALUES}
 
 
@@ -82,7 +83,9 @@ def compress_tables(model: onnx.ModelProto, fmt: str) -> tuple[onnx.ModelProto, 
             stored = values.astype(np.float16)
             new_inits.append(numpy_helper.from_array(stored, name))
         else:
-            stored, scale = quantize_columns(values)
+            # a 1-D table is one column: one scale, which broadcasts over its gathered values
+            stored, scale = quantize_columns(values.reshape(values.shape[0], -1))
+            stored = stored.reshape(values.shape)
             new_inits.append(numpy_helper.from_array(stored, name))
             new_inits.append(numpy_helper.from_array(scale, name + "_scale"))
             after += scale.nbytes

@@ -41,7 +41,7 @@ class TestRewrite:
         _, path = vm_graph
         tables = table_initializers(onnx.load(str(path)))
         assert len(tables) >= 2   # the density and appearance xy planes at least
-        assert all(len(t.dims) == 2 for t in tables.values())
+        assert all(len(t.dims) == 2 for t in tables.values())   # no lattice in this one
 
     @pytest.mark.parametrize("fmt, ratio, tol", [("fp16", 2.0, 2e-3), ("int8", 4.0, 3e-2)])
     def test_outputs_close_and_bytes_shrink(self, vm_graph, tmp_path, fmt, ratio, tol):
@@ -56,6 +56,26 @@ class TestRewrite:
         ref, got = _render(path, o, d), _render(tmp_path / "small.onnx", o, d)
         assert np.abs(got["rgb"] - ref["rgb"]).max() < tol
         assert np.abs(got["rgb"] - ref["rgb"]).max() > 0   # the tables did change
+
+    @pytest.mark.parametrize("fmt, tol", [("fp16", 2e-3), ("int8", 3e-2)])
+    def test_a_density_lattice_is_a_one_column_table(self, tmp_path, fmt, tol):
+        """--vm-density-volume's lattice travels as a 1-D Gather source; it compresses too."""
+        from nerdf.train.teacher_features import vm_config_from_teacher
+
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        vm = vm_config_from_teacher(teacher, 1.0, "points", density_volume=1.0)
+        student = vm_student(scene, teacher, vm=vm)
+        ox.export_student(student, tmp_path / "fp32.onnx", bench=False)
+        model = onnx.load(str(tmp_path / "fp32.onnx"))
+        flat = [t for t in table_initializers(model).values() if len(t.dims) == 1]
+        assert len(flat) == 1 and flat[0].dims[0] == int(np.prod(vm["density_volume"]))
+        small, report = compress_tables(model, fmt)
+        assert report["tables"] == len(table_initializers(model))
+        onnx.save(small, str(tmp_path / "small.onnx"))
+        o, d = parity_rays(scene, 2048)
+        ref, got = _render(tmp_path / "fp32.onnx", o, d), _render(tmp_path / "small.onnx", o, d)
+        assert 0 < np.abs(got["rgb"] - ref["rgb"]).max() < tol
 
     def test_quantize_columns_round_trip(self):
         rng = np.random.default_rng(0)

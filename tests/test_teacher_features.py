@@ -12,19 +12,23 @@ import torch
 
 from helpers.builtin_scenes import TINY as SCENE_TINY
 from helpers.scene_infos import ndc_scene
-from helpers.students import TINY, vm_student
+from helpers.students import TINY, make_student, vm_student, write_checkpoint
 from helpers.teachers import TINY_GRID, textured_teacher
 from nerdf.app.cli_train import main as train_main
 from nerdf.export import onnx_export as ox
+from nerdf.export.cli import main as export_main
 from nerdf.export.parity import PARITY_TOL
 from nerdf.export.rays import parity_rays
 from nerdf.export.trace import op_histogram
+from nerdf.runtime.model import NerdfModel
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 from nerdf.train.distill import load_student
 from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.student import Student, StudentConfig
 from nerdf.train.teacher_features import (
+    DensityVolume,
     TeacherFieldGrid,
+    bake_density_lattice,
     check_vm_config,
     init_from_teacher,
     vm_config_from_teacher,
@@ -330,6 +334,42 @@ class TestDensityVolume:
         init_from_teacher(student.grid, teacher)
         report = ox.export_student(student.eval(), tmp_path / "v.onnx", bench=False)
         assert report["parity_max_abs"] <= PARITY_TOL
+
+    def test_baked_at_export_answers_as_before_and_reloads(self, tmp_path):
+        """nerdf-export --density-lattice: the trained student's own VM density, baked; the
+        graph's metadata and a checkpoint of the baked student say so."""
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        torch.manual_seed(0)
+        vm = vm_config_from_teacher(teacher, features="surface", surface_points=2)
+        student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
+                                           "vm": vm}), scene).eval()
+        init_from_teacher(student.grid, teacher)
+        o, d = parity_rays(scene, 400, seed=3)
+        o, d = torch.from_numpy(o), torch.from_numpy(d)
+        with torch.no_grad():
+            before = student(o, d)
+            assert bake_density_lattice(student)
+            after = student(o, d)
+        assert isinstance(student.grid.density, DensityVolume)
+        assert student.config.vm["density_volume"] == TINY_GRID["res_final"]
+        for key in ("rgb", "depth"):
+            torch.testing.assert_close(after[key], before[key], atol=1e-4, rtol=1e-4)
+        assert not bake_density_lattice(student)          # a lattice already: nothing to bake
+        report = ox.export_student(student, tmp_path / "l.onnx", bench=False)
+        assert report["parity_max_abs"] <= PARITY_TOL
+        meta = NerdfModel.open(tmp_path / "l.onnx").metadata
+        assert meta["model"]["vm"]["density_volume"] == TINY_GRID["res_final"]
+        assert meta["flops_per_ray"] == student.flops_per_ray()
+
+    def test_export_cli_refuses_a_lattice_for_a_student_without_vm_tables(self, tmp_path,
+                                                                           capsys):
+        path = write_checkpoint(tmp_path / "plain.pt", make_student(ndc_scene()))
+        code = export_main([str(path), "--density-lattice", "--no-bench",
+                            "-o", str(tmp_path / "x.onnx")])
+        err = capsys.readouterr().err
+        assert code == 2 and "--density-lattice" in err and "plain.pt" in err
+        assert "Traceback" not in err and not (tmp_path / "x.onnx").exists()
 
     @pytest.mark.parametrize("volume", [[4, 4], [1, 4, 4], [4.5, 4, 4], "big"])
     def test_bad_lattice_refused(self, volume):

@@ -388,6 +388,32 @@ class TeacherFieldGrid(nn.Module):
 
 
 @torch.no_grad()
+def bake_density_lattice(student: nn.Module) -> bool:
+    """Replace a vm student's density tables by a DensityVolume at their own resolution, baked
+    from them, and record it in the student's config (``vm["density_volume"]``); the student's
+    answers stay the same to float rounding (the lattice is exact at the tables' nodes).
+
+    What ``nerdf-export --density-lattice`` does before tracing: the graph then reads 8 values a
+    path point instead of 6 taps of each of the 24 density components (horns at 504x378, 2
+    threads: 3.1x the frame rate at the same PSNR, BENCHMARKS.md), for 3.5x the table bytes.
+    Returns False (and changes nothing) when the student has no VM density tables: a planes
+    student, or a lattice already.
+    """
+    grid = getattr(student, "grid", None)
+    if not isinstance(grid, TeacherFieldGrid) or not isinstance(grid.density, VMGrid):
+        return False
+    lines = grid.density.lines          # pair k's line runs along axis 2 - k (PAIRS)
+    res = [int(lines[2].shape[0]), int(lines[1].shape[0]), int(lines[0].shape[0])]   # x, y, z
+    volume = DensityVolume(res)
+    volume.bake(grid.density)
+    volume.values.requires_grad_(False)
+    grid.density = volume
+    grid.n_components -= sum(int(c) for c in student.config.vm["n_density"])
+    student.config.vm = {**student.config.vm, "density_volume": res}
+    return True
+
+
+@torch.no_grad()
 def init_from_teacher(grid: TeacherFieldGrid, teacher: Any) -> None:
     """Load a GridTeacher's density and appearance tables (resampled to the grid's resolution,
     corners aligned, as the teacher's own upsampling does) and its appearance basis; a density
