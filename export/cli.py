@@ -46,11 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how a --grid planes student reads its planes in the graph: gather "
                         "(default: four Gathers and a weighted sum, faster on onnxruntime's CPU "
                         "provider) or the GridSample node; the same numbers either way")
-    p.add_argument("--density-lattice", action="store_true",
-                   help="a vm student (--grid vm): bake its density tables into a dense lattice "
-                        "before export, exact at their resolution: 8 reads a path point instead "
-                        "of 6 per density component (3.1x the frame rate on horns, 3.5x the "
-                        "table bytes; --tables fp16 halves them)")
+    p.add_argument("--density-lattice", choices=["auto", "on", "off"], default="auto",
+                   help="a vm student (--grid vm): its density tables baked into a dense lattice "
+                        "in the graph, exact at their resolution: 8 reads a path point instead of "
+                        "6 per density component (3.2x the frame rate on horns, 3.5x the table "
+                        "bytes; --tables fp16 halves them). auto (default): for every vm student; "
+                        "on: refuse any other; off: keep the compact VM tables")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--exporter", choices=["torchscript", "dynamo"], default="torchscript",
                    help="torch exporter: torchscript (default; dynamo if tracing fails) or "
@@ -156,6 +157,9 @@ def format_report(report: dict[str, Any]) -> str:
             f"worst view)" if "held_out" in par else "")
     lines.append(f"  parity ORT CPU vs PyTorch, rgb max abs: random {par['random']['rgb_max_abs']:.2g} "
                  f"({par['random']['rays']} rays){held}; tolerance {report['parity_tolerance']:g}")
+    if report.get("density_lattice"):
+        lines.append("  density: the vm tables baked into a lattice (--density-lattice off keeps "
+                     "the compact tables)")
     audit = report["audit"]
     lines.append(f"  graph: {audit['nodes']} nodes, {audit['sin_cos']} Sin/Cos, "
                  f"{audit['shape_ops']} shape ops, float64: {'none' if not audit['float64'] else audit['float64']}")
@@ -218,11 +222,12 @@ def _export(args: argparse.Namespace) -> int:
         ort_web_tarball()
     module, kind = load_exportable(checkpoint)
     check_finite_weights(module, checkpoint)
-    if args.density_lattice:
-        from nerdf.train.teacher_features import bake_density_lattice
-        if kind != "student" or not bake_density_lattice(module):
-            raise ValueError(f"{checkpoint}: --density-lattice needs a vm student (nerdf-train "
+    if args.density_lattice == "on":
+        from nerdf.train.teacher_features import has_vm_density
+        if kind != "student" or not has_vm_density(module):
+            raise ValueError(f"{checkpoint}: --density-lattice on needs a vm student (nerdf-train "
                              f"student --grid vm) whose density is still its VM tables")
+    lattice = {"density_lattice": args.density_lattice} if kind == "student" else {}
     if hasattr(getattr(module, "grid", None), "export_gridsample"):
         module.grid.export_gridsample = args.plane_lookup == "gridsample"
     held_out = load_held_out(args.data, module.scene, args.max_views) if args.data else None
@@ -230,7 +235,7 @@ def _export(args: argparse.Namespace) -> int:
     try:
         report = export(module, out, opset=args.opset, int8=args.int8, held_out_rays=held_out,
                         bench=not args.no_bench, exporter=args.exporter,
-                        precision=args.precision, tables=args.tables)
+                        precision=args.precision, tables=args.tables, **lattice)
     except OSError as err:  # full disk, size limit: the exporter's own message names a temp file
         raise OSError(f"{out}: cannot write the model ({err.strerror or err}); nothing was "
                       f"written") from None

@@ -22,6 +22,7 @@ order of the steps; each step lives in its own module:
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -228,15 +229,38 @@ def _ship_precision(report: dict[str, Any], graph: _Graph, precision: str,
         save_model(shipped, tmp)
 
 
+DENSITY_LATTICE = ("auto", "on", "off")
+
+
 def export_student(student: nn.Module, out_path: str | Path, opset: int = 17, int8: bool = False,
-                   held_out_rays: Any = None, **kwargs) -> dict[str, Any]:
+                   held_out_rays: Any = None, density_lattice: str = "auto",
+                   **kwargs) -> dict[str, Any]:
     """Export a train.student.Student (fourier or rgb head) with its contract metadata.
 
     See export_module for the arguments and the report; ``extra_meta`` (a dict of JSON-able
-    values) adds keys to the metadata.
+    values) adds keys to the metadata. ``density_lattice``: "auto" and "on" export a vm
+    student's density as a lattice baked from its tables (``bake_density_lattice``: the same
+    answers, 3.2x the frame rate on horns, 3.5x the table bytes), on a copy, so ``student`` is
+    left as it is; "on" refuses a student without VM density tables; "off" keeps the tables.
+    The report says which (``density_lattice``).
     """
+    if density_lattice not in DENSITY_LATTICE:
+        raise ValueError(f"density_lattice must be one of {DENSITY_LATTICE}, got "
+                         f"{density_lattice!r}")
+    baked = False
+    if density_lattice != "off":
+        from nerdf.train.teacher_features import bake_density_lattice, has_vm_density
+
+        if has_vm_density(student):
+            student = copy.deepcopy(student)
+            baked = bake_density_lattice(student)
+        elif density_lattice == "on":
+            raise ExportError("--density-lattice on needs a vm student (nerdf-train student "
+                              "--grid vm) whose density is still its VM tables")
     meta = {**student_metadata(student), **kwargs.pop("extra_meta", {})}
-    return export_module(student, meta, out_path, opset, int8, held_out_rays, **kwargs)
+    report = export_module(student, meta, out_path, opset, int8, held_out_rays, **kwargs)
+    report["density_lattice"] = baked
+    return report
 
 
 

@@ -21,11 +21,11 @@ from nerdf.runtime.model import NerdfModel
 
 @pytest.fixture(scope="module")
 def vm_graph(tmp_path_factory):
-    """(student, fp32 model path) of a tiny vm student."""
+    """(student, fp32 model path) of a tiny vm student, its density kept as VM tables."""
     folder = tmp_path_factory.mktemp("tables")
     scene = ndc_scene()
     student = vm_student(scene, textured_teacher(scene))
-    ox.export_student(student, folder / "fp32.onnx", bench=False)
+    ox.export_student(student, folder / "fp32.onnx", bench=False, density_lattice="off")
     return student, folder / "fp32.onnx"
 
 

@@ -356,16 +356,30 @@ class TestDensityVolume:
         for key in ("rgb", "depth"):
             torch.testing.assert_close(after[key], before[key], atol=1e-4, rtol=1e-4)
         assert not bake_density_lattice(student)          # a lattice already: nothing to bake
+        assert ox.export_student(student, tmp_path / "l0.onnx", bench=False)["density_lattice"] \
+            is False
         report = ox.export_student(student, tmp_path / "l.onnx", bench=False)
         assert report["parity_max_abs"] <= PARITY_TOL
         meta = NerdfModel.open(tmp_path / "l.onnx").metadata
         assert meta["model"]["vm"]["density_volume"] == TINY_GRID["res_final"]
         assert meta["flops_per_ray"] == student.flops_per_ray()
 
+    @pytest.mark.parametrize("mode", ["auto", "off"])
+    def test_export_bakes_by_default_on_a_copy(self, tmp_path, mode):
+        scene = ndc_scene()
+        student = vm_student(scene, textured_teacher(scene))
+        report = ox.export_student(student, tmp_path / "m.onnx", bench=False,
+                                   density_lattice=mode)
+        assert report["density_lattice"] is (mode == "auto")
+        assert report["parity_max_abs"] <= PARITY_TOL
+        assert not isinstance(student.grid.density, DensityVolume)   # the caller's is untouched
+        volume = NerdfModel.open(tmp_path / "m.onnx").metadata["model"]["vm"].get("density_volume")
+        assert (volume == TINY_GRID["res_final"]) if mode == "auto" else volume is None
+
     def test_export_cli_refuses_a_lattice_for_a_student_without_vm_tables(self, tmp_path,
                                                                            capsys):
         path = write_checkpoint(tmp_path / "plain.pt", make_student(ndc_scene()))
-        code = export_main([str(path), "--density-lattice", "--no-bench",
+        code = export_main([str(path), "--density-lattice", "on", "--no-bench",
                             "-o", str(tmp_path / "x.onnx")])
         err = capsys.readouterr().err
         assert code == 2 and "--density-lattice" in err and "plain.pt" in err

@@ -387,6 +387,12 @@ class TeacherFieldGrid(nn.Module):
                                      list(self.density.parameters()) + list(self.app.parameters()))
 
 
+def has_vm_density(student: nn.Module) -> bool:
+    """Whether ``student`` reads the teacher's density through VM tables (a lattice can be baked)."""
+    grid = getattr(student, "grid", None)
+    return isinstance(grid, TeacherFieldGrid) and isinstance(grid.density, VMGrid)
+
+
 @torch.no_grad()
 def bake_density_lattice(student: nn.Module) -> bool:
     """Replace a vm student's density tables by a DensityVolume at their own resolution, baked
@@ -399,9 +405,9 @@ def bake_density_lattice(student: nn.Module) -> bool:
     Returns False (and changes nothing) when the student has no VM density tables: a planes
     student, or a lattice already.
     """
-    grid = getattr(student, "grid", None)
-    if not isinstance(grid, TeacherFieldGrid) or not isinstance(grid.density, VMGrid):
+    if not has_vm_density(student):
         return False
+    grid = student.grid
     lines = grid.density.lines          # pair k's line runs along axis 2 - k (PAIRS)
     res = [int(lines[2].shape[0]), int(lines[1].shape[0]), int(lines[0].shape[0])]   # x, y, z
     volume = DensityVolume(res)
