@@ -89,6 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="planes: coarsest plane resolution (default 128)")
     p.add_argument("--grid-levels", type=int, default=1,
                    help="planes: levels, each twice the resolution of the last (default 1)")
+    # 32 bins along the ray for the Fourier rendering (nerdf-train's default is 64): on the
+    # built-in scene at equal time 32.62 dB against 32.69, at 1.14x the frame rate (BENCHMARKS.md,
+    # issue 24); 32 still resolves the K = 12 series (2K = 24 coefficients a channel).
+    p.add_argument("--samples", type=int, default=32,
+                   help="bins along the ray the Fourier series is rendered at (default 32)")
     p.add_argument("--path-frames", type=int, default=30,
                    help="frames of the camera path video (default 30)")
     p.add_argument("--bank-max-uses", type=int, default=4,
@@ -144,6 +149,8 @@ def run(args) -> int:
     if args.grid_res < 2 or args.grid_levels < 1:
         raise ValueError(f"--grid-res must be >= 2 and --grid-levels >= 1, got {args.grid_res} "
                          f"and {args.grid_levels}")
+    if args.samples < 2:
+        raise ValueError(f"--samples must be >= 2, got {args.samples}")
     if not args.max_ship_loss >= 0:
         raise ValueError(f"--max-ship-loss must be >= 0, got {args.max_ship_loss}")
     if args.threads:
@@ -244,6 +251,7 @@ def _distil(args, teacher, dataset, teacher_metrics: dict, path: Path):
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,
                                 grid=args.grid, vm=vm, grid_lr_scale=GRID_LR_SCALES[args.grid],
                                 grid_res=args.grid_res, grid_levels=args.grid_levels,
+                                n_samples=args.samples,
                                 **ENCODING_DEFAULTS[args.grid])
     last = [0.0]
 

@@ -35,7 +35,8 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
         assert key in summary, key
     assert summary["parity_max_abs"] <= 1e-4
     # the main job's planes: one 128^2 level unless told otherwise
-    assert (summary["student"]["grid_res"], summary["student"]["grid_levels"]) == (128, 1)
+    assert (summary["student"]["grid_res"], summary["student"]["grid_levels"],
+            summary["student"]["n_samples"]) == (128, 1, 32)
     assert summary["frame_size"] == [48, 36]
     assert summary["provider"] == "CPUExecutionProvider"
     assert all(math.isfinite(summary[k]) for k in ("teacher_psnr", "student_psnr_onnx", "fps_onnx"))
@@ -123,7 +124,8 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
                                            (["--target-fps", "0"], "--target-fps"),
                                            (["--max-ship-loss", "-1"], "--max-ship-loss"),
                                            (["--grid-res", "1"], "--grid-res"),
-                                           (["--grid-levels", "0"], "--grid-levels")])
+                                           (["--grid-levels", "0"], "--grid-levels"),
+                                           (["--samples", "1"], "--samples")])
 def test_pipeline_bad_shipping_flags_refused_before_training(tmp_path, flags, message):
     result = run_main_job("-o", str(tmp_path / "run"), *flags, timeout=120)
     assert result.returncode == 2, result.stderr
