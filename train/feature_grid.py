@@ -70,6 +70,12 @@ def _taps(coord: Tensor, n: int) -> tuple[Tensor, Tensor]:
     return lower.long(), pos - lower
 
 
+def _corner_weights(fx: Tensor, fy: Tensor, dim: int) -> Tensor:
+    """Bilinear weights of the taps (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1),
+    stacked along ``dim``: the corner order every lookup here uses."""
+    return torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=dim)
+
+
 def gather_planes(planes: Tensor, grid: Tensor) -> Tensor:
     """``sample_planes`` as four Gathers of texel rows and a weighted sum, [B, C, P].
 
@@ -86,7 +92,7 @@ def gather_planes(planes: Tensor, grid: Tensor) -> Tensor:
     rows = planes.permute(0, 2, 3, 1).reshape(b * h * w, c)
     corner = (torch.arange(b, device=grid.device) * (h * w))[:, None] + y0 * w + x0
     index = torch.stack([corner, corner + 1, corner + w, corner + w + 1], dim=0)  # [4, B, P]
-    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=0)
+    weight = _corner_weights(fx, fy, dim=0)
     return (rows[index].permute(0, 1, 3, 2) * weight[:, :, None]).sum(0)
 
 
@@ -120,7 +126,7 @@ def gather_planes_summed(planes: Tensor, u: Tensor) -> Tensor:
     x0, fx = _taps(gx, w)
     y0, fy = _taps(gy, h)
     index = (torch.arange(b, device=u.device) * (h * w))[None, :] + y0 * w + x0     # [P, 3]
-    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=2)
+    weight = _corner_weights(fx, fy, dim=2)
     taps = rows[index].reshape(-1, 3 * 4, c)                                # [P, 12, C]
     return torch.matmul(weight.reshape(-1, 1, 3 * 4), taps)[:, 0]           # [P, C]
 
@@ -148,7 +154,7 @@ class _PlaneSample(torch.autograd.Function):
         # All four taps of all B planes in one index_add_ along the texel axis of a [C, B*h*w]
         # gradient (measured 2.4x faster than the same scatter into channels-last rows).
         index = torch.stack([corner, corner + 1, corner + w, corner + w + 1], dim=1)  # [B,4,P]
-        weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=1)
+        weight = _corner_weights(fx, fy, dim=1)
         g = grad.float().transpose(0, 1)[:, :, None]                        # [C, B, 1, P]
         src = (g * weight[None]).reshape(c, -1)                             # [C, B * 4 * P]
         index = index.reshape(-1)
@@ -203,8 +209,7 @@ class TriPlaneGrid(nn.Module):
         Returns:
             [L * C, P]: rows l * C .. l * C + C - 1 are level l's combined plane features.
         """
-        x, y, z = points.unbind(-1)
-        u = (x * self.inv_box[0], y * self.inv_box[1], z * self.inv_box[2])
+        u = self._normalised(points)
         # One grid_sample call per level samples all three planes: batch = plane.
         grid = torch.stack([torch.stack([u[a], u[b]], dim=-1) for a, b in PLANE_AXES])  # [3, P, 2]
         grid = grid[:, None]                                                           # [3,1,P,2]
@@ -221,9 +226,13 @@ class TriPlaneGrid(nn.Module):
         if not (torch.onnx.is_in_onnx_export() and self.combine == "sum"
                 and not self.export_gridsample):
             return self.forward(points).t()
-        x, y, z = points.unbind(-1)
-        u = torch.stack([x * self.inv_box[0], y * self.inv_box[1], z * self.inv_box[2]], dim=-1)
+        u = torch.stack(self._normalised(points), dim=-1)
         return torch.cat([gather_planes_summed(plane, u) for plane in self.planes], dim=-1)
+
+    def _normalised(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Model-space points [P, 3] -> their coordinates in the box, u_x, u_y, u_z [P] each."""
+        x, y, z = points.unbind(-1)
+        return x * self.inv_box[0], y * self.inv_box[1], z * self.inv_box[2]
 
     def macs_per_point(self) -> int:
         """Multiply-adds of one point: 4 bilinear taps x C per plane, 3 planes, and the combine

@@ -210,7 +210,8 @@ class TeacherFieldGrid(nn.Module):
         self.shift = float(vm["density_shift"])
         self.scale = float(vm["density_scale"])
         self.app_dim = int(vm["app_dim"])
-        self.n_components = (0 if volume else sum(vm["n_density"])) + sum(vm["n_app"])
+        self._density_components = sum(int(c) for c in vm["n_density"])
+        self._app_components = sum(int(c) for c in vm["n_app"])
         self.features = vm.get("features", "points")
         self.composite = self.features in ("composited", "surface")   # one feature row a ray
         # surface: the teacher's colour head (a copy, fine-tuned) colours the expected surface;
@@ -226,6 +227,13 @@ class TeacherFieldGrid(nn.Module):
             w = int(head["mlp_width"])
             self.head = nn.Sequential(nn.Linear(in_dim, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU(),
                                       nn.Linear(w, 3))
+
+    @property
+    def n_components(self) -> int:
+        """VM components read a point: the appearance's, and the density's unless a lattice
+        holds the density."""
+        density = 0 if isinstance(self.density, DensityVolume) else self._density_components
+        return density + self._app_components
 
     @property
     def out_channels(self) -> int:
@@ -393,6 +401,12 @@ def has_vm_density(student: nn.Module) -> bool:
     return isinstance(grid, TeacherFieldGrid) and isinstance(grid.density, VMGrid)
 
 
+def vm_nodes(grid: VMGrid) -> list[int]:
+    """A VM grid's resolution [X, Y, Z], read from its lines (pair k's runs along axis 2 - k)."""
+    return [int(grid.lines[2].shape[0]), int(grid.lines[1].shape[0]),
+            int(grid.lines[0].shape[0])]
+
+
 @torch.no_grad()
 def bake_density_lattice(student: nn.Module) -> bool:
     """Replace a vm student's density tables by a DensityVolume at their own resolution, baked
@@ -408,13 +422,11 @@ def bake_density_lattice(student: nn.Module) -> bool:
     if not has_vm_density(student):
         return False
     grid = student.grid
-    lines = grid.density.lines          # pair k's line runs along axis 2 - k (PAIRS)
-    res = [int(lines[2].shape[0]), int(lines[1].shape[0]), int(lines[0].shape[0])]   # x, y, z
+    res = vm_nodes(grid.density)
     volume = DensityVolume(res)
     volume.bake(grid.density)
     volume.values.requires_grad_(False)
     grid.density = volume
-    grid.n_components -= sum(int(c) for c in student.config.vm["n_density"])
     student.config.vm = {**student.config.vm, "density_volume": res}
     return True
 
@@ -425,8 +437,7 @@ def init_from_teacher(grid: TeacherFieldGrid, teacher: Any) -> None:
     corners aligned, as the teacher's own upsampling does) and its appearance basis; a density
     volume is baked from the teacher's density tables at their own resolution."""
     vm_config_from_teacher(teacher)   # a clear error for a teacher without tables
-    target = [int(p) for p in (grid.app.lines[2].shape[0], grid.app.lines[1].shape[0],
-                               grid.app.lines[0].shape[0])]
+    target = vm_nodes(grid.app)
     names = ("density", "app")
     if isinstance(grid.density, DensityVolume):   # the teacher's own tables at its nodes
         grid.density.bake(copy.deepcopy(teacher.density).cpu())
