@@ -96,11 +96,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bins along the ray the Fourier series is rendered at (default 32)")
     p.add_argument("--path-frames", type=int, default=30,
                    help="frames of the camera path video (default 30)")
-    p.add_argument("--bank-max-uses", type=int, default=4,
-                   help="the ray bank hands each teacher ray to the student at most this often")
+    # 16 (not 4) and a final 35% on the photos: the student stage against one 35.73 dB teacher,
+    # 6 minutes, 1 thread: 33.13 dB as before, 34.15 with the photos, 34.25 with both
+    # (BENCHMARKS.md, issue 21, "The main job's gap to its teacher").
+    p.add_argument("--bank-max-uses", type=int, default=16,
+                   help="the ray bank hands each teacher ray to the student at most this often "
+                        "(default 16)")
     p.add_argument("--lr", type=float, default=5e-4, help="student learning rate")
-    p.add_argument("--finetune", type=float, default=0.0,
-                   help="final fraction of the student's budget on the real training pixels")
+    p.add_argument("--finetune", type=float, default=0.35,
+                   help="final fraction of the student's budget on the real training pixels "
+                        "(default 0.35; 0: the teacher's labels only)")
     p.add_argument("--mining", type=float, default=0.0,
                    help="fraction of each batch drawn by the student's error (hard-ray mining)")
     p.add_argument("--target-fps", type=float, default=10.0,
@@ -153,6 +158,10 @@ def run(args) -> int:
         raise ValueError(f"--samples must be >= 2, got {args.samples}")
     if not args.max_ship_loss >= 0:
         raise ValueError(f"--max-ship-loss must be >= 0, got {args.max_ship_loss}")
+    if not 0.0 <= args.finetune <= 0.9:
+        raise ValueError(f"--finetune must be in 0..0.9, got {args.finetune}")
+    if args.bank_max_uses < 1:
+        raise ValueError(f"--bank-max-uses must be >= 1, got {args.bank_max_uses}")
     if args.threads:
         torch.set_num_threads(args.threads)
     out = args.out

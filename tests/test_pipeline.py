@@ -125,7 +125,9 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
                                            (["--max-ship-loss", "-1"], "--max-ship-loss"),
                                            (["--grid-res", "1"], "--grid-res"),
                                            (["--grid-levels", "0"], "--grid-levels"),
-                                           (["--samples", "1"], "--samples")])
+                                           (["--samples", "1"], "--samples"),
+                                           (["--finetune", "0.95"], "--finetune"),
+                                           (["--bank-max-uses", "0"], "--bank-max-uses")])
 def test_pipeline_bad_shipping_flags_refused_before_training(tmp_path, flags, message):
     result = run_main_job("-o", str(tmp_path / "run"), *flags, timeout=120)
     assert result.returncode == 2, result.stderr
