@@ -77,16 +77,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--K", dest="n_fourier", type=int, default=12,
                    help="Fourier terms per ray (default 12)")
     p.add_argument("--grid", choices=["planes", "vm", "none"], default="planes",
-                   help="planes: learned tri-plane features at 8 path points (the default, +4.6 dB "
-                        "at equal time); vm: the grid teacher's own tables copied (surface "
-                        "features, frozen; train/teacher_features.py; 0.59 dB under its teacher "
-                        "against planes' 3.42 on an AVX2 CPU, but its graph is slow: 0.76 FPS at "
-                        "128x96 on 1 thread, BENCHMARKS.md issue 21); none: the paper's encoding "
-                        "(16 points)")
-    # One 128^2 level: on the built-in scene at equal time 32.69 dB against 32.58 for the two
-    # levels of 64^2 and 128^2 (D2 W128), with half the lookups (BENCHMARKS.md, issue 24).
-    p.add_argument("--grid-res", type=int, default=128,
-                   help="planes: coarsest plane resolution (default 128)")
+                   help="planes: learned tri-plane features at 8 path points (the default; "
+                        "with the photos at the end it lands above its teacher: +1.9 dB on an AVX2 "
+                        "CPU, 26 FPS at 128x96 on 2 threads); vm: the grid teacher's own tables "
+                        "copied (surface features, frozen; train/teacher_features.py; 0.59 dB under "
+                        "its teacher, and slow: 0.76 FPS at 128x96 on 1 thread before the density "
+                        "lattice, BENCHMARKS.md issue 21); none: the paper's encoding (16 points)")
+    # One level, half the lookups of two (BENCHMARKS.md, issue 24). 256^2, not 128^2: with the
+    # photos at the end (--finetune) the student learns detail its teacher's 128^3 grid does not
+    # hold: 37.33 dB against 34.25 at 128^2 beside a 35.73 dB teacher, at 0.95x the frame rate
+    # (BENCHMARKS.md, issue 21).
+    p.add_argument("--grid-res", type=int, default=256,
+                   help="planes: coarsest plane resolution (default 256)")
     p.add_argument("--grid-levels", type=int, default=1,
                    help="planes: levels, each twice the resolution of the last (default 1)")
     # 32 bins along the ray for the Fourier rendering (nerdf-train's default is 64): on the

@@ -34,9 +34,12 @@ def test_pipeline_writes_summary_and_frames(tmp_path):
     for key in KEYS:
         assert key in summary, key
     assert summary["parity_max_abs"] <= 1e-4
-    # the main job's planes: one 128^2 level unless told otherwise
+    # the main job's planes: one 256^2 level unless told otherwise
     assert (summary["student"]["grid_res"], summary["student"]["grid_levels"],
-            summary["student"]["n_samples"]) == (128, 1, 32)
+            summary["student"]["n_samples"]) == (256, 1, 32)
+    # and the last 35% of the student's budget on the training photos
+    student_metrics = json.loads((out / "student.pt.metrics.json").read_text())
+    assert 0 < student_metrics["finetune_steps"] < student_metrics["steps"]
     assert summary["frame_size"] == [48, 36]
     assert summary["provider"] == "CPUExecutionProvider"
     assert all(math.isfinite(summary[k]) for k in ("teacher_psnr", "student_psnr_onnx", "fps_onnx"))
