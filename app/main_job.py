@@ -108,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--finetune", type=float, default=0.35,
                    help="final fraction of the student's budget on the real training pixels "
                         "(default 0.35; 0: the teacher's labels only)")
+    p.add_argument("--finetune-teacher-every", type=int, default=0,
+                   help="in that final fraction every k-th step still takes the teacher's rays "
+                        "(colour and the VDC), which keeps the density's shape; 0: photos only")
     p.add_argument("--mining", type=float, default=0.0,
                    help="fraction of each batch drawn by the student's error (hard-ray mining)")
     p.add_argument("--target-fps", type=float, default=10.0,
@@ -162,6 +165,8 @@ def run(args) -> int:
         raise ValueError(f"--max-ship-loss must be >= 0, got {args.max_ship_loss}")
     if not 0.0 <= args.finetune <= 0.9:
         raise ValueError(f"--finetune must be in 0..0.9, got {args.finetune}")
+    if args.finetune_teacher_every < 0:
+        raise ValueError(f"--finetune-teacher-every must be >= 0, got {args.finetune_teacher_every}")
     if args.bank_max_uses < 1:
         raise ValueError(f"--bank-max-uses must be >= 1, got {args.bank_max_uses}")
     if args.threads:
@@ -256,7 +261,8 @@ def _distil(args, teacher, dataset, teacher_metrics: dict, path: Path):
     depths = dataset.depths[dataset.split["test"]] if dataset.depths is not None else None
     cfg = DistillConfig(steps=None, minutes=args.student_minutes, eval_every=0,
                         checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses,
-                        finetune=args.finetune, mining=args.mining, lr=args.lr)
+                        finetune=args.finetune, finetune_teacher_every=args.finetune_teacher_every,
+                        mining=args.mining, lr=args.lr)
     vm = (vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height)
           if args.grid == "vm" else None)   # the teacher's tables at the resolution the images resolve
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,

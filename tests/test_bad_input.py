@@ -426,6 +426,7 @@ class TestDebugAndFlags:
         (["--bank-mb", "0"], ("--bank-mb", "> 0")),
         (["--mining", "1.5"], ("--mining", "0..1")),
         (["--finetune", "0.95"], ("--finetune", "0..0.9")),
+        (["--finetune-teacher-every", "-1"], ("--finetune-teacher-every", ">= 0")),
         (["--teacher-threads", "0"], ("--teacher-threads", ">= 1")),
     ])
     def test_train_ray_bank_flags(self, tmp_path, capsys, flags, words):

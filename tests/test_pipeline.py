@@ -130,6 +130,8 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
                                            (["--grid-levels", "0"], "--grid-levels"),
                                            (["--samples", "1"], "--samples"),
                                            (["--finetune", "0.95"], "--finetune"),
+                                           (["--finetune-teacher-every", "-1"],
+                                            "--finetune-teacher-every"),
                                            (["--bank-max-uses", "0"], "--bank-max-uses")])
 def test_pipeline_bad_shipping_flags_refused_before_training(tmp_path, flags, message):
     result = run_main_job("-o", str(tmp_path / "run"), *flags, timeout=120)

@@ -305,6 +305,19 @@ class TestDistillVariants:
         assert metrics["finetune_steps"] == 10      # the last 20 % of 50 steps
         assert metrics["ray_bank"]["rays_handed_out"] == 40 * 256
 
+    def test_teacher_steps_interleaved_in_the_finetune(self, tiny_forward, tmp_path):
+        """finetune_teacher_every=2: half the final phase's steps still take the teacher's rays."""
+        dataset, _ = tiny_forward
+        cams, images = dataset.subset("train")
+        metrics, _ = distill(tiny_forward[1], cams, held_out(dataset), dataset.scene, SMALL,
+                             DistillConfig(steps=50, batch_rays=256, eval_every=0, checkpoint_every=0,
+                                           finetune=0.2, finetune_teacher_every=2),
+                             tmp_path / "f.pt", train_images=images)
+        assert metrics["finetune_steps"] == 5       # steps 40..49, every other one on the photos
+        assert metrics["ray_bank"]["rays_handed_out"] == 45 * 256
+        with pytest.raises(ValueError, match="finetune_teacher_every"):
+            distil(tiny_forward, tmp_path / "y.pt", 10, finetune_teacher_every=-1)
+
     def test_a_teacher_with_fewer_samples_than_the_vdc_asks_for_still_distils(self, tiny_forward, tmp_path):
         _, analytic = tiny_forward
 

@@ -209,6 +209,9 @@ def _add_student_training_options(s: argparse.ArgumentParser) -> None:
     s.add_argument("--finetune", type=float, default=0.0,
                    help="final fraction of the budget trained on the real training pixels "
                         "(colour only), 0..0.9")
+    s.add_argument("--finetune-teacher-every", type=int, default=0,
+                   help="in that final fraction every k-th step still takes the teacher's rays "
+                        "(colour and the VDC), which keeps the density's shape; 0: photos only")
     s.add_argument("--device", default="auto",
                    help="auto (CUDA when present), cpu, cuda or cuda:N")
     s.add_argument("--eval-every", type=int, default=1000,
@@ -307,6 +310,8 @@ def _check_bank_flags(args) -> None:
                          "(how often a teacher ray may be reused) and --bank-mb")
     if not 0.0 <= args.finetune <= 0.9:
         raise ValueError(f"--finetune must be in 0..0.9, got {args.finetune}")
+    if args.finetune_teacher_every < 0:
+        raise ValueError(f"--finetune-teacher-every must be >= 0, got {args.finetune_teacher_every}")
     if not 0.0 <= args.mining <= 1.0:
         raise ValueError(f"--mining must be in 0..1, got {args.mining}")
     if not 1 <= args.bank_max_uses <= 1000:
@@ -431,7 +436,8 @@ def _distill_config(args, steps: int | None):
                          checkpoint_every=args.checkpoint_every, bank_mb=args.bank_mb,
                          bank_max_uses=args.bank_max_uses, bank_refill=args.bank_refill,
                          teacher_threads=args.teacher_threads, mining=args.mining, seed=args.seed,
-                         device=args.device, finetune=args.finetune)
+                         device=args.device, finetune=args.finetune,
+                         finetune_teacher_every=args.finetune_teacher_every)
 
 
 def _report_student(args, metrics: dict) -> None:

@@ -114,6 +114,9 @@ class DistillConfig:
     teacher_threads: int | None = None  # torch threads of the teacher worker (None: 1)
     mining: float = 0.0                # fraction of each batch drawn by the student's error
     finetune: float = 0.0              # final fraction of the budget on the real training pixels
+    # In that final fraction, every k-th step still takes the teacher's rays (colour + VDC), so
+    # the density keeps the teacher's shape while the photos sharpen the colour; 0: photos only.
+    finetune_teacher_every: int = 0
     seed: int = 0
     device: str = "auto"               # auto: CUDA when present (train/device.py)
     score_teacher: bool = True         # also score the teacher on the held-out views (the gap)
@@ -391,7 +394,8 @@ def _step(run: _Run) -> StepResult:
     fine-tune), the scheduled learning rate, distill_step; a non-finite loss stops the run."""
     cfg = run.cfg
     progress_frac = run.progress_fraction()
-    photos = run.pixels is not None and progress_frac >= 1.0 - cfg.finetune
+    photos = (run.pixels is not None and progress_frac >= 1.0 - cfg.finetune
+              and not (cfg.finetune_teacher_every and run.step % cfg.finetune_teacher_every == 0))
     if photos:   # the final fine-tune on the training images
         batch, slots = run.pixels.next(cfg.batch_rays), None
         run.finetune_steps += 1
@@ -490,6 +494,8 @@ def _check_request(cfg: DistillConfig, train_images) -> None:
         raise ValueError("distillation needs a budget: steps or minutes")
     if not 0.0 <= cfg.finetune < 1.0:
         raise ValueError(f"finetune must be in [0, 1), got {cfg.finetune}")
+    if cfg.finetune_teacher_every < 0:
+        raise ValueError(f"finetune_teacher_every must be >= 0, got {cfg.finetune_teacher_every}")
     if cfg.finetune > 0 and train_images is None:
         raise ValueError("finetune > 0 needs the training images (train_images)")
 
