@@ -30,7 +30,13 @@ from nerdf.runtime.cli_common import (
 )
 from nerdf.runtime.cpu import physical_cores
 from nerdf.runtime.files import write_text_atomic
-from nerdf.train.cli_options import add_loading_options, add_sfm_options, distortion_policy
+from nerdf.train.cli_options import (
+    add_loading_options,
+    add_photo_phase_options,
+    add_sfm_options,
+    check_photo_phase_options,
+    distortion_policy,
+)
 
 # Held-out views rendered and scored through onnxruntime by default (Blender's lego has 200).
 DEFAULT_TEST_VIEWS = 25
@@ -105,12 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the ray bank hands each teacher ray to the student at most this often "
                         "(default 16)")
     p.add_argument("--lr", type=float, default=5e-4, help="student learning rate")
-    p.add_argument("--finetune", type=float, default=0.35,
-                   help="final fraction of the student's budget on the real training pixels "
-                        "(default 0.35; 0: the teacher's labels only)")
-    p.add_argument("--finetune-teacher-every", type=int, default=0,
-                   help="in that final fraction every k-th step still takes the teacher's rays "
-                        "(colour and the VDC), which keeps the density's shape; 0: photos only")
+    add_photo_phase_options(p, default_fraction=0.35)
     p.add_argument("--mining", type=float, default=0.0,
                    help="fraction of each batch drawn by the student's error (hard-ray mining)")
     p.add_argument("--target-fps", type=float, default=10.0,
@@ -163,10 +164,7 @@ def run(args) -> int:
         raise ValueError(f"--samples must be >= 2, got {args.samples}")
     if not args.max_ship_loss >= 0:
         raise ValueError(f"--max-ship-loss must be >= 0, got {args.max_ship_loss}")
-    if not 0.0 <= args.finetune <= 0.9:
-        raise ValueError(f"--finetune must be in 0..0.9, got {args.finetune}")
-    if args.finetune_teacher_every < 0:
-        raise ValueError(f"--finetune-teacher-every must be >= 0, got {args.finetune_teacher_every}")
+    check_photo_phase_options(args)
     if args.bank_max_uses < 1:
         raise ValueError(f"--bank-max-uses must be >= 1, got {args.bank_max_uses}")
     if args.threads:

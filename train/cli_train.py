@@ -23,7 +23,12 @@ from nerdf.runtime.cli_common import (
     add_version,
     parse_wxh,
 )
-from nerdf.train.cli_options import add_loading_options, distortion_policy
+from nerdf.train.cli_options import (
+    add_loading_options,
+    add_photo_phase_options,
+    check_photo_phase_options,
+    distortion_policy,
+)
 
 
 def _progress_bar(total: int | None, desc: str, enabled: bool):
@@ -206,12 +211,7 @@ def _add_student_training_options(s: argparse.ArgumentParser) -> None:
     prec.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     prec.add_argument("--bf16", action="store_true",
                       help="bf16 autocast of the MLP (default: only on CPUs with AMX)")
-    s.add_argument("--finetune", type=float, default=0.0,
-                   help="final fraction of the budget trained on the real training pixels "
-                        "(colour only), 0..0.9")
-    s.add_argument("--finetune-teacher-every", type=int, default=0,
-                   help="in that final fraction every k-th step still takes the teacher's rays "
-                        "(colour and the VDC), which keeps the density's shape; 0: photos only")
+    add_photo_phase_options(s, default_fraction=0.0)
     s.add_argument("--device", default="auto",
                    help="auto (CUDA when present), cpu, cuda or cuda:N")
     s.add_argument("--eval-every", type=int, default=1000,
@@ -308,10 +308,7 @@ def _check_bank_flags(args) -> None:
     if args.teacher_cache is not None:
         raise ValueError("--teacher-cache was replaced by the ray bank: use --bank-max-uses N "
                          "(how often a teacher ray may be reused) and --bank-mb")
-    if not 0.0 <= args.finetune <= 0.9:
-        raise ValueError(f"--finetune must be in 0..0.9, got {args.finetune}")
-    if args.finetune_teacher_every < 0:
-        raise ValueError(f"--finetune-teacher-every must be >= 0, got {args.finetune_teacher_every}")
+    check_photo_phase_options(args)
     if not 0.0 <= args.mining <= 1.0:
         raise ValueError(f"--mining must be in 0..1, got {args.mining}")
     if not 1 <= args.bank_max_uses <= 1000:
