@@ -389,13 +389,22 @@ def _train(run: _Run, progress: Callable | None) -> None:
             run.source.stop()
 
 
+def _on_the_photos(run: _Run, progress_frac: float) -> bool:
+    """Whether this step trains on the training photos: inside the final ``finetune`` fraction,
+    except every ``finetune_teacher_every``-th step, which keeps the teacher's rays."""
+    cfg = run.cfg
+    if run.pixels is None or progress_frac < 1.0 - cfg.finetune:
+        return False
+    k = cfg.finetune_teacher_every
+    return not (k and run.step % k == 0)
+
+
 def _step(run: _Run) -> StepResult:
     """One step: the next batch (the teacher's rays, or the training pixels in the final
     fine-tune), the scheduled learning rate, distill_step; a non-finite loss stops the run."""
     cfg = run.cfg
     progress_frac = run.progress_fraction()
-    photos = (run.pixels is not None and progress_frac >= 1.0 - cfg.finetune
-              and not (cfg.finetune_teacher_every and run.step % cfg.finetune_teacher_every == 0))
+    photos = _on_the_photos(run, progress_frac)
     if photos:   # the final fine-tune on the training images
         batch, slots = run.pixels.next(cfg.batch_rays), None
         run.finetune_steps += 1
