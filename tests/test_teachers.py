@@ -520,6 +520,39 @@ class TestTeacherCommandLine:
         opts = json.loads(out.with_name(out.name + ".metrics.json").read_text())["train_options"]
         assert opts["tv_density"] == 0.7 and opts["tv_app"] == 0.7
 
+    def test_schedule_flags_recorded(self, tmp_path, scene_cache):
+        """--distortion and --upsample-at reach train_options and the run's metrics."""
+        import json
+
+        from nerdf.app.cli_train import main as train_main
+        out = tmp_path / "t.pt"
+        code = train_main(["teacher", "builtin:forward", "-o", str(out), "--steps", "2",
+                           "--distortion", "0.001", "--upsample-at", "0.02,0.04,0.07,0.1",
+                           "--quiet", "--cache", str(scene_cache), "--scene-views", "6",
+                           "--scene-size", "32x24", "--threads", "1"])
+        assert code == 0
+        opts = json.loads(out.with_name(out.name + ".metrics.json").read_text())["train_options"]
+        assert opts["distortion"] == 0.001
+        assert opts["upsample_at"] == [0.02, 0.04, 0.07, 0.1]
+        assert opts["tv_density"] == 0.1          # untouched options keep their defaults
+
+    @pytest.mark.parametrize("flags,named", [
+        (["--distortion", "-0.1"], "--distortion"),
+        (["--distortion", "0.01", "--model", "nerf"], "--distortion"),
+        (["--upsample-at", "0.2,0.1"], "--upsample-at"),
+        (["--upsample-at", "0.1,1.5"], "--upsample-at"),
+        (["--upsample-at", "a,b"], "--upsample-at"),
+        (["--upsample-at", ","], "--upsample-at"),
+    ])
+    def test_bad_schedule_refused(self, tmp_path, scene_cache, capsys, flags, named):
+        from nerdf.app.cli_train import main as train_main
+        code = train_main(["teacher", "builtin:forward", "-o", str(tmp_path / "t.pt"), "--steps",
+                           "1", "--cache", str(scene_cache), "--scene-views", "6",
+                           "--scene-size", "32x24", *flags])
+        err = capsys.readouterr().err
+        assert code == 2 and named in err and "Traceback" not in err
+        assert not (tmp_path / "t.pt").exists()
+
     @pytest.mark.parametrize("flags", [["--tv", "-1"], ["--tv", "1", "--model", "nerf"]])
     def test_bad_tv_refused(self, tmp_path, scene_cache, capsys, flags):
         from nerdf.app.cli_train import main as train_main

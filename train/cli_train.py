@@ -102,6 +102,11 @@ def _add_teacher_parser(sub) -> None:
     t.add_argument("--tv", type=float, default=None,
                    help="grid teacher: weight of the total-variation prior on the density and "
                         "appearance planes (default 0.1; TensoRF's LLFF setting is 1.0)")
+    t.add_argument("--distortion", type=float, default=None,
+                   help="grid teacher: weight of the weight-distortion prior (default 0.01)")
+    t.add_argument("--upsample-at", default=None, metavar="F,F,...",
+                   help="grid teacher: fractions of the run at which the grid is upsampled, "
+                        "increasing, in (0, 1) (default 0.04,0.08,0.13,0.2)")
     t.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                    help="what --minutes counts: wall time, or this process's CPU time (fair "
                         "budgets on a shared machine)")
@@ -460,18 +465,41 @@ def _vm_scale(text: str) -> float | str:
         raise ValueError(f"--vm-scale must be auto or a number in (0, 1], got {text!r}") from None
 
 
+def _grid_teacher_options(args) -> dict | None:
+    """The grid teacher's schedule flags as ``train_options`` overrides (None: all defaults)."""
+    opts: dict = {}
+    grid_only = [name for name, value in (("--tv", args.tv), ("--distortion", args.distortion),
+                                          ("--upsample-at", args.upsample_at)) if value is not None]
+    if grid_only and args.model != "grid":
+        raise ValueError(f"{grid_only[0]} is a grid teacher option; --model nerf has no grid")
+    if args.tv is not None:
+        if not args.tv >= 0:
+            raise ValueError(f"--tv must be >= 0, got {args.tv}")
+        opts.update(tv_density=args.tv, tv_app=args.tv)
+    if args.distortion is not None:
+        if not args.distortion >= 0:
+            raise ValueError(f"--distortion must be >= 0, got {args.distortion}")
+        opts["distortion"] = args.distortion
+    if args.upsample_at is not None:
+        try:
+            fractions = [float(f) for f in args.upsample_at.split(",") if f.strip()]
+        except ValueError:
+            raise ValueError(f"--upsample-at must be comma-separated fractions, "
+                             f"got {args.upsample_at!r}") from None
+        increasing = all(a < b for a, b in zip(fractions, fractions[1:]))
+        if not fractions or not increasing or not all(0 < f < 1 for f in fractions):
+            raise ValueError(f"--upsample-at must be increasing fractions in (0, 1), "
+                             f"got {args.upsample_at!r}")
+        opts["upsample_at"] = fractions
+    return opts or None
+
+
 def run_teacher(args) -> int:
     import torch
 
     from nerdf.train.teacher_training import train_teacher
 
-    train_options = None
-    if args.tv is not None:   # checked before the data is read
-        if args.model != "grid":
-            raise ValueError("--tv weights the grid teacher's planes; --model nerf has none")
-        if not args.tv >= 0:
-            raise ValueError(f"--tv must be >= 0, got {args.tv}")
-        train_options = {"tv_density": args.tv, "tv_app": args.tv}
+    train_options = _grid_teacher_options(args)   # checked before the data is read
     if args.threads:
         torch.set_num_threads(args.threads)
     dataset, _ = _load_data(args.data, args)
