@@ -186,6 +186,11 @@ def _add_feature_grid_options(s: argparse.ArgumentParser) -> None:
                            "component: 3.1x the frame rate on horns at 1.0, which is exact, "
                            "with 3.5x the table bytes; 0.5 cost 0.56 dB untrained); default: "
                            "the density tables as they are")
+    grid.add_argument("--vm-density", choices=["points", "integral"], default="points",
+                      help="--grid vm surface: the density along a ray as point samples at the "
+                           "N path points (default), or integrated along z over N segments "
+                           "(forward-facing captures: a thin surface is not missed between "
+                           "points, so fewer N keep the quality; BENCHMARKS.md issue 24)")
     grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
                            "teacher's, or auto (default): the teacher's own, cut to about one "
@@ -413,7 +418,8 @@ def _student_config(args, teacher, dataset):
         vm = vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height,
                                    _vm_scale(args.vm_scale), args.vm_features,
                                    DEFAULT_SURFACE_POINTS if args.vm_surface_points is None
-                                   else args.vm_surface_points, args.vm_density_volume)
+                                   else args.vm_surface_points, args.vm_density_volume,
+                                   args.vm_density == "integral")
     if args.n_points is None:
         args.n_points = defaults["n_points"]
     if args.encoding is None:

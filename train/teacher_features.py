@@ -59,7 +59,8 @@ def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
 def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
                            features: str = DEFAULT_VM_FEATURES,
                            surface_points: int = DEFAULT_SURFACE_POINTS,
-                           density_volume: float | None = None) -> dict[str, Any]:
+                           density_volume: float | None = None,
+                           density_integral: bool = False) -> dict[str, Any]:
     """The vm grid config that copies ``teacher`` (a GridTeacher) at res_scale x its resolution
     (``resolved_scale`` gives the fraction a capture's images need).
 
@@ -79,6 +80,9 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
         raise ValueError(f"--vm-density-volume must be in (0, 1] or off, got {density_volume}")
     if int(surface_points) < 1:
         raise ValueError(f"--vm-surface-points must be >= 1, got {surface_points}")
+    if density_integral and (features != "surface" or density_volume is not None):
+        raise ValueError("--vm-density integral reads segments of the density integrated along "
+                         "z: it needs --vm-features surface and no --vm-density-volume")
     res = [max(2, int(round(r * res_scale))) for r in cfg["res"]]
     if features == "surface" and cfg.get("head") != "mlp":
         raise ValueError("--vm-features surface colours the surface with the teacher's colour "
@@ -87,6 +91,7 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
             "feat_pe": int(cfg["feat_pe"])} if features == "surface" else None
     return {"res": res, "features": features, "colour_head": head,
             "surface_points": int(surface_points),
+            "density_integral": bool(density_integral),
             "density_volume": None if density_volume is None else
             [max(2, int(round(r * float(density_volume)))) for r in cfg["res"]],
             "n_density": [int(c) for c in cfg["n_density"]],
@@ -99,14 +104,19 @@ def vm_config_for_capture(teacher: Any, scene_kind: str, width: int, height: int
                           res_scale: float | str = "auto",
                           features: str = DEFAULT_VM_FEATURES,
                           surface_points: int = DEFAULT_SURFACE_POINTS,
-                          density_volume: float | None = None) -> dict[str, Any]:
+                          density_volume: float | None = None,
+                          density_integral: bool = False) -> dict[str, Any]:
     """``vm_config_from_teacher`` at ``res_scale``, or for "auto" at the fraction of the
-    teacher's resolution that the capture's images (width x height) resolve."""
+    teacher's resolution that the capture's images (width x height) resolve. The integrated
+    density (``density_integral``) needs a forward-facing capture (NDC: rays run along z)."""
+    if density_integral and scene_kind != "ndc":
+        raise ValueError("--vm-density integral integrates along z, the direction forward-facing "
+                         f"(NDC) rays run; this capture's scene is {scene_kind!r}")
     if res_scale == "auto":
         vm_config_from_teacher(teacher)   # a clear error first for a teacher without tables
         res_scale = resolved_scale(teacher.config, scene_kind, width, height)
     return vm_config_from_teacher(teacher, float(res_scale), features, surface_points,
-                                  density_volume)
+                                  density_volume, density_integral)
 
 
 def check_vm_config(vm: Any) -> None:
@@ -132,6 +142,12 @@ def check_vm_config(vm: Any) -> None:
     points = vm.get("surface_points", 1)
     if isinstance(points, bool) or not isinstance(points, int) or points < 1:
         raise ValueError(f"student vm surface_points must be an integer >= 1, got {points!r}")
+    integral = vm.get("density_integral", False)
+    if not isinstance(integral, bool):
+        raise ValueError(f"student vm density_integral must be true or false, got {integral!r}")
+    if integral and (vm.get("features") != "surface" or volume is not None):
+        raise ValueError("student vm density_integral needs features 'surface' and no "
+                         "density_volume")
     if vm.get("features", "points") not in VM_FEATURES:
         raise ValueError(f"student vm features must be one of {VM_FEATURES}, got "
                          f"{vm.get('features')!r}")
@@ -188,6 +204,122 @@ class DensityVolume(nn.Module):
             self.values[start:start + part.shape[0], 0] = density(part, sum_all=True)
 
 
+# Optical depth integrated further than this along z is held there: light past it is below
+# exp(-30) of what entered, and a bounded table keeps its differences fine in fp16 too.
+MAX_INTEGRAL = 30.0
+
+
+class DensityIntegral(nn.Module):
+    """The teacher's density integrated along the box's z axis, on the density tables' nodes:
+
+        C(x, y, z) = int_{z_min}^{z} sigma(x, y, z') dz'           (optical depth per unit ray
+        M(x, y, z) = int_{z_min}^{z} sigma(x, y, z') z' dz'         length along z, model space)
+
+    trapezoids between nodes, both held once C passes MAX_INTEGRAL; ``segments`` reads them.
+
+    Why: in NDC a forward-facing ray runs along z (exactly for the reference camera, nearly for
+    the others). A segment [s_0, s_1] of the ray then carries the optical depth
+
+        tau = (C(x_m, y_m, z_1) - C(x_m, y_m, z_0)) |d| / |d_z|,   (x_m, y_m) its midpoint's,
+
+    exact for a ray along z and a staircase of short z-parallel pieces for a slanted one; a
+    thin surface inside the segment is counted however thin it is. S segments therefore see
+    what S point samples miss between them (on horns 128 samples were needed), at 16 taps of
+    one [C, M] table each. z_c = (M_1 - M_0) / (C_1 - C_0) is where the density sits inside the
+    segment: the appearance is read there.
+
+    Args:
+        res: [X, Y, Z] nodes per axis (>= 2 each); ``bake`` fills the table. The table is a
+            buffer kept out of checkpoints (it is rebuilt from the density tables, which are).
+    """
+
+    def __init__(self, res: list[int]) -> None:
+        super().__init__()
+        self.res = [int(r) for r in res]
+        x, y, z = self.res
+        # rows (k * Y + j) * X + i, as DensityVolume: neighbouring rays read neighbouring rows.
+        self.register_buffer("table", torch.zeros(z * y * x, 2), persistent=False)
+
+    @torch.no_grad()
+    def bake(self, sigma: Any, z_half_extent: float) -> None:
+        """Fill the table from ``sigma(u [P, 3] in [-1, 1]) -> [P]`` (model-space density) over
+        a box whose z runs over [-z_half_extent, z_half_extent] in model space."""
+        x, y, z = self.res
+        yy, xx = torch.meshgrid(torch.linspace(-1.0, 1.0, y), torch.linspace(-1.0, 1.0, x),
+                                indexing="ij")
+        plane = torch.stack([xx.reshape(-1), yy.reshape(-1)], dim=-1)
+        z_nodes = torch.linspace(-1.0, 1.0, z)
+        step = 2.0 * z_half_extent / (z - 1)
+        table = self.table.view(z, y * x, 2)
+        c = torch.zeros(y * x)
+        m = torch.zeros(y * x)
+        previous = None
+        for k in range(z):
+            u = torch.cat([plane, torch.full((y * x, 1), float(z_nodes[k]))], dim=-1)
+            here = sigma(u).float()
+            z_here = float(z_nodes[k]) * z_half_extent
+            if previous is not None:
+                open_ = (c < MAX_INTEGRAL).float()        # past the cap both integrals stop
+                c = c + open_ * 0.5 * (previous[0] + here) * step
+                m = m + open_ * 0.5 * (previous[1] + here * z_here) * step
+            table[k, :, 0] = c
+            table[k, :, 1] = m
+            previous = (here, here * z_here)
+
+    def _read(self, rows_xy: list[tuple[Tensor, Tensor]], z: Tensor) -> Tensor:
+        """Trilinear [P, 2] at the four xy taps ``rows_xy`` (row j * X + i, weight) and z in
+        [-1, 1]."""
+        x, y, n_z = self.res
+        k0, k1, fz = linear_corners(z, n_z)
+        out = None
+        for k, wz in ((k0, 1 - fz), (k1, fz)):
+            base = k * (x * y)
+            for row, w in rows_xy:
+                term = self.table[base + row] * (w * wz)[:, None]
+                out = term if out is None else out + term
+        return out
+
+    def segments(self, o_s: Tensor, d_s: Tensor, n_segments: int, inv_box: tuple[float, ...]
+                 ) -> tuple[Tensor, Tensor]:
+        """Optical depth and density centroid of the ray's segments [n / S, (n + 1) / S] in s.
+
+        Args:
+            o_s, d_s: [R, 3] model-space rays (the point at s is o_s + s d_s).
+            n_segments: S.
+            inv_box: (1 / box_x, 1 / box_y, 1 / box_z), model space to [-1, 1].
+        Returns:
+            (tau [R, S] >= 0, s_c [R, S]: the s of each segment's density centroid, its middle
+            where it holds no density).
+        """
+        r, s_n = o_s.shape[0], int(n_segments)
+        x, y, _ = self.res
+        edges = torch.arange(s_n + 1, dtype=o_s.dtype, device=o_s.device) / s_n
+        s0, s1 = edges[None, :-1], edges[None, 1:]
+        mid = 0.5 * (s0 + s1)
+        ux = torch.clamp((o_s[:, 0:1] + mid * d_s[:, 0:1]) * inv_box[0], -1.0, 1.0).reshape(-1)
+        uy = torch.clamp((o_s[:, 1:2] + mid * d_s[:, 1:2]) * inv_box[1], -1.0, 1.0).reshape(-1)
+        z0 = o_s[:, 2:3] + s0 * d_s[:, 2:3]                                    # [R, S]
+        z1 = o_s[:, 2:3] + s1 * d_s[:, 2:3]
+        (i0, i1, fx), (j0, j1, fy) = linear_corners(ux, x), linear_corners(uy, y)
+        rows_xy = [(j * x + i, wy * wx) for j, wy in ((j0, 1 - fy), (j1, fy))
+                   for i, wx in ((i0, 1 - fx), (i1, fx))]
+        start = self._read(rows_xy, torch.clamp(z0 * inv_box[2], -1.0, 1.0).reshape(-1))
+        end = self._read(rows_xy, torch.clamp(z1 * inv_box[2], -1.0, 1.0).reshape(-1))
+        # C grows with z, so a ray running towards -z reads end - start < 0: the magnitude is
+        # the segment's integral either way, and dM / dC its centroid.
+        diff_c = (end[:, 0] - start[:, 0]).reshape(r, s_n)
+        diff_m = (end[:, 1] - start[:, 1]).reshape(r, s_n)
+        d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
+        tau = torch.abs(diff_c) * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
+        dense = torch.abs(diff_c) > 1e-4
+        centroid = diff_m / torch.where(dense, diff_c, torch.ones_like(diff_c))
+        span = z1 - z0
+        safe_span = torch.where(torch.abs(span) > 1e-9, span, torch.ones_like(span))
+        frac = torch.where(dense, torch.clamp((centroid - z0) / safe_span, 0.0, 1.0),
+                           torch.full_like(diff_c, 0.5))
+        return tau, s0 + frac * (s1 - s0)
+
+
 class TeacherFieldGrid(nn.Module):
     """The teacher's VM density and appearance grids; forward(points [P, 3]) -> [1 + A, P].
 
@@ -204,6 +336,12 @@ class TeacherFieldGrid(nn.Module):
         # 8 reads a point instead of 6 a component, the frame rate of a vm graph).
         volume = vm.get("density_volume")
         self.density = DensityVolume(volume) if volume else VMGrid(res, vm["n_density"], 0.1)
+        # surface features with the density integrated along z (DensityIntegral): baked from
+        # the density tables whenever they change (loaded from a checkpoint or a teacher).
+        self.integral = DensityIntegral(res) if vm.get("density_integral") else None
+        self._integral_baked = False
+        if self.integral is not None:
+            self.register_load_state_dict_post_hook(lambda module, _keys: module.bake_integral())
         self.app = VMGrid(res, vm["n_app"], 0.1)
         self.basis = nn.Linear(sum(int(c) for c in vm["n_app"]), int(vm["app_dim"]), bias=False)
         self.inv_box = tuple(1.0 / float(b) for b in vm["box"])   # Python floats: graph constants
@@ -228,12 +366,23 @@ class TeacherFieldGrid(nn.Module):
             self.head = nn.Sequential(nn.Linear(in_dim, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU(),
                                       nn.Linear(w, 3))
 
+    @torch.no_grad()
+    def bake_integral(self) -> None:
+        """(Re)fill the density integral from the current density tables (no-op without one)."""
+        if self.integral is None:
+            return
+        z_half = 1.0 / self.inv_box[2]
+        raw = self.density if isinstance(self.density, DensityVolume) else \
+            (lambda u: self.density(u, sum_all=True))
+        self.integral.bake(lambda u: F.softplus(raw(u) + self.shift) * self.scale, z_half)
+        self._integral_baked = True
+
     @property
     def n_components(self) -> int:
         """VM components read a point: the appearance's, and the density's unless a lattice
         holds the density."""
-        density = 0 if isinstance(self.density, DensityVolume) else self._density_components
-        return density + self._app_components
+        point_density = isinstance(self.density, VMGrid) and self.integral is None
+        return (self._density_components if point_density else 0) + self._app_components
 
     @property
     def out_channels(self) -> int:
@@ -305,11 +454,11 @@ class TeacherFieldGrid(nn.Module):
         Returns:
             (features [R, F], colour prior logits [R, 3] or None).
         """
-        points = o_s[None] + s_points.t()[:, :, None] * d_s[None]              # [N, R, 3]
         d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))                 # |d_s| [R, 1]
-        n, r = points.shape[0], points.shape[1]
         if self.features == "surface":
-            return self._surface_features(points, o_s, d_s, s_points, d_norm, dirs, background)
+            return self._surface_features(o_s, d_s, s_points, d_norm, dirs, background)
+        points = o_s[None] + s_points.t()[:, :, None] * d_s[None]              # [N, R, 3]
+        n, r = points.shape[0], points.shape[1]
         sigma, app = self.fields(points.reshape(-1, 3))
         sigma = sigma.reshape(n, r).t()                                       # [R, N]
         weights = comp.compositing_weights(sigma, d_norm / n)                 # [R, N]
@@ -319,7 +468,7 @@ class TeacherFieldGrid(nn.Module):
         depth = (weights * s_points).sum(-1, keepdim=True)
         return torch.cat([colour, opacity, depth, torch.log1p(sigma)], dim=-1), None
 
-    def _surface_features(self, points: Tensor, o_s: Tensor, d_s: Tensor, s_points: Tensor,
+    def _surface_features(self, o_s: Tensor, d_s: Tensor, s_points: Tensor,
                           d_norm: Tensor, dirs: Tensor | None, background: Tensor | None
                           ) -> tuple[Tensor, Tensor | None]:
         """``features: surface``: density at the N path points, appearance read only where the
@@ -337,9 +486,21 @@ class TeacherFieldGrid(nn.Module):
         Measured on horns (two held-out views, untrained): k = 1 at N = 64 is 23.7 dB against
         the photographs; k = 4 at N = 128 25.9 dB, the teacher 26.1 (BENCHMARKS.md issue 21).
         """
-        n, r = points.shape[0], points.shape[1]
-        sigma = self.sigma_at(points.reshape(-1, 3)).reshape(n, r).t()        # [R, N]
-        weights = comp.compositing_weights(sigma, d_norm / n)
+        n, r = s_points.shape[1], o_s.shape[0]
+        if self.integral is not None:
+            # N segments of the integrated density instead of N point samples (DensityIntegral):
+            # the bins themselves, so a training jitter of s_points does not change them.
+            if not self._integral_baked:
+                if torch.onnx.is_in_onnx_export():
+                    raise RuntimeError("the density integral must be baked before export")
+                self.bake_integral()
+            tau, s_points = self.integral.segments(o_s, d_s, n, self.inv_box)
+            sigma = tau * (n / d_norm)                       # the segment's mean density
+            weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
+        else:
+            points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
+            sigma = self.sigma_at(points.reshape(-1, 3)).reshape(n, r).t()    # [R, N]
+            weights = comp.compositing_weights(sigma, d_norm / n)
         opacity = weights.sum(-1, keepdim=True)
         s_star = (weights * s_points).sum(-1, keepdim=True) / (opacity + 1e-6)
         geometry = [opacity, s_star, torch.log1p(sigma)]
@@ -387,18 +548,22 @@ class TeacherFieldGrid(nn.Module):
         activation are ignored."""
         n_app = sum(p.shape[-1] for p in self.app.planes)
         volume = 8 if isinstance(self.density, DensityVolume) else 0
-        return 7 * self.n_components + n_app * self.app_dim + volume
+        integral = 32 if self.integral is not None else 0   # 16 taps of [C, M] a segment
+        return 7 * self.n_components + n_app * self.app_dim + volume + integral
 
     def table_bytes(self, bytes_per_value: int = 4) -> int:
-        """Bytes of the density and appearance tables (what the graph carries)."""
-        return bytes_per_value * sum(p.numel() for p in
-                                     list(self.density.parameters()) + list(self.app.parameters()))
+        """Bytes of the density and appearance tables (what the graph carries: the density
+        integral in place of the density tables where there is one)."""
+        density = [self.integral.table] if self.integral is not None else \
+            list(self.density.parameters())
+        return bytes_per_value * sum(p.numel() for p in density + list(self.app.parameters()))
 
 
 def has_vm_density(student: nn.Module) -> bool:
     """Whether ``student`` reads the teacher's density through VM tables (a lattice can be baked)."""
     grid = getattr(student, "grid", None)
-    return isinstance(grid, TeacherFieldGrid) and isinstance(grid.density, VMGrid)
+    return (isinstance(grid, TeacherFieldGrid) and isinstance(grid.density, VMGrid)
+            and grid.integral is None)   # an integral student's graph reads no point density
 
 
 def vm_nodes(grid: VMGrid) -> list[int]:
@@ -455,3 +620,4 @@ def init_from_teacher(grid: TeacherFieldGrid, teacher: Any) -> None:
     grid.basis.weight.copy_(teacher.basis.weight)
     if grid.head is not None:
         grid.head.load_state_dict(teacher.head.state_dict())
+    grid.bake_integral()
