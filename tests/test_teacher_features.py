@@ -5,6 +5,7 @@ refusals, ONNX parity, the checkpoint round trip and the command line."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -26,7 +27,7 @@ from nerdf.train.distill import load_student
 from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.student import Student, StudentConfig
 from nerdf.train.teacher_features import (
-    MAX_INTEGRAL,
+    MAX_SLAB_DEPTH,
     DensityIntegral,
     DensityVolume,
     TeacherFieldGrid,
@@ -398,120 +399,126 @@ class TestDensityVolume:
             vm_config_from_teacher(textured_teacher(ndc_scene()), density_volume=1.5)
 
 
-def _integral_of(sigma, res=(6, 5, 9), z_half=2.0) -> DensityIntegral:
-    """A DensityIntegral baked from ``sigma(u [P, 3]) -> [P]`` over a box of z half-extent 2."""
-    integral = DensityIntegral(list(res))
-    integral.bake(sigma, z_half)
+def _integral_of(sigma, res_xy=(6, 5), segments=4, inv_box_z=1.0, z_nodes=9
+                 ) -> DensityIntegral:
+    """A DensityIntegral baked from ``sigma(u [P, 3]) -> [P]``."""
+    integral = DensityIntegral(list(res_xy), segments)
+    integral.bake(sigma, inv_box_z, z_nodes)
     return integral
 
 
-def _z_rays(n: int, sign: float = 1.0, z_half: float = 2.0):
-    """n rays along +z (or -z) through the box, s in [0, 1] spanning z in [-z_half, z_half]."""
-    xy = 2 * torch.rand(n, 2, generator=torch.Generator().manual_seed(5)) - 1
-    o = torch.cat([xy, torch.full((n, 1), -sign * z_half)], -1)
-    d = torch.tensor([[0.0, 0.0, 2 * sign * z_half]]).expand(n, -1)
+def _ndc_rays(n: int, drift: float = 0.0):
+    """n NDC rays (o_z = -1, d_z = 2, as runtime.cameras.ndc_rays writes them), drifting by
+    ``drift`` in x over the ray."""
+    xy = 1.6 * torch.rand(n, 2, generator=torch.Generator().manual_seed(5)) - 0.8
+    o = torch.cat([xy, torch.full((n, 1), -1.0)], -1)
+    d = torch.tensor([[drift, 0.0, 2.0]]).expand(n, -1)
     return o, d
 
 
+BOX = (1.0, 1.0, 1.0)     # inv_box: the model box is [-1, 1]^3
+
+
 class TestDensityIntegral:
-    """The density integrated along z (--vm-density integral): segments of a ray read as
-    differences of one cumulative table."""
+    """The density integrated over slabs of NDC depth (--vm-density integral): a ray's
+    segments read from two tables."""
 
-    BOX = (1.0, 1.0, 0.5)     # inv_box of a box with half extents 1, 1, 2
-
-    def test_linear_density_integrates_exactly_along_z(self):
-        # sigma = 2.5 + x + z / 2 (z in model units, [-2, 2]): trapezoids are exact for a
-        # linear density, and for a ray along z the S segments telescope to the ray's integral.
-        integral = _integral_of(lambda u: 2.5 + u[:, 0] + u[:, 2])
-        o, d = _z_rays(7)
+    def test_linear_density_integrates_exactly(self):
+        # sigma = 2.5 + x + z: trapezoids are exact for a linear density, whatever the number
+        # of slabs; a ray along z carries int (2.5 + x + z) dz over [-1, 1] = 2 (2.5 + x), and
+        # |d| / |d_z| = 1.
+        sigma = lambda u: 2.5 + u[:, 0] + u[:, 2]                     # noqa: E731
+        o, d = _ndc_rays(7)
         for s_n in (1, 3, 8):
-            tau, s_c = integral.segments(o, d, s_n, self.BOX)
+            tau, s_c = _integral_of(sigma, segments=s_n).segments(o, d, BOX)
             assert tau.shape == s_c.shape == (7, s_n)
-            # along the whole ray (length 4): int (2.5 + x + z / 2) dz over [-2, 2] = 4 (2.5 + x)
-            torch.testing.assert_close(tau.sum(-1), 4 * (2.5 + o[:, 0]), atol=1e-4, rtol=1e-4)
+            torch.testing.assert_close(tau.sum(-1), 2 * (2.5 + o[:, 0]), atol=1e-4, rtol=1e-4)
         # The centroid of a rising density sits past each segment's middle, inside it.
-        tau, s_c = integral.segments(o, d, 4, self.BOX)
+        tau, s_c = _integral_of(sigma, segments=4).segments(o, d, BOX)
         middle = (torch.arange(4) + 0.5) / 4
         assert bool(((s_c > middle) & (s_c < middle + 0.125)).all())
 
     def test_thin_surface_between_samples_is_not_missed(self):
-        # All density in a tent about one z node (s = 1/8 on these rays), inside the first of
-        # 2 segments and away from both centres (s = 1/4, 3/4): point samples at the centres
-        # see nothing, the integral sees the tent's whole area, and its centroid is the node.
-        z_nodes = torch.linspace(-1, 1, 9)
-        thin = lambda u: 50.0 * (torch.abs(u[:, 2] - z_nodes[1]) < 1e-4).float()   # noqa: E731
-        integral = _integral_of(thin)
-        o, d = _z_rays(5)
-        tau, s_c = integral.segments(o, d, 2, self.BOX)
-        step = 4.0 / 8                                   # model-space z between nodes
-        torch.testing.assert_close(tau[:, 0], torch.full((5,), 50.0 * step), atol=1e-4,
-                                   rtol=1e-4)
-        assert float(tau[:, 1].abs().max()) < 1e-5
-        torch.testing.assert_close(s_c[:, 0], torch.full((5,), 0.125), atol=1e-4, rtol=1e-4)
-        centres = torch.tensor([0.25, 0.75])
+        # A density peaked at z = -0.5 (s = 1/4 on NDC rays), between the centres of the
+        # segments of 2 slabs (s = 1/4 is a centre, so 4 slabs: centres 1/8, 3/8, ...), narrow
+        # against the slab: point samples at the centres see almost nothing, the integral sees
+        # its whole area, and its centroid is the peak.
+        peak = lambda u: 400.0 * torch.exp(-((u[:, 2] + 0.5) / 0.01) ** 2)   # noqa: E731
+        area = 400.0 * 0.01 * math.sqrt(math.pi)
+        integral = _integral_of(peak, segments=4, z_nodes=201)
+        o, d = _ndc_rays(5)
+        tau, s_c = integral.segments(o, d, BOX)
+        # the peak sits on the edge between slabs 0 and 1 (z = -0.5): half in each
+        torch.testing.assert_close(tau[:, :2].sum(-1), torch.full((5,), area), rtol=1e-2,
+                                   atol=1e-3)
+        assert float(tau[:, 2:].max()) < 1e-6
+        assert float((s_c[:, 0] - 0.25).abs().max()) < 0.01
+        centres = (torch.arange(4) + 0.5) / 4
         points = o[:, None] + centres[None, :, None] * d[:, None]
-        assert float(thin(points.reshape(-1, 3) * torch.tensor(self.BOX)).max()) == 0.0
+        assert float(peak(points.reshape(-1, 3)).max()) < 1e-3 * area
 
-    def test_either_direction_along_z_reads_the_same(self):
-        integral = _integral_of(lambda u: torch.exp(-4 * (u[:, 2] - 0.2) ** 2) * (1 + u[:, 1]))
-        up, down = _z_rays(6, 1.0), _z_rays(6, -1.0)
-        tau_up, s_up = integral.segments(*up, 4, self.BOX)
-        tau_down, s_down = integral.segments(*down, 4, self.BOX)
-        torch.testing.assert_close(tau_down, tau_up.flip(-1), atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(s_down, 1 - s_up.flip(-1), atol=1e-5, rtol=1e-5)
-
-    def test_opaque_matter_holds_the_integral(self):
-        integral = _integral_of(lambda u: torch.full_like(u[:, 0], 1000.0))
-        c = integral.table[:, 0]
-        assert float(c.max()) <= MAX_INTEGRAL + 1000.0 * 0.5 + 1e-3
-        assert torch.isfinite(integral.table).all()
-        o, d = _z_rays(3)
-        tau, _ = integral.segments(o, d, 8, self.BOX)
-        weights = torch.exp(-torch.cumsum(tau, -1))
-        assert float(weights[:, -1].max()) < 1e-12     # nothing passes: opaque, and finite
-
-    def test_slanted_ray_is_close_to_point_sampling(self):
-        # A smooth density, a ray crossing x as it goes: the staircase of z-parallel pieces
-        # agrees with a fine Riemann sum along the true ray.
+    def test_slanted_ray_is_close_to_a_fine_sum_along_it(self):
+        # A smooth density and rays drifting in x: the staircase of z-parallel pieces agrees
+        # with a fine Riemann sum along the true ray.
         sigma = lambda u: 1 + torch.sin(3 * u[:, 0]) * torch.cos(2 * u[:, 2])  # noqa: E731
-        integral = _integral_of(sigma, res=(41, 5, 41))
-        o = torch.tensor([[-0.6, 0.1, -2.0]])
-        d = torch.tensor([[1.0, 0.0, 4.0]])
-        tau, _ = integral.segments(o, d, 16, self.BOX)
+        integral = _integral_of(sigma, res_xy=(41, 5), segments=16, z_nodes=41)
+        o, d = _ndc_rays(4, drift=0.3)
+        tau, _ = integral.segments(o, d, BOX)
         s = (torch.arange(4000) + 0.5) / 4000
-        pts = (o + s[:, None] * d) * torch.tensor(self.BOX)
-        exact = float(sigma(pts).mean() * d.norm())
-        assert abs(float(tau.sum()) - exact) < 0.01 * exact
+        pts = o[:, None] + s[None, :, None] * d[:, None]
+        exact = sigma(pts.reshape(-1, 3)).reshape(4, -1).mean(-1) * d.norm(dim=-1)
+        assert float(((tau.sum(-1) - exact).abs() / exact).max()) < 0.01
+
+    def test_opaque_matter_is_held_and_finite(self):
+        integral = _integral_of(lambda u: torch.full_like(u[:, 0], 1e6))
+        assert float(integral.d_table.max()) <= MAX_SLAB_DEPTH * (1 + 1e-6)
+        assert torch.isfinite(integral.d_table).all() and torch.isfinite(integral.m_table).all()
+        o, d = _ndc_rays(3)
+        tau, s_c = integral.segments(o, d, BOX)
+        assert float(torch.exp(-tau.sum(-1)).max()) < 1e-12     # nothing passes
+        torch.testing.assert_close(s_c, ((torch.arange(4) + 0.5) / 4).expand(3, -1))
+
+    def test_empty_space_reads_the_segment_middles(self):
+        tau, s_c = _integral_of(lambda u: torch.zeros_like(u[:, 0])).segments(*_ndc_rays(2),
+                                                                               BOX)
+        assert float(tau.abs().max()) == 0.0
+        torch.testing.assert_close(s_c, ((torch.arange(4) + 0.5) / 4).expand(2, -1))
 
     def test_student_exports_with_parity_and_reloads(self, tmp_path):
         scene = ndc_scene()
         teacher = textured_teacher(scene)
         torch.manual_seed(0)
         vm = vm_config_from_teacher(teacher, features="surface", surface_points=2,
-                                    density_integral=True)
+                                    density_integral=TINY["n_points"])
         student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
                                            "vm": vm}), scene).eval()
         init_from_teacher(student.grid, teacher)
-        assert student.grid.integral.table.abs().max() > 0
+        assert student.grid.integral.d_table.abs().max() > 0
         report = ox.export_student(student, tmp_path / "i.onnx", bench=False)
         assert report["parity_max_abs"] <= PARITY_TOL
         assert report["density_lattice"] is False        # no point density to bake
         path = write_checkpoint(tmp_path / "i.pt", student)
         saved = torch.load(path, weights_only=True)["state_dict"]
         assert saved and not any("integral" in k for k in saved)   # rebuilt, not stored
-        again, _ = load_student(path)                     # rebuilt from the density tables
-        torch.testing.assert_close(again.grid.integral.table, student.grid.integral.table)
+        again, _ = load_student(path)
+        torch.testing.assert_close(again.grid.integral.d_table, student.grid.integral.d_table)
+        torch.testing.assert_close(again.grid.integral.m_table, student.grid.integral.m_table)
         o, d = parity_rays(scene, 64, seed=2)
         with torch.no_grad():
             a = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
             b = again(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
         torch.testing.assert_close(a, b)
 
+    def test_segments_must_match_the_path_points(self):
+        vm = vm_config_from_teacher(textured_teacher(ndc_scene()), density_integral=5)
+        with pytest.raises(ValueError, match="density_integral"):
+            StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction", "vm": vm})
+
     @pytest.mark.parametrize("kwargs", [{"features": "points"}, {"features": "composited"},
                                         {"density_volume": 1.0}])
     def test_integral_needs_surface_features_without_a_lattice(self, kwargs):
         with pytest.raises(ValueError, match="integral"):
-            vm_config_from_teacher(textured_teacher(ndc_scene()), density_integral=True,
+            vm_config_from_teacher(textured_teacher(ndc_scene()), density_integral=8,
                                    **{"features": "surface", **kwargs})
 
     def test_integral_needs_a_forward_facing_capture(self):
@@ -519,10 +526,10 @@ class TestDensityIntegral:
         from nerdf.train.teacher_features import vm_config_for_capture
         teacher = textured_teacher(bounded_scene())
         with pytest.raises(ValueError, match="forward-facing"):
-            vm_config_for_capture(teacher, "bounded", 64, 48, density_integral=True)
+            vm_config_for_capture(teacher, "bounded", 64, 48, density_integral=8)
 
-    @pytest.mark.parametrize("value", ["yes", 1])
-    def test_bad_flag_refused(self, value):
+    @pytest.mark.parametrize("value", ["yes", True, 0, 2.5])
+    def test_bad_value_refused(self, value):
         vm = vm_config_from_teacher(textured_teacher(ndc_scene()))
         with pytest.raises(ValueError, match="density_integral"):
             check_vm_config({**vm, "density_integral": value})
@@ -617,6 +624,30 @@ class TestCommandLine:
         from nerdf.export.cli import main as export_main
         assert export_main([str(tmp_path / "s.pt"), "-o", str(tmp_path / "s.onnx")]) == 0
         assert (tmp_path / "s.onnx").exists()
+
+    def test_integrated_density_trains_and_exports(self, tmp_path, tiny_forward, scene_cache,
+                                                   capsys):
+        code, _ = _student_on_tiny_forward(
+            tmp_path, tiny_forward, scene_cache, "--vm-density", "integral", "--points", "12",
+            "--depth", "2", "--width", "32", "--K", "4", "--samples", "16", "--steps", "2",
+            "--batch", "64", "--quiet", "--eval-every", "0")
+        assert code == 0, capsys.readouterr().err
+        student, _ = load_student(tmp_path / "s.pt")
+        assert student.config.vm["density_integral"] == 12 == student.config.n_points
+        assert student.grid.integral is not None and student.grid.integral.d_table.max() > 0
+        from nerdf.export.cli import main as export_main
+        assert export_main([str(tmp_path / "s.pt"), "-o", str(tmp_path / "s.onnx"),
+                            "--no-bench"]) == 0
+        meta = NerdfModel.open(tmp_path / "s.onnx").metadata
+        assert meta["model"]["vm"]["density_integral"] == 12
+
+    def test_integrated_density_needs_the_vm_grid(self, tmp_path, capsys):
+        code = train_main(["student", "--scene", "builtin:forward", "--grid", "planes",
+                           "--vm-density", "integral", "--steps", "1",
+                           "-o", str(tmp_path / "p.pt")])
+        err = capsys.readouterr().err
+        assert code == 2 and "--vm-density" in err and "Traceback" not in err
+        assert not (tmp_path / "p.pt").exists()
 
     def test_bad_vm_scale_refused(self, tmp_path, tiny_forward, scene_cache, capsys):
         for bad in ("big", "0", "2"):

@@ -418,10 +418,16 @@ def _student_config(args, teacher, dataset):
         vm = vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height,
                                    _vm_scale(args.vm_scale), args.vm_features,
                                    DEFAULT_SURFACE_POINTS if args.vm_surface_points is None
-                                   else args.vm_surface_points, args.vm_density_volume,
-                                   args.vm_density == "integral")
+                                   else args.vm_surface_points, args.vm_density_volume)
     if args.n_points is None:
         args.n_points = defaults["n_points"]
+    if args.vm_density == "integral" and vm is None:
+        raise ValueError("--vm-density integral reads the teacher's tables: it needs --grid vm "
+                         "(or auto with a grid teacher)")
+    if vm is not None and args.vm_density == "integral":   # one segment a path point
+        vm = vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height,
+                                   _vm_scale(args.vm_scale), args.vm_features,
+                                   vm["surface_points"], args.vm_density_volume, args.n_points)
     if args.encoding is None:
         args.encoding = defaults["encoding"]
     return StudentConfig(head=args.head, depth=args.depth, width=args.width,

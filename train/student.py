@@ -101,6 +101,10 @@ class StudentConfig:
                 raise ValueError(f"student {key} must be >= {low}, got {getattr(self, key)}")
         if self.grid == "vm":
             check_vm_config(self.vm)
+            segments = self.vm.get("density_integral")
+            if segments is not None and segments != self.n_points:
+                raise ValueError(f"student vm density_integral has {segments} segments but the "
+                                 f"student reads {self.n_points} path points (n_points)")
         if not self.grid_lr_scale >= 0:
             raise ValueError(f"student grid_lr_scale must be >= 0 (0: a frozen grid), got "
                              f"{self.grid_lr_scale}")

@@ -19,6 +19,7 @@ grid_teacher.VMGrid._forward_channels_first), and the tables travel in the graph
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 import torch
@@ -60,7 +61,7 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
                            features: str = DEFAULT_VM_FEATURES,
                            surface_points: int = DEFAULT_SURFACE_POINTS,
                            density_volume: float | None = None,
-                           density_integral: bool = False) -> dict[str, Any]:
+                           density_integral: int | None = None) -> dict[str, Any]:
     """The vm grid config that copies ``teacher`` (a GridTeacher) at res_scale x its resolution
     (``resolved_scale`` gives the fraction a capture's images need).
 
@@ -80,9 +81,14 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
         raise ValueError(f"--vm-density-volume must be in (0, 1] or off, got {density_volume}")
     if int(surface_points) < 1:
         raise ValueError(f"--vm-surface-points must be >= 1, got {surface_points}")
-    if density_integral and (features != "surface" or density_volume is not None):
-        raise ValueError("--vm-density integral reads segments of the density integrated along "
-                         "z: it needs --vm-features surface and no --vm-density-volume")
+    if density_integral is not None:
+        if features != "surface" or density_volume is not None:
+            raise ValueError("--vm-density integral reads segments of the density integrated "
+                             "along z: it needs --vm-features surface and no "
+                             "--vm-density-volume")
+        if isinstance(density_integral, bool) or int(density_integral) < 1:
+            raise ValueError(f"--vm-density integral needs >= 1 segments (--points), got "
+                             f"{density_integral!r}")
     res = [max(2, int(round(r * res_scale))) for r in cfg["res"]]
     if features == "surface" and cfg.get("head") != "mlp":
         raise ValueError("--vm-features surface colours the surface with the teacher's colour "
@@ -91,7 +97,7 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
             "feat_pe": int(cfg["feat_pe"])} if features == "surface" else None
     return {"res": res, "features": features, "colour_head": head,
             "surface_points": int(surface_points),
-            "density_integral": bool(density_integral),
+            "density_integral": None if density_integral is None else int(density_integral),
             "density_volume": None if density_volume is None else
             [max(2, int(round(r * float(density_volume)))) for r in cfg["res"]],
             "n_density": [int(c) for c in cfg["n_density"]],
@@ -105,11 +111,12 @@ def vm_config_for_capture(teacher: Any, scene_kind: str, width: int, height: int
                           features: str = DEFAULT_VM_FEATURES,
                           surface_points: int = DEFAULT_SURFACE_POINTS,
                           density_volume: float | None = None,
-                          density_integral: bool = False) -> dict[str, Any]:
+                          density_integral: int | None = None) -> dict[str, Any]:
     """``vm_config_from_teacher`` at ``res_scale``, or for "auto" at the fraction of the
     teacher's resolution that the capture's images (width x height) resolve. The integrated
-    density (``density_integral``) needs a forward-facing capture (NDC: rays run along z)."""
-    if density_integral and scene_kind != "ndc":
+    density (``density_integral``: its number of segments, the student's path points) needs a
+    forward-facing capture (NDC: every ray crosses the same slabs of z)."""
+    if density_integral is not None and scene_kind != "ndc":
         raise ValueError("--vm-density integral integrates along z, the direction forward-facing "
                          f"(NDC) rays run; this capture's scene is {scene_kind!r}")
     if res_scale == "auto":
@@ -142,10 +149,12 @@ def check_vm_config(vm: Any) -> None:
     points = vm.get("surface_points", 1)
     if isinstance(points, bool) or not isinstance(points, int) or points < 1:
         raise ValueError(f"student vm surface_points must be an integer >= 1, got {points!r}")
-    integral = vm.get("density_integral", False)
-    if not isinstance(integral, bool):
-        raise ValueError(f"student vm density_integral must be true or false, got {integral!r}")
-    if integral and (vm.get("features") != "surface" or volume is not None):
+    integral = vm.get("density_integral")
+    if integral is not None and (isinstance(integral, bool) or not isinstance(integral, int)
+                                 or integral < 1):
+        raise ValueError(f"student vm density_integral must be a number of segments >= 1 or "
+                         f"absent, got {integral!r}")
+    if integral is not None and (vm.get("features") != "surface" or volume is not None):
         raise ValueError("student vm density_integral needs features 'surface' and no "
                          "density_volume")
     if vm.get("features", "points") not in VM_FEATURES:
@@ -204,120 +213,115 @@ class DensityVolume(nn.Module):
             self.values[start:start + part.shape[0], 0] = density(part, sum_all=True)
 
 
-# Optical depth integrated further than this along z is held there: light past it is below
-# exp(-30) of what entered, and a bounded table keeps its differences fine in fp16 too.
-MAX_INTEGRAL = 30.0
+# A slab's optical depth is held at this: light past it is below exp(-30) of what entered (the
+# ray is opaque there either way), and bounded values stay exact enough in fp16 tables.
+MAX_SLAB_DEPTH = 30.0
 
 
 class DensityIntegral(nn.Module):
-    """The teacher's density integrated along the box's z axis, on the density tables' nodes:
+    """The teacher's density integrated over S slabs of NDC depth, on the density tables' (x, y)
+    nodes; ``segments`` reads a ray's S segments from it.
 
-        C(x, y, z) = int_{z_min}^{z} sigma(x, y, z') dz'           (optical depth per unit ray
-        M(x, y, z) = int_{z_min}^{z} sigma(x, y, z') z' dz'         length along z, model space)
+    In NDC every ray is o + s d with o_z = -1 and d_z = 2 (``runtime.cameras.ndc_rays``), so the
+    ray's segment [n / S, (n + 1) / S] of s is the same slab z in [z_n, z_n+1] for every ray,
+    z_n = -1 + 2 n / S (model space). Per slab and (x, y) node the tables hold
 
-    trapezoids between nodes, both held once C passes MAX_INTEGRAL; ``segments`` reads them.
+        D_n(x, y) = int_{z_n}^{z_n+1} sigma(x, y, z) dz,     M_n(x, y) = int sigma z dz
 
-    Why: in NDC a forward-facing ray runs along z (exactly for the reference camera, nearly for
-    the others). A segment [s_0, s_1] of the ray then carries the optical depth
-
-        tau = (C(x_m, y_m, z_1) - C(x_m, y_m, z_0)) |d| / |d_z|,   (x_m, y_m) its midpoint's,
-
-    exact for a ray along z and a staircase of short z-parallel pieces for a slanted one; a
-    thin surface inside the segment is counted however thin it is. S segments therefore see
-    what S point samples miss between them (on horns 128 samples were needed), at 16 taps of
-    one [C, M] table each. z_c = (M_1 - M_0) / (C_1 - C_0) is where the density sits inside the
-    segment: the appearance is read there.
+    (trapezoids at twice the density tables' z rate; D_n held at MAX_SLAB_DEPTH, M_n with it).
+    A segment then carries the optical depth tau_n = D_n(x_m, y_m) |d| / |d_z| at its midpoint's
+    (x_m, y_m): exact for a ray along z, a staircase of z-parallel pieces for a slanted one (on
+    horns a ray drifts under a texel a segment at S = 32). However thin a surface inside the
+    slab, it is counted: S segments see what S point samples miss between them (horns needed 128
+    samples). M_n / D_n is the depth at which the slab's density sits: the appearance is read
+    there. Each segment is 4 bilinear taps of two 1-D tables, where a point sample is 8 taps.
 
     Args:
-        res: [X, Y, Z] nodes per axis (>= 2 each); ``bake`` fills the table. The table is a
-            buffer kept out of checkpoints (it is rebuilt from the density tables, which are).
+        res_xy: [X, Y] nodes (>= 2 each), the density tables' own; n_segments: S (>= 1).
+            ``bake`` fills the tables, buffers kept out of checkpoints (rebuilt from the density
+            tables, which are in them).
     """
 
-    def __init__(self, res: list[int]) -> None:
+    def __init__(self, res_xy: list[int], n_segments: int) -> None:
         super().__init__()
-        self.res = [int(r) for r in res]
-        x, y, z = self.res
-        # rows (k * Y + j) * X + i, as DensityVolume: neighbouring rays read neighbouring rows.
-        self.register_buffer("table", torch.zeros(z * y * x, 2), persistent=False)
+        self.res_xy = [int(r) for r in res_xy]
+        self.n_segments = int(n_segments)
+        x, y = self.res_xy
+        # Rows (n * Y + j) * X + i: the rays of a frame read neighbouring rows of each slab.
+        # Two 1-D tables rather than one [V, 2]: onnxruntime weights a [P] gather by a [P]
+        # weight much faster than it broadcasts [P, 2] * [P, 1].
+        self.register_buffer("d_table", torch.zeros(self.n_segments * y * x), persistent=False)
+        self.register_buffer("m_table", torch.zeros(self.n_segments * y * x), persistent=False)
+
+    def slab_edges(self) -> Tensor:
+        """z_n, n = 0..S: the slabs' edges in model space (NDC z)."""
+        return -1.0 + 2.0 * torch.arange(self.n_segments + 1, dtype=torch.float64) / \
+            self.n_segments
 
     @torch.no_grad()
-    def bake(self, sigma: Any, z_half_extent: float) -> None:
-        """Fill the table from ``sigma(u [P, 3] in [-1, 1]) -> [P]`` (model-space density) over
-        a box whose z runs over [-z_half_extent, z_half_extent] in model space."""
-        x, y, z = self.res
+    def bake(self, sigma: Any, inv_box_z: float, z_nodes: int) -> None:
+        """Fill the tables from ``sigma(u [P, 3] in [-1, 1]) -> [P]`` (density per model-space
+        unit length; u = model * inv_box, clamped to the box as every lookup is), integrating
+        each slab at twice the rate of ``z_nodes`` nodes over the box's z."""
+        x, y = self.res_xy
         yy, xx = torch.meshgrid(torch.linspace(-1.0, 1.0, y), torch.linspace(-1.0, 1.0, x),
                                 indexing="ij")
         plane = torch.stack([xx.reshape(-1), yy.reshape(-1)], dim=-1)
-        z_nodes = torch.linspace(-1.0, 1.0, z)
-        step = 2.0 * z_half_extent / (z - 1)
-        table = self.table.view(z, y * x, 2)
-        c = torch.zeros(y * x)
-        m = torch.zeros(y * x)
-        previous = None
-        for k in range(z):
-            u = torch.cat([plane, torch.full((y * x, 1), float(z_nodes[k]))], dim=-1)
-            here = sigma(u).float()
-            z_here = float(z_nodes[k]) * z_half_extent
-            if previous is not None:
-                open_ = (c < MAX_INTEGRAL).float()        # past the cap both integrals stop
-                c = c + open_ * 0.5 * (previous[0] + here) * step
-                m = m + open_ * 0.5 * (previous[1] + here * z_here) * step
-            table[k, :, 0] = c
-            table[k, :, 1] = m
-            previous = (here, here * z_here)
+        edges = self.slab_edges()
+        slab_nodes = (z_nodes - 1) * inv_box_z * float(edges[1] - edges[0]) / 2.0
+        steps = max(2, 2 * math.ceil(slab_nodes))
+        d_rows = self.d_table.view(self.n_segments, y * x)
+        m_rows = self.m_table.view(self.n_segments, y * x)
+        for n in range(self.n_segments):
+            zs = torch.linspace(float(edges[n]), float(edges[n + 1]), steps + 1)
+            h = float(zs[1] - zs[0])
+            d = torch.zeros(y * x)
+            m = torch.zeros(y * x)
+            for q, z in enumerate(zs.tolist()):
+                u_z = min(1.0, max(-1.0, z * inv_box_z))
+                here = sigma(torch.cat([plane, torch.full((y * x, 1), u_z)], dim=-1)).float()
+                w = 0.5 * h if q in (0, steps) else h       # the trapezoid rule
+                d += w * here
+                m += w * here * z
+            hold = torch.clamp(MAX_SLAB_DEPTH / torch.clamp(d, min=1e-12), max=1.0)
+            d_rows[n] = d * hold
+            m_rows[n] = m * hold
 
-    def _read(self, rows_xy: list[tuple[Tensor, Tensor]], z: Tensor) -> Tensor:
-        """Trilinear [P, 2] at the four xy taps ``rows_xy`` (row j * X + i, weight) and z in
-        [-1, 1]."""
-        x, y, n_z = self.res
-        k0, k1, fz = linear_corners(z, n_z)
-        out = None
-        for k, wz in ((k0, 1 - fz), (k1, fz)):
-            base = k * (x * y)
-            for row, w in rows_xy:
-                term = self.table[base + row] * (w * wz)[:, None]
-                out = term if out is None else out + term
-        return out
-
-    def segments(self, o_s: Tensor, d_s: Tensor, n_segments: int, inv_box: tuple[float, ...]
+    def segments(self, o_s: Tensor, d_s: Tensor, inv_box: tuple[float, ...]
                  ) -> tuple[Tensor, Tensor]:
-        """Optical depth and density centroid of the ray's segments [n / S, (n + 1) / S] in s.
+        """Optical depth and density centroid of NDC rays' S segments.
 
         Args:
-            o_s, d_s: [R, 3] model-space rays (the point at s is o_s + s d_s).
-            n_segments: S.
+            o_s, d_s: [R, 3] model-space (NDC) rays, o_z = -1 and d_z = 2.
             inv_box: (1 / box_x, 1 / box_y, 1 / box_z), model space to [-1, 1].
         Returns:
             (tau [R, S] >= 0, s_c [R, S]: the s of each segment's density centroid, its middle
             where it holds no density).
         """
-        r, s_n = o_s.shape[0], int(n_segments)
-        x, y, _ = self.res
-        edges = torch.arange(s_n + 1, dtype=o_s.dtype, device=o_s.device) / s_n
-        s0, s1 = edges[None, :-1], edges[None, 1:]
-        mid = 0.5 * (s0 + s1)
+        r, s_n = o_s.shape[0], self.n_segments
+        x, y = self.res_xy
+        steps = torch.arange(s_n, dtype=o_s.dtype, device=o_s.device)
+        mid = ((steps + 0.5) / s_n)[None]                                    # [1, S]
         ux = torch.clamp((o_s[:, 0:1] + mid * d_s[:, 0:1]) * inv_box[0], -1.0, 1.0).reshape(-1)
         uy = torch.clamp((o_s[:, 1:2] + mid * d_s[:, 1:2]) * inv_box[1], -1.0, 1.0).reshape(-1)
-        z0 = o_s[:, 2:3] + s0 * d_s[:, 2:3]                                    # [R, S]
-        z1 = o_s[:, 2:3] + s1 * d_s[:, 2:3]
         (i0, i1, fx), (j0, j1, fy) = linear_corners(ux, x), linear_corners(uy, y)
-        rows_xy = [(j * x + i, wy * wx) for j, wy in ((j0, 1 - fy), (j1, fy))
-                   for i, wx in ((i0, 1 - fx), (i1, fx))]
-        start = self._read(rows_xy, torch.clamp(z0 * inv_box[2], -1.0, 1.0).reshape(-1))
-        end = self._read(rows_xy, torch.clamp(z1 * inv_box[2], -1.0, 1.0).reshape(-1))
-        # C grows with z, so a ray running towards -z reads end - start < 0: the magnitude is
-        # the segment's integral either way, and dM / dC its centroid.
-        diff_c = (end[:, 0] - start[:, 0]).reshape(r, s_n)
-        diff_m = (end[:, 1] - start[:, 1]).reshape(r, s_n)
+        slab = (steps.long() * (x * y))[None].expand(r, -1).reshape(-1)         # [R S]
+        depth = centre = None
+        for j, wy in ((j0, 1 - fy), (j1, fy)):
+            for i, wx in ((i0, 1 - fx), (i1, fx)):
+                index, weight = slab + j * x + i, wy * wx
+                d_term, m_term = self.d_table[index] * weight, self.m_table[index] * weight
+                depth = d_term if depth is None else depth + d_term
+                centre = m_term if centre is None else centre + m_term
+        depth, centre = depth.reshape(r, s_n), centre.reshape(r, s_n)
         d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
-        tau = torch.abs(diff_c) * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
-        dense = torch.abs(diff_c) > 1e-4
-        centroid = diff_m / torch.where(dense, diff_c, torch.ones_like(diff_c))
-        span = z1 - z0
-        safe_span = torch.where(torch.abs(span) > 1e-9, span, torch.ones_like(span))
-        frac = torch.where(dense, torch.clamp((centroid - z0) / safe_span, 0.0, 1.0),
-                           torch.full_like(diff_c, 0.5))
-        return tau, s0 + frac * (s1 - s0)
+        tau = depth * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
+        z0 = -1.0 + 2.0 * steps[None] / s_n                                   # [1, S]
+        dense = depth > 1e-6
+        z_c = centre / torch.where(dense, depth, torch.ones_like(depth))
+        frac = torch.where(dense, torch.clamp((z_c - z0) * (s_n / 2.0), 0.0, 1.0),
+                           torch.full_like(depth, 0.5))
+        return tau, (steps[None] + frac) / s_n
 
 
 class TeacherFieldGrid(nn.Module):
@@ -338,7 +342,8 @@ class TeacherFieldGrid(nn.Module):
         self.density = DensityVolume(volume) if volume else VMGrid(res, vm["n_density"], 0.1)
         # surface features with the density integrated along z (DensityIntegral): baked from
         # the density tables whenever they change (loaded from a checkpoint or a teacher).
-        self.integral = DensityIntegral(res) if vm.get("density_integral") else None
+        self.integral = DensityIntegral(res[:2], int(vm["density_integral"])) \
+            if vm.get("density_integral") else None
         self._integral_baked = False
         if self.integral is not None:
             self.register_load_state_dict_post_hook(lambda module, _keys: module.bake_integral())
@@ -371,10 +376,12 @@ class TeacherFieldGrid(nn.Module):
         """(Re)fill the density integral from the current density tables (no-op without one)."""
         if self.integral is None:
             return
-        z_half = 1.0 / self.inv_box[2]
         raw = self.density if isinstance(self.density, DensityVolume) else \
             (lambda u: self.density(u, sum_all=True))
-        self.integral.bake(lambda u: F.softplus(raw(u) + self.shift) * self.scale, z_half)
+        z_nodes = self.density.res[2] if isinstance(self.density, DensityVolume) else \
+            vm_nodes(self.density)[2]
+        self.integral.bake(lambda u: F.softplus(raw(u) + self.shift) * self.scale,
+                           self.inv_box[2], z_nodes)
         self._integral_baked = True
 
     @property
@@ -494,7 +501,10 @@ class TeacherFieldGrid(nn.Module):
                 if torch.onnx.is_in_onnx_export():
                     raise RuntimeError("the density integral must be baked before export")
                 self.bake_integral()
-            tau, s_points = self.integral.segments(o_s, d_s, n, self.inv_box)
+            if n != self.integral.n_segments:
+                raise ValueError(f"the density integral has {self.integral.n_segments} "
+                                 f"segments, the student reads {n} path points")
+            tau, s_points = self.integral.segments(o_s, d_s, self.inv_box)
             sigma = tau * (n / d_norm)                       # the segment's mean density
             weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
         else:
@@ -548,13 +558,14 @@ class TeacherFieldGrid(nn.Module):
         activation are ignored."""
         n_app = sum(p.shape[-1] for p in self.app.planes)
         volume = 8 if isinstance(self.density, DensityVolume) else 0
-        integral = 32 if self.integral is not None else 0   # 16 taps of [C, M] a segment
+        integral = 8 if self.integral is not None else 0    # 4 taps of D and M a segment
         return 7 * self.n_components + n_app * self.app_dim + volume + integral
 
     def table_bytes(self, bytes_per_value: int = 4) -> int:
         """Bytes of the density and appearance tables (what the graph carries: the density
         integral in place of the density tables where there is one)."""
-        density = [self.integral.table] if self.integral is not None else \
+        density = [self.integral.d_table, self.integral.m_table] if self.integral is not None \
+            else \
             list(self.density.parameters())
         return bytes_per_value * sum(p.numel() for p in density + list(self.app.parameters()))
 
