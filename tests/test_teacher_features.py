@@ -424,19 +424,45 @@ class TestDensityIntegral:
     segments read from two tables."""
 
     def test_linear_density_integrates_exactly(self):
-        # sigma = 2.5 + x + z: trapezoids are exact for a linear density, whatever the number
-        # of slabs; a ray along z carries int (2.5 + x + z) dz over [-1, 1] = 2 (2.5 + x), and
-        # |d| / |d_z| = 1.
-        sigma = lambda u: 2.5 + u[:, 0] + u[:, 2]                     # noqa: E731
+        # sigma = 2.5 + z: trapezoids are exact for a linear density, whatever the number of
+        # slabs; a ray along z carries int (2.5 + z) dz over [-1, 1] = 5 (|d| / |d_z| = 1).
+        sigma = lambda u: 2.5 + u[:, 2]                               # noqa: E731
         o, d = _ndc_rays(7)
         for s_n in (1, 3, 8):
             tau, s_c = _integral_of(sigma, segments=s_n).segments(o, d, BOX)
             assert tau.shape == s_c.shape == (7, s_n)
-            torch.testing.assert_close(tau.sum(-1), 2 * (2.5 + o[:, 0]), atol=1e-4, rtol=1e-4)
-        # The centroid of a rising density sits past each segment's middle, inside it.
-        tau, s_c = _integral_of(sigma, segments=4).segments(o, d, BOX)
+            torch.testing.assert_close(tau.sum(-1), torch.full((7,), 5.0), atol=1e-4,
+                                       rtol=1e-4)
+        # Faint enough to let the light through, a rising density's light comes from past
+        # each segment's middle, inside it.
+        faint = lambda u: 0.01 * sigma(u)                              # noqa: E731
+        tau, s_c = _integral_of(faint, segments=4).segments(o, d, BOX)
         middle = (torch.arange(4) + 0.5) / 4
         assert bool(((s_c > middle) & (s_c < middle + 0.125)).all())
+
+    def test_silhouette_falls_within_a_texel(self):
+        # An opaque half-space x < 0 (nodes 1/3 apart): at a node the slab reads that node's D;
+        # between an opaque and an empty node log D is interpolated, so the opacity falls
+        # within the texel: 5/8 of the way to the empty node D is under 5% of the opaque one's
+        # (interpolating D itself would keep 3/8 of it).
+        integral = _integral_of(lambda u: 1000.0 * (u[:, 0] < -1e-3).float(), res_xy=(7, 5),
+                                segments=1)
+        xs = torch.tensor([-1 / 3, -1 / 6 + 1 / 24, 0.0])
+        o = torch.stack([xs, torch.zeros(3), -torch.ones(3)], -1)
+        d = torch.tensor([[0.0, 0.0, 2.0]]).expand(3, -1)
+        tau, _ = integral.segments(o, d, BOX)
+        assert float(tau[0, 0]) == pytest.approx(MAX_SLAB_DEPTH, rel=1e-4)
+        assert float(tau[2, 0]) < 1e-6
+        assert 0.0 < float(tau[1, 0]) < 0.05 * MAX_SLAB_DEPTH
+
+    def test_light_comes_from_the_front_sheet(self):
+        # Two thin sheets in one slab, the front one opaque: the slab's light comes from the
+        # front one (the mean of the density would sit halfway between them).
+        sheet = lambda u, z, k: k * torch.exp(-((u[:, 2] - z) / 0.003) ** 2)  # noqa: E731
+        both = lambda u: sheet(u, -0.4, 5000.0) + sheet(u, -0.1, 5000.0)    # noqa: E731
+        tau, s_c = _integral_of(both, segments=2, z_nodes=1001).segments(*_ndc_rays(3), BOX)
+        front = (-0.4 + 1) / 2                  # the mean of the density: s = 0.375
+        assert float((s_c[:, 0] - front).abs().max()) < 0.004
 
     def test_thin_surface_between_samples_is_not_missed(self):
         # A density peaked at z = -0.5 (s = 1/4 on NDC rays), between the centres of the
@@ -472,11 +498,13 @@ class TestDensityIntegral:
     def test_opaque_matter_is_held_and_finite(self):
         integral = _integral_of(lambda u: torch.full_like(u[:, 0], 1e6))
         assert float(integral.d_table.max()) <= MAX_SLAB_DEPTH * (1 + 1e-6)
-        assert torch.isfinite(integral.d_table).all() and torch.isfinite(integral.m_table).all()
+        assert torch.isfinite(integral.d_table).all() and torch.isfinite(integral.z_table).all()
         o, d = _ndc_rays(3)
         tau, s_c = integral.segments(o, d, BOX)
         assert float(torch.exp(-tau.sum(-1)).max()) < 1e-12     # nothing passes
-        torch.testing.assert_close(s_c, ((torch.arange(4) + 0.5) / 4).expand(3, -1))
+        # all the light from each slab's front face
+        torch.testing.assert_close(s_c, (torch.arange(4) / 4).expand(3, -1), atol=1e-3,
+                                   rtol=0)
 
     def test_empty_space_reads_the_segment_middles(self):
         tau, s_c = _integral_of(lambda u: torch.zeros_like(u[:, 0])).segments(*_ndc_rays(2),
@@ -502,7 +530,7 @@ class TestDensityIntegral:
         assert saved and not any("integral" in k for k in saved)   # rebuilt, not stored
         again, _ = load_student(path)
         torch.testing.assert_close(again.grid.integral.d_table, student.grid.integral.d_table)
-        torch.testing.assert_close(again.grid.integral.m_table, student.grid.integral.m_table)
+        torch.testing.assert_close(again.grid.integral.z_table, student.grid.integral.z_table)
         o, d = parity_rays(scene, 64, seed=2)
         with torch.no_grad():
             a = student(torch.from_numpy(o), torch.from_numpy(d))["rgb"]

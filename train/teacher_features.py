@@ -216,6 +216,16 @@ class DensityVolume(nn.Module):
 # A slab's optical depth is held at this: light past it is below exp(-30) of what entered (the
 # ray is opaque there either way), and bounded values stay exact enough in fp16 tables.
 MAX_SLAB_DEPTH = 30.0
+# log(D + floor) is what is interpolated between texels (DensityIntegral._read).
+LOG_DEPTH_FLOOR = 1e-4
+# Reads of a slab after the first, each where the ray crosses the depth the light came from at
+# the previous one. Horns, untrained prior on views 0 and 4 (the 128-point samples: 25.24 dB):
+# S = 32 with 0 / 1 / 2 rereads 24.69 / 25.18 / 25.34 dB; S = 64 with 1: 25.35. Each read costs
+# about what a point sample does (horns graph, 1 thread: 32 reads 260 ms, 96 449, 128 point
+# samples 543, for 15,876 rays), so one reread: 1.5x the frame rate of 128 samples, -0.06 dB.
+# Rereading only the k coloured segments does not do: 24.78 dB (the weights need the right
+# (x, y) as much as the colour does). BENCHMARKS.md issue 24.
+SLAB_REREADS = 1
 
 
 class DensityIntegral(nn.Module):
@@ -226,15 +236,20 @@ class DensityIntegral(nn.Module):
     ray's segment [n / S, (n + 1) / S] of s is the same slab z in [z_n, z_n+1] for every ray,
     z_n = -1 + 2 n / S (model space). Per slab and (x, y) node the tables hold
 
-        D_n(x, y) = int_{z_n}^{z_n+1} sigma(x, y, z) dz,     M_n(x, y) = int sigma z dz
+        D_n(x, y) = int_{z_n}^{z_n+1} sigma(x, y, z) dz                  the slab's optical depth
+        Z_n(x, y) = int w z dz / int w dz,  w(z) = sigma(z) exp(-int_{z_n}^{z} sigma)
+                                                  the depth the slab's light comes from
 
-    (trapezoids at twice the density tables' z rate; D_n held at MAX_SLAB_DEPTH, M_n with it).
-    A segment then carries the optical depth tau_n = D_n(x_m, y_m) |d| / |d_z| at its midpoint's
-    (x_m, y_m): exact for a ray along z, a staircase of z-parallel pieces for a slanted one (on
-    horns a ray drifts under a texel a segment at S = 32). However thin a surface inside the
-    slab, it is counted: S segments see what S point samples miss between them (horns needed 128
-    samples). M_n / D_n is the depth at which the slab's density sits: the appearance is read
-    there. Each segment is 4 bilinear taps of two 1-D tables, where a point sample is 8 taps.
+    (trapezoids at twice the density tables' z rate; D_n held at MAX_SLAB_DEPTH; Z_n the slab's
+    middle where it is empty). A segment then carries the optical depth tau_n = D_n(x, y)
+    |d| / |d_z|, read where the ray is as it crosses the slab's light: first at the segment's
+    middle, then (SLAB_REREADS times) at the ray's (x, y) at the depth Z_n just read. That is
+    exact for a ray along z, and for a slanted one it finds where the ray meets a thin surface
+    (far views of horns drift 5 texels a slab at S = 32). However thin a surface inside the
+    slab, it is counted: S segments see what S point samples miss between them (horns needed
+    128 samples). Z_n is where the appearance is read: the front of what the slab holds, as the
+    light sees it, not the mean of everything in it. Each read is 4 bilinear taps of two 1-D
+    tables, where a point sample is 8 taps of one.
 
     Args:
         res_xy: [X, Y] nodes (>= 2 each), the density tables' own; n_segments: S (>= 1).
@@ -251,7 +266,7 @@ class DensityIntegral(nn.Module):
         # Two 1-D tables rather than one [V, 2]: onnxruntime weights a [P] gather by a [P]
         # weight much faster than it broadcasts [P, 2] * [P, 1].
         self.register_buffer("d_table", torch.zeros(self.n_segments * y * x), persistent=False)
-        self.register_buffer("m_table", torch.zeros(self.n_segments * y * x), persistent=False)
+        self.register_buffer("z_table", torch.zeros(self.n_segments * y * x), persistent=False)
 
     def slab_edges(self) -> Tensor:
         """z_n, n = 0..S: the slabs' edges in model space (NDC z)."""
@@ -271,21 +286,30 @@ class DensityIntegral(nn.Module):
         slab_nodes = (z_nodes - 1) * inv_box_z * float(edges[1] - edges[0]) / 2.0
         steps = max(2, 2 * math.ceil(slab_nodes))
         d_rows = self.d_table.view(self.n_segments, y * x)
-        m_rows = self.m_table.view(self.n_segments, y * x)
+        z_rows = self.z_table.view(self.n_segments, y * x)
         for n in range(self.n_segments):
             zs = torch.linspace(float(edges[n]), float(edges[n + 1]), steps + 1)
             h = float(zs[1] - zs[0])
-            d = torch.zeros(y * x)
-            m = torch.zeros(y * x)
+            depth = torch.zeros(y * x)          # int sigma dz so far inside the slab
+            light = torch.zeros(y * x)          # int w dz, w = sigma exp(-depth)
+            light_z = torch.zeros(y * x)        # int w z dz
+            previous = None
             for q, z in enumerate(zs.tolist()):
                 u_z = min(1.0, max(-1.0, z * inv_box_z))
                 here = sigma(torch.cat([plane, torch.full((y * x, 1), u_z)], dim=-1)).float()
-                w = 0.5 * h if q in (0, steps) else h       # the trapezoid rule
-                d += w * here
-                m += w * here * z
-            hold = torch.clamp(MAX_SLAB_DEPTH / torch.clamp(d, min=1e-12), max=1.0)
-            d_rows[n] = d * hold
-            m_rows[n] = m * hold
+                trapezoid = 0.5 * h if q in (0, steps) else h
+                if previous is not None:
+                    depth_at = depth + 0.5 * (previous + here) * h
+                else:
+                    depth_at = depth
+                w = here * torch.exp(-depth_at)
+                light += trapezoid * w
+                light_z += trapezoid * w * z
+                depth, previous = depth_at, here
+            middle = 0.5 * float(edges[n] + edges[n + 1])
+            z_rows[n] = torch.where(light > 1e-9, light_z / torch.clamp(light, min=1e-9),
+                                    torch.full_like(light, middle))
+            d_rows[n] = torch.clamp(depth, max=MAX_SLAB_DEPTH)
 
     def segments(self, o_s: Tensor, d_s: Tensor, inv_box: tuple[float, ...]
                  ) -> tuple[Tensor, Tensor]:
@@ -298,30 +322,54 @@ class DensityIntegral(nn.Module):
             (tau [R, S] >= 0, s_c [R, S]: the s of each segment's density centroid, its middle
             where it holds no density).
         """
+        s_n = self.n_segments
+        steps = torch.arange(s_n, device=o_s.device)[None]                        # [1, S]
+        # Read at the segment's middle first, then again where the ray crosses the depth the
+        # light came from: a slanted ray meets a thin surface at that (x, y), not the middle's.
+        depth, s_c = self.read(o_s, d_s, (steps + 0.5) / s_n, steps, inv_box)
+        for _ in range(SLAB_REREADS):
+            depth, s_c = self.read(o_s, d_s, s_c, steps, inv_box)
+        d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
+        tau = depth * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
+        return tau, s_c
+
+    def read(self, o_s: Tensor, d_s: Tensor, s_at: Tensor, slabs: Tensor,
+             inv_box: tuple[float, ...]) -> tuple[Tensor, Tensor]:
+        """Slabs' (D [R, M], light centroid as s [R, M]) read at the ray's (x, y) at s_at
+        [R or 1, M], s_at inside slab ``slabs`` [R or 1, M] (integers in [0, S))."""
         r, s_n = o_s.shape[0], self.n_segments
+        m = max(s_at.shape[1], slabs.shape[1])
         x, y = self.res_xy
-        steps = torch.arange(s_n, dtype=o_s.dtype, device=o_s.device)
-        mid = ((steps + 0.5) / s_n)[None]                                    # [1, S]
-        ux = torch.clamp((o_s[:, 0:1] + mid * d_s[:, 0:1]) * inv_box[0], -1.0, 1.0).reshape(-1)
-        uy = torch.clamp((o_s[:, 1:2] + mid * d_s[:, 1:2]) * inv_box[1], -1.0, 1.0).reshape(-1)
+        ux = torch.clamp((o_s[:, 0:1] + s_at * d_s[:, 0:1]) * inv_box[0], -1.0, 1.0).reshape(-1)
+        uy = torch.clamp((o_s[:, 1:2] + s_at * d_s[:, 1:2]) * inv_box[1], -1.0, 1.0).reshape(-1)
         (i0, i1, fx), (j0, j1, fy) = linear_corners(ux, x), linear_corners(uy, y)
-        slab = (steps.long() * (x * y))[None].expand(r, -1).reshape(-1)         # [R S]
-        depth = centre = None
+        slab = (slabs.long() * (x * y)).expand(r, m).reshape(-1)               # [R M]
+        # log D is interpolated, not D: across a silhouette the opacity then falls within the
+        # texel, as the teacher's interpolated raw density does, instead of smearing over it.
+        # Z is averaged over the taps weighted by the light each returns (1 - exp(-D)): an
+        # empty texel beside a surface does not pull the surface's depth to the slab's middle.
+        log_depth = light = light_z = None
         for j, wy in ((j0, 1 - fy), (j1, fy)):
             for i, wx in ((i0, 1 - fx), (i1, fx)):
                 index, weight = slab + j * x + i, wy * wx
-                d_term, m_term = self.d_table[index] * weight, self.m_table[index] * weight
-                depth = d_term if depth is None else depth + d_term
-                centre = m_term if centre is None else centre + m_term
-        depth, centre = depth.reshape(r, s_n), centre.reshape(r, s_n)
-        d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
-        tau = depth * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
-        z0 = -1.0 + 2.0 * steps[None] / s_n                                   # [1, S]
-        dense = depth > 1e-6
-        z_c = centre / torch.where(dense, depth, torch.ones_like(depth))
-        frac = torch.where(dense, torch.clamp((z_c - z0) * (s_n / 2.0), 0.0, 1.0),
-                           torch.full_like(depth, 0.5))
-        return tau, (steps[None] + frac) / s_n
+                d_tap = self.d_table[index]
+                l_tap = (1.0 - torch.exp(-d_tap)) * weight
+                terms = (torch.log(d_tap + LOG_DEPTH_FLOOR) * weight, l_tap,
+                         l_tap * self.z_table[index])
+                if log_depth is None:
+                    log_depth, light, light_z = terms
+                else:
+                    log_depth, light, light_z = (log_depth + terms[0], light + terms[1],
+                                                 light_z + terms[2])
+        log_depth, light, light_z = (t.reshape(r, m) for t in (log_depth, light, light_z))
+        depth = torch.clamp(torch.exp(log_depth) - LOG_DEPTH_FLOOR, min=0.0)
+        first = slabs.to(o_s.dtype)
+        z0 = -1.0 + 2.0 * first / s_n
+        lit = light > 1e-6
+        z_c = light_z / torch.where(lit, light, torch.ones_like(light))
+        frac = torch.where(lit, torch.clamp((z_c - z0) * (s_n / 2.0), 0.0, 1.0),
+                           torch.full_like(light, 0.5))
+        return depth, (first + frac) / s_n
 
 
 class TeacherFieldGrid(nn.Module):
@@ -558,13 +606,13 @@ class TeacherFieldGrid(nn.Module):
         activation are ignored."""
         n_app = sum(p.shape[-1] for p in self.app.planes)
         volume = 8 if isinstance(self.density, DensityVolume) else 0
-        integral = 8 if self.integral is not None else 0    # 4 taps of D and M a segment
+        integral = 8 if self.integral is not None else 0    # 4 taps of D and Z a segment
         return 7 * self.n_components + n_app * self.app_dim + volume + integral
 
     def table_bytes(self, bytes_per_value: int = 4) -> int:
         """Bytes of the density and appearance tables (what the graph carries: the density
         integral in place of the density tables where there is one)."""
-        density = [self.integral.d_table, self.integral.m_table] if self.integral is not None \
+        density = [self.integral.d_table, self.integral.z_table] if self.integral is not None \
             else \
             list(self.density.parameters())
         return bytes_per_value * sum(p.numel() for p in density + list(self.app.parameters()))
