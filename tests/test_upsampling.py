@@ -181,7 +181,37 @@ class TestTrainUpsamplerCommand:
         assert export_cli.main([str(out), "--no-bench"]) == 0
         assert NerdfModel.open(tmp_path / "s4.onnx").upsample == 4
 
-    @pytest.mark.parametrize("flag,value", [("--upsample", "5"), ("--steps", "0")])
+    def test_photos_as_targets(self, tmp_path, capsys):
+        """--photos N: N training photos join the student's renders as targets (recorded), and
+        more photos than training views is refused by name, leaving no file."""
+        from nerdf.app import cli_train
+        from nerdf.train.upsampler import _photo_views
+
+        common = ["--cache", str(tmp_path / "cache"), "--scene-views", "6",
+                  "--scene-size", "32x24"]
+        student = tmp_path / "s.pt"
+        assert cli_train.main(["student", "--scene", "builtin:forward", "-o", str(student),
+                               "--depth", "2", "--width", "32", "--steps", "3", "--batch", "256",
+                               "--eval-every", "0", "--quiet", *common]) == 0
+        out = tmp_path / "s2.pt"
+        assert cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
+                               str(out), "--upsample", "2", "--frames", "1", "--photos", "2",
+                               "--steps", "2", "--quiet", *common]) == 0
+        metrics = json.loads((tmp_path / "s2.pt.metrics.json").read_text())["upsampler"]
+        assert metrics["photos"] == 2 and np.isfinite(metrics["psnr"])
+        capsys.readouterr()
+        code = cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
+                               str(tmp_path / "bad.pt"), "--upsample", "2", "--photos", "99",
+                               "--steps", "1", *common])
+        err = capsys.readouterr().err
+        assert code == 2 and "--photos" in err and "Traceback" not in err
+        assert not (tmp_path / "bad.pt").exists()
+        assert _photo_views(5, 3, [0] * 5) == [0, 2, 4] and _photo_views(5, 0, None) == []
+        with pytest.raises(ValueError, match="training images"):
+            _photo_views(5, 2, None)
+
+    @pytest.mark.parametrize("flag,value", [("--upsample", "5"), ("--steps", "0"),
+                                            ("--photos", "-1")])
     def test_bad_options_exit_2_naming_the_flag(self, tmp_path, capsys, flag, value):
         from nerdf.app import cli_train
         code = cli_train.main(["upsampler", str(tmp_path / "missing.pt"), "--data",

@@ -288,6 +288,9 @@ def _add_upsampler_parser(sub) -> None:
                    help="fresh training-like poses the full-resolution student renders as "
                         "targets (default 24)")
     u.add_argument("--steps", type=int, default=400, help="upsampler steps (default 400)")
+    u.add_argument("--photos", type=int, default=0,
+                   help="training photos used as targets as well, at their own poses, evenly "
+                        "spaced (default 0: the student's renders only)")
     _add_run_options(u)
     _add_scene_options(u)
 
@@ -539,6 +542,8 @@ def run_upsampler(args) -> int:
     for name in ("channels", "frames", "steps"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.photos < 0:
+        raise ValueError(f"--photos must be >= 0, got {args.photos}")
     if args.threads:
         torch.set_num_threads(args.threads)
     check_writable(args.output)
@@ -547,13 +552,17 @@ def run_upsampler(args) -> int:
         raise ValueError(f"{args.student}: this student already has an upsampler "
                          f"(upsample {student.config.upsample}); give the one it was made from")
     dataset, _ = _load_data(args.data, args)
-    train_cams, _ = dataset.subset("train")
+    train_cams, train_images = dataset.subset("train")
+    if args.photos > len(train_cams):
+        raise ValueError(f"--photos {args.photos}: {args.data} has {len(train_cams)} training "
+                         "views")
     test_cams, test_images = dataset.subset("test")
     rig = "forward" if student.scene.kind == "ndc" else "orbit"
     cfg = UpsamplerConfig(factor=args.upsample, channels=args.channels, frames=args.frames,
-                          steps=args.steps, seed=args.seed)
+                          steps=args.steps, seed=args.seed, photos=args.photos)
     log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr))
-    metrics = train_upsampler(student, train_cams, rig, cfg, HeldOut(test_cams, test_images), log)
+    metrics = train_upsampler(student, train_cams, rig, cfg, HeldOut(test_cams, test_images), log,
+                              train_images=train_images)
     record = {**ckpt.get("metrics", {}), "upsampler": metrics}
     save_checkpoint(args.output, build_checkpoint(
         "student", {"type": "student", **student.config.to_dict()}, student.scene.to_dict(),

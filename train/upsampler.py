@@ -103,6 +103,7 @@ class UpsamplerConfig:
     factor: int = 4
     channels: int = 24
     frames: int = 24          # OVS poses rendered at full resolution as targets
+    photos: int = 0           # training photos as targets too (their own poses, evenly spaced)
     steps: int = 400
     crop: int = 16            # low-resolution crop side per sample (plus HALO on each side)
     batch: int = 8
@@ -111,12 +112,16 @@ class UpsamplerConfig:
 
 
 def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
-                    cfg: UpsamplerConfig, held_out=None, log=None) -> dict:
+                    cfg: UpsamplerConfig, held_out=None, log=None,
+                    train_images=None) -> dict:
     """Attach a trained Upsampler to ``student`` (in place) and return its metrics.
 
     Targets: the student's own full-resolution renders of ``cfg.frames`` OVS poses (intrinsics
-    of the first training camera). Scored on ``held_out`` (cameras and images) when given:
-    PSNR of the upsampled frame, of the full-resolution student, and their difference.
+    of the first training camera), and with ``cfg.photos`` > 0 that many training photos
+    (``train_images`` [n, H, W, 3], evenly spaced over the training views) at their own poses:
+    the real texture the student itself blurs, which the frame model may learn to restore from
+    the low-resolution maps. Scored on ``held_out`` (cameras and images) when given: PSNR of
+    the upsampled frame, of the full-resolution student, and their difference.
     """
     from nerdf.train.view_sampling import make_sampler
 
@@ -140,6 +145,11 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
         full = _render_full(student, cam).permute(2, 0, 1)                   # [3, H, W]
         h, w = lows[-1].shape[1:]
         targets.append(F.pad(full, (0, w * f - full.shape[2], 0, h * f - full.shape[1])))
+    for k in _photo_views(len(train_cameras), cfg.photos, train_images):
+        lows.append(_render_low(student, train_cameras[k], f))
+        photo = torch.from_numpy(np.asarray(train_images[k], np.float32)).permute(2, 0, 1)
+        h, w = lows[-1].shape[1:]
+        targets.append(F.pad(photo, (0, w * f - photo.shape[2], 0, h * f - photo.shape[1])))
     render_s = time.perf_counter() - start
 
     up = student.upsampler.train()
@@ -179,13 +189,25 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     up.eval()
     for p in up.parameters():
         p.requires_grad_(False)
-    metrics = {"factor": f, "channels": cfg.channels, "frames": cfg.frames, "steps": cfg.steps,
+    metrics = {"factor": f, "channels": cfg.channels, "frames": cfg.frames,
+               "photos": int(cfg.photos), "steps": cfg.steps,
                "render_seconds": render_s, "seconds": time.perf_counter() - start,
                "final_loss": float(np.mean(losses[-50:])) if losses else None,
                "evaluations_per_pixel": 1.0 / (f * f)}
     if held_out is not None and getattr(held_out, "images", None) is not None:
         metrics.update(score_upsampled(student, held_out.cameras, held_out.images))
     return metrics
+
+
+def _photo_views(n_views: int, photos: int, images) -> list[int]:
+    """Indices of ``photos`` training views spread evenly over ``n_views`` (none for 0)."""
+    if photos <= 0:
+        return []
+    if images is None or len(images) != n_views:
+        raise ValueError("upsampler photos need the training images, one per training camera")
+    if photos > n_views:
+        raise ValueError(f"--photos {photos}: the data has {n_views} training views")
+    return sorted({int(round(i)) for i in np.linspace(0, n_views - 1, photos)})
 
 
 @torch.inference_mode()
