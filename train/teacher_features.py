@@ -313,14 +313,14 @@ class DensityIntegral(nn.Module):
 
     def segments(self, o_s: Tensor, d_s: Tensor, inv_box: tuple[float, ...]
                  ) -> tuple[Tensor, Tensor]:
-        """Optical depth and density centroid of NDC rays' S segments.
+        """Optical depth and light depth of NDC rays' S segments.
 
         Args:
             o_s, d_s: [R, 3] model-space (NDC) rays, o_z = -1 and d_z = 2.
             inv_box: (1 / box_x, 1 / box_y, 1 / box_z), model space to [-1, 1].
         Returns:
-            (tau [R, S] >= 0, s_c [R, S]: the s of each segment's density centroid, its middle
-            where it holds no density).
+            (tau [R, S] >= 0, s_c [R, S]: the s at which each segment's light comes from (Z_n
+            on the ray), its middle where it holds no density).
         """
         s_n = self.n_segments
         steps = torch.arange(s_n, device=o_s.device)[None]                        # [1, S]
