@@ -157,6 +157,17 @@ class TestFrameGraph:
         assert diff.mean() < 0.02
 
 
+def _tiny_student(tmp_path, steps: int) -> tuple:
+    """(student checkpoint, the scene flags): nerdf-train student on the tiny built-in scene."""
+    from nerdf.app import cli_train
+    common = ["--cache", str(tmp_path / "cache"), "--scene-views", "6", "--scene-size", "32x24"]
+    student = tmp_path / "s.pt"
+    assert cli_train.main(["student", "--scene", "builtin:forward", "-o", str(student),
+                           "--depth", "2", "--width", "32", "--steps", str(steps), "--batch",
+                           "256", "--eval-every", "0", "--quiet", *common]) == 0
+    return student, common
+
+
 class TestTrainUpsamplerCommand:
     """nerdf-train upsampler: a student in, a frame student out, scored against the photos."""
 
@@ -164,12 +175,7 @@ class TestTrainUpsamplerCommand:
         from nerdf.app import cli_train
         from nerdf.export import cli as export_cli
 
-        common = ["--cache", str(tmp_path / "cache"), "--scene-views", "6",
-                  "--scene-size", "32x24"]
-        student = tmp_path / "s.pt"
-        assert cli_train.main(["student", "--scene", "builtin:forward", "-o", str(student),
-                               "--depth", "2", "--width", "32", "--steps", "5", "--batch", "256",
-                               "--eval-every", "0", "--quiet", *common]) == 0
+        student, common = _tiny_student(tmp_path, steps=5)
         out = tmp_path / "s4.pt"
         assert cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
                                str(out), "--upsample", "4", "--frames", "2", "--steps", "3",
@@ -187,12 +193,7 @@ class TestTrainUpsamplerCommand:
         from nerdf.app import cli_train
         from nerdf.train.upsampler import _photo_views
 
-        common = ["--cache", str(tmp_path / "cache"), "--scene-views", "6",
-                  "--scene-size", "32x24"]
-        student = tmp_path / "s.pt"
-        assert cli_train.main(["student", "--scene", "builtin:forward", "-o", str(student),
-                               "--depth", "2", "--width", "32", "--steps", "3", "--batch", "256",
-                               "--eval-every", "0", "--quiet", *common]) == 0
+        student, common = _tiny_student(tmp_path, steps=3)
         out = tmp_path / "s2.pt"
         assert cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
                                str(out), "--upsample", "2", "--frames", "1", "--photos", "2",
