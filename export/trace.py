@@ -163,7 +163,39 @@ def rewrite_softplus(model: onnx.ModelProto) -> int:
     return count
 
 
-GRAPH_PASSES = {"softplus_as_exp_log": rewrite_softplus}
+# Constant tensors at least this large become initializers (below: index constants and such).
+MIN_INITIALIZER_VALUES = 256
+
+
+def constants_as_initializers(model: onnx.ModelProto) -> int:
+    """Move large Constant nodes (tensors of >= MIN_INITIALIZER_VALUES values) into initializers
+    of the same name, in place; returns the count.
+
+    torch.onnx writes a module's non-persistent buffers (a vm student's density integral,
+    rebuilt on load rather than checkpointed) as Constant nodes, where ``--tables`` and the
+    size report look only at initializers. onnxruntime treats the two alike.
+    """
+    nodes, count = [], 0
+    for node in model.graph.node:
+        value = next((a for a in node.attribute if a.name == "value"), None) \
+            if node.op_type == "Constant" and len(node.attribute) == 1 else None
+        if value is None or value.type != onnx.AttributeProto.TENSOR or \
+                int(np.prod(value.t.dims)) < MIN_INITIALIZER_VALUES:
+            nodes.append(node)
+            continue
+        tensor = onnx.TensorProto()
+        tensor.CopyFrom(value.t)
+        tensor.name = node.output[0]
+        model.graph.initializer.append(tensor)
+        count += 1
+    if count:
+        del model.graph.node[:]
+        model.graph.node.extend(nodes)
+    return count
+
+
+GRAPH_PASSES = {"softplus_as_exp_log": rewrite_softplus,
+                "constants_as_initializers": constants_as_initializers}
 
 
 def optimize_graph(model: onnx.ModelProto) -> list[str]:

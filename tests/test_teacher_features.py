@@ -525,6 +525,19 @@ class TestDensityIntegral:
         report = ox.export_student(student, tmp_path / "i.onnx", bench=False)
         assert report["parity_max_abs"] <= PARITY_TOL
         assert report["density_lattice"] is False        # no point density to bake
+        # The integral's buffers travel as initializers (not Constant nodes), so --tables sees
+        # them: fp16 halves them.
+        import onnx
+
+        from nerdf.export.tables import table_initializers
+        graph = onnx.load(str(tmp_path / "i.onnx"))
+        slab_values = TINY["n_points"] * vm["res"][0] * vm["res"][1]
+        tables = table_initializers(graph)
+        assert sum(int(np.prod(t.dims)) == slab_values for t in tables.values()) == 2
+        assert "constants_as_initializers" in report["graph_passes"]
+        half = ox.export_student(student, tmp_path / "h.onnx", bench=False, tables="fp16")
+        fp16 = half["tables"]["tried"]["fp16"]
+        assert fp16["bytes_after"] * 2 == fp16["bytes_before"] >= 2 * 4 * slab_values
         path = write_checkpoint(tmp_path / "i.pt", student)
         saved = torch.load(path, weights_only=True)["state_dict"]
         assert saved and not any("integral" in k for k in saved)   # rebuilt, not stored
