@@ -106,7 +106,7 @@ def _search_encoding(cfg, search, chosen, scene, short_run_cfg, log):
     own = next(t for t in search.trials if t.candidate == chosen and t.psnr is not None)
     trials = []
     for enc in ss.encoding_ladder(cfg.n_points, cfg.pe_freqs):
-        c = dataclasses.replace(cfg, n_points=enc.n_points, pe_freqs=enc.pe_freqs)
+        c = with_encoding(cfg, enc)
         trial = {"encoding": enc, "label": enc.label,
                  "flops_per_ray": int(Student(c, scene).flops_per_ray()),
                  "in_dim": int(Student(c, scene).in_dim())}
@@ -123,7 +123,16 @@ def _search_encoding(cfg, search, chosen, scene, short_run_cfg, log):
               f"of {trials[0]['label']}", "trials": [{k: v for k, v in t.items() if k != "encoding"}
                                                      for t in trials]}
     log(f"encoding search: chosen {enc.label}")
-    return dataclasses.replace(cfg, n_points=enc.n_points, pe_freqs=enc.pe_freqs), record
+    return with_encoding(cfg, enc), record
+
+
+def with_encoding(cfg, enc):
+    """``cfg`` with the encoding ``enc``'s path points and octaves; a vm student's density
+    integral (one segment a path point) follows its path points."""
+    vm = cfg.vm
+    if vm and vm.get("density_integral") is not None:
+        vm = {**vm, "density_integral": int(enc.n_points)}
+    return dataclasses.replace(cfg, n_points=enc.n_points, pe_freqs=enc.pe_freqs, vm=vm)
 
 
 def graph_fps(student, cam, threads: int | None) -> float:

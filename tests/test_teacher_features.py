@@ -550,6 +550,24 @@ class TestDensityIntegral:
             b = again(torch.from_numpy(o), torch.from_numpy(d))["rgb"]
         torch.testing.assert_close(a, b)
 
+    def test_size_search_encodings_keep_one_segment_a_point(self):
+        """--search-encoding's cheaper encodings change the path points; the density integral's
+        segments follow them, so every candidate is a valid student."""
+        from nerdf.app.choose_size import with_encoding
+        from nerdf.train.size_search import encoding_ladder
+        vm = vm_config_from_teacher(textured_teacher(ndc_scene()),
+                                    density_integral=TINY["n_points"])
+        cfg = StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction", "vm": vm})
+        ladder = encoding_ladder(cfg.n_points, cfg.pe_freqs)
+        assert len({enc.n_points for enc in ladder}) > 1
+        for enc in ladder:
+            c = with_encoding(cfg, enc)
+            assert c.vm["density_integral"] == c.n_points == enc.n_points
+            Student(c, ndc_scene())                      # a valid student of that encoding
+        plain = StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
+                                 "vm": vm_config_from_teacher(textured_teacher(ndc_scene()))})
+        assert with_encoding(plain, ladder[-1]).vm == plain.vm
+
     def test_segments_must_match_the_path_points(self):
         vm = vm_config_from_teacher(textured_teacher(ndc_scene()), density_integral=5)
         with pytest.raises(ValueError, match="density_integral"):
