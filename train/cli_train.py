@@ -416,21 +416,19 @@ def _student_config(args, teacher, dataset):
     if args.grid_lr_scale is None:
         args.grid_lr_scale = GRID_LR_SCALES[args.grid]
     defaults = ENCODING_DEFAULTS[args.grid]
+    if args.n_points is None:
+        args.n_points = defaults["n_points"]
+    integral = args.vm_density == "integral"
+    if integral and args.grid != "vm":
+        raise ValueError("--vm-density integral reads the teacher's tables: it needs --grid vm "
+                         "(or auto with a grid teacher)")
     vm = None
-    if args.grid == "vm":
+    if args.grid == "vm":   # an integral has one segment a path point
         vm = vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height,
                                    _vm_scale(args.vm_scale), args.vm_features,
                                    DEFAULT_SURFACE_POINTS if args.vm_surface_points is None
-                                   else args.vm_surface_points, args.vm_density_volume)
-    if args.n_points is None:
-        args.n_points = defaults["n_points"]
-    if args.vm_density == "integral" and vm is None:
-        raise ValueError("--vm-density integral reads the teacher's tables: it needs --grid vm "
-                         "(or auto with a grid teacher)")
-    if vm is not None and args.vm_density == "integral":   # one segment a path point
-        vm = vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height,
-                                   _vm_scale(args.vm_scale), args.vm_features,
-                                   vm["surface_points"], args.vm_density_volume, args.n_points)
+                                   else args.vm_surface_points, args.vm_density_volume,
+                                   args.n_points if integral else None)
     if args.encoding is None:
         args.encoding = defaults["encoding"]
     return StudentConfig(head=args.head, depth=args.depth, width=args.width,
