@@ -551,9 +551,6 @@ def run_upsampler(args) -> int:
                          f"(upsample {student.config.upsample}); give the one it was made from")
     dataset, _ = _load_data(args.data, args)
     train_cams, train_images = dataset.subset("train")
-    if args.photos > len(train_cams):
-        raise ValueError(f"--photos {args.photos}: {args.data} has {len(train_cams)} training "
-                         "views")
     test_cams, test_images = dataset.subset("test")
     rig = "forward" if student.scene.kind == "ndc" else "orbit"
     cfg = UpsamplerConfig(factor=args.upsample, channels=args.channels, frames=args.frames,

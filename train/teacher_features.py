@@ -326,24 +326,24 @@ class DensityIntegral(nn.Module):
         steps = torch.arange(s_n, device=o_s.device)[None]                        # [1, S]
         # Read at the segment's middle first, then again where the ray crosses the depth the
         # light came from: a slanted ray meets a thin surface at that (x, y), not the middle's.
-        depth, s_c = self.read(o_s, d_s, (steps + 0.5) / s_n, steps, inv_box)
+        depth, s_c = self._read(o_s, d_s, (steps + 0.5) / s_n, inv_box)
         for _ in range(SLAB_REREADS):
-            depth, s_c = self.read(o_s, d_s, s_c, steps, inv_box)
+            depth, s_c = self._read(o_s, d_s, s_c, inv_box)
         d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
         tau = depth * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
         return tau, s_c
 
-    def read(self, o_s: Tensor, d_s: Tensor, s_at: Tensor, slabs: Tensor,
-             inv_box: tuple[float, ...]) -> tuple[Tensor, Tensor]:
-        """Slabs' (D [R, M], light centroid as s [R, M]) read at the ray's (x, y) at s_at
-        [R or 1, M], s_at inside slab ``slabs`` [R or 1, M] (integers in [0, S))."""
+    def _read(self, o_s: Tensor, d_s: Tensor, s_at: Tensor, inv_box: tuple[float, ...]
+              ) -> tuple[Tensor, Tensor]:
+        """Every slab's (D [R, S], light depth as s [R, S]) read at the ray's (x, y) at s_at
+        [R or 1, S], column n inside slab n."""
         r, s_n = o_s.shape[0], self.n_segments
-        m = max(s_at.shape[1], slabs.shape[1])
         x, y = self.res_xy
+        steps = torch.arange(s_n, device=o_s.device)[None]                        # [1, S]
         ux = torch.clamp((o_s[:, 0:1] + s_at * d_s[:, 0:1]) * inv_box[0], -1.0, 1.0).reshape(-1)
         uy = torch.clamp((o_s[:, 1:2] + s_at * d_s[:, 1:2]) * inv_box[1], -1.0, 1.0).reshape(-1)
         (i0, i1, fx), (j0, j1, fy) = linear_corners(ux, x), linear_corners(uy, y)
-        slab = (slabs.long() * (x * y)).expand(r, m).reshape(-1)               # [R M]
+        slab = (steps * (x * y)).expand(r, s_n).reshape(-1)                    # [R S]
         # log D is interpolated, not D: across a silhouette the opacity then falls within the
         # texel, as the teacher's interpolated raw density does, instead of smearing over it.
         # Z is averaged over the taps weighted by the light each returns (1 - exp(-D)): an
@@ -361,9 +361,9 @@ class DensityIntegral(nn.Module):
                 else:
                     log_depth, light, light_z = (log_depth + terms[0], light + terms[1],
                                                  light_z + terms[2])
-        log_depth, light, light_z = (t.reshape(r, m) for t in (log_depth, light, light_z))
+        log_depth, light, light_z = (t.reshape(r, s_n) for t in (log_depth, light, light_z))
         depth = torch.clamp(torch.exp(log_depth) - LOG_DEPTH_FLOOR, min=0.0)
-        first = slabs.to(o_s.dtype)
+        first = steps.to(o_s.dtype)
         z0 = -1.0 + 2.0 * first / s_n
         lit = light > 1e-6
         z_c = light_z / torch.where(lit, light, torch.ones_like(light))
@@ -424,12 +424,8 @@ class TeacherFieldGrid(nn.Module):
         """(Re)fill the density integral from the current density tables (no-op without one)."""
         if self.integral is None:
             return
-        raw = self.density if isinstance(self.density, DensityVolume) else \
-            (lambda u: self.density(u, sum_all=True))
-        z_nodes = self.density.res[2] if isinstance(self.density, DensityVolume) else \
-            vm_nodes(self.density)[2]
-        self.integral.bake(lambda u: F.softplus(raw(u) + self.shift) * self.scale,
-                           self.inv_box[2], z_nodes)
+        # check_vm_config keeps a density lattice and an integral apart: the tables are VM's.
+        self.integral.bake(self._sigma_in_box, self.inv_box[2], vm_nodes(self.density)[2])
         self._integral_baked = True
 
     @property
@@ -457,7 +453,10 @@ class TeacherFieldGrid(nn.Module):
     def sigma_at(self, points: Tensor) -> Tensor:
         """The teacher's density [P] (per model-space unit length) at model-space points [P, 3]
         (outside the box: the border's)."""
-        u = self._grid_coords(points)
+        return self._sigma_in_box(self._grid_coords(points))
+
+    def _sigma_in_box(self, u: Tensor) -> Tensor:
+        """The teacher's density [P] at box coordinates u [P, 3] in [-1, 1]."""
         raw = self.density(u) if isinstance(self.density, DensityVolume) else \
             self.density(u, sum_all=True)
         return F.softplus(raw + self.shift) * self.scale

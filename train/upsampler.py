@@ -126,6 +126,7 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     from nerdf.train.view_sampling import make_sampler
 
     start = time.perf_counter()
+    photo_views = _photo_views(len(train_cameras), cfg.photos, train_images)  # before renders
     student.eval()
     for p in student.parameters():
         p.requires_grad_(False)
@@ -145,7 +146,7 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
         full = _render_full(student, cam).permute(2, 0, 1)                   # [3, H, W]
         h, w = lows[-1].shape[1:]
         targets.append(F.pad(full, (0, w * f - full.shape[2], 0, h * f - full.shape[1])))
-    for k in _photo_views(len(train_cameras), cfg.photos, train_images):
+    for k in photo_views:
         lows.append(_render_low(student, train_cameras[k], f))
         photo = torch.from_numpy(np.asarray(train_images[k], np.float32)).permute(2, 0, 1)
         h, w = lows[-1].shape[1:]
