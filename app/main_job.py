@@ -250,7 +250,7 @@ def _distil(args, teacher, dataset, teacher_metrics: dict, path: Path):
     """Stage 3: NeRDF from the teacher -> (student config, distillation metrics)."""
     from nerdf.train.distill import DistillConfig, HeldOut, distill
     from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
-    from nerdf.train.teacher_features import vm_config_for_capture
+    from nerdf.train.teacher_features import default_vm_student
 
     _log(f"3/5 distilling NeRDF D={args.depth} W={args.width} K={args.n_fourier} grid={args.grid} "
          f"({args.student_minutes} min)")
@@ -261,13 +261,15 @@ def _distil(args, teacher, dataset, teacher_metrics: dict, path: Path):
                         checkpoint_every=200, seed=args.seed, bank_max_uses=args.bank_max_uses,
                         finetune=args.finetune, finetune_teacher_every=args.finetune_teacher_every,
                         mining=args.mining, lr=args.lr)
-    vm = (vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height)
-          if args.grid == "vm" else None)   # the teacher's tables at the resolution the images resolve
+    encoding = dict(ENCODING_DEFAULTS[args.grid])
+    vm = None
+    if args.grid == "vm":   # the teacher's tables at the resolution the images resolve
+        vm, encoding["n_points"] = default_vm_student(teacher, dataset.scene.kind, dataset.width,
+                                                      dataset.height)
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,
                                 grid=args.grid, vm=vm, grid_lr_scale=GRID_LR_SCALES[args.grid],
                                 grid_res=args.grid_res, grid_levels=args.grid_levels,
-                                n_samples=args.samples,
-                                **ENCODING_DEFAULTS[args.grid])
+                                n_samples=args.samples, **encoding)
     last = [0.0]
 
     def progress(step, total, info):

@@ -85,9 +85,10 @@ def _run(cmd: list[str], log) -> None:
         raise RuntimeError(f"{' '.join(cmd[:2])} failed (exit {code}; its error is above)")
 
 
-def _held_out(spec: str, cache: Path, size: tuple[int, int], views: int):
+def _held_out(spec: str, cache: Path, size: tuple[int, int], views: int | None):
     """The held-out cameras and images of the scene the students were trained on: ``views`` of
-    them, evenly spaced over the test split (as nerdf-train --test-views keeps them)."""
+    them (None: all), evenly spaced over the test split (as nerdf-train --test-views keeps
+    them)."""
     from nerdf.train.held_out import held_out_views
     from nerdf.train.scene_spec import BuiltinOptions, load_scene
 
@@ -95,6 +96,14 @@ def _held_out(spec: str, cache: Path, size: tuple[int, int], views: int):
                         builtin_options=BuiltinOptions(cache, 30, size[0], size[1], 0))
     held = held_out_views(loaded.dataset, loaded.source)
     return held.cameras, held.images
+
+
+def views_scored(args) -> int | None:
+    """How many held-out views score the configurations: --views, else all of a capture's
+    (None) and 2 of the built-in scene's (its frames are many and alike)."""
+    if args.views is not None:
+        return args.views
+    return None if args.data else 2
 
 
 def _sources(args, out: Path, size: tuple[int, int]) -> tuple[str, list[str], list[str]]:
@@ -254,7 +263,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
                               args.upsampler_steps, threads, log)
     _export(out, stems, log)
 
-    cams, images = _held_out(spec, out / "cache", (w, h), args.views)
+    cams, images = _held_out(spec, out / "cache", (w, h), views_scored(args))
     models, points = _score(out, stems, threads, cams, images)
     frame_cam = cams[0].resized(w, h)
     fps = _fps(models, frame_cam, args.repeats)
@@ -268,7 +277,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
         "scene": spec, "teacher": args.teacher or spec, "frame": f"{w}x{h}",
         "threads": threads, "budget": {"minutes": args.minutes} if args.minutes else
         {"steps": args.steps}, "sizes": {"reference": reference, "small": args.small},
-        "points": points, "reference": "ref_fp32",
+        "points": points, "reference": "ref_fp32", "held_out_views": len(cams),
         "ratios": {"edge_fps": points[best]["fps"], "edge_config": best,
                    "edge_psnr_loss_db": ref["psnr"] - points[best]["psnr"],
                    "reference_fps": ref["fps"], "edge_speedup": points[best]["fps"] / ref["fps"]},
@@ -329,7 +338,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--upsampler-steps", type=int, default=300, help="upsampler steps")
     p.add_argument("--small", default="2x128", help="candidate student DxW (default 2x128)")
     p.add_argument("--upsample", default="2,4,6,8", help="upsampling factors of the candidate")
-    p.add_argument("--views", type=int, default=2, help="held-out views scored (default 2)")
+    p.add_argument("--views", type=int, default=None,
+                   help="held-out views scored, evenly spaced (default: all of a capture's, "
+                        "2 of the built-in scene's; on horns a frame model's loss is 1.2 dB on "
+                        "all 8 views and 0.5 on 2, BENCHMARKS.md issue 24)")
     add_threads(p)
     p.add_argument("--repeats", type=int, default=3, help="timed repeats, best of (default 3)")
     add_debug(p)

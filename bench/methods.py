@@ -58,9 +58,10 @@ GRID_QUICK = GridSpec(res=8, levels=2, channels=4)  # --quick: a few thousand te
 @dataclass(frozen=True)
 class VmSpec:
     """The grid teacher's own factorised tables as a student's features (``--grid vm``,
-    train/teacher_features.py): density read at every path point, appearance and the teacher's
-    colour head at the points of largest weight, the tables frozen; ``vm`` is
-    ``vm_config_for_capture``'s dict for the capture. Only a sweep distilled from a grid teacher
+    train/teacher_features.py): density read at every path point (integrated over a segment
+    of depth on forward-facing captures), appearance and the teacher's colour head at the points
+    of largest weight, the tables frozen; ``vm`` and ``n_points`` are
+    ``default_vm_student``'s for the capture. Only a sweep distilled from a grid teacher
     has it; on real captures these students are the accurate ones (BENCHMARKS.md, issue 21)."""
 
     vm: dict
@@ -73,7 +74,9 @@ class VmSpec:
 
     def describe(self) -> str:
         res = "x".join(str(r) for r in self.vm["res"])
-        return f"{self.encoding} + the teacher's VM tables ({res}), N {self.n_points}"
+        density = "integrated over N slabs" if self.vm.get("density_integral") else "N points"
+        return (f"{self.encoding} + the teacher's VM tables ({res}), density {density}, "
+                f"N {self.n_points}")
 
 
 @dataclass(frozen=True)

@@ -652,10 +652,11 @@ def _vm_spec(ctx: SweepContext, settings: SweepSettings) -> VmSpec | None:
     teacher = ctx.distill_teacher
     if not settings.vm or getattr(teacher, "config", {}).get("type") != "grid":
         return None
-    from nerdf.train.teacher_features import vm_config_for_capture
+    from nerdf.train.teacher_features import default_vm_student
 
-    return VmSpec(vm_config_for_capture(teacher, ctx.scene.kind, ctx.dataset.width,
-                                        ctx.dataset.height))
+    vm, n_points = default_vm_student(teacher, ctx.scene.kind, ctx.dataset.width,
+                                      ctx.dataset.height)
+    return VmSpec(vm, n_points)
 
 
 def _bench_students(ctx: SweepContext, settings: SweepSettings, options: SweepOptions,

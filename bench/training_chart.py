@@ -115,16 +115,19 @@ def _teacher(args, out: Path, dataset, log: Callable[[str], None]) -> tuple[Path
     return teacher_path, teacher_metrics
 
 
-def _student_configs(args, head: str, depth: int, width: int, grid: str, vm,
-                     steps: int | None):
+def _student_configs(args, head: str, depth: int, width: int, grid: str,
+                     vm_student: tuple[dict, int] | None, steps: int | None):
     """(StudentConfig, DistillConfig) of one student: its head at the shared size, grid and
     budget, POINTS periodic evaluations."""
     from nerdf.train.distill import DistillConfig
     from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
 
+    encoding = dict(ENCODING_DEFAULTS[grid])
+    vm = None
+    if vm_student is not None:   # (vm config, path points): teacher_features.default_vm_student
+        vm, encoding["n_points"] = vm_student
     cfg = StudentConfig(head=head, depth=depth, width=width, grid=grid, vm=vm,
-                        grid_lr_scale=GRID_LR_SCALES[grid],
-                        **ENCODING_DEFAULTS[grid])
+                        grid_lr_scale=GRID_LR_SCALES[grid], **encoding)
     dcfg = DistillConfig(steps=steps, minutes=args.minutes, batch_rays=args.batch or
                          (256 if args.quick else 2048), eval_every=max(1, (steps or 2000) // POINTS),
                          eval_views=args.eval_views or 2, checkpoint_every=0, seed=args.seed,
@@ -159,7 +162,7 @@ def run_training(args, log: Callable[[str], None]) -> int:
     from nerdf.bench.methods import BenchError
     from nerdf.runtime import cpu
     from nerdf.train.distill import HeldOut, distill
-    from nerdf.train.teacher_features import vm_config_for_capture
+    from nerdf.train.teacher_features import default_vm_student
     from nerdf.train.teachers import load_teacher
 
     if bool(args.data) == bool(args.scene):
@@ -180,13 +183,13 @@ def run_training(args, log: Callable[[str], None]) -> int:
                             or teacher_metrics.get("train_seconds") or 0.0) / 60.0
     grid = args.student_grid or ("vm" if getattr(teacher, "config", {}).get("type") == "grid"
                                  else "planes")
-    vm = (vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height)
-          if grid == "vm" else None)
+    vm_student = (default_vm_student(teacher, dataset.scene.kind, dataset.width, dataset.height)
+                  if grid == "vm" else None)
     series: dict[str, Any] = {"teacher": {"curve": _teacher_curve(teacher_metrics),
                                           "final_psnr": teacher_metrics.get("psnr_test"),
                                           "cpu_minutes": round(teacher_cpu_min, 2)}}
     for head, name in HEADS:
-        cfg, dcfg = _student_configs(args, head, depth, width, grid, vm, steps)
+        cfg, dcfg = _student_configs(args, head, depth, width, grid, vm_student, steps)
         path = out / f"{name.lower()}.pt"
         metrics = _finished(path, cfg) if args.resume else None
         if metrics is not None:

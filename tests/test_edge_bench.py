@@ -9,6 +9,7 @@ import pytest
 
 from helpers.builtin_scenes import TINY as SCENE_TINY
 from helpers.teachers import textured_teacher
+from nerdf.bench.edge import build_parser, views_scored
 from nerdf.bench.edge import main as edge_main
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 
@@ -38,6 +39,7 @@ class TestCapture:
         assert code == 0, capsys.readouterr().err
         data = json.loads((out / "edge.json").read_text())
         assert data["teacher"] == str(grid_teacher_file) and data["frame"] == size
+        assert data["held_out_views"] == 1
         assert set(data["points"]) == {f"{m}_{p}" for m in ("ref", "small", "small_up2")
                                        for p in ("fp32", "int8")}
         for key, point in data["points"].items():
@@ -55,6 +57,18 @@ class TestCapture:
             want = {str(t) for t in range(1, cores + 1)} | {f"{t} ops" for t in range(2, cores + 1)}
             assert set(row) == want and all(v > 0 for v in row.values())
         assert "edge_fps" in capsys.readouterr().out
+
+
+class TestViewsScored:
+    """A capture's configurations are scored on all its held-out views unless told otherwise:
+    on horns two views hid most of a frame model's loss (0.5 against 1.2 dB)."""
+
+    @pytest.mark.parametrize("argv,want", [(["DATA", "--teacher", "T.pt"], None),
+                                           ([], 2),
+                                           (["DATA", "--teacher", "T.pt", "--views", "3"], 3)])
+    def test_default_and_given(self, argv, want):
+        args = build_parser().parse_args([*argv, "-o", "out"])
+        assert views_scored(args) == want
 
 
 class TestExceptions:

@@ -27,12 +27,15 @@ from nerdf.train.distill import load_student
 from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.student import Student, StudentConfig
 from nerdf.train.teacher_features import (
+    DEFAULT_INTEGRAL_SEGMENTS,
+    DEFAULT_VM_POINT_SAMPLES,
     MAX_SLAB_DEPTH,
     DensityIntegral,
     DensityVolume,
     TeacherFieldGrid,
     bake_density_lattice,
     check_vm_config,
+    default_vm_student,
     init_from_teacher,
     vm_config_from_teacher,
 )
@@ -587,6 +590,20 @@ class TestDensityIntegral:
         with pytest.raises(ValueError, match="forward-facing"):
             vm_config_for_capture(teacher, "bounded", 64, 48, density_integral=8)
 
+    def test_the_default_on_forward_facing_captures(self):
+        """Every command's default vm student: the integral where rays are NDC, else points."""
+        vm, n_points = default_vm_student(textured_teacher(ndc_scene()), "ndc", 64, 48)
+        assert vm["density_integral"] == n_points == DEFAULT_INTEGRAL_SEGMENTS
+        assert vm["features"] == "surface" and vm["density_volume"] is None
+        cfg = StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction", "vm": vm,
+                               "n_points": n_points})
+        assert Student(cfg, ndc_scene()).grid.integral is not None
+
+    def test_point_samples_elsewhere(self):
+        from helpers.scene_infos import bounded_scene
+        vm, n_points = default_vm_student(textured_teacher(bounded_scene()), "bounded", 64, 48)
+        assert vm["density_integral"] is None and n_points == DEFAULT_VM_POINT_SAMPLES
+
     @pytest.mark.parametrize("value", ["yes", True, 0, 2.5])
     def test_bad_value_refused(self, value):
         vm = vm_config_from_teacher(textured_teacher(ndc_scene()))
@@ -666,6 +683,9 @@ class TestCommandLine:
         assert code == 0, capsys.readouterr().err
         student, ckpt = load_student(tmp_path / "s.pt")
         assert student.config.grid == "vm" and student.config.vm["res"] == TINY_GRID["res_final"]
+        # A forward-facing capture: the integrated density is the default.
+        assert student.config.vm["density_integral"] == DEFAULT_INTEGRAL_SEGMENTS
+        assert student.config.n_points == DEFAULT_INTEGRAL_SEGMENTS
         assert student.config.grid_lr_scale == 0.0   # the teacher's tables as they are
         metrics = json.loads((tmp_path / "s.pt.metrics.json").read_text())
         held = metrics["held_out"]   # the student's geometry against its teacher's, per view too
@@ -699,6 +719,16 @@ class TestCommandLine:
                             "--no-bench"]) == 0
         meta = NerdfModel.open(tmp_path / "s.onnx").metadata
         assert meta["model"]["vm"]["density_integral"] == 12
+
+    def test_point_samples_on_request(self, tmp_path, tiny_forward, scene_cache, capsys):
+        code, _ = _student_on_tiny_forward(
+            tmp_path, tiny_forward, scene_cache, "--vm-density", "points", "--depth", "2",
+            "--width", "32", "--K", "4", "--samples", "16", "--steps", "1", "--batch", "64",
+            "--quiet", "--eval-every", "0")
+        assert code == 0, capsys.readouterr().err
+        student, _ = load_student(tmp_path / "s.pt")
+        assert student.config.vm["density_integral"] is None and student.grid.integral is None
+        assert student.config.n_points == DEFAULT_VM_POINT_SAMPLES
 
     def test_integrated_density_needs_the_vm_grid(self, tmp_path, capsys):
         code = train_main(["student", "--scene", "builtin:forward", "--grid", "planes",

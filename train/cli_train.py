@@ -138,8 +138,9 @@ def _add_student_model_options(s: argparse.ArgumentParser) -> None:
     s.add_argument("--width", type=int, default=384, help="MLP width (default 384, the paper)")
     s.add_argument("--K", dest="n_fourier", type=int, default=12, help="Fourier frequencies")
     s.add_argument("--points", dest="n_points", type=int, default=None,
-                   help="path points per ray (default: 128 with --grid vm, 8 with --grid planes, "
-                        "16 without, as the paper)")
+                   help="path points per ray (default: with --grid vm 48 segments of the "
+                        "integrated density on forward-facing captures, else 128 point "
+                        "samples; 8 with --grid planes, 16 without, as the paper)")
     s.add_argument("--samples", dest="n_samples", type=int, default=64,
                    help="quadrature samples per ray of the Fourier rendering (default 64)")
     s.add_argument("--pe-freqs", type=int, default=10,
@@ -186,11 +187,13 @@ def _add_feature_grid_options(s: argparse.ArgumentParser) -> None:
                            "component: 3.1x the frame rate on horns at 1.0, which is exact, "
                            "with 3.5x the table bytes; 0.5 cost 0.56 dB untrained); default: "
                            "the density tables as they are")
-    grid.add_argument("--vm-density", choices=["points", "integral"], default="points",
-                      help="--grid vm surface: the density along a ray as point samples at the "
-                           "N path points (default), or integrated along z over N segments "
-                           "(forward-facing captures: a thin surface is not missed between "
-                           "points, so fewer N keep the quality; BENCHMARKS.md issue 24)")
+    grid.add_argument("--vm-density", choices=["auto", "points", "integral"], default="auto",
+                      help="--grid vm: the density along a ray as point samples at the N path "
+                           "points (default N 128), or integrated along z over N segments "
+                           "(default N 48; forward-facing captures with surface features: a "
+                           "thin surface is not missed between points, so fewer N keep the "
+                           "quality at 1.26x the frame rate, BENCHMARKS.md issue 24); auto "
+                           "(default): integral where it applies, else points")
     grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
                            "teacher's, or auto (default): the teacher's own, cut to about one "
@@ -409,19 +412,27 @@ def _load_student_sources(args):
 def _student_config(args, teacher, dataset):
     """The StudentConfig of the flags, their defaults (which depend on --grid) filled into args."""
     from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
-    from nerdf.train.teacher_features import DEFAULT_SURFACE_POINTS, vm_config_for_capture
+    from nerdf.train.teacher_features import (
+        DEFAULT_INTEGRAL_SEGMENTS,
+        DEFAULT_SURFACE_POINTS,
+        integral_applies,
+        vm_config_for_capture,
+    )
 
     if args.grid == "auto":   # the teacher's own tables where it has them
         args.grid = "vm" if getattr(teacher, "config", {}).get("type") == "grid" else "planes"
     if args.grid_lr_scale is None:
         args.grid_lr_scale = GRID_LR_SCALES[args.grid]
-    defaults = ENCODING_DEFAULTS[args.grid]
-    if args.n_points is None:
-        args.n_points = defaults["n_points"]
-    integral = args.vm_density == "integral"
-    if integral and args.grid != "vm":
+    if args.vm_density == "integral" and args.grid != "vm":
         raise ValueError("--vm-density integral reads the teacher's tables: it needs --grid vm "
                          "(or auto with a grid teacher)")
+    if args.vm_density == "auto":   # recorded resolved, so the run says which density it had
+        args.vm_density = ("integral" if args.grid == "vm" and integral_applies(
+            dataset.scene.kind, args.vm_features, args.vm_density_volume) else "points")
+    integral = args.vm_density == "integral"
+    defaults = ENCODING_DEFAULTS[args.grid]
+    if args.n_points is None:
+        args.n_points = DEFAULT_INTEGRAL_SEGMENTS if integral else defaults["n_points"]
     vm = None
     if args.grid == "vm":   # an integral has one segment a path point
         vm = vm_config_for_capture(teacher, dataset.scene.kind, dataset.width, dataset.height,

@@ -28,7 +28,7 @@ from nerdf.train.encoding import (
 )
 from nerdf.train.feature_grid import BOX, COMBINES, TriPlaneGrid
 from nerdf.train.rayspace import RaySpace
-from nerdf.train.teacher_features import TeacherFieldGrid, check_vm_config
+from nerdf.train.teacher_features import DEFAULT_VM_POINT_SAMPLES, TeacherFieldGrid, check_vm_config
 
 GRIDS = ("none", "planes", "vm")
 
@@ -39,10 +39,10 @@ GRIDS = ("none", "planes", "vm")
 ENCODING_DEFAULTS = {
     "none": {"n_points": 16, "encoding": "origin,direction,points"},
     "planes": {"n_points": 8, "encoding": "origin,direction"},
-    # vm (surface features): many points find thin surfaces (untrained on horns, the teacher's
-    # colour at 4 points: 22.6 dB with 32 points, 25.1 with 64, 25.9 with 128, the teacher 26.1);
-    # only the 24-component density tables are read at every point.
-    "vm": {"n_points": 128, "encoding": "origin,direction"},
+    # vm (surface features): many points find thin surfaces; only the 24-component density
+    # tables are read at every point (teacher_features.default_vm_student: fewer, as segments of
+    # the integrated density, on forward-facing captures).
+    "vm": {"n_points": DEFAULT_VM_POINT_SAMPLES, "encoding": "origin,direction"},
 }
 
 

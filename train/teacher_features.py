@@ -41,6 +41,14 @@ DEFAULT_VM_FEATURES = "surface"
 # surface: the path points coloured a ray (largest weights first). Measured on horns, untrained,
 # 128 points: 1 -> 24.4, 2 -> 25.4, 4 -> 25.9 dB, 8 -> 26.1 (the teacher 26.1; BENCHMARKS.md).
 DEFAULT_SURFACE_POINTS = 4
+# The density along a ray: point samples at this many path points (the default away from NDC;
+# untrained on horns, the teacher's colour at 4 points: 22.6 dB with 32 points, 25.1 with 64,
+# 25.9 with 128, the teacher 26.1) ...
+DEFAULT_VM_POINT_SAMPLES = 128
+# ... or, on forward-facing (NDC) captures, integrated over this many slabs of depth
+# (DensityIntegral): on horns within 0.04 dB of the 128 point samples at 1.26x the frame rate
+# and 0.55x the graph's bytes, trained at equal time on two seeds (BENCHMARKS.md issue 24).
+DEFAULT_INTEGRAL_SEGMENTS = 48
 
 
 def resolved_scale(teacher_config: dict[str, Any], scene_kind: str, width: int,
@@ -124,6 +132,27 @@ def vm_config_for_capture(teacher: Any, scene_kind: str, width: int, height: int
         res_scale = resolved_scale(teacher.config, scene_kind, width, height)
     return vm_config_from_teacher(teacher, float(res_scale), features, surface_points,
                                   density_volume, density_integral)
+
+
+def integral_applies(scene_kind: str, features: str = DEFAULT_VM_FEATURES,
+                     density_volume: float | None = None) -> bool:
+    """Whether the density integrated over slabs of depth can serve a vm student: forward-facing
+    (NDC) rays, which all cross the same slabs, with surface features and no baked volume."""
+    return scene_kind == "ndc" and features == "surface" and density_volume is None
+
+
+def default_vm_student(teacher: Any, scene_kind: str, width: int,
+                       height: int) -> tuple[dict[str, Any], int]:
+    """(vm config, path points) of the vm student a capture gets by default: the teacher's
+    tables at the resolution its images resolve, with the density integrated over
+    DEFAULT_INTEGRAL_SEGMENTS slabs where ``integral_applies``, else sampled at
+    DEFAULT_VM_POINT_SAMPLES points. Every command that builds a vm student without being told
+    otherwise (nerdf-train, nerdf-pipeline, nerdf-bench) takes it from here."""
+    if integral_applies(scene_kind):
+        segments = DEFAULT_INTEGRAL_SEGMENTS
+        return vm_config_for_capture(teacher, scene_kind, width, height,
+                                     density_integral=segments), segments
+    return vm_config_for_capture(teacher, scene_kind, width, height), DEFAULT_VM_POINT_SAMPLES
 
 
 def check_vm_config(vm: Any) -> None:
