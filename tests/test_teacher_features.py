@@ -500,8 +500,9 @@ class TestDensityIntegral:
 
     def test_opaque_matter_is_held_and_finite(self):
         integral = _integral_of(lambda u: torch.full_like(u[:, 0], 1e6))
-        assert float(integral.d_table.max()) <= MAX_SLAB_DEPTH * (1 + 1e-6)
-        assert torch.isfinite(integral.d_table).all() and torch.isfinite(integral.z_table).all()
+        assert float(integral.slab_depths().max()) <= MAX_SLAB_DEPTH * (1 + 1e-6)
+        assert torch.isfinite(integral.log_d_table).all()
+        assert torch.isfinite(integral.z_table).all()
         o, d = _ndc_rays(3)
         tau, s_c = integral.segments(o, d, BOX)
         assert float(torch.exp(-tau.sum(-1)).max()) < 1e-12     # nothing passes
@@ -524,7 +525,7 @@ class TestDensityIntegral:
         student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
                                            "vm": vm}), scene).eval()
         init_from_teacher(student.grid, teacher)
-        assert student.grid.integral.d_table.abs().max() > 0
+        assert student.grid.integral.slab_depths().max() > 0
         report = ox.export_student(student, tmp_path / "i.onnx", bench=False)
         assert report["parity_max_abs"] <= PARITY_TOL
         assert report["density_lattice"] is False        # no point density to bake
@@ -545,7 +546,8 @@ class TestDensityIntegral:
         saved = torch.load(path, weights_only=True)["state_dict"]
         assert saved and not any("integral" in k for k in saved)   # rebuilt, not stored
         again, _ = load_student(path)
-        torch.testing.assert_close(again.grid.integral.d_table, student.grid.integral.d_table)
+        torch.testing.assert_close(again.grid.integral.log_d_table,
+                                   student.grid.integral.log_d_table)
         torch.testing.assert_close(again.grid.integral.z_table, student.grid.integral.z_table)
         o, d = parity_rays(scene, 64, seed=2)
         with torch.no_grad():
@@ -713,7 +715,7 @@ class TestCommandLine:
         assert code == 0, capsys.readouterr().err
         student, _ = load_student(tmp_path / "s.pt")
         assert student.config.vm["density_integral"] == 12 == student.config.n_points
-        assert student.grid.integral is not None and student.grid.integral.d_table.max() > 0
+        assert student.grid.integral is not None and student.grid.integral.slab_depths().max() > 0
         from nerdf.export.cli import main as export_main
         assert export_main([str(tmp_path / "s.pt"), "-o", str(tmp_path / "s.onnx"),
                             "--no-bench"]) == 0

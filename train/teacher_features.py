@@ -245,16 +245,23 @@ class DensityVolume(nn.Module):
 # A slab's optical depth is held at this: light past it is below exp(-30) of what entered (the
 # ray is opaque there either way), and bounded values stay exact enough in fp16 tables.
 MAX_SLAB_DEPTH = 30.0
-# log(D + floor) is what is interpolated between texels (DensityIntegral._read).
+# log(D + floor) is what the slab table holds, and what is interpolated between texels.
 LOG_DEPTH_FLOOR = 1e-4
-# Reads of a slab after the first, each where the ray crosses the depth the light came from at
-# the previous one. Horns, untrained prior on views 0 and 4 (the 128-point samples: 25.24 dB):
-# S = 32 with 0 / 1 / 2 rereads 24.69 / 25.18 / 25.34 dB; S = 64 with 1: 25.35. Each read costs
-# about what a point sample does (horns graph, 1 thread: 32 reads 260 ms, 96 449, 128 point
-# samples 543, for 15,876 rays), so one reread: 1.5x the frame rate of 128 samples, -0.06 dB.
-# Rereading only the k coloured segments does not do: 24.78 dB (the weights need the right
-# (x, y) as much as the colour does). BENCHMARKS.md issue 24.
-SLAB_REREADS = 1
+# How a ray's segments are read (DensityIntegral.segments): the depth the slab's light comes
+# from is Z_n at the texel nearest the ray's (x, y) at the segment's middle (one tap), then log
+# D_n is interpolated at the ray's (x, y) at that depth (four taps): 5 gathers a segment. The
+# first version read both tables bilinearly at the middle and again at the depth found (16
+# gathers). Horns views 0 and 4, a trained 48-segment student: 26.10 dB that way, 26.04 this
+# way, at 1.53x the frame rate (0.403 -> 0.617 FPS, 504x378, 2 threads); BENCHMARKS.md issue
+# 24. Without the second read (D at the middle): -0.5 dB (S = 32, untrained; far views drift 5
+# texels a slab).
+
+
+def _ray_xy(o_s: Tensor, d_s: Tensor, s_at: Tensor, inv_box: tuple[float, ...]
+            ) -> tuple[Tensor, Tensor]:
+    """A ray's (x, y) in box coordinates (clamped to [-1, 1]) at s_at [R or 1, S]: two [R, S]."""
+    return tuple(torch.clamp((o_s[:, a:a + 1] + s_at * d_s[:, a:a + 1]) * inv_box[a], -1.0, 1.0)
+                 for a in (0, 1))
 
 
 class DensityIntegral(nn.Module):
@@ -271,14 +278,14 @@ class DensityIntegral(nn.Module):
 
     (trapezoids at twice the density tables' z rate; D_n held at MAX_SLAB_DEPTH; Z_n the slab's
     middle where it is empty). A segment then carries the optical depth tau_n = D_n(x, y)
-    |d| / |d_z|, read where the ray is as it crosses the slab's light: first at the segment's
-    middle, then (SLAB_REREADS times) at the ray's (x, y) at the depth Z_n just read. That is
+    |d| / |d_z|, read where the ray crosses the slab's light: Z_n is looked up at the texel
+    nearest the ray at the segment's middle, and D_n at the ray's (x, y) at that depth. That is
     exact for a ray along z, and for a slanted one it finds where the ray meets a thin surface
     (far views of horns drift 5 texels a slab at S = 32). However thin a surface inside the
     slab, it is counted: S segments see what S point samples miss between them (horns needed
     128 samples). Z_n is where the appearance is read: the front of what the slab holds, as the
-    light sees it, not the mean of everything in it. Each read is 4 bilinear taps of two 1-D
-    tables, where a point sample is 8 taps of one.
+    light sees it, not the mean of everything in it. A segment is 5 taps of two 1-D tables,
+    where a point sample is 8 taps of one for each of its density components.
 
     Args:
         res_xy: [X, Y] nodes (>= 2 each), the density tables' own; n_segments: S (>= 1).
@@ -293,9 +300,16 @@ class DensityIntegral(nn.Module):
         x, y = self.res_xy
         # Rows (n * Y + j) * X + i: the rays of a frame read neighbouring rows of each slab.
         # Two 1-D tables rather than one [V, 2]: onnxruntime weights a [P] gather by a [P]
-        # weight much faster than it broadcasts [P, 2] * [P, 1].
-        self.register_buffer("d_table", torch.zeros(self.n_segments * y * x), persistent=False)
+        # weight much faster than it broadcasts [P, 2] * [P, 1]. log(D + LOG_DEPTH_FLOOR) is
+        # stored, so the graph takes no logarithm per tap.
+        self.register_buffer("log_d_table", torch.full((self.n_segments * y * x,),
+                                                       math.log(LOG_DEPTH_FLOOR)),
+                             persistent=False)
         self.register_buffer("z_table", torch.zeros(self.n_segments * y * x), persistent=False)
+
+    def slab_depths(self) -> Tensor:
+        """D_n at every node, [S * Y * X] (rows as the tables)."""
+        return torch.exp(self.log_d_table) - LOG_DEPTH_FLOOR
 
     def slab_edges(self) -> Tensor:
         """z_n, n = 0..S: the slabs' edges in model space (NDC z)."""
@@ -314,7 +328,7 @@ class DensityIntegral(nn.Module):
         edges = self.slab_edges()
         slab_nodes = (z_nodes - 1) * inv_box_z * float(edges[1] - edges[0]) / 2.0
         steps = max(2, 2 * math.ceil(slab_nodes))
-        d_rows = self.d_table.view(self.n_segments, y * x)
+        d_rows = self.log_d_table.view(self.n_segments, y * x)
         z_rows = self.z_table.view(self.n_segments, y * x)
         for n in range(self.n_segments):
             zs = torch.linspace(float(edges[n]), float(edges[n + 1]), steps + 1)
@@ -338,7 +352,7 @@ class DensityIntegral(nn.Module):
             middle = 0.5 * float(edges[n] + edges[n + 1])
             z_rows[n] = torch.where(light > 1e-9, light_z / torch.clamp(light, min=1e-9),
                                     torch.full_like(light, middle))
-            d_rows[n] = torch.clamp(depth, max=MAX_SLAB_DEPTH)
+            d_rows[n] = torch.log(torch.clamp(depth, max=MAX_SLAB_DEPTH) + LOG_DEPTH_FLOOR)
 
     def segments(self, o_s: Tensor, d_s: Tensor, inv_box: tuple[float, ...]
                  ) -> tuple[Tensor, Tensor]:
@@ -351,54 +365,49 @@ class DensityIntegral(nn.Module):
             (tau [R, S] >= 0, s_c [R, S]: the s at which each segment's light comes from (Z_n
             on the ray), its middle where it holds no density).
         """
-        s_n = self.n_segments
-        steps = torch.arange(s_n, device=o_s.device)[None]                        # [1, S]
-        # Read at the segment's middle first, then again where the ray crosses the depth the
-        # light came from: a slanted ray meets a thin surface at that (x, y), not the middle's.
-        depth, s_c = self._read(o_s, d_s, (steps + 0.5) / s_n, inv_box)
-        for _ in range(SLAB_REREADS):
-            depth, s_c = self._read(o_s, d_s, s_c, inv_box)
+        middle = (torch.arange(self.n_segments, device=o_s.device)[None] + 0.5) / \
+            self.n_segments                                                      # [1, S]
+        # Where the light comes from, first; then the optical depth where the ray crosses that
+        # depth: a slanted ray meets a thin surface at that (x, y), not at the middle's.
+        s_c = self._light_depth(o_s, d_s, middle, inv_box)
+        depth = self._depth_at(o_s, d_s, s_c, inv_box)
         d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
         tau = depth * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
         return tau, s_c
 
-    def _read(self, o_s: Tensor, d_s: Tensor, s_at: Tensor, inv_box: tuple[float, ...]
-              ) -> tuple[Tensor, Tensor]:
-        """Every slab's (D [R, S], light depth as s [R, S]) read at the ray's (x, y) at s_at
-        [R or 1, S], column n inside slab n."""
+    def _light_depth(self, o_s: Tensor, d_s: Tensor, s_at: Tensor,
+                     inv_box: tuple[float, ...]) -> Tensor:
+        """Where each slab's light comes from, as s [R, S]: Z_n of the texel nearest the ray's
+        (x, y) at s_at [1, S], one tap a segment."""
         r, s_n = o_s.shape[0], self.n_segments
         x, y = self.res_xy
         steps = torch.arange(s_n, device=o_s.device)[None]                        # [1, S]
-        ux = torch.clamp((o_s[:, 0:1] + s_at * d_s[:, 0:1]) * inv_box[0], -1.0, 1.0).reshape(-1)
-        uy = torch.clamp((o_s[:, 1:2] + s_at * d_s[:, 1:2]) * inv_box[1], -1.0, 1.0).reshape(-1)
-        (i0, i1, fx), (j0, j1, fy) = linear_corners(ux, x), linear_corners(uy, y)
+        ux, uy = _ray_xy(o_s, d_s, s_at, inv_box)
+        i = torch.round((ux + 1.0) * (0.5 * (x - 1))).long()
+        j = torch.round((uy + 1.0) * (0.5 * (y - 1))).long()
+        z_c = self.z_table[(steps * (x * y) + j * x + i).reshape(-1)].reshape(r, s_n)
+        first = steps.to(o_s.dtype)
+        return (first + torch.clamp((z_c - (-1.0 + 2.0 * first / s_n)) * (s_n / 2.0), 0.0,
+                                    1.0)) / s_n
+
+    def _depth_at(self, o_s: Tensor, d_s: Tensor, s_at: Tensor, inv_box: tuple[float, ...]
+                  ) -> Tensor:
+        """Every slab's D [R, S] at the ray's (x, y) at s_at [R, S]. log D is interpolated, not
+        D: across a silhouette the opacity then falls within the texel, as the teacher's
+        interpolated raw density does, instead of smearing over it."""
+        r, s_n = o_s.shape[0], self.n_segments
+        x, y = self.res_xy
+        steps = torch.arange(s_n, device=o_s.device)[None]                        # [1, S]
+        ux, uy = _ray_xy(o_s, d_s, s_at, inv_box)
+        (i0, i1, fx), (j0, j1, fy) = linear_corners(ux.reshape(-1), x), \
+            linear_corners(uy.reshape(-1), y)
         slab = (steps * (x * y)).expand(r, s_n).reshape(-1)                    # [R S]
-        # log D is interpolated, not D: across a silhouette the opacity then falls within the
-        # texel, as the teacher's interpolated raw density does, instead of smearing over it.
-        # Z is averaged over the taps weighted by the light each returns (1 - exp(-D)): an
-        # empty texel beside a surface does not pull the surface's depth to the slab's middle.
-        log_depth = light = light_z = None
+        log_depth = None
         for j, wy in ((j0, 1 - fy), (j1, fy)):
             for i, wx in ((i0, 1 - fx), (i1, fx)):
-                index, weight = slab + j * x + i, wy * wx
-                d_tap = self.d_table[index]
-                l_tap = (1.0 - torch.exp(-d_tap)) * weight
-                terms = (torch.log(d_tap + LOG_DEPTH_FLOOR) * weight, l_tap,
-                         l_tap * self.z_table[index])
-                if log_depth is None:
-                    log_depth, light, light_z = terms
-                else:
-                    log_depth, light, light_z = (log_depth + terms[0], light + terms[1],
-                                                 light_z + terms[2])
-        log_depth, light, light_z = (t.reshape(r, s_n) for t in (log_depth, light, light_z))
-        depth = torch.clamp(torch.exp(log_depth) - LOG_DEPTH_FLOOR, min=0.0)
-        first = steps.to(o_s.dtype)
-        z0 = -1.0 + 2.0 * first / s_n
-        lit = light > 1e-6
-        z_c = light_z / torch.where(lit, light, torch.ones_like(light))
-        frac = torch.where(lit, torch.clamp((z_c - z0) * (s_n / 2.0), 0.0, 1.0),
-                           torch.full_like(light, 0.5))
-        return depth, (first + frac) / s_n
+                term = self.log_d_table[slab + j * x + i] * (wy * wx)
+                log_depth = term if log_depth is None else log_depth + term
+        return torch.clamp(torch.exp(log_depth.reshape(r, s_n)) - LOG_DEPTH_FLOOR, min=0.0)
 
 
 class TeacherFieldGrid(nn.Module):
@@ -634,13 +643,14 @@ class TeacherFieldGrid(nn.Module):
         activation are ignored."""
         n_app = sum(p.shape[-1] for p in self.app.planes)
         volume = 8 if isinstance(self.density, DensityVolume) else 0
-        integral = 8 if self.integral is not None else 0    # 4 taps of D and Z a segment
+        integral = 5 if self.integral is not None else 0    # 1 tap of Z, 4 of log D a segment
         return 7 * self.n_components + n_app * self.app_dim + volume + integral
 
     def table_bytes(self, bytes_per_value: int = 4) -> int:
         """Bytes of the density and appearance tables (what the graph carries: the density
         integral in place of the density tables where there is one)."""
-        density = [self.integral.d_table, self.integral.z_table] if self.integral is not None \
+        density = [self.integral.log_d_table, self.integral.z_table] \
+            if self.integral is not None \
             else \
             list(self.density.parameters())
         return bytes_per_value * sum(p.numel() for p in density + list(self.app.parameters()))
