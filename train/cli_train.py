@@ -192,8 +192,9 @@ def _add_feature_grid_options(s: argparse.ArgumentParser) -> None:
                            "points (default N 128), or integrated along z over N segments "
                            "(default N 48; forward-facing captures with surface features: a "
                            "thin surface is not missed between points, so fewer N keep the "
-                           "quality at 1.26x the frame rate, BENCHMARKS.md issue 24); auto "
-                           "(default): integral where it applies, else points")
+                           "quality; on horns 0.08 dB under 128 points at 2.0x the frame rate, "
+                           "BENCHMARKS.md issue 24); auto (default): integral where it "
+                           "applies, else points")
     grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
                            "teacher's, or auto (default): the teacher's own, cut to about one "
