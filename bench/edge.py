@@ -16,13 +16,15 @@ figure can be made again by hand):
      same budget (--minutes each, or --steps);
   2. nerdf-train upsampler on the candidate for each factor of --upsample;
   3. nerdf-export of every model, fp32 and int8 (dynamic quantisation);
-  4. PSNR on the held-out views, then FPS at --frame-size (default: the capture's own size,
+  4. the smallest factor's frame model refined by the candidate's per-ray model at
+     REFINE_FRACTIONS of its pixels (nerdf-render --refine-with; runtime/refinement.py);
+  5. PSNR on the held-out views, then FPS at --frame-size (default: the capture's own size,
      504x378 for the built-in scene) with --threads (default all physical cores), the models
      interleaved, best of --repeats;
-  5. thread scaling (1 .. all physical cores) of the edge configuration and the reference,
+  6. thread scaling (1 .. all physical cores) of the edge configuration and the reference,
      threads used on chunks of the frame (the runtime's default) and, as "T ops", splitting
      each operator (onnxruntime's intra-op threads);
-  6. the reuse of a camera path (nerdf-render --reuse's FrameReuse) on the fastest
+  7. the reuse of a camera path (nerdf-render --reuse's FrameReuse) on the fastest
      configuration: speed-up and PSNR against its full renders.
 Writes OUTDIR/edge.json: points, edge_fps (the fastest configuration within 1.0 dB of the
 reference), edge_psnr_loss_db, the reuse figures, and the machine (CPU model and flags).
@@ -57,10 +59,13 @@ from nerdf.runtime.cli_common import (
 from nerdf.runtime.files import write_text_atomic
 from nerdf.runtime.metrics import psnr
 from nerdf.runtime.model import DEFAULT_CHUNK, NerdfModel
+from nerdf.runtime.refinement import FrameRefiner
 from nerdf.runtime.reprojection import FrameReuse
 
 PROG = "nerdf-edge-bench"
 EDGE_LOSS_DB = 1.0
+# Shares of the pixels of the x2 (smallest factor) frame rendered again by the per-ray model.
+REFINE_FRACTIONS = (0.05, 0.1)
 
 
 def _run(cmd: list[str], log) -> None:
@@ -195,6 +200,29 @@ def _score(out: Path, stems: list[str], threads: int, cams: list[Camera],
     return models, points
 
 
+def _refined(models: dict[str, NerdfModel], points: dict[str, dict], factors: list[int],
+             fractions: tuple[float, ...], cams: list[Camera], images: list) -> None:
+    """Adds, for the smallest frame factor and each precision, the frame model refined by the
+    candidate's per-ray model (runtime/refinement.py) at each of ``fractions``: models and points
+    keyed small_upF_refineQ_PRECISION."""
+    if not factors:
+        return
+    f = min(factors)
+    for precision in ("fp32", "int8"):
+        frame, ray = models[f"small_up{f}_{precision}"], models[f"small_{precision}"]
+        for q in fractions:
+            key = f"small_up{f}_refine{q:g}_{precision}"
+            m = FrameRefiner(frame, ray, q)
+            models[key] = m
+            score = float(np.mean([psnr(m.render_camera(c)["rgb"], img)
+                                   for c, img in zip(cams, images)]))
+            flops = points[f"small_up{f}_{precision}"]["flops_per_pixel"] + \
+                q * points[f"small_{precision}"]["flops_per_pixel"]
+            points[key] = {"psnr": score, "precision": precision, "upsample": f,
+                           "model": f"small_up{f}", "refine_fraction": q,
+                           "flops_per_pixel": flops}
+
+
 def _edge_config(points: dict[str, dict]) -> str:
     """The key of the fastest point within EDGE_LOSS_DB of the fp32 reference."""
     ref = points["ref_fp32"]
@@ -208,15 +236,23 @@ def _thread_scaling(models: dict[str, NerdfModel], keys: tuple[str, ...], cam: C
     frame, and (T > 1) the same threads splitting each operator instead."""
     scaling = {}
     for key in keys:
-        path = models[key].path
         scaling[key] = {}
         for t in range(1, cpu.physical_cores() + 1):
-            m = NerdfModel.open(path, threads=t)
+            m = _reopened(models[key], threads=t)
             scaling[key][str(t)] = _fps({key: m}, cam, repeats)[key]
             if t > 1:
-                m = NerdfModel.open(path, threads=t, parallel="ops")
+                m = _reopened(models[key], threads=t, parallel="ops")
                 scaling[key][f"{t} ops"] = _fps({key: m}, cam, repeats)[key]
     return scaling
+
+
+def _reopened(model, **session):
+    """The same configuration with new onnxruntime sessions (``session``: NerdfModel.open's
+    threads / parallel): a refined frame model reopens both of its models."""
+    if isinstance(model, FrameRefiner):
+        return FrameRefiner(NerdfModel.open(model.frame_model.path, **session),
+                            NerdfModel.open(model.ray_model.path, **session), model.fraction)
+    return NerdfModel.open(model.path, **session)
 
 
 def _reuse_figures(models: dict[str, NerdfModel], points: dict[str, dict], cam: Camera) -> dict:
@@ -265,6 +301,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
 
     cams, images = _held_out(spec, out / "cache", (w, h), views_scored(args))
     models, points = _score(out, stems, threads, cams, images)
+    _refined(models, points, factors, REFINE_FRACTIONS, cams, images)
     frame_cam = cams[0].resized(w, h)
     fps = _fps(models, frame_cam, args.repeats)
     for key, value in fps.items():

@@ -2,8 +2,8 @@
 
     nerdf-render POSE -m scene.onnx -o frames/ [--provider cpu|cuda|tensorrt|openvino|auto]
                  [--format png|exr] [--depth] [--threads N] [--chunk N] [--width W] [--height H]
-                 [--video out.mp4 [--fps F]] [--reuse [--reuse-max-age N]] [--json] [--quiet]
-                 [--debug]
+                 [--video out.mp4 [--fps F]] [--reuse [--reuse-max-age N]]
+                 [--refine-with ray.onnx [--refine-fraction F]] [--json] [--quiet] [--debug]
     nerdf-render --info -m scene.onnx
 
 POSE is any format runtime.poses reads (our camera JSON, Blender / nerfstudio transforms,
@@ -16,6 +16,10 @@ width/height and a camera_path's render_width/height are render requests and are
 --reuse renders a path by reprojecting each frame from the previous one (its depth) and
 evaluating only the pixels that cannot be trusted (runtime/reprojection.py); --json then reports
 the fraction of pixels evaluated ("reuse"). Frame models (upsample > 1) render every frame whole.
+
+--refine-with RAY_MODEL, with a frame model as -m, renders again the pixels where the upsampled
+colour changes fastest (--refine-fraction of them, default 0.1) with that per-ray model of the
+same scene, one ray a pixel (runtime/refinement.py).
 
 --video PATH also writes the frames as an H.264 mp4 (runtime.video, PyAV: the ``video`` extra),
 at --fps when given, else the pose file's own ``fps`` (camera_path.json, our camera list), else
@@ -60,6 +64,7 @@ from .cli_common import (
 )
 from .pose_stats import RISK_3DB, RISK_INSIDE, risk_level
 from .poses import CAPTURE_FORMATS, POSE_FRAMES
+from .refinement import DEFAULT_FRACTION as DEFAULT_REFINE_FRACTION
 
 PROG = "nerdf-render"
 FORMATS = ("png", "exr")
@@ -90,6 +95,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reuse-max-age", type=positive_int, default=None,
                    help="with --reuse: frames a reused colour may be carried before it is "
                         "evaluated again (default 4; higher is faster and blurrier)")
+    p.add_argument("--refine-with", metavar="RAY_MODEL",
+                   help="with a frame model (-m, upsample > 1): render again, one ray a pixel, "
+                        "the pixels where its upsampled colour changes fastest, with this "
+                        "per-ray model of the same scene (runtime/refinement.py; on horns x2 "
+                        "with 10%% refined: 0.60 dB under the full-resolution student instead "
+                        "of 1.17, at 1.8x its frame rate)")
+    p.add_argument("--refine-fraction", type=float, default=None,
+                   help="with --refine-with: the share of pixels rendered again, in (0, 1] "
+                        "(default 0.1)")
     p.add_argument("--video", metavar="PATH",
                    help="also write the frames as an H.264 mp4 (needs the video extra: "
                         "pip install 'nerdf[video]'); -o is then optional")
@@ -251,8 +265,9 @@ def _render(args: argparse.Namespace) -> int:
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
     reuse = _frame_reuse(args, model)
+    refiner = _frame_refiner(args, model)
     render = reuse.render if reuse is not None else (
-        lambda cam: model.render_camera(cam, chunk=args.chunk))
+        lambda cam: (refiner or model).render_camera(cam, chunk=args.chunk))
     update, close = _progress(not args.quiet, len(cameras))
     start = time.perf_counter()
     try:
@@ -320,6 +335,24 @@ def _frame_reuse(args: argparse.Namespace, model):
     return FrameReuse(model, settings, chunk=args.chunk)
 
 
+def _frame_refiner(args: argparse.Namespace, model):
+    """A FrameRefiner for --refine-with (runtime/refinement.py), or None."""
+    if args.refine_fraction is not None and not args.refine_with:
+        raise ValueError("--refine-fraction goes with --refine-with")
+    if not args.refine_with:
+        return None
+    if args.reuse:
+        raise ValueError("--refine-with refines a frame model's frames and --reuse reprojects a "
+                         "per-ray model's: give one of them")
+    from .model import NerdfModel
+    from .refinement import FrameRefiner
+
+    ray_model = NerdfModel.open(args.refine_with, provider=args.provider, threads=args.threads,
+                                parallel=args.parallel)
+    fraction = DEFAULT_REFINE_FRACTION if args.refine_fraction is None else args.refine_fraction
+    return FrameRefiner(model, ray_model, fraction)
+
+
 def _render_frames(cameras, render, args: argparse.Namespace, out_dir: Path | None, video,
                    update) -> tuple[list[str], list[str], float]:
     """(image files, depth image files, seconds spent rendering): every camera rendered, fed to
@@ -376,6 +409,10 @@ def _summary(args: argparse.Namespace, model, poses, cameras, risks, video, reus
         "pose_risk_3db": RISK_3DB,
         "seconds": wall,
         "reuse": reuse.stats.to_dict() if reuse is not None else None,
+        "refine": None if not args.refine_with else {
+            "model": Path(args.refine_with).name,
+            "fraction": args.refine_fraction if args.refine_fraction is not None else
+            DEFAULT_REFINE_FRACTION},
     }
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from helpers.builtin_scenes import TINY as SCENE_TINY
 from helpers.teachers import textured_teacher
-from nerdf.bench.edge import build_parser, views_scored
+from nerdf.bench.edge import REFINE_FRACTIONS, build_parser, views_scored
 from nerdf.bench.edge import main as edge_main
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 
@@ -40,8 +40,13 @@ class TestCapture:
         data = json.loads((out / "edge.json").read_text())
         assert data["teacher"] == str(grid_teacher_file) and data["frame"] == size
         assert data["held_out_views"] == 1
-        assert set(data["points"]) == {f"{m}_{p}" for m in ("ref", "small", "small_up2")
+        refined = [f"small_up2_refine{q:g}" for q in REFINE_FRACTIONS]
+        assert set(data["points"]) == {f"{m}_{p}" for m in ("ref", "small", "small_up2", *refined)
                                        for p in ("fp32", "int8")}
+        for q in REFINE_FRACTIONS:   # the x2 frame refined by the per-ray candidate
+            point = data["points"][f"small_up2_refine{q:g}_int8"]
+            assert point["refine_fraction"] == q and point["upsample"] == 2
+            assert point["flops_per_pixel"] > data["points"]["small_up2_int8"]["flops_per_pixel"]
         for key, point in data["points"].items():
             assert point["fps"] > 0 and point["psnr"] > 5, key
         assert data["points"]["small_up2_fp32"]["upsample"] == 2
