@@ -260,12 +260,12 @@ def _render(args: argparse.Namespace) -> int:
         return 0
     out_dir = _output_folder(args)
     poses, cameras, risks = _load_cameras(args, model)
+    reuse = _frame_reuse(args, model)        # both checked before anything is written
+    refiner = _frame_refiner(args, model)
 
     video = _open_video(args, poses.fps)
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-    reuse = _frame_reuse(args, model)
-    refiner = _frame_refiner(args, model)
     render = reuse.render if reuse is not None else (
         lambda cam: (refiner or model).render_camera(cam, chunk=args.chunk))
     update, close = _progress(not args.quiet, len(cameras))

@@ -133,4 +133,4 @@ class TestCommandLine:
                             "--quiet", *flags])
         err = capsys.readouterr().err
         assert code == 2 and named in err and "Traceback" not in err
-        assert not out.exists() or not any(out.iterdir())
+        assert not out.exists()
