@@ -280,7 +280,7 @@ def _render(args: argparse.Namespace) -> int:
         if video is not None:
             video.abort()  # after close() a no-op; after an error it drops the temp file
     wall = time.perf_counter() - start
-    summary = _summary(args, model, poses, cameras, risks, video, reuse,
+    summary = _summary(args, model, poses, cameras, risks, video, reuse, refiner,
                        outputs=outputs, depth_outputs=depth_outputs, render_s=render_s, wall=wall)
     if args.json:
         emit(json.dumps(summary))
@@ -385,7 +385,7 @@ def _render_frames(cameras, render, args: argparse.Namespace, out_dir: Path | No
     return outputs, depth_outputs, render_s
 
 
-def _summary(args: argparse.Namespace, model, poses, cameras, risks, video, reuse, *,
+def _summary(args: argparse.Namespace, model, poses, cameras, risks, video, reuse, refiner, *,
              outputs: list[str], depth_outputs: list[str], render_s: float,
              wall: float) -> dict[str, Any]:
     """The run's summary, as --json prints it."""
@@ -409,10 +409,8 @@ def _summary(args: argparse.Namespace, model, poses, cameras, risks, video, reus
         "pose_risk_3db": RISK_3DB,
         "seconds": wall,
         "reuse": reuse.stats.to_dict() if reuse is not None else None,
-        "refine": None if not args.refine_with else {
-            "model": Path(args.refine_with).name,
-            "fraction": args.refine_fraction if args.refine_fraction is not None else
-            DEFAULT_REFINE_FRACTION},
+        "refine": None if refiner is None else {"model": refiner.ray_model.path.name,
+                                                "fraction": refiner.fraction},
     }
 
 

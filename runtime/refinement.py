@@ -48,7 +48,7 @@ def refined_pixels(scores: np.ndarray, fraction: float) -> np.ndarray:
     flat = scores.reshape(-1)
     if k == n:
         return np.arange(n, dtype=np.int64)
-    return np.sort(np.argpartition(-flat, k - 1, kind="introselect")[:k]).astype(np.int64)
+    return np.sort(np.argpartition(-flat, k - 1)[:k]).astype(np.int64)
 
 
 class FrameRefiner:
@@ -88,7 +88,7 @@ class FrameRefiner:
         o, d = rays_for_pixels(cam, (idx % w) + 0.5, (idx // w) + 0.5)
         fresh = self.ray_model.render_rays(o.astype(np.float32), d.astype(np.float32), **kwargs)
         for key, value in fresh.items():
-            flat = np.array(out[key]).reshape(-1, *out[key].shape[2:])
+            flat = out[key].reshape(-1, *out[key].shape[2:])   # a copy only if not contiguous
             flat[idx] = value
             out[key] = flat.reshape(out[key].shape)
         return out

@@ -46,8 +46,8 @@ DEFAULT_SURFACE_POINTS = 4
 # 25.9 with 128, the teacher 26.1) ...
 DEFAULT_VM_POINT_SAMPLES = 128
 # ... or, on forward-facing (NDC) captures, integrated over this many slabs of depth
-# (DensityIntegral): on horns within 0.04 dB of the 128 point samples at 1.26x the frame rate
-# and 0.55x the graph's bytes, trained at equal time on two seeds (BENCHMARKS.md issue 24).
+# (DensityIntegral): on horns, trained at equal time, 0.08 dB under the 128 point samples at
+# 2.0x their frame rate and 0.55x the graph's bytes (BENCHMARKS.md issue 24).
 DEFAULT_INTEGRAL_SEGMENTS = 48
 
 
