@@ -41,6 +41,8 @@ def student_metadata(student: nn.Module) -> dict[str, Any]:
     if upsample_factor(student) > 1:
         meta["upsample"] = {"factor": upsample_factor(student), "halo": HALO,
                             "channels": int(cfg["upsample_channels"])}
+        if cfg.get("upsample_texture"):
+            meta["upsample"]["texture_channels"] = int(cfg["upsample_texture"]["channels"])
         meta["flops_per_pixel"] = float(student.flops_per_pixel())
     return meta
 

@@ -74,6 +74,24 @@ class TestRaySpaceTwins:
         ndc = torch.stack([ax * points[..., 0] / z, ay * points[..., 1] / z, 1 + 2 / z], -1)
         assert torch.allclose(ndc, expected, atol=1e-9)
 
+    @pytest.mark.parametrize("scene", [NDC_SCENE, BOUNDED_SCENE], ids=["ndc", "bounded"])
+    def test_model_point_inverts_t_of_s(self, scene):
+        """model_point(o + t(s) d) is the model-space point o_s + s d_s (round trip)."""
+        o, d = forward_rays(50)
+        o, d = o.double(), d.double()
+        space = RaySpace(scene)
+        s = torch.linspace(0.0, 0.95, 9, dtype=torch.float64)
+        t = space.t_of_s(o, d, s)
+        points = (o[:, None] + t[..., None] * d[:, None]).reshape(-1, 3)
+        o_s, d_s = space(o, d)
+        expected = (o_s[:, None] + s[None, :, None] * d_s[:, None]).reshape(-1, 3)
+        assert torch.allclose(space.model_point(points), expected, atol=1e-9)
+
+    def test_model_point_is_finite_behind_and_at_the_camera(self):
+        space = RaySpace(NDC_SCENE)
+        p = space.model_point(torch.tensor([[0.0, 0.0, 0.0], [1.0, -1.0, 5.0], [1e30, 0.0, -1e-30]]))
+        assert torch.isfinite(p).all()
+
     def test_bounded_depth_is_t_of_the_surface(self):
         """A delta of density at s gives depth near + s (far - near) along the unnormalised ray."""
         space = RaySpace(BOUNDED_SCENE)

@@ -99,6 +99,95 @@ class TestUpsampler:
         assert full > two > four
 
 
+class TestFrameTexture:
+    """The texture read at every pixel: inert at the start, trainable, exported at parity."""
+
+    TEXTURE = {"channels": 4, "resolution": [40, 30], "planes": 1}
+
+    def test_untrained_texture_changes_nothing(self):
+        torch.manual_seed(0)
+        plain = Upsampler(2, 8, near=1.0, far=10.0)
+        textured = Upsampler(2, 8, near=1.0, far=10.0, texture=self.TEXTURE)
+        textured.load_state_dict(plain.state_dict(), strict=False)
+        rgb, depth, opacity = torch.rand(1, 3, 5, 7), torch.rand(1, 1, 5, 7) + 1, torch.rand(1, 1, 5, 7)
+        surface = torch.rand(1, 3, 5, 7) * 2 - 1
+        torch.testing.assert_close(textured(rgb, depth, opacity, surface)[0],
+                                   plain(rgb, depth, opacity)[0])
+
+    def test_a_texture_needs_the_surface_points(self):
+        up = Upsampler(2, 8, near=1.0, far=10.0, texture=self.TEXTURE)
+        with pytest.raises(ValueError, match="surface points"):
+            up(torch.rand(1, 3, 4, 4), torch.rand(1, 1, 4, 4) + 1, torch.rand(1, 1, 4, 4))
+
+    @pytest.mark.parametrize("planes", [1, 3])
+    def test_gradient_reaches_the_texels_and_the_head(self, planes):
+        torch.manual_seed(0)
+        up = Upsampler(4, 8, near=1.0, far=10.0, texture={**self.TEXTURE, "planes": planes})
+        torch.nn.init.normal_(up.texture.out.weight, std=0.1)
+        surface = torch.rand(2, 3, 6, 6) * 2 - 1
+        rgb, _, _ = up(torch.rand(2, 3, 6, 6), torch.rand(2, 1, 6, 6) + 1, torch.rand(2, 1, 6, 6),
+                       surface)
+        rgb.sum().backward()
+        assert up.texture.planes.grad.abs().sum() > 0
+        assert (up.texture.planes.grad.abs().sum(dim=(1, 2, 3)) > 0).all()   # every plane
+        for conv in (up.texture.mix, up.texture.out):
+            assert conv.weight.grad.abs().sum() > 0
+
+    def test_texels_follow_the_surface_point(self):
+        """A texture that is the x coordinate itself, read through the head's identity, gives
+        back each pixel's bilinearly upsampled x: the read is where the surface is."""
+        up = Upsampler(2, 8, near=1.0, far=10.0,
+                       texture={"channels": 1, "resolution": [33, 33], "planes": 1})
+        with torch.no_grad():
+            up.texture.planes.copy_(torch.linspace(-1, 1, 33).expand(1, 1, 33, 33))
+            up.texture.mix.weight.zero_()
+            up.texture.mix.bias.fill_(0.0)
+            up.texture.mix.weight[0, 3] = 1.0        # hidden 0 = the texel, 4 = -texel
+            up.texture.mix.weight[1, 3] = -1.0
+            up.texture.out.weight[:, 0] = 1.0        # rgb + relu(t) - relu(-t) = rgb + t
+            up.texture.out.weight[:, 1] = -1.0
+        surface = torch.rand(1, 3, 5, 5) * 1.6 - 0.8
+        rgb = torch.full((1, 3, 5, 5), 0.0)
+        x = up.texture.sample(F.interpolate(surface, scale_factor=2, mode="bilinear"))
+        expected = F.interpolate(surface, scale_factor=2, mode="bilinear")[:, :1]
+        torch.testing.assert_close(x, expected, atol=1e-5, rtol=0)
+        out, _, _ = up(rgb + 0.5, torch.ones(1, 1, 5, 5), torch.ones(1, 1, 5, 5), surface)
+        torch.testing.assert_close(out[:, :1], (0.5 + expected).clamp(0, 1), atol=1e-5, rtol=0)
+
+    def test_resolution_and_planes_follow_the_scene_kind(self):
+        from nerdf.train.frame_texture import texture_planes, texture_resolution
+        assert texture_planes("ndc") == 1 and texture_planes("bounded") == 3
+        assert texture_resolution("ndc", 504, 378) == [807, 605]     # the box is 1.6 x the image
+        assert texture_resolution("bounded", 400, 300) == [400, 400]
+
+    @pytest.mark.parametrize("texture", [{"channels": 0, "resolution": [4, 4], "planes": 1},
+                                         {"channels": 2, "resolution": [1, 4], "planes": 1},
+                                         {"channels": 2, "resolution": [4, 4], "planes": 2}])
+    def test_bad_texture_is_refused(self, texture):
+        with pytest.raises(ValueError, match="texture"):
+            Upsampler(2, 8, 1.0, 2.0, texture=texture)
+
+    def test_exported_graph_matches_torch_and_records_the_texture(self, tmp_path):
+        torch.manual_seed(0)
+        student = Student(StudentConfig(**SMALL, upsample=4, upsample_channels=8,
+                                        upsample_texture=self.TEXTURE), ndc_scene())
+        torch.nn.init.normal_(student.upsampler.texture.out.weight, std=0.2)
+        student.eval()
+        report = export_student(student, tmp_path / "t.onnx", bench=False)
+        assert report["parity_max_abs"] <= 1e-4
+        model = NerdfModel.open(tmp_path / "t.onnx")
+        assert model.metadata["upsample"]["texture_channels"] == 4
+        cam = model.default_camera.resized(50, 38)
+        o, d = frame_rays(cam, 4)
+        with torch.no_grad():
+            ref = render_frame(student, torch.from_numpy(o), torch.from_numpy(d))["rgb"]
+            student.upsampler.texture.planes.zero_()
+            flat = render_frame(student, torch.from_numpy(o), torch.from_numpy(d))["rgb"]
+        got = model.render_camera(cam)["rgb"]
+        np.testing.assert_allclose(got, ref[:38, :50].numpy(), atol=1e-4)
+        assert (ref - flat).abs().max() > 1e-2      # the texture is in the graph, not ignored
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     student = frame_student(4)
@@ -187,6 +276,24 @@ class TestTrainUpsamplerCommand:
         assert export_cli.main([str(out), "--no-bench"]) == 0
         assert NerdfModel.open(tmp_path / "s4.onnx").upsample == 4
 
+    def test_texture_end_to_end(self, tmp_path):
+        """--texture C: the frame student keeps its texture through the checkpoint and the
+        export (recorded in the metrics and the graph's metadata)."""
+        from nerdf.app import cli_train
+        from nerdf.export import cli as export_cli
+
+        student, common = _tiny_student(tmp_path, steps=3)
+        out = tmp_path / "t2.pt"
+        assert cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
+                               str(out), "--upsample", "2", "--frames", "2", "--steps", "3",
+                               "--texture", "3", "--quiet", *common]) == 0
+        metrics = json.loads((tmp_path / "t2.pt.metrics.json").read_text())["upsampler"]
+        assert metrics["texture_channels"] == 3 and np.isfinite(metrics["psnr"])
+        assert export_cli.main([str(out), "--no-bench"]) == 0
+        model = NerdfModel.open(tmp_path / "t2.onnx")
+        assert model.metadata["upsample"]["texture_channels"] == 3
+        assert model.render_camera(model.default_camera)["rgb"].shape[2] == 3
+
     def test_photos_as_targets(self, tmp_path, capsys):
         """--photos N: N training photos join the student's renders as targets (recorded), and
         more photos than training views is refused by name, leaving no file."""
@@ -212,7 +319,7 @@ class TestTrainUpsamplerCommand:
             _photo_views(5, 2, None)
 
     @pytest.mark.parametrize("flag,value", [("--upsample", "5"), ("--steps", "0"),
-                                            ("--photos", "-1")])
+                                            ("--photos", "-1"), ("--texture", "-1")])
     def test_bad_options_exit_2_naming_the_flag(self, tmp_path, capsys, flag, value):
         from nerdf.app import cli_train
         code = cli_train.main(["upsampler", str(tmp_path / "missing.pt"), "--data",

@@ -292,6 +292,9 @@ def _add_upsampler_parser(sub) -> None:
                    help="fresh training-like poses the full-resolution student renders as "
                         "targets (default 24)")
     u.add_argument("--steps", type=int, default=400, help="upsampler steps (default 400)")
+    u.add_argument("--texture", type=int, default=0, metavar="C",
+                   help="C channels of a learned texture read at every pixel's surface point "
+                        "(train/frame_texture.py): detail finer than the blocks (default 0: none)")
     u.add_argument("--photos", type=int, default=0,
                    help="training photos used as targets as well, at their own poses, evenly "
                         "spaced (default 0: the student's renders only)")
@@ -554,6 +557,8 @@ def run_upsampler(args) -> int:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.photos < 0:
         raise ValueError(f"--photos must be >= 0, got {args.photos}")
+    if args.texture < 0:
+        raise ValueError(f"--texture must be >= 0, got {args.texture}")
     if args.threads:
         torch.set_num_threads(args.threads)
     check_writable(args.output)
@@ -566,7 +571,8 @@ def run_upsampler(args) -> int:
     test_cams, test_images = dataset.subset("test")
     rig = "forward" if student.scene.kind == "ndc" else "orbit"
     cfg = UpsamplerConfig(factor=args.upsample, channels=args.channels, frames=args.frames,
-                          steps=args.steps, seed=args.seed, photos=args.photos)
+                          steps=args.steps, seed=args.seed, photos=args.photos,
+                          texture=args.texture)
     log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr))
     metrics = train_upsampler(student, train_cams, rig, cfg, HeldOut(test_cams, test_images), log,
                               train_images=train_images)

@@ -84,6 +84,22 @@ class RaySpace(nn.Module):
         """
         return torch.full_like(rays_o[:, :1], self.far)
 
+    def model_point(self, points: Tensor) -> Tensor:
+        """World points [R, 3] -> the model-space points [R, 3] the rays through them reach.
+
+            bounded: p_s = p / pos_scale;
+            ndc:     p_s = (a_x x / z, a_y y / z, 1 + 2 near / z), z clamped to <= -NDC_EPS near
+                     (in front of the camera; a point behind it takes the nearest valid z),
+        so that model_point(o + t_of_s(o, d, s) d) = o_s + s d_s. Within +-MODEL_LIMIT.
+        """
+        if self.kind == "bounded":
+            p = points / self.pos_scale
+        else:
+            z = torch.clamp(points[:, 2:3], max=-NDC_EPS * self.ndc_near)
+            a_xy = points.new_tensor([self.ax, self.ay])
+            p = torch.cat([a_xy * points[:, :2] / z, 1.0 + 2.0 * self.ndc_near / z], dim=1)
+        return torch.clamp(p, -MODEL_LIMIT, MODEL_LIMIT)
+
     def t_of_s(self, rays_o: Tensor, rays_d: Tensor, s: Tensor) -> Tensor:
         """World ray parameter t for model-space s.
 

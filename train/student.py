@@ -82,6 +82,9 @@ class StudentConfig:
     # (train/upsampler.py); 1: one evaluation per pixel.
     upsample: int = 1
     upsample_channels: int = 24
+    # {"channels", "resolution", "planes"} of the frame's texture read at every pixel
+    # (train/frame_texture.py); None: the upsampler sees only the blocks' maps.
+    upsample_texture: dict | None = None
 
     def __post_init__(self) -> None:
         if self.head not in ("fourier", "rgb"):
@@ -169,7 +172,7 @@ class Student(nn.Module):
         if config.upsample > 1:
             from nerdf.train.upsampler import Upsampler
             self.upsampler = Upsampler(config.upsample, config.upsample_channels, scene.near,
-                                       scene.far)
+                                       scene.far, config.upsample_texture)
         if getattr(self.grid, "head", None) is not None:
             self._start_from_prior()
         self.register_buffer("background", torch.tensor(scene.background, dtype=torch.float32),

@@ -35,6 +35,12 @@ from nerdf.runtime.cameras import Camera
 from nerdf.runtime.metrics import psnr
 from nerdf.runtime.upsampling import HALO, frame_rays, lowres_camera
 from nerdf.train.evaluation import render_camera
+from nerdf.train.frame_texture import (
+    FrameTexture,
+    surface_coords,
+    texture_planes,
+    texture_resolution,
+)
 
 FACTORS = (1, 2, 3, 4, 6, 8)
 
@@ -42,7 +48,8 @@ FACTORS = (1, 2, 3, 4, 6, 8)
 class Upsampler(nn.Module):
     """forward(rgb [B,3,h,w], depth [B,1,h,w], opacity [B,1,h,w]) -> the same three at f x size."""
 
-    def __init__(self, factor: int, channels: int, near: float, far: float) -> None:
+    def __init__(self, factor: int, channels: int, near: float, far: float,
+                 texture: dict | None = None) -> None:
         super().__init__()
         if factor not in FACTORS or factor < 2:
             raise ValueError(f"upsampling factor must be one of {FACTORS[1:]}, got {factor}")
@@ -56,32 +63,49 @@ class Upsampler(nn.Module):
         nn.init.zeros_(self.conv3.bias)
         self.log_near = math.log(max(near, 1e-3))
         self.log_span = max(math.log(max(far, 1e-3)) - self.log_near, 1e-3)
+        # texture: {"channels", "resolution", "planes"} of a FrameTexture read at every pixel.
+        self.texture = FrameTexture(int(texture["channels"]), texture["resolution"],
+                                    int(texture["planes"])) if texture else None
 
     def _up(self, x: Tensor) -> Tensor:
         return F.interpolate(x, scale_factor=self.factor, mode="bilinear", align_corners=False)
 
-    def forward(self, rgb: Tensor, depth: Tensor, opacity: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, rgb: Tensor, depth: Tensor, opacity: Tensor, surface: Tensor | None = None
+                ) -> tuple[Tensor, Tensor, Tensor]:
+        """Low-resolution maps [B, 3 | 1 | 1, h, w] -> the same at f x size. ``surface``
+        [B, 3, h, w]: the blocks' box-normalised surface points (frame_texture.surface_coords),
+        needed with a texture."""
         log_depth = (torch.log(depth.clamp_min(1e-3)) - self.log_near) / self.log_span
         x = torch.cat([rgb, opacity, log_depth], dim=1)
         x = torch.relu(self.conv1(x))
         x = torch.relu(self.conv2(x))
         residual = F.pixel_shuffle(self.conv3(x), self.factor)
-        return (self._up(rgb) + residual).clamp(0.0, 1.0), self._up(depth), self._up(opacity)
+        out = self._up(rgb) + residual
+        if self.texture is not None:
+            if surface is None:
+                raise ValueError("an upsampler with a texture needs the blocks' surface points")
+            out = self.texture(out, self._up(surface))
+        return out.clamp(0.0, 1.0), self._up(depth), self._up(opacity)
 
     def macs_per_lowres_pixel(self) -> int:
         c = self.conv1.out_channels
-        return 9 * (5 * c + c * c + c * 3 * self.factor ** 2)
+        texture = self.texture.macs_per_pixel() * self.factor ** 2 if self.texture else 0
+        return 9 * (5 * c + c * c + c * 3 * self.factor ** 2) + texture
 
 
 def render_frame(student: nn.Module, rays_o: Tensor, rays_d: Tensor) -> dict[str, Tensor]:
     """One frame from low-resolution rays [h, w, 3]: the student on every ray, then its
     upsampler -> {"rgb": [fh, fw, 3], "depth": [fh, fw], "opacity": [fh, fw]}."""
     h, w = rays_o.shape[0], rays_o.shape[1]
-    out = student(rays_o.reshape(-1, 3), rays_d.reshape(-1, 3))
+    o, d = rays_o.reshape(-1, 3), rays_d.reshape(-1, 3)
+    out = student(o, d)
     rgb = out["rgb"].reshape(1, h, w, 3).permute(0, 3, 1, 2)
     depth = out["depth"].reshape(1, 1, h, w)
     opacity = out["opacity"].reshape(1, 1, h, w)
-    rgb, depth, opacity = student.upsampler(rgb, depth, opacity)
+    surface = None
+    if student.upsampler.texture is not None:
+        surface = surface_coords(student, o, d, out["depth"]).t().reshape(1, 3, h, w)
+    rgb, depth, opacity = student.upsampler(rgb, depth, opacity, surface)
     return {"rgb": rgb[0].permute(1, 2, 0), "depth": depth[0, 0], "opacity": opacity[0, 0]}
 
 
@@ -91,11 +115,19 @@ def _render_full(student: nn.Module, cam: Camera) -> Tensor:
 
 
 def _render_low(student: nn.Module, cam: Camera, factor: int) -> Tensor:
-    """The student's low-resolution maps of ``cam``, [5, h, w] = rgb, depth, opacity: a render
-    of the camera whose pixel centres are ``cam``'s f x f block centres (runtime/upsampling)."""
+    """The student's low-resolution maps of ``cam``, [8, h, w] = rgb, depth, opacity and the
+    surface points (frame_texture.surface_coords): a render of the camera whose pixel centres
+    are ``cam``'s f x f block centres (runtime/upsampling)."""
     out = render_camera(student, lowres_camera(cam, factor), chunk=16384)
-    return torch.from_numpy(np.concatenate([out["rgb"].transpose(2, 0, 1), out["depth"][None],
-                                            out["opacity"][None]])).float()
+    o, d = frame_rays(cam, factor)
+    depth = torch.from_numpy(out["depth"]).float()
+    surface = surface_coords(student, torch.from_numpy(o).reshape(-1, 3),
+                             torch.from_numpy(d).reshape(-1, 3), depth.reshape(-1))
+    surface = surface.t().reshape(3, *depth.shape)
+    return torch.cat([torch.from_numpy(np.concatenate([out["rgb"].transpose(2, 0, 1),
+                                                       out["depth"][None],
+                                                       out["opacity"][None]])).float(),
+                      surface])
 
 
 @dataclass
@@ -105,6 +137,7 @@ class UpsamplerConfig:
     frames: int = 24          # OVS poses rendered at full resolution as targets
     photos: int = 0           # training photos as targets too (their own poses, evenly spaced)
     steps: int = 400
+    texture: int = 0          # channels of a FrameTexture read at every pixel (0: none)
     crop: int = 16            # low-resolution crop side per sample (plus HALO on each side)
     batch: int = 8
     lr: float = 3e-3
@@ -131,12 +164,18 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     for p in student.parameters():
         p.requires_grad_(False)
     scene = student.scene
-    student.upsampler = Upsampler(cfg.factor, cfg.channels, scene.near, scene.far)
-    student.config.upsample = cfg.factor
-    student.config.upsample_channels = cfg.channels
     gen = torch.Generator().manual_seed(cfg.seed)
     sampler = make_sampler(train_cameras, rig)
     base = sampler.template
+    texture = None
+    if cfg.texture:
+        texture = {"channels": int(cfg.texture), "planes": texture_planes(scene.kind),
+                   "resolution": texture_resolution(scene.kind, base.width, base.height)}
+    torch.manual_seed(cfg.seed)         # the texture's starting texels
+    student.upsampler = Upsampler(cfg.factor, cfg.channels, scene.near, scene.far, texture)
+    student.config.upsample = cfg.factor
+    student.config.upsample_channels = cfg.channels
+    student.config.upsample_texture = texture
     f = cfg.factor
     lows, targets = [], []
     for _ in range(cfg.frames):
@@ -178,7 +217,7 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
         lr = cfg.lr * (0.1 ** (step / max(1, cfg.steps)))
         for group in opt.param_groups:
             group["lr"] = lr
-        rgb, _, _ = up(x[:, :3], x[:, 3:4], x[:, 4:5])
+        rgb, _, _ = up(x[:, :3], x[:, 3:4], x[:, 4:5], x[:, 5:8])
         inner = slice(HALO * f, (side - HALO) * f)   # loss where the crop had all its neighbours
         loss = F.mse_loss(rgb[..., inner, inner], y[..., inner, inner])
         opt.zero_grad(set_to_none=True)
@@ -191,6 +230,7 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     for p in up.parameters():
         p.requires_grad_(False)
     metrics = {"factor": f, "channels": cfg.channels, "frames": cfg.frames,
+               "texture_channels": int(cfg.texture),
                "photos": int(cfg.photos), "steps": cfg.steps,
                "render_seconds": render_s, "seconds": time.perf_counter() - start,
                "final_loss": float(np.mean(losses[-50:])) if losses else None,
