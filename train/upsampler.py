@@ -138,6 +138,7 @@ class UpsamplerConfig:
     photos: int = 0           # training photos as targets too (their own poses, evenly spaced)
     steps: int = 400
     texture: int = 0          # channels of a FrameTexture read at every pixel (0: none)
+    texture_lr_scale: float = 10.0   # the texels' learning rate as a multiple of lr
     crop: int = 16            # low-resolution crop side per sample (plus HALO on each side)
     batch: int = 8
     lr: float = 3e-3
@@ -195,7 +196,14 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     up = student.upsampler.train()
     for p in up.parameters():
         p.requires_grad_(True)
-    opt = torch.optim.Adam(up.parameters(), lr=cfg.lr)
+    # The texels learn at a multiple of the convolutions' rate: each is seen only by the crops
+    # that cover it (as the planes student's tables, StudentConfig.grid_lr_scale).
+    texels = [up.texture.planes] if up.texture is not None else []
+    rest = [p for p in up.parameters() if all(p is not t for t in texels)]
+    groups = [{"params": rest, "scale": 1.0}]
+    if texels:
+        groups.append({"params": texels, "scale": cfg.texture_lr_scale})
+    opt = torch.optim.Adam(groups, lr=cfg.lr)
     side = cfg.crop + 2 * HALO
     losses = []
     for step in range(cfg.steps):
@@ -216,7 +224,7 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
         y = torch.stack(batch_target)
         lr = cfg.lr * (0.1 ** (step / max(1, cfg.steps)))
         for group in opt.param_groups:
-            group["lr"] = lr
+            group["lr"] = lr * group["scale"]
         rgb, _, _ = up(x[:, :3], x[:, 3:4], x[:, 4:5], x[:, 5:8])
         inner = slice(HALO * f, (side - HALO) * f)   # loss where the crop had all its neighbours
         loss = F.mse_loss(rgb[..., inner, inner], y[..., inner, inner])
