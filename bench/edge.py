@@ -160,7 +160,7 @@ def _path(cam: Camera, frames: int = 24) -> list[Camera]:
 
 def _train_candidates(out: Path, sizes: dict, factors: list[int], budget: list[str],
                       grid: list[str], teacher_flags: list[str], data_flags: list[str],
-                      upsampler_steps: int, threads: int, log) -> list[str]:
+                      upsampler: list[str], threads: int, log) -> list[str]:
     """Distil the reference and the candidate and fit the candidate's upsamplers; returns the
     stems of the checkpoints written (OUT/STEM.pt)."""
     for name, (depth, width) in sizes.items():
@@ -171,8 +171,7 @@ def _train_candidates(out: Path, sizes: dict, factors: list[int], budget: list[s
     for f in factors:
         _run(["nerdf-train", "upsampler", str(out / "small.pt"), *data_flags,
               "-o", str(out / f"small_up{f}.pt"), "--upsample", str(f), "--frames", "12",
-              "--steps", str(upsampler_steps), "--quiet", "--test-views", "2",
-              "--threads", str(threads)], log)
+              *upsampler, "--quiet", "--test-views", "2", "--threads", str(threads)], log)
     return ["ref", "small"] + [f"small_up{f}" for f in factors]
 
 
@@ -293,10 +292,11 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
     budget = ["--minutes", str(args.minutes)] if args.minutes else ["--steps", str(args.steps)]
     grid = ["--grid", args.grid] if args.grid else []
     grid += shlex.split(args.student_args or "")
+    upsampler = ["--steps", str(args.upsampler_steps), *shlex.split(args.upsampler_args or "")]
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     stems = _train_candidates(out, sizes, factors, budget, grid, teacher_flags, data_flags,
-                              args.upsampler_steps, threads, log)
+                              upsampler, threads, log)
     _export(out, stems, log)
 
     cams, images = _held_out(spec, out / "cache", (w, h), views_scored(args))
@@ -373,6 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="more nerdf-train student flags for both students, one string (e.g. "
                         "\"--points 64 --vm-surface-points 2\")")
     p.add_argument("--upsampler-steps", type=int, default=300, help="upsampler steps")
+    p.add_argument("--upsampler-args", default=None,
+                   help="more nerdf-train upsampler flags, one string (e.g. \"--texture 8 "
+                        "--photos 24\")")
     p.add_argument("--small", default="2x128", help="candidate student DxW (default 2x128)")
     p.add_argument("--upsample", default="2,4,6,8", help="upsampling factors of the candidate")
     p.add_argument("--views", type=int, default=None,

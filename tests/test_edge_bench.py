@@ -11,6 +11,7 @@ from helpers.builtin_scenes import TINY as SCENE_TINY
 from helpers.teachers import textured_teacher
 from nerdf.bench.edge import REFINE_FRACTIONS, build_parser, views_scored
 from nerdf.bench.edge import main as edge_main
+from nerdf.runtime.model import NerdfModel
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 
 # Slow lane: the edge bench on a capture took 15 s.
@@ -33,7 +34,7 @@ class TestCapture:
         out = tmp_path / "edge"
         code = edge_main(["builtin:forward", "--teacher", str(grid_teacher_file), "-o", str(out),
                           "--frame-size", size, "--steps", "4", "--upsampler-steps", "2",
-                          "--reference", "1x32", "--small", "1x16", "--upsample", "2",
+                          "--upsampler-args", "--texture 2", "--reference", "1x32", "--small", "1x16", "--upsample", "2",
                           "--grid", "planes", "--views", "1", "--repeats", "1",
                           "--threads", "1"])
         assert code == 0, capsys.readouterr().err
@@ -50,6 +51,8 @@ class TestCapture:
         for key, point in data["points"].items():
             assert point["fps"] > 0 and point["psnr"] > 5, key
         assert data["points"]["small_up2_fp32"]["upsample"] == 2
+        frame_model = NerdfModel.open(out / "small_up2.onnx", threads=1)   # --upsampler-args
+        assert frame_model.metadata["upsample"]["texture_channels"] == 2
         r = data["ratios"]
         assert r["edge_config"] in data["points"]
         assert r["edge_fps"] == data["points"][r["edge_config"]]["fps"]
