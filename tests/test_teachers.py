@@ -19,6 +19,7 @@ from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.nerf_teacher import NerfTeacher, sample_pdf
 from nerdf.train.rayspace import RaySpace
 from nerdf.train.teacher_training import (
+    GRID_TRAIN_DEFAULTS,
     TeacherTrainingError,
     build_model,
     camera_pixel_rays,
@@ -527,14 +528,15 @@ class TestTeacherCommandLine:
         from nerdf.app.cli_train import main as train_main
         out = tmp_path / "t.pt"
         code = train_main(["teacher", "builtin:forward", "-o", str(out), "--steps", "2",
-                           "--distortion", "0.001", "--upsample-at", "0.02,0.04,0.07,0.1",
+                           "--distortion", "0.004", "--upsample-at", "0.02,0.04,0.07,0.1",
                            "--quiet", "--cache", str(scene_cache), "--scene-views", "6",
                            "--scene-size", "32x24", "--threads", "1"])
         assert code == 0
         opts = json.loads(out.with_name(out.name + ".metrics.json").read_text())["train_options"]
-        assert opts["distortion"] == 0.001
+        assert opts["distortion"] == 0.004 != GRID_TRAIN_DEFAULTS["distortion"]
         assert opts["upsample_at"] == [0.02, 0.04, 0.07, 0.1]
-        assert opts["tv_density"] == 0.1          # untouched options keep their defaults
+        # untouched options keep their defaults
+        assert opts["tv_density"] == GRID_TRAIN_DEFAULTS["tv_density"]
 
     @pytest.mark.parametrize("flags,named", [
         (["--distortion", "-0.1"], "--distortion"),

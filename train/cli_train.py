@@ -101,9 +101,10 @@ def _add_teacher_parser(sub) -> None:
                    help="steps between held-out evaluations (default: the model's own)")
     t.add_argument("--tv", type=float, default=None,
                    help="grid teacher: weight of the total-variation prior on the density and "
-                        "appearance planes (default 0.1; TensoRF's LLFF setting is 1.0)")
+                        "appearance planes (default 0.03, teacher_training.GRID_TRAIN_DEFAULTS; "
+                        "TensoRF's LLFF setting is 1.0)")
     t.add_argument("--distortion", type=float, default=None,
-                   help="grid teacher: weight of the weight-distortion prior (default 0.01)")
+                   help="grid teacher: weight of the weight-distortion prior (default 0.001)")
     t.add_argument("--upsample-at", default=None, metavar="F,F,...",
                    help="grid teacher: fractions of the run at which the grid is upsampled, "
                         "increasing, in (0, 1) (default 0.04,0.08,0.13,0.2)")

@@ -46,16 +46,19 @@ class TeacherTrainingError(ValueError):
 
 
 # Chosen by measurement on llff_horns (see the report in the metrics file): batch 2048 and lr 0.08
-# beat batch 4096 / lr 0.02 (TensoRF's values) by ~2 dB at equal CPU time early on; a weak TV prior.
+# beat batch 4096 / lr 0.02 (TensoRF's values) by ~2 dB at equal CPU time early on. Weak priors:
+# TV 0.03 and distortion 0.001 (not 0.1 and 0.01) gave +0.57 and +0.59 dB on horns at 30
+# CPU-minutes (seeds 0 and 1; TV 0.01 the same, +0.58) and +1.10 / +1.98 dB on the main job's
+# built-in scene at 4 (BENCHMARKS.md, issue 21, "A stronger teacher at the same budget").
 GRID_TRAIN_DEFAULTS: dict[str, Any] = {
     "batch_rays": 2048,
     "lr": 0.08,               # grids
     "lr_network": 1e-3,       # basis + colour head
     "lr_final_ratio": 0.1,
-    "tv_density": 0.1,
-    "tv_app": 0.1,
+    "tv_density": 0.03,
+    "tv_app": 0.03,
     "tv_every": 4,            # TV prior every k steps, weighted by k (it touches every texel)
-    "distortion": 0.01,       # weight of the weight-distortion prior (grid_teacher.distortion_loss)
+    "distortion": 0.001,      # weight of the weight-distortion prior (grid_teacher.distortion_loss)
     "upsample_at": [0.04, 0.08, 0.13, 0.2],     # fractions of the run
     "occupancy_at": [0.1, 0.2, 0.35, 0.5, 0.7],
     "occupancy_min_steps": 500,  # an update due earlier waits: a young field is all "empty"
