@@ -123,29 +123,30 @@ class TestFrameTexture:
     def test_gradient_reaches_the_texels_and_the_head(self, planes):
         torch.manual_seed(0)
         up = Upsampler(4, 8, near=1.0, far=10.0, texture={**self.TEXTURE, "planes": planes})
-        torch.nn.init.normal_(up.texture.out.weight, std=0.1)
         surface = torch.rand(2, 3, 6, 6) * 2 - 1
         rgb, _, _ = up(torch.rand(2, 3, 6, 6), torch.rand(2, 1, 6, 6) + 1, torch.rand(2, 1, 6, 6),
                        surface)
         rgb.sum().backward()
         assert up.texture.planes.grad.abs().sum() > 0
         assert (up.texture.planes.grad.abs().sum(dim=(1, 2, 3)) > 0).all()   # every plane
-        for conv in (up.texture.mix, up.texture.out):
-            assert conv.weight.grad.abs().sum() > 0
+        assert up.texture.decode.bias.grad.abs().sum() > 0
+        # The decoding's weights learn once the texels are not all zero.
+        torch.nn.init.normal_(up.texture.planes, std=0.1)
+        up.zero_grad()
+        rgb, _, _ = up(torch.rand(2, 3, 6, 6), torch.rand(2, 1, 6, 6) + 1, torch.rand(2, 1, 6, 6),
+                       surface)
+        rgb.sum().backward()
+        assert up.texture.decode.weight.grad.abs().sum() > 0
 
     def test_texels_follow_the_surface_point(self):
-        """A texture that is the x coordinate itself, read through the head's identity, gives
-        back each pixel's bilinearly upsampled x: the read is where the surface is."""
+        """A texture that is the x coordinate itself, decoded as itself, gives back each pixel's
+        bilinearly upsampled x: the read is where the surface is."""
         up = Upsampler(2, 8, near=1.0, far=10.0,
                        texture={"channels": 1, "resolution": [33, 33], "planes": 1})
         with torch.no_grad():
             up.texture.planes.copy_(torch.linspace(-1, 1, 33).expand(1, 1, 33, 33))
-            up.texture.mix.weight.zero_()
-            up.texture.mix.bias.fill_(0.0)
-            up.texture.mix.weight[0, 3] = 1.0        # hidden 0 = the texel, 4 = -texel
-            up.texture.mix.weight[1, 3] = -1.0
-            up.texture.out.weight[:, 0] = 1.0        # rgb + relu(t) - relu(-t) = rgb + t
-            up.texture.out.weight[:, 1] = -1.0
+            up.texture.decode.weight.fill_(1.0)      # rgb + t
+            up.texture.decode.bias.zero_()
         surface = torch.rand(1, 3, 5, 5) * 1.6 - 0.8
         rgb = torch.full((1, 3, 5, 5), 0.0)
         x = up.texture.sample(F.interpolate(surface, scale_factor=2, mode="bilinear"))
@@ -171,7 +172,7 @@ class TestFrameTexture:
         torch.manual_seed(0)
         student = Student(StudentConfig(**SMALL, upsample=4, upsample_channels=8,
                                         upsample_texture=self.TEXTURE), ndc_scene())
-        torch.nn.init.normal_(student.upsampler.texture.out.weight, std=0.2)
+        torch.nn.init.normal_(student.upsampler.texture.planes, std=0.2)
         student.eval()
         report = export_student(student, tmp_path / "t.onnx", bench=False)
         assert report["parity_max_abs"] <= 1e-4

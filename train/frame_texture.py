@@ -11,11 +11,13 @@ surface point, bilinearly interpolated from the blocks' surface points:
     u_pixel = bilinear_f(u_block)                  u_block = box-normalised model-space surface
     t       = sum_p T_p(u_pixel[a_p], u_pixel[b_p])  (planes p over axes (a_p, b_p): xy for NDC
                                                      scenes; xy, xz and yz for bounded ones)
-    rgb'    = rgb + conv1x1(relu(conv1x1([rgb, t])))  per pixel; the last layer starts at zero
+    rgb'    = rgb + W t                              per pixel, W [3, C]
 
-T is [P, C, h, w], about one texel per frame pixel over the box (``texture_resolution``). A read
-is four taps of C channels a pixel (Gathers in the exported graph, train/feature_grid) and the
-head 16 (3 + C) + 48 multiply-adds: a small cost beside the student's evaluation of a block.
+T is [P, C, h, w], about one texel per frame pixel over the box (``texture_resolution``), and
+starts at zero: a texel no training crop reached adds nothing (random starting texels behind a
+learned head added noise there: on horns x4 they lost 0.3 dB against no texture). A read is four
+taps of C channels a pixel (Gathers in the exported graph, train/feature_grid) and 3 C
+multiply-adds: a small cost beside the student's evaluation of a block.
 """
 
 from __future__ import annotations
@@ -24,11 +26,8 @@ import math
 
 import torch
 from torch import Tensor, nn
-from torch.nn import functional as F
 
 from nerdf.train.feature_grid import BOX, PLANE_AXES, sample_planes
-
-HIDDEN = 16          # the per-pixel head's width
 
 
 def texture_planes(scene_kind: str) -> int:
@@ -66,13 +65,11 @@ class FrameTexture(nn.Module):
         if planes not in (1, 3):
             raise ValueError(f"a texture has 1 or 3 planes, got {planes}")
         w, h = int(resolution[0]), int(resolution[1])
-        # Small random texels so that the head's first steps see distinct inputs (with zeros
-        # and a zero last layer, no gradient would reach the texture at all).
-        self.planes = nn.Parameter(0.1 * torch.randn(planes, channels, h, w))
-        self.mix = nn.Conv2d(3 + channels, HIDDEN, 1)
-        self.out = nn.Conv2d(HIDDEN, 3, 1)
-        nn.init.zeros_(self.out.weight)
-        nn.init.zeros_(self.out.bias)
+        # Zero texels and a random decoding: the frame starts as without a texture, and the
+        # gradient reaches every texel a crop covers from the first step.
+        self.planes = nn.Parameter(torch.zeros(planes, channels, h, w))
+        self.decode = nn.Conv2d(channels, 3, 1)
+        nn.init.zeros_(self.decode.bias)
 
     @property
     def channels(self) -> int:
@@ -91,10 +88,9 @@ class FrameTexture(nn.Module):
         return total.reshape(self.channels, b, h, w).permute(1, 0, 2, 3)
 
     def forward(self, rgb: Tensor, u: Tensor) -> Tensor:
-        t = self.sample(u)
-        return rgb + self.out(F.relu(self.mix(torch.cat([rgb, t], dim=1))))
+        return rgb + self.decode(self.sample(u))
 
     def macs_per_pixel(self) -> int:
-        """4 taps x C a plane, then the head's two 1x1 convolutions."""
+        """4 taps x C a plane, then the 1x1 decoding to colour."""
         c = self.channels
-        return 4 * c * int(self.planes.shape[0]) + HIDDEN * (3 + c) + 3 * HIDDEN
+        return 4 * c * int(self.planes.shape[0]) + 3 * c
