@@ -172,7 +172,7 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     if cfg.texture:
         texture = {"channels": int(cfg.texture), "planes": texture_planes(scene.kind),
                    "resolution": texture_resolution(scene.kind, base.width, base.height)}
-    torch.manual_seed(cfg.seed)         # the texture's starting texels
+    torch.manual_seed(cfg.seed)         # the convolutions' and the texture decoding's start
     student.upsampler = Upsampler(cfg.factor, cfg.channels, scene.near, scene.far, texture)
     student.config.upsample = cfg.factor
     student.config.upsample_channels = cfg.channels
