@@ -258,19 +258,24 @@ def _tiny_student(tmp_path, steps: int) -> tuple:
     return student, common
 
 
+def _fit_upsampler(student, common: list[str], out, *flags: str) -> dict:
+    """nerdf-train upsampler STUDENT -o OUT FLAGS on the tiny built-in scene -> its metrics."""
+    from nerdf.app import cli_train
+    assert cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
+                           str(out), *flags, "--quiet", *common]) == 0
+    return json.loads(out.with_name(out.name + ".metrics.json").read_text())["upsampler"]
+
+
 class TestTrainUpsamplerCommand:
     """nerdf-train upsampler: a student in, a frame student out, scored against the photos."""
 
     def test_tiny_builtin_scene_end_to_end(self, tmp_path):
-        from nerdf.app import cli_train
         from nerdf.export import cli as export_cli
 
         student, common = _tiny_student(tmp_path, steps=5)
         out = tmp_path / "s4.pt"
-        assert cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
-                               str(out), "--upsample", "4", "--frames", "2", "--steps", "3",
-                               "--quiet", *common]) == 0
-        metrics = json.loads((tmp_path / "s4.pt.metrics.json").read_text())["upsampler"]
+        metrics = _fit_upsampler(student, common, out, "--upsample", "4", "--frames", "2",
+                                 "--steps", "3")
         assert metrics["factor"] == 4 and np.isfinite(metrics["psnr"])
         assert metrics["upsampled_minus_full_db"] == pytest.approx(
             metrics["psnr"] - metrics["full_resolution_psnr"])
@@ -280,15 +285,12 @@ class TestTrainUpsamplerCommand:
     def test_texture_end_to_end(self, tmp_path):
         """--texture C: the frame student keeps its texture through the checkpoint and the
         export (recorded in the metrics and the graph's metadata)."""
-        from nerdf.app import cli_train
         from nerdf.export import cli as export_cli
 
         student, common = _tiny_student(tmp_path, steps=3)
         out = tmp_path / "t2.pt"
-        assert cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
-                               str(out), "--upsample", "2", "--frames", "2", "--steps", "3",
-                               "--texture", "3", "--quiet", *common]) == 0
-        metrics = json.loads((tmp_path / "t2.pt.metrics.json").read_text())["upsampler"]
+        metrics = _fit_upsampler(student, common, out, "--upsample", "2", "--frames", "2",
+                                 "--steps", "3", "--texture", "3")
         assert metrics["texture_channels"] == 3 and np.isfinite(metrics["psnr"])
         assert export_cli.main([str(out), "--no-bench"]) == 0
         model = NerdfModel.open(tmp_path / "t2.onnx")
@@ -303,10 +305,8 @@ class TestTrainUpsamplerCommand:
 
         student, common = _tiny_student(tmp_path, steps=3)
         out = tmp_path / "s2.pt"
-        assert cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
-                               str(out), "--upsample", "2", "--frames", "1", "--photos", "2",
-                               "--steps", "2", "--quiet", *common]) == 0
-        metrics = json.loads((tmp_path / "s2.pt.metrics.json").read_text())["upsampler"]
+        metrics = _fit_upsampler(student, common, out, "--upsample", "2", "--frames", "1",
+                                 "--photos", "2", "--steps", "2")
         assert metrics["photos"] == 2 and np.isfinite(metrics["psnr"])
         capsys.readouterr()
         code = cli_train.main(["upsampler", str(student), "--data", "builtin:forward", "-o",
