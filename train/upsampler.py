@@ -87,6 +87,16 @@ class Upsampler(nn.Module):
             out = self.texture(out, self._up(surface))
         return out.clamp(0.0, 1.0), self._up(depth), self._up(opacity)
 
+    def parameter_groups(self, texture_lr_scale: float) -> list[dict]:
+        """Optimiser parameter groups with ``lr_scale`` (as Student.parameter_groups): the
+        texels at ``texture_lr_scale`` x the convolutions' rate, as each is seen only by the
+        crops that cover it."""
+        if self.texture is None:
+            return [{"params": list(self.parameters()), "lr_scale": 1.0}]
+        rest = [p for p in self.parameters() if p is not self.texture.planes]
+        return [{"params": rest, "lr_scale": 1.0},
+                {"params": [self.texture.planes], "lr_scale": float(texture_lr_scale)}]
+
     def macs_per_lowres_pixel(self) -> int:
         c = self.conv1.out_channels
         texture = self.texture.macs_per_pixel() * self.factor ** 2 if self.texture else 0
@@ -196,14 +206,7 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     up = student.upsampler.train()
     for p in up.parameters():
         p.requires_grad_(True)
-    # The texels learn at a multiple of the convolutions' rate: each is seen only by the crops
-    # that cover it (as the planes student's tables, StudentConfig.grid_lr_scale).
-    texels = [up.texture.planes] if up.texture is not None else []
-    rest = [p for p in up.parameters() if all(p is not t for t in texels)]
-    groups = [{"params": rest, "scale": 1.0}]
-    if texels:
-        groups.append({"params": texels, "scale": cfg.texture_lr_scale})
-    opt = torch.optim.Adam(groups, lr=cfg.lr)
+    opt = torch.optim.Adam(up.parameter_groups(cfg.texture_lr_scale), lr=cfg.lr)
     side = cfg.crop + 2 * HALO
     losses = []
     for step in range(cfg.steps):
@@ -224,7 +227,7 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
         y = torch.stack(batch_target)
         lr = cfg.lr * (0.1 ** (step / max(1, cfg.steps)))
         for group in opt.param_groups:
-            group["lr"] = lr * group["scale"]
+            group["lr"] = lr * group["lr_scale"]
         rgb, _, _ = up(x[:, :3], x[:, 3:4], x[:, 4:5], x[:, 5:8])
         inner = slice(HALO * f, (side - HALO) * f)   # loss where the crop had all its neighbours
         loss = F.mse_loss(rgb[..., inner, inner], y[..., inner, inner])
