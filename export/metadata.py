@@ -43,6 +43,8 @@ def student_metadata(student: nn.Module) -> dict[str, Any]:
                             "channels": int(cfg["upsample_channels"])}
         if cfg.get("upsample_texture"):
             meta["upsample"]["texture_channels"] = int(cfg["upsample_texture"]["channels"])
+        if cfg.get("upsample_shading_slabs"):
+            meta["upsample"]["shading_slabs"] = int(cfg["upsample_shading_slabs"])
         meta["flops_per_pixel"] = float(student.flops_per_pixel())
     return meta
 

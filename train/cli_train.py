@@ -196,6 +196,12 @@ def _add_feature_grid_options(s: argparse.ArgumentParser) -> None:
                            "quality; on horns 0.08 dB under 128 points at 2.0x the frame rate, "
                            "BENCHMARKS.md issue 24); auto (default): integral where it "
                            "applies, else points")
+    grid.add_argument("--vm-colour", choices=["surface", "slabs"], default="surface",
+                      help="--grid vm with the integral: surface (default): the appearance "
+                           "read at the segments of largest weight and coloured by the "
+                           "teacher's head; slabs: each slab's colour as the reference view "
+                           "sees it, baked beside the integral (a multiplane image of the "
+                           "teacher), so a ray reads no appearance at all")
     grid.add_argument("--vm-scale", default="auto",
                       help="--grid vm: the copied grid's resolution as a fraction of the "
                            "teacher's, or auto (default): the teacher's own, cut to about one "
@@ -296,6 +302,11 @@ def _add_upsampler_parser(sub) -> None:
     u.add_argument("--texture", type=int, default=0, metavar="C",
                    help="C channels of a learned texture read at every pixel's surface point "
                         "(train/frame_texture.py): detail finer than the blocks (default 0: none)")
+    u.add_argument("--shading-slabs", type=int, default=0, metavar="K",
+                   help="shade every pixel with the baked slab colours of the K slabs its "
+                        "block's ray found the most light in (a student trained with "
+                        "--vm-colour slabs; train/upsampler.slab_shading); the blocks then "
+                        "only carry the student's smooth correction (default 0: off)")
     u.add_argument("--photos", type=int, default=0,
                    help="training photos used as targets as well, at their own poses, evenly "
                         "spaced (default 0: the student's renders only)")
@@ -421,6 +432,7 @@ def _student_config(args, teacher, dataset):
         DEFAULT_INTEGRAL_SEGMENTS,
         DEFAULT_SURFACE_POINTS,
         integral_applies,
+        reference_view,
         vm_config_for_capture,
     )
 
@@ -435,6 +447,9 @@ def _student_config(args, teacher, dataset):
         args.vm_density = ("integral" if args.grid == "vm" and integral_applies(
             dataset.scene.kind, args.vm_features, args.vm_density_volume) else "points")
     integral = args.vm_density == "integral"
+    if args.vm_colour == "slabs" and not integral:
+        raise ValueError("--vm-colour slabs colours the density integral's slabs: it needs "
+                         "--vm-density integral (a forward-facing capture)")
     defaults = ENCODING_DEFAULTS[args.grid]
     if args.n_points is None:
         args.n_points = DEFAULT_INTEGRAL_SEGMENTS if integral else defaults["n_points"]
@@ -444,7 +459,9 @@ def _student_config(args, teacher, dataset):
                                    _vm_scale(args.vm_scale), args.vm_features,
                                    DEFAULT_SURFACE_POINTS if args.vm_surface_points is None
                                    else args.vm_surface_points, args.vm_density_volume,
-                                   args.n_points if integral else None)
+                                   args.n_points if integral else None,
+                                   reference_view(dataset.scene.ndc)
+                                   if args.vm_colour == "slabs" else None)
     if args.encoding is None:
         args.encoding = defaults["encoding"]
     return StudentConfig(head=args.head, depth=args.depth, width=args.width,
@@ -560,6 +577,8 @@ def run_upsampler(args) -> int:
         raise ValueError(f"--photos must be >= 0, got {args.photos}")
     if args.texture < 0:
         raise ValueError(f"--texture must be >= 0, got {args.texture}")
+    if args.shading_slabs < 0:
+        raise ValueError(f"--shading-slabs must be >= 0, got {args.shading_slabs}")
     if args.threads:
         torch.set_num_threads(args.threads)
     check_writable(args.output)
@@ -573,7 +592,7 @@ def run_upsampler(args) -> int:
     rig = "forward" if student.scene.kind == "ndc" else "orbit"
     cfg = UpsamplerConfig(factor=args.upsample, channels=args.channels, frames=args.frames,
                           steps=args.steps, seed=args.seed, photos=args.photos,
-                          texture=args.texture)
+                          texture=args.texture, shading_slabs=args.shading_slabs)
     log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr))
     metrics = train_upsampler(student, train_cams, rig, cfg, HeldOut(test_cams, test_images), log,
                               train_images=train_images)

@@ -85,6 +85,9 @@ class StudentConfig:
     # {"channels", "resolution", "planes"} of the frame's texture read at every pixel
     # (train/frame_texture.py); None: the upsampler sees only the blocks' maps.
     upsample_texture: dict | None = None
+    # > 0: the frame's pixels shaded with the baked slab colours of this many slabs a block
+    # (a vm grid with slab colours; train/upsampler.slab_shading); 0: the blocks' colour only.
+    upsample_shading_slabs: int = 0
 
     def __post_init__(self) -> None:
         if self.head not in ("fourier", "rgb"):
@@ -111,6 +114,13 @@ class StudentConfig:
         if not self.grid_lr_scale >= 0:
             raise ValueError(f"student grid_lr_scale must be >= 0 (0: a frozen grid), got "
                              f"{self.grid_lr_scale}")
+        if int(self.upsample_shading_slabs) < 0:
+            raise ValueError(f"student upsample_shading_slabs must be >= 0, got "
+                             f"{self.upsample_shading_slabs}")
+        if self.upsample_shading_slabs and not (self.grid == "vm" and isinstance(self.vm, dict)
+                                                and self.vm.get("slab_colour_view")):
+            raise ValueError("student upsample_shading_slabs shades pixels with baked slab "
+                             "colours: it needs a vm grid with slab_colour_view")
         if int(self.upsample) < 1 or int(self.upsample_channels) < 1:
             raise ValueError(f"student upsample and upsample_channels must be >= 1, got "
                              f"{self.upsample} and {self.upsample_channels}")
@@ -172,7 +182,8 @@ class Student(nn.Module):
         if config.upsample > 1:
             from nerdf.train.upsampler import Upsampler
             self.upsampler = Upsampler(config.upsample, config.upsample_channels, scene.near,
-                                       scene.far, config.upsample_texture)
+                                       scene.far, config.upsample_texture,
+                                       config.upsample_shading_slabs)
         if getattr(self.grid, "head", None) is not None:
             self._start_from_prior()
         self.register_buffer("background", torch.tensor(scene.background, dtype=torch.float32),
@@ -188,6 +199,10 @@ class Student(nn.Module):
         features, o_s, d_s, _ = self.encode_with_prior(rays_o, rays_d, jitter, generator)
         return features, o_s, d_s
 
+    def has_slab_colour(self) -> bool:
+        """Whether the grid bakes the slabs' colours (a frame model can shade pixels with them)."""
+        return getattr(self.grid, "slab_colour_view", None) is not None
+
     def encode_with_prior(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
                           generator: torch.Generator | None = None
                           ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
@@ -199,27 +214,37 @@ class Student(nn.Module):
         encoding. The fourth value is the colour prior [R, 3] of a vm grid with
         ``features: surface`` (the teacher's colour logits at the expected surface), else None.
         """
+        features, o_s, d_s, prior, _ = self._encode(rays_o, rays_d, jitter, generator)
+        return features, o_s, d_s, prior
+
+    def _encode(self, rays_o: Tensor, rays_d: Tensor, jitter: bool,
+                generator: torch.Generator | None
+                ) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor | None]:
+        """``encode_with_prior`` and, with slab colours, the segments' weights [R, S]."""
         o_s, d_s = self.rayspace(rays_o, rays_d)
         s_points = stratified_s(rays_o.shape[0], self.config.n_points, jitter, generator,
                                 device=rays_o.device, dtype=rays_o.dtype)
         features = encode_rays(o_s, d_s, s_points, self.config.pe_freqs, self.config.sh_degrees,
                                self.config.components)
         if self.grid is None:
-            return features, o_s, d_s, None
+            return features, o_s, d_s, None, None
         # Lookups and planes in float32 whatever the autocast: the MLP casts its input itself.
         with torch.autocast(rays_o.device.type, enabled=False):
+            if self.has_slab_colour():
+                ray, prior, weights = self.grid.slab_ray_features(o_s, d_s, self.background)
+                return torch.cat([features.float(), ray], dim=-1), o_s, d_s, prior, weights
             if getattr(self.grid, "composite", False):   # vm grid, one feature row a ray
                 dirs = rays_d / torch.clamp(rays_d.norm(dim=-1, keepdim=True), min=1e-12)
                 ray, prior = self.grid.ray_features(o_s, d_s, s_points, dirs,
                                                     self.background)          # [R, F]
-                return torch.cat([features.float(), ray], dim=-1), o_s, d_s, prior
+                return torch.cat([features.float(), ray], dim=-1), o_s, d_s, prior, None
             n_rays = o_s.shape[0]
             if torch.onnx.is_in_onnx_export() and hasattr(self.grid, "point_major"):
                 # Ray-major points [R, N, 3], point-major features [R N, LC]: the first layer's
                 # input rows come out of the lookup as they are (the same columns as below).
                 points = o_s[:, None] + s_points[:, :, None] * d_s[:, None]     # [R, N, 3]
                 grid = self.grid.point_major(points.reshape(-1, 3)).reshape(n_rays, -1)
-                return torch.cat([features.float(), grid], dim=-1), o_s, d_s, None
+                return torch.cat([features.float(), grid], dim=-1), o_s, d_s, None, None
             points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
             grid = self.grid(points.reshape(-1, 3))                             # [LC, N*R]
             # [LC, N, R] -> [N, LC, R] -> [N*LC, R]: channel-major like encode_rays' blocks,
@@ -227,7 +252,7 @@ class Student(nn.Module):
             grid = grid.reshape(-1, self.config.n_points, n_rays).transpose(0, 1)
             grid = grid.reshape(-1, n_rays)
             features = torch.cat([features.t().float(), grid], dim=0).t()
-        return features, o_s, d_s, None
+        return features, o_s, d_s, None, None
 
     def in_dim(self) -> int:
         """Width of the MLP input: the paper's encoding plus N * L * C grid features."""
@@ -240,21 +265,23 @@ class Student(nn.Module):
 
     def forward(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
                 generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        features, o_s, d_s, prior = self.encode_with_prior(rays_o, rays_d, jitter, generator)
+        features, o_s, d_s, prior, slab_weights = self._encode(rays_o, rays_d, jitter, generator)
         raw = self.mlp(features).float()
         if prior is not None:
             # The teacher's colour of the ray's surface is where the colour starts: added to the
             # colour logits (NeLF) or to the constant term of each colour series (NeRDF).
             raw = raw + self._prior_offset(prior.float())
+        extra = {} if slab_weights is None else {"slab_weights": slab_weights}
         if self.config.head == "rgb":
             rgb = torch.sigmoid(raw.float())
             ones = torch.ones_like(rgb[:, 0])
-            return {"rgb": rgb, "depth": torch.zeros_like(ones), "opacity": ones}
+            return {"rgb": rgb, "depth": torch.zeros_like(ones), "opacity": ones, **extra}
         coeffs = raw.float().reshape(raw.shape[0], 4, 2 * self.config.n_fourier)
         # Decoding and compositing stay in float32 even when the MLP runs under bf16 autocast.
         with torch.autocast(rays_o.device.type, enabled=False):
             out = self.render_coefficients(coeffs, rays_o, rays_d, d_s)
         out["coeffs"] = coeffs
+        out.update(extra)
         return out
 
     @torch.no_grad()

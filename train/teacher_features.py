@@ -69,9 +69,12 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
                            features: str = DEFAULT_VM_FEATURES,
                            surface_points: int = DEFAULT_SURFACE_POINTS,
                            density_volume: float | None = None,
-                           density_integral: int | None = None) -> dict[str, Any]:
+                           density_integral: int | None = None,
+                           slab_colour_view: list[float] | None = None) -> dict[str, Any]:
     """The vm grid config that copies ``teacher`` (a GridTeacher) at res_scale x its resolution
-    (``resolved_scale`` gives the fraction a capture's images need).
+    (``resolved_scale`` gives the fraction a capture's images need). ``slab_colour_view``
+    ([W / 2f, H / 2f] of the NDC camera, ``reference_view``) bakes the slabs' colours into the
+    density integral (DensityIntegral.bake_colour) in place of the appearance reads.
 
     Raises ValueError when the teacher is not a factorised grid (an analytic field or a NeRF MLP
     has no tables to copy).
@@ -97,6 +100,9 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
         if isinstance(density_integral, bool) or int(density_integral) < 1:
             raise ValueError(f"--vm-density integral needs >= 1 segments (--points), got "
                              f"{density_integral!r}")
+    if slab_colour_view is not None and density_integral is None:
+        raise ValueError("--vm-colour slabs colours the density integral's slabs: it needs "
+                         "--vm-density integral")
     res = [max(2, int(round(r * res_scale))) for r in cfg["res"]]
     if features == "surface" and cfg.get("head") != "mlp":
         raise ValueError("--vm-features surface colours the surface with the teacher's colour "
@@ -106,6 +112,8 @@ def vm_config_from_teacher(teacher: Any, res_scale: float = 1.0,
     return {"res": res, "features": features, "colour_head": head,
             "surface_points": int(surface_points),
             "density_integral": None if density_integral is None else int(density_integral),
+            "slab_colour_view": None if slab_colour_view is None else
+            [float(v) for v in slab_colour_view],
             "density_volume": None if density_volume is None else
             [max(2, int(round(r * float(density_volume)))) for r in cfg["res"]],
             "n_density": [int(c) for c in cfg["n_density"]],
@@ -119,7 +127,8 @@ def vm_config_for_capture(teacher: Any, scene_kind: str, width: int, height: int
                           features: str = DEFAULT_VM_FEATURES,
                           surface_points: int = DEFAULT_SURFACE_POINTS,
                           density_volume: float | None = None,
-                          density_integral: int | None = None) -> dict[str, Any]:
+                          density_integral: int | None = None,
+                          slab_colour_view: list[float] | None = None) -> dict[str, Any]:
     """``vm_config_from_teacher`` at ``res_scale``, or for "auto" at the fraction of the
     teacher's resolution that the capture's images (width x height) resolve. The integrated
     density (``density_integral``: its number of segments, the student's path points) needs a
@@ -131,7 +140,14 @@ def vm_config_for_capture(teacher: Any, scene_kind: str, width: int, height: int
         vm_config_from_teacher(teacher)   # a clear error first for a teacher without tables
         res_scale = resolved_scale(teacher.config, scene_kind, width, height)
     return vm_config_from_teacher(teacher, float(res_scale), features, surface_points,
-                                  density_volume, density_integral)
+                                  density_volume, density_integral, slab_colour_view)
+
+
+def reference_view(ndc: dict[str, Any]) -> list[float]:
+    """[W / 2f, H / 2f] of an NDC scene's camera (SceneInfo.ndc): the reference view's ray at
+    model-space (x, y) has the world direction (x W / 2f, y H / 2f, -1)."""
+    return [float(ndc["width"]) / (2.0 * float(ndc["focal"])),
+            float(ndc["height"]) / (2.0 * float(ndc["focal"]))]
 
 
 def integral_applies(scene_kind: str, features: str = DEFAULT_VM_FEATURES,
@@ -186,6 +202,14 @@ def check_vm_config(vm: Any) -> None:
     if integral is not None and (vm.get("features") != "surface" or volume is not None):
         raise ValueError("student vm density_integral needs features 'surface' and no "
                          "density_volume")
+    view = vm.get("slab_colour_view")
+    if view is not None and (not isinstance(view, (list, tuple)) or len(view) != 2
+                             or not all(isinstance(v, (int, float)) and v > 0 for v in view)):
+        raise ValueError(f"student vm slab_colour_view must be 2 positive numbers (W / 2f, "
+                         f"H / 2f) or absent, got {view!r}")
+    if view is not None and integral is None:
+        raise ValueError("student vm slab_colour_view colours the density integral's slabs: it "
+                         "needs density_integral")
     if vm.get("features", "points") not in VM_FEATURES:
         raise ValueError(f"student vm features must be one of {VM_FEATURES}, got "
                          f"{vm.get('features')!r}")
@@ -293,11 +317,15 @@ class DensityIntegral(nn.Module):
             tables, which are in them).
     """
 
-    def __init__(self, res_xy: list[int], n_segments: int) -> None:
+    def __init__(self, res_xy: list[int], n_segments: int, colour: bool = False) -> None:
         super().__init__()
         self.res_xy = [int(r) for r in res_xy]
         self.n_segments = int(n_segments)
         x, y = self.res_xy
+        # Slab colours (``bake_colour``): C_n(x, y) rgb rows, read at the taps of log D. None
+        # without: the appearance is then read at the surface (TeacherFieldGrid).
+        self.register_buffer("colour_table", torch.zeros(self.n_segments * y * x, 3)
+                             if colour else None, persistent=False)
         # Rows (n * Y + j) * X + i: the rays of a frame read neighbouring rows of each slab.
         # Two 1-D tables rather than one [V, 2]: onnxruntime weights a [P] gather by a [P]
         # weight much faster than it broadcasts [P, 2] * [P, 1]. log(D + LOG_DEPTH_FLOOR) is
@@ -365,49 +393,109 @@ class DensityIntegral(nn.Module):
             (tau [R, S] >= 0, s_c [R, S]: the s at which each segment's light comes from (Z_n
             on the ray), its middle where it holds no density).
         """
-        middle = (torch.arange(self.n_segments, device=o_s.device)[None] + 0.5) / \
-            self.n_segments                                                      # [1, S]
-        # Where the light comes from, first; then the optical depth where the ray crosses that
-        # depth: a slanted ray meets a thin surface at that (x, y), not at the middle's.
-        s_c = self._light_depth(o_s, d_s, middle, inv_box)
-        depth = self._depth_at(o_s, d_s, s_c, inv_box)
-        d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
-        tau = depth * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
+        tau, s_c, _ = self.read(o_s, d_s, inv_box)
         return tau, s_c
 
-    def _light_depth(self, o_s: Tensor, d_s: Tensor, s_at: Tensor,
+    def read(self, o_s: Tensor, d_s: Tensor, inv_box: tuple[float, ...],
+             slabs: Tensor | None = None) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+        """``segments`` and the taps of the D read: (tau, s_c, (rows [R, S, 4] long, bilinear
+        weights [R, S, 4])), the rows and weights ``slab_colour`` reads the colours with.
+        ``slabs`` [R, k] (long, ascending): read only those slabs of each ray (then S = k)."""
+        steps = torch.arange(self.n_segments, device=o_s.device)[None] if slabs is None \
+            else slabs                                                           # [1 | R, S]
+        middle = (steps.to(o_s.dtype) + 0.5) / self.n_segments
+        # Where the light comes from, first; then the optical depth where the ray crosses that
+        # depth: a slanted ray meets a thin surface at that (x, y), not at the middle's.
+        s_c = self._light_depth(o_s, d_s, steps, middle, inv_box)
+        depth, taps = self._depth_at(o_s, d_s, steps, s_c, inv_box)
+        d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
+        tau = depth * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
+        return tau, s_c, taps
+
+    def slab_colour(self, weights: Tensor, taps: tuple[Tensor, Tensor]) -> Tensor:
+        """The slabs' colours composited along rays: sum_n w_n C_n(x_n, y_n), [R, 3].
+
+        Args:
+            weights: [R, S] compositing weights of the segments.
+            taps: ``read``'s (rows [R, S, 4], bilinear weights [R, S, 4]).
+        The colour is linear in the table, so segments and taps are one weighted sum: a Gather
+        of [R, 4 S] rows and one batched [R, 1, 4 S] x [R, 4 S, 3] MatMul.
+        """
+        rows, bilinear = taps
+        r = rows.shape[0]
+        mix = (weights[..., None] * bilinear).reshape(r, 1, -1)                  # [R, 1, 4S]
+        colours = self.colour_table[rows.reshape(r, -1)]                         # [R, 4S, 3]
+        return torch.matmul(mix, colours)[:, 0]
+
+    @torch.no_grad()
+    def bake_colour(self, colour: Any, inv_box_z: float, min_depth: float = 1e-3,
+                    chunk: int = 1 << 16) -> None:
+        """Fill the slab colours from ``colour(u [P, 3] in [-1, 1]) -> [P, 3]`` read at each
+        slab's light depth Z_n (after ``bake``): C_n(x, y) = colour(x, y, Z_n(x, y)).
+
+        Only texels whose slab holds light (D_n > min_depth) are coloured; an empty texel takes
+        the mean of its coloured neighbours, weighted by their opacity, so that the bilinear
+        read at a surface's edge does not mix in a colour nobody sees (zero where none is).
+        """
+        x, y = self.res_xy
+        yy, xx = torch.meshgrid(torch.linspace(-1.0, 1.0, y), torch.linspace(-1.0, 1.0, x),
+                                indexing="ij")
+        plane = torch.stack([xx.reshape(-1), yy.reshape(-1)], dim=-1)
+        depths = self.slab_depths().view(self.n_segments, y * x)
+        z_rows = self.z_table.view(self.n_segments, y * x)
+        table = self.colour_table.view(self.n_segments, y * x, 3)
+        for n in range(self.n_segments):
+            lit = torch.nonzero(depths[n] > min_depth)[:, 0]
+            rgb = torch.zeros(y * x, 3)
+            for start in range(0, lit.numel(), chunk):
+                idx = lit[start:start + chunk]
+                u_z = torch.clamp(z_rows[n, idx] * inv_box_z, -1.0, 1.0)[:, None]
+                rgb[idx] = colour(torch.cat([plane[idx], u_z], dim=-1)).float()
+            alpha = (1.0 - torch.exp(-depths[n])) * (depths[n] > min_depth)
+            kernel = torch.ones(1, 1, 3, 3)
+            weight = F.conv2d(alpha.view(1, 1, y, x), kernel, padding=1)[0, 0].reshape(-1)
+            spread = F.conv2d((rgb * alpha[:, None]).t().reshape(3, 1, y, x), kernel,
+                              padding=1)[:, 0].reshape(3, -1).t()
+            fill = spread / torch.clamp(weight, min=1e-12)[:, None]
+            table[n] = torch.where((depths[n] > min_depth)[:, None], rgb, fill)
+
+    def _light_depth(self, o_s: Tensor, d_s: Tensor, steps: Tensor, s_at: Tensor,
                      inv_box: tuple[float, ...]) -> Tensor:
         """Where each slab's light comes from, as s [R, S]: Z_n of the texel nearest the ray's
-        (x, y) at s_at [1, S], one tap a segment."""
-        r, s_n = o_s.shape[0], self.n_segments
+        (x, y) at s_at [1 | R, S], one tap a segment; steps [1 | R, S] are the slabs n."""
+        r, s_n = o_s.shape[0], steps.shape[1]
         x, y = self.res_xy
-        steps = torch.arange(s_n, device=o_s.device)[None]                        # [1, S]
         ux, uy = _ray_xy(o_s, d_s, s_at, inv_box)
         i = torch.round((ux + 1.0) * (0.5 * (x - 1))).long()
         j = torch.round((uy + 1.0) * (0.5 * (y - 1))).long()
         z_c = self.z_table[(steps * (x * y) + j * x + i).reshape(-1)].reshape(r, s_n)
-        first = steps.to(o_s.dtype)
-        return (first + torch.clamp((z_c - (-1.0 + 2.0 * first / s_n)) * (s_n / 2.0), 0.0,
-                                    1.0)) / s_n
+        first, total = steps.to(o_s.dtype), self.n_segments
+        return (first + torch.clamp((z_c - (-1.0 + 2.0 * first / total)) * (total / 2.0), 0.0,
+                                    1.0)) / total
 
-    def _depth_at(self, o_s: Tensor, d_s: Tensor, s_at: Tensor, inv_box: tuple[float, ...]
-                  ) -> Tensor:
-        """Every slab's D [R, S] at the ray's (x, y) at s_at [R, S]. log D is interpolated, not
+    def _depth_at(self, o_s: Tensor, d_s: Tensor, steps: Tensor, s_at: Tensor,
+                  inv_box: tuple[float, ...]) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """Every slab's D [R, S] at the ray's (x, y) at s_at [R, S], and the read's taps (rows and
+        bilinear weights, [R, S, 4] each). log D is interpolated, not
         D: across a silhouette the opacity then falls within the texel, as the teacher's
         interpolated raw density does, instead of smearing over it."""
-        r, s_n = o_s.shape[0], self.n_segments
+        r, s_n = o_s.shape[0], s_at.shape[1]
         x, y = self.res_xy
-        steps = torch.arange(s_n, device=o_s.device)[None]                        # [1, S]
         ux, uy = _ray_xy(o_s, d_s, s_at, inv_box)
         (i0, i1, fx), (j0, j1, fy) = linear_corners(ux.reshape(-1), x), \
             linear_corners(uy.reshape(-1), y)
         slab = (steps * (x * y)).expand(r, s_n).reshape(-1)                    # [R S]
-        log_depth = None
+        log_depth, rows, weights = None, [], []
         for j, wy in ((j0, 1 - fy), (j1, fy)):
             for i, wx in ((i0, 1 - fx), (i1, fx)):
-                term = self.log_d_table[slab + j * x + i] * (wy * wx)
+                rows.append(slab + j * x + i)
+                weights.append(wy * wx)
+                term = self.log_d_table[rows[-1]] * weights[-1]
                 log_depth = term if log_depth is None else log_depth + term
-        return torch.clamp(torch.exp(log_depth.reshape(r, s_n)) - LOG_DEPTH_FLOOR, min=0.0)
+        depth = torch.clamp(torch.exp(log_depth.reshape(r, s_n)) - LOG_DEPTH_FLOOR, min=0.0)
+        taps = (torch.stack(rows, -1).reshape(r, s_n, 4),
+                torch.stack(weights, -1).reshape(r, s_n, 4))
+        return depth, taps
 
 
 class TeacherFieldGrid(nn.Module):
@@ -428,7 +516,11 @@ class TeacherFieldGrid(nn.Module):
         self.density = DensityVolume(volume) if volume else VMGrid(res, vm["n_density"], 0.1)
         # surface features with the density integrated along z (DensityIntegral): baked from
         # the density tables whenever they change (loaded from a checkpoint or a teacher).
-        self.integral = DensityIntegral(res[:2], int(vm["density_integral"])) \
+        # slab colours (vm["slab_colour_view"]): the integral also holds each slab's colour as
+        # the reference view sees it, so no appearance is read along a ray (an MPI, baked).
+        self.slab_colour_view = vm.get("slab_colour_view")
+        self.integral = DensityIntegral(res[:2], int(vm["density_integral"]),
+                                        colour=self.slab_colour_view is not None) \
             if vm.get("density_integral") else None
         self._integral_baked = False
         if self.integral is not None:
@@ -464,14 +556,29 @@ class TeacherFieldGrid(nn.Module):
             return
         # check_vm_config keeps a density lattice and an integral apart: the tables are VM's.
         self.integral.bake(self._sigma_in_box, self.inv_box[2], vm_nodes(self.density)[2])
+        if self.slab_colour_view is not None:
+            self.integral.bake_colour(self._reference_colour, self.inv_box[2])
         self._integral_baked = True
+
+    def _reference_colour(self, u: Tensor) -> Tensor:
+        """The teacher's colour [P, 3] at box coordinates u [P, 3], seen along the reference
+        view's ray through it: in NDC that ray runs along z, with the world direction
+        (x W / 2f, y H / 2f, -1) at model-space (x, y) (``slab_colour_view`` holds W / 2f and
+        H / 2f)."""
+        sx, sy = self.slab_colour_view
+        dirs = torch.stack([u[:, 0] * (sx / self.inv_box[0]), u[:, 1] * (sy / self.inv_box[1]),
+                            -torch.ones_like(u[:, 0])], dim=-1)
+        dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+        app = self.basis(self.app(u))
+        return torch.sigmoid(self.colour_logits(app, dirs))
 
     @property
     def n_components(self) -> int:
         """VM components read a point: the appearance's, and the density's unless a lattice
         holds the density."""
         point_density = isinstance(self.density, VMGrid) and self.integral is None
-        return (self._density_components if point_density else 0) + self._app_components
+        app = 0 if self.slab_colour_view is not None else self._app_components
+        return (self._density_components if point_density else 0) + app
 
     @property
     def out_channels(self) -> int:
@@ -479,7 +586,10 @@ class TeacherFieldGrid(nn.Module):
         return 1 + self.app_dim
 
     def ray_channels(self, n_points: int) -> int:
-        """Features per ray: N points x (1 + A), or composited A + 2 + N (see ray_features)."""
+        """Features per ray: N points x (1 + A), or composited A + 2 + N (see ray_features); with
+        slab colours 3 + 2 + N (the composited colour in place of the appearance)."""
+        if self.slab_colour_view is not None:
+            return 3 + 2 + n_points
         if self.composite:
             return self.app_dim + 2 + n_points
         return n_points * self.out_channels
@@ -589,9 +699,12 @@ class TeacherFieldGrid(nn.Module):
             if n != self.integral.n_segments:
                 raise ValueError(f"the density integral has {self.integral.n_segments} "
                                  f"segments, the student reads {n} path points")
-            tau, s_points = self.integral.segments(o_s, d_s, self.inv_box)
+            tau, s_points, taps = self.integral.read(o_s, d_s, self.inv_box)
             sigma = tau * (n / d_norm)                       # the segment's mean density
             weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
+            if self.slab_colour_view is not None:
+                features, prior, _ = self.slab_ray_features(o_s, d_s, background)
+                return features, prior
         else:
             points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
             sigma = self.sigma_at(points.reshape(-1, 3)).reshape(n, r).t()    # [R, N]
@@ -608,6 +721,42 @@ class TeacherFieldGrid(nn.Module):
         prior = self.colour_logits(app, dirs) if self.head is not None and dirs is not None \
             else None
         return torch.cat([app] + geometry, dim=-1), prior
+
+    def slab_ray_features(self, o_s: Tensor, d_s: Tensor, background: Tensor | None = None
+                          ) -> tuple[Tensor, Tensor, Tensor]:
+        """Slab colours (``slab_colour_view``): all S segments of NDC rays [R, 3] read, and
+
+            c = sum_n w_n C_n + (1 - opacity) background,
+            F = [c (3), opacity, s*, log(1 + sigma_n) (N)],  prior = logit(c)
+
+        (c clamped to [1e-4, 1 - 1e-4]). Returns (F [R, 5 + S], prior [R, 3], the segments'
+        weights w [R, S]: where the frame's pixels look for their slabs, ``shade_slabs``)."""
+        n = self.integral.n_segments
+        tau, s_points, taps = self.integral.read(o_s, d_s, self.inv_box)
+        d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
+        sigma = tau * (n / d_norm)                           # the segment's mean density
+        weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
+        opacity = weights.sum(-1, keepdim=True)
+        s_star = (weights * s_points).sum(-1, keepdim=True) / (opacity + 1e-6)
+        colour = self._composite_slabs(weights, taps, opacity, background)
+        prior = torch.log(colour) - torch.log1p(-colour)
+        return torch.cat([colour, opacity, s_star, torch.log1p(sigma)], dim=-1), prior, weights
+
+    def shade_slabs(self, o_s: Tensor, d_s: Tensor, slabs: Tensor,
+                    background: Tensor | None = None) -> Tensor:
+        """The slab colours of NDC rays [P, 3] composited over only the slabs [P, k] (long,
+        ascending: front to back) each ray is told to look at, [P, 3]: what a frame pixel
+        costs when its block's ray has found where the light comes from (train/upsampler.py)."""
+        tau, _, taps = self.integral.read(o_s, d_s, self.inv_box, slabs)
+        weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
+        return self._composite_slabs(weights, taps, weights.sum(-1, keepdim=True), background)
+
+    def _composite_slabs(self, weights: Tensor, taps: tuple[Tensor, Tensor], opacity: Tensor,
+                         background: Tensor | None) -> Tensor:
+        colour = self.integral.slab_colour(weights, taps)
+        if background is not None:
+            colour = colour + (1.0 - opacity) * background
+        return torch.clamp(colour, 1e-4, 1.0 - 1e-4)
 
     def _top_k_colour(self, o_s: Tensor, d_s: Tensor, s_points: Tensor, weights: Tensor,
                       opacity: Tensor, dirs: Tensor | None, background: Tensor | None
@@ -644,6 +793,8 @@ class TeacherFieldGrid(nn.Module):
         n_app = sum(p.shape[-1] for p in self.app.planes)
         volume = 8 if isinstance(self.density, DensityVolume) else 0
         integral = 5 if self.integral is not None else 0    # 1 tap of Z, 4 of log D a segment
+        if self.slab_colour_view is not None:              # 4 taps of rgb, no appearance read
+            return integral + 12
         return 7 * self.n_components + n_app * self.app_dim + volume + integral
 
     def table_bytes(self, bytes_per_value: int = 4) -> int:
@@ -653,6 +804,8 @@ class TeacherFieldGrid(nn.Module):
             if self.integral is not None \
             else \
             list(self.density.parameters())
+        if self.slab_colour_view is not None:     # the slab colours replace the appearance
+            return bytes_per_value * sum(p.numel() for p in density + [self.integral.colour_table])
         return bytes_per_value * sum(p.numel() for p in density + list(self.app.parameters()))
 
 

@@ -49,7 +49,7 @@ class Upsampler(nn.Module):
     """forward(rgb [B,3,h,w], depth [B,1,h,w], opacity [B,1,h,w]) -> the same three at f x size."""
 
     def __init__(self, factor: int, channels: int, near: float, far: float,
-                 texture: dict | None = None) -> None:
+                 texture: dict | None = None, shading_slabs: int = 0) -> None:
         super().__init__()
         if factor not in FACTORS or factor < 2:
             raise ValueError(f"upsampling factor must be one of {FACTORS[1:]}, got {factor}")
@@ -66,21 +66,35 @@ class Upsampler(nn.Module):
         # texture: {"channels", "resolution", "planes"} of a FrameTexture read at every pixel.
         self.texture = FrameTexture(int(texture["channels"]), texture["resolution"],
                                     int(texture["planes"])) if texture else None
+        # shading_slabs k > 0: every frame pixel is shaded with the baked slab colours of the k
+        # slabs its block's ray found the most light in (``slab_shading``); the student's
+        # low-resolution colour then only carries what the slabs miss, which is smooth.
+        if shading_slabs < 0:
+            raise ValueError(f"upsampler shading slabs must be >= 0, got {shading_slabs}")
+        self.shading_slabs = int(shading_slabs)
 
     def _up(self, x: Tensor) -> Tensor:
         return F.interpolate(x, scale_factor=self.factor, mode="bilinear", align_corners=False)
 
-    def forward(self, rgb: Tensor, depth: Tensor, opacity: Tensor, surface: Tensor | None = None
-                ) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, rgb: Tensor, depth: Tensor, opacity: Tensor, surface: Tensor | None = None,
+                shading: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """Low-resolution maps [B, 3 | 1 | 1, h, w] -> the same at f x size. ``surface``
         [B, 3, h, w]: the blocks' box-normalised surface points (frame_texture.surface_coords),
-        needed with a texture."""
+        needed with a texture. ``shading``: the slab shading of the blocks' rays [B, 3, h, w]
+        and of the frame's pixels [B, 3, fh, fw] (``slab_shading``); the frame is then
+
+            rgb' = shade_px + bilinear_f(rgb - shade_block) + depth_to_space_f(conv(...)),
+
+        the pixels' own texture plus the student's smooth correction of it."""
         log_depth = (torch.log(depth.clamp_min(1e-3)) - self.log_near) / self.log_span
         x = torch.cat([rgb, opacity, log_depth], dim=1)
         x = torch.relu(self.conv1(x))
         x = torch.relu(self.conv2(x))
         residual = F.pixel_shuffle(self.conv3(x), self.factor)
-        out = self._up(rgb) + residual
+        if shading is not None:
+            out = shading[1] + self._up(rgb - shading[0]) + residual
+        else:
+            out = self._up(rgb) + residual
         if self.texture is not None:
             if surface is None:
                 raise ValueError("an upsampler with a texture needs the blocks' surface points")
@@ -115,8 +129,53 @@ def render_frame(student: nn.Module, rays_o: Tensor, rays_d: Tensor) -> dict[str
     surface = None
     if student.upsampler.texture is not None:
         surface = surface_coords(student, o, d, out["depth"]).t().reshape(1, 3, h, w)
-    rgb, depth, opacity = student.upsampler(rgb, depth, opacity, surface)
+    shading = None
+    if student.upsampler.shading_slabs:
+        shading = slab_shading(student, rays_o, rays_d, out["slab_weights"],
+                               student.upsampler.shading_slabs, student.upsampler.factor)
+    rgb, depth, opacity = student.upsampler(rgb, depth, opacity, surface, shading)
     return {"rgb": rgb[0].permute(1, 2, 0), "depth": depth[0, 0], "opacity": opacity[0, 0]}
+
+
+def pixel_rays(rays_o: Tensor, rays_d: Tensor, factor: int) -> tuple[Tensor, Tensor]:
+    """The frame pixels' rays [fh, fw, 3] from its blocks' rays [h, w, 3] (h, w >= 2): a
+    pinhole camera's unnormalised directions are linear in the pixel coordinates, and block
+    (i, j)'s ray passes through pixel coordinates (f j + f/2, f i + f/2)
+    (runtime/upsampling.py), so pixel (y, x) has the direction at block coordinates
+    ((x + 1/2) / f - 1/2, (y + 1/2) / f - 1/2), exactly, border pixels included."""
+    h, w = rays_d.shape[0], rays_d.shape[1]
+    f = float(factor)
+    step_x = rays_d[0, 1] - rays_d[0, 0]                                         # [3]
+    step_y = rays_d[1, 0] - rays_d[0, 0]
+    xs = (torch.arange(w * factor, dtype=rays_d.dtype, device=rays_d.device) + 0.5) / f - 0.5
+    ys = (torch.arange(h * factor, dtype=rays_d.dtype, device=rays_d.device) + 0.5) / f - 0.5
+    d = rays_d[0, 0] + ys[:, None, None] * step_y + xs[None, :, None] * step_x   # [fh, fw, 3]
+    return rays_o[0, 0].expand_as(d), d
+
+
+def slab_shading(student: nn.Module, rays_o: Tensor, rays_d: Tensor, slab_weights: Tensor,
+                 slabs: int, factor: int) -> tuple[Tensor, Tensor]:
+    """(blocks' shading [1, 3, h, w], pixels' shading [1, 3, fh, fw]) with the student's baked
+    slab colours (teacher_features.TeacherFieldGrid.shade_slabs): each block's ray keeps the k
+    slabs of largest weight (``slab_weights`` [h w, S], its own read), and every pixel of the
+    block composites those k slabs at its own ray, front to back: the light's depth and the
+    texture are the pixel's, only the choice of slabs is the block's."""
+    h, w = rays_o.shape[0], rays_o.shape[1]
+    k = min(int(slabs), slab_weights.shape[1])
+    top = torch.topk(slab_weights, k, dim=-1).indices
+    top = torch.sort(top, dim=-1).values                                         # [h w, k]
+    grid = student.grid
+    o_s, d_s = student.rayspace(rays_o.reshape(-1, 3), rays_d.reshape(-1, 3))
+    block = grid.shade_slabs(o_s, d_s, top, student.background)
+    # Nearest: pixel (y, x) takes block (y // f, x // f)'s slabs.
+    up = top.t().reshape(1, k, h, w).float()
+    up = F.interpolate(up, scale_factor=factor, mode="nearest").long()           # [1,k,fh,fw]
+    up = up[0].reshape(k, -1).t()
+    po, pd = pixel_rays(rays_o, rays_d, factor)
+    po_s, pd_s = student.rayspace(po.reshape(-1, 3), pd.reshape(-1, 3))
+    pixels = grid.shade_slabs(po_s, pd_s, up, student.background)
+    return (block.t().reshape(1, 3, h, w),
+            pixels.t().reshape(1, 3, h * factor, w * factor))
 
 
 def _render_full(student: nn.Module, cam: Camera) -> Tensor:
@@ -140,6 +199,15 @@ def _render_low(student: nn.Module, cam: Camera, factor: int) -> Tensor:
                       surface])
 
 
+@torch.inference_mode()
+def _shading_maps(student: nn.Module, cam: Camera, factor: int) -> tuple[Tensor, Tensor]:
+    """``slab_shading`` of ``cam``'s frame: (blocks' [3, h, w], pixels' [3, fh, fw])."""
+    o, d = (torch.from_numpy(a) for a in frame_rays(cam, factor))
+    weights = student(o.reshape(-1, 3), d.reshape(-1, 3))["slab_weights"]
+    block, pixels = slab_shading(student, o, d, weights, student.upsampler.shading_slabs, factor)
+    return block[0], pixels[0]
+
+
 @dataclass
 class UpsamplerConfig:
     factor: int = 4
@@ -149,6 +217,7 @@ class UpsamplerConfig:
     steps: int = 400
     texture: int = 0          # channels of a FrameTexture read at every pixel (0: none)
     texture_lr_scale: float = 10.0   # the texels' learning rate as a multiple of lr
+    shading_slabs: int = 0    # pixels shaded with the slab colours of this many slabs (0: off)
     crop: int = 16            # low-resolution crop side per sample (plus HALO on each side)
     batch: int = 8
     lr: float = 3e-3
@@ -182,25 +251,37 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     if cfg.texture:
         texture = {"channels": int(cfg.texture), "planes": texture_planes(scene.kind),
                    "resolution": texture_resolution(scene.kind, base.width, base.height)}
+    if cfg.shading_slabs and not student.has_slab_colour():
+        raise ValueError("--shading-slabs shades pixels with baked slab colours: the student "
+                         "must be trained with --vm-colour slabs")
     torch.manual_seed(cfg.seed)         # the convolutions' and the texture decoding's start
-    student.upsampler = Upsampler(cfg.factor, cfg.channels, scene.near, scene.far, texture)
+    student.upsampler = Upsampler(cfg.factor, cfg.channels, scene.near, scene.far, texture,
+                                  cfg.shading_slabs)
     student.config.upsample = cfg.factor
     student.config.upsample_channels = cfg.channels
     student.config.upsample_texture = texture
+    student.config.upsample_shading_slabs = int(cfg.shading_slabs)
     f = cfg.factor
     lows, targets = [], []
+    def add_target(cam: Camera, image: Tensor) -> None:
+        """Low maps [8 (+3), h, w] and the padded target [3 (+3), fh, fw] of one view; with
+        shading, the blocks' and the pixels' slab shading go beside them."""
+        low = _render_low(student, cam, f)
+        h, w = low.shape[1:]
+        target = F.pad(image, (0, w * f - image.shape[2], 0, h * f - image.shape[1]))
+        if cfg.shading_slabs:
+            block, pixels = _shading_maps(student, cam, f)
+            low, target = torch.cat([low, block]), torch.cat([target, pixels])
+        lows.append(low)
+        targets.append(target)
+
     for _ in range(cfg.frames):
         c2w = sampler.sample(gen)
         cam = Camera(c2w, base.fx, base.fy, base.cx, base.cy, base.width, base.height)
-        lows.append(_render_low(student, cam, f))
-        full = _render_full(student, cam).permute(2, 0, 1)                   # [3, H, W]
-        h, w = lows[-1].shape[1:]
-        targets.append(F.pad(full, (0, w * f - full.shape[2], 0, h * f - full.shape[1])))
+        add_target(cam, _render_full(student, cam).permute(2, 0, 1))            # [3, H, W]
     for k in photo_views:
-        lows.append(_render_low(student, train_cameras[k], f))
         photo = torch.from_numpy(np.asarray(train_images[k], np.float32)).permute(2, 0, 1)
-        h, w = lows[-1].shape[1:]
-        targets.append(F.pad(photo, (0, w * f - photo.shape[2], 0, h * f - photo.shape[1])))
+        add_target(train_cameras[k], photo)
     render_s = time.perf_counter() - start
 
     up = student.upsampler.train()
@@ -228,9 +309,10 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
         lr = cfg.lr * (0.1 ** (step / max(1, cfg.steps)))
         for group in opt.param_groups:
             group["lr"] = lr * group["lr_scale"]
-        rgb, _, _ = up(x[:, :3], x[:, 3:4], x[:, 4:5], x[:, 5:8])
+        shading = (x[:, 8:11], y[:, 3:6]) if cfg.shading_slabs else None
+        rgb, _, _ = up(x[:, :3], x[:, 3:4], x[:, 4:5], x[:, 5:8], shading)
         inner = slice(HALO * f, (side - HALO) * f)   # loss where the crop had all its neighbours
-        loss = F.mse_loss(rgb[..., inner, inner], y[..., inner, inner])
+        loss = F.mse_loss(rgb[..., inner, inner], y[:, :3, inner, inner])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
