@@ -45,8 +45,9 @@ def _rays(n: int, seed: int = 5):
 
 def _composite(integral: DensityIntegral, o, d, slabs=None) -> torch.Tensor:
     from nerdf.train import compositing as comp
-    tau, _, taps = integral.read(o, d, BOX, slabs)
-    return integral.slab_colour(comp.compositing_weights(tau, torch.ones_like(tau[:, :1])), taps)
+    tau, _, colours = integral.read(o, d, BOX, slabs)
+    return integral.slab_colour(comp.compositing_weights(tau, torch.ones_like(tau[:, :1])),
+                                colours)
 
 
 def _slab_student(upsample: int = 1, shading_slabs: int = 0, seed: int = 0) -> Student:
@@ -93,12 +94,13 @@ class TestBake:
         red = torch.tensor([1.0, 0.0, 0.0])
         integral = _baked(lambda u: 50.0 * (u[:, 0] < -1e-3).float(),
                           lambda u: red.expand(u.shape[0], 3), res_xy=(7, 5), segments=1)
-        table = integral.colour_table.view(5, 7, 3)
+        table = integral.shade_table[:, 1:].view(5, 7, 3)
+        assert torch.equal(integral.shade_table[:, 0], integral.log_d_table)   # log D beside
         torch.testing.assert_close(table[:, :4], red.expand(5, 4, 3))   # x = -1 .. 0
         assert float(table[:, 5:].abs().max()) == 0.0
 
     def test_no_colour_table_without_the_option(self):
-        assert DensityIntegral([4, 4], 3).colour_table is None
+        assert DensityIntegral([4, 4], 3).shade_table is None
 
 
 class TestSomeSlabs:
@@ -108,12 +110,13 @@ class TestSomeSlabs:
         sigma = lambda u: 2 + torch.sin(3 * u[:, 0]) + u[:, 2]           # noqa: E731
         integral = _baked(sigma, lambda u: torch.sigmoid(u), segments=6)
         o, d = _rays(5)
-        tau, s_c, (rows, weights) = integral.read(o, d, BOX)
+        tau, s_c, colours = integral.read(o, d, BOX)
         pick = torch.tensor([[0, 2, 5]]).expand(5, -1)
-        tau_k, s_k, (rows_k, weights_k) = integral.read(o, d, BOX, pick)
+        tau_k, s_k, colours_k = integral.read(o, d, BOX, pick)
         torch.testing.assert_close(tau_k, tau[:, [0, 2, 5]])
         torch.testing.assert_close(s_k, s_c[:, [0, 2, 5]])
-        assert torch.equal(rows_k, rows[:, [0, 2, 5]])
+        torch.testing.assert_close(colours_k, colours[:, :, [0, 2, 5]])
+        assert colours.shape == (3, 5, 6)
 
     def test_all_slabs_shaded_is_the_rays_own_colour(self):
         student = _slab_student()
@@ -165,7 +168,7 @@ class TestExport:
         graph = onnx.load(str(tmp_path / "s.onnx"))
         sizes = {tuple(i.dims) for i in graph.graph.initializer}
         res = student.config.vm["res"]
-        assert (TINY["n_points"] * res[0] * res[1], 3) in sizes       # the slab colours
+        assert (TINY["n_points"] * res[0] * res[1], 4) in sizes       # log D and rgb a slab
         # no appearance plane is read, so none travels in the graph
         assert not any(len(s) == 3 and s[-1] == student.config.vm["n_app"][0] for s in sizes)
         assert student.grid.table_bytes() == 4 * TINY["n_points"] * res[0] * res[1] * 5

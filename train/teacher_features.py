@@ -322,9 +322,11 @@ class DensityIntegral(nn.Module):
         self.res_xy = [int(r) for r in res_xy]
         self.n_segments = int(n_segments)
         x, y = self.res_xy
-        # Slab colours (``bake_colour``): C_n(x, y) rgb rows, read at the taps of log D. None
-        # without: the appearance is then read at the surface (TeacherFieldGrid).
-        self.register_buffer("colour_table", torch.zeros(self.n_segments * y * x, 3)
+        # Slab colours (``bake_colour``): rows (log D_n, C_n rgb), so that one Gather index
+        # fetches a tap's depth and colour together (onnxruntime's Gather costs about the same
+        # per index for 1 or 4 values). None without: the appearance is then read at the
+        # surface (TeacherFieldGrid).
+        self.register_buffer("shade_table", torch.zeros(self.n_segments * y * x, 4)
                              if colour else None, persistent=False)
         # Rows (n * Y + j) * X + i: the rays of a frame read neighbouring rows of each slab.
         # Two 1-D tables rather than one [V, 2]: onnxruntime weights a [P] gather by a [P]
@@ -397,35 +399,33 @@ class DensityIntegral(nn.Module):
         return tau, s_c
 
     def read(self, o_s: Tensor, d_s: Tensor, inv_box: tuple[float, ...],
-             slabs: Tensor | None = None) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
-        """``segments`` and the taps of the D read: (tau, s_c, (rows [R, S, 4] long, bilinear
-        weights [R, S, 4])), the rows and weights ``slab_colour`` reads the colours with.
-        ``slabs`` [R, k] (long, ascending): read only those slabs of each ray (then S = k)."""
+             slabs: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``segments`` and, with slab colours, each segment's colour read with its D, channels
+        first: (tau, s_c, colours [3, R, S] or None). ``slabs`` [R, k] (long, ascending): read
+        only those slabs of each ray (then S = k)."""
         steps = torch.arange(self.n_segments, device=o_s.device)[None] if slabs is None \
             else slabs                                                           # [1 | R, S]
         middle = (steps.to(o_s.dtype) + 0.5) / self.n_segments
         # Where the light comes from, first; then the optical depth where the ray crosses that
         # depth: a slanted ray meets a thin surface at that (x, y), not at the middle's.
         s_c = self._light_depth(o_s, d_s, steps, middle, inv_box)
-        depth, taps = self._depth_at(o_s, d_s, steps, s_c, inv_box)
+        depth, colours = self._depth_at(o_s, d_s, steps, s_c, inv_box)
         d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
         tau = depth * (d_norm / torch.clamp(torch.abs(d_s[:, 2:3]), min=1e-6))
-        return tau, s_c, taps
+        return tau, s_c, colours
 
-    def slab_colour(self, weights: Tensor, taps: tuple[Tensor, Tensor]) -> Tensor:
+    @staticmethod
+    def slab_colour(weights: Tensor, colours: Tensor) -> Tensor:
         """The slabs' colours composited along rays: sum_n w_n C_n(x_n, y_n), [R, 3].
 
         Args:
             weights: [R, S] compositing weights of the segments.
-            taps: ``read``'s (rows [R, S, 4], bilinear weights [R, S, 4]).
-        The colour is linear in the table, so segments and taps are one weighted sum: a Gather
-        of [R, 4 S] rows and one batched [R, 1, 4 S] x [R, 4 S, 3] MatMul.
+            colours: ``read``'s [3, R, S], channels first: the weights then broadcast along
+                the leading axis, which onnxruntime does at the rate of a same-shape product
+                (along the last one it was 16x slower, and a batched [1, S] x [S, 3] MatMul
+                5x; measured, 1 thread).
         """
-        rows, bilinear = taps
-        r = rows.shape[0]
-        mix = (weights[..., None] * bilinear).reshape(r, 1, -1)                  # [R, 1, 4S]
-        colours = self.colour_table[rows.reshape(r, -1)]                         # [R, 4S, 3]
-        return torch.matmul(mix, colours)[:, 0]
+        return (colours * weights[None]).sum(-1).t()
 
     @torch.no_grad()
     def bake_colour(self, colour: Any, inv_box_z: float, min_depth: float = 1e-3,
@@ -443,7 +443,8 @@ class DensityIntegral(nn.Module):
         plane = torch.stack([xx.reshape(-1), yy.reshape(-1)], dim=-1)
         depths = self.slab_depths().view(self.n_segments, y * x)
         z_rows = self.z_table.view(self.n_segments, y * x)
-        table = self.colour_table.view(self.n_segments, y * x, 3)
+        self.shade_table[:, 0] = self.log_d_table
+        table = self.shade_table[:, 1:].view(self.n_segments, y * x, 3)
         for n in range(self.n_segments):
             lit = torch.nonzero(depths[n] > min_depth)[:, 0]
             rgb = torch.zeros(y * x, 3)
@@ -475,8 +476,8 @@ class DensityIntegral(nn.Module):
 
     def _depth_at(self, o_s: Tensor, d_s: Tensor, steps: Tensor, s_at: Tensor,
                   inv_box: tuple[float, ...]) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        """Every slab's D [R, S] at the ray's (x, y) at s_at [R, S], and the read's taps (rows and
-        bilinear weights, [R, S, 4] each). log D is interpolated, not
+        """Every slab's D [R, S] at the ray's (x, y) at s_at [R, S] and, with slab colours, its
+        colour there, [3, R, S] (else None). log D is interpolated, not
         D: across a silhouette the opacity then falls within the texel, as the teacher's
         interpolated raw density does, instead of smearing over it."""
         r, s_n = o_s.shape[0], s_at.shape[1]
@@ -485,17 +486,23 @@ class DensityIntegral(nn.Module):
         (i0, i1, fx), (j0, j1, fy) = linear_corners(ux.reshape(-1), x), \
             linear_corners(uy.reshape(-1), y)
         slab = (steps * (x * y)).expand(r, s_n).reshape(-1)                    # [R S]
-        log_depth, rows, weights = None, [], []
-        for j, wy in ((j0, 1 - fy), (j1, fy)):
-            for i, wx in ((i0, 1 - fx), (i1, fx)):
-                rows.append(slab + j * x + i)
-                weights.append(wy * wx)
-                term = self.log_d_table[rows[-1]] * weights[-1]
+        taps = [(slab + j * x + i, wy * wx) for j, wy in ((j0, 1 - fy), (j1, fy))
+                for i, wx in ((i0, 1 - fx), (i1, fx))]
+        colours = None
+        if self.shade_table is None:
+            log_depth = None
+            for row, weight in taps:
+                term = self.log_d_table[row] * weight
                 log_depth = term if log_depth is None else log_depth + term
+        else:
+            # One Gather of the four taps' (log D, rgb) rows, turned channels-first
+            # [4, 4 taps, R S] so that the taps' weights broadcast along the leading axis.
+            rows = torch.stack([row for row, _ in taps])                       # [4, R S]
+            weights = torch.stack([weight for _, weight in taps])              # [4, R S]
+            values = (self.shade_table[rows].permute(2, 0, 1) * weights[None]).sum(1)
+            log_depth, colours = values[0], values[1:].reshape(3, r, s_n)
         depth = torch.clamp(torch.exp(log_depth.reshape(r, s_n)) - LOG_DEPTH_FLOOR, min=0.0)
-        taps = (torch.stack(rows, -1).reshape(r, s_n, 4),
-                torch.stack(weights, -1).reshape(r, s_n, 4))
-        return depth, taps
+        return depth, colours
 
 
 class TeacherFieldGrid(nn.Module):
@@ -699,7 +706,7 @@ class TeacherFieldGrid(nn.Module):
             if n != self.integral.n_segments:
                 raise ValueError(f"the density integral has {self.integral.n_segments} "
                                  f"segments, the student reads {n} path points")
-            tau, s_points, taps = self.integral.read(o_s, d_s, self.inv_box)
+            tau, s_points, _ = self.integral.read(o_s, d_s, self.inv_box)
             sigma = tau * (n / d_norm)                       # the segment's mean density
             weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
             if self.slab_colour_view is not None:
@@ -732,13 +739,13 @@ class TeacherFieldGrid(nn.Module):
         (c clamped to [1e-4, 1 - 1e-4]). Returns (F [R, 5 + S], prior [R, 3], the segments'
         weights w [R, S]: where the frame's pixels look for their slabs, ``shade_slabs``)."""
         n = self.integral.n_segments
-        tau, s_points, taps = self.integral.read(o_s, d_s, self.inv_box)
+        tau, s_points, colours = self.integral.read(o_s, d_s, self.inv_box)
         d_norm = torch.sqrt((d_s * d_s).sum(-1, keepdim=True))
         sigma = tau * (n / d_norm)                           # the segment's mean density
         weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
         opacity = weights.sum(-1, keepdim=True)
         s_star = (weights * s_points).sum(-1, keepdim=True) / (opacity + 1e-6)
-        colour = self._composite_slabs(weights, taps, opacity, background)
+        colour = self._composite_slabs(weights, colours, opacity, background)
         prior = torch.log(colour) - torch.log1p(-colour)
         return torch.cat([colour, opacity, s_star, torch.log1p(sigma)], dim=-1), prior, weights
 
@@ -747,13 +754,13 @@ class TeacherFieldGrid(nn.Module):
         """The slab colours of NDC rays [P, 3] composited over only the slabs [P, k] (long,
         ascending: front to back) each ray is told to look at, [P, 3]: what a frame pixel
         costs when its block's ray has found where the light comes from (train/upsampler.py)."""
-        tau, _, taps = self.integral.read(o_s, d_s, self.inv_box, slabs)
+        tau, _, colours = self.integral.read(o_s, d_s, self.inv_box, slabs)
         weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
-        return self._composite_slabs(weights, taps, weights.sum(-1, keepdim=True), background)
+        return self._composite_slabs(weights, colours, weights.sum(-1, keepdim=True), background)
 
-    def _composite_slabs(self, weights: Tensor, taps: tuple[Tensor, Tensor], opacity: Tensor,
+    def _composite_slabs(self, weights: Tensor, colours: Tensor, opacity: Tensor,
                          background: Tensor | None) -> Tensor:
-        colour = self.integral.slab_colour(weights, taps)
+        colour = self.integral.slab_colour(weights, colours)
         if background is not None:
             colour = colour + (1.0 - opacity) * background
         return torch.clamp(colour, 1e-4, 1.0 - 1e-4)
@@ -805,7 +812,8 @@ class TeacherFieldGrid(nn.Module):
             else \
             list(self.density.parameters())
         if self.slab_colour_view is not None:     # the slab colours replace the appearance
-            return bytes_per_value * sum(p.numel() for p in density + [self.integral.colour_table])
+            return bytes_per_value * sum(p.numel() for p in [self.integral.z_table,
+                                                             self.integral.shade_table])
         return bytes_per_value * sum(p.numel() for p in density + list(self.app.parameters()))
 
 
