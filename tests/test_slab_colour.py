@@ -156,6 +156,14 @@ class TestPixelRays:
         np.testing.assert_allclose(pd.reshape(-1, 3).numpy(), ref_d, atol=1e-5)
         np.testing.assert_allclose(po.reshape(-1, 3).numpy(), ref_o, atol=1e-6)
 
+    def test_a_single_block_row_takes_the_blocks_rays(self):
+        # A probe frame smaller than two blocks: no step to extrapolate along y.
+        d = torch.tensor([[[0.0, 0.0, -1.0], [0.5, 0.0, -1.0]]])             # [1, 2, 3]
+        _, pd = pixel_rays(torch.zeros_like(d), d, 2)
+        assert pd.shape == (2, 4, 3)
+        torch.testing.assert_close(pd[0], pd[1])
+        torch.testing.assert_close(pd[0, :, 0], torch.tensor([-0.125, 0.125, 0.375, 0.625]))
+
 
 class TestExport:
     """Both graphs carry the slab colours and match torch within the parity bound."""
@@ -189,6 +197,8 @@ class TestExport:
         np.testing.assert_allclose(whole["rgb"], ref[:22, :30].numpy(), atol=1e-4)
         banded = model.render_camera(cam, chunk=40)
         np.testing.assert_allclose(banded["rgb"], whole["rgb"], atol=1e-5)
+        tiny = model.render_camera(cam.resized(3, 2))      # one block: the probe's kind of frame
+        assert np.isfinite(tiny["rgb"]).all() and tiny["rgb"].shape == (2, 3, 3)
         # the pixels' shading is in the graph: without it the frame differs
         student.upsampler.shading_slabs = 0
         with torch.no_grad():

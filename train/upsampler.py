@@ -142,11 +142,15 @@ def pixel_rays(rays_o: Tensor, rays_d: Tensor, factor: int) -> tuple[Tensor, Ten
     pinhole camera's unnormalised directions are linear in the pixel coordinates, and block
     (i, j)'s ray passes through pixel coordinates (f j + f/2, f i + f/2)
     (runtime/upsampling.py), so pixel (y, x) has the direction at block coordinates
-    ((x + 1/2) / f - 1/2, (y + 1/2) / f - 1/2), exactly, border pixels included."""
+    ((x + 1/2) / f - 1/2, (y + 1/2) / f - 1/2), exactly, border pixels included. A map a
+    single block high (or wide) has no step along that axis: its pixels take the block's ray
+    there."""
     h, w = rays_d.shape[0], rays_d.shape[1]
     f = float(factor)
-    step_x = rays_d[0, 1] - rays_d[0, 0]                                         # [3]
-    step_y = rays_d[1, 0] - rays_d[0, 0]
+    # Slices and a sum rather than rays_d[1, 0]: a map one block wide or high (a probe frame)
+    # has an empty slice there, whose sum is zero, so its pixels take the block's ray.
+    step_x = (rays_d[:1, 1:2] - rays_d[:1, :1]).sum((0, 1))                      # [3]
+    step_y = (rays_d[1:2, :1] - rays_d[:1, :1]).sum((0, 1))
     xs = (torch.arange(w * factor, dtype=rays_d.dtype, device=rays_d.device) + 0.5) / f - 0.5
     ys = (torch.arange(h * factor, dtype=rays_d.dtype, device=rays_d.device) + 0.5) / f - 0.5
     d = rays_d[0, 0] + ys[:, None, None] * step_y + xs[None, :, None] * step_x   # [fh, fw, 3]
