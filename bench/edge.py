@@ -160,12 +160,14 @@ def _path(cam: Camera, frames: int = 24) -> list[Camera]:
 
 def _train_candidates(out: Path, sizes: dict, factors: list[int], budget: list[str],
                       grid: list[str], teacher_flags: list[str], data_flags: list[str],
-                      upsampler: list[str], threads: int, log) -> list[str]:
-    """Distil the reference and the candidate and fit the candidate's upsamplers; returns the
-    stems of the checkpoints written (OUT/STEM.pt)."""
+                      upsampler: list[str], threads: int, log,
+                      small_flags: list[str] = ()) -> list[str]:
+    """Distil the reference and the candidate (with ``small_flags`` besides) and fit the
+    candidate's upsamplers; returns the stems of the checkpoints written (OUT/STEM.pt)."""
     for name, (depth, width) in sizes.items():
+        extra = list(small_flags) if name == "small" else []
         _run(["nerdf-train", "student", *teacher_flags, "-o", str(out / f"{name}.pt"),
-              "--depth", str(depth), "--width", str(width), *budget, *grid,
+              "--depth", str(depth), "--width", str(width), *budget, *grid, *extra,
               "--batch", "1024", "--eval-every", "0", "--quiet", "--test-views", "2",
               "--threads", str(threads)], log)
     for f in factors:
@@ -296,7 +298,7 @@ def run(args, log=lambda m: print(m, file=sys.stderr)) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     stems = _train_candidates(out, sizes, factors, budget, grid, teacher_flags, data_flags,
-                              upsampler, threads, log)
+                              upsampler, threads, log, shlex.split(args.small_args or ""))
     _export(out, stems, log)
 
     cams, images = _held_out(spec, out / "cache", (w, h), views_scored(args))
@@ -372,6 +374,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--student-args", default=None,
                    help="more nerdf-train student flags for both students, one string (e.g. "
                         "\"--points 64 --vm-surface-points 2\")")
+    p.add_argument("--small-args", default=None,
+                   help="more nerdf-train student flags for the candidate only, one string "
+                        "(the reference keeps the default recipe), e.g. \"--vm-colour slabs\" "
+                        "with --upsampler-args \"--shading-slabs 8\"")
     p.add_argument("--upsampler-steps", type=int, default=300, help="upsampler steps")
     p.add_argument("--upsampler-args", default=None,
                    help="more nerdf-train upsampler flags, one string (e.g. \"--texture 8 "

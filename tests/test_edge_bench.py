@@ -67,6 +67,29 @@ class TestCapture:
         assert "edge_fps" in capsys.readouterr().out
 
 
+    def test_candidate_with_slab_colours_and_shaded_frames(self, tmp_path, grid_teacher_file,
+                                                           capsys):
+        """--small-args reach the candidate only; its frame model shades pixels with the slab
+        colours (--upsampler-args "--shading-slabs K")."""
+        size = f"{SCENE_TINY['width']}x{SCENE_TINY['height']}"
+        out = tmp_path / "edge"
+        code = edge_main(["builtin:forward", "--teacher", str(grid_teacher_file), "-o", str(out),
+                          "--frame-size", size, "--steps", "3", "--upsampler-steps", "2",
+                          "--small-args", "--vm-colour slabs --points 12",
+                          "--student-args", "--points 12",
+                          "--upsampler-args", "--shading-slabs 3", "--reference", "1x32",
+                          "--small", "1x16", "--upsample", "2", "--grid", "vm", "--views", "1",
+                          "--repeats", "1", "--threads", "1"])
+        assert code == 0, capsys.readouterr().err
+        ref = NerdfModel.open(out / "ref.onnx", threads=1).metadata["model"]["vm"]
+        small = NerdfModel.open(out / "small.onnx", threads=1).metadata["model"]["vm"]
+        assert ref.get("slab_colour_view") is None and small["slab_colour_view"] is not None
+        frame = NerdfModel.open(out / "small_up2.onnx", threads=1)
+        assert frame.metadata["upsample"]["shading_slabs"] == 3
+        data = json.loads((out / "edge.json").read_text())
+        assert all(p["fps"] > 0 and p["psnr"] > 5 for p in data["points"].values())
+
+
 class TestViewsScored:
     """A capture's configurations are scored on all its held-out views unless told otherwise:
     on horns two views hid most of a frame model's loss (0.5 against 1.2 dB)."""

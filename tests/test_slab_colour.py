@@ -222,6 +222,13 @@ class TestExceptions:
         with pytest.raises(ValueError, match="slab_colour_view"):
             check_vm_config({**vm, "slab_colour_view": view})
 
+    def test_upsampler_refuses_shading_without_slab_colours(self):
+        from nerdf.train.upsampler import UpsamplerConfig, train_upsampler
+        scene = ndc_scene()
+        student = Student(StudentConfig(**TINY), scene)
+        with pytest.raises(ValueError, match="--vm-colour slabs"):
+            train_upsampler(student, [], "forward", UpsamplerConfig(factor=2, shading_slabs=2))
+
     def test_shading_needs_slab_colours(self):
         with pytest.raises(ValueError, match="upsample_shading_slabs"):
             StudentConfig(**{**TINY, "upsample": 2, "upsample_shading_slabs": 2})

@@ -242,6 +242,9 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     """
     from nerdf.train.view_sampling import make_sampler
 
+    if cfg.shading_slabs and not student.has_slab_colour():
+        raise ValueError("--shading-slabs shades pixels with baked slab colours: the student "
+                         "must be trained with --vm-colour slabs")
     start = time.perf_counter()
     photo_views = _photo_views(len(train_cameras), cfg.photos, train_images)  # before renders
     student.eval()
@@ -255,9 +258,6 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     if cfg.texture:
         texture = {"channels": int(cfg.texture), "planes": texture_planes(scene.kind),
                    "resolution": texture_resolution(scene.kind, base.width, base.height)}
-    if cfg.shading_slabs and not student.has_slab_colour():
-        raise ValueError("--shading-slabs shades pixels with baked slab colours: the student "
-                         "must be trained with --vm-colour slabs")
     torch.manual_seed(cfg.seed)         # the convolutions' and the texture decoding's start
     student.upsampler = Upsampler(cfg.factor, cfg.channels, scene.near, scene.far, texture,
                                   cfg.shading_slabs)
