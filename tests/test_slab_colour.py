@@ -128,6 +128,24 @@ class TestSomeSlabs:
         torch.testing.assert_close(shaded, features[:, :3], atol=1e-6, rtol=0)
         assert weights.shape == (16, TINY["n_points"])
 
+    def test_gain_lends_the_other_slabs_light_up_to_opaque(self):
+        student = _slab_student()
+        o, d = _rays(16)
+        grid = student.grid
+        two = torch.tensor([[0, 1]]).expand(16, -1)
+        plain = grid.shade_slabs(o, d, two)
+        doubled = grid.shade_slabs(o, d, two, gain=torch.full((16, 1), 2.0))
+        huge = grid.shade_slabs(o, d, two, gain=torch.full((16, 1), 1e6))
+        from nerdf.train import compositing as comp
+        tau, _, _ = grid.integral.read(o, d, grid.inv_box, two)
+        opacity = comp.compositing_weights(tau, torch.ones_like(tau[:, :1])).sum(-1, keepdim=True)
+        lit = (opacity[:, 0] > 1e-3) & (opacity[:, 0] < 0.4)
+        assert lit.any()
+        torch.testing.assert_close(doubled[lit], (2 * plain[lit]).clamp(1e-4, 1 - 1e-4))
+        # however large the gain, the light stays that of an opaque ray: colour / opacity
+        torch.testing.assert_close(huge[lit], (plain[lit] / opacity[lit]).clamp(1e-4, 1 - 1e-4),
+                                   atol=1e-4, rtol=1e-3)
+
     def test_untrained_student_starts_from_the_slab_composite(self):
         # The output layer starts small (Student._start_from_prior): its colour is the slabs'.
         student = _slab_student()

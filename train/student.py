@@ -220,7 +220,8 @@ class Student(nn.Module):
     def _encode(self, rays_o: Tensor, rays_d: Tensor, jitter: bool,
                 generator: torch.Generator | None
                 ) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor | None]:
-        """``encode_with_prior`` and, with slab colours, the segments' weights [R, S]."""
+        """``encode_with_prior`` and, with slab colours, {"slab_weights": the segments' weights
+        [R, S]} (where a frame model's pixels look for their slabs), else None."""
         o_s, d_s = self.rayspace(rays_o, rays_d)
         s_points = stratified_s(rays_o.shape[0], self.config.n_points, jitter, generator,
                                 device=rays_o.device, dtype=rays_o.dtype)
@@ -232,7 +233,8 @@ class Student(nn.Module):
         with torch.autocast(rays_o.device.type, enabled=False):
             if self.has_slab_colour():
                 ray, prior, weights = self.grid.slab_ray_features(o_s, d_s, self.background)
-                return torch.cat([features.float(), ray], dim=-1), o_s, d_s, prior, weights
+                extras = {"slab_weights": weights}
+                return torch.cat([features.float(), ray], dim=-1), o_s, d_s, prior, extras
             if getattr(self.grid, "composite", False):   # vm grid, one feature row a ray
                 dirs = rays_d / torch.clamp(rays_d.norm(dim=-1, keepdim=True), min=1e-12)
                 ray, prior = self.grid.ray_features(o_s, d_s, s_points, dirs,
@@ -265,13 +267,13 @@ class Student(nn.Module):
 
     def forward(self, rays_o: Tensor, rays_d: Tensor, jitter: bool = False,
                 generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        features, o_s, d_s, prior, slab_weights = self._encode(rays_o, rays_d, jitter, generator)
+        features, o_s, d_s, prior, extras = self._encode(rays_o, rays_d, jitter, generator)
         raw = self.mlp(features).float()
         if prior is not None:
             # The teacher's colour of the ray's surface is where the colour starts: added to the
             # colour logits (NeLF) or to the constant term of each colour series (NeRDF).
             raw = raw + self._prior_offset(prior.float())
-        extra = {} if slab_weights is None else {"slab_weights": slab_weights}
+        extra = extras or {}
         if self.config.head == "rgb":
             rgb = torch.sigmoid(raw.float())
             ones = torch.ones_like(rgb[:, 0])

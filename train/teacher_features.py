@@ -496,7 +496,8 @@ class DensityIntegral(nn.Module):
                 log_depth = term if log_depth is None else log_depth + term
         else:
             # One Gather of the four taps' (log D, rgb) rows, turned channels-first
-            # [4, 4 taps, R S] so that the taps' weights broadcast along the leading axis.
+            # [4, 4 taps, R S] so that the taps' weights broadcast along the leading axis (the
+            # taps side by side, [R S, 4] indices, made the frame 0.66x as fast: the transpose).
             rows = torch.stack([row for row, _ in taps])                       # [4, R S]
             weights = torch.stack([weight for _, weight in taps])              # [4, R S]
             values = (self.shade_table[rows].permute(2, 0, 1) * weights[None]).sum(1)
@@ -750,12 +751,18 @@ class TeacherFieldGrid(nn.Module):
         return torch.cat([colour, opacity, s_star, torch.log1p(sigma)], dim=-1), prior, weights
 
     def shade_slabs(self, o_s: Tensor, d_s: Tensor, slabs: Tensor,
-                    background: Tensor | None = None) -> Tensor:
+                    background: Tensor | None = None, gain: Tensor | None = None) -> Tensor:
         """The slab colours of NDC rays [P, 3] composited over only the slabs [P, k] (long,
         ascending: front to back) each ray is told to look at, [P, 3]: what a frame pixel
-        costs when its block's ray has found where the light comes from (train/upsampler.py)."""
+        costs when its block's ray has found where the light comes from (train/upsampler.py).
+
+        ``gain`` [P, 1] >= 1 scales the k slabs' light (up to an opacity of 1): the share of
+        the light the other slabs hold, taken to have the colour of the k slabs'."""
         tau, _, colours = self.integral.read(o_s, d_s, self.inv_box, slabs)
         weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
+        if gain is not None:
+            opacity = weights.sum(-1, keepdim=True)
+            weights = weights * torch.minimum(gain, 1.0 / torch.clamp(opacity, min=1e-6))
         return self._composite_slabs(weights, colours, weights.sum(-1, keepdim=True), background)
 
     def _composite_slabs(self, weights: Tensor, colours: Tensor, opacity: Tensor,

@@ -166,18 +166,21 @@ def slab_shading(student: nn.Module, rays_o: Tensor, rays_d: Tensor, slab_weight
     texture are the pixel's, only the choice of slabs is the block's."""
     h, w = rays_o.shape[0], rays_o.shape[1]
     k = min(int(slabs), slab_weights.shape[1])
-    top = torch.topk(slab_weights, k, dim=-1).indices
+    top_w, top = torch.topk(slab_weights, k, dim=-1)
     top = torch.sort(top, dim=-1).values                                         # [h w, k]
+    # The light the block's other slabs hold is lent to its k slabs' colour (a fuzzy surface
+    # spreads over several slabs of one texture): the block's total over its k slabs' share.
+    gain = slab_weights.sum(-1, keepdim=True) / torch.clamp(top_w.sum(-1, keepdim=True),
+                                                            min=1e-6)            # [h w, 1]
     grid = student.grid
     o_s, d_s = student.rayspace(rays_o.reshape(-1, 3), rays_d.reshape(-1, 3))
-    block = grid.shade_slabs(o_s, d_s, top, student.background)
-    # Nearest: pixel (y, x) takes block (y // f, x // f)'s slabs.
-    up = top.t().reshape(1, k, h, w).float()
-    up = F.interpolate(up, scale_factor=factor, mode="nearest").long()           # [1,k,fh,fw]
-    up = up[0].reshape(k, -1).t()
+    block = grid.shade_slabs(o_s, d_s, top, student.background, gain)
+    # Nearest: pixel (y, x) takes block (y // f, x // f)'s slabs and gain.
+    up = torch.cat([top.float(), gain], dim=-1).t().reshape(1, k + 1, h, w)
+    up = F.interpolate(up, scale_factor=factor, mode="nearest")[0].reshape(k + 1, -1).t()
     po, pd = pixel_rays(rays_o, rays_d, factor)
     po_s, pd_s = student.rayspace(po.reshape(-1, 3), pd.reshape(-1, 3))
-    pixels = grid.shade_slabs(po_s, pd_s, up, student.background)
+    pixels = grid.shade_slabs(po_s, pd_s, up[:, :k].long(), student.background, up[:, k:])
     return (block.t().reshape(1, 3, h, w),
             pixels.t().reshape(1, 3, h * factor, w * factor))
 
@@ -207,8 +210,9 @@ def _render_low(student: nn.Module, cam: Camera, factor: int) -> Tensor:
 def _shading_maps(student: nn.Module, cam: Camera, factor: int) -> tuple[Tensor, Tensor]:
     """``slab_shading`` of ``cam``'s frame: (blocks' [3, h, w], pixels' [3, fh, fw])."""
     o, d = (torch.from_numpy(a) for a in frame_rays(cam, factor))
-    weights = student(o.reshape(-1, 3), d.reshape(-1, 3))["slab_weights"]
-    block, pixels = slab_shading(student, o, d, weights, student.upsampler.shading_slabs, factor)
+    out = student(o.reshape(-1, 3), d.reshape(-1, 3))
+    block, pixels = slab_shading(student, o, d, out["slab_weights"],
+                                 student.upsampler.shading_slabs, factor)
     return block[0], pixels[0]
 
 
