@@ -26,11 +26,10 @@ from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
 from nerdf.train.distill import load_student
 from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.student import Student, StudentConfig
+from nerdf.train.density_integral import MAX_SLAB_DEPTH, DensityIntegral
 from nerdf.train.teacher_features import (
     DEFAULT_INTEGRAL_SEGMENTS,
     DEFAULT_VM_POINT_SAMPLES,
-    MAX_SLAB_DEPTH,
-    DensityIntegral,
     DensityVolume,
     TeacherFieldGrid,
     bake_density_lattice,
