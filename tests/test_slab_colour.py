@@ -16,8 +16,8 @@ from nerdf.export.parity import PARITY_TOL
 from nerdf.runtime.cameras import camera_rays
 from nerdf.runtime.model import NerdfModel
 from nerdf.runtime.upsampling import frame_rays
-from nerdf.train.student import Student, StudentConfig
 from nerdf.train.density_integral import DensityIntegral
+from nerdf.train.student import Student, StudentConfig
 from nerdf.train.teacher_features import (
     check_vm_config,
     init_from_teacher,

@@ -23,10 +23,10 @@ from nerdf.export.rays import parity_rays
 from nerdf.export.trace import op_histogram
 from nerdf.runtime.model import NerdfModel
 from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
+from nerdf.train.density_integral import MAX_SLAB_DEPTH, DensityIntegral
 from nerdf.train.distill import load_student
 from nerdf.train.grid_teacher import GridTeacher
 from nerdf.train.student import Student, StudentConfig
-from nerdf.train.density_integral import MAX_SLAB_DEPTH, DensityIntegral
 from nerdf.train.teacher_features import (
     DEFAULT_INTEGRAL_SEGMENTS,
     DEFAULT_VM_POINT_SAMPLES,
