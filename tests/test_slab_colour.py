@@ -252,3 +252,45 @@ class TestExceptions:
             StudentConfig(**{**TINY, "upsample": 2, "upsample_shading_slabs": 2})
         with pytest.raises(ValueError, match="shading slabs"):
             Upsampler(2, 4, 1.0, 2.0, shading_slabs=-1)
+
+
+@pytest.mark.slow  # trains a tiny slab student, then renders a held-out view: ~15 s
+class TestSlabLightBench:
+    """python -m nerdf.bench.slab_light: where a pixel's light is, on a real checkpoint and a
+    dataset folder."""
+
+    def test_shares_are_bounded_and_ordered(self, tmp_path, tiny_forward, scene_cache,
+                                            monkeypatch, capsys):
+        import json
+        import sys
+
+        from helpers.builtin_scenes import TINY as SCENE_TINY
+        from nerdf.app.cli_train import main as train_main
+        from nerdf.bench import slab_light
+        from nerdf.train import builtin
+        from nerdf.train.checkpoint import build_checkpoint, save_checkpoint
+
+        dataset, _ = tiny_forward
+        teacher = textured_teacher(dataset.scene)
+        save_checkpoint(tmp_path / "t.pt", build_checkpoint(
+            "teacher", dict(teacher.config), dataset.scene.to_dict(), teacher.state_dict()))
+        size = f"{SCENE_TINY['width']}x{SCENE_TINY['height']}"
+        assert train_main(["student", "--teacher", str(tmp_path / "t.pt"), "--data",
+                           "builtin:forward", "--cache", str(scene_cache), "--scene-views",
+                           str(SCENE_TINY["n_views"]), "--scene-size", size, "--grid", "vm",
+                           "--vm-colour", "slabs", "--points", "12", "--depth", "1",
+                           "--width", "16", "--steps", "2", "--batch", "64", "--quiet",
+                           "--eval-every", "0", "-o", str(tmp_path / "s.pt")]) == 0
+        capsys.readouterr()
+        folder = builtin.builtin_dir(scene_cache, "forward", SCENE_TINY["n_views"],
+                                     SCENE_TINY["width"], SCENE_TINY["height"], SCENE_TINY["seed"])
+        monkeypatch.setattr(sys, "argv", ["slab_light", str(tmp_path / "s.pt"), str(folder),
+                                          "--factor", "2", "--threads", "1"])
+        slab_light.main()
+        out = json.loads(capsys.readouterr().out)
+        for stats in out["slabs_for_share"].values():
+            assert 1 <= stats["median"] <= 12 and 1 <= stats["mean"] <= 12
+        shares = [out["block_share"][k] for k in ("1", "2", "4", "8")]
+        for share in shares:   # a pixel's own top K hold the most light any K slabs can
+            assert 0.0 <= share["block"] <= share["own"] + 1e-6 <= 1.0 + 1e-5
+        assert [s["block"] for s in shares] == sorted(s["block"] for s in shares)
