@@ -13,6 +13,12 @@ The last convolution starts at zero, so an untrained upsampler is plain bilinear
 costs 9 (5 C + C^2 + 3 f^2 C) multiply-adds per low-resolution pixel (C = 24, f = 4: 12 k, about
 3% of a D4-W256 student's evaluation), and sees HALO low-resolution pixels around its own.
 
+With ``shading_slabs`` K (a student with baked slab colours, ``--vm-colour slabs``) the frame's
+texture comes from the pixels themselves: each pixel composites its block's K brightest slabs at
+its own ray (``slab_shading``), and the blocks' colour only adds what the slabs miss,
+
+    rgb' = shade_px + bilinear_f(rgb - shade_block) + depth_to_space_f(conv3(...)).
+
 Training (``train_upsampler``) distils the frame from the full-resolution student itself: the
 student renders full frames of fresh poses from the training-pose distribution (OVS) once, and
 the upsampler learns to reproduce them from the student's own low-resolution maps of the same
@@ -138,8 +144,7 @@ def render_frame(student: nn.Module, rays_o: Tensor, rays_d: Tensor) -> dict[str
 
 
 def pixel_rays(rays_o: Tensor, rays_d: Tensor, factor: int) -> tuple[Tensor, Tensor]:
-    """The frame pixels' rays [fh, fw, 3] from its blocks' rays [h, w, 3] (h, w >= 2): a
-    pinhole camera's unnormalised directions are linear in the pixel coordinates, and block
+    """The frame pixels' rays [fh, fw, 3] from its blocks' rays [h, w, 3]: a pinhole camera's unnormalised directions are linear in the pixel coordinates, and block
     (i, j)'s ray passes through pixel coordinates (f j + f/2, f i + f/2)
     (runtime/upsampling.py), so pixel (y, x) has the direction at block coordinates
     ((x + 1/2) / f - 1/2, (y + 1/2) / f - 1/2), exactly, border pixels included. A map a
