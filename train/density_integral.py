@@ -229,7 +229,7 @@ class DensityIntegral(nn.Module):
                                     1.0)) / total
 
     def _depth_at(self, o_s: Tensor, d_s: Tensor, steps: Tensor, s_at: Tensor,
-                  inv_box: tuple[float, ...]) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+                  inv_box: tuple[float, ...]) -> tuple[Tensor, Tensor | None]:
         """Every slab's D [R, S] at the ray's (x, y) at s_at [R, S] and, with slab colours, its
         colour there, [3, R, S] (else None). log D is interpolated, not
         D: across a silhouette the opacity then falls within the texel, as the teacher's

@@ -467,12 +467,12 @@ class TeacherFieldGrid(nn.Module):
             if n != self.integral.n_segments:
                 raise ValueError(f"the density integral has {self.integral.n_segments} "
                                  f"segments, the student reads {n} path points")
+            if self.slab_colour_view is not None:    # the slabs' own colours, one read
+                features, prior, _ = self.slab_ray_features(o_s, d_s, background)
+                return features, prior
             tau, s_points, _ = self.integral.read(o_s, d_s, self.inv_box)
             sigma = tau * (n / d_norm)                       # the segment's mean density
             weights = comp.compositing_weights(tau, torch.ones_like(tau[:, :1]))
-            if self.slab_colour_view is not None:
-                features, prior, _ = self.slab_ray_features(o_s, d_s, background)
-                return features, prior
         else:
             points = o_s[None] + s_points.t()[:, :, None] * d_s[None]          # [N, R, 3]
             sigma = self.sigma_at(points.reshape(-1, 3)).reshape(n, r).t()    # [R, N]

@@ -195,30 +195,33 @@ def _render_full(student: nn.Module, cam: Camera) -> Tensor:
     return torch.from_numpy(render_camera(student, cam, chunk=16384)["rgb"])
 
 
-def _render_low(student: nn.Module, cam: Camera, factor: int) -> Tensor:
+def _render_low(student: nn.Module, cam: Camera, factor: int) -> tuple[Tensor, Tensor | None]:
     """The student's low-resolution maps of ``cam``, [8, h, w] = rgb, depth, opacity and the
     surface points (frame_texture.surface_coords): a render of the camera whose pixel centres
-    are ``cam``'s f x f block centres (runtime/upsampling)."""
-    out = render_camera(student, lowres_camera(cam, factor), chunk=16384)
-    o, d = frame_rays(cam, factor)
-    depth = torch.from_numpy(out["depth"]).float()
-    surface = surface_coords(student, torch.from_numpy(o).reshape(-1, 3),
-                             torch.from_numpy(d).reshape(-1, 3), depth.reshape(-1))
-    surface = surface.t().reshape(3, *depth.shape)
-    return torch.cat([torch.from_numpy(np.concatenate([out["rgb"].transpose(2, 0, 1),
-                                                       out["depth"][None],
-                                                       out["opacity"][None]])).float(),
-                      surface])
+    are ``cam``'s f x f block centres (runtime/upsampling). With slab shading, from the same
+    render, the blocks' shading goes beside them ([11, h, w]) and the pixels' [3, fh, fw] is
+    returned too (else None)."""
+    weights = []
 
-
-@torch.inference_mode()
-def _shading_maps(student: nn.Module, cam: Camera, factor: int) -> tuple[Tensor, Tensor]:
-    """``slab_shading`` of ``cam``'s frame: (blocks' [3, h, w], pixels' [3, fh, fw])."""
+    def render(o: Tensor, d: Tensor) -> dict[str, Tensor]:
+        out = student(o, d)
+        if "slab_weights" in out:
+            weights.append(out["slab_weights"])
+        return out
+    out = render_camera(render, lowres_camera(cam, factor), chunk=16384)
     o, d = (torch.from_numpy(a) for a in frame_rays(cam, factor))
-    out = student(o.reshape(-1, 3), d.reshape(-1, 3))
-    block, pixels = slab_shading(student, o, d, out["slab_weights"],
+    depth = torch.from_numpy(out["depth"]).float()
+    surface = surface_coords(student, o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
+    surface = surface.t().reshape(3, *depth.shape)
+    low = torch.cat([torch.from_numpy(np.concatenate([out["rgb"].transpose(2, 0, 1),
+                                                      out["depth"][None],
+                                                      out["opacity"][None]])).float(),
+                     surface])
+    if not student.upsampler.shading_slabs:
+        return low, None
+    block, pixels = slab_shading(student, o, d, torch.cat(weights),
                                  student.upsampler.shading_slabs, factor)
-    return block[0], pixels[0]
+    return torch.cat([low, block[0]]), pixels[0]
 
 
 @dataclass
@@ -279,12 +282,11 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
     def add_target(cam: Camera, image: Tensor) -> None:
         """Low maps [8 (+3), h, w] and the padded target [3 (+3), fh, fw] of one view; with
         shading, the blocks' and the pixels' slab shading go beside them."""
-        low = _render_low(student, cam, f)
+        low, pixels = _render_low(student, cam, f)
         h, w = low.shape[1:]
         target = F.pad(image, (0, w * f - image.shape[2], 0, h * f - image.shape[1]))
-        if cfg.shading_slabs:
-            block, pixels = _shading_maps(student, cam, f)
-            low, target = torch.cat([low, block]), torch.cat([target, pixels])
+        if pixels is not None:
+            target = torch.cat([target, pixels])
         lows.append(low)
         targets.append(target)
 
