@@ -89,6 +89,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "copied (surface features, frozen; train/teacher_features.py; 0.59 dB under "
                         "its teacher, and slow: 0.76 FPS at 128x96 on 1 thread before the density "
                         "lattice, BENCHMARKS.md issue 21); none: the paper's encoding (16 points)")
+    p.add_argument("--vm-colour", choices=["surface", "slabs"], default="surface",
+                   help="--grid vm on a forward-facing scene: surface (default): the teacher's "
+                        "appearance read where the light comes from; slabs: each slab's colour "
+                        "baked as the reference view sees it (nerdf-train student --vm-colour "
+                        "slabs), whose frame models shade every pixel with --shading-slabs slabs")
+    p.add_argument("--shading-slabs", type=int, default=None, metavar="K",
+                   help="--vm-colour slabs: the frame models' pixels composite the K slabs of "
+                        "largest weight of their block at their own ray (default 8; 0: plain "
+                        "frame models; nerdf-train upsampler --shading-slabs)")
     # One level, half the lookups of two (BENCHMARKS.md, issue 24). 256^2, not 128^2: with the
     # photos at the end (--finetune) the student learns detail its teacher's 128^3 grid does not
     # hold: 37.33 dB against 34.25 at 128^2 beside a 35.73 dB teacher, at 0.95x the frame rate
@@ -167,6 +176,7 @@ def run(args) -> int:
     check_photo_phase_options(args)
     if args.bank_max_uses < 1:
         raise ValueError(f"--bank-max-uses must be >= 1, got {args.bank_max_uses}")
+    _check_slab_options(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     out = args.out
@@ -175,6 +185,9 @@ def run(args) -> int:
 
     t0 = time.monotonic()
     dataset, source = _load_data(args, out)
+    if args.vm_colour == "slabs" and dataset.scene.kind != "ndc":
+        raise ValueError("--vm-colour slabs bakes colours on slabs of NDC depth: it needs a "
+                         f"forward-facing capture; this one's scene is {dataset.scene.kind!r}")
     stages.done("scene", t0)
 
     t0 = time.monotonic()
@@ -234,6 +247,21 @@ def run(args) -> int:
     return 0
 
 
+def _check_slab_options(args) -> None:
+    """--vm-colour slabs needs --grid vm; --shading-slabs needs slab colours. Resolves the
+    default --shading-slabs (8 for a slab-colour student: its x4 frame model is 0.73 dB under
+    a D4 W256 student on horns at 6x the frame rate, BENCHMARKS.md issue 24; else 0)."""
+    if args.vm_colour == "slabs" and args.grid != "vm":
+        raise ValueError("--vm-colour slabs colours the teacher's own tables: it needs --grid vm")
+    if args.shading_slabs is None:
+        args.shading_slabs = 8 if args.vm_colour == "slabs" else 0
+    elif args.shading_slabs < 0:
+        raise ValueError(f"--shading-slabs must be >= 0, got {args.shading_slabs}")
+    elif args.shading_slabs and args.vm_colour != "slabs":
+        raise ValueError("--shading-slabs shades pixels with baked slab colours: it needs "
+                         "--grid vm --vm-colour slabs")
+
+
 def _train_teacher(args, dataset, teacher_config: dict | None, path: Path):
     """Stage 2: the grid teacher from the images -> (teacher, its metrics)."""
     from nerdf.train.teacher_training import train_teacher
@@ -250,9 +278,10 @@ def _distil(args, teacher, dataset, teacher_metrics: dict, path: Path):
     """Stage 3: NeRDF from the teacher -> (student config, distillation metrics)."""
     from nerdf.train.distill import DistillConfig, HeldOut, distill
     from nerdf.train.student import ENCODING_DEFAULTS, GRID_LR_SCALES, StudentConfig
-    from nerdf.train.teacher_features import default_vm_student
+    from nerdf.train.teacher_features import default_vm_student, reference_view
 
-    _log(f"3/5 distilling NeRDF D={args.depth} W={args.width} K={args.n_fourier} grid={args.grid} "
+    _log(f"3/5 distilling NeRDF D={args.depth} W={args.width} K={args.n_fourier} grid={args.grid}"
+         f"{' colour=slabs' if args.vm_colour == 'slabs' else ''} "
          f"({args.student_minutes} min)")
     test_cams, test_images = dataset.subset("test")
     train_cams, train_images = dataset.subset("train")
@@ -264,8 +293,9 @@ def _distil(args, teacher, dataset, teacher_metrics: dict, path: Path):
     encoding = dict(ENCODING_DEFAULTS[args.grid])
     vm = None
     if args.grid == "vm":   # the teacher's tables at the resolution the images resolve
+        slab_view = reference_view(dataset.scene.ndc) if args.vm_colour == "slabs" else None
         vm, encoding["n_points"] = default_vm_student(teacher, dataset.scene.kind, dataset.width,
-                                                      dataset.height)
+                                                      dataset.height, slab_view)
     student_cfg = StudentConfig(depth=args.depth, width=args.width, n_fourier=args.n_fourier,
                                 grid=args.grid, vm=vm, grid_lr_scale=GRID_LR_SCALES[args.grid],
                                 grid_res=args.grid_res, grid_levels=args.grid_levels,
@@ -301,15 +331,17 @@ def _ship(args, dataset, out: Path, factors, target_size) -> dict:
     from nerdf.bench.frontier import choose_shipped
     from nerdf.train.distill import HeldOut
 
+    shaded = f" (pixels shaded with {args.shading_slabs} slabs)" if args.shading_slabs else ""
     _log(f"   choosing what to ship: the full-resolution student"
-         f"{''.join(f', x{f}' for f in factors)} at {args.target_fps:g} FPS, "
+         f"{''.join(f', x{f}' for f in factors)}{shaded} at {args.target_fps:g} FPS, "
          f"{target_size[0]}x{target_size[1]}")
     train_cams, _ = dataset.subset("train")
     shipping = choose_shipped(out / "student.pt", out / "scene.onnx", train_cams,
                               HeldOut(*dataset.subset("test")),
                               "forward" if dataset.scene.kind == "ndc" else "orbit", out,
                               args.target_fps, target_size, args.threads, factors,
-                              max_loss_db=args.max_ship_loss, seed=args.seed, log=_log)
+                              max_loss_db=args.max_ship_loss, seed=args.seed,
+                              shading_slabs=args.shading_slabs, log=_log)
     chosen = shipping["candidates"][shipping["shipped"]]
     _log(f"   shipping {shipping['shipped']}: {chosen['psnr']:.2f} dB, {chosen['fps']:.1f} FPS "
          f"({shipping['rule']})")

@@ -1,7 +1,9 @@
 """Which model ``nerdf-pipeline`` ships: the most accurate one that renders ``--target-fps``.
 
     candidates = the full-resolution student, and frame models made from it (one network
-                 evaluation per f x f pixels, train/upsampler.py) for each factor f
+                 evaluation per f x f pixels, train/upsampler.py) for each factor f; a
+                 slab-colour student's frame models shade every pixel with its block's K
+                 slabs of largest weight (shading_slabs)
     for each:    export (parity-checked), PSNR on held-out views through onnxruntime, FPS at
                  the target frame size on this CPU, all timed interleaved (bench.sweep)
     shipped    = among those at most max_loss_db under the full-resolution student, the highest
@@ -63,7 +65,7 @@ def pick(points: dict[str, dict[str, float]], target_fps: float,
 def choose_shipped(student_path: Path, full_onnx: Path, train_cameras: list, held_out,
                    rig: str, out: Path, target_fps: float, target_size: tuple[int, int],
                    threads: int | None, factors=DEFAULT_FACTORS, max_loss_db: float = 1.0,
-                   upsampler_steps: int = 300,
+                   upsampler_steps: int = 300, shading_slabs: int = 0,
                    score_views: int = 4, repeats: int = 3, seed: int = 0,
                    log: Callable[[str], None] = lambda m: None) -> dict[str, Any]:
     """Make the frame-model candidates, measure them beside ``full_onnx`` and copy the chosen
@@ -74,6 +76,8 @@ def choose_shipped(student_path: Path, full_onnx: Path, train_cameras: list, hel
         held_out: HeldOut (cameras, images) scored on (the first ``score_views``).
         rig: "forward" or "orbit" (the poses the upsampler's training frames are drawn from).
         target_size: (width, height) of the frames the FPS is measured at.
+        shading_slabs: frame models of a slab-colour student shade their pixels with this many
+            slabs (train/upsampler.slab_shading; 0: plain frame models).
     Returns:
         {"target_fps", "target_size", "rule", "shipped", "candidates": {name: {...}}} where
         each candidate has psnr, fps, upsample and file.
@@ -96,7 +100,8 @@ def choose_shipped(student_path: Path, full_onnx: Path, train_cameras: list, hel
         student, ckpt = load_student(student_path)
         log(f"   frame model x{f}: upsampler, {upsampler_steps} steps")
         train_upsampler(student, train_cameras, rig,
-                        UpsamplerConfig(factor=f, frames=12, steps=upsampler_steps, seed=seed))
+                        UpsamplerConfig(factor=f, frames=12, steps=upsampler_steps, seed=seed,
+                                        shading_slabs=shading_slabs))
         frame_ckpt = out / f"student_x{f}.pt"
         save_checkpoint(frame_ckpt, build_checkpoint(
             "student", {"type": "student", **student.config.to_dict()}, student.scene.to_dict(),
@@ -110,6 +115,7 @@ def choose_shipped(student_path: Path, full_onnx: Path, train_cameras: list, hel
         score = float(np.mean([psnr(model.render_camera(c)["rgb"], img)
                                for c, img in zip(cams, images)]))
         points[name] = {"psnr": score, "upsample": int(model.upsample),
+                        "shading_slabs": shading_slabs if name != "full" else 0,
                         "file": files[name].name}
     frame_cam = cams[0].resized(*target_size)
     timing = measure_fps(models, frame_rays([frame_cam]), repeats, DEFAULT_CHUNK)

@@ -92,6 +92,35 @@ def test_pipeline_with_the_teachers_tables(tmp_path):
 
 
 @pytest.mark.slow
+def test_pipeline_ships_frame_models_shaded_with_slab_colours(tmp_path):
+    # --vm-colour slabs: the student bakes each slab's colour beside the integral, and its
+    # frame-model candidates shade every pixel with their block's K slabs.
+    out = tmp_path / "slabs"
+    result = run_main_job(
+        "--out", str(out), "--views", "10", "--scene-size", "32x24", "--teacher-minutes", "0.15",
+        "--student-minutes", "0.15", "--depth", "2", "--width", "32", "--path-frames", "2",
+        "--threads", "1", "--grid", "vm", "--vm-colour", "slabs", "--shading-slabs", "2",
+        "--frame-factors", "2", "--target-size", "32x24", "--target-fps", "1e9",
+        "--max-ship-loss", "100")
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["parity_max_abs"] <= 1e-4
+    assert summary["student"]["vm"]["slab_colour_view"] is not None
+    assert summary["student"]["vm"]["density_integral"] == summary["student"]["n_points"]
+    cands = summary["shipped"]["candidates"]
+    assert set(cands) == {"full", "x2"}
+    assert (cands["x2"]["shading_slabs"], cands["full"]["shading_slabs"]) == (2, 0)
+    assert all(c["fps"] > 0 and math.isfinite(c["psnr"]) for c in cands.values())
+    import torch
+
+    frame = torch.load(out / "student_x2.pt", weights_only=True)["model"]
+    assert (frame["upsample"], frame["upsample_shading_slabs"]) == (2, 2)
+    from nerdf.runtime.model import NerdfModel
+    assert NerdfModel.open(out / "scene_x2.onnx").upsample == 2
+    assert "pixels shaded with 2 slabs" in result.stderr
+
+
+@pytest.mark.slow
 def test_pipeline_on_a_folder_of_photos(tmp_path):
     """Photos without poses -> structure from motion -> teacher -> student -> ONNX -> frames and
     an mp4, with the built-in job's summary.json plus where the data came from."""
@@ -132,7 +161,11 @@ def test_pipeline_on_a_folder_of_photos(tmp_path):
                                            (["--finetune", "0.95"], "--finetune"),
                                            (["--finetune-teacher-every", "-1"],
                                             "--finetune-teacher-every"),
-                                           (["--bank-max-uses", "0"], "--bank-max-uses")])
+                                           (["--bank-max-uses", "0"], "--bank-max-uses"),
+                                           (["--vm-colour", "slabs"], "--grid vm"),
+                                           (["--shading-slabs", "4"], "--vm-colour slabs"),
+                                           (["--grid", "vm", "--vm-colour", "slabs",
+                                             "--shading-slabs", "-1"], "--shading-slabs")])
 def test_pipeline_bad_shipping_flags_refused_before_training(tmp_path, flags, message):
     result = run_main_job("-o", str(tmp_path / "run"), *flags, timeout=120)
     assert result.returncode == 2, result.stderr

@@ -157,17 +157,25 @@ def integral_applies(scene_kind: str, features: str = DEFAULT_VM_FEATURES,
     return scene_kind == "ndc" and features == "surface" and density_volume is None
 
 
-def default_vm_student(teacher: Any, scene_kind: str, width: int,
-                       height: int) -> tuple[dict[str, Any], int]:
+def default_vm_student(teacher: Any, scene_kind: str, width: int, height: int,
+                       slab_colour_view: list[float] | None = None
+                       ) -> tuple[dict[str, Any], int]:
     """(vm config, path points) of the vm student a capture gets by default: the teacher's
     tables at the resolution its images resolve, with the density integrated over
     DEFAULT_INTEGRAL_SEGMENTS slabs where ``integral_applies``, else sampled at
     DEFAULT_VM_POINT_SAMPLES points. Every command that builds a vm student without being told
-    otherwise (nerdf-train, nerdf-pipeline, nerdf-bench) takes it from here."""
+    otherwise (nerdf-train, nerdf-pipeline, nerdf-bench) takes it from here.
+
+    ``slab_colour_view`` (``reference_view`` of the scene) bakes each slab's colour as that view
+    sees it beside the integral (``--vm-colour slabs``); it needs the integral."""
     if integral_applies(scene_kind):
         segments = DEFAULT_INTEGRAL_SEGMENTS
         return vm_config_for_capture(teacher, scene_kind, width, height,
-                                     density_integral=segments), segments
+                                     density_integral=segments,
+                                     slab_colour_view=slab_colour_view), segments
+    if slab_colour_view is not None:
+        raise ValueError("--vm-colour slabs colours the density integral's slabs: it needs a "
+                         f"forward-facing (NDC) capture; this capture's scene is {scene_kind!r}")
     return vm_config_for_capture(teacher, scene_kind, width, height), DEFAULT_VM_POINT_SAMPLES
 
 
