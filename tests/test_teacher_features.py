@@ -425,6 +425,39 @@ class TestDensityIntegral:
     """The density integrated over slabs of NDC depth (--vm-density integral): a ray's
     segments read from two tables."""
 
+    def test_vm_density_on_the_nodes_is_its_value_there(self):
+        # VMGrid.sum_on_xy_nodes (three matrix products) against forward() at every (x, y)
+        # node, at heights on a node, between nodes and at the box's faces.
+        from nerdf.train.grid_teacher import VMGrid
+
+        grid = VMGrid([7, 5, 6], [3, 2, 2], 1.0, generator=torch.Generator().manual_seed(3))
+        yy, xx = torch.meshgrid(torch.linspace(-1, 1, 5), torch.linspace(-1, 1, 7),
+                                indexing="ij")
+        for u_z in (-1.0, -0.37, 0.2, 1.0):
+            points = torch.stack([xx.reshape(-1), yy.reshape(-1),
+                                  torch.full((35,), u_z)], -1)
+            with torch.no_grad():
+                expected = grid(points, sum_all=True).reshape(5, 7)
+            torch.testing.assert_close(grid.sum_on_xy_nodes(u_z), expected, atol=1e-5,
+                                       rtol=1e-5)
+
+    def test_bake_on_the_nodes_matches_the_bake_by_points(self):
+        # A vm student's integral baked through its density's node planes (fast) holds the
+        # same tables as one baked by evaluating every point.
+        scene = ndc_scene()
+        teacher = textured_teacher(scene)
+        vm = vm_config_from_teacher(teacher, features="surface", density_integral=4)
+        student = Student(StudentConfig(**{**TINY, "grid": "vm", "encoding": "origin,direction",
+                                           "vm": vm}), scene).eval()
+        init_from_teacher(student.grid, teacher)
+        grid = student.grid
+        fast = (grid.integral.log_d_table.clone(), grid.integral.z_table.clone())
+        z_nodes = grid.density.lines[0].shape[0]
+        grid.integral.bake(grid._sigma_in_box, grid.inv_box[2], z_nodes)
+        torch.testing.assert_close(grid.integral.log_d_table, fast[0], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(grid.integral.z_table, fast[1], atol=1e-5, rtol=1e-5)
+        assert float(fast[0].exp().max()) > 1e-3   # a density to integrate, not an empty box
+
     def test_linear_density_integrates_exactly(self):
         # sigma = 2.5 + z: trapezoids are exact for a linear density, whatever the number of
         # slabs; a ray along z carries int (2.5 + z) dz over [-1, 1] = 5 (|d| / |d_z| = 1).

@@ -101,10 +101,14 @@ class DensityIntegral(nn.Module):
             self.n_segments
 
     @torch.no_grad()
-    def bake(self, sigma: Any, inv_box_z: float, z_nodes: int) -> None:
+    def bake(self, sigma: Any, inv_box_z: float, z_nodes: int, sigma_on_nodes: Any = None
+             ) -> None:
         """Fill the tables from ``sigma(u [P, 3] in [-1, 1]) -> [P]`` (density per model-space
         unit length; u = model * inv_box, clamped to the box as every lookup is), integrating
-        each slab at twice the rate of ``z_nodes`` nodes over the box's z."""
+        each slab at twice the rate of ``z_nodes`` nodes over the box's z.
+
+        ``sigma_on_nodes(u_z) -> [Y X]``, when given, is the same density at every (x, y) node
+        at height u_z in one call (a VM grid's ``sum_on_xy_nodes``: horns' bake 45 s -> about 2 s)."""
         x, y = self.res_xy
         yy, xx = torch.meshgrid(torch.linspace(-1.0, 1.0, y), torch.linspace(-1.0, 1.0, x),
                                 indexing="ij")
@@ -123,7 +127,8 @@ class DensityIntegral(nn.Module):
             previous = None
             for q, z in enumerate(zs.tolist()):
                 u_z = min(1.0, max(-1.0, z * inv_box_z))
-                here = sigma(torch.cat([plane, torch.full((y * x, 1), u_z)], dim=-1)).float()
+                here = (sigma_on_nodes(u_z).reshape(y * x) if sigma_on_nodes is not None else
+                        sigma(torch.cat([plane, torch.full((y * x, 1), u_z)], dim=-1))).float()
                 trapezoid = 0.5 * h if q in (0, steps) else h
                 if previous is not None:
                     depth_at = depth + 0.5 * (previous + here) * h

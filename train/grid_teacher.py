@@ -204,6 +204,25 @@ class VMGrid(nn.Module):
             return sum(o.sum(-1) for o in out)
         return torch.cat(out, dim=-1)
 
+    @torch.no_grad()
+    def sum_on_xy_nodes(self, u_z: float) -> Tensor:
+        """``forward(x, sum_all=True)`` at every (x, y) node of the xy plane at height u_z in
+        [-1, 1], as [Y, X] (row y, column x; nodes at linspace(-1, 1) of each axis).
+
+        On the nodes each plane-line pair is an outer product, so this is three small matrix
+        products (O(X Y C)) instead of interpolating X Y points one by one: the density
+        integral's bake (train/density_integral.py) evaluates about 500 such planes."""
+        z = torch.tensor([float(u_z)])
+        (p_xy, l_z), (p_xz, l_y), (p_yz, l_x) = zip(self.planes, self.lines)
+
+        def at_z(table: Tensor) -> Tensor:   # linear along the first axis, at u_z
+            z0, z1, fz = linear_corners(z, table.shape[0])
+            return table[z0[0]] * (1.0 - fz[0]) + table[z1[0]] * fz[0]
+
+        return (p_xy @ at_z(l_z)                  # [Y, X, C0] . [C0]
+                + l_y @ at_z(p_xz).t()            # [Y, C1] x [C1, X]
+                + at_z(p_yz) @ l_x.t())           # [Y, C2] x [C2, X]
+
     def _forward_channels_first(self, x: Tensor, sum_all: bool) -> Tensor:
         """``forward`` as the exported graph computes it, the same numbers. The corners are one
         Gather of rows each table ([k, N] indices -> [k, N, C]), turned channels-first

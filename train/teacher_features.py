@@ -331,7 +331,8 @@ class TeacherFieldGrid(nn.Module):
         if self.integral is None:
             return
         # check_vm_config keeps a density lattice and an integral apart: the tables are VM's.
-        self.integral.bake(self._sigma_in_box, self.inv_box[2], vm_nodes(self.density)[2])
+        self.integral.bake(self._sigma_in_box, self.inv_box[2], vm_nodes(self.density)[2],
+                           self._sigma_on_nodes)
         if self.slab_colour_view is not None:
             self.integral.bake_colour(self._reference_colour, self.inv_box[2])
         self._integral_baked = True
@@ -384,6 +385,11 @@ class TeacherFieldGrid(nn.Module):
         raw = self.density(u) if isinstance(self.density, DensityVolume) else \
             self.density(u, sum_all=True)
         return F.softplus(raw + self.shift) * self.scale
+
+    def _sigma_on_nodes(self, u_z: float) -> Tensor:
+        """``_sigma_in_box`` at every (x, y) node of the density tables at height u_z, [Y, X]
+        (the integral's texels are those nodes)."""
+        return F.softplus(self.density.sum_on_xy_nodes(u_z) + self.shift) * self.scale
 
     def app_at(self, points: Tensor) -> Tensor:
         """The teacher's appearance features [P, A] at model-space points [P, 3]."""
