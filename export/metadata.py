@@ -45,7 +45,6 @@ def student_metadata(student: nn.Module) -> dict[str, Any]:
             meta["upsample"]["texture_channels"] = int(cfg["upsample_texture"]["channels"])
         if cfg.get("upsample_shading_slabs"):
             meta["upsample"]["shading_slabs"] = int(cfg["upsample_shading_slabs"])
-            meta["upsample"]["shading_stride"] = int(cfg.get("upsample_shading_stride", 1))
         meta["flops_per_pixel"] = float(student.flops_per_pixel())
     return meta
 

@@ -307,9 +307,6 @@ def _add_upsampler_parser(sub) -> None:
                         "block's ray found the most light in (a student trained with "
                         "--vm-colour slabs; train/upsampler.slab_shading); the blocks then "
                         "only carry the student's smooth correction (default 0: off)")
-    u.add_argument("--shading-stride", type=int, default=1, metavar="S",
-                   help="with --shading-slabs: shade one ray per S x S pixels and upsample "
-                        "the shading bilinearly (S divides --upsample; default 1: every pixel)")
     u.add_argument("--photos", type=int, default=0,
                    help="training photos used as targets as well, at their own poses, evenly "
                         "spaced (default 0: the student's renders only)")
@@ -582,12 +579,6 @@ def run_upsampler(args) -> int:
         raise ValueError(f"--texture must be >= 0, got {args.texture}")
     if args.shading_slabs < 0:
         raise ValueError(f"--shading-slabs must be >= 0, got {args.shading_slabs}")
-    if args.shading_stride < 1 or args.upsample % args.shading_stride:
-        raise ValueError(f"--shading-stride must be >= 1 and divide --upsample "
-                         f"{args.upsample}, got {args.shading_stride}")
-    if args.shading_stride > 1 and not args.shading_slabs:
-        raise ValueError("--shading-stride spaces the pixels' slab shading: it needs "
-                         "--shading-slabs")
     if args.threads:
         torch.set_num_threads(args.threads)
     check_writable(args.output)
@@ -601,8 +592,7 @@ def run_upsampler(args) -> int:
     rig = "forward" if student.scene.kind == "ndc" else "orbit"
     cfg = UpsamplerConfig(factor=args.upsample, channels=args.channels, frames=args.frames,
                           steps=args.steps, seed=args.seed, photos=args.photos,
-                          texture=args.texture, shading_slabs=args.shading_slabs,
-                          shading_stride=args.shading_stride)
+                          texture=args.texture, shading_slabs=args.shading_slabs)
     log = (lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr))
     metrics = train_upsampler(student, train_cams, rig, cfg, HeldOut(test_cams, test_images), log,
                               train_images=train_images)

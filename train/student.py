@@ -88,10 +88,6 @@ class StudentConfig:
     # > 0: the frame's pixels shaded with the baked slab colours of this many slabs a block
     # (a vm grid with slab colours; train/upsampler.slab_shading); 0: the blocks' colour only.
     upsample_shading_slabs: int = 0
-    # With shading: the pixels are shaded one ray per s x s of them and upsampled bilinearly
-    # (s divides the factor); the slab tables hold about one texel per two pixels on a
-    # capture like horns, so every pixel's own ray oversamples them.
-    upsample_shading_stride: int = 1
 
     def __post_init__(self) -> None:
         if self.head not in ("fourier", "rgb"):
@@ -125,10 +121,6 @@ class StudentConfig:
                                                 and self.vm.get("slab_colour_view")):
             raise ValueError("student upsample_shading_slabs shades pixels with baked slab "
                              "colours: it needs a vm grid with slab_colour_view")
-        stride = int(self.upsample_shading_stride)
-        if stride < 1 or (self.upsample_shading_slabs and int(self.upsample) % stride):
-            raise ValueError(f"student upsample_shading_stride must be >= 1 and divide the "
-                             f"upsample factor {self.upsample}, got {stride}")
         if int(self.upsample) < 1 or int(self.upsample_channels) < 1:
             raise ValueError(f"student upsample and upsample_channels must be >= 1, got "
                              f"{self.upsample} and {self.upsample_channels}")
@@ -191,8 +183,7 @@ class Student(nn.Module):
             from nerdf.train.upsampler import Upsampler
             self.upsampler = Upsampler(config.upsample, config.upsample_channels, scene.near,
                                        scene.far, config.upsample_texture,
-                                       config.upsample_shading_slabs,
-                                       config.upsample_shading_stride)
+                                       config.upsample_shading_slabs)
         if getattr(self.grid, "head", None) is not None:
             self._start_from_prior()
         self.register_buffer("background", torch.tensor(scene.background, dtype=torch.float32),

@@ -17,11 +17,7 @@ With ``shading_slabs`` K (a student with baked slab colours, ``--vm-colour slabs
 texture comes from the pixels themselves: each pixel composites its block's K brightest slabs at
 its own ray (``slab_shading``), and the blocks' colour only adds what the slabs miss,
 
-    rgb' = shade_px + bilinear_f(rgb - shade_block) + depth_to_space_f(conv3(...)),
-
-shade_px at every pixel, or (``shading_stride`` s > 1) one ray per s x s pixels upsampled
-bilinearly: the slab tables are coarser than a capture's pixels (horns: a texel spans about
-two), so a pixel's own ray mostly re-reads its neighbour's texels.
+    rgb' = shade_px + bilinear_f(rgb - shade_block) + depth_to_space_f(conv3(...)).
 
 Training (``train_upsampler``) distils the frame from the full-resolution student itself: the
 student renders full frames of fresh poses from the training-pose distribution (OVS) once, and
@@ -59,8 +55,7 @@ class Upsampler(nn.Module):
     """forward(rgb [B,3,h,w], depth [B,1,h,w], opacity [B,1,h,w]) -> the same three at f x size."""
 
     def __init__(self, factor: int, channels: int, near: float, far: float,
-                 texture: dict | None = None, shading_slabs: int = 0,
-                 shading_stride: int = 1) -> None:
+                 texture: dict | None = None, shading_slabs: int = 0) -> None:
         super().__init__()
         if factor not in FACTORS or factor < 2:
             raise ValueError(f"upsampling factor must be one of {FACTORS[1:]}, got {factor}")
@@ -83,10 +78,6 @@ class Upsampler(nn.Module):
         if shading_slabs < 0:
             raise ValueError(f"upsampler shading slabs must be >= 0, got {shading_slabs}")
         self.shading_slabs = int(shading_slabs)
-        if shading_stride < 1 or factor % shading_stride:
-            raise ValueError(f"upsampler shading stride must be >= 1 and divide the factor "
-                             f"{factor}, got {shading_stride}")
-        self.shading_stride = int(shading_stride)
 
     def _up(self, x: Tensor) -> Tensor:
         return F.interpolate(x, scale_factor=self.factor, mode="bilinear", align_corners=False)
@@ -147,8 +138,7 @@ def render_frame(student: nn.Module, rays_o: Tensor, rays_d: Tensor) -> dict[str
     shading = None
     if student.upsampler.shading_slabs:
         shading = slab_shading(student, rays_o, rays_d, out["slab_weights"],
-                               student.upsampler.shading_slabs, student.upsampler.factor,
-                               student.upsampler.shading_stride)
+                               student.upsampler.shading_slabs, student.upsampler.factor)
     rgb, depth, opacity = student.upsampler(rgb, depth, opacity, surface, shading)
     return {"rgb": rgb[0].permute(1, 2, 0), "depth": depth[0, 0], "opacity": opacity[0, 0]}
 
@@ -173,14 +163,12 @@ def pixel_rays(rays_o: Tensor, rays_d: Tensor, factor: int) -> tuple[Tensor, Ten
 
 
 def slab_shading(student: nn.Module, rays_o: Tensor, rays_d: Tensor, slab_weights: Tensor,
-                 slabs: int, factor: int, stride: int = 1) -> tuple[Tensor, Tensor]:
+                 slabs: int, factor: int) -> tuple[Tensor, Tensor]:
     """(blocks' shading [1, 3, h, w], pixels' shading [1, 3, fh, fw]) with the student's baked
     slab colours (teacher_features.TeacherFieldGrid.shade_slabs): each block's ray keeps the k
     slabs of largest weight (``slab_weights`` [h w, S], its own read), and every pixel of the
     block composites those k slabs at its own ray, front to back: the light's depth and the
-    texture are the pixel's, only the choice of slabs is the block's. With ``stride`` s > 1
-    one ray per s x s pixels is shaded (the centre of the s x s group: pixel_rays at f / s)
-    and the map is upsampled bilinearly to the pixels."""
+    texture are the pixel's, only the choice of slabs is the block's."""
     h, w = rays_o.shape[0], rays_o.shape[1]
     k = min(int(slabs), slab_weights.shape[1])
     top_w, top = torch.topk(slab_weights, k, dim=-1)
@@ -194,15 +182,12 @@ def slab_shading(student: nn.Module, rays_o: Tensor, rays_d: Tensor, slab_weight
     block = grid.shade_slabs(o_s, d_s, top, student.background, gain)
     # Nearest: pixel (y, x) takes block (y // f, x // f)'s slabs and gain.
     up = torch.cat([top.float(), gain], dim=-1).t().reshape(1, k + 1, h, w)
-    sub = factor // stride                      # shaded rays per block along each axis
-    up = F.interpolate(up, scale_factor=sub, mode="nearest")[0].reshape(k + 1, -1).t()
-    po, pd = pixel_rays(rays_o, rays_d, sub)
+    up = F.interpolate(up, scale_factor=factor, mode="nearest")[0].reshape(k + 1, -1).t()
+    po, pd = pixel_rays(rays_o, rays_d, factor)
     po_s, pd_s = student.rayspace(po.reshape(-1, 3), pd.reshape(-1, 3))
     pixels = grid.shade_slabs(po_s, pd_s, up[:, :k].long(), student.background, up[:, k:])
-    pixels = pixels.t().reshape(1, 3, h * sub, w * sub)
-    if stride > 1:
-        pixels = F.interpolate(pixels, scale_factor=stride, mode="bilinear", align_corners=False)
-    return block.t().reshape(1, 3, h, w), pixels
+    return (block.t().reshape(1, 3, h, w),
+            pixels.t().reshape(1, 3, h * factor, w * factor))
 
 
 def _render_full(student: nn.Module, cam: Camera) -> Tensor:
@@ -235,8 +220,7 @@ def _render_low(student: nn.Module, cam: Camera, factor: int) -> tuple[Tensor, T
     if not student.upsampler.shading_slabs:
         return low, None
     block, pixels = slab_shading(student, o, d, torch.cat(weights),
-                                 student.upsampler.shading_slabs, factor,
-                                 student.upsampler.shading_stride)
+                                 student.upsampler.shading_slabs, factor)
     return torch.cat([low, block[0]]), pixels[0]
 
 
@@ -250,7 +234,6 @@ class UpsamplerConfig:
     texture: int = 0          # channels of a FrameTexture read at every pixel (0: none)
     texture_lr_scale: float = 10.0   # the texels' learning rate as a multiple of lr
     shading_slabs: int = 0    # pixels shaded with the slab colours of this many slabs (0: off)
-    shading_stride: int = 1   # ... one shaded ray per s x s pixels, upsampled (s divides factor)
     crop: int = 16            # low-resolution crop side per sample (plus HALO on each side)
     batch: int = 8
     lr: float = 3e-3
@@ -289,12 +272,11 @@ def train_upsampler(student: nn.Module, train_cameras: list[Camera], rig: str,
                    "resolution": texture_resolution(scene.kind, base.width, base.height)}
     torch.manual_seed(cfg.seed)         # the convolutions' and the texture decoding's start
     student.upsampler = Upsampler(cfg.factor, cfg.channels, scene.near, scene.far, texture,
-                                  cfg.shading_slabs, cfg.shading_stride)
+                                  cfg.shading_slabs)
     student.config.upsample = cfg.factor
     student.config.upsample_channels = cfg.channels
     student.config.upsample_texture = texture
     student.config.upsample_shading_slabs = int(cfg.shading_slabs)
-    student.config.upsample_shading_stride = int(cfg.shading_stride)
     f = cfg.factor
     lows, targets = [], []
     def add_target(cam: Camera, image: Tensor) -> None:
