@@ -538,7 +538,25 @@ class TestTeacherCommandLine:
         # untouched options keep their defaults
         assert opts["tv_density"] == GRID_TRAIN_DEFAULTS["tv_density"]
 
+    def test_final_resolution_flag_recorded(self, tmp_path, scene_cache):
+        """--res-final reaches the grid's config; the run upsamples towards it."""
+        import json
+
+        from nerdf.app.cli_train import main as train_main
+        out = tmp_path / "t.pt"
+        code = train_main(["teacher", "builtin:forward", "-o", str(out), "--steps", "2",
+                           "--res-final", "160,144,80", "--quiet", "--cache", str(scene_cache),
+                           "--scene-views", "6", "--scene-size", "32x24", "--threads", "1"])
+        assert code == 0
+        config = json.loads(out.with_name(out.name + ".metrics.json").read_text())["config"]
+        assert config["res_final"] == [160, 144, 80]
+        assert config["res_init"] == [128, 128, 64]          # the forward scene's own start
+
     @pytest.mark.parametrize("flags,named", [
+        (["--res-final", "500,500"], "--res-final"),
+        (["--res-final", "a,b,c"], "--res-final"),
+        (["--res-final", "64,64,32"], "res_final"),            # below the grid's start
+        (["--res-final", "512,512,256", "--model", "nerf"], "--res-final"),
         (["--distortion", "-0.1"], "--distortion"),
         (["--distortion", "0.01", "--model", "nerf"], "--distortion"),
         (["--upsample-at", "0.2,0.1"], "--upsample-at"),

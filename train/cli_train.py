@@ -108,6 +108,10 @@ def _add_teacher_parser(sub) -> None:
     t.add_argument("--upsample-at", default=None, metavar="F,F,...",
                    help="grid teacher: fractions of the run at which the grid is upsampled, "
                         "increasing, in (0, 1) (default 0.04,0.08,0.13,0.2)")
+    t.add_argument("--res-final", default=None, metavar="X,Y,Z",
+                   help="grid teacher: the grid's resolution after its last upsampling (default "
+                        "per scene kind, grid_teacher.SCENE_DEFAULTS: 448,448,224 forward-facing, "
+                        "256,256,256 bounded)")
     t.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                    help="what --minutes counts: wall time, or this process's CPU time (fair "
                         "budgets on a shared machine)")
@@ -515,7 +519,8 @@ def _grid_teacher_options(args) -> dict | None:
     """The grid teacher's schedule flags as ``train_options`` overrides (None: all defaults)."""
     opts: dict = {}
     grid_only = [name for name, value in (("--tv", args.tv), ("--distortion", args.distortion),
-                                          ("--upsample-at", args.upsample_at)) if value is not None]
+                                          ("--upsample-at", args.upsample_at),
+                                          ("--res-final", args.res_final)) if value is not None]
     if grid_only and args.model != "grid":
         raise ValueError(f"{grid_only[0]} is a grid teacher option; --model nerf has no grid")
     if args.tv is not None:
@@ -540,12 +545,27 @@ def _grid_teacher_options(args) -> dict | None:
     return opts or None
 
 
+def _grid_teacher_config(args) -> dict | None:
+    """--res-final as a grid config override (None: the scene kind's default)."""
+    if args.res_final is None:
+        return None
+    try:
+        res = [int(r) for r in args.res_final.split(",")]
+    except ValueError:
+        res = []
+    if len(res) != 3 or min(res) < 2:
+        raise ValueError(f"--res-final must be three integers >= 2 like 576,576,224, got "
+                         f"{args.res_final!r}")
+    return {"res_final": res}
+
+
 def run_teacher(args) -> int:
     import torch
 
     from nerdf.train.teacher_training import train_teacher
 
     train_options = _grid_teacher_options(args)   # checked before the data is read
+    config = _grid_teacher_config(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     dataset, _ = _load_data(args.data, args)
@@ -554,7 +574,7 @@ def run_teacher(args) -> int:
     metrics = train_teacher(dataset, model_type=args.model, out_path=args.output, steps=args.steps,
                             minutes=args.minutes, clock=args.clock, seed=args.seed,
                             resume=args.resume, log=(lambda m: None) if args.quiet else (lambda m: print(m, file=sys.stderr)),
-                            train_options=train_options, **options)
+                            train_options=train_options, config=config, **options)
     print(json.dumps({"output": str(args.output),
                       **{k: v for k, v in metrics.items() if isinstance(v, (int, float, str))}}))
     return 0

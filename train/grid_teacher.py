@@ -112,6 +112,11 @@ def _check_config(cfg: dict[str, Any]) -> None:
             raise TeacherError(f"{where}: {key} must be 3 positive component counts, got {value!r}")
     if min(cfg["res"]) < 2 or min(cfg["occ_res"]) < 1 or int(cfg["n_samples"]) < 1:
         raise TeacherError(f"{where}: res must be >= 2, occ_res >= 1 and n_samples >= 1")
+    init, final = cfg.get("res_init"), cfg.get("res_final")
+    if init is not None and final is not None and (len(final) != 3 or any(
+            int(f) < int(i) for i, f in zip(init, final))):
+        raise TeacherError(f"{where}: res_final {list(final)} must be 3 sizes, none below "
+                           f"res_init {list(init)} (the grid is only ever upsampled)")
     if cfg["head"] == "sh" and cfg["app_dim"] != 3 * cfg["sh_degrees"] ** 2:
         raise TeacherError(f"{where}: the sh head needs app_dim = 3 * sh_degrees^2 "
                            f"({3 * cfg['sh_degrees'] ** 2}), got {cfg['app_dim']}")
