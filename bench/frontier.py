@@ -115,7 +115,8 @@ def choose_shipped(student_path: Path, full_onnx: Path, train_cameras: list, hel
         score = float(np.mean([psnr(model.render_camera(c)["rgb"], img)
                                for c, img in zip(cams, images)]))
         points[name] = {"psnr": score, "upsample": int(model.upsample),
-                        "shading_slabs": shading_slabs if name != "full" else 0,
+                        "shading_slabs": int(model.metadata.get("upsample", {})
+                                             .get("shading_slabs", 0)),
                         "file": files[name].name}
     frame_cam = cams[0].resized(*target_size)
     timing = measure_fps(models, frame_rays([frame_cam]), repeats, DEFAULT_CHUNK)

@@ -100,6 +100,13 @@ class DensityIntegral(nn.Module):
         return -1.0 + 2.0 * torch.arange(self.n_segments + 1, dtype=torch.float64) / \
             self.n_segments
 
+    def _node_plane(self) -> Tensor:
+        """The (x, y) nodes of the tables in [-1, 1], [Y X, 2], row-major (row y, column x)."""
+        x, y = self.res_xy
+        yy, xx = torch.meshgrid(torch.linspace(-1.0, 1.0, y), torch.linspace(-1.0, 1.0, x),
+                                indexing="ij")
+        return torch.stack([xx.reshape(-1), yy.reshape(-1)], dim=-1)
+
     @torch.no_grad()
     def bake(self, sigma: Any, inv_box_z: float, z_nodes: int, sigma_on_nodes: Any = None
              ) -> None:
@@ -108,11 +115,10 @@ class DensityIntegral(nn.Module):
         each slab at twice the rate of ``z_nodes`` nodes over the box's z.
 
         ``sigma_on_nodes(u_z) -> [Y X]``, when given, is the same density at every (x, y) node
-        at height u_z in one call (a VM grid's ``sum_on_xy_nodes``: horns' bake 45 s -> about 2 s)."""
+        at height u_z in one call (a VM grid's ``sum_on_xy_nodes``: horns' bake 50 s -> 4 s on
+        one thread); the points are then never built."""
         x, y = self.res_xy
-        yy, xx = torch.meshgrid(torch.linspace(-1.0, 1.0, y), torch.linspace(-1.0, 1.0, x),
-                                indexing="ij")
-        plane = torch.stack([xx.reshape(-1), yy.reshape(-1)], dim=-1)
+        plane = None if sigma_on_nodes is not None else self._node_plane()
         edges = self.slab_edges()
         slab_nodes = (z_nodes - 1) * inv_box_z * float(edges[1] - edges[0]) / 2.0
         steps = max(2, 2 * math.ceil(slab_nodes))
@@ -197,9 +203,7 @@ class DensityIntegral(nn.Module):
         read at a surface's edge does not mix in a colour nobody sees (zero where none is).
         """
         x, y = self.res_xy
-        yy, xx = torch.meshgrid(torch.linspace(-1.0, 1.0, y), torch.linspace(-1.0, 1.0, x),
-                                indexing="ij")
-        plane = torch.stack([xx.reshape(-1), yy.reshape(-1)], dim=-1)
+        plane = self._node_plane()
         depths = self.slab_depths().view(self.n_segments, y * x)
         z_rows = self.z_table.view(self.n_segments, y * x)
         self.shade_table[:, 0] = self.log_d_table
