@@ -45,8 +45,13 @@ DEFAULT_TEST_VIEWS = 25
 # A grid sized to the 128x96 built-in views (the grid teacher's NDC defaults are sized for
 # 504x378 captures such as horns); measured: 22.6 dB after 2 minutes on a loaded machine.
 TEACHER_GRID = {"res_init": [48, 48, 24], "res_final": [128, 128, 64]}
-# The width the grid teacher's NDC defaults are sized for (LLFF at factor 8).
+# The width NDC_SHORT_BUDGET_GRID is sized for (LLFF at factor 8).
 NDC_REFERENCE_WIDTH = 504
+# The main job's forward-facing teacher at that width: its minutes are few, so its grid stops
+# at 448 x 448, not at the grid teacher's own default (576, sized for 30 CPU-minutes). Horns,
+# the default 4 minutes, 1 thread, side by side: 448 21.78 dB (757 steps), 576 21.15 (681); the
+# shipped planes student 19.67 and 19.65 dB (BENCHMARKS.md issue 21).
+NDC_SHORT_BUDGET_GRID = {"res_init": [128, 128, 64], "res_final": [448, 448, 224]}
 
 
 def _log(msg: str) -> None:
@@ -402,18 +407,16 @@ def _render(args, dataset, out: Path) -> dict:
 
 def _teacher_config(dataset, source: dict) -> dict | None:
     """The grid teacher's resolution for this capture: TEACHER_GRID for the built-in scene; a
-    forward-facing capture narrower than NDC_REFERENCE_WIDTH gets the NDC defaults scaled with
-    its width (grid cells finer than its pixels only cost time; never coarser than
-    TEACHER_GRID); anything else the defaults (None)."""
+    forward-facing capture NDC_SHORT_BUDGET_GRID, scaled with its width where it is narrower
+    than NDC_REFERENCE_WIDTH (grid cells finer than its pixels only cost time; never coarser
+    than TEACHER_GRID); anything else the defaults (None)."""
     if source["kind"] == "builtin":
         return TEACHER_GRID
-    if dataset.scene.kind != "ndc" or dataset.width >= NDC_REFERENCE_WIDTH:
+    if dataset.scene.kind != "ndc":
         return None
-    from nerdf.train.grid_teacher import SCENE_DEFAULTS
-
-    scale = dataset.width / NDC_REFERENCE_WIDTH
+    scale = min(1.0, dataset.width / NDC_REFERENCE_WIDTH)
     return {key: [max(floor, 8 * round(r * scale / 8)) for r, floor in
-                  zip(SCENE_DEFAULTS["ndc"][key], TEACHER_GRID[key])]
+                  zip(NDC_SHORT_BUDGET_GRID[key], TEACHER_GRID[key])]
             for key in ("res_init", "res_final")}
 
 

@@ -178,3 +178,25 @@ def test_pipeline_bad_data_is_one_line(tmp_path):
     result = run_main_job(str(tmp_path / "empty"), "-o", str(tmp_path / "run"))
     assert result.returncode == 2, result.stderr
     assert result.stderr.strip().count("\n") == 0 and "no dataset found" in result.stderr
+
+
+@pytest.mark.parametrize("kind, width, source, expected", [
+    # a forward-facing capture at LLFF's factor 8 or wider: the short-budget grid, not the
+    # grid teacher's own default (576, sized for 30 CPU-minutes)
+    ("ndc", 504, "data", {"res_init": [128, 128, 64], "res_final": [448, 448, 224]}),
+    ("ndc", 1008, "data", {"res_init": [128, 128, 64], "res_final": [448, 448, 224]}),
+    # narrower: scaled with its width, never below the built-in scene's grid
+    ("ndc", 252, "data", {"res_init": [64, 64, 32], "res_final": [224, 224, 112]}),
+    ("ndc", 32, "data", {"res_init": [48, 48, 24], "res_final": [128, 128, 64]}),
+    ("bounded", 800, "data", None),
+    ("ndc", 128, "builtin", {"res_init": [48, 48, 24], "res_final": [128, 128, 64]}),
+])
+def test_the_main_jobs_teacher_grid_is_sized_for_its_short_budget(kind, width, source, expected):
+    from types import SimpleNamespace
+
+    from nerdf.app.main_job import _teacher_config
+    from nerdf.train.grid_teacher import SCENE_DEFAULTS
+
+    dataset = SimpleNamespace(scene=SimpleNamespace(kind=kind), width=width)
+    assert _teacher_config(dataset, {"kind": source}) == expected
+    assert SCENE_DEFAULTS["ndc"]["res_final"] == [576, 576, 224]     # what it departs from

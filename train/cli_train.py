@@ -110,7 +110,7 @@ def _add_teacher_parser(sub) -> None:
                         "increasing, in (0, 1) (default 0.04,0.08,0.13,0.2)")
     t.add_argument("--res-final", default=None, metavar="X,Y,Z",
                    help="grid teacher: the grid's resolution after its last upsampling (default "
-                        "per scene kind, grid_teacher.SCENE_DEFAULTS: 448,448,224 forward-facing, "
+                        "per scene kind, grid_teacher.SCENE_DEFAULTS: 576,576,224 forward-facing, "
                         "256,256,256 bounded)")
     t.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                    help="what --minutes counts: wall time, or this process's CPU time (fair "

@@ -77,7 +77,10 @@ DEFAULTS: dict[str, Any] = {
 SCENE_DEFAULTS = {
     # NDC rays of LLFF-like captures leave [-1, 1]^2 at the image borders of off-centre views
     # (measured on horns: up to |x|, |y| ~ 1.6), so the box is wider than the NDC cube in x, y.
-    "ndc": {"box": [1.6, 1.6, 1.0], "res_init": [128, 128, 64], "res_final": [448, 448, 224]},
+    # The final 576 x 576: horns at 30 CPU-minutes 26.80 dB on two seeds against 26.64 / 26.66
+    # at 448 (512: 26.76, 640: 26.66, fewer steps); a short budget wants a coarser grid (the main
+    # job keeps 448: app/main_job.NDC_SHORT_BUDGET_GRID). BENCHMARKS.md issue 21.
+    "ndc": {"box": [1.6, 1.6, 1.0], "res_init": [128, 128, 64], "res_final": [576, 576, 224]},
     "bounded": {"box": [1.0, 1.0, 1.0], "res_init": [96, 96, 96], "res_final": [256, 256, 256]},
 }
 
