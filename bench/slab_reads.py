@@ -326,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=8, help="slabs each pixel reads")
     p.add_argument("--forms", default=",".join(FORMS), help="comma-separated forms to time")
     p.add_argument("--repeats", type=int, default=3, help="timed rounds (the best is kept)")
-    add_threads(p)
+    add_threads(p, "onnxruntime intra-op threads (default 1)")
     add_debug(p)
     return p
 
