@@ -42,7 +42,7 @@ import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
 from nerdf.runtime import cpu
-from nerdf.runtime.cli_common import add_debug, add_threads, add_version, parse_wxh, run_command
+from nerdf.runtime.cli_common import add_debug, add_version, parse_wxh, positive_int, run_command
 
 PROG = "python -m nerdf.bench.slab_reads"
 FORMS = ("taps", "quads", "axis1", "atlas", "volume", "mpi")
@@ -326,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, default=8, help="slabs each pixel reads")
     p.add_argument("--forms", default=",".join(FORMS), help="comma-separated forms to time")
     p.add_argument("--repeats", type=int, default=3, help="timed rounds (the best is kept)")
-    add_threads(p, "onnxruntime intra-op threads (default 1)")
+    p.add_argument("--threads", type=positive_int, default=1, help="onnxruntime intra-op threads")
     add_debug(p)
     return p
 
@@ -342,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--forms: unknown or no form {unknown or args.forms!r} "
                              f"(known: {', '.join(FORMS)})")
         print(json.dumps(time_forms(size, args.slabs, args.texels, args.k, forms,
-                                    args.threads or 1, args.repeats), indent=2))
+                                    args.threads, args.repeats), indent=2))
         return 0
     return run_command(PROG, body, debug=args.debug)
 
