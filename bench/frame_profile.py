@@ -30,7 +30,7 @@ import onnxruntime as ort
 
 from nerdf.bench.profiling import _trace_events
 from nerdf.runtime import cpu
-from nerdf.runtime.cli_common import add_debug, add_version, parse_wxh, positive_int, run_command
+from nerdf.runtime.cli_common import add_debug, add_threads, add_version, parse_wxh, run_command
 from nerdf.runtime.model import NerdfModel, session_options
 
 PROG = "python -m nerdf.bench.frame_profile"
@@ -109,8 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-size", default="504x378", help="frame WxH (default 504x378)")
     p.add_argument("--frames", type=int, default=3, help="profiled frames (default 3)")
     p.add_argument("--top", type=int, default=15, help="slowest nodes listed (default 15)")
-    p.add_argument("--threads", type=positive_int, default=1,
-                   help="onnxruntime intra-op threads (default 1)")
+    add_threads(p, "onnxruntime intra-op threads", default=1)
     add_debug(p)
     return p
 

@@ -42,7 +42,7 @@ import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
 from nerdf.runtime import cpu
-from nerdf.runtime.cli_common import add_debug, add_version, parse_wxh, positive_int, run_command
+from nerdf.runtime.cli_common import add_debug, add_threads, add_version, parse_wxh, run_command
 
 PROG = "python -m nerdf.bench.slab_reads"
 FORMS = ("taps", "quads", "axis1", "atlas", "volume", "mpi")
@@ -317,16 +317,15 @@ def time_forms(frame_size: tuple[int, int], slabs: int, texels: int, k: int,
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     add_version(p)
-    p.add_argument("--frame-size", default="504x378", help="frame WxH")
-    p.add_argument("--slabs", type=int, default=48, help="slabs S of the table")
-    p.add_argument("--texels", type=int, default=448, help="texels X = Y of each slab")
-    p.add_argument("--k", type=int, default=8, help="slabs each pixel reads")
-    p.add_argument("--forms", default=",".join(FORMS), help="comma-separated forms to time")
-    p.add_argument("--repeats", type=int, default=3, help="timed rounds (the best is kept)")
-    p.add_argument("--threads", type=positive_int, default=1, help="onnxruntime intra-op threads")
+    p.add_argument("--frame-size", default="504x378", help="frame WxH (default 504x378)")
+    p.add_argument("--slabs", type=int, default=48, help="slabs S of the table (default 48)")
+    p.add_argument("--texels", type=int, default=448, help="texels X = Y of each slab (default 448)")
+    p.add_argument("--k", type=int, default=8, help="slabs each pixel reads (default 8)")
+    p.add_argument("--forms", default=",".join(FORMS), help="comma-separated forms to time (default: all)")
+    p.add_argument("--repeats", type=int, default=3, help="timed rounds, the best kept (default 3)")
+    add_threads(p, "onnxruntime intra-op threads", default=1)
     add_debug(p)
     return p
 

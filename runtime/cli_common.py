@@ -101,11 +101,15 @@ def thread_counts(text: str) -> list[int]:
     return [positive_int(part) for part in str(text).split(",")]
 
 
-def add_threads(parser, what: str = "CPU threads", *, many: bool = False) -> None:
+def add_threads(parser, what: str = "CPU threads", *, many: bool = False,
+                default: int | None = None) -> None:
     """``--threads N``: default None, meaning all physical cores (runtime/cpu.py); whole >= 1.
-    ``many``: a benchmark that times several counts side by side takes a comma list (``1,2``)."""
-    parser.add_argument("--threads", type=thread_counts if many else positive_int, default=None,
-                        help=f"{what} (default: all physical cores"
+    ``many``: a benchmark that times several counts side by side takes a comma list (``1,2``).
+    ``default``: a fixed count instead (a profiler that times one thread unless told)."""
+    where = "all physical cores" if default is None else str(default)
+    parser.add_argument("--threads", type=thread_counts if many else positive_int,
+                        default=default,
+                        help=f"{what} (default: {where}"
                              f"{'; a comma list times each, interleaved' if many else ''})")
 
 

@@ -45,6 +45,12 @@ class TestThreads:
     def test_default_is_none_meaning_all_physical_cores(self):
         assert self._parse([]) is None and self._parse([], many=True) is None
 
+    def test_a_fixed_default_is_parsed_and_named_in_the_help(self):
+        p = argparse.ArgumentParser()
+        add_threads(p, "profiled threads", default=1)
+        assert p.parse_args([]).threads == 1 and p.parse_args(["--threads", "2"]).threads == 2
+        assert "(default: 1)" in p.format_help() and "physical cores" not in p.format_help()
+
     def test_one_count_and_a_list(self):
         assert self._parse(["--threads", "3"]) == 3
         assert self._parse(["--threads", "1,2"], many=True) == [1, 2]
