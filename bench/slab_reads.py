@@ -43,6 +43,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from nerdf.runtime import cpu
 from nerdf.runtime.cli_common import add_debug, add_threads, add_version, parse_wxh, run_command
+from nerdf.runtime.model import session_options
 
 PROG = "python -m nerdf.bench.slab_reads"
 FORMS = ("taps", "quads", "axis1", "atlas", "volume", "mpi")
@@ -276,13 +277,6 @@ def build_form(form: str, frame: dict[str, np.ndarray], texels: int, slabs: int,
     return model.SerializeToString(), feeds
 
 
-def _session(model: bytes, threads: int) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
-
-
 def time_forms(frame_size: tuple[int, int], slabs: int, texels: int, k: int,
                forms: tuple[str, ...] = FORMS, threads: int = 1, repeats: int = 3,
                clock: Callable[[], float] = time.perf_counter) -> dict[str, Any]:
@@ -296,7 +290,8 @@ def time_forms(frame_size: tuple[int, int], slabs: int, texels: int, k: int,
     sessions, rows = {}, {}
     for form in forms:
         model, feeds = build_form(form, frame, texels, slabs, frame_size)
-        session = _session(model, threads)
+        session = ort.InferenceSession(model, session_options(threads),
+                                       providers=["CPUExecutionProvider"])
         out = session.run(None, feeds)[0]
         error = None if form == "mpi" else float(np.abs(out.reshape(4, -1) - reference).max())
         sessions[form] = (session, feeds)
